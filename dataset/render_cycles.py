@@ -1,0 +1,768 @@
+#!/usr/bin/env python3
+"""Render a lightspeed camera-sweep dataset with Blender Cycles (bpy 5.0.1, Python 3.11).
+
+For every view of the sweep (key point x height x view angle) it writes two files:
+
+* ``view_NNNNN.noisy.exr``: the low-spp render (default 1 spp) as one multilayer EXR (half float,
+  ZIP) with the passes Combined, Depth, Normal, DiffCol, GlossCol, GlossDir, GlossInd,
+  Denoising Albedo, Denoising Normal and, for the built-in scene, the Shader AOV ``Roughness``
+  (the true material roughness).
+* ``view_NNNNN.ref.exr``: the reference render (default 512 spp), Combined only.
+
+and keeps ``manifest.csv`` (one row per finished view) up to date.
+
+Sweep geometry (the published sweep: 35 points x 15 heights x 24 angles = 12,600 views):
+
+* heights: ``--heights`` values spaced evenly (linspace, both ends included) from
+  ``--height-min`` to ``--height-max`` metres above the ground under the key point
+  (defaults 0.3 m .. 3.1 m, i.e. 0.2 m steps for 15 heights); with one height, ``--height-min``.
+* angles: ``--angles`` yaw angles spaced evenly over the full circle, ``360/angles`` degrees
+  apart starting at 0 deg (= looking along +Y), counter-clockwise seen from above; the camera
+  pitch is ``--pitch`` degrees (default -5, slightly down), no roll.
+* split: key points are shuffled with ``--seed`` and cut 60/20/20 (``--split``) into
+  train/val/test *by point*, so that no viewpoint is in two splits.
+
+Resumable and shardable: ``--shard K/N`` renders views whose index i has i % N == K-1; a view
+whose two EXR files and metadata exist is skipped, every file is written to a temporary name and
+renamed, so killing the process at any point is safe.
+
+Run:  python3 dataset/render_cycles.py --out data/plaza --points 35 --heights 15 --angles 24
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import os
+import random
+import sys
+import time
+
+try:
+    import bpy  # type: ignore
+    from mathutils import Euler, Matrix, Vector  # type: ignore
+except ImportError:  # pragma: no cover - reported to the user below
+    bpy = None
+
+NOISY_PASSES = [
+    "Combined",
+    "Depth",
+    "Normal",
+    "DiffCol",
+    "GlossCol",
+    "GlossDir",
+    "GlossInd",
+    "Denoising Albedo",
+    "Denoising Normal",
+]
+MANIFEST_COLUMNS = (
+    ["view", "point", "height_index", "angle_index", "height_m", "yaw_deg", "pitch_deg", "split"]
+    + [f"m{r}{c}" for r in range(4) for c in range(4)]
+    + ["spp_noisy", "spp_ref", "seconds_noisy", "seconds_ref", "noisy_file", "ref_file"]
+)
+
+
+def die(msg: str, code: int = 2) -> None:
+    print(f"render_cycles.py: error: {msg}", file=sys.stderr)
+    sys.exit(code)
+
+
+def parse_args(argv):
+    p = argparse.ArgumentParser(
+        description="Render a camera-sweep denoising dataset (noisy + passes, reference) with Cycles.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("--out", required=True, help="output folder (created); rerunning resumes")
+    p.add_argument("--scene", help="render this .blend instead of the built-in procedural plaza")
+    p.add_argument("--points-file", help="CSV of key points x,y,z (ground position, metres); header optional")
+    p.add_argument("--points", type=int, default=35, help="number of key points (ignored with --points-file)")
+    p.add_argument("--heights", type=int, default=15, help="camera heights per point")
+    p.add_argument("--height-min", type=float, default=0.3, help="lowest camera height above ground (m)")
+    p.add_argument("--height-max", type=float, default=3.1, help="highest camera height above ground (m)")
+    p.add_argument("--angles", type=int, default=24, help="yaw angles per height, evenly over 360 deg")
+    p.add_argument("--pitch", type=float, default=-5.0, help="camera pitch in degrees (negative = down)")
+    p.add_argument("--fov", type=float, default=70.0, help="horizontal field of view in degrees")
+    p.add_argument("--spp-noisy", type=int, default=1, help="samples per pixel of the noisy render")
+    p.add_argument("--spp-ref", type=int, default=512, help="samples per pixel of the reference render")
+    p.add_argument("--resolution", type=int, default=64, help="square image size in pixels")
+    p.add_argument("--split", default="60/20/20", help="train/val/test percentages, by key point")
+    p.add_argument("--seed", type=int, default=0, help="seed of the scene, the key points, the split and the sampler")
+    p.add_argument("--shard", default="1/1", help="K/N: render only the K-th of N interleaved parts")
+    p.add_argument("--threads", type=int, default=0, help="render threads (0 = all cores)")
+    p.add_argument("--order", choices=["random", "sweep"], default="random",
+                   help="render order: 'random' (seeded shuffle, so a partial run is an even subsample "
+                        "of the whole sweep) or 'sweep' (point, height, angle)")
+    p.add_argument("--max-views", type=int, default=0, help="stop after rendering this many new views (0 = no limit)")
+    p.add_argument("--save-blend", help="also save the built scene as this .blend (for inspection)")
+    args = p.parse_args(argv)
+
+    for name in ("points", "heights", "angles", "spp_noisy", "spp_ref", "resolution"):
+        if getattr(args, name) < 1:
+            die(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    try:
+        k, n = (int(v) for v in args.shard.split("/"))
+        if not (1 <= k <= n):
+            raise ValueError
+        args.shard_k, args.shard_n = k, n
+    except ValueError:
+        die(f"--shard must be K/N with 1 <= K <= N, got {args.shard!r}")
+    try:
+        parts = [float(v) for v in args.split.split("/")]
+        if len(parts) != 3 or min(parts) < 0 or sum(parts) <= 0:
+            raise ValueError
+        args.split_parts = [v / sum(parts) for v in parts]
+    except ValueError:
+        die(f"--split must be three non-negative numbers a/b/c, got {args.split!r}")
+    if args.scene and not os.path.isfile(args.scene):
+        die(f"{args.scene}: scene file not found")
+    return args
+
+
+# ----------------------------------------------------------------------------------------------
+# Built-in scene: a procedural plaza / street, deterministic from the seed.
+# ----------------------------------------------------------------------------------------------
+
+
+class SceneBuilder:
+    """Builds 'the plaza': a street that opens into a square, lined with houses of varied
+    facades, shop fronts with glass and glowing signs, a cafe terrace, trees, planters,
+    lamp posts, bollards, a fountain and parked cars; sun + sky + local lights."""
+
+    def __init__(self, seed: int):
+        self.rng = random.Random(seed)
+        self.materials = {}
+
+    # -- materials ---------------------------------------------------------------------------
+    def material(self, name, color, rough=0.5, metal=0.0, pattern=None, scale=5.0, color2=None,
+                 rough_var=0.0, transmission=0.0, emission=None, strength=0.0, coat=0.0):
+        """Principled BSDF with optional procedural pattern ('brick', 'noise', 'voronoi',
+        'wave', 'checker'); roughness (after its texture) also goes to the Roughness AOV."""
+        if name in self.materials:
+            return self.materials[name]
+        m = bpy.data.materials.new(name)
+        m.use_nodes = True
+        nt = m.node_tree
+        nodes, links = nt.nodes, nt.links
+        bsdf = nodes.get("Principled BSDF")
+        bsdf.inputs["Metallic"].default_value = metal
+        bsdf.inputs["Transmission Weight"].default_value = transmission
+        bsdf.inputs["Coat Weight"].default_value = coat
+        if transmission > 0:
+            bsdf.inputs["IOR"].default_value = 1.45
+        if emission is not None:
+            bsdf.inputs["Emission Color"].default_value = (*emission, 1.0)
+            bsdf.inputs["Emission Strength"].default_value = strength
+        coord = nodes.new("ShaderNodeTexCoord")
+        fac = None
+        if pattern == "brick":
+            t = nodes.new("ShaderNodeTexBrick")
+            t.inputs["Scale"].default_value = scale
+            t.inputs["Color1"].default_value = (*color, 1)
+            t.inputs["Color2"].default_value = (*(color2 or [c * 0.7 for c in color]), 1)
+            t.inputs["Mortar"].default_value = (0.55, 0.53, 0.5, 1)
+            t.inputs["Mortar Size"].default_value = 0.015
+            links.new(coord.outputs["Object"], t.inputs["Vector"])
+            links.new(t.outputs["Color"], bsdf.inputs["Base Color"])
+            fac = t.outputs["Fac"]
+        elif pattern in ("noise", "voronoi", "wave", "checker"):
+            kind = {"noise": "ShaderNodeTexNoise", "voronoi": "ShaderNodeTexVoronoi",
+                    "wave": "ShaderNodeTexWave", "checker": "ShaderNodeTexChecker"}[pattern]
+            t = nodes.new(kind)
+            t.inputs["Scale"].default_value = scale
+            links.new(coord.outputs["Object"], t.inputs["Vector"])
+            out = t.outputs["Fac"] if "Fac" in t.outputs else t.outputs["Distance"]
+            if pattern == "voronoi":
+                out = t.outputs["Distance"]
+            mix = nodes.new("ShaderNodeMix")
+            mix.data_type = "RGBA"
+            mix.inputs["A"].default_value = (*color, 1)
+            mix.inputs["B"].default_value = (*(color2 or [c * 0.5 for c in color]), 1)
+            links.new(out, mix.inputs["Factor"])
+            links.new(mix.outputs["Result"], bsdf.inputs["Base Color"])
+            fac = out
+        else:
+            bsdf.inputs["Base Color"].default_value = (*color, 1)
+        rough_socket = None
+        if fac is not None and rough_var > 0:
+            mr = nodes.new("ShaderNodeMapRange")
+            mr.inputs["To Min"].default_value = max(0.0, rough - rough_var)
+            mr.inputs["To Max"].default_value = min(1.0, rough + rough_var)
+            links.new(fac, mr.inputs["Value"])
+            links.new(mr.outputs["Result"], bsdf.inputs["Roughness"])
+            rough_socket = mr.outputs["Result"]
+        else:
+            bsdf.inputs["Roughness"].default_value = rough
+        aov = nodes.new("ShaderNodeOutputAOV")
+        aov.aov_name = "Roughness"
+        if rough_socket is not None:
+            links.new(rough_socket, aov.inputs["Value"])
+        else:
+            aov.inputs["Value"].default_value = rough
+        self.materials[name] = m
+        return m
+
+    def random_facade(self, i):
+        r = self.rng
+        palette = [(0.62, 0.38, 0.27), (0.78, 0.7, 0.55), (0.55, 0.55, 0.58), (0.85, 0.8, 0.72),
+                   (0.5, 0.28, 0.2), (0.72, 0.62, 0.45), (0.4, 0.45, 0.5), (0.9, 0.86, 0.78)]
+        c = palette[r.randrange(len(palette))]
+        pat = r.choice(["brick", "brick", "noise", "voronoi", "wave"])
+        return self.material(f"facade{i}", c, rough=r.uniform(0.5, 0.9), pattern=pat,
+                             scale=r.uniform(4, 12), rough_var=0.15)
+
+    # -- geometry helpers ------------------------------------------------------------------------
+    def obj(self, op, mat, loc, scale=(1, 1, 1), rot=(0, 0, 0), smooth=False, **kw):
+        op(location=loc, rotation=rot, **kw)
+        o = bpy.context.active_object
+        o.scale = scale
+        if mat is not None:
+            o.data.materials.append(mat)
+        if smooth:
+            for poly in o.data.polygons:
+                poly.use_smooth = True
+        return o
+
+    def box(self, mat, loc, size, rot=(0, 0, 0)):
+        return self.obj(bpy.ops.mesh.primitive_cube_add, mat, loc,
+                        scale=(size[0] / 2, size[1] / 2, size[2] / 2), rot=rot, size=1.0 * 2)
+
+    def cyl(self, mat, loc, radius, depth, verts=16, rot=(0, 0, 0)):
+        return self.obj(bpy.ops.mesh.primitive_cylinder_add, mat, loc, rot=rot, radius=radius,
+                        depth=depth, vertices=verts, smooth=True)
+
+    def sphere(self, mat, loc, radius, sub=2, scale=(1, 1, 1)):
+        o = self.obj(bpy.ops.mesh.primitive_ico_sphere_add, mat, loc, radius=radius,
+                     subdivisions=sub, smooth=True)
+        o.scale = scale
+        return o
+
+    # -- the scene -------------------------------------------------------------------------------
+    def build(self):
+        r = self.rng
+        bpy.ops.wm.read_factory_settings(use_empty=True)
+        scene = bpy.context.scene
+        # Street along Y from -30 to 0, opening into a square (x,y in [-14,14]x[0,26]).
+        cobble = self.material("cobble", (0.36, 0.34, 0.31), rough=0.75, pattern="voronoi",
+                               scale=9.0, color2=(0.2, 0.19, 0.18), rough_var=0.2)
+        asphalt = self.material("asphalt", (0.08, 0.08, 0.085), rough=0.85, pattern="noise",
+                                scale=40.0, color2=(0.05, 0.05, 0.05), rough_var=0.1)
+        curb = self.material("curb", (0.6, 0.6, 0.58), rough=0.6, pattern="noise", scale=20)
+        self.box(cobble, (0, 0, -0.05), (80, 100, 0.1))
+        self.box(asphalt, (0, -20, 0.005), (6, 30, 0.01))
+        for sx in (-1, 1):
+            self.box(curb, (sx * 3.15, -20, 0.06), (0.3, 30, 0.12))
+
+        glass = self.material("glass", (0.9, 0.95, 1.0), rough=0.02, transmission=1.0)
+        frame = self.material("frame", (0.08, 0.09, 0.1), rough=0.35, metal=1.0)
+        roofm = self.material("roof", (0.45, 0.18, 0.12), rough=0.7, pattern="wave", scale=14,
+                              color2=(0.3, 0.12, 0.08), rough_var=0.1)
+        signs = [self.material(f"sign{i}", (0.1, 0.1, 0.1), rough=0.4,
+                               emission=c, strength=6.0)
+                 for i, c in enumerate([(1, 0.3, 0.1), (0.2, 0.6, 1), (1, 0.9, 0.4), (0.9, 0.2, 0.6)])]
+        awnings = [self.material(f"awning{i}", c, rough=0.9, pattern="checker", scale=6,
+                                 color2=(0.9, 0.9, 0.85))
+                   for i, c in enumerate([(0.6, 0.05, 0.05), (0.05, 0.3, 0.1), (0.1, 0.15, 0.5)])]
+
+        # Houses: a row on each side of the street, and around three sides of the square.
+        fronts = []  # (x, y, facing-normal-x, facing-normal-y, width)
+        y = -32.0
+        while y < -1:
+            w = r.uniform(4, 7)
+            for sx in (-1, 1):
+                fronts.append((sx * (3.3 + 3 + 0.5), y + w / 2, -sx, 0, w))
+            y += w
+        x = -6.3  # a row closing the far end of the street
+        while x < 6.3:
+            w = r.uniform(3.5, 5)
+            fronts.append((x + w / 2, -32.5, 0, 1, w))
+            x += w
+        x = -14.0
+        while x < 14:
+            w = r.uniform(4, 7)
+            fronts.append((x + w / 2, 26 + 3, 0, -1, w))
+            x += w
+        for sx in (-1, 1):
+            y = 0.5
+            while y < 26:
+                w = r.uniform(4, 7)
+                fronts.append((sx * (14 + 3), y + w / 2, -sx, 0, w))
+                y += w
+        for i, (fx, fy, nx, ny, w) in enumerate(fronts):
+            self.house(i, fx, fy, nx, ny, w, glass, frame, roofm, signs, awnings)
+
+        # Square: fountain, trees, benches, cafe terrace, lamps, bollards, cars.
+        stone = self.material("stone", (0.7, 0.68, 0.62), rough=0.45, pattern="noise", scale=8,
+                              rough_var=0.2)
+        water = self.material("water", (0.8, 0.9, 1.0), rough=0.05, transmission=1.0)
+        self.cyl(stone, (0, 13, 0.3), 2.6, 0.6, verts=32)
+        self.cyl(water, (0, 13, 0.62), 2.3, 0.08, verts=32)
+        self.cyl(stone, (0, 13, 1.2), 0.35, 1.6, verts=16)
+        self.sphere(self.material("gold", (1.0, 0.76, 0.33), rough=0.15, metal=1.0), (0, 13, 2.2), 0.4)
+
+        bark = self.material("bark", (0.25, 0.16, 0.1), rough=0.9, pattern="wave", scale=20,
+                             rough_var=0.05)
+        leaves = [self.material(f"leaves{i}", c, rough=0.6, pattern="voronoi", scale=12,
+                                color2=[v * 0.5 for v in c], rough_var=0.2)
+                  for i, c in enumerate([(0.1, 0.35, 0.08), (0.2, 0.4, 0.1), (0.35, 0.3, 0.05)])]
+        for (tx, ty) in [(-9, 5), (9, 5), (-9, 20), (9, 20), (-5, 23), (5, 23)]:
+            self.tree(tx + r.uniform(-0.5, 0.5), ty + r.uniform(-0.5, 0.5), bark, r.choice(leaves))
+        for yy in range(-28, -2, 7):  # street trees on the pavement
+            self.tree(-4.6, yy + r.uniform(-1, 1), bark, r.choice(leaves), size=0.7)
+
+        wood = self.material("wood", (0.45, 0.28, 0.14), rough=0.55, pattern="wave", scale=6,
+                             color2=(0.3, 0.17, 0.08), rough_var=0.15)
+        iron = self.material("iron", (0.05, 0.05, 0.05), rough=0.5, metal=0.9)
+        for (bx, by, rot) in [(-6, 9, 0), (6, 9, 0), (-6, 17, 0), (6, 17, 0), (0, 6.5, math.pi / 2)]:
+            self.bench(bx, by, rot, wood, iron)
+
+        cloth = [self.material(f"cloth{i}", c, rough=0.95, pattern="checker", scale=10,
+                               color2=(0.95, 0.95, 0.9))
+                 for i, c in enumerate([(0.7, 0.1, 0.1), (0.1, 0.2, 0.6)])]
+        alu = self.material("alu", (0.9, 0.9, 0.92), rough=0.25, metal=1.0)
+        for i in range(8):
+            self.cafe_table(-11 + (i % 4) * 1.8, 2.5 + (i // 4) * 2.2, r.choice(cloth), alu)
+
+        lamp_glow = self.material("lampglow", (1, 1, 1), rough=0.3, emission=(1.0, 0.8, 0.5), strength=25.0)
+        for (lx, ly) in [(-4.2, -26), (4.2, -19), (-4.2, -12), (4.2, -5), (-12, 1), (12, 1),
+                         (-12, 24), (12, 24), (-3, 13), (3, 13)]:
+            self.lamp(lx, ly, iron, lamp_glow)
+
+        for i, bx in enumerate(range(-10, 11, 2)):
+            self.cyl(iron if i % 2 else alu, (bx, -0.6, 0.45), 0.1, 0.9, verts=12)
+
+        paints = [self.material(f"paint{i}", c, rough=0.3, metal=0.6, coat=1.0)
+                  for i, c in enumerate([(0.6, 0.02, 0.02), (0.02, 0.1, 0.5), (0.8, 0.8, 0.82), (0.05, 0.05, 0.05)])]
+        tire = self.material("tire", (0.02, 0.02, 0.02), rough=0.9)
+        for i, cy in enumerate([-27, -21, -14, -8]):
+            self.car(1.5 if i % 2 else -1.5, cy, r.choice(paints), glass, tire)
+
+        clay = self.material("clay", (0.6, 0.3, 0.18), rough=0.8, pattern="noise", scale=15, rough_var=0.1)
+        for (px, py) in [(-13, 10), (13, 10), (-13, 16), (13, 16), (-2.5, 25), (2.5, 25)]:
+            self.cyl(clay, (px, py, 0.35), 0.45, 0.7, verts=20)
+            self.sphere(r.choice(leaves), (px, py, 0.95), 0.5, sub=2, scale=(1, 1, 0.8))
+
+        # Market stall and crates add small-scale detail.
+        for i in range(6):
+            self.box(wood, (8 + (i % 3) * 0.7, 21 + (i // 3) * 0.7, 0.25 + 0.5 * (i % 2) * 0), (0.6, 0.6, 0.5),
+                     rot=(0, 0, r.uniform(-0.3, 0.3)))
+        self.box(awnings[0], (9, 19.5, 2.2), (3.2, 1.8, 0.05), rot=(0.2, 0, 0))
+
+        self.lights(scene)
+        return scene
+
+    def house(self, i, fx, fy, nx, ny, w, glass, frame, roofm, signs, awnings):
+        r = self.rng
+        depth = 6.0
+        h = r.choice([6.5, 8.0, 9.5, 11.0, 12.5])
+        facade = self.random_facade(i)
+        # centre the block behind its front face
+        cx, cy = fx - nx * depth / 2, fy - ny * depth / 2
+        rotz = math.atan2(ny, nx) - math.pi / 2  # local -y = front, local x along facade
+        o = self.box(facade, (cx, cy, h / 2), (w - 0.15, depth, h), rot=(0, 0, rotz))
+        # a pitched roof: a triangular prism (3-vertex cylinder) along the facade, apex up
+        rf = self.cyl(roofm, (cx, cy, h + 0.6), 1.0, w - 0.1, verts=3, rot=(0, -math.pi / 2, rotz))
+        rf.scale = (1.2, depth / 2 * 1.1, 1.0)
+        # windows: inset glass panes with metal frames on every floor
+        fwd = Vector((nx, ny, 0))
+        side = Vector((-ny, nx, 0)) * -1
+        floors = int((h - 1.5) // 3)
+        ncol = max(1, int(w // 1.8))
+        for f in range(floors + 1):
+            z = 1.6 + f * 3.0 if f else 1.3
+            for c in range(ncol):
+                off = (c - (ncol - 1) / 2) * (w / ncol)
+                p = Vector((fx, fy, 0)) + side * off + fwd * 0.02
+                if f == 0 and c == ncol // 2:
+                    # shop door / display window with a glowing sign above
+                    self.box(glass, (p.x, p.y, 1.25), (1.4, 0.06, 2.3), rot=(0, 0, rotz))
+                    self.box(frame, (p.x + fwd.x * 0.01, p.y + fwd.y * 0.01, 2.45), (1.6, 0.08, 0.12), rot=(0, 0, rotz))
+                    if r.random() < 0.6:
+                        s = r.choice(signs)
+                        self.box(s, (p.x + fwd.x * 0.08, p.y + fwd.y * 0.08, 2.85), (1.4, 0.08, 0.4), rot=(0, 0, rotz))
+                    if r.random() < 0.5:
+                        a = r.choice(awnings)
+                        self.box(a, (p.x + fwd.x * 0.7, p.y + fwd.y * 0.7, 3.2), (2.0, 1.4, 0.04),
+                                 rot=(0, 0, rotz))
+                    continue
+                if f == 0:
+                    z = 1.5
+                self.box(glass, (p.x, p.y, z), (0.8, 0.06, 1.3), rot=(0, 0, rotz))
+                self.box(frame, (p.x + fwd.x * 0.01, p.y + fwd.y * 0.01, z - 0.7), (1.0, 0.12, 0.08), rot=(0, 0, rotz))
+                if r.random() < 0.3:  # a balcony rail
+                    self.box(frame, (p.x + fwd.x * 0.4, p.y + fwd.y * 0.4, z - 0.2), (1.1, 0.05, 0.05), rot=(0, 0, rotz))
+        return o
+
+    def tree(self, x, y, bark, leaves, size=1.0):
+        r = self.rng
+        self.cyl(bark, (x, y, 1.5 * size), 0.15 * size, 3.0 * size, verts=10)
+        for k in range(5):
+            self.sphere(leaves, (x + r.uniform(-0.8, 0.8) * size, y + r.uniform(-0.8, 0.8) * size,
+                                 (3.2 + r.uniform(-0.4, 0.8)) * size),
+                        r.uniform(0.8, 1.3) * size, sub=2, scale=(1, 1, r.uniform(0.7, 1.0)))
+
+    def bench(self, x, y, rot, wood, iron):
+        c, s = math.cos(rot), math.sin(rot)
+        for k in range(3):
+            self.box(wood, (x - s * (k - 1) * 0.15, y + c * (k - 1) * 0.15, 0.45), (1.8, 0.12, 0.05), rot=(0, 0, rot))
+        self.box(wood, (x - s * 0.28, y + c * 0.28, 0.75), (1.8, 0.05, 0.35), rot=(0, 0, rot))
+        for e in (-0.8, 0.8):
+            self.box(iron, (x + c * e, y + s * e, 0.22), (0.06, 0.5, 0.44), rot=(0, 0, rot))
+
+    def cafe_table(self, x, y, cloth, alu):
+        self.cyl(cloth, (x, y, 0.74), 0.4, 0.03, verts=20)
+        self.cyl(alu, (x, y, 0.37), 0.03, 0.74, verts=8)
+        for a in (0, math.pi):
+            cx, cy = x + 0.6 * math.cos(a), y + 0.6 * math.sin(a)
+            self.box(alu, (cx, cy, 0.45), (0.4, 0.4, 0.03))
+            self.box(alu, (cx + 0.2 * math.cos(a), cy, 0.7), (0.03, 0.4, 0.5))
+            self.cyl(alu, (cx, cy, 0.22), 0.02, 0.45, verts=6)
+
+    def lamp(self, x, y, iron, glow):
+        self.cyl(iron, (x, y, 2.0), 0.06, 4.0, verts=10)
+        self.sphere(glow, (x, y, 4.1), 0.22, sub=2)
+        bpy.ops.object.light_add(type="POINT", location=(x, y, 3.8))
+        li = bpy.context.active_object
+        li.data.energy = 250.0
+        li.data.color = (1.0, 0.8, 0.55)
+        li.data.shadow_soft_size = 0.2
+
+    def car(self, x, y, paint, glass, tire):
+        self.box(paint, (x, y, 0.65), (1.7, 4.2, 0.7))
+        self.box(glass, (x, y - 0.2, 1.25), (1.5, 2.2, 0.55))
+        self.box(paint, (x, y - 0.2, 1.55), (1.52, 2.0, 0.06))
+        for dx in (-0.8, 0.8):
+            for dy in (-1.3, 1.3):
+                self.cyl(tire, (x + dx, y + dy, 0.33), 0.33, 0.22, verts=16, rot=(0, math.pi / 2, 0))
+
+    def lights(self, scene):
+        world = bpy.data.worlds.new("sky")
+        world.use_nodes = True
+        scene.world = world
+        nt = world.node_tree
+        bg = nt.nodes.get("Background")
+        sky = nt.nodes.new("ShaderNodeTexSky")
+        types = [e.identifier for e in sky.bl_rna.properties["sky_type"].enum_items]
+        for t in ("MULTIPLE_SCATTERING", "SINGLE_SCATTERING", "NISHITA", "HOSEK_WILKIE"):
+            if t in types:
+                sky.sky_type = t
+                break
+        sun_elev = math.radians(self.rng.uniform(28, 40))
+        sun_rot = math.radians(self.rng.uniform(20, 70))
+        if hasattr(sky, "sun_elevation"):
+            sky.sun_elevation = sun_elev
+            sky.sun_rotation = sun_rot
+        nt.links.new(sky.outputs["Color"], bg.inputs["Color"])
+        bg.inputs["Strength"].default_value = 0.12
+        bpy.ops.object.light_add(type="SUN", location=(0, 0, 20))
+        sun = bpy.context.active_object
+        sun.data.energy = 2.0
+        sun.data.angle = math.radians(1.5)
+        sun.data.color = (1.0, 0.95, 0.85)
+        # point the sun along the sky's sun direction
+        d = Vector((math.cos(sun_elev) * math.sin(sun_rot), -math.cos(sun_elev) * math.cos(sun_rot),
+                    math.sin(sun_elev)))
+        sun.rotation_euler = (-d).to_track_quat("-Z", "Y").to_euler()
+
+    def key_points(self):
+        """Key points of the built-in scene: along the street and around the square, on open
+        ground (clear of the fountain, trees, benches and cars)."""
+        pts = []
+        for yy in (-29, -25, -21, -17, -13, -9, -5):
+            pts.append((0.0 if yy % 2 else 0.3, float(yy), 0.0))
+            pts.append((-3.8, yy + 1.5, 0.0))
+        for (x, y) in [(-8, 1), (-4, 3), (0, 2), (4, 3), (8, 1.5), (-11.5, 7), (-3.5, 8), (3.5, 8),
+                       (11, 7), (-11, 13), (-5, 13), (5, 13), (11, 13), (-11, 19), (-3.5, 18),
+                       (3.5, 18), (11, 19.5), (-7, 24), (0, 22), (6.5, 24.5), (-13, 4.5)]:
+            pts.append((float(x), float(y), 0.0))
+        return pts
+
+
+# ----------------------------------------------------------------------------------------------
+# Rendering
+# ----------------------------------------------------------------------------------------------
+
+
+def sample_points(scene, n, rng):
+    """Key points for a user's scene: uniform in the XY bounds of its meshes, on the lowest
+    surface below, with open sky above and >= 1 m clearance horizontally at 1 m height."""
+    deps = bpy.context.evaluated_depsgraph_get()
+    lo = Vector((math.inf,) * 3)
+    hi = Vector((-math.inf,) * 3)
+    for o in scene.objects:
+        if o.type != "MESH":
+            continue
+        for c in o.bound_box:
+            w = o.matrix_world @ Vector(c)
+            lo = Vector(map(min, lo, w))
+            hi = Vector(map(max, hi, w))
+    if not math.isfinite(lo.x):
+        die("the scene has no mesh objects to place key points in")
+    pts, tries = [], 0
+    while len(pts) < n and tries < 20000:
+        tries += 1
+        x = rng.uniform(lo.x + 0.1 * (hi.x - lo.x), hi.x - 0.1 * (hi.x - lo.x))
+        y = rng.uniform(lo.y + 0.1 * (hi.y - lo.y), hi.y - 0.1 * (hi.y - lo.y))
+        origin, ground = Vector((x, y, hi.z + 1)), None
+        for _ in range(64):  # walk down through every surface to the lowest one
+            hit, loc, nrm, *_ = scene.ray_cast(deps, origin, Vector((0, 0, -1)))
+            if not hit:
+                break
+            ground = loc
+            origin = loc - Vector((0, 0, 1e-3))
+        if ground is None:
+            continue
+        up, *_ = scene.ray_cast(deps, ground + Vector((0, 0, 0.2)), Vector((0, 0, 1)))
+        if up:
+            continue
+        probe = ground + Vector((0, 0, 1.0))
+        clear = True
+        for k in range(8):
+            a = k * math.pi / 4
+            hit, loc, *_ = scene.ray_cast(deps, probe, Vector((math.cos(a), math.sin(a), 0)), distance=1.0)
+            if hit:
+                clear = False
+                break
+        if clear:
+            pts.append((ground.x, ground.y, ground.z))
+    if len(pts) < n:
+        die(f"found only {len(pts)} of {n} open key points in the scene; give --points-file")
+    return pts
+
+
+def read_points_file(path):
+    pts = []
+    try:
+        with open(path, newline="") as f:
+            for lineno, row in enumerate(csv.reader(f), 1):
+                if not row or row[0].strip().startswith("#"):
+                    continue
+                try:
+                    x, y, z = (float(v) for v in row[:3])
+                except ValueError:
+                    if lineno == 1:
+                        continue  # header
+                    die(f"{path}:{lineno}: expected x,y,z numbers, got {row!r}")
+                pts.append((x, y, z))
+    except OSError as e:
+        die(f"{path}: {e.strerror}")
+    if not pts:
+        die(f"{path}: no key points")
+    return pts
+
+
+def split_points(n_points, parts, seed):
+    order = list(range(n_points))
+    random.Random(seed * 7919 + 17).shuffle(order)
+    n_train = round(parts[0] * n_points)
+    n_val = round(parts[1] * n_points)
+    if parts[2] > 0 and n_train + n_val >= n_points and n_points >= 2:
+        n_train = n_points - n_val - 1 if n_val > 0 else n_points - 1
+    split = {}
+    for rank, p in enumerate(order):
+        split[p] = "train" if rank < n_train else ("val" if rank < n_train + n_val else "test")
+    return split
+
+
+def sweep(args, points):
+    """All views in a fixed order: point-major, then height, then angle."""
+    heights = ([args.height_min] if args.heights == 1 else
+               [args.height_min + i * (args.height_max - args.height_min) / (args.heights - 1)
+                for i in range(args.heights)])
+    split = split_points(len(points), args.split_parts, args.seed)
+    views = []
+    for p, (px, py, pz) in enumerate(points):
+        for hi, h in enumerate(heights):
+            for ai in range(args.angles):
+                yaw = ai * 360.0 / args.angles
+                views.append(dict(view=len(views), point=p, height_index=hi, angle_index=ai,
+                                  height_m=h, yaw_deg=yaw, pitch_deg=args.pitch,
+                                  split=split[p], pos=(px, py, pz + h)))
+    return views
+
+
+def setup_render(scene, args):
+    scene.render.engine = "CYCLES"
+    cy = scene.cycles
+    cy.device = "CPU"
+    cy.use_denoising = False
+    cy.use_adaptive_sampling = False  # exactly N samples per pixel, as the dataset claims
+    cy.use_animated_seed = False
+    # Light paths as in a production preset: 6 bounces in all, 3 diffuse / 3 glossy, no
+    # caustics (they are noise no denoiser can resolve at 1 spp, and they double the render time).
+    cy.max_bounces = 6
+    cy.diffuse_bounces = 3
+    cy.glossy_bounces = 3
+    cy.transmission_bounces = 6
+    cy.transparent_max_bounces = 8
+    cy.caustics_reflective = False
+    cy.caustics_refractive = False
+    cy.sample_clamp_indirect = 0.0  # keep fireflies: the reader sanitises and counts them
+    scene.render.resolution_x = args.resolution
+    scene.render.resolution_y = args.resolution
+    scene.render.resolution_percentage = 100
+    scene.render.use_persistent_data = True
+    if args.threads > 0:
+        scene.render.threads_mode = "FIXED"
+        scene.render.threads = args.threads
+    im = scene.render.image_settings
+    try:
+        im.media_type = "MULTI_LAYER_IMAGE"
+    except (AttributeError, TypeError):
+        pass
+    im.file_format = "OPEN_EXR_MULTILAYER"
+    im.color_depth = "16"
+    im.exr_codec = "ZIP"
+    scene.render.use_file_extension = False
+    vl = scene.view_layers[0]
+    if "Roughness" not in [a.name for a in vl.aovs] and args.builtin:
+        a = vl.aovs.add()
+        a.name = "Roughness"
+        a.type = "VALUE"
+    return vl
+
+
+def set_passes(vl, noisy: bool):
+    vl.use_pass_combined = True
+    for name in ("use_pass_z", "use_pass_normal", "use_pass_diffuse_color", "use_pass_glossy_color",
+                 "use_pass_glossy_direct", "use_pass_glossy_indirect"):
+        setattr(vl, name, noisy)
+    vl.cycles.denoising_store_passes = noisy
+
+
+def camera(scene, args):
+    cam_data = bpy.data.cameras.new("sweep")
+    cam_data.sensor_fit = "HORIZONTAL"
+    cam_data.angle = math.radians(args.fov)
+    cam_data.clip_start = 0.05
+    cam_data.clip_end = 500.0
+    cam = bpy.data.objects.new("sweep", cam_data)
+    scene.collection.objects.link(cam)
+    scene.camera = cam
+    return cam
+
+
+def place(cam, v):
+    cam.location = v["pos"]
+    # Blender cameras look along local -Z; rotation X=90deg looks along +Y.
+    cam.rotation_euler = Euler((math.radians(90.0 + v["pitch_deg"]), 0.0, math.radians(v["yaw_deg"])), "XYZ")
+    bpy.context.view_layer.update()
+
+
+def render_to(scene, path, spp, seed):
+    scene.cycles.samples = spp
+    scene.cycles.seed = seed
+    tmp = path + ".tmp"
+    scene.render.filepath = tmp
+    t0 = time.time()
+    bpy.ops.render.render(write_still=True)
+    secs = time.time() - t0
+    if not os.path.exists(tmp):
+        die(f"Blender did not write {tmp}", 1)
+    os.replace(tmp, path)
+    return secs
+
+
+def write_manifest(out_dir, meta_dir):
+    rows = []
+    for name in sorted(os.listdir(meta_dir)):
+        if name.endswith(".json"):
+            with open(os.path.join(meta_dir, name)) as f:
+                rows.append(json.load(f))
+    rows.sort(key=lambda r: r["view"])
+    tmp = os.path.join(out_dir, f"manifest.csv.{os.getpid()}.tmp")
+    with open(tmp, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=MANIFEST_COLUMNS)
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: r[k] for k in MANIFEST_COLUMNS})
+    os.replace(tmp, os.path.join(out_dir, "manifest.csv"))
+    return len(rows)
+
+
+def fmt_time(s):
+    s = int(s)
+    return f"{s // 3600}h{s % 3600 // 60:02d}m" if s >= 3600 else f"{s // 60}m{s % 60:02d}s"
+
+
+def main(argv):
+    args = parse_args(argv)
+    if bpy is None:
+        die("this script needs Blender's Python module: pip install bpy==5.0.1 (Python 3.11)")
+    args.builtin = args.scene is None
+    os.makedirs(args.out, exist_ok=True)
+    meta_dir = os.path.join(args.out, ".meta")
+    os.makedirs(meta_dir, exist_ok=True)
+
+    if args.builtin:
+        builder = SceneBuilder(args.seed)
+        scene = builder.build()
+    else:
+        bpy.ops.wm.open_mainfile(filepath=os.path.abspath(args.scene))
+        scene = bpy.context.scene
+        builder = None
+    if args.points_file:
+        points = read_points_file(args.points_file)
+    elif builder is not None:
+        all_pts = builder.key_points()
+        if args.points > len(all_pts):
+            die(f"the built-in scene has {len(all_pts)} key points; --points {args.points} is too many")
+        order = list(range(len(all_pts)))
+        random.Random(args.seed).shuffle(order)
+        points = [all_pts[i] for i in sorted(order[: args.points])]
+    else:
+        points = sample_points(scene, args.points, random.Random(args.seed))
+    if args.save_blend:
+        bpy.ops.wm.save_as_mainfile(filepath=os.path.abspath(args.save_blend))
+
+    vl = setup_render(scene, args)
+    cam = camera(scene, args)
+    views = sweep(args, points)
+    mine = [v for v in views if v["view"] % args.shard_n == args.shard_k - 1]
+
+    def paths(v):
+        stem = os.path.join(args.out, f"view_{v['view']:05d}")
+        return stem + ".noisy.exr", stem + ".ref.exr", os.path.join(meta_dir, f"view_{v['view']:05d}.json")
+
+    if args.order == "random":  # one fixed permutation per seed, so reruns continue the same order
+        random.Random(args.seed * 31 + 5).shuffle(mine)
+    todo = [v for v in mine if not all(os.path.exists(p) for p in paths(v))]
+    if args.max_views:
+        todo = todo[: args.max_views]
+    print(f"render_cycles: {len(views)} views in the sweep, {len(mine)} in shard {args.shard}, "
+          f"{len(mine) - len(todo)} done, {len(todo)} to render -> {args.out}", flush=True)
+
+    t_start, done = time.time(), 0
+    for v in todo:
+        noisy_p, ref_p, meta_p = paths(v)
+        place(cam, v)
+        mw = cam.matrix_world
+        set_passes(vl, True)
+        s_noisy = render_to(scene, noisy_p, args.spp_noisy, (args.seed * 100003 + v["view"] * 2) % 2**31)
+        set_passes(vl, False)
+        s_ref = render_to(scene, ref_p, args.spp_ref, (args.seed * 100003 + v["view"] * 2 + 1) % 2**31)
+        row = {k: v[k] for k in ("view", "point", "height_index", "angle_index", "split")}
+        row.update(height_m=round(v["height_m"], 6), yaw_deg=round(v["yaw_deg"], 6), pitch_deg=v["pitch_deg"])
+        for r_ in range(4):
+            for c_ in range(4):
+                row[f"m{r_}{c_}"] = round(mw[r_][c_], 6)
+        row.update(spp_noisy=args.spp_noisy, spp_ref=args.spp_ref, seconds_noisy=round(s_noisy, 3),
+                   seconds_ref=round(s_ref, 3), noisy_file=os.path.basename(noisy_p),
+                   ref_file=os.path.basename(ref_p))
+        with open(meta_p + ".tmp", "w") as f:
+            json.dump(row, f)
+        os.replace(meta_p + ".tmp", meta_p)
+        done += 1
+        el = time.time() - t_start
+        eta = el / done * (len(todo) - done)
+        print(f"[{done}/{len(todo)}] view {v['view']} ({v['split']}) noisy {s_noisy:.2f}s ref {s_ref:.2f}s "
+              f"| {el / done:.2f}s/view, ETA {fmt_time(eta)}", flush=True)
+        if done % 25 == 0:
+            write_manifest(args.out, meta_dir)
+    n = write_manifest(args.out, meta_dir)
+    print(f"render_cycles: manifest.csv has {n} views", flush=True)
+
+
+if __name__ == "__main__":
+    main(sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else sys.argv[1:])

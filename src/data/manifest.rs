@@ -1,0 +1,89 @@
+//! `manifest.csv`: one row per rendered view, written by `dataset/render_cycles.py`.
+
+use std::collections::{BTreeMap, HashSet};
+use std::path::Path;
+
+use super::dataset::Split;
+use super::features::Mat4;
+use super::DataError;
+
+/// One manifest row. Column names are those of the render script's `MANIFEST_COLUMNS`.
+#[derive(Debug, Clone, serde::Deserialize, serde::Serialize)]
+pub struct Record {
+    pub view: u32,
+    pub point: u32,
+    pub height_index: u32,
+    pub angle_index: u32,
+    pub height_m: f32,
+    pub yaw_deg: f32,
+    pub pitch_deg: f32,
+    pub split: String,
+    pub m00: f32,
+    pub m01: f32,
+    pub m02: f32,
+    pub m03: f32,
+    pub m10: f32,
+    pub m11: f32,
+    pub m12: f32,
+    pub m13: f32,
+    pub m20: f32,
+    pub m21: f32,
+    pub m22: f32,
+    pub m23: f32,
+    pub m30: f32,
+    pub m31: f32,
+    pub m32: f32,
+    pub m33: f32,
+    pub spp_noisy: u32,
+    pub spp_ref: u32,
+    pub seconds_noisy: f64,
+    pub seconds_ref: f64,
+    pub noisy_file: String,
+    pub ref_file: String,
+}
+
+impl Record {
+    /// The camera-to-world matrix, row-major.
+    pub fn camera(&self) -> Mat4 {
+        [
+            [self.m00, self.m01, self.m02, self.m03],
+            [self.m10, self.m11, self.m12, self.m13],
+            [self.m20, self.m21, self.m22, self.m23],
+            [self.m30, self.m31, self.m32, self.m33],
+        ]
+    }
+}
+
+/// Read and check a manifest: parseable rows, known splits, unique view ids, and every key
+/// point in exactly one split.
+pub fn read(path: &Path) -> Result<Vec<(Record, Split)>, DataError> {
+    let err = |msg: String| DataError::Manifest {
+        path: path.to_path_buf(),
+        msg,
+    };
+    let mut rdr = csv::Reader::from_path(path).map_err(|e| err(e.to_string()))?;
+    let mut out = Vec::new();
+    let mut ids = HashSet::new();
+    let mut point_split: BTreeMap<u32, Split> = BTreeMap::new();
+    for (i, row) in rdr.deserialize::<Record>().enumerate() {
+        let line = i + 2;
+        let rec = row.map_err(|e| err(format!("row {line}: {e}")))?;
+        let split: Split = rec
+            .split
+            .parse()
+            .map_err(|_| err(format!("row {line}: unknown split '{}'", rec.split)))?;
+        if !ids.insert(rec.view) {
+            return Err(err(format!("row {line}: view {} listed twice", rec.view)));
+        }
+        if let Some(prev) = point_split.insert(rec.point, split) {
+            if prev != split {
+                return Err(err(format!(
+                    "row {line}: key point {} is in both the {prev} and the {split} split",
+                    rec.point
+                )));
+            }
+        }
+        out.push((rec, split));
+    }
+    Ok(out)
+}

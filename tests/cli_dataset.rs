@@ -1,0 +1,157 @@
+//! `lightspeed dataset info|preview` as a user runs them: output, exit codes, one-line errors.
+
+mod common;
+
+use common::*;
+
+fn one_line_error(stderr: &str, needle: &str) {
+    let lines: Vec<&str> = stderr.lines().filter(|l| !l.trim().is_empty()).collect();
+    assert_eq!(lines.len(), 1, "expected one error line, got: {stderr}");
+    assert!(
+        lines[0].contains(needle),
+        "error should mention {needle:?}: {stderr}"
+    );
+    assert!(!stderr.contains("panicked"), "{stderr}");
+}
+
+#[test]
+fn info_on_the_sample() {
+    let dir = sample_dir();
+    let json = tempfile::tempdir().unwrap().keep().join("info.json");
+    let (rc, out, err) = run_cli(&[
+        "dataset",
+        "info",
+        dir.to_str().unwrap(),
+        "--json",
+        json.to_str().unwrap(),
+    ]);
+    assert_eq!(rc, 0, "{err}");
+    assert!(out.contains("views        48 (manifest.csv"), "{out}");
+    assert!(out.contains("resolution   64x64"), "{out}");
+    assert!(out.contains("noisy 1, reference 512"), "{out}");
+    for pass in [
+        "noisy/Combined",
+        "noisy/Glossy Indirect",
+        "noisy/Roughness",
+        "ref/Combined",
+    ] {
+        assert!(out.contains(pass), "{pass} missing from: {out}");
+    }
+    assert!(
+        out.contains("available: rgb, albedo, roughness, roughness_aov, normal, relnormal, depth"),
+        "{out}"
+    );
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let splits = &v["splits"];
+    let total: u64 = ["train", "val", "test"]
+        .iter()
+        .map(|s| splits[s][0].as_u64().unwrap())
+        .sum();
+    assert_eq!(total, 48);
+}
+
+#[test]
+fn preview_writes_a_contact_sheet() {
+    let out = tempfile::tempdir().unwrap();
+    let png = out.path().join("sheet.png");
+    let (rc, _, err) = run_cli(&[
+        "dataset",
+        "preview",
+        sample_dir().to_str().unwrap(),
+        "--out",
+        png.to_str().unwrap(),
+        "--count",
+        "6",
+        "--columns",
+        "3",
+    ]);
+    assert_eq!(rc, 0, "{err}");
+    let img = image::open(&png).unwrap();
+    // 3 strips of 4 tiles of 64 px with 2 px gaps; 2 rows
+    assert_eq!((img.width(), img.height()), (3 * 256 + 2 * 2, 2 * 64 + 2));
+    // no temporary file left behind
+    assert_eq!(std::fs::read_dir(out.path()).unwrap().count(), 1);
+}
+
+#[test]
+fn bad_input_exits_2_with_one_line() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    // a folder with one good file and one truncated file
+    let sample = lightspeed::data::Dataset::open(&sample_dir()).unwrap();
+    std::fs::copy(&sample.views[0].noisy, d.join("a.noisy.exr")).unwrap();
+    let bytes = std::fs::read(&sample.views[1].noisy).unwrap();
+    std::fs::write(d.join("b.noisy.exr"), &bytes[..bytes.len() / 3]).unwrap();
+    let (rc, _, err) = run_cli(&["dataset", "info", d.to_str().unwrap()]);
+    assert_eq!(rc, 2);
+    one_line_error(&err, "b.noisy.exr");
+
+    let (rc, _, err) = run_cli(&["dataset", "info", d.join("nope").to_str().unwrap()]);
+    assert_eq!(rc, 2);
+    one_line_error(&err, "nope");
+
+    let (rc, _, err) = run_cli(&[
+        "dataset",
+        "info",
+        sample_dir().to_str().unwrap(),
+        "--features",
+        "rgb,sparkle",
+    ]);
+    assert_eq!(rc, 2);
+    one_line_error(&err, "sparkle");
+
+    // a Blender 4 file without the roughness AOV, asked for it
+    let e = tempfile::tempdir().unwrap();
+    write_blender_exr(
+        &e.path().join("x.exr"),
+        4,
+        4,
+        Layout::SinglePart,
+        "ViewLayer",
+        &blender4_passes(16, 0.5),
+    );
+    let (rc, out, err) = run_cli(&[
+        "dataset",
+        "info",
+        e.path().to_str().unwrap(),
+        "--features",
+        "rgb,roughness_aov",
+    ]);
+    assert_eq!(rc, 2, "{out}");
+    one_line_error(&err, "'Roughness'");
+
+    // a split with no views (a folder without a manifest has no splits)
+    let (rc, _, err) = run_cli(&[
+        "dataset",
+        "preview",
+        e.path().to_str().unwrap(),
+        "--split",
+        "val",
+        "--out",
+        d.join("s.png").to_str().unwrap(),
+    ]);
+    assert_eq!(rc, 2);
+    one_line_error(&err, "no views in the 'val' split");
+
+    // an output folder that does not exist: error, and nothing written
+    let (rc, _, err) = run_cli(&[
+        "dataset",
+        "preview",
+        sample_dir().to_str().unwrap(),
+        "--out",
+        d.join("missing/s.png").to_str().unwrap(),
+    ]);
+    assert_eq!(rc, 2);
+    one_line_error(&err, "missing");
+    let (rc, _, _) = run_cli(&[
+        "dataset",
+        "preview",
+        sample_dir().to_str().unwrap(),
+        "--out",
+        "x.png",
+        "--split",
+        "dev",
+    ]);
+    assert_eq!(rc, 2);
+}

@@ -1,0 +1,120 @@
+//! Test helpers: write EXR files laid out the way Blender 4 and Blender 5 write them.
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+
+use exr::prelude::*;
+
+/// One pass: its name as the writing Blender version spells it, and (letter, pixels) channels.
+pub type PassData = (&'static str, Vec<(&'static str, Vec<f32>)>);
+
+#[derive(Clone, Copy, PartialEq, Eq)]
+pub enum Layout {
+    /// Blender 4: one part, every channel named `<ViewLayer>.<Pass>.<Channel>`.
+    SinglePart,
+    /// Blender 5: one part per pass, named `<ViewLayer>.<Pass>`, channels with full names.
+    MultiPart,
+}
+
+fn channel(full: String, px: &[f32]) -> AnyChannel<FlatSamples> {
+    AnyChannel::new(
+        full.as_str(),
+        FlatSamples::F16(px.iter().map(|&v| f16::from_f32(v)).collect()),
+    )
+}
+
+pub fn write_blender_exr(
+    path: &Path,
+    w: usize,
+    h: usize,
+    layout: Layout,
+    view_layer: &str,
+    passes: &[PassData],
+) {
+    let size = Vec2(w, h);
+    let encoding = Encoding {
+        compression: Compression::ZIP16,
+        ..Encoding::default()
+    };
+    let mut layers: Vec<Layer<AnyChannels<FlatSamples>>> = Vec::new();
+    match layout {
+        Layout::SinglePart => {
+            let mut list = SmallVec::new();
+            for (pass, chans) in passes {
+                for (l, px) in chans {
+                    list.push(channel(format!("{view_layer}.{pass}.{l}"), px));
+                }
+            }
+            layers.push(Layer::new(
+                size,
+                LayerAttributes::default(),
+                encoding,
+                AnyChannels::sort(list),
+            ));
+        }
+        Layout::MultiPart => {
+            for (pass, chans) in passes {
+                let list = chans
+                    .iter()
+                    .map(|(l, px)| channel(format!("{view_layer}.{pass}.{l}"), px))
+                    .collect();
+                layers.push(Layer::new(
+                    size,
+                    LayerAttributes::named(format!("{view_layer}.{pass}").as_str()),
+                    encoding,
+                    AnyChannels::sort(list),
+                ));
+            }
+        }
+    }
+    let image = Image::from_layers(
+        ImageAttributes::new(IntegerBounds::from_dimensions(size)),
+        layers,
+    );
+    image.write().to_file(path).expect("write test EXR");
+}
+
+/// A constant-valued set of all the passes the default features need, in Blender 4 naming.
+pub fn blender4_passes(n: usize, value: f32) -> Vec<PassData> {
+    let c = |v: f32| vec![v; n];
+    let rgb = |v: f32| vec![("R", c(v)), ("G", c(v)), ("B", c(v))];
+    vec![
+        (
+            "Combined",
+            vec![
+                ("R", c(value)),
+                ("G", c(value)),
+                ("B", c(value)),
+                ("A", c(1.0)),
+            ],
+        ),
+        ("Depth", vec![("Z", c(2.0))]),
+        ("Normal", vec![("X", c(0.0)), ("Y", c(0.0)), ("Z", c(1.0))]),
+        ("DiffCol", rgb(0.5)),
+        ("GlossCol", rgb(0.25)),
+        ("GlossDir", rgb(0.5)),
+        ("GlossInd", rgb(0.5)),
+    ]
+}
+
+/// The committed sample dataset.
+pub fn sample_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("samples/plaza48")
+}
+
+pub fn bin() -> &'static str {
+    env!("CARGO_BIN_EXE_lightspeed")
+}
+
+/// Run the CLI; (exit code, stdout, stderr).
+pub fn run_cli(args: &[&str]) -> (i32, String, String) {
+    let out = std::process::Command::new(bin())
+        .args(args)
+        .output()
+        .expect("run lightspeed");
+    (
+        out.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
