@@ -728,10 +728,11 @@ def main(argv):
     if args.order == "random":  # one fixed permutation per seed, so reruns continue the same order
         random.Random(args.seed * 31 + 5).shuffle(mine)
     todo = [v for v in mine if not all(os.path.exists(p) for p in paths(v))]
+    n_done = len(mine) - len(todo)
     if args.max_views:
         todo = todo[: args.max_views]
     print(f"render_cycles: {len(views)} views in the sweep, {len(mine)} in shard {args.shard}, "
-          f"{len(mine) - len(todo)} done, {len(todo)} to render -> {args.out}", flush=True)
+          f"{n_done} done, {len(todo)} to render -> {args.out}", flush=True)
 
     t_start, done = time.time(), 0
     for v in todo:
