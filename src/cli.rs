@@ -28,6 +28,55 @@ pub enum Command {
     /// Inspect datasets rendered by dataset/render_cycles.py (or any Blender multilayer EXRs).
     #[command(subcommand)]
     Dataset(DatasetCommand),
+    /// Train the UNet on a dataset's train split (two-phase schedule, Adam), validating every
+    /// epoch and reporting the test split at the end.
+    Train(TrainArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct TrainArgs {
+    /// Dataset folder with manifest.csv (train and val splits are required).
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Output folder for the checkpoint, config, logs and plots.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Encoder levels of the UNet: 1, 2 or 4.
+    #[arg(long, default_value_t = 1, value_parser = parse_depth)]
+    pub depth: usize,
+    /// Base width (channels of the first level; the bottleneck has twice the deepest width).
+    #[arg(long, default_value_t = 16)]
+    pub width: usize,
+    /// Input features, comma-separated, in channel order.
+    #[arg(long, default_value = "rgb,albedo,roughness,normal")]
+    pub features: String,
+    /// HDR transform of radiance in and out of the network.
+    #[arg(long, value_enum, default_value_t = crate::model::Transform::Log1p)]
+    pub transform: crate::model::Transform,
+    /// Phase 1 loss weight: alpha·L1 + (1−alpha)·HFEN.
+    #[arg(long, default_value_t = 1.0)]
+    pub alpha: f64,
+    /// Epochs of phase 1 (L1/HFEN).
+    #[arg(long, default_value_t = 30)]
+    pub epochs1: usize,
+    /// Epochs of phase 2 (L2).
+    #[arg(long, default_value_t = 20)]
+    pub epochs2: usize,
+    /// Adam learning rate (betas 0.9, 0.999; no weight decay).
+    #[arg(long, default_value_t = 0.001)]
+    pub lr: f64,
+    /// Images per batch.
+    #[arg(long, default_value_t = 32)]
+    pub batch: usize,
+    /// Seed of the initialisation and of the batch order.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Use at most this many training views (0 = all).
+    #[arg(long, default_value_t = 0)]
+    pub max_train_views: usize,
+    /// Continue the checkpoint in --out (the flags must match it).
+    #[arg(long)]
+    pub resume: bool,
 }
 
 #[derive(Subcommand, Debug)]
@@ -79,6 +128,7 @@ pub fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Dataset(DatasetCommand::Info(a)) => dataset_info(&a),
         Command::Dataset(DatasetCommand::Preview(a)) => dataset_preview(&a),
+        Command::Train(a) => train(&a),
     }
 }
 
@@ -354,4 +404,75 @@ pub fn check_out_dir(out: &Path) -> Result<()> {
         return Err(UsageError(format!("{}: output folder does not exist", dir.display())).into());
     }
     Ok(())
+}
+
+fn train(a: &TrainArgs) -> Result<()> {
+    let features: FeatureList = a.features.parse()?;
+    if a.width == 0 || a.width > 1024 {
+        return Err(UsageError(format!("--width must be 1..=1024, got {}", a.width)).into());
+    }
+    if a.batch < 2 {
+        return Err(UsageError(format!(
+            "--batch must be at least 2 (batch norm), got {}",
+            a.batch
+        ))
+        .into());
+    }
+    if !(0.0..=1.0).contains(&a.alpha) {
+        return Err(UsageError(format!("--alpha must be in [0, 1], got {}", a.alpha)).into());
+    }
+    if !a.lr.is_finite() || a.lr <= 0.0 {
+        return Err(UsageError(format!("--lr must be positive, got {}", a.lr)).into());
+    }
+    if a.epochs1 + a.epochs2 == 0 {
+        return Err(UsageError("--epochs1 + --epochs2 must be at least 1".into()).into());
+    }
+    let cfg = crate::train::TrainConfig {
+        data: a.data.clone(),
+        model: crate::model::ModelConfig {
+            depth: a.depth,
+            width: a.width,
+            features: features.to_string(),
+            transform: a.transform,
+        },
+        alpha: a.alpha,
+        epochs_phase1: a.epochs1,
+        epochs_phase2: a.epochs2,
+        lr: a.lr,
+        batch: a.batch,
+        seed: a.seed,
+        max_train_views: a.max_train_views,
+    };
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let flag = stop.clone();
+    // A second Ctrl-C while stopping exits at once.
+    let _ = ctrlc::set_handler(move || {
+        if flag.swap(true, std::sync::atomic::Ordering::SeqCst) {
+            std::process::exit(130);
+        }
+        eprintln!("\ntrain: stopping after this batch (Ctrl-C again to quit now)");
+    });
+    let r = crate::train::train(&cfg, &a.out, a.resume, stop)?;
+    let fmt = |v: Option<f64>| {
+        v.map(|x| format!("{x:.2} dB"))
+            .unwrap_or_else(|| "n/a".into())
+    };
+    println!(
+        "trained {} epochs in {:.0} s ({:.1} img/s); best val PSNR {:.2} dB; test PSNR noisy {} -> model {} (clamped sRGB, peak 1); wrote {}",
+        r.epochs_run,
+        r.wall_seconds,
+        r.train_images_per_s,
+        r.best_val_psnr,
+        fmt(r.test_psnr_noisy),
+        fmt(r.test_psnr_model),
+        a.out.display()
+    );
+    Ok(())
+}
+
+fn parse_depth(s: &str) -> std::result::Result<usize, String> {
+    match s {
+        "1" | "2" | "4" => Ok(s.parse().expect("checked")),
+        _ => Err(format!("depth must be 1, 2 or 4, got {s}")),
+    }
 }

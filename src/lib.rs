@@ -7,6 +7,8 @@ pub mod cli;
 pub mod data;
 pub mod io;
 pub mod metrics;
+pub mod model;
+pub mod train;
 
 /// An error caused by the user's input (a bad file, flag or folder): the CLI exits with code 2.
 /// Anything else is an internal failure (exit code 1).

@@ -10,7 +10,9 @@ fn main() -> ExitCode {
             // One line: the outermost context, then its causes.
             let msg: Vec<String> = e.chain().map(|c| c.to_string()).collect();
             eprintln!("lightspeed: error: {}", msg.join(": "));
-            if lightspeed::is_user_error(&e) {
+            if e.is::<lightspeed::train::Interrupted>() {
+                ExitCode::from(130)
+            } else if lightspeed::is_user_error(&e) {
                 ExitCode::from(2)
             } else {
                 ExitCode::from(1)

@@ -1,0 +1,277 @@
+//! The UNet and its configuration.
+//!
+//! Encoder level `i` (width `w·2^i`): 2 × (conv 3×3 → batch norm → ReLU), then 2×2 max-pool.
+//! Bottleneck: the same block without pooling at twice the deepest width (`w·2^depth`).
+//! Decoder level `i`: ConvTranspose 2×2 stride 2 to width `w·2^i`, concatenate the encoder
+//! output of level `i` (skip connection), then conv 3×3 → batch norm → ReLU. A final 1×1 conv
+//! maps to 3 channels. Convolutions followed by batch norm have no bias (batch norm's shift
+//! makes it redundant; export folds batch norm into the convolution anyway).
+//!
+//! Checkpoint layout (VarBuilder paths): `enc{i}.conv{1,2}`, `enc{i}.bn{1,2}`,
+//! `mid.conv{1,2}`, `mid.bn{1,2}`, `dec{i}.up`, `dec{i}.conv`, `dec{i}.bn`, `head`.
+
+use candle_core::{DType, Device, Result, Tensor};
+use candle_nn::{
+    BatchNorm, Conv2d, Conv2dConfig, ConvTranspose2d, ConvTranspose2dConfig, Module, ModuleT,
+    VarBuilder,
+};
+use rand::{Rng, SeedableRng};
+
+use crate::data::FeatureList;
+
+/// How HDR radiance enters and leaves the network.
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum,
+)]
+#[serde(rename_all = "lowercase")]
+pub enum Transform {
+    /// `log(1+x)` on the `rgb` input channels and on the target; the output is `exp(y)-1`.
+    Log1p,
+    /// Linear radiance in and out.
+    None,
+}
+
+/// Everything needed to rebuild a model and feed it: saved as `config.json` next to the
+/// weights, copied into the ONNX metadata by export, read back by every later stage.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct ModelConfig {
+    /// Encoder levels (1, 2 or 4).
+    pub depth: usize,
+    /// Base width: channels of the first encoder level.
+    pub width: usize,
+    /// Input features, in channel order (see `data::features`).
+    pub features: String,
+    pub transform: Transform,
+}
+
+impl ModelConfig {
+    pub fn feature_list(&self) -> std::result::Result<FeatureList, crate::data::DataError> {
+        self.features.parse()
+    }
+    pub fn in_channels(&self) -> usize {
+        self.feature_list().map(|f| f.channels()).unwrap_or(0)
+    }
+    /// Indices of the input channels that carry radiance (the `rgb` feature), which the
+    /// transform applies to.
+    pub fn radiance_channels(&self) -> Vec<usize> {
+        let mut out = vec![];
+        let mut c = 0;
+        if let Ok(list) = self.feature_list() {
+            for f in list.0 {
+                if f == crate::data::Feature::Rgb {
+                    out.extend(c..c + 3);
+                }
+                c += f.channels();
+            }
+        }
+        out
+    }
+    /// Height and width must be multiples of this.
+    pub fn multiple(&self) -> usize {
+        1 << self.depth
+    }
+}
+
+/// Forward transform of radiance values (input rgb channels and targets).
+pub fn transform_in(t: Transform, v: f32) -> f32 {
+    match t {
+        Transform::Log1p => v.max(0.0).ln_1p(),
+        Transform::None => v,
+    }
+}
+
+/// Inverse transform: network output → linear radiance.
+pub fn transform_out(t: Transform, y: &Tensor) -> Result<Tensor> {
+    match t {
+        Transform::Log1p => y.exp()?.affine(1.0, -1.0)?.relu(),
+        Transform::None => y.relu(),
+    }
+}
+
+struct ConvBn {
+    conv: Conv2d,
+    bn: BatchNorm,
+}
+
+impl ConvBn {
+    fn new(cin: usize, cout: usize, vb: &VarBuilder, conv: &str, bn: &str) -> Result<Self> {
+        let cfg = Conv2dConfig {
+            padding: 1,
+            ..Default::default()
+        };
+        Ok(ConvBn {
+            conv: candle_nn::conv2d_no_bias(cin, cout, 3, cfg, vb.pp(conv))?,
+            bn: candle_nn::batch_norm(cout, 1e-5, vb.pp(bn))?,
+        })
+    }
+    fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        self.bn.forward_t(&self.conv.forward(x)?, train)?.relu()
+    }
+}
+
+struct Level {
+    a: ConvBn,
+    b: ConvBn,
+}
+
+struct Up {
+    up: ConvTranspose2d,
+    conv: ConvBn,
+}
+
+/// The UNet of the published design.
+pub struct UNet {
+    pub config: ModelConfig,
+    enc: Vec<Level>,
+    mid: Level,
+    dec: Vec<Up>,
+    head: Conv2d,
+}
+
+/// 2×2 max-pool, stride 2, as reshape + max. candle 0.11's `max_pool2d` backward returns 1/k²
+/// of the true gradient; the reduction's backward is exact (see tests/gradcheck.rs).
+pub fn max_pool2x2(x: &Tensor) -> Result<Tensor> {
+    let (n, c, h, w) = x.dims4()?;
+    x.reshape((n, c, h / 2, 2, w / 2, 2))?.max(5)?.max(3)
+}
+
+impl UNet {
+    pub fn new(config: &ModelConfig, vb: VarBuilder) -> Result<Self> {
+        let cin = config.in_channels();
+        if cin == 0 {
+            candle_core::bail!("model config has no valid features: '{}'", config.features);
+        }
+        let w = |i: usize| config.width << i;
+        let mut enc = vec![];
+        let mut prev = cin;
+        for i in 0..config.depth {
+            let v = vb.pp(format!("enc{i}"));
+            enc.push(Level {
+                a: ConvBn::new(prev, w(i), &v, "conv1", "bn1")?,
+                b: ConvBn::new(w(i), w(i), &v, "conv2", "bn2")?,
+            });
+            prev = w(i);
+        }
+        let mw = w(config.depth);
+        let v = vb.pp("mid");
+        let mid = Level {
+            a: ConvBn::new(prev, mw, &v, "conv1", "bn1")?,
+            b: ConvBn::new(mw, mw, &v, "conv2", "bn2")?,
+        };
+        let mut dec = vec![];
+        for i in 0..config.depth {
+            let v = vb.pp(format!("dec{i}"));
+            let up_cfg = ConvTranspose2dConfig {
+                stride: 2,
+                ..Default::default()
+            };
+            dec.push(Up {
+                up: candle_nn::conv_transpose2d(w(i + 1), w(i), 2, up_cfg, v.pp("up"))?,
+                conv: ConvBn::new(2 * w(i), w(i), &v, "conv", "bn")?,
+            });
+        }
+        let head = candle_nn::conv2d(w(0), 3, 1, Default::default(), vb.pp("head"))?;
+        Ok(UNet {
+            config: config.clone(),
+            enc,
+            mid,
+            dec,
+            head,
+        })
+    }
+
+    /// Input N×C×H×W (transformed features) → N×3×H×W (transformed radiance).
+    pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        let mut skips = vec![];
+        let mut h = x.clone();
+        for l in &self.enc {
+            h = l.b.forward_t(&l.a.forward_t(&h, train)?, train)?;
+            skips.push(h.clone());
+            h = max_pool2x2(&h)?;
+        }
+        h = self
+            .mid
+            .b
+            .forward_t(&self.mid.a.forward_t(&h, train)?, train)?;
+        for (i, d) in self.dec.iter().enumerate().rev() {
+            let up = d.up.forward(&h)?;
+            let cat = Tensor::cat(&[&up, &skips[i]], 1)?;
+            h = d.conv.forward_t(&cat, train)?;
+        }
+        self.head.forward(&h)
+    }
+}
+
+/// Seeded initialisation of every variable, so that training is deterministic for a seed:
+/// convolutions He-uniform (`±sqrt(6/fan_in)`; the 1×1 head `±1/sqrt(fan_in)`), biases 0,
+/// batch norm scale 1, shift 0, running mean 0, running variance 1.
+pub fn init_vars(varmap: &candle_nn::VarMap, seed: u64) -> Result<()> {
+    let data = varmap.data().lock().expect("varmap lock");
+    let mut names: Vec<&String> = data.keys().collect();
+    names.sort();
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    for name in names {
+        let var = &data[name];
+        let shape = var.shape().clone();
+        let n = shape.elem_count();
+        let dev = var.device();
+        let is_bn = name.contains(".bn");
+        let values: Vec<f32> =
+            if name.ends_with("running_var") || (is_bn && name.ends_with(".weight")) {
+                vec![1.0; n]
+            } else if name.ends_with("running_mean") || name.ends_with(".bias") {
+                vec![0.0; n]
+            } else {
+                let dims = shape.dims();
+                // conv: (out, in, k, k); conv-transpose: (in, out, k, k); fan_in = inputs per output
+                let fan_in = if name.contains(".up.") {
+                    dims[0]
+                } else {
+                    dims[1]
+                } * dims[2]
+                    * dims[3];
+                let bound = if name.starts_with("head") {
+                    (1.0 / fan_in as f64).sqrt()
+                } else {
+                    (6.0 / fan_in as f64).sqrt()
+                } as f32;
+                (0..n).map(|_| rng.random_range(-bound..bound)).collect()
+            };
+        var.set(&Tensor::from_vec(values, shape, dev)?.to_dtype(var.dtype())?)?;
+    }
+    Ok(())
+}
+
+/// A freshly initialised model and its variables.
+pub fn build(
+    config: &ModelConfig,
+    seed: u64,
+    dtype: DType,
+    dev: &Device,
+) -> Result<(UNet, candle_nn::VarMap)> {
+    let varmap = candle_nn::VarMap::new();
+    let vb = VarBuilder::from_varmap(&varmap, dtype, dev);
+    let model = UNet::new(config, vb)?;
+    init_vars(&varmap, seed)?;
+    Ok((model, varmap))
+}
+
+/// Multiply-accumulates per pixel ×2 = FLOPs per output pixel of a forward pass.
+pub fn flops_per_pixel(config: &ModelConfig) -> f64 {
+    let w = |i: usize| (config.width << i) as f64;
+    let cin = config.in_channels() as f64;
+    let mut total = 0.0;
+    let mut prev = cin;
+    for i in 0..config.depth {
+        let area = 1.0 / 4f64.powi(i as i32);
+        total += area * 9.0 * (prev * w(i) + w(i) * w(i));
+        total += area * 9.0 * 2.0 * w(i) * w(i); // decoder conv 3×3, 2w → w
+        total += area * w(i + 1) * w(i); // transpose conv: 4 outputs per input pixel, /4 area
+        prev = w(i);
+    }
+    let area = 1.0 / 4f64.powi(config.depth as i32);
+    let mw = w(config.depth);
+    total += area * 9.0 * (prev * mw + mw * mw);
+    total += w(0) * 3.0;
+    2.0 * total
+}

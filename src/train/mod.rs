@@ -1,0 +1,441 @@
+//! Training: the two-phase schedule (phase 1 α·L1 + (1−α)·HFEN, phase 2 L2) with Adam, on the
+//! train split only; validation PSNR after every epoch; the test split only in the final report.
+//!
+//! Files in the output folder (each written to a temporary file and renamed):
+//! - `config.json`: the [`ModelConfig`] (read back by export and inference);
+//! - `train_config.json`: the full training configuration;
+//! - `model.safetensors`: the weights (batch-norm running statistics included);
+//! - `checkpoint.safetensors`: weights + Adam moments + epoch/step, one file so that it is
+//!   always consistent; `--resume` continues from it exactly;
+//! - `train_state.json`, `train_log.csv`: per-epoch history; `val_psnr.png`, `train_loss.png`;
+//! - `report.json`: the final report (test split PSNR of the noisy input and of the model).
+
+pub mod adam;
+pub mod loss;
+pub mod plot;
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use candle_core::{DType, Device, Tensor};
+use indicatif::{ProgressBar, ProgressStyle};
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+
+use crate::cli::UsageError;
+use crate::data::dataset::load_view;
+use crate::data::{Dataset, FeatureList, Split};
+use crate::metrics::psnr_srgb;
+use crate::model::{self, transform_in, transform_out, ModelConfig, UNet};
+
+/// Everything that defines a training run; saved as `train_config.json`.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct TrainConfig {
+    pub data: PathBuf,
+    pub model: ModelConfig,
+    pub alpha: f64,
+    pub epochs_phase1: usize,
+    pub epochs_phase2: usize,
+    pub lr: f64,
+    pub batch: usize,
+    pub seed: u64,
+    /// Use at most this many training views (0 = all).
+    pub max_train_views: usize,
+}
+
+impl TrainConfig {
+    pub fn epochs(&self) -> usize {
+        self.epochs_phase1 + self.epochs_phase2
+    }
+    pub fn phase(&self, epoch: usize) -> u8 {
+        if epoch < self.epochs_phase1 {
+            1
+        } else {
+            2
+        }
+    }
+}
+
+/// One epoch of the training log.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct EpochLog {
+    pub epoch: usize,
+    pub phase: u8,
+    pub train_loss: f64,
+    pub val_psnr: f64,
+    pub seconds: f64,
+    pub images_per_s: f64,
+}
+
+#[derive(Debug, Clone, Default, serde::Serialize, serde::Deserialize)]
+pub struct TrainState {
+    pub epochs_done: usize,
+    pub step: u64,
+    pub history: Vec<EpochLog>,
+    pub wall_seconds: f64,
+}
+
+/// A split loaded into memory.
+pub struct Loaded {
+    /// N×C×H×W transformed model inputs.
+    pub inputs: Tensor,
+    /// N×3×H×W transformed targets (what the loss compares).
+    pub targets: Tensor,
+    /// Linear references and the linear noisy rgb, per view (for PSNR).
+    pub refs: Vec<Vec<f32>>,
+    pub noisy_rgb: Vec<Vec<f32>>,
+    pub len: usize,
+}
+
+/// Load views of a split and apply the model's input transform.
+pub fn load_split(
+    ds: &Dataset,
+    split: Split,
+    config: &ModelConfig,
+    max: usize,
+    dev: &Device,
+) -> Result<Loaded> {
+    let features: FeatureList = config.feature_list()?;
+    let mut views = ds.split(Some(split))?;
+    if max > 0 && views.len() > max {
+        views.truncate(max);
+    }
+    let pb = bar(views.len() as u64, &format!("loading {split}"));
+    let radiance = config.radiance_channels();
+    let (mut inputs, mut targets, mut refs, mut noisy) = (vec![], vec![], vec![], vec![]);
+    let mut size = None;
+    for v in &views {
+        let s = load_view(v, &features, true, size)?;
+        let (w, h) = (s.width, s.height);
+        if w % config.multiple() != 0 || h % config.multiple() != 0 {
+            return Err(UsageError(format!(
+                "{}: {w}x{h} is not a multiple of {} (2^depth)",
+                v.noisy.display(),
+                config.multiple()
+            ))
+            .into());
+        }
+        size = Some((w, h));
+        let n = w * h;
+        let mut x = s.input;
+        let rgb_lin: Vec<f32> = radiance
+            .iter()
+            .flat_map(|&c| x[c * n..(c + 1) * n].to_vec())
+            .collect();
+        for &c in &radiance {
+            for val in &mut x[c * n..(c + 1) * n] {
+                *val = transform_in(config.transform, *val);
+            }
+        }
+        let t = s.target.expect("loaded with target");
+        targets.extend(t.iter().map(|&v| transform_in(config.transform, v)));
+        inputs.extend(x);
+        refs.push(t);
+        noisy.push(rgb_lin);
+        pb.inc(1);
+    }
+    pb.finish_and_clear();
+    let (w, h) = size.expect("split is not empty");
+    let len = views.len();
+    let c = features.channels();
+    Ok(Loaded {
+        inputs: Tensor::from_vec(inputs, (len, c, h, w), dev)?,
+        targets: Tensor::from_vec(targets, (len, 3, h, w), dev)?,
+        refs,
+        noisy_rgb: noisy,
+        len,
+    })
+}
+
+fn bar(len: u64, msg: &str) -> ProgressBar {
+    let pb = ProgressBar::new(len);
+    pb.set_style(
+        ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} {per_sec} ETA {eta}")
+            .expect("static template")
+            .progress_chars("=> "),
+    );
+    pb.set_message(msg.to_string());
+    pb
+}
+
+/// Run the model (eval mode) over a loaded split in batches; linear outputs per view.
+pub fn predict(model: &UNet, data: &Loaded, batch: usize) -> Result<Vec<Vec<f32>>> {
+    let mut out = Vec::with_capacity(data.len);
+    let mut i = 0;
+    while i < data.len {
+        let b = batch.min(data.len - i);
+        let x = data.inputs.narrow(0, i, b)?;
+        let y = transform_out(model.config.transform, &model.forward_t(&x, false)?)?;
+        for k in 0..b {
+            out.push(y.get(k)?.flatten_all()?.to_vec1::<f32>()?);
+        }
+        i += b;
+    }
+    Ok(out)
+}
+
+/// Mean per-view PSNR (clamped sRGB, peak 1).
+pub fn mean_psnr(pred: &[Vec<f32>], refs: &[Vec<f32>]) -> f64 {
+    pred.iter()
+        .zip(refs)
+        .map(|(p, r)| psnr_srgb(p, r).min(100.0))
+        .sum::<f64>()
+        / pred.len().max(1) as f64
+}
+
+fn save_json<T: serde::Serialize>(path: &Path, v: &T) -> Result<()> {
+    let text = serde_json::to_string_pretty(v)?;
+    crate::io::write_atomic(path, |tmp| std::fs::write(tmp, text.as_bytes()))
+}
+
+fn save_tensors(path: &Path, map: &HashMap<String, Tensor>) -> Result<()> {
+    crate::io::write_atomic(path, |tmp| candle_core::safetensors::save(map, tmp))
+}
+
+fn var_tensors(varmap: &candle_nn::VarMap) -> HashMap<String, Tensor> {
+    let data = varmap.data().lock().expect("varmap lock");
+    data.iter()
+        .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
+        .collect()
+}
+
+/// Load `model.safetensors` + `config.json` from a training folder.
+pub fn load_model(dir: &Path, dev: &Device) -> Result<UNet> {
+    let cfg_path = dir.join("config.json");
+    let text = std::fs::read_to_string(&cfg_path)
+        .map_err(|e| UsageError(format!("{}: {e}", cfg_path.display())))?;
+    let config: ModelConfig = serde_json::from_str(&text)
+        .map_err(|e| UsageError(format!("{}: {e}", cfg_path.display())))?;
+    let (model, mut varmap) = model::build(&config, 0, DType::F32, dev)?;
+    let w = dir.join("model.safetensors");
+    varmap
+        .load(&w)
+        .map_err(|e| UsageError(format!("{}: {e}", w.display())))?;
+    Ok(model)
+}
+
+/// The final report.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct Report {
+    pub views: HashMap<String, usize>,
+    pub test_psnr_noisy: Option<f64>,
+    pub test_psnr_model: Option<f64>,
+    pub best_val_psnr: f64,
+    pub epochs_run: usize,
+    pub wall_seconds: f64,
+    pub train_images_per_s: f64,
+}
+
+/// Train (or resume) into `out`. `stop` is set by Ctrl-C: the run stops after the current
+/// batch, leaving the last epoch's checkpoint in place.
+pub fn train(cfg: &TrainConfig, out: &Path, resume: bool, stop: Arc<AtomicBool>) -> Result<Report> {
+    let dev = Device::Cpu;
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    if resume {
+        let p = out.join("train_config.json");
+        let text = std::fs::read_to_string(&p)
+            .map_err(|e| UsageError(format!("--resume: {}: {e}", p.display())))?;
+        let old: TrainConfig =
+            serde_json::from_str(&text).map_err(|e| UsageError(format!("{}: {e}", p.display())))?;
+        if old.model != cfg.model
+            || old.alpha != cfg.alpha
+            || old.lr != cfg.lr
+            || old.batch != cfg.batch
+            || old.seed != cfg.seed
+        {
+            return Err(UsageError(format!(
+                "--resume: the flags do not match the checkpoint in {} (checkpoint: {}; flags: {})",
+                out.display(),
+                serde_json::to_string(&old)?,
+                serde_json::to_string(cfg)?
+            ))
+            .into());
+        }
+    } else if out.join("checkpoint.safetensors").exists() {
+        return Err(UsageError(format!(
+            "{} already holds a checkpoint: pass --resume to continue it, or choose another --out",
+            out.display()
+        ))
+        .into());
+    }
+    let ds = Dataset::open(&cfg.data)?;
+    let train = load_split(&ds, Split::Train, &cfg.model, cfg.max_train_views, &dev)?;
+    let val = load_split(&ds, Split::Val, &cfg.model, 0, &dev)?;
+    eprintln!(
+        "train: {} train / {} val views, features {} ({} ch), depth {}, width {}",
+        train.len,
+        val.len,
+        cfg.model.features,
+        cfg.model.in_channels(),
+        cfg.model.depth,
+        cfg.model.width
+    );
+
+    let (model, mut varmap) = model::build(&cfg.model, cfg.seed, DType::F32, &dev)?;
+    let trainable: Vec<(String, candle_core::Var)> = {
+        let data = varmap.data().lock().expect("varmap lock");
+        data.iter()
+            .filter(|(k, _)| !k.contains("running_"))
+            .map(|(k, v)| (k.clone(), v.clone()))
+            .collect()
+    };
+    let mut opt = adam::Adam::new(trainable, cfg.lr)?;
+    let mut state = TrainState::default();
+    if resume {
+        let ck = out.join("checkpoint.safetensors");
+        varmap
+            .load(&ck)
+            .map_err(|e| UsageError(format!("{}: {e}", ck.display())))?;
+        let tensors = candle_core::safetensors::load(&ck, &dev)?;
+        let epoch = tensors["meta.epoch"].to_vec1::<u32>()?[0] as usize;
+        let step = tensors["meta.step"].to_vec1::<u32>()?[0] as u64;
+        opt.load_state(&tensors, step)?;
+        let st: TrainState =
+            serde_json::from_str(&std::fs::read_to_string(out.join("train_state.json"))?)?;
+        state = st;
+        state.history.truncate(epoch);
+        state.epochs_done = epoch;
+        state.step = step;
+        eprintln!("train: resuming after epoch {epoch} (step {step})");
+    }
+    save_json(&out.join("config.json"), &cfg.model)?;
+    save_json(&out.join("train_config.json"), cfg)?;
+
+    let total_epochs = cfg.epochs();
+    let t_run = Instant::now();
+    let wall_before = state.wall_seconds;
+    for epoch in state.epochs_done..total_epochs {
+        let phase = cfg.phase(epoch);
+        let mut order: Vec<u32> = (0..train.len as u32).collect();
+        order.shuffle(&mut rand::rngs::StdRng::seed_from_u64(
+            cfg.seed.wrapping_mul(1_000_003).wrapping_add(epoch as u64),
+        ));
+        let pb = bar(train.len as u64, "");
+        let t0 = Instant::now();
+        let (mut loss_sum, mut loss_n) = (0.0, 0usize);
+        for chunk in order.chunks(cfg.batch) {
+            if chunk.len() < 2 {
+                continue; // batch norm needs at least two samples
+            }
+            if stop.load(Ordering::SeqCst) {
+                pb.abandon();
+                anyhow::bail!(Interrupted(out.to_path_buf(), state.epochs_done));
+            }
+            let idx = Tensor::from_vec(chunk.to_vec(), chunk.len(), &dev)?;
+            let x = train.inputs.index_select(&idx, 0)?;
+            let t = train.targets.index_select(&idx, 0)?;
+            let y = model.forward_t(&x, true)?;
+            let l = if phase == 1 {
+                loss::phase1(&y, &t, cfg.alpha)?
+            } else {
+                loss::l2(&y, &t)?
+            };
+            opt.backward_step(&l)?;
+            let lv = loss::scalar(&l)?;
+            loss_sum += lv * chunk.len() as f64;
+            loss_n += chunk.len();
+            pb.inc(chunk.len() as u64);
+            pb.set_message(format!(
+                "epoch {}/{} phase {phase} loss {:.4}",
+                epoch + 1,
+                total_epochs,
+                loss_sum / loss_n as f64
+            ));
+        }
+        let secs = t0.elapsed().as_secs_f64();
+        pb.finish_and_clear();
+        let val_psnr = mean_psnr(&predict(&model, &val, 64)?, &val.refs);
+        let log = EpochLog {
+            epoch: epoch + 1,
+            phase,
+            train_loss: loss_sum / loss_n.max(1) as f64,
+            val_psnr,
+            seconds: secs,
+            images_per_s: loss_n as f64 / secs,
+        };
+        let remaining = (total_epochs - epoch - 1) as f64 * t_run.elapsed().as_secs_f64()
+            / (epoch + 1 - state.epochs_done.min(epoch)) as f64;
+        eprintln!(
+            "epoch {:>3}/{} phase {} loss {:.5} val PSNR {:.2} dB (sRGB, peak 1) | {:.1} img/s | ETA {:.0} s",
+            log.epoch, total_epochs, phase, log.train_loss, log.val_psnr, log.images_per_s, remaining
+        );
+        state.history.push(log);
+        state.epochs_done = epoch + 1;
+        state.step = opt.step;
+        state.wall_seconds = wall_before + t_run.elapsed().as_secs_f64();
+        // checkpoint: one consistent file first, then the shipped weights and the logs
+        let mut ck = var_tensors(&varmap);
+        ck.extend(opt.state());
+        ck.insert(
+            "meta.epoch".into(),
+            Tensor::new(&[state.epochs_done as u32], &dev)?,
+        );
+        ck.insert("meta.step".into(), Tensor::new(&[state.step as u32], &dev)?);
+        save_tensors(&out.join("checkpoint.safetensors"), &ck)?;
+        save_tensors(&out.join("model.safetensors"), &var_tensors(&varmap))?;
+        save_json(&out.join("train_state.json"), &state)?;
+        write_log_csv(&out.join("train_log.csv"), &state.history)?;
+        if let Err(e) = plot::plots(out, &state.history, cfg.epochs_phase1) {
+            eprintln!("train: warning: plots not written: {e}");
+        }
+    }
+
+    // Final report: the test split is touched only here.
+    let mut views = HashMap::new();
+    for (s, (n, _)) in ds.split_counts() {
+        views.insert(s.name().to_string(), n);
+    }
+    views.insert("train_used".into(), train.len);
+    let (tn, tm) = match load_split(&ds, Split::Test, &cfg.model, 0, &dev) {
+        Ok(test) => {
+            let noisy = mean_psnr(&test.noisy_rgb, &test.refs);
+            let m = mean_psnr(&predict(&model, &test, 64)?, &test.refs);
+            (Some(noisy), Some(m))
+        }
+        Err(e) => {
+            eprintln!("train: no test report: {e}");
+            (None, None)
+        }
+    };
+    let n_img: f64 = state
+        .history
+        .iter()
+        .map(|h| h.images_per_s * h.seconds)
+        .sum();
+    let t_img: f64 = state.history.iter().map(|h| h.seconds).sum();
+    let report = Report {
+        views,
+        test_psnr_noisy: tn,
+        test_psnr_model: tm,
+        best_val_psnr: state
+            .history
+            .iter()
+            .map(|h| h.val_psnr)
+            .fold(f64::NEG_INFINITY, f64::max),
+        epochs_run: state.epochs_done,
+        wall_seconds: state.wall_seconds,
+        train_images_per_s: if t_img > 0.0 { n_img / t_img } else { 0.0 },
+    };
+    save_json(&out.join("report.json"), &report)?;
+    Ok(report)
+}
+
+/// Ctrl-C: the run stopped; the checkpoint of the last finished epoch is intact.
+#[derive(Debug, thiserror::Error)]
+#[error("interrupted; {} holds the checkpoint after epoch {}: continue with --resume", .0.display(), .1)]
+pub struct Interrupted(pub PathBuf, pub usize);
+
+fn write_log_csv(path: &Path, history: &[EpochLog]) -> Result<()> {
+    crate::io::write_atomic(path, |tmp| -> Result<()> {
+        let mut w = csv::Writer::from_path(tmp)?;
+        for h in history {
+            w.serialize(h)?;
+        }
+        w.flush()?;
+        Ok(())
+    })
+}

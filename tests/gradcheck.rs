@@ -1,0 +1,189 @@
+//! Finite-difference gradient checks (f64) for every op the model and its losses use.
+//! candle 0.11's `max_pool2d` backward returns 1/k² of the true gradient: the last test shows
+//! that this check catches exactly that kind of bug.
+
+use candle_core::{DType, Device, Result, Tensor, Var};
+use candle_nn::{ModuleT, VarBuilder, VarMap};
+use lightspeed::model::{self, max_pool2x2, ModelConfig, Transform};
+use lightspeed::train::loss;
+use rand::{Rng, SeedableRng};
+
+fn rand_tensor(shape: &[usize], seed: u64, lo: f64, hi: f64) -> Tensor {
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    let n: usize = shape.iter().product();
+    let v: Vec<f64> = (0..n).map(|_| rng.random_range(lo..hi)).collect();
+    Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
+}
+
+/// Largest relative difference between the analytic gradient of `f` w.r.t. `x` and central
+/// differences (step 1e-6), over all elements of `x`.
+fn check(x: &Var, f: &dyn Fn(&Tensor) -> Result<Tensor>) -> f64 {
+    let grads = f(x.as_tensor()).unwrap().backward().unwrap();
+    let g = grads
+        .get(x)
+        .expect("gradient reaches x")
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f64>()
+        .unwrap();
+    let x0 = x
+        .as_tensor()
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f64>()
+        .unwrap();
+    let shape = x.shape().clone();
+    let eps = 1e-6;
+    let mut worst: f64 = 0.0;
+    for i in 0..x0.len() {
+        let eval = |d: f64| {
+            let mut v = x0.clone();
+            v[i] += d;
+            let t = Tensor::from_vec(v, shape.clone(), &Device::Cpu).unwrap();
+            f(&t).unwrap().to_scalar::<f64>().unwrap()
+        };
+        let num = (eval(eps) - eval(-eps)) / (2.0 * eps);
+        let err = (g[i] - num).abs() / (g[i].abs().max(num.abs()).max(1e-3));
+        worst = worst.max(err);
+    }
+    worst
+}
+
+/// Weighted sum with fixed random weights, so that every output element matters differently.
+fn wsum(y: &Tensor, seed: u64) -> Result<Tensor> {
+    let w = rand_tensor(y.dims(), seed, -1.0, 1.0);
+    (y * w)?.sum_all()
+}
+
+const TOL: f64 = 1e-4;
+
+#[test]
+fn conv3x3_input_and_weight() {
+    let x = Var::from_tensor(&rand_tensor(&[2, 3, 6, 6], 1, -1.0, 1.0)).unwrap();
+    let w = rand_tensor(&[4, 3, 3, 3], 2, -0.5, 0.5);
+    assert!(check(&x, &|x| wsum(&x.conv2d(&w, 1, 1, 1, 1)?, 3)) < TOL);
+    let wv = Var::from_tensor(&w).unwrap();
+    let xt = x.as_tensor().clone();
+    assert!(check(&wv, &|w| wsum(&xt.conv2d(w, 1, 1, 1, 1)?, 3)) < TOL);
+}
+
+#[test]
+fn conv1x1_with_bias() {
+    let x = Var::from_tensor(&rand_tensor(&[2, 4, 4, 4], 4, -1.0, 1.0)).unwrap();
+    let w = rand_tensor(&[3, 4, 1, 1], 5, -0.5, 0.5);
+    let b = Var::from_tensor(&rand_tensor(&[3], 6, -0.5, 0.5)).unwrap();
+    let f = |x: &Tensor, b: &Tensor| {
+        wsum(
+            &x.conv2d(&w, 0, 1, 1, 1)?
+                .broadcast_add(&b.reshape((1, 3, 1, 1))?)?,
+            7,
+        )
+    };
+    let bt = b.as_tensor().clone();
+    assert!(check(&x, &|x| f(x, &bt)) < TOL);
+    let xt = x.as_tensor().clone();
+    assert!(check(&b, &|b| f(&xt, b)) < TOL);
+}
+
+#[test]
+fn conv_transpose_2x2_stride2() {
+    let x = Var::from_tensor(&rand_tensor(&[2, 4, 3, 3], 8, -1.0, 1.0)).unwrap();
+    let w = rand_tensor(&[4, 2, 2, 2], 9, -0.5, 0.5);
+    assert!(check(&x, &|x| wsum(&x.conv_transpose2d(&w, 0, 0, 2, 1)?, 10)) < TOL);
+    let wv = Var::from_tensor(&w).unwrap();
+    let xt = x.as_tensor().clone();
+    assert!(check(&wv, &|w| wsum(&xt.conv_transpose2d(w, 0, 0, 2, 1)?, 10)) < TOL);
+}
+
+#[test]
+fn batch_norm_train_mode() {
+    let x = Var::from_tensor(&rand_tensor(&[3, 2, 3, 3], 11, -1.0, 2.0)).unwrap();
+    let vm = VarMap::new();
+    let bn = candle_nn::batch_norm(
+        2,
+        1e-5,
+        VarBuilder::from_varmap(&vm, DType::F64, &Device::Cpu),
+    )
+    .unwrap();
+    assert!(check(&x, &|x| wsum(&bn.forward_t(x, true)?, 12)) < TOL);
+    // the shift's gradient is the upstream gradient summed over batch and pixels
+    let bias = vm.data().lock().unwrap()["bias"].clone();
+    let r = rand_tensor(&[3, 2, 3, 3], 12, -1.0, 1.0);
+    let grads = (bn.forward_t(x.as_tensor(), true).unwrap() * &r)
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        .backward()
+        .unwrap();
+    let gb = grads.get(&bias).unwrap().to_vec1::<f64>().unwrap();
+    let want = r.sum((0, 2, 3)).unwrap().to_vec1::<f64>().unwrap();
+    for (a, b) in gb.iter().zip(&want) {
+        assert!((a - b).abs() < 1e-9, "{gb:?} vs {want:?}");
+    }
+}
+
+#[test]
+fn relu_away_from_zero() {
+    let mut v = rand_tensor(&[40], 14, 0.05, 1.0).to_vec1::<f64>().unwrap();
+    for (i, x) in v.iter_mut().enumerate() {
+        if i % 2 == 0 {
+            *x = -*x;
+        }
+    }
+    let x = Var::from_tensor(&Tensor::new(v, &Device::Cpu).unwrap()).unwrap();
+    assert!(check(&x, &|x| wsum(&x.relu()?, 15)) < TOL);
+}
+
+#[test]
+fn max_pool_reshape_formulation() {
+    let x = Var::from_tensor(&rand_tensor(&[2, 2, 4, 6], 16, -1.0, 1.0)).unwrap();
+    assert!(check(&x, &|x| wsum(&max_pool2x2(x)?, 17)) < TOL);
+}
+
+#[test]
+fn concat_channels() {
+    let a = Var::from_tensor(&rand_tensor(&[2, 2, 3, 3], 18, -1.0, 1.0)).unwrap();
+    let b = rand_tensor(&[2, 3, 3, 3], 19, -1.0, 1.0);
+    assert!(check(&a, &|a| wsum(&Tensor::cat(&[a, &b], 1)?, 20)) < TOL);
+}
+
+#[test]
+fn losses_l1_l2_hfen_and_output_transform() {
+    let t = rand_tensor(&[2, 3, 10, 10], 21, 0.0, 1.0);
+    // keep |out - target| away from 0 for L1's kink
+    let out = (t.clone() + rand_tensor(&[2, 3, 10, 10], 22, 0.1, 0.5)).unwrap();
+    let o = Var::from_tensor(&out).unwrap();
+    assert!(check(&o, &|o| loss::l1(o, &t)) < TOL);
+    assert!(check(&o, &|o| loss::l2(o, &t)) < TOL);
+    assert!(check(&o, &|o| loss::hfen(o, &t)) < TOL);
+    assert!(check(&o, &|o| loss::phase1(o, &t, 0.3)) < TOL);
+    assert!(
+        check(&o, &|o| wsum(
+            &model::transform_out(Transform::Log1p, o)?,
+            23
+        )) < TOL
+    );
+}
+
+#[test]
+fn whole_unet_depth2() {
+    let cfg = ModelConfig {
+        depth: 2,
+        width: 2,
+        features: "rgb,depth".into(),
+        transform: Transform::Log1p,
+    };
+    let (net, _vm) = model::build(&cfg, 3, DType::F64, &Device::Cpu).unwrap();
+    let x = Var::from_tensor(&rand_tensor(&[2, 4, 4, 4], 24, 0.0, 1.0)).unwrap();
+    assert!(check(&x, &|x| wsum(&net.forward_t(x, true)?, 25)) < 1e-3);
+}
+
+#[test]
+fn check_catches_candles_max_pool2d_gradient() {
+    let x = Var::from_tensor(&rand_tensor(&[1, 1, 4, 4], 26, -1.0, 1.0)).unwrap();
+    let err = check(&x, &|x| wsum(&x.max_pool2d(2)?, 27));
+    assert!(
+        err > 0.5,
+        "candle's max_pool2d gradient now passes ({err}): the known bug is fixed, switch back"
+    );
+}
