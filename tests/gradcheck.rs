@@ -187,3 +187,167 @@ fn check_catches_candles_max_pool2d_gradient() {
         "candle's max_pool2d gradient now passes ({err}): the known bug is fixed, switch back"
     );
 }
+
+// --- lightspeed's fast kernels: finite differences, and agreement with candle's reference ops
+
+use lightspeed::model::fastconv;
+
+fn max_rel(a: &Tensor, b: &Tensor) -> f64 {
+    let a = a
+        .flatten_all()
+        .unwrap()
+        .to_dtype(DType::F64)
+        .unwrap()
+        .to_vec1::<f64>()
+        .unwrap();
+    let b = b
+        .flatten_all()
+        .unwrap()
+        .to_dtype(DType::F64)
+        .unwrap()
+        .to_vec1::<f64>()
+        .unwrap();
+    let scale = b.iter().fold(0.0f64, |m, v| m.max(v.abs())).max(1e-12);
+    a.iter()
+        .zip(&b)
+        .map(|(x, y)| (x - y).abs() / scale)
+        .fold(0.0, f64::max)
+}
+
+#[test]
+fn fast_conv3x3_gradcheck_and_matches_candle() {
+    let x = Var::from_tensor(&rand_tensor(&[2, 3, 5, 6], 30, -1.0, 1.0)).unwrap();
+    let w = Var::from_tensor(&rand_tensor(&[4, 3, 3, 3], 31, -0.5, 0.5)).unwrap();
+    let (xt, wt) = (x.as_tensor().clone(), w.as_tensor().clone());
+    assert!(check(&x, &|x| wsum(&fastconv::conv3x3(x, &wt)?, 32)) < TOL);
+    assert!(check(&w, &|w| wsum(&fastconv::conv3x3(&xt, w)?, 32)) < TOL);
+    // f32, a realistic size: forward and both gradients against candle's conv2d
+    let x32 = Var::from_tensor(
+        &rand_tensor(&[4, 12, 16, 16], 33, -1.0, 1.0)
+            .to_dtype(DType::F32)
+            .unwrap(),
+    )
+    .unwrap();
+    let w32 = Var::from_tensor(
+        &rand_tensor(&[8, 12, 3, 3], 34, -0.3, 0.3)
+            .to_dtype(DType::F32)
+            .unwrap(),
+    )
+    .unwrap();
+    let r = rand_tensor(&[4, 8, 16, 16], 35, -1.0, 1.0)
+        .to_dtype(DType::F32)
+        .unwrap();
+    let ours = fastconv::conv3x3(x32.as_tensor(), w32.as_tensor()).unwrap();
+    let theirs = x32.as_tensor().conv2d(w32.as_tensor(), 1, 1, 1, 1).unwrap();
+    assert!(max_rel(&ours, &theirs) < 1e-4);
+    let g1 = (ours * &r).unwrap().sum_all().unwrap().backward().unwrap();
+    let g2 = (theirs * &r)
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        .backward()
+        .unwrap();
+    assert!(max_rel(g1.get(&x32).unwrap(), g2.get(&x32).unwrap()) < 1e-4);
+    assert!(max_rel(g1.get(&w32).unwrap(), g2.get(&w32).unwrap()) < 1e-4);
+}
+
+#[test]
+fn fast_conv_transpose_and_1x1_match_candle() {
+    let x = Var::from_tensor(&rand_tensor(&[2, 4, 3, 5], 36, -1.0, 1.0)).unwrap();
+    let w = Var::from_tensor(&rand_tensor(&[4, 3, 2, 2], 37, -0.5, 0.5)).unwrap();
+    let b = rand_tensor(&[3], 38, -0.5, 0.5);
+    let (xt, wt) = (x.as_tensor().clone(), w.as_tensor().clone());
+    assert!(
+        check(&x, &|x| wsum(
+            &fastconv::conv_transpose2x2(x, &wt, Some(&b))?,
+            39
+        )) < TOL
+    );
+    assert!(
+        check(&w, &|w| wsum(
+            &fastconv::conv_transpose2x2(&xt, w, Some(&b))?,
+            39
+        )) < TOL
+    );
+    let ours = fastconv::conv_transpose2x2(&xt, &wt, Some(&b)).unwrap();
+    let theirs = xt
+        .conv_transpose2d(&wt, 0, 0, 2, 1)
+        .unwrap()
+        .broadcast_add(&b.reshape((1, 3, 1, 1)).unwrap())
+        .unwrap();
+    assert!(max_rel(&ours, &theirs) < 1e-12);
+    let w1 = rand_tensor(&[3, 4, 1, 1], 40, -0.5, 0.5);
+    let ours = fastconv::conv1x1(&xt, &w1, Some(&b)).unwrap();
+    let theirs = xt
+        .conv2d(&w1, 0, 1, 1, 1)
+        .unwrap()
+        .broadcast_add(&b.reshape((1, 3, 1, 1)).unwrap())
+        .unwrap();
+    assert!(max_rel(&ours, &theirs) < 1e-12);
+}
+
+#[test]
+fn fused_bn_relu_gradcheck_and_matches_candle() {
+    let x = Var::from_tensor(&rand_tensor(&[3, 2, 3, 4], 41, -1.0, 2.0)).unwrap();
+    let g = Var::from_tensor(&rand_tensor(&[2], 42, 0.5, 1.5)).unwrap();
+    let b = Var::from_tensor(&rand_tensor(&[2], 43, -0.2, 0.2)).unwrap();
+    let (xt, gt, bt) = (
+        x.as_tensor().clone(),
+        g.as_tensor().clone(),
+        b.as_tensor().clone(),
+    );
+    let f =
+        |x: &Tensor, g: &Tensor, b: &Tensor| fastconv::bn_relu_train(x, g, b, 1e-5).map(|r| r.0);
+    assert!(check(&x, &|x| wsum(&f(x, &gt, &bt)?, 44)) < TOL);
+    assert!(check(&g, &|g| wsum(&f(&xt, g, &bt)?, 44)) < TOL);
+    assert!(check(&b, &|b| wsum(&f(&xt, &gt, b)?, 44)) < TOL);
+    // against candle's batch norm + relu
+    let vm = VarMap::new();
+    let bn = candle_nn::batch_norm(
+        2,
+        1e-5,
+        VarBuilder::from_varmap(&vm, DType::F64, &Device::Cpu),
+    )
+    .unwrap();
+    let (ours, mean, var) = fastconv::bn_relu_train(
+        &xt,
+        &Tensor::ones(2, DType::F64, &Device::Cpu).unwrap(),
+        &Tensor::zeros(2, DType::F64, &Device::Cpu).unwrap(),
+        1e-5,
+    )
+    .unwrap();
+    let theirs = bn.forward_t(&xt, true).unwrap().relu().unwrap();
+    assert!(max_rel(&ours, &theirs) < 1e-10);
+    // candle's running mean after one update: 0.9·0 + 0.1·mean
+    let rm = bn.running_mean().to_vec1::<f64>().unwrap();
+    assert!((rm[0] - 0.1 * mean[0]).abs() < 1e-12 && var[0] > 0.0);
+}
+
+#[test]
+fn unet_fast_kernels_match_candle_kernels() {
+    let cfg = ModelConfig {
+        depth: 2,
+        width: 4,
+        features: "rgb,albedo,roughness,normal".into(),
+        transform: Transform::Log1p,
+    };
+    let (mut net, vm) = model::build(&cfg, 5, DType::F32, &Device::Cpu).unwrap();
+    let x = rand_tensor(&[3, 12, 16, 16], 45, 0.0, 1.0)
+        .to_dtype(DType::F32)
+        .unwrap();
+    let vars: Vec<Var> = vm.all_vars();
+    let run = |net: &model::UNet| {
+        let y = net.forward_t(&x, true).unwrap();
+        let g = y.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+        let grads: Vec<Tensor> = vars.iter().filter_map(|v| g.get(v).cloned()).collect();
+        (y, grads)
+    };
+    let (y1, g1) = run(&net);
+    net.kernels = model::Kernels::Candle;
+    let (y2, g2) = run(&net);
+    assert!(max_rel(&y1, &y2) < 1e-4, "{}", max_rel(&y1, &y2));
+    assert_eq!(g1.len(), g2.len());
+    for (a, b) in g1.iter().zip(&g2) {
+        assert!(max_rel(a, b) < 1e-4, "gradient differs: {}", max_rel(a, b));
+    }
+}

@@ -19,6 +19,17 @@ use rand::{Rng, SeedableRng};
 
 use crate::data::FeatureList;
 
+pub mod fastconv;
+
+/// Which convolution kernels the model runs on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Kernels {
+    /// lightspeed's matmul-based convolutions (`fastconv`), the default.
+    Fast,
+    /// candle's built-in `conv2d` / `conv_transpose2d` (the reference).
+    Candle,
+}
+
 /// How HDR radiance enters and leaves the network.
 #[derive(
     Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum,
@@ -101,13 +112,45 @@ impl ConvBn {
         };
         Ok(ConvBn {
             conv: candle_nn::conv2d_no_bias(cin, cout, 3, cfg, vb.pp(conv))?,
-            bn: candle_nn::batch_norm(cout, 1e-5, vb.pp(bn))?,
+            bn: candle_nn::batch_norm(cout, BN_EPS, vb.pp(bn))?,
         })
     }
-    fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        self.bn.forward_t(&self.conv.forward(x)?, train)?.relu()
+    fn forward_t(&self, x: &Tensor, train: bool, k: Kernels) -> Result<Tensor> {
+        match k {
+            Kernels::Candle => self.bn.forward_t(&self.conv.forward(x)?, train)?.relu(),
+            Kernels::Fast => {
+                let y = fastconv::conv3x3(x, self.conv.weight())?;
+                let (gamma, beta) = self.bn.weight_and_bias().expect("affine batch norm");
+                let (rm, rv) = (self.bn.running_mean(), self.bn.running_var());
+                if train {
+                    let (out, mean, var) = fastconv::bn_relu_train(&y, gamma, beta, BN_EPS)?;
+                    // running statistics as candle / PyTorch: momentum 0.1, unbiased variance
+                    let m = (y.elem_count() / mean.len()) as f64;
+                    let dev = y.device();
+                    let mean = Tensor::new(mean, dev)?.to_dtype(rm.dtype())?;
+                    let var = Tensor::new(var, dev)?.to_dtype(rv.dtype())?;
+                    let nm = ((rm * (1.0 - BN_MOMENTUM))? + (mean * BN_MOMENTUM)?)?;
+                    let nv =
+                        ((rv * (1.0 - BN_MOMENTUM))? + (var * (BN_MOMENTUM * m / (m - 1.0)))?)?;
+                    candle_core::Var::from_tensor(rm)?.set(&nm)?;
+                    candle_core::Var::from_tensor(rv)?.set(&nv)?;
+                    Ok(out)
+                } else {
+                    let scale = (gamma / (rv + BN_EPS)?.sqrt()?)?;
+                    let shift = (beta - (rm * &scale)?)?;
+                    let c = scale.dim(0)?;
+                    y.broadcast_mul(&scale.reshape((1, c, 1, 1))?)?
+                        .broadcast_add(&shift.reshape((1, c, 1, 1))?)?
+                        .relu()
+                }
+            }
+        }
     }
 }
+
+/// Batch-norm epsilon and running-statistics momentum (PyTorch's defaults).
+pub const BN_EPS: f64 = 1e-5;
+pub const BN_MOMENTUM: f64 = 0.1;
 
 struct Level {
     a: ConvBn,
@@ -122,6 +165,7 @@ struct Up {
 /// The UNet of the published design.
 pub struct UNet {
     pub config: ModelConfig,
+    pub kernels: Kernels,
     enc: Vec<Level>,
     mid: Level,
     dec: Vec<Up>,
@@ -173,6 +217,7 @@ impl UNet {
         let head = candle_nn::conv2d(w(0), 3, 1, Default::default(), vb.pp("head"))?;
         Ok(UNet {
             config: config.clone(),
+            kernels: Kernels::Fast,
             enc,
             mid,
             dec,
@@ -182,23 +227,30 @@ impl UNet {
 
     /// Input N×C×H×W (transformed features) → N×3×H×W (transformed radiance).
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        let k = self.kernels;
         let mut skips = vec![];
         let mut h = x.clone();
         for l in &self.enc {
-            h = l.b.forward_t(&l.a.forward_t(&h, train)?, train)?;
+            h = l.b.forward_t(&l.a.forward_t(&h, train, k)?, train, k)?;
             skips.push(h.clone());
             h = max_pool2x2(&h)?;
         }
         h = self
             .mid
             .b
-            .forward_t(&self.mid.a.forward_t(&h, train)?, train)?;
+            .forward_t(&self.mid.a.forward_t(&h, train, k)?, train, k)?;
         for (i, d) in self.dec.iter().enumerate().rev() {
-            let up = d.up.forward(&h)?;
+            let up = match k {
+                Kernels::Fast => fastconv::conv_transpose2x2(&h, d.up.weight(), d.up.bias())?,
+                Kernels::Candle => d.up.forward(&h)?,
+            };
             let cat = Tensor::cat(&[&up, &skips[i]], 1)?;
-            h = d.conv.forward_t(&cat, train)?;
+            h = d.conv.forward_t(&cat, train, k)?;
         }
-        self.head.forward(&h)
+        match k {
+            Kernels::Fast => fastconv::conv1x1(&h, self.head.weight(), self.head.bias()),
+            Kernels::Candle => self.head.forward(&h),
+        }
     }
 }
 

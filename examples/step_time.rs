@@ -1,0 +1,54 @@
+//! Time training steps of the default UNet with both kernel sets, side by side in one run:
+//! `cargo run --release --example step_time -- [width] [batch] [steps]`.
+use std::time::Instant;
+
+use candle_core::{DType, Device, Tensor};
+use lightspeed::model::{self, Kernels, ModelConfig, Transform};
+use lightspeed::train::{adam::Adam, loss};
+
+fn main() -> anyhow::Result<()> {
+    let a: Vec<usize> = std::env::args()
+        .skip(1)
+        .map(|s| s.parse().expect("numbers"))
+        .collect();
+    let (width, batch, steps) = (
+        *a.first().unwrap_or(&16),
+        *a.get(1).unwrap_or(&32),
+        *a.get(2).unwrap_or(&5),
+    );
+    let cfg = ModelConfig {
+        depth: 1,
+        width,
+        features: "rgb,albedo,roughness,normal".into(),
+        transform: Transform::Log1p,
+    };
+    let dev = Device::Cpu;
+    let x = Tensor::rand(0f32, 1f32, (batch, 12, 64, 64), &dev)?;
+    let t = Tensor::rand(0f32, 1f32, (batch, 3, 64, 64), &dev)?;
+    for k in [Kernels::Fast, Kernels::Candle] {
+        let (mut net, vm) = model::build(&cfg, 0, DType::F32, &dev)?;
+        net.kernels = k;
+        let vars = vm
+            .data()
+            .lock()
+            .unwrap()
+            .iter()
+            .filter(|(n, _)| !n.contains("running_"))
+            .map(|(n, v)| (n.clone(), v.clone()))
+            .collect();
+        let mut opt = Adam::new(vars, 1e-3)?;
+        let mut times = vec![];
+        for _ in 0..steps + 1 {
+            let t0 = Instant::now();
+            let l = loss::l1(&net.forward_t(&x, true)?, &t)?;
+            opt.backward_step(&l)?;
+            times.push(t0.elapsed().as_secs_f64());
+        }
+        times.remove(0);
+        times.sort_by(|a, b| a.partial_cmp(b).unwrap());
+        let med = times[times.len() / 2];
+        let flops = 3.0 * model::flops_per_pixel(&cfg) * (64 * 64 * batch) as f64;
+        println!("{k:?}: width {width} batch {batch}: median step {med:.3} s, {:.1} img/s, {:.1} GFLOP/s (3x forward FLOPs)", batch as f64 / med, flops / med / 1e9);
+    }
+    Ok(())
+}
