@@ -308,6 +308,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, resume: bool, stop: Arc<AtomicBool>)
     let total_epochs = cfg.epochs();
     let t_run = Instant::now();
     let wall_before = state.wall_seconds;
+    let first_epoch = state.epochs_done;
     for epoch in state.epochs_done..total_epochs {
         let phase = cfg.phase(epoch);
         let mut order: Vec<u32> = (0..train.len as u32).collect();
@@ -358,7 +359,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, resume: bool, stop: Arc<AtomicBool>)
             images_per_s: loss_n as f64 / secs,
         };
         let remaining = (total_epochs - epoch - 1) as f64 * t_run.elapsed().as_secs_f64()
-            / (epoch + 1 - state.epochs_done.min(epoch)) as f64;
+            / (epoch + 1 - first_epoch) as f64;
         eprintln!(
             "epoch {:>3}/{} phase {} loss {:.5} val PSNR {:.2} dB (sRGB, peak 1) | {:.1} img/s | ETA {:.0} s",
             log.epoch, total_epochs, phase, log.train_loss, log.val_psnr, log.images_per_s, remaining
