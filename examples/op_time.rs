@@ -11,7 +11,10 @@ fn time(name: &str, f: &dyn Fn() -> candle_core::Result<Tensor>) {
     for _ in 0..n {
         let _ = f().unwrap();
     }
-    println!("{name:<40} {:>8.1} ms", t0.elapsed().as_secs_f64() * 1000.0 / n as f64);
+    println!(
+        "{name:<40} {:>8.1} ms",
+        t0.elapsed().as_secs_f64() * 1000.0 / n as f64
+    );
 }
 
 fn main() {
@@ -23,14 +26,43 @@ fn main() {
     let g = Tensor::ones(16, DType::F32, &dev).unwrap();
     let b = Tensor::zeros(16, DType::F32, &dev).unwrap();
     time("fast conv3x3 fwd", &|| fastconv::conv3x3(&xt, &wt));
-    time("fast conv3x3 fwd+bwd", &|| { let y = fastconv::conv3x3(&xt, &wt)?; y.sum_all()?.backward()?; Ok(y) });
-    time("fused bn+relu fwd+bwd", &|| { let y = fastconv::bn_relu_train(&xt, &g, &b, 1e-5)?.0; y.sum_all()?.backward()?; Ok(y) });
-    time("maxpool reshape fwd+bwd", &|| { let y = max_pool2x2(&xt)?; y.sum_all()?.backward()?; Ok(y) });
-    time("cat fwd+bwd", &|| { let y = Tensor::cat(&[&xt, &xt], 1)?; y.sum_all()?.backward()?; Ok(y) });
-    time("sum_all fwd+bwd (baseline)", &|| { let y = xt.sum_all()?; y.backward()?; Ok(y) });
-    let cfg = ModelConfig { depth: 1, width: 16, features: "rgb,albedo,roughness,normal".into(), transform: Transform::Log1p };
+    time("fast conv3x3 fwd+bwd", &|| {
+        let y = fastconv::conv3x3(&xt, &wt)?;
+        y.sum_all()?.backward()?;
+        Ok(y)
+    });
+    time("fused bn+relu fwd+bwd", &|| {
+        let y = fastconv::bn_relu_train(&xt, &g, &b, 1e-5)?.0;
+        y.sum_all()?.backward()?;
+        Ok(y)
+    });
+    time("maxpool reshape fwd+bwd", &|| {
+        let y = max_pool2x2(&xt)?;
+        y.sum_all()?.backward()?;
+        Ok(y)
+    });
+    time("cat fwd+bwd", &|| {
+        let y = Tensor::cat(&[&xt, &xt], 1)?;
+        y.sum_all()?.backward()?;
+        Ok(y)
+    });
+    time("sum_all fwd+bwd (baseline)", &|| {
+        let y = xt.sum_all()?;
+        y.backward()?;
+        Ok(y)
+    });
+    let cfg = ModelConfig {
+        depth: 1,
+        width: 16,
+        features: "rgb,albedo,roughness,normal".into(),
+        transform: Transform::Log1p,
+    };
     let (net, _vm) = model::build(&cfg, 0, DType::F32, &dev).unwrap();
     let inp = Tensor::rand(0f32, 1f32, (32, 12, 64, 64), &dev).unwrap();
     time("unet fwd (train)", &|| net.forward_t(&inp, true));
-    time("unet fwd+bwd", &|| { let y = net.forward_t(&inp, true)?; y.mean_all()?.backward()?; Ok(y) });
+    time("unet fwd+bwd", &|| {
+        let y = net.forward_t(&inp, true)?;
+        y.mean_all()?.backward()?;
+        Ok(y)
+    });
 }

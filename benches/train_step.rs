@@ -1,0 +1,75 @@
+//! Training-step and forward benchmarks of the default 1-level UNet (12 input channels, 64×64),
+//! with candle's built-in convolutions and with lightspeed's kernels:
+//! `cargo bench --bench train_step` (or a filter, e.g. `-- width16`).
+//!
+//! Criterion reports time per step; images/s = batch / time. Width 64 with candle's built-in
+//! ops takes ~20 s a step, so its group runs 10 samples only.
+
+use candle_core::{DType, Device, Tensor};
+use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
+use lightspeed::model::{self, Kernels, ModelConfig, Transform};
+use lightspeed::train::{adam::Adam, loss};
+
+fn config(width: usize) -> ModelConfig {
+    ModelConfig {
+        depth: 1,
+        width,
+        features: "rgb,albedo,roughness,normal".into(),
+        transform: Transform::Log1p,
+    }
+}
+
+fn train_step(c: &mut Criterion) {
+    let dev = Device::Cpu;
+    let batch = 32;
+    let x = Tensor::rand(0f32, 1f32, (batch, 12, 64, 64), &dev).unwrap();
+    let t = Tensor::rand(0f32, 1f32, (batch, 3, 64, 64), &dev).unwrap();
+    let mut g = c.benchmark_group("train_step_batch32");
+    g.sample_size(10)
+        .throughput(Throughput::Elements(batch as u64));
+    for width in [16, 32, 64] {
+        for k in [Kernels::Fast, Kernels::Candle] {
+            let (mut net, vm) = model::build(&config(width), 0, DType::F32, &dev).unwrap();
+            net.kernels = k;
+            let vars = vm
+                .data()
+                .lock()
+                .unwrap()
+                .iter()
+                .filter(|(n, _)| !n.contains("running_"))
+                .map(|(n, v)| (n.clone(), v.clone()))
+                .collect();
+            let mut opt = Adam::new(vars, 1e-3).unwrap();
+            g.bench_function(
+                BenchmarkId::new(format!("{k:?}"), format!("width{width}")),
+                |b| {
+                    b.iter(|| {
+                        let l = loss::l1(&net.forward_t(&x, true).unwrap(), &t).unwrap();
+                        opt.backward_step(&l).unwrap();
+                    })
+                },
+            );
+        }
+    }
+    g.finish();
+}
+
+fn forward_batch256(c: &mut Criterion) {
+    let dev = Device::Cpu;
+    let batch = 256;
+    let x = Tensor::rand(0f32, 1f32, (batch, 12, 64, 64), &dev).unwrap();
+    let mut g = c.benchmark_group("forward_batch256");
+    g.sample_size(10)
+        .throughput(Throughput::Elements(batch as u64));
+    for k in [Kernels::Fast, Kernels::Candle] {
+        let (mut net, _vm) = model::build(&config(16), 0, DType::F32, &dev).unwrap();
+        net.kernels = k;
+        g.bench_function(BenchmarkId::new(format!("{k:?}"), "width16"), |b| {
+            b.iter(|| net.forward_t(&x, false).unwrap())
+        });
+    }
+    g.finish();
+}
+
+criterion_group!(benches, train_step, forward_batch256);
+criterion_main!(benches);
