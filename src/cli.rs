@@ -31,6 +31,35 @@ pub enum Command {
     /// Train the UNet on a dataset's train split (two-phase schedule, Adam), validating every
     /// epoch and reporting the test split at the end.
     Train(TrainArgs),
+    /// Denoise Blender multilayer EXR renders (1 spp with the passes the model needs) with a
+    /// trained model; writes OUT/NAME.exr (linear R,G,B) and OUT/NAME.png (sRGB, 8-bit).
+    Denoise(DenoiseArgs),
+}
+
+/// Inference runtimes. (tract and ONNX Runtime arrive with ONNX export.)
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Runtime {
+    /// Native candle inference from a training folder, with lightspeed's kernels.
+    Candle,
+}
+
+#[derive(Args, Debug)]
+pub struct DenoiseArgs {
+    /// EXR files, or folders of them (`*.ref.exr` references in a folder are skipped).
+    #[arg(required = true)]
+    pub inputs: Vec<PathBuf>,
+    /// Output folder (created if missing).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Trained model: a training folder with config.json and model.safetensors.
+    #[arg(long, default_value = "models/plaza-w16")]
+    pub model: PathBuf,
+    /// Inference runtime.
+    #[arg(long, value_enum, default_value_t = Runtime::Candle)]
+    pub runtime: Runtime,
+    /// Output formats, comma-separated: exr, png.
+    #[arg(long, default_value = "exr,png")]
+    pub format: String,
 }
 
 #[derive(Args, Debug)]
@@ -129,6 +158,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Dataset(DatasetCommand::Info(a)) => dataset_info(&a),
         Command::Dataset(DatasetCommand::Preview(a)) => dataset_preview(&a),
         Command::Train(a) => train(&a),
+        Command::Denoise(a) => denoise(&a),
     }
 }
 
@@ -475,4 +505,53 @@ fn parse_depth(s: &str) -> std::result::Result<usize, String> {
         "1" | "2" | "4" => Ok(s.parse().expect("checked")),
         _ => Err(format!("depth must be 1, 2 or 4, got {s}")),
     }
+}
+
+fn denoise(a: &DenoiseArgs) -> Result<()> {
+    let (mut exr, mut png) = (false, false);
+    for f in a.format.split(',').map(str::trim).filter(|f| !f.is_empty()) {
+        match f {
+            "exr" => exr = true,
+            "png" => png = true,
+            other => {
+                return Err(UsageError(format!(
+                    "--format: unknown format '{other}' (known: exr, png)"
+                ))
+                .into())
+            }
+        }
+    }
+    if !exr && !png {
+        return Err(UsageError("--format: give at least one of exr, png".into()).into());
+    }
+    if !a.model.join("config.json").is_file() || !a.model.join("model.safetensors").is_file() {
+        return Err(UsageError(format!(
+            "{}: not a trained model folder (needs config.json and model.safetensors)",
+            a.model.display()
+        ))
+        .into());
+    }
+    let files = crate::denoise::expand_inputs(&a.inputs)?;
+    if a.out.exists() && !a.out.is_dir() {
+        return Err(UsageError(format!("{}: exists and is not a folder", a.out.display())).into());
+    }
+    let model: Box<dyn crate::runtime::Denoiser> = match a.runtime {
+        Runtime::Candle => Box::new(crate::runtime::candle::CandleDenoiser::load(&a.model)?),
+    };
+    let t0 = std::time::Instant::now();
+    let s = crate::denoise::denoise(model.as_ref(), &files, &a.out, exr, png)?;
+    let secs = t0.elapsed().as_secs_f64();
+    let mut line = format!(
+        "denoised {} frames into {} in {secs:.2} s",
+        s.frames,
+        a.out.display()
+    );
+    if let (Some(n), Some(d)) = (s.psnr_noisy, s.psnr_denoised) {
+        line += &format!(
+            "; PSNR on the {} frames with a reference: noisy {n:.2} dB -> denoised {d:.2} dB (clamped sRGB, peak 1)",
+            s.with_reference
+        );
+    }
+    println!("{line}");
+    Ok(())
 }

@@ -5,9 +5,11 @@
 
 pub mod cli;
 pub mod data;
+pub mod denoise;
 pub mod io;
 pub mod metrics;
 pub mod model;
+pub mod runtime;
 pub mod train;
 
 /// An error caused by the user's input (a bad file, flag or folder): the CLI exits with code 2.

@@ -1,0 +1,194 @@
+//! `lightspeed denoise` end to end with a freshly trained tiny model, and its bad-input errors.
+
+mod common;
+
+use std::path::Path;
+
+use common::*;
+
+fn tiny_model(dir: &Path) {
+    let sample = sample_dir();
+    let (rc, _, err) = run_cli(&[
+        "train",
+        "--data",
+        sample.to_str().unwrap(),
+        "--out",
+        dir.to_str().unwrap(),
+        "--width",
+        "4",
+        "--batch",
+        "8",
+        "--epochs1",
+        "1",
+        "--epochs2",
+        "0",
+        "--max-train-views",
+        "8",
+    ]);
+    assert_eq!(rc, 0, "{err}");
+}
+
+#[test]
+fn denoises_the_sample_to_exr_and_png() {
+    let d = tempfile::tempdir().unwrap();
+    let model = d.path().join("model");
+    tiny_model(&model);
+    let out = d.path().join("out");
+    let (rc, stdout, err) = run_cli(&[
+        "denoise",
+        sample_dir().to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--model",
+        model.to_str().unwrap(),
+    ]);
+    assert_eq!(rc, 0, "{err}");
+    assert!(
+        stdout.contains("denoised 48 frames") && stdout.contains("noisy"),
+        "{stdout}"
+    );
+    let names: Vec<String> = std::fs::read_dir(&out)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .collect();
+    assert_eq!(names.len(), 96, "{names:?}");
+    assert!(names.iter().all(|n| !n.contains(".tmp")));
+    // the EXR holds linear R, G, B; the PNG is 64x64 sRGB
+    let exr_path = out.join(names.iter().find(|n| n.ends_with(".exr")).unwrap());
+    let img = exr::prelude::read_first_flat_layer_from_file(&exr_path).unwrap();
+    let chans: Vec<String> = img
+        .layer_data
+        .channel_data
+        .list
+        .iter()
+        .map(|c| c.name.to_string())
+        .collect();
+    assert_eq!(chans, vec!["B", "G", "R"]);
+    assert_eq!((img.layer_data.size.x(), img.layer_data.size.y()), (64, 64));
+    for c in &img.layer_data.channel_data.list {
+        assert!(c
+            .sample_data
+            .values_as_f32()
+            .all(|v| v.is_finite() && v >= 0.0));
+    }
+    let png = image::open(exr_path.with_extension("png")).unwrap();
+    assert_eq!((png.width(), png.height()), (64, 64));
+    // --format png only
+    let out2 = d.path().join("out2");
+    let one = sample_dir().join(exr_path.file_name().unwrap());
+    let (rc, _, err) = run_cli(&[
+        "denoise",
+        one.to_str().unwrap(),
+        "--out",
+        out2.to_str().unwrap(),
+        "--model",
+        model.to_str().unwrap(),
+        "--format",
+        "png",
+    ]);
+    assert_eq!(rc, 0, "{err}");
+    assert_eq!(std::fs::read_dir(&out2).unwrap().count(), 1);
+}
+
+#[test]
+fn bad_input_exits_2_and_writes_nothing() {
+    let d = tempfile::tempdir().unwrap();
+    let model = d.path().join("model");
+    tiny_model(&model);
+    let m = model.to_str().unwrap();
+    let out = d.path().join("out");
+    let o = out.to_str().unwrap();
+    // not an EXR
+    let readme = Path::new(env!("CARGO_MANIFEST_DIR")).join("README.md");
+    let (rc, _, err) = run_cli(&[
+        "denoise",
+        readme.to_str().unwrap(),
+        "--out",
+        o,
+        "--model",
+        m,
+    ]);
+    assert_eq!(rc, 2, "{err}");
+    assert!(
+        err.contains("README.md") && err.lines().count() == 1,
+        "{err}"
+    );
+    assert!(!out.exists(), "output folder created for a failed run");
+    // a render without a pass the model needs
+    let lacking = d.path().join("lacking.exr");
+    let mut passes = blender4_passes(64 * 64, 0.5);
+    passes.retain(|(p, _)| *p != "GlossInd");
+    write_blender_exr(&lacking, 64, 64, Layout::SinglePart, "ViewLayer", &passes);
+    let (rc, _, err) = run_cli(&[
+        "denoise",
+        lacking.to_str().unwrap(),
+        "--out",
+        o,
+        "--model",
+        m,
+    ]);
+    assert_eq!(rc, 2, "{err}");
+    assert!(
+        err.contains("lacking.exr") && err.contains("'Glossy Indirect'"),
+        "{err}"
+    );
+    assert!(!out.exists());
+    // not a model folder
+    let (rc, _, err) = run_cli(&[
+        "denoise",
+        sample_dir().to_str().unwrap(),
+        "--out",
+        o,
+        "--model",
+        d.path().to_str().unwrap(),
+    ]);
+    assert_eq!(rc, 2, "{err}");
+    assert!(err.contains("not a trained model folder"), "{err}");
+    // the output path is a file
+    let (rc, _, err) = run_cli(&[
+        "denoise",
+        sample_dir().to_str().unwrap(),
+        "--out",
+        readme.to_str().unwrap(),
+        "--model",
+        m,
+    ]);
+    assert_eq!(rc, 2, "{err}");
+    // unknown runtime, unknown format
+    let (rc, _, _) = run_cli(&[
+        "denoise",
+        sample_dir().to_str().unwrap(),
+        "--out",
+        o,
+        "--model",
+        m,
+        "--runtime",
+        "tpu",
+    ]);
+    assert_eq!(rc, 2);
+    let (rc, _, err) = run_cli(&[
+        "denoise",
+        sample_dir().to_str().unwrap(),
+        "--out",
+        o,
+        "--model",
+        m,
+        "--format",
+        "jpg",
+    ]);
+    assert_eq!(rc, 2, "{err}");
+    // a resolution that is not a multiple of 2^depth
+    let odd = d.path().join("odd.exr");
+    write_blender_exr(
+        &odd,
+        63,
+        64,
+        Layout::SinglePart,
+        "ViewLayer",
+        &blender4_passes(63 * 64, 0.5),
+    );
+    let (rc, _, err) = run_cli(&["denoise", odd.to_str().unwrap(), "--out", o, "--model", m]);
+    assert_eq!(rc, 2, "{err}");
+    assert!(err.contains("not a multiple of 2"), "{err}");
+    assert!(!out.exists());
+}
