@@ -42,7 +42,11 @@ fn render(out: &Path, extra: &[&str]) -> String {
 fn tiny_sweep_renders_resumes_and_reads_back() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("tiny");
-    let first = render(&out, &["--max-views", "3"]);
+    let blend = dir.path().join("plaza.blend");
+    let first = render(
+        &out,
+        &["--max-views", "3", "--save-blend", blend.to_str().unwrap()],
+    );
     assert!(
         first.contains("4 views in the sweep") && first.contains("0 done, 3 to render"),
         "{first}"
