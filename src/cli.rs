@@ -361,13 +361,13 @@ fn format_info(r: &InfoReport, features: &FeatureList) -> String {
     for (name, p) in &r.passes {
         let _ = writeln!(
             s,
-            "{:<26} {:>5} {:>6} {:>11.4e} {:>11.4e} {:>10.4} {:>9} {:>8} {:>8}",
+            "{:<26} {:>5} {:>6} {:>11.4e} {:>11.4e} {:>10} {:>9} {:>8} {:>8}",
             name,
             p.channels.join(""),
             p.files,
             p.min,
             p.max,
-            p.mean,
+            if p.mean.abs() < 1e5 { format!("{:.4}", p.mean) } else { format!("{:.3e}", p.mean) },
             p.sanitized.nonfinite,
             p.sanitized.negative,
             p.sanitized.clamped
