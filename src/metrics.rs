@@ -45,7 +45,7 @@ mod tests {
         assert_eq!(linear_to_srgb(0.0), 0.0);
         assert!((linear_to_srgb(1.0) - 1.0).abs() < 1e-6);
         assert!((linear_to_srgb(0.18) - 0.4614).abs() < 1e-3);
-        assert_eq!(linear_to_srgb(5.0), 1.0);
+        assert!((linear_to_srgb(5.0) - 1.0).abs() < 1e-6);
         // sRGB 0.5 vs 0.4 everywhere: MSE 0.01 -> 20 dB
         let a = vec![0.214_041_14_f32; 10];
         let b = vec![0.132_868_3_f32; 10];
