@@ -18,6 +18,15 @@ pub fn linear_to_srgb(v: f32) -> f32 {
 
 /// PSNR (dB, peak 1) of two linear images after clamping to [0, 1] and sRGB encoding.
 /// Returns +inf for identical images.
+///
+/// ```
+/// use lightspeed::metrics::psnr_srgb;
+/// // sRGB values 0.5 and 0.4 everywhere: MSE 0.01, PSNR 20 dB
+/// let (a, b) = (vec![0.214_041_14_f32; 4], vec![0.132_868_3_f32; 4]);
+/// assert!((psnr_srgb(&a, &b) - 20.0).abs() < 0.01);
+/// // values above 1 are clamped first, so they cost nothing against 1
+/// assert!(psnr_srgb(&[3.0], &[1.0]).is_infinite());
+/// ```
 pub fn psnr_srgb(a: &[f32], b: &[f32]) -> f64 {
     assert_eq!(a.len(), b.len(), "psnr of images of different sizes");
     let mse: f64 = a
