@@ -31,14 +31,7 @@ fn train_step(c: &mut Criterion) {
         for k in [Kernels::Fast, Kernels::Candle] {
             let (mut net, vm) = model::build(&config(width), 0, DType::F32, &dev).unwrap();
             net.kernels = k;
-            let vars = vm
-                .data()
-                .lock()
-                .unwrap()
-                .iter()
-                .filter(|(n, _)| !n.contains("running_"))
-                .map(|(n, v)| (n.clone(), v.clone()))
-                .collect();
+            let vars = lightspeed::train::adam::trainable_vars(&vm);
             let mut opt = Adam::new(vars, 1e-3).unwrap();
             g.bench_function(
                 BenchmarkId::new(format!("{k:?}"), format!("width{width}")),

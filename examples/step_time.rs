@@ -28,14 +28,7 @@ fn main() -> anyhow::Result<()> {
     for k in [Kernels::Fast, Kernels::Candle] {
         let (mut net, vm) = model::build(&cfg, 0, DType::F32, &dev)?;
         net.kernels = k;
-        let vars = vm
-            .data()
-            .lock()
-            .unwrap()
-            .iter()
-            .filter(|(n, _)| !n.contains("running_"))
-            .map(|(n, v)| (n.clone(), v.clone()))
-            .collect();
+        let vars = lightspeed::train::adam::trainable_vars(&vm);
         let mut opt = Adam::new(vars, 1e-3)?;
         let mut times = vec![];
         for _ in 0..steps + 1 {

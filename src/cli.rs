@@ -367,7 +367,11 @@ fn format_info(r: &InfoReport, features: &FeatureList) -> String {
             p.files,
             p.min,
             p.max,
-            if p.mean.abs() < 1e5 { format!("{:.4}", p.mean) } else { format!("{:.3e}", p.mean) },
+            if p.mean.abs() < 1e5 {
+                format!("{:.4}", p.mean)
+            } else {
+                format!("{:.3e}", p.mean)
+            },
             p.sanitized.nonfinite,
             p.sanitized.negative,
             p.sanitized.clamped

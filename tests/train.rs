@@ -28,15 +28,7 @@ fn batch(seed: u64) -> (Tensor, Tensor) {
     (x, t)
 }
 
-fn trainable(vm: &candle_nn::VarMap) -> Vec<(String, candle_core::Var)> {
-    vm.data()
-        .lock()
-        .unwrap()
-        .iter()
-        .filter(|(k, _)| !k.contains("running_"))
-        .map(|(k, v)| (k.clone(), v.clone()))
-        .collect()
-}
+use lightspeed::train::adam::trainable_vars as trainable;
 
 #[test]
 fn optimizer_steps_reduce_the_loss_on_a_fixed_batch() {

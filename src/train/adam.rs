@@ -6,6 +6,16 @@ use std::collections::HashMap;
 
 use candle_core::{Result, Tensor, Var};
 
+/// The variables Adam trains: all of a model's except batch norm's running statistics
+/// (which the forward pass updates itself), with their checkpoint names.
+pub fn trainable_vars(varmap: &candle_nn::VarMap) -> Vec<(String, Var)> {
+    let data = varmap.data().lock().expect("varmap lock");
+    data.iter()
+        .filter(|(k, _)| !k.contains("running_"))
+        .map(|(k, v)| (k.clone(), v.clone()))
+        .collect()
+}
+
 pub struct Adam {
     pub lr: f64,
     pub beta1: f64,

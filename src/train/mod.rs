@@ -276,14 +276,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, resume: bool, stop: Arc<AtomicBool>)
     );
 
     let (model, mut varmap) = model::build(&cfg.model, cfg.seed, DType::F32, &dev)?;
-    let trainable: Vec<(String, candle_core::Var)> = {
-        let data = varmap.data().lock().expect("varmap lock");
-        data.iter()
-            .filter(|(k, _)| !k.contains("running_"))
-            .map(|(k, v)| (k.clone(), v.clone()))
-            .collect()
-    };
-    let mut opt = adam::Adam::new(trainable, cfg.lr)?;
+    let mut opt = adam::Adam::new(adam::trainable_vars(&varmap), cfg.lr)?;
     let mut state = TrainState::default();
     if resume {
         let ck = out.join("checkpoint.safetensors");
