@@ -6,7 +6,6 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Result;
 use clap::{Args, Parser, Subcommand};
-use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::data::dataset::{summarize_file, PassSummary};
 use crate::data::{read_passes, DataError, Dataset, Feature, FeatureList, SanitizeStats, Split};
@@ -171,17 +170,6 @@ pub fn parse_split(s: &str) -> Result<Option<Split>, DataError> {
     }
 }
 
-fn progress(len: u64, what: &str) -> ProgressBar {
-    let pb = ProgressBar::new(len);
-    pb.set_style(
-        ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} ({per_sec}, ETA {eta})")
-            .expect("static template")
-            .progress_chars("=> "),
-    );
-    pb.set_message(what.to_string());
-    pb
-}
-
 #[derive(serde::Serialize)]
 struct InfoReport {
     dir: PathBuf,
@@ -209,7 +197,7 @@ fn dataset_info(a: &InfoArgs) -> Result<()> {
     };
     // With --limit, read views spread over the whole dataset, not just the first ones.
     let chosen: Vec<usize> = (0..n).map(|i| i * ds.views.len() / n).collect();
-    let pb = progress(n as u64, "reading");
+    let pb = crate::progress_bar(n as u64, "reading");
     let mut passes: BTreeMap<String, PassSummary> = BTreeMap::new();
     let mut res: Option<(usize, usize, PathBuf)> = None;
     let mut missing: BTreeMap<String, String> = BTreeMap::new();

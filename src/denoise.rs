@@ -149,7 +149,7 @@ pub fn denoise(
     // 2. run in batches and write
     let batch = 64;
     let (mut pn, mut pd, mut nref) = (0.0, 0.0, 0usize);
-    let pb = indicatif::ProgressBar::new(files.len() as u64);
+    let pb = crate::progress_bar(files.len() as u64, "denoising");
     for (start, chunk) in inputs
         .chunks(batch)
         .enumerate()

@@ -18,3 +18,18 @@ pub fn is_user_error(e: &anyhow::Error) -> bool {
     e.chain()
         .any(|c| c.is::<data::DataError>() || c.is::<cli::UsageError>())
 }
+
+/// The progress bar of every long job: message, bar, count, rate and ETA (drawn on stderr,
+/// hidden when stderr is not a terminal).
+pub fn progress_bar(len: u64, msg: &str) -> indicatif::ProgressBar {
+    let pb = indicatif::ProgressBar::new(len);
+    pb.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{msg} [{bar:30}] {pos}/{len} ({per_sec}, ETA {eta})",
+        )
+        .expect("static template")
+        .progress_chars("=> "),
+    );
+    pb.set_message(msg.to_string());
+    pb
+}

@@ -22,7 +22,6 @@ use std::time::Instant;
 
 use anyhow::{Context, Result};
 use candle_core::{DType, Device, Tensor};
-use indicatif::{ProgressBar, ProgressStyle};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 
@@ -104,7 +103,7 @@ pub fn load_split(
     if max > 0 && views.len() > max {
         views.truncate(max);
     }
-    let pb = bar(views.len() as u64, &format!("loading {split}"));
+    let pb = crate::progress_bar(views.len() as u64, &format!("loading {split}"));
     let radiance = config.radiance_channels();
     let (mut inputs, mut targets, mut refs, mut noisy) = (vec![], vec![], vec![], vec![]);
     let mut size = None;
@@ -149,17 +148,6 @@ pub fn load_split(
         noisy_rgb: noisy,
         len,
     })
-}
-
-fn bar(len: u64, msg: &str) -> ProgressBar {
-    let pb = ProgressBar::new(len);
-    pb.set_style(
-        ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} {per_sec} ETA {eta}")
-            .expect("static template")
-            .progress_chars("=> "),
-    );
-    pb.set_message(msg.to_string());
-    pb
 }
 
 /// Run the model (eval mode) over a loaded split in batches; linear outputs per view.
@@ -308,7 +296,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, resume: bool, stop: Arc<AtomicBool>)
         order.shuffle(&mut rand::rngs::StdRng::seed_from_u64(
             cfg.seed.wrapping_mul(1_000_003).wrapping_add(epoch as u64),
         ));
-        let pb = bar(train.len as u64, "");
+        let pb = crate::progress_bar(train.len as u64, "");
         let t0 = Instant::now();
         let (mut loss_sum, mut loss_n) = (0.0, 0usize);
         for chunk in order.chunks(cfg.batch) {
