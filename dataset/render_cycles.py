@@ -7,7 +7,8 @@ For every view of the sweep (key point x height x view angle) it writes two file
   ZIP) with the passes Combined, Depth, Normal, DiffCol, GlossCol, GlossDir, GlossInd,
   Denoising Albedo, Denoising Normal and, for the built-in scene, the Shader AOV ``Roughness``
   (the true material roughness).
-* ``view_NNNNN.ref.exr``: the reference render (default 512 spp), Combined only.
+* ``view_NNNNN.ref.exr``: the reference render (default 512 spp): Combined (plus the AOV, which
+  Blender writes whenever the view layer defines it).
 
 and keeps ``manifest.csv`` (one row per finished view) up to date.
 
