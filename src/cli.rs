@@ -99,7 +99,7 @@ pub struct TrainArgs {
     /// Seed of the initialisation and of the batch order.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Use at most this many training views (0 = all).
+    /// Use at most this many training views, spread evenly over the split (0 = all).
     #[arg(long, default_value_t = 0)]
     pub max_train_views: usize,
     /// Continue the checkpoint in --out (the flags must match it).

@@ -42,7 +42,7 @@ pub struct TrainConfig {
     pub lr: f64,
     pub batch: usize,
     pub seed: u64,
-    /// Use at most this many training views (0 = all).
+    /// Use at most this many training views, spread evenly over the split (0 = all).
     pub max_train_views: usize,
 }
 
@@ -101,7 +101,10 @@ pub fn load_split(
     let features: FeatureList = config.feature_list()?;
     let mut views = ds.split(Some(split))?;
     if max > 0 && views.len() > max {
-        views.truncate(max);
+        // spread evenly over the split: view ids are point-major, so the first `max` would
+        // come from a few key points only
+        let all = std::mem::take(&mut views);
+        views = (0..max).map(|i| all[i * all.len() / max]).collect();
     }
     let pb = crate::progress_bar(views.len() as u64, &format!("loading {split}"));
     let radiance = config.radiance_channels();
