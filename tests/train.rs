@@ -17,6 +17,16 @@ fn tiny() -> ModelConfig {
     }
 }
 
+/// The model's eval-mode output, flattened.
+fn eval_out(net: &model::UNet, x: &Tensor) -> Vec<f32> {
+    net.forward_t(x, false)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap()
+}
+
 fn batch(seed: u64) -> (Tensor, Tensor) {
     use rand::{Rng, SeedableRng};
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
@@ -54,20 +64,8 @@ fn eval_mode_is_deterministic_and_seeds_reproduce() {
             opt.backward_step(&loss::l1(&net.forward_t(&x, true).unwrap(), &t).unwrap())
                 .unwrap();
         }
-        let a = net
-            .forward_t(&x, false)
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1::<f32>()
-            .unwrap();
-        let b = net
-            .forward_t(&x, false)
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1::<f32>()
-            .unwrap();
+        let a = eval_out(&net, &x);
+        let b = eval_out(&net, &x);
         assert_eq!(a, b, "eval mode changed between two calls");
         a
     };
@@ -92,20 +90,8 @@ fn reloaded_checkpoint_gives_identical_outputs() {
     )
     .unwrap();
     let again = lightspeed::train::load_model(dir.path(), &Device::Cpu).unwrap();
-    let a = net
-        .forward_t(&x, false)
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .to_vec1::<f32>()
-        .unwrap();
-    let b = again
-        .forward_t(&x, false)
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .to_vec1::<f32>()
-        .unwrap();
+    let a = eval_out(&net, &x);
+    let b = eval_out(&again, &x);
     assert_eq!(a, b);
 }
 
