@@ -33,13 +33,82 @@ pub enum Command {
     /// Denoise Blender multilayer EXR renders (1 spp with the passes the model needs) with a
     /// trained model; writes OUT/NAME.exr (linear R,G,B) and OUT/NAME.png (sRGB, 8-bit).
     Denoise(DenoiseArgs),
+    /// Export a trained model to ONNX (batch norm folded; fp32 or fp16), with its config in the
+    /// file's metadata.
+    ExportOnnx(ExportArgs),
+    /// Benchmark runtimes × precisions × batch sizes: latency, frames/s, model size, GFLOP/s,
+    /// % of this CPU's fp32 peak, peak memory and PSNR on the sample, as a markdown table,
+    /// JSON and a plot.
+    Bench(BenchArgs),
+    /// Quality of each runtime × precision on a dataset split: PSNR, SSIM and R against the
+    /// 512-spp references, with the noisy input (and OIDN, --with-oidn) as baselines.
+    Eval(EvalArgs),
 }
 
-/// Inference runtimes. (tract and ONNX Runtime arrive with ONNX export.)
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum Runtime {
-    /// Native candle inference from a training folder, with lightspeed's kernels.
-    Candle,
+/// The default model: the shipped ONNX export of models/plaza-w16.
+pub const DEFAULT_MODEL: &str = "models/plaza-w16.onnx";
+/// The same model exported in fp16.
+pub const DEFAULT_MODEL_FP16: &str = "models/plaza-w16.fp16.onnx";
+
+/// Which model to run, and how: shared by every command that runs a model.
+#[derive(Args, Debug, Clone)]
+pub struct ModelArgs {
+    /// Model: an ONNX file from `export-onnx`, or a training folder (config.json +
+    /// model.safetensors). Default: models/plaza-w16.onnx (models/plaza-w16.fp16.onnx with
+    /// --precision fp16).
+    #[arg(long)]
+    pub model: Option<PathBuf>,
+    /// Inference runtime: tract (pure Rust), ort (ONNX Runtime, loaded from the PyPI
+    /// onnxruntime wheel or ORT_DYLIB_PATH) or candle (lightspeed's kernels).
+    #[arg(long, value_enum, default_value_t = crate::runtime::RuntimeKind::Tract)]
+    pub runtime: crate::runtime::RuntimeKind,
+    /// Precision to run in: fp32 or fp16. Default: the model file's own. A model of the other
+    /// precision is converted in memory.
+    #[arg(long, value_enum)]
+    pub precision: Option<crate::onnx::Precision>,
+    /// Threads for the runtime (0 = all cores).
+    #[arg(long, default_value_t = 0)]
+    pub threads: usize,
+}
+
+impl ModelArgs {
+    /// The model path: --model, or the shipped default for the precision (looked up in the
+    /// current folder, then in the source tree this binary was built from).
+    pub fn model_path(&self) -> Result<PathBuf> {
+        if let Some(m) = &self.model {
+            if !m.exists() {
+                return Err(
+                    UsageError(format!("{}: no such model file or folder", m.display())).into(),
+                );
+            }
+            return Ok(m.clone());
+        }
+        let name = match self.precision {
+            Some(crate::onnx::Precision::Fp16) => DEFAULT_MODEL_FP16,
+            _ => DEFAULT_MODEL,
+        };
+        for base in [Path::new("."), Path::new(env!("CARGO_MANIFEST_DIR"))] {
+            let p = base.join(name);
+            if p.is_file() {
+                return Ok(p);
+            }
+        }
+        Err(UsageError(format!(
+            "{name}: the default model is missing; pass --model"
+        ))
+        .into())
+    }
+
+    pub fn open(&self) -> Result<Box<dyn crate::runtime::Denoiser>> {
+        crate::runtime::open_path(
+            &self.model_path()?,
+            &crate::runtime::RunOptions {
+                runtime: self.runtime,
+                precision: self.precision,
+                threads: self.threads,
+            },
+        )
+    }
 }
 
 #[derive(Args, Debug)]
@@ -50,15 +119,116 @@ pub struct DenoiseArgs {
     /// Output folder (created if missing).
     #[arg(long)]
     pub out: PathBuf,
-    /// Trained model: a training folder with config.json and model.safetensors.
-    #[arg(long, default_value = "models/plaza-w16")]
-    pub model: PathBuf,
-    /// Inference runtime.
-    #[arg(long, value_enum, default_value_t = Runtime::Candle)]
-    pub runtime: Runtime,
+    #[command(flatten)]
+    pub model: ModelArgs,
     /// Output formats, comma-separated: exr, png.
     #[arg(long, default_value = "exr,png")]
     pub format: String,
+    /// References to print PSNR against: a 512-spp EXR (one input) or a folder holding
+    /// NAME.ref.exr (or NAME.exr) for input NAME.noisy.exr. Without it, NAME.ref.exr beside an
+    /// input is used when present.
+    #[arg(long)]
+    pub reference: Option<PathBuf>,
+    /// Frames per call into the runtime (each runtime also splits a call into its own chunks).
+    #[arg(long, default_value_t = 64)]
+    pub batch: usize,
+}
+
+#[derive(Args, Debug)]
+pub struct BenchArgs {
+    /// Model (ONNX file or training folder); default models/plaza-w16.onnx. Each precision
+    /// is exported from it in memory.
+    #[arg(long)]
+    pub model: Option<PathBuf>,
+    /// Runtimes, comma-separated: tract, ort, candle.
+    #[arg(long, default_value = "tract,ort,candle")]
+    pub runtimes: String,
+    /// Precisions, comma-separated: fp32, fp16.
+    #[arg(long, default_value = "fp32,fp16")]
+    pub precisions: String,
+    /// Batch sizes (frames per call), comma-separated.
+    #[arg(long, default_value = "1,32,256,1260")]
+    pub batches: String,
+    /// Threads per runtime (0 = all cores).
+    #[arg(long, default_value_t = 0)]
+    pub threads: usize,
+    /// Frames to benchmark on (tiled to each batch) and to measure PSNR on: a dataset folder.
+    #[arg(long, default_value = "samples/plaza48")]
+    pub data: PathBuf,
+    /// Time budget per runtime × precision × batch, seconds: a slow path is measured on as
+    /// many frames as fit and marked.
+    #[arg(long, default_value_t = 20.0)]
+    pub budget: f64,
+    /// Timed runs per combination at least (when the budget allows).
+    #[arg(long, default_value_t = 5)]
+    pub min_runs: usize,
+    /// Write the results as JSON.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+    /// Write a PNG plot of frames/s against batch per runtime × precision.
+    #[arg(long)]
+    pub plot: Option<PathBuf>,
+    /// Add OIDN rows from python_check/oidn_baseline.py's JSON.
+    #[arg(long)]
+    pub with_oidn: Option<PathBuf>,
+    /// CPU clock in GHz for the peak (default: /proc/cpuinfo's "cpu MHz").
+    #[arg(long)]
+    pub ghz: Option<f64>,
+    /// This CPU's fp32 peak in GFLOP/s, instead of the detected one.
+    #[arg(long)]
+    pub peak_gflops: Option<f64>,
+}
+
+#[derive(Args, Debug)]
+pub struct EvalArgs {
+    /// Dataset folder with manifest.csv.
+    pub dir: PathBuf,
+    /// Split to evaluate: train, val, test or all.
+    #[arg(long, default_value = "test")]
+    pub split: String,
+    /// Model (ONNX file or training folder); default models/plaza-w16.onnx.
+    #[arg(long)]
+    pub model: Option<PathBuf>,
+    /// Runtimes, comma-separated: tract, ort, candle.
+    #[arg(long, default_value = "tract,ort,candle")]
+    pub runtimes: String,
+    /// Precisions, comma-separated: fp32, fp16.
+    #[arg(long, default_value = "fp32,fp16")]
+    pub precisions: String,
+    /// Threads per runtime (0 = all cores).
+    #[arg(long, default_value_t = 0)]
+    pub threads: usize,
+    /// Use at most this many views, spread evenly over the split (0 = all).
+    #[arg(long, default_value_t = 0)]
+    pub limit: usize,
+    /// Seconds per runtime × precision: a slow path evaluates only the frames that fit
+    /// (its row says how many).
+    #[arg(long, default_value_t = 120.0)]
+    pub budget: f64,
+    /// Add OIDN rows from python_check/oidn_baseline.py's JSON (same dataset and split).
+    #[arg(long)]
+    pub with_oidn: Option<PathBuf>,
+    /// Write the results as JSON.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+    /// Folder for scatter.png (denoised against reference pixel values) and
+    /// contact_sheet.png (the worst and best frames).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
+#[derive(Args, Debug)]
+pub struct ExportArgs {
+    /// Training folder (config.json + model.safetensors, with report.json and
+    /// train_config.json for the metadata when present).
+    #[arg(long)]
+    pub checkpoint: PathBuf,
+    /// Output ONNX file.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Weight and compute precision: fp32, or fp16 (float32 input and output, cast inside).
+    #[arg(long, value_enum, default_value_t = crate::onnx::Precision::Fp32)]
+    pub precision: crate::onnx::Precision,
 }
 
 #[derive(Args, Debug)]
@@ -158,6 +328,9 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Dataset(DatasetCommand::Preview(a)) => dataset_preview(&a),
         Command::Train(a) => train(&a),
         Command::Denoise(a) => denoise(&a),
+        Command::ExportOnnx(a) => export_onnx(&a),
+        Command::Bench(a) => bench(&a),
+        Command::Eval(a) => eval(&a),
     }
 }
 
@@ -516,22 +689,41 @@ fn denoise(a: &DenoiseArgs) -> Result<()> {
     if !exr && !png {
         return Err(UsageError("--format: give at least one of exr, png".into()).into());
     }
-    if !a.model.join("config.json").is_file() || !a.model.join("model.safetensors").is_file() {
-        return Err(UsageError(format!(
-            "{}: not a trained model folder (needs config.json and model.safetensors)",
-            a.model.display()
-        ))
-        .into());
+    if a.batch == 0 {
+        return Err(UsageError("--batch must be at least 1".into()).into());
     }
     let files = crate::denoise::expand_inputs(&a.inputs)?;
     if a.out.exists() && !a.out.is_dir() {
         return Err(UsageError(format!("{}: exists and is not a folder", a.out.display())).into());
     }
-    let model: Box<dyn crate::runtime::Denoiser> = match a.runtime {
-        Runtime::Candle => Box::new(crate::runtime::candle::CandleDenoiser::load(&a.model)?),
-    };
+    if let Some(r) = &a.reference {
+        if !r.exists() {
+            return Err(
+                UsageError(format!("{}: no such reference file or folder", r.display())).into(),
+            );
+        }
+        if r.is_file() && files.len() != 1 {
+            return Err(UsageError(format!(
+                "{}: a reference file needs exactly one input ({} given); pass a folder",
+                r.display(),
+                files.len()
+            ))
+            .into());
+        }
+    }
+    let model = a.model.open()?;
     let t0 = std::time::Instant::now();
-    let s = crate::denoise::denoise(model.as_ref(), &files, &a.out, exr, png)?;
+    let s = crate::denoise::denoise(
+        model.as_ref(),
+        &files,
+        &crate::denoise::Outputs {
+            dir: a.out.clone(),
+            exr,
+            png,
+            reference: a.reference.clone(),
+            batch: a.batch,
+        },
+    )?;
     let secs = t0.elapsed().as_secs_f64();
     let mut line = format!(
         "denoised {} frames into {} in {secs:.2} s",
@@ -540,10 +732,300 @@ fn denoise(a: &DenoiseArgs) -> Result<()> {
     );
     if let (Some(n), Some(d)) = (s.psnr_noisy, s.psnr_denoised) {
         line += &format!(
-            "; PSNR on the {} frames with a reference: noisy {n:.2} dB -> denoised {d:.2} dB (clamped sRGB, peak 1)",
+            "; PSNR on the {} frames with a reference: noisy {n:.3} dB -> denoised {d:.3} dB (clamped sRGB, peak 1)",
             s.with_reference
         );
     }
     println!("{line}");
+    Ok(())
+}
+
+fn export_onnx(a: &ExportArgs) -> Result<()> {
+    let dir = &a.checkpoint;
+    if !dir.join("config.json").is_file() || !dir.join("model.safetensors").is_file() {
+        return Err(UsageError(format!(
+            "{}: not a training folder (needs config.json and model.safetensors)",
+            dir.display()
+        ))
+        .into());
+    }
+    if a.out.is_dir() {
+        return Err(UsageError(format!(
+            "{}: is a folder; give a file name",
+            a.out.display()
+        ))
+        .into());
+    }
+    let m = crate::onnx::export_training_dir(dir, a.precision)?;
+    if let Some(parent) = a.out.parent().filter(|p| !p.as_os_str().is_empty()) {
+        if !parent.is_dir() {
+            return Err(UsageError(format!(
+                "{}: output folder does not exist",
+                parent.display()
+            ))
+            .into());
+        }
+    }
+    crate::io::write_atomic(&a.out, |tmp| std::fs::write(tmp, &m.bytes))
+        .map_err(|e| UsageError(format!("{}: cannot write: {e}", a.out.display())))?;
+    println!(
+        "wrote {} ({} bytes, {}, opset {}; features {}, depth {}, width {})",
+        a.out.display(),
+        m.bytes.len(),
+        a.precision.name(),
+        crate::onnx::OPSET,
+        m.meta.config.features,
+        m.meta.config.depth,
+        m.meta.config.width
+    );
+    Ok(())
+}
+
+fn runtimes_and_precisions(
+    runtimes: &str,
+    precisions: &str,
+) -> Result<(
+    Vec<crate::runtime::RuntimeKind>,
+    Vec<crate::onnx::Precision>,
+)> {
+    Ok((
+        crate::bench::parse_list("--runtimes", runtimes, |s| s.parse())?,
+        crate::bench::parse_list("--precisions", precisions, |s| s.parse())?,
+    ))
+}
+
+fn resolve_model(model: &Option<PathBuf>) -> Result<PathBuf> {
+    ModelArgs {
+        model: model.clone(),
+        runtime: crate::runtime::RuntimeKind::Tract,
+        precision: None,
+        threads: 0,
+    }
+    .model_path()
+}
+
+fn check_output_parent(p: &Path) -> Result<()> {
+    if let Some(parent) = p.parent().filter(|p| !p.as_os_str().is_empty()) {
+        if !parent.is_dir() {
+            return Err(UsageError(format!(
+                "{}: output folder does not exist",
+                parent.display()
+            ))
+            .into());
+        }
+    }
+    Ok(())
+}
+
+fn write_json<T: serde::Serialize>(path: &Path, v: &T) -> Result<()> {
+    let text = serde_json::to_string_pretty(v)?;
+    crate::io::write_atomic(path, |tmp| std::fs::write(tmp, &text))
+}
+
+fn bench(a: &BenchArgs) -> Result<()> {
+    let (runtimes, precisions) = runtimes_and_precisions(&a.runtimes, &a.precisions)?;
+    let batches = crate::bench::parse_list("--batches", &a.batches, crate::bench::parse_batch)?;
+    if a.budget.is_nan() || a.budget <= 0.0 {
+        return Err(UsageError("--budget must be positive".into()).into());
+    }
+    for p in [&a.json, &a.plot].into_iter().flatten() {
+        check_output_parent(p)?;
+    }
+    let oidn = a
+        .with_oidn
+        .as_deref()
+        .map(crate::bench::read_oidn)
+        .transpose()?;
+    let model = resolve_model(&a.model)?;
+    let m = crate::runtime::load_model(&model, None)?;
+    let frames = crate::bench::load_frames(&a.data, None, &m.meta.config, 0)?;
+    let cpu = crate::bench::cpu_peak(a.ghz, a.peak_gflops);
+    let plan = crate::bench::BenchPlan {
+        model: model.clone(),
+        runtimes,
+        precisions,
+        batches,
+        threads: a.threads,
+        budget: std::time::Duration::from_secs_f64(a.budget),
+        min_runs: a.min_runs,
+        cpu: cpu.clone(),
+    };
+    let report = crate::bench::bench(&plan, &frames)?;
+    println!(
+        "lightspeed bench: {} on {} {}x{} frames from {} ({} threads)\nCPU: {}; fp32 peak (% peak below): {}\nFLOPs per frame: {:.1} M (2 × multiply-adds of the convolutions)\n",
+        model.display(),
+        frames.len(),
+        frames.w,
+        frames.h,
+        a.data.display(),
+        report.threads,
+        cpu.model,
+        cpu.formula,
+        report.rows.first().map(|r| r.flops_per_frame / 1e6).unwrap_or(0.0)
+    );
+    print!("{}", crate::bench::bench_table(&report, oidn.as_ref()));
+    if let Some(best) = report
+        .rows
+        .iter()
+        .max_by(|x, y| x.frames_per_s.total_cmp(&y.frames_per_s))
+    {
+        println!(
+            "\nfastest: {} {} at batch {}: {:.0} frames/s ({:.1} % of peak)",
+            best.runtime, best.precision, best.batch, best.frames_per_s, best.pct_of_peak
+        );
+    }
+    if let Some(p) = &a.json {
+        #[derive(serde::Serialize)]
+        struct Out<'a> {
+            #[serde(flatten)]
+            report: &'a crate::bench::BenchReport,
+            oidn: Option<&'a crate::bench::eval::OidnDoc>,
+        }
+        write_json(
+            p,
+            &Out {
+                report: &report,
+                oidn: oidn.as_ref(),
+            },
+        )?;
+    }
+    if let Some(p) = &a.plot {
+        let lines: Vec<(String, f64)> = oidn
+            .iter()
+            .flat_map(|o| o.rows.iter().map(|r| (r.method.clone(), r.frames_per_s)))
+            .collect();
+        crate::bench::plot::fps_vs_batch(p, &report, &lines)?;
+    }
+    Ok(())
+}
+
+fn eval(a: &EvalArgs) -> Result<()> {
+    let (runtimes, precisions) = runtimes_and_precisions(&a.runtimes, &a.precisions)?;
+    let split = parse_split(&a.split)?;
+    if a.budget.is_nan() || a.budget <= 0.0 {
+        return Err(UsageError("--budget must be positive".into()).into());
+    }
+    if let Some(p) = &a.json {
+        check_output_parent(p)?;
+    }
+    if let Some(o) = &a.out {
+        if o.exists() && !o.is_dir() {
+            return Err(UsageError(format!("{}: exists and is not a folder", o.display())).into());
+        }
+    }
+    let oidn = a
+        .with_oidn
+        .as_deref()
+        .map(crate::bench::read_oidn)
+        .transpose()?;
+    let model = resolve_model(&a.model)?;
+    let m = crate::runtime::load_model(&model, None)?;
+    let frames = crate::bench::load_frames(&a.dir, split, &m.meta.config, a.limit)?;
+    if let Some(o) = &oidn {
+        if o.split != a.split || (!o.files.is_empty() && o.files != frames.names) {
+            return Err(UsageError(format!(
+                "{}: OIDN results are for another set of frames (split '{}', {} frames; this eval: split '{}', {} frames)",
+                a.with_oidn.as_ref().expect("given").display(),
+                o.split,
+                o.frames,
+                a.split,
+                frames.len()
+            ))
+            .into());
+        }
+    }
+    let (mut rows, outputs) = crate::bench::eval::eval(
+        &model,
+        &runtimes,
+        &precisions,
+        a.threads,
+        &frames,
+        std::time::Duration::from_secs_f64(a.budget),
+    )?;
+    if let Some(o) = &oidn {
+        rows.extend(o.rows.iter().cloned());
+    }
+    println!(
+        "lightspeed eval: {} on {} views of the {} split of {} (PSNR and SSIM on clamped sRGB, peak 1)\n",
+        model.display(),
+        frames.len(),
+        a.split,
+        a.dir.display()
+    );
+    print!("{}", crate::bench::eval::eval_table(&rows));
+    if let Some(dir) = &a.out {
+        std::fs::create_dir_all(dir)
+            .map_err(|e| UsageError(format!("{}: cannot create the folder: {e}", dir.display())))?;
+        // the best of lightspeed's rows (on all frames) for the plots
+        let best = (1..outputs.len())
+            .filter(|&i| rows[i].frames == frames.len())
+            .max_by(|&i, &j| rows[i].psnr_db.total_cmp(&rows[j].psnr_db))
+            .unwrap_or(1);
+        crate::bench::plot::scatter(
+            &dir.join("scatter.png"),
+            &frames.refs,
+            (&rows[0], &outputs[0]),
+            (&rows[best], &outputs[best]),
+        )?;
+        let mut order: Vec<usize> = (0..rows[best].per_frame_psnr.len()).collect();
+        order.sort_by(|&i, &j| {
+            rows[best].per_frame_psnr[i].total_cmp(&rows[best].per_frame_psnr[j])
+        });
+        let k = 4.min(order.len() / 2).max(1);
+        let mut pick: Vec<usize> = order[..k].to_vec();
+        for &i in &order[order.len().saturating_sub(k)..] {
+            if !pick.contains(&i) {
+                pick.push(i);
+            }
+        }
+        let sheet: Vec<(String, [&[f32]; 3])> = pick
+            .iter()
+            .enumerate()
+            .map(|(r, &i)| {
+                (
+                    format!(
+                        "{} {}: noisy {:.2} dB | {} {:.2} dB | reference",
+                        if r < k { "worst" } else { "best" },
+                        frames.names[i],
+                        rows[0].per_frame_psnr[i],
+                        rows[best].method,
+                        rows[best].per_frame_psnr[i]
+                    ),
+                    [
+                        frames.noisy[i].as_slice(),
+                        outputs[best][i].as_slice(),
+                        frames.refs[i].as_slice(),
+                    ],
+                )
+            })
+            .collect();
+        crate::bench::plot::contact_sheet(
+            &dir.join("contact_sheet.png"),
+            frames.w,
+            frames.h,
+            3,
+            &sheet,
+        )?;
+        println!(
+            "\nwrote {}/scatter.png and {}/contact_sheet.png ({})",
+            dir.display(),
+            dir.display(),
+            rows[best].method
+        );
+    }
+    if let Some(p) = &a.json {
+        write_json(
+            p,
+            &crate::bench::eval::EvalReport {
+                schema: "lightspeed-eval-1".into(),
+                dataset: a.dir.display().to_string(),
+                split: a.split.clone(),
+                model: model.display().to_string(),
+                frames: frames.len(),
+                files: frames.names.clone(),
+                rows,
+            },
+        )?;
+    }
     Ok(())
 }

@@ -74,20 +74,94 @@ pub struct Summary {
     pub with_reference: usize,
 }
 
-/// Denoise `files` into `out_dir` with `model`.
-pub fn denoise(
-    model: &dyn Denoiser,
-    files: &[PathBuf],
-    out_dir: &Path,
-    exr: bool,
-    png: bool,
-) -> Result<Summary> {
+/// Where and what `denoise` writes.
+pub struct Outputs {
+    pub dir: PathBuf,
+    pub exr: bool,
+    pub png: bool,
+    /// A reference file (one input) or a folder of references; None: `NAME.ref.exr` beside
+    /// each `NAME.noisy.exr` when present.
+    pub reference: Option<PathBuf>,
+    /// Frames per call into the runtime.
+    pub batch: usize,
+}
+
+/// Mirror index `i` into `0..n` (reflect without repeating the edge, as numpy's 'reflect').
+fn reflect(i: isize, n: usize) -> usize {
+    if n == 1 {
+        return 0;
+    }
+    let period = 2 * (n as isize - 1);
+    let m = i.rem_euclid(period);
+    (if m < n as isize { m } else { period - m }) as usize
+}
+
+/// Reflect-pad a C×H×W image to C×PH×PW (padding at the bottom and right).
+pub fn reflect_pad(x: &[f32], c: usize, h: usize, w: usize, ph: usize, pw: usize) -> Vec<f32> {
+    if (ph, pw) == (h, w) {
+        return x.to_vec();
+    }
+    let mut out = vec![0.0; c * ph * pw];
+    for ch in 0..c {
+        for y in 0..ph {
+            let sy = reflect(y as isize, h);
+            for xx in 0..pw {
+                out[(ch * ph + y) * pw + xx] = x[(ch * h + sy) * w + reflect(xx as isize, w)];
+            }
+        }
+    }
+    out
+}
+
+/// Crop a C×PH×PW image back to C×H×W.
+pub fn crop(x: &[f32], c: usize, ph: usize, pw: usize, h: usize, w: usize) -> Vec<f32> {
+    let mut out = Vec::with_capacity(c * h * w);
+    for ch in 0..c {
+        for y in 0..h {
+            out.extend_from_slice(&x[(ch * ph + y) * pw..(ch * ph + y) * pw + w]);
+        }
+    }
+    out
+}
+
+/// The reference of input `f` (named `name`), if any.
+fn reference_for(f: &Path, name: &str, reference: Option<&Path>) -> Option<PathBuf> {
+    let stem = name.strip_suffix(".noisy.exr");
+    match reference {
+        Some(r) if r.is_file() => Some(r.to_path_buf()),
+        Some(dir) => stem
+            .map(|s| dir.join(format!("{s}.ref.exr")))
+            .filter(|p| p.is_file())
+            .or_else(|| Some(dir.join(name)).filter(|p| p.is_file())),
+        None => stem
+            .map(|s| {
+                f.parent()
+                    .unwrap_or(Path::new("."))
+                    .join(format!("{s}.ref.exr"))
+            })
+            .filter(|p| p.is_file()),
+    }
+}
+
+struct Input {
+    x: Vec<f32>,
+    w: usize,
+    h: usize,
+    noisy: Option<Vec<f32>>,
+    reference: Option<Vec<f32>>,
+}
+
+/// Denoise `files` with `model` into `out.dir`. Any resolution: frames are reflect-padded to a
+/// multiple of 2^depth and cropped back; consecutive frames of one size are batched together.
+pub fn denoise(model: &dyn Denoiser, files: &[PathBuf], out: &Outputs) -> Result<Summary> {
     let cfg = model.config().clone();
     let list = cfg.feature_list()?;
+    let c = cfg.in_channels();
+    let m = cfg.multiple();
     let mut cams = HashMap::new();
-    let (mut inputs, mut size) = (Vec::new(), None::<(usize, usize)>);
-    let mut refs = Vec::new();
-    // 1. read and check every input
+    let mut inputs: Vec<Input> = Vec::new();
+    // 1. read and check every input before writing anything
+    let pb = crate::progress_bar(files.len() as u64, "reading");
     for f in files {
         let img = read_passes(f)?;
         let dir = f.parent().unwrap_or(Path::new(".")).to_path_buf();
@@ -99,85 +173,86 @@ pub fn denoise(
             .to_string();
         let cam = cams[&dir].get(&name);
         let (x, _) = features::assemble(&img, &list, cam)?;
-        let m = cfg.multiple();
-        if img.width % m != 0 || img.height % m != 0 {
-            return Err(UsageError(format!(
-                "{}: {}x{} is not a multiple of {m} (the model has {} levels)",
-                f.display(),
-                img.width,
-                img.height,
-                cfg.depth
-            ))
-            .into());
-        }
-        if let Some((w, h)) = size {
-            if (w, h) != (img.width, img.height) {
-                return Err(DataError::Resolution {
-                    path: f.clone(),
-                    got_w: img.width,
-                    got_h: img.height,
-                    want_w: w,
-                    want_h: h,
-                }
-                .into());
-            }
-        }
-        size = Some((img.width, img.height));
-        let noisy_rgb = features::assemble(&img, &"rgb".parse()?, None)
+        let noisy = features::assemble(&img, &"rgb".parse()?, None)
             .ok()
             .map(|(v, _)| v);
-        let reference = name
-            .strip_suffix(".noisy.exr")
-            .map(|stem| dir.join(format!("{stem}.ref.exr")))
-            .filter(|r| r.is_file())
-            .map(|r| {
-                read_passes(&r)
-                    .and_then(|i| features::reference_rgb(&i))
-                    .map(|(v, _)| v)
+        let reference = reference_for(f, &name, out.reference.as_deref())
+            .map(|r| -> Result<Vec<f32>> {
+                let i = read_passes(&r)?;
+                if (i.width, i.height) != (img.width, img.height) {
+                    return Err(DataError::Resolution {
+                        path: r.clone(),
+                        got_w: i.width,
+                        got_h: i.height,
+                        want_w: img.width,
+                        want_h: img.height,
+                    }
+                    .into());
+                }
+                Ok(features::reference_rgb(&i)?.0)
             })
             .transpose()?;
-        refs.push((noisy_rgb, reference));
-        inputs.push(x);
+        inputs.push(Input {
+            x,
+            w: img.width,
+            h: img.height,
+            noisy,
+            reference,
+        });
+        pb.inc(1);
     }
-    std::fs::create_dir_all(out_dir).map_err(|e| {
+    pb.finish_and_clear();
+    std::fs::create_dir_all(&out.dir).map_err(|e| {
         UsageError(format!(
             "{}: cannot create the output folder: {e}",
-            out_dir.display()
+            out.dir.display()
         ))
     })?;
-    let (w, h) = size.expect("at least one input");
-    // 2. run in batches and write
-    let batch = 64;
+    // 2. run in batches of one size and write
     let (mut pn, mut pd, mut nref) = (0.0, 0.0, 0usize);
     let pb = crate::progress_bar(files.len() as u64, "denoising");
-    for (start, chunk) in inputs
-        .chunks(batch)
-        .enumerate()
-        .map(|(i, ch)| (i * batch, ch))
-    {
-        let flat: Vec<f32> = chunk.iter().flatten().copied().collect();
-        let y = model.run(&flat, chunk.len(), h, w)?;
-        for k in 0..chunk.len() {
-            let i = start + k;
-            let img = &y[k * 3 * h * w..(k + 1) * 3 * h * w];
+    let mut start = 0;
+    while start < inputs.len() {
+        let (w, h) = (inputs[start].w, inputs[start].h);
+        let mut end = start + 1;
+        while end < inputs.len()
+            && end - start < out.batch.max(1)
+            && (inputs[end].w, inputs[end].h) == (w, h)
+        {
+            end += 1;
+        }
+        let (ph, pw) = (h.div_ceil(m) * m, w.div_ceil(m) * m);
+        let mut flat = Vec::with_capacity((end - start) * c * ph * pw);
+        for inp in &inputs[start..end] {
+            flat.extend(reflect_pad(&inp.x, c, h, w, ph, pw));
+        }
+        let y = model.run(&flat, end - start, ph, pw)?;
+        for (k, i) in (start..end).enumerate() {
+            let img = crop(&y[k * 3 * ph * pw..(k + 1) * 3 * ph * pw], 3, ph, pw, h, w);
             let stem = files[i]
-                .file_stem()
+                .file_name()
                 .and_then(|s| s.to_str())
+                .map(|n| {
+                    n.strip_suffix(".exr")
+                        .or_else(|| n.strip_suffix(".EXR"))
+                        .unwrap_or(n)
+                })
                 .unwrap_or("out")
                 .to_string();
-            if exr {
-                write_exr(&out_dir.join(format!("{stem}.exr")), img, w, h)?;
+            if out.exr {
+                write_exr(&out.dir.join(format!("{stem}.exr")), &img, w, h)?;
             }
-            if png {
-                write_png(&out_dir.join(format!("{stem}.png")), img, w, h)?;
+            if out.png {
+                write_png(&out.dir.join(format!("{stem}.png")), &img, w, h)?;
             }
-            if let (Some(noisy), Some(r)) = &refs[i] {
+            if let (Some(noisy), Some(r)) = (&inputs[i].noisy, &inputs[i].reference) {
                 pn += psnr_srgb(noisy, r).min(100.0);
-                pd += psnr_srgb(img, r).min(100.0);
+                pd += psnr_srgb(&img, r).min(100.0);
                 nref += 1;
             }
             pb.inc(1);
         }
+        start = end;
     }
     pb.finish_and_clear();
     Ok(Summary {

@@ -3,12 +3,14 @@
 //! Stages, one module each (see README "Architecture"): [`data`] reads Blender's multilayer EXR
 //! passes and assembles features; [`metrics`] holds PSNR; [`io`] the write-then-rename rule.
 
+pub mod bench;
 pub mod cli;
 pub mod data;
 pub mod denoise;
 pub mod io;
 pub mod metrics;
 pub mod model;
+pub mod onnx;
 pub mod runtime;
 pub mod train;
 

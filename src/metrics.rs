@@ -45,6 +45,99 @@ pub fn psnr_srgb(a: &[f32], b: &[f32]) -> f64 {
     }
 }
 
+/// The 11-tap Gaussian window (σ = 1.5) of SSIM, normalised to sum 1.
+fn gaussian_window() -> [f64; 11] {
+    let mut g = [0.0; 11];
+    for (i, v) in g.iter_mut().enumerate() {
+        let x = i as f64 - 5.0;
+        *v = (-x * x / (2.0 * 1.5 * 1.5)).exp();
+    }
+    let s: f64 = g.iter().sum();
+    g.map(|v| v / s)
+}
+
+/// Separable 'valid' Gaussian filtering of one h×w plane: (h−10)×(w−10) values.
+fn blur_valid(x: &[f64], h: usize, w: usize, g: &[f64; 11]) -> Vec<f64> {
+    let (oh, ow) = (h - 10, w - 10);
+    let mut tmp = vec![0.0; h * ow];
+    for y in 0..h {
+        for xx in 0..ow {
+            tmp[y * ow + xx] = (0..11).map(|k| g[k] * x[y * w + xx + k]).sum();
+        }
+    }
+    let mut out = vec![0.0; oh * ow];
+    for y in 0..oh {
+        for xx in 0..ow {
+            out[y * ow + xx] = (0..11).map(|k| g[k] * tmp[(y + k) * ow + xx]).sum();
+        }
+    }
+    out
+}
+
+/// SSIM (Wang et al. 2004) of two linear C×H×W images, on the same clamped sRGB values as
+/// [`psnr_srgb`] (peak 1): an 11×11 Gaussian window with σ = 1.5, K1 = 0.01, K2 = 0.03, over
+/// the 'valid' region (no padding), averaged over pixels and channels.
+/// python_check/metrics.py implements the same definition for the OIDN baseline.
+///
+/// ```
+/// use lightspeed::metrics::ssim_srgb;
+/// let a: Vec<f32> = (0..3 * 16 * 16).map(|i| (i % 7) as f32 / 7.0).collect();
+/// assert!((ssim_srgb(&a, &a, 3, 16, 16) - 1.0).abs() < 1e-9);
+/// ```
+pub fn ssim_srgb(a: &[f32], b: &[f32], c: usize, h: usize, w: usize) -> f64 {
+    assert_eq!(a.len(), c * h * w, "ssim: image a is not {c}x{h}x{w}");
+    assert_eq!(b.len(), c * h * w, "ssim: image b is not {c}x{h}x{w}");
+    assert!(h >= 11 && w >= 11, "ssim needs at least 11x11 pixels");
+    let g = gaussian_window();
+    let (c1, c2) = (0.01f64.powi(2), 0.03f64.powi(2));
+    let mut total = 0.0;
+    let mut count = 0usize;
+    for ch in 0..c {
+        let plane = |img: &[f32]| -> Vec<f64> {
+            img[ch * h * w..(ch + 1) * h * w]
+                .iter()
+                .map(|&v| f64::from(linear_to_srgb(v)))
+                .collect()
+        };
+        let (x, y) = (plane(a), plane(b));
+        let xx: Vec<f64> = x.iter().map(|v| v * v).collect();
+        let yy: Vec<f64> = y.iter().map(|v| v * v).collect();
+        let xy: Vec<f64> = x.iter().zip(&y).map(|(p, q)| p * q).collect();
+        let (mx, my) = (blur_valid(&x, h, w, &g), blur_valid(&y, h, w, &g));
+        let (sxx, syy, sxy) = (
+            blur_valid(&xx, h, w, &g),
+            blur_valid(&yy, h, w, &g),
+            blur_valid(&xy, h, w, &g),
+        );
+        for i in 0..mx.len() {
+            let (vx, vy, cov) = (
+                sxx[i] - mx[i] * mx[i],
+                syy[i] - my[i] * my[i],
+                sxy[i] - mx[i] * my[i],
+            );
+            total += ((2.0 * mx[i] * my[i] + c1) * (2.0 * cov + c2))
+                / ((mx[i] * mx[i] + my[i] * my[i] + c1) * (vx + vy + c2));
+            count += 1;
+        }
+    }
+    total / count as f64
+}
+
+/// Pearson correlation coefficient R of two equally long series (e.g. the clamped sRGB pixel
+/// values of denoised and reference images). NaN when either is constant.
+pub fn pearson_r(a: &[f64], b: &[f64]) -> f64 {
+    assert_eq!(a.len(), b.len());
+    let n = a.len() as f64;
+    let (ma, mb) = (a.iter().sum::<f64>() / n, b.iter().sum::<f64>() / n);
+    let (mut sab, mut saa, mut sbb) = (0.0, 0.0, 0.0);
+    for (x, y) in a.iter().zip(b) {
+        sab += (x - ma) * (y - mb);
+        saa += (x - ma) * (x - ma);
+        sbb += (y - mb) * (y - mb);
+    }
+    sab / (saa * sbb).sqrt()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -64,5 +157,31 @@ mod tests {
             psnr_srgb(&a, &b)
         );
         assert!(psnr_srgb(&a, &a).is_infinite());
+    }
+
+    #[test]
+    fn ssim_falls_with_noise_and_r_is_a_correlation() {
+        let (c, h, w) = (3, 24, 24);
+        let clean: Vec<f32> = (0..c * h * w)
+            .map(|i| 0.2 + 0.3 * (((i % w) as f32) / w as f32))
+            .collect();
+        let noisy = |amp: f32| -> Vec<f32> {
+            clean
+                .iter()
+                .enumerate()
+                .map(|(i, v)| v + amp * (((i * 7919) % 13) as f32 / 13.0 - 0.5))
+                .collect()
+        };
+        let (s1, s2) = (
+            ssim_srgb(&noisy(0.05), &clean, c, h, w),
+            ssim_srgb(&noisy(0.2), &clean, c, h, w),
+        );
+        assert!(s1 < 1.0 && s2 < s1 && s2 > 0.0, "{s1} {s2}");
+        // SSIM is symmetric
+        let s1b = ssim_srgb(&clean, &noisy(0.05), c, h, w);
+        assert!((s1 - s1b).abs() < 1e-12);
+        let a = [1.0, 2.0, 3.0, 4.0];
+        assert!((pearson_r(&a, &[2.0, 4.0, 6.0, 8.0]) - 1.0).abs() < 1e-12);
+        assert!((pearson_r(&a, &[4.0, 3.0, 2.0, 1.0]) + 1.0).abs() < 1e-12);
     }
 }

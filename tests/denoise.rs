@@ -177,18 +177,94 @@ fn bad_input_exits_2_and_writes_nothing() {
         "jpg",
     ]);
     assert_eq!(rc, 2, "{err}");
-    // a resolution that is not a multiple of 2^depth
+    // an ONNX file that is not ours (no lightspeed metadata), and a file that is not ONNX
+    let foreign = d.path().join("foreign.onnx");
+    {
+        use prost::Message;
+        let proto = tract_onnx::pb::ModelProto {
+            ir_version: 8,
+            ..Default::default()
+        };
+        std::fs::write(&foreign, proto.encode_to_vec()).unwrap();
+    }
+    let s = sample_dir();
+    let s = s.to_str().unwrap();
+    for (model, want) in [
+        (foreign.to_str().unwrap(), "without lightspeed metadata"),
+        (readme.to_str().unwrap(), "not an ONNX model"),
+    ] {
+        let (rc, _, err) = run_cli(&["denoise", s, "--out", o, "--model", model]);
+        assert_eq!(rc, 2, "{err}");
+        assert!(err.contains(want) && err.lines().count() == 1, "{err}");
+        assert!(!out.exists());
+    }
+    // the ort runtime without its library: one line that says how to get it
+    let out_ort = std::process::Command::new(bin())
+        .args(["denoise", s, "--out", o, "--model", m, "--runtime", "ort"])
+        .env("ORT_DYLIB_PATH", d.path().join("missing.so"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out_ort.stderr);
+    assert_eq!(out_ort.status.code(), Some(2), "{err}");
+    assert!(err.contains("pip install onnxruntime"), "{err}");
+    assert!(!out.exists());
+    // an output folder that cannot be created (its parent is a file)
+    let under_file = readme.join("sub");
+    let (rc, _, err) = run_cli(&[
+        "denoise",
+        s,
+        "--out",
+        under_file.to_str().unwrap(),
+        "--model",
+        m,
+    ]);
+    assert_eq!(rc, 2, "{err}");
+    assert!(err.contains("cannot create the output folder"), "{err}");
+}
+
+#[test]
+fn any_resolution_is_reflect_padded_and_cropped_back() {
+    let d = tempfile::tempdir().unwrap();
+    let model = d.path().join("model");
+    tiny_model(&model);
     let odd = d.path().join("odd.exr");
     write_blender_exr(
         &odd,
         63,
-        64,
+        37,
         Layout::SinglePart,
         "ViewLayer",
-        &blender4_passes(63 * 64, 0.5),
+        &blender4_passes(63 * 37, 0.5),
     );
-    let (rc, _, err) = run_cli(&["denoise", odd.to_str().unwrap(), "--out", o, "--model", m]);
-    assert_eq!(rc, 2, "{err}");
-    assert!(err.contains("not a multiple of 2"), "{err}");
-    assert!(!out.exists());
+    let out = d.path().join("out");
+    let (rc, _, err) = run_cli(&[
+        "denoise",
+        odd.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--model",
+        model.to_str().unwrap(),
+    ]);
+    assert_eq!(rc, 0, "{err}");
+    let png = image::open(out.join("odd.png")).unwrap();
+    assert_eq!((png.width(), png.height()), (63, 37));
+    let img = exr::prelude::read_first_flat_layer_from_file(out.join("odd.exr")).unwrap();
+    assert_eq!((img.layer_data.size.x(), img.layer_data.size.y()), (63, 37));
+}
+
+#[test]
+fn reflect_pad_mirrors_without_repeating_the_edge() {
+    use lightspeed::denoise::{crop, reflect_pad};
+    // one channel, 2x3: [[0, 1, 2], [3, 4, 5]] padded to 4x4
+    let x = [0.0, 1.0, 2.0, 3.0, 4.0, 5.0];
+    let p = reflect_pad(&x, 1, 2, 3, 4, 4);
+    #[rustfmt::skip]
+    let want = [
+        0.0, 1.0, 2.0, 1.0,
+        3.0, 4.0, 5.0, 4.0,
+        0.0, 1.0, 2.0, 1.0,
+        3.0, 4.0, 5.0, 4.0,
+    ];
+    assert_eq!(p, want);
+    assert_eq!(crop(&p, 1, 4, 4, 2, 3), x);
 }

@@ -20,6 +20,7 @@ use rand::{Rng, SeedableRng};
 use crate::data::FeatureList;
 
 pub mod fastconv;
+pub mod folded;
 
 /// Which convolution kernels the model runs on.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -223,6 +224,41 @@ impl UNet {
             dec,
             head,
         })
+    }
+
+    /// The inference form: each batch norm folded into its convolution with candle-nn's
+    /// `Conv2d::absorb_bn` (running statistics, as in evaluation mode).
+    pub fn fold(&self) -> Result<folded::FoldedUNet> {
+        let mut p = std::collections::BTreeMap::new();
+        let mut put_cb = |name: String, cb: &ConvBn| -> Result<()> {
+            let c = cb.conv.absorb_bn(&cb.bn)?;
+            let bias = c.bias().expect("absorb_bn sets a bias").clone();
+            p.insert(name, (c.weight().clone(), bias));
+            Ok(())
+        };
+        for (i, l) in self.enc.iter().enumerate() {
+            put_cb(format!("enc{i}.conv1"), &l.a)?;
+            put_cb(format!("enc{i}.conv2"), &l.b)?;
+        }
+        put_cb("mid.conv1".into(), &self.mid.a)?;
+        put_cb("mid.conv2".into(), &self.mid.b)?;
+        for (i, d) in self.dec.iter().enumerate() {
+            put_cb(format!("dec{i}.conv"), &d.conv)?;
+        }
+        for (i, d) in self.dec.iter().enumerate() {
+            let w = d.up.weight().clone();
+            let b = match d.up.bias() {
+                Some(b) => b.clone(),
+                None => Tensor::zeros(w.dim(1)?, w.dtype(), w.device())?,
+            };
+            p.insert(format!("dec{i}.up"), (w, b));
+        }
+        let hb = match self.head.bias() {
+            Some(b) => b.clone(),
+            None => Tensor::zeros(3, self.head.weight().dtype(), self.head.weight().device())?,
+        };
+        p.insert("head".into(), (self.head.weight().clone(), hb));
+        folded::FoldedUNet::new(self.config.clone(), p)
     }
 
     /// Input N×C×H×W (transformed features) → N×3×H×W (transformed radiance).

@@ -1,26 +1,44 @@
-//! The candle runtime: the trained UNet run natively from `config.json` + `model.safetensors`,
-//! with the same kernels as the trainer.
-
-use std::path::Path;
+//! The candle runtime: the folded UNet run natively. fp32 uses the trainer's matmul kernels
+//! (`model::fastconv`); fp16 runs candle's own f16 conv ops (there is no fp16 fastconv).
+//!
+//! Fed in chunks of 4 frames, one after another, each chunk's matmuls split over the pool:
+//! the fastest of `cargo run --release --example feed` (3.2 ms per frame at 2 threads, against
+//! 3.6 at chunk 1 and 7.8 at chunk 256; running chunks concurrently was no faster).
 
 use anyhow::Result;
 use candle_core::{Device, Tensor};
 
 use super::Denoiser;
-use crate::model::{transform_out, ModelConfig, UNet};
+use crate::model::folded::FoldedUNet;
+use crate::model::ModelConfig;
+use crate::onnx::OnnxModel;
 
 pub struct CandleDenoiser {
-    model: UNet,
+    model: FoldedUNet,
+    pool: rayon::ThreadPool,
     /// Frames per forward pass (bounds the im2col buffers: 16 frames of width 16 need ~40 MB).
     pub chunk: usize,
+    /// Run a batch's chunks concurrently on the pool (each chunk's matmuls may split further).
+    pub frame_parallel: bool,
 }
 
 impl CandleDenoiser {
-    /// Load a training folder (`config.json`, `model.safetensors`).
-    pub fn load(dir: &Path) -> Result<Self> {
+    /// The model's weights at its precision (fp16 files run in f16).
+    pub fn new(model: &OnnxModel, threads: usize) -> Result<Self> {
+        Self::from_folded(
+            model.folded.to_dtype(model.meta.precision.dtype())?,
+            threads,
+        )
+    }
+
+    pub fn from_folded(model: FoldedUNet, threads: usize) -> Result<Self> {
         Ok(CandleDenoiser {
-            model: crate::train::load_model(dir, &Device::Cpu)?,
-            chunk: 16,
+            model,
+            pool: rayon::ThreadPoolBuilder::new()
+                .num_threads(threads.max(1))
+                .build()?,
+            chunk: 4,
+            frame_parallel: false,
         })
     }
 }
@@ -31,28 +49,39 @@ impl Denoiser for CandleDenoiser {
     }
 
     fn run(&self, input: &[f32], n: usize, h: usize, w: usize) -> Result<Vec<f32>> {
-        let c = self.model.config.in_channels();
-        anyhow::ensure!(
-            input.len() == n * c * h * w,
-            "input has {} values, expected {n}x{c}x{h}x{w}",
-            input.len()
-        );
+        let cfg = &self.model.config;
+        super::check_input(cfg, input, n, h, w)?;
+        let c = cfg.in_channels();
         let mut x = input.to_vec();
-        super::transform_input(&self.model.config, &mut x, n, h * w);
-        let mut out = Vec::with_capacity(n * 3 * h * w);
-        for start in (0..n).step_by(self.chunk.max(1)) {
-            let b = self.chunk.min(n - start);
+        super::transform_input(cfg, &mut x, n, h * w);
+        let dtype = self.model.dtype();
+        let chunk = self.chunk.max(1);
+        let forward = |start: usize| -> Result<Vec<f32>> {
+            let b = chunk.min(n - start);
             let xs = Tensor::from_slice(
                 &x[start * c * h * w..(start + b) * c * h * w],
                 (b, c, h, w),
                 &Device::Cpu,
-            )?;
-            let y = transform_out(
-                self.model.config.transform,
-                &self.model.forward_t(&xs, false)?,
-            )?;
-            out.extend(y.flatten_all()?.to_vec1::<f32>()?);
-        }
+            )?
+            .to_dtype(dtype)?;
+            let y = self.model.forward(&xs)?.to_dtype(candle_core::DType::F32)?;
+            Ok(y.flatten_all()?.to_vec1::<f32>()?)
+        };
+        let starts: Vec<usize> = (0..n).step_by(chunk).collect();
+        let parts: Vec<Vec<f32>> = if self.frame_parallel {
+            use rayon::prelude::*;
+            self.pool.install(|| {
+                starts
+                    .par_iter()
+                    .map(|&s| forward(s))
+                    .collect::<Result<_>>()
+            })?
+        } else {
+            self.pool
+                .install(|| starts.iter().map(|&s| forward(s)).collect::<Result<_>>())?
+        };
+        let mut out: Vec<f32> = parts.into_iter().flatten().collect();
+        super::transform_output(cfg, &mut out);
         Ok(out)
     }
 }

@@ -1,9 +1,17 @@
-//! Inference runtimes behind one trait. Today: candle (native, from a training folder's
-//! checkpoint, with lightspeed's kernels). tract and ONNX Runtime arrive with ONNX export.
+//! Inference runtimes behind one trait: tract (pure Rust, the default), ONNX Runtime through
+//! `ort`, and candle (native, with lightspeed's kernels). All three run the same folded model,
+//! from an ONNX file written by `export-onnx` or from a training folder (exported in memory).
 
 pub mod candle;
+pub mod ort;
+pub mod tract;
+
+use std::path::Path;
+
+use anyhow::Result;
 
 use crate::model::ModelConfig;
+use crate::onnx::{OnnxModel, Precision};
 
 /// A model that denoises batches of frames.
 pub trait Denoiser {
@@ -11,7 +19,109 @@ pub trait Denoiser {
     fn config(&self) -> &ModelConfig;
     /// `input`: N×C×H×W features *before* the model's input transform (as
     /// `data::features::assemble` returns them); returns N×3×H×W linear RGB.
-    fn run(&self, input: &[f32], n: usize, h: usize, w: usize) -> anyhow::Result<Vec<f32>>;
+    fn run(&self, input: &[f32], n: usize, h: usize, w: usize) -> Result<Vec<f32>>;
+}
+
+/// Which runtime runs the model.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, clap::ValueEnum, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum RuntimeKind {
+    /// tract-onnx: pure Rust, needs nothing but cargo (the default).
+    Tract,
+    /// ONNX Runtime via `ort`, loaded from the PyPI onnxruntime wheel's library.
+    Ort,
+    /// candle with lightspeed's matmul kernels (fp32) or candle's own ops (fp16).
+    Candle,
+}
+
+impl RuntimeKind {
+    pub fn name(self) -> &'static str {
+        match self {
+            RuntimeKind::Tract => "tract",
+            RuntimeKind::Ort => "ort",
+            RuntimeKind::Candle => "candle",
+        }
+    }
+}
+
+impl std::str::FromStr for RuntimeKind {
+    type Err = crate::cli::UsageError;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s.trim() {
+            "tract" => Ok(RuntimeKind::Tract),
+            "ort" => Ok(RuntimeKind::Ort),
+            "candle" => Ok(RuntimeKind::Candle),
+            other => Err(crate::cli::UsageError(format!(
+                "unknown runtime '{other}' (expected tract, ort or candle)"
+            ))),
+        }
+    }
+}
+
+/// How to run a model.
+#[derive(Debug, Clone, Copy)]
+pub struct RunOptions {
+    pub runtime: RuntimeKind,
+    /// None: the model file's own precision (fp32 for a training folder).
+    pub precision: Option<Precision>,
+    /// Threads (0 = all cores).
+    pub threads: usize,
+}
+
+/// Threads to use for `requested` (0 = every core).
+pub fn thread_count(requested: usize) -> usize {
+    if requested > 0 {
+        requested
+    } else {
+        std::thread::available_parallelism()
+            .map(|n| n.get())
+            .unwrap_or(1)
+    }
+}
+
+/// Read a model: an ONNX file from `export-onnx`, or a training folder (config.json +
+/// model.safetensors), exported in memory. With a `precision` other than the file's, the
+/// weights are re-exported in memory at that precision (from fp16 weights, fp32 is exact
+/// widening of the float16 values).
+pub fn load_model(path: &Path, precision: Option<Precision>) -> Result<OnnxModel> {
+    if path.is_dir() {
+        if !path.join("config.json").is_file() || !path.join("model.safetensors").is_file() {
+            return Err(crate::cli::UsageError(format!(
+                "{}: not a trained model folder (needs config.json and model.safetensors) \
+                 nor an ONNX file",
+                path.display()
+            ))
+            .into());
+        }
+        return crate::onnx::export_training_dir(path, precision.unwrap_or(Precision::Fp32));
+    }
+    let m = crate::onnx::load(path)?;
+    match precision {
+        Some(p) if p != m.meta.precision => {
+            let meta = crate::onnx::Metadata {
+                precision: p,
+                ..m.meta.clone()
+            };
+            crate::onnx::export(&m.folded, &meta)
+        }
+        _ => Ok(m),
+    }
+}
+
+/// Open `model` on a runtime.
+pub fn open(model: &OnnxModel, runtime: RuntimeKind, threads: usize) -> Result<Box<dyn Denoiser>> {
+    let threads = thread_count(threads);
+    Ok(match runtime {
+        RuntimeKind::Tract => Box::new(tract::TractDenoiser::new(model, threads)?),
+        RuntimeKind::Ort => Box::new(ort::OrtDenoiser::new(model, threads)?),
+        RuntimeKind::Candle => Box::new(candle::CandleDenoiser::new(model, threads)?),
+    })
+}
+
+/// Load a model from `path` and open it as `opts` say.
+pub fn open_path(path: &Path, opts: &RunOptions) -> Result<Box<dyn Denoiser>> {
+    let m = load_model(path, opts.precision)?;
+    open(&m, opts.runtime, opts.threads)
 }
 
 /// Apply the model's input transform to the radiance channels of an N×C×H×W batch in place.
@@ -24,4 +134,37 @@ pub fn transform_input(config: &ModelConfig, x: &mut [f32], n: usize, hw: usize)
             }
         }
     }
+}
+
+/// Network output (transformed radiance) → linear radiance, in place (clamped at 0).
+pub fn transform_output(config: &ModelConfig, y: &mut [f32]) {
+    for v in y {
+        *v = match config.transform {
+            crate::model::Transform::Log1p => v.exp_m1(),
+            crate::model::Transform::None => *v,
+        }
+        .max(0.0);
+    }
+}
+
+/// Check a batch's size against the model.
+pub(crate) fn check_input(
+    config: &ModelConfig,
+    input: &[f32],
+    n: usize,
+    h: usize,
+    w: usize,
+) -> Result<()> {
+    let c = config.in_channels();
+    anyhow::ensure!(
+        input.len() == n * c * h * w,
+        "input has {} values, expected {n}x{c}x{h}x{w}",
+        input.len()
+    );
+    let m = config.multiple();
+    anyhow::ensure!(
+        h.is_multiple_of(m) && w.is_multiple_of(m),
+        "{h}x{w} is not a multiple of {m} (pad first)"
+    );
+    Ok(())
 }

@@ -16,7 +16,7 @@ const FONT_PATHS: &[&str] = &[
 ];
 
 /// plotters' ab_glyph backend draws text with a font registered at run time.
-fn ensure_font() -> Result<()> {
+pub(crate) fn ensure_font() -> Result<()> {
     static FONT: OnceLock<bool> = OnceLock::new();
     let ok = *FONT.get_or_init(|| {
         for p in FONT_PATHS {

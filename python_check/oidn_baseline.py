@@ -1,0 +1,140 @@
+"""Intel Open Image Denoise (PyPI pyoidn, OIDN 2.5) on a lightspeed dataset split: the outside
+yardstick for `lightspeed eval` and `lightspeed bench` (`--with-oidn PATH`).
+
+Usage: python oidn_baseline.py DATASET_DIR --split test --out oidn.json [--qualities fast,high]
+       [--limit N]
+
+For each view of the split (manifest.csv) it reads the 1-spp render's Combined, Denoising
+Albedo and Denoising Normal passes (Cycles' denoising data, what Blender itself feeds OIDN) and
+the 512-spp reference's Combined pass, runs OIDN's RT filter (hdr=True, albedo + normal, CPU)
+at each quality, and records PSNR, SSIM, R (python_check/metrics.py: the same definitions as
+lightspeed's) and the per-frame latency (median over frames of the `denoise` call, after one
+warm-up call). Radiance is sanitised as lightspeed does (NaN/inf → 0, clamped to [0, 256]).
+"""
+import argparse
+import csv
+import json
+import os
+import sys
+import time
+
+import numpy as np
+import OpenEXR
+import pyoidn
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import metrics  # noqa: E402
+
+
+def read_channels(path):
+    chans = {}
+    with OpenEXR.File(path, separate_channels=True) as f:
+        for part in f.parts:
+            for name, ch in part.channels.items():
+                chans[name] = np.asarray(ch.pixels, dtype=np.float32)
+    return chans
+
+
+def pass_rgb(chans, path, names, suffixes=("R", "G", "B")):
+    for pass_name in names:
+        found = []
+        for s in suffixes:
+            hits = [k for k in chans if k.endswith(f"{pass_name}.{s}") or k == f"{pass_name}.{s}"]
+            if not hits:
+                break
+            found.append(chans[hits[0]])
+        if len(found) == len(suffixes):
+            return np.stack(found, axis=-1)  # H, W, 3
+    raise SystemExit(f"{path}: no {' / '.join(names)} pass (channels {sorted(chans)[:8]}...)")
+
+
+def sanitize_radiance(x):
+    return np.clip(np.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0), 0.0, 256.0)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("dataset")
+    ap.add_argument("--split", default="test", help="train, val, test or all (default test)")
+    ap.add_argument("--out", required=True, help="JSON file to write")
+    ap.add_argument("--qualities", default="fast,high", help="OIDN qualities (fast,balanced,high)")
+    ap.add_argument("--limit", type=int, default=0, help="use at most N views (0 = all)")
+    a = ap.parse_args()
+
+    manifest = os.path.join(a.dataset, "manifest.csv")
+    if not os.path.isfile(manifest):
+        print(f"{manifest}: no such file", file=sys.stderr)
+        return 2
+    with open(manifest, newline="") as f:
+        rows = [r for r in csv.DictReader(f) if a.split == "all" or r["split"] == a.split]
+    if a.limit > 0:
+        rows = [rows[i * len(rows) // a.limit] for i in range(min(a.limit, len(rows)))]
+    if not rows:
+        print(f"{manifest}: no views in split '{a.split}'", file=sys.stderr)
+        return 2
+
+    frames = []
+    for r in rows:
+        n = os.path.join(a.dataset, r["noisy_file"])
+        ref = os.path.join(a.dataset, r["ref_file"])
+        cn, cr = read_channels(n), read_channels(ref)
+        color = sanitize_radiance(pass_rgb(cn, n, ["Combined"]))
+        albedo = np.clip(np.nan_to_num(pass_rgb(cn, n, ["Denoising Albedo", "DenoisingAlbedo"])), 0, 1)
+        normal = np.clip(np.nan_to_num(pass_rgb(cn, n, ["Denoising Normal", "DenoisingNormal"],
+                                                ("X", "Y", "Z"))), -1, 1)
+        reference = sanitize_radiance(pass_rgb(cr, ref, ["Combined"]))
+        frames.append((r["noisy_file"], color, albedo, normal, reference))
+
+    def planar(img):
+        return np.transpose(img, (2, 0, 1))
+
+    out_rows = []
+    noisy_psnr = [metrics.psnr_srgb(planar(c), planar(t)) for _, c, _, _, t in frames]
+    for q in [s.strip() for s in a.qualities.split(",") if s.strip()]:
+        name, c, al, nm, _ = frames[0]
+        pyoidn.denoise(c, al, nm, hdr=True, quality=q)  # warm-up (builds the filter)
+        psnr, ssim, ms, xs, ys = [], [], [], [], []
+        for name, c, al, nm, t in frames:
+            t0 = time.perf_counter()
+            y = pyoidn.denoise(c, al, nm, hdr=True, quality=q)
+            ms.append((time.perf_counter() - t0) * 1000.0)
+            y, t = planar(y), planar(t)
+            psnr.append(metrics.psnr_srgb(y, t))
+            ssim.append(metrics.ssim_srgb(y, t))
+            xs.append(metrics.linear_to_srgb(y).ravel())
+            ys.append(metrics.linear_to_srgb(t).ravel())
+        med = float(np.median(ms))
+        out_rows.append({
+            "method": f"oidn {q}",
+            "runtime": "oidn",
+            "precision": "fp32",
+            "frames": len(frames),
+            "psnr_db": float(np.mean(psnr)),
+            "ssim": float(np.mean(ssim)),
+            "r": metrics.pearson_r(np.concatenate(xs), np.concatenate(ys)),
+            "ms_per_frame": med,
+            "frames_per_s": 1000.0 / med,
+            "per_frame_psnr": psnr,
+        })
+        print(f"oidn {q}: PSNR {out_rows[-1]['psnr_db']:.3f} dB, SSIM {out_rows[-1]['ssim']:.4f}, "
+              f"{med:.2f} ms/frame over {len(frames)} frames", file=sys.stderr)
+    doc = {
+        "schema": "lightspeed-eval-1",
+        "dataset": os.path.abspath(a.dataset),
+        "split": a.split,
+        "frames": len(frames),
+        "files": [f[0] for f in frames],
+        "noisy_psnr_db": float(np.mean(noisy_psnr)),
+        "oidn_version": getattr(pyoidn.version, "__version__", "2.5"),
+        "threads": os.cpu_count(),
+        "rows": out_rows,
+    }
+    tmp = a.out + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(doc, f, indent=1)
+    os.replace(tmp, a.out)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,180 @@
+//! `lightspeed eval`: quality of each runtime × precision on a dataset split — PSNR and SSIM
+//! (clamped sRGB, peak 1), R of denoised against reference pixel values — with the noisy input
+//! and, from python_check/oidn_baseline.py, OIDN as baseline rows.
+
+use std::time::{Duration, Instant};
+
+use anyhow::Result;
+
+use super::Frames;
+use crate::metrics::{linear_to_srgb, pearson_r, psnr_srgb, ssim_srgb};
+use crate::onnx::Precision;
+use crate::runtime::{self, RuntimeKind};
+
+/// One quality row (the schema python_check/oidn_baseline.py writes too).
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct EvalRow {
+    pub method: String,
+    pub runtime: String,
+    pub precision: String,
+    /// Frames evaluated (fewer than the split when the time budget cut a slow path short).
+    pub frames: usize,
+    pub psnr_db: f64,
+    pub ssim: f64,
+    pub r: f64,
+    pub ms_per_frame: f64,
+    pub frames_per_s: f64,
+    #[serde(default)]
+    pub per_frame_psnr: Vec<f64>,
+}
+
+/// python_check/oidn_baseline.py's output.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct OidnDoc {
+    #[serde(default)]
+    pub schema: String,
+    #[serde(default)]
+    pub dataset: String,
+    pub split: String,
+    pub frames: usize,
+    #[serde(default)]
+    pub files: Vec<String>,
+    #[serde(default)]
+    pub threads: usize,
+    pub rows: Vec<EvalRow>,
+}
+
+/// The eval report (`--json`).
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct EvalReport {
+    pub schema: String,
+    pub dataset: String,
+    pub split: String,
+    pub model: String,
+    pub frames: usize,
+    pub files: Vec<String>,
+    pub rows: Vec<EvalRow>,
+}
+
+/// Quality metrics of denoised frames `y` (N×3×H×W) against the references.
+pub fn score(
+    method: &str,
+    rt: &str,
+    precision: &str,
+    frames: &Frames,
+    y: &[Vec<f32>],
+    secs: f64,
+) -> EvalRow {
+    let (w, h) = (frames.w, frames.h);
+    let n = y.len();
+    let per_frame_psnr: Vec<f64> = (0..n)
+        .map(|i| psnr_srgb(&y[i], &frames.refs[i]).min(100.0))
+        .collect();
+    let ssim = (0..n)
+        .map(|i| ssim_srgb(&y[i], &frames.refs[i], 3, h, w))
+        .sum::<f64>()
+        / n as f64;
+    let (xs, ys): (Vec<f64>, Vec<f64>) = (0..n)
+        .flat_map(|i| {
+            y[i].iter()
+                .zip(&frames.refs[i])
+                .map(|(&a, &b)| (f64::from(linear_to_srgb(a)), f64::from(linear_to_srgb(b))))
+        })
+        .unzip();
+    let ms = secs * 1000.0 / n as f64;
+    EvalRow {
+        method: method.into(),
+        runtime: rt.into(),
+        precision: precision.into(),
+        frames: n,
+        psnr_db: per_frame_psnr.iter().sum::<f64>() / n as f64,
+        ssim,
+        r: pearson_r(&xs, &ys),
+        ms_per_frame: ms,
+        frames_per_s: if ms > 0.0 { 1000.0 / ms } else { 0.0 },
+        per_frame_psnr,
+    }
+}
+
+/// Denoised frames of one runtime × precision (the first `limit` frames), and the seconds the
+/// runtime took (after a one-frame warm-up).
+pub fn denoise_frames(
+    model: &crate::onnx::OnnxModel,
+    rt: RuntimeKind,
+    threads: usize,
+    frames: &Frames,
+    budget: Duration,
+) -> Result<(Vec<Vec<f32>>, f64)> {
+    let (w, h) = (frames.w, frames.h);
+    let c = model.meta.config.in_channels();
+    let per = c * w * h;
+    let den = runtime::open(model, rt, threads)?;
+    let t0 = Instant::now();
+    den.run(&frames.inputs[..per], 1, h, w)?; // warm-up
+    let probe = t0.elapsed().as_secs_f64();
+    let n = frames
+        .len()
+        .min(((budget.as_secs_f64() / probe.max(1e-6)).floor() as usize).max(1));
+    let batch = 64;
+    let mut out = Vec::with_capacity(n);
+    let t = Instant::now();
+    for s in (0..n).step_by(batch) {
+        let b = batch.min(n - s);
+        let y = den.run(&frames.inputs[s * per..(s + b) * per], b, h, w)?;
+        out.extend(y.chunks(3 * w * h).map(|v| v.to_vec()));
+    }
+    Ok((out, t.elapsed().as_secs_f64()))
+}
+
+/// The frames one row produced, 3×H×W each.
+pub type Denoised = Vec<Vec<f32>>;
+
+/// Evaluate every runtime × precision, plus the noisy input.
+pub fn eval(
+    model_path: &std::path::Path,
+    runtimes: &[RuntimeKind],
+    precisions: &[Precision],
+    threads: usize,
+    frames: &Frames,
+    budget: Duration,
+) -> Result<(Vec<EvalRow>, Vec<Denoised>)> {
+    let mut rows = vec![score("noisy (1 spp)", "-", "-", frames, &frames.noisy, 0.0)];
+    let mut outputs = vec![frames.noisy.clone()];
+    let threads = runtime::thread_count(threads);
+    for &p in precisions {
+        let model = runtime::load_model(model_path, Some(p))?;
+        for &rt in runtimes {
+            eprintln!("eval: {} {} ...", rt.name(), p.name());
+            let (y, secs) = denoise_frames(&model, rt, threads, frames, budget)?;
+            rows.push(score(
+                &format!("lightspeed {} {}", rt.name(), p.name()),
+                rt.name(),
+                p.name(),
+                frames,
+                &y,
+                secs,
+            ));
+            outputs.push(y);
+        }
+    }
+    Ok((rows, outputs))
+}
+
+/// The markdown table of quality rows.
+pub fn eval_table(rows: &[EvalRow]) -> String {
+    let mut s = String::from(
+        "| method | frames | PSNR dB | SSIM | R | ms/frame | frames/s |\n|---|---:|---:|---:|---:|---:|---:|\n",
+    );
+    for r in rows {
+        let speed = if r.ms_per_frame > 0.0 {
+            format!("{:.3} | {}", r.ms_per_frame, super::fmt_fps(r.frames_per_s))
+        } else {
+            "- | -".into()
+        };
+        s += &format!(
+            "| {} | {} | {:.3} | {:.4} | {:.4} | {} |\n",
+            r.method, r.frames, r.psnr_db, r.ssim, r.r, speed
+        );
+    }
+    s
+}

@@ -1,0 +1,520 @@
+//! `lightspeed bench` (speed: latency, frames/s, model size, GFLOP/s, % of peak, memory) and
+//! `lightspeed eval` (quality: PSNR, SSIM, R against the 512-spp reference), across runtimes ×
+//! precisions, with Intel Open Image Denoise rows from python_check/oidn_baseline.py.
+
+pub mod eval;
+pub mod plot;
+
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use anyhow::Result;
+
+use crate::cli::UsageError;
+use crate::data::dataset::load_view;
+use crate::data::{Dataset, Split};
+use crate::model::ModelConfig;
+use crate::onnx::Precision;
+use crate::runtime::{self, RuntimeKind};
+
+/// This CPU's fp32 peak: `cores × GHz × f32 lanes per vector × 2 (FMA) × FMA units`.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct CpuPeak {
+    pub model: String,
+    pub cores: usize,
+    pub ghz: f64,
+    pub f32_lanes: usize,
+    pub fma_units: usize,
+    pub gflops: f64,
+    pub formula: String,
+    /// What a loop of independent FMAs at the detected vector width reaches on all cores
+    /// (the clock under load and the FMA ports, measured), GFLOP/s.
+    pub measured_fma_gflops: Option<f64>,
+}
+
+/// GFLOP/s of one core running independent 512-bit FMAs for about `secs` seconds.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn fma512_gflops(secs: f64) -> f64 {
+    use std::arch::x86_64::*;
+    // 16 independent chains: enough to cover FMA latency (4 cycles) on 2 ports
+    let a = _mm512_set1_ps(0.999_999);
+    let b = _mm512_set1_ps(1e-7);
+    let mut acc = [_mm512_set1_ps(1.0); 16];
+    let iters = 1_000_000usize;
+    let t = Instant::now();
+    let mut rounds = 0usize;
+    while t.elapsed().as_secs_f64() < secs {
+        for _ in 0..iters {
+            for v in acc.iter_mut() {
+                *v = _mm512_fmadd_ps(*v, a, b);
+            }
+        }
+        rounds += 1;
+    }
+    let el = t.elapsed().as_secs_f64();
+    let mut sink = 0.0f32;
+    for v in acc {
+        sink += _mm512_reduce_add_ps(v);
+    }
+    std::hint::black_box(sink);
+    (rounds * iters * 16 * 16 * 2) as f64 / el / 1e9
+}
+
+/// All cores running [`fma512_gflops`] at once (None without AVX-512).
+pub fn measure_fma_peak(cores: usize) -> Option<f64> {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if !std::is_x86_feature_detected!("avx512f") {
+            return None;
+        }
+        let per: Vec<f64> = std::thread::scope(|s| {
+            let hs: Vec<_> = (0..cores)
+                // SAFETY: AVX-512F presence checked above.
+                .map(|_| s.spawn(|| unsafe { fma512_gflops(0.3) }))
+                .collect();
+            hs.into_iter().map(|h| h.join().unwrap_or(0.0)).collect()
+        });
+        Some(per.iter().sum())
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = cores;
+        None
+    }
+}
+
+/// Detect the SIMD width and core count; the clock is /proc/cpuinfo's "cpu MHz" unless
+/// `ghz` is given. Two FMA units per core (true of the AVX-512 Xeons this was measured on;
+/// pass --peak-gflops for another CPU). The peak is the larger of that formula and a measured
+/// loop of independent FMAs on every core (which runs at the turbo clock).
+pub fn cpu_peak(ghz: Option<f64>, override_gflops: Option<f64>) -> CpuPeak {
+    let cpuinfo = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+    let field = |k: &str| {
+        cpuinfo
+            .lines()
+            .find(|l| l.starts_with(k))
+            .and_then(|l| l.split(':').nth(1))
+            .map(|v| v.trim().to_string())
+    };
+    let model = field("model name").unwrap_or_else(|| "unknown CPU".into());
+    let mhz: f64 = field("cpu MHz")
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(2000.0);
+    let ghz = ghz.unwrap_or(mhz / 1000.0);
+    let cores = runtime::thread_count(0);
+    #[cfg(target_arch = "x86_64")]
+    let lanes = if std::is_x86_feature_detected!("avx512f") {
+        16
+    } else if std::is_x86_feature_detected!("avx2") {
+        8
+    } else {
+        4
+    };
+    #[cfg(not(target_arch = "x86_64"))]
+    let lanes = 4;
+    let fma_units = 2;
+    let formula_gflops = cores as f64 * ghz * lanes as f64 * 2.0 * fma_units as f64;
+    let measured = if override_gflops.is_some() {
+        None
+    } else {
+        measure_fma_peak(cores)
+    };
+    // the larger of the formula (nominal clock) and the measured FMA loop (turbo clock):
+    // a percentage of the lower one would flatter
+    let gflops = override_gflops.unwrap_or(formula_gflops.max(measured.unwrap_or(0.0)));
+    CpuPeak {
+        model,
+        cores,
+        ghz,
+        f32_lanes: lanes,
+        fma_units,
+        gflops,
+        measured_fma_gflops: measured,
+        formula: if override_gflops.is_some() {
+            format!("{gflops:.0} GFLOP/s, given with --peak-gflops")
+        } else {
+            format!(
+                "max({cores} cores × {ghz:.2} GHz × {lanes} f32 lanes × 2 (FMA) × {fma_units} FMA units = {formula_gflops:.0}, \
+                 a 512-bit FMA loop on all cores = {:.0}) = {gflops:.0} GFLOP/s",
+                measured.unwrap_or(0.0)
+            )
+        },
+    }
+}
+
+/// Frames of a dataset split, assembled for one model.
+pub struct Frames {
+    pub w: usize,
+    pub h: usize,
+    pub names: Vec<String>,
+    /// N×C×H×W raw features.
+    pub inputs: Vec<f32>,
+    /// 1-spp radiance (the noisy baseline), 3×H×W each.
+    pub noisy: Vec<Vec<f32>>,
+    pub refs: Vec<Vec<f32>>,
+}
+
+impl Frames {
+    pub fn len(&self) -> usize {
+        self.names.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.names.is_empty()
+    }
+}
+
+/// Load up to `limit` views (0 = all, spread evenly) of `split` with their references.
+pub fn load_frames(
+    dir: &Path,
+    split: Option<Split>,
+    config: &ModelConfig,
+    limit: usize,
+) -> Result<Frames> {
+    let ds = Dataset::open(dir)?;
+    let mut views = ds.split(split)?;
+    if limit > 0 && views.len() > limit {
+        let all = std::mem::take(&mut views);
+        views = (0..limit).map(|i| all[i * all.len() / limit]).collect();
+    }
+    let list = config.feature_list()?;
+    let rad = config.radiance_channels();
+    let c = config.in_channels();
+    let pb = crate::progress_bar(views.len() as u64, "loading");
+    let mut f = Frames {
+        w: 0,
+        h: 0,
+        names: vec![],
+        inputs: vec![],
+        noisy: vec![],
+        refs: vec![],
+    };
+    let mut size = None;
+    for v in views {
+        let s = load_view(v, &list, true, size)?;
+        size = Some((s.width, s.height));
+        let hw = s.width * s.height;
+        let noisy = if rad.len() == 3 {
+            rad.iter()
+                .flat_map(|&ch| s.input[ch * hw..(ch + 1) * hw].iter().copied())
+                .collect()
+        } else {
+            crate::data::features::assemble(
+                &crate::data::read_passes(&v.noisy)?,
+                &"rgb".parse()?,
+                None,
+            )?
+            .0
+        };
+        debug_assert_eq!(s.input.len(), c * hw);
+        f.w = s.width;
+        f.h = s.height;
+        f.names.push(
+            v.noisy
+                .file_name()
+                .and_then(|n| n.to_str())
+                .unwrap_or("?")
+                .to_string(),
+        );
+        f.inputs.extend(s.input);
+        f.noisy.push(noisy);
+        f.refs.push(s.target.expect("loaded with target"));
+        pb.inc(1);
+    }
+    pb.finish_and_clear();
+    Ok(f)
+}
+
+/// Parse a comma-separated list with `parse`, rejecting empty lists and duplicates.
+pub fn parse_list<T: PartialEq + std::fmt::Debug>(
+    flag: &str,
+    s: &str,
+    parse: impl Fn(&str) -> Result<T, UsageError>,
+) -> Result<Vec<T>, UsageError> {
+    let mut out = vec![];
+    for part in s.split(',').map(str::trim).filter(|p| !p.is_empty()) {
+        let v = parse(part).map_err(|e| UsageError(format!("{flag}: {}", e.0)))?;
+        if !out.contains(&v) {
+            out.push(v);
+        }
+    }
+    if out.is_empty() {
+        return Err(UsageError(format!("{flag}: the list is empty")));
+    }
+    Ok(out)
+}
+
+pub fn parse_batch(s: &str) -> Result<usize, UsageError> {
+    match s.parse::<usize>() {
+        Ok(0) => Err(UsageError("a batch size of 0 is not allowed".into())),
+        Ok(b) => Ok(b),
+        Err(_) => Err(UsageError(format!("'{s}' is not a batch size"))),
+    }
+}
+
+/// Peak resident memory of this process since the last [`reset_peak_rss`] (Linux), MiB.
+pub fn peak_rss_mib() -> Option<f64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let kb: f64 = s
+        .lines()
+        .find(|l| l.starts_with("VmHWM:"))?
+        .split_whitespace()
+        .nth(1)?
+        .parse()
+        .ok()?;
+    Some(kb / 1024.0)
+}
+
+/// Reset the kernel's peak-RSS counter (writing 5 to /proc/self/clear_refs).
+pub fn reset_peak_rss() {
+    let _ = std::fs::write("/proc/self/clear_refs", "5");
+}
+
+/// One benchmark row.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct BenchRow {
+    pub runtime: String,
+    pub precision: String,
+    /// The batch asked for.
+    pub batch: usize,
+    /// The batch measured (smaller when the time budget did not allow the full one).
+    pub measured_batch: usize,
+    pub runs: usize,
+    pub latency_ms_median: f64,
+    pub latency_ms_p5: f64,
+    pub latency_ms_p95: f64,
+    /// 1000 / latency_ms × batch.
+    pub frames_per_s: f64,
+    pub ms_per_frame: f64,
+    pub model_bytes: usize,
+    pub flops_per_frame: f64,
+    pub gflops: f64,
+    pub pct_of_peak: f64,
+    pub peak_rss_mib: Option<f64>,
+    /// Mean PSNR on the quality frames (dB, clamped sRGB, peak 1), and on how many.
+    pub psnr_db: Option<f64>,
+    pub psnr_frames: usize,
+    pub note: String,
+}
+
+/// The bench report (`--json`).
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct BenchReport {
+    pub schema: String,
+    pub model: String,
+    pub width: usize,
+    pub height: usize,
+    pub threads: usize,
+    pub cpu: CpuPeak,
+    pub budget_s: f64,
+    pub rows: Vec<BenchRow>,
+}
+
+fn percentile(sorted: &[f64], p: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    let i = (p / 100.0 * (sorted.len() - 1) as f64).round() as usize;
+    sorted[i.min(sorted.len() - 1)]
+}
+
+/// Frames from `frames` tiled to `n` (the input of one benchmark call).
+fn tiled(frames: &Frames, c: usize, n: usize) -> Vec<f32> {
+    let per = c * frames.w * frames.h;
+    let mut x = Vec::with_capacity(n * per);
+    for i in 0..n {
+        let k = i % frames.len();
+        x.extend_from_slice(&frames.inputs[k * per..(k + 1) * per]);
+    }
+    x
+}
+
+/// What to benchmark.
+pub struct BenchPlan {
+    pub model: PathBuf,
+    pub runtimes: Vec<RuntimeKind>,
+    pub precisions: Vec<Precision>,
+    pub batches: Vec<usize>,
+    pub threads: usize,
+    /// Seconds per runtime × precision × batch (warm-up included).
+    pub budget: Duration,
+    /// Minimum timed runs per combination (when the budget allows).
+    pub min_runs: usize,
+    pub cpu: CpuPeak,
+}
+
+/// Run the benchmark on `frames` (64×64 frames of the committed sample by default).
+pub fn bench(plan: &BenchPlan, frames: &Frames) -> Result<BenchReport> {
+    let (w, h) = (frames.w, frames.h);
+    let total = plan.runtimes.len() * plan.precisions.len() * plan.batches.len();
+    let pb = crate::progress_bar(total as u64, "benchmarking");
+    let mut rows = vec![];
+    let threads = runtime::thread_count(plan.threads);
+    let budget = plan.budget.as_secs_f64();
+    for &p in &plan.precisions {
+        let model = runtime::load_model(&plan.model, Some(p))?;
+        let cfg = model.meta.config.clone();
+        let c = cfg.in_channels();
+        let flops_frame = crate::model::flops_per_pixel(&cfg) * (w * h) as f64;
+        for &rt in &plan.runtimes {
+            pb.set_message(format!("{} {}", rt.name(), p.name()));
+            reset_peak_rss();
+            let den = runtime::open(&model, rt, threads)?;
+            // probe: one frame, twice (the first builds plans), for the per-frame cost
+            let x1 = tiled(frames, c, 1);
+            den.run(&x1, 1, h, w)?;
+            let t0 = Instant::now();
+            den.run(&x1, 1, h, w)?;
+            let per_frame = t0.elapsed().as_secs_f64();
+            // quality on the frames the budget allows
+            let qn = frames
+                .len()
+                .min(((budget / 2.0) / per_frame).floor().max(1.0) as usize);
+            let y = den.run(&frames.inputs[..qn * c * w * h], qn, h, w)?;
+            let psnr = (0..qn)
+                .map(|i| {
+                    crate::metrics::psnr_srgb(
+                        &y[i * 3 * w * h..(i + 1) * 3 * w * h],
+                        &frames.refs[i],
+                    )
+                    .min(100.0)
+                })
+                .sum::<f64>()
+                / qn as f64;
+            for &batch in &plan.batches {
+                // a warm-up and one run of the measured batch must fit the budget
+                let fit = ((budget / 2.0) / per_frame).floor() as usize;
+                let mb = batch.min(fit.max(1));
+                let x = tiled(frames, c, mb);
+                let start = Instant::now();
+                den.run(&x, mb, h, w)?; // warm-up (plans for this batch)
+                let mut times = vec![];
+                while times.len() < plan.min_runs.max(1)
+                    || start.elapsed().as_secs_f64() < budget * 0.25
+                {
+                    let t = Instant::now();
+                    den.run(&x, mb, h, w)?;
+                    times.push(t.elapsed().as_secs_f64() * 1000.0);
+                    if start.elapsed().as_secs_f64() > budget {
+                        break;
+                    }
+                }
+                times.sort_by(f64::total_cmp);
+                let med = percentile(&times, 50.0);
+                let fps = 1000.0 / med * mb as f64;
+                let gflops = flops_frame * fps / 1e9;
+                let mut note = String::new();
+                if mb < batch {
+                    note = format!("budget: measured at batch {mb}");
+                }
+                if rt == RuntimeKind::Tract && p == Precision::Fp16 {
+                    note = [note.as_str(), "tract f16 conv is a scalar kernel on x86"]
+                        .iter()
+                        .filter(|s| !s.is_empty())
+                        .copied()
+                        .collect::<Vec<_>>()
+                        .join("; ");
+                }
+                rows.push(BenchRow {
+                    runtime: rt.name().into(),
+                    precision: p.name().into(),
+                    batch,
+                    measured_batch: mb,
+                    runs: times.len(),
+                    latency_ms_median: med,
+                    latency_ms_p5: percentile(&times, 5.0),
+                    latency_ms_p95: percentile(&times, 95.0),
+                    frames_per_s: fps,
+                    ms_per_frame: med / mb as f64,
+                    model_bytes: model.bytes.len(),
+                    flops_per_frame: flops_frame,
+                    gflops,
+                    pct_of_peak: 100.0 * gflops / plan.cpu.gflops,
+                    peak_rss_mib: peak_rss_mib(),
+                    psnr_db: Some(psnr),
+                    psnr_frames: qn,
+                    note,
+                });
+                pb.inc(1);
+            }
+            drop(den);
+        }
+    }
+    pb.finish_and_clear();
+    Ok(BenchReport {
+        schema: "lightspeed-bench-1".into(),
+        model: plan.model.display().to_string(),
+        width: w,
+        height: h,
+        threads,
+        cpu: plan.cpu.clone(),
+        budget_s: budget,
+        rows,
+    })
+}
+
+/// OIDN rows from python_check/oidn_baseline.py's JSON.
+pub fn read_oidn(path: &Path) -> Result<eval::OidnDoc> {
+    let text = std::fs::read_to_string(path).map_err(|e| {
+        UsageError(format!(
+            "{}: cannot read the OIDN results: {e}",
+            path.display()
+        ))
+    })?;
+    let doc: eval::OidnDoc = serde_json::from_str(&text).map_err(|e| {
+        UsageError(format!(
+            "{}: not an oidn_baseline.py JSON file: {e}",
+            path.display()
+        ))
+    })?;
+    if doc.rows.is_empty() {
+        return Err(UsageError(format!("{}: no OIDN rows", path.display())).into());
+    }
+    Ok(doc)
+}
+
+/// frames/s with 3 significant digits below 10 (a slow path is 0.2, not 0).
+pub fn fmt_fps(v: f64) -> String {
+    if v >= 10.0 {
+        format!("{v:.0}")
+    } else {
+        format!("{v:.2}")
+    }
+}
+
+/// The markdown table of a bench report (plus OIDN rows when given).
+pub fn bench_table(r: &BenchReport, oidn: Option<&eval::OidnDoc>) -> String {
+    let mut s = String::new();
+    s += "| runtime | precision | batch | latency ms (median [p5, p95]) | ms/frame | frames/s | GFLOP/s | % peak | model bytes | peak RSS MiB | PSNR dB (frames) | note |\n";
+    s += "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|\n";
+    for x in &r.rows {
+        s += &format!(
+            "| {} | {} | {} | {:.2} [{:.2}, {:.2}] | {:.3} | {} | {:.1} | {:.1} | {} | {} | {} | {} |\n",
+            x.runtime,
+            x.precision,
+            x.batch,
+            x.latency_ms_median,
+            x.latency_ms_p5,
+            x.latency_ms_p95,
+            x.ms_per_frame,
+            fmt_fps(x.frames_per_s),
+            x.gflops,
+            x.pct_of_peak,
+            x.model_bytes,
+            x.peak_rss_mib.map(|m| format!("{m:.0}")).unwrap_or_else(|| "-".into()),
+            x.psnr_db
+                .map(|p| format!("{p:.3} ({})", x.psnr_frames))
+                .unwrap_or_else(|| "-".into()),
+            x.note
+        );
+    }
+    if let Some(o) = oidn {
+        for x in &o.rows {
+            s += &format!(
+                "| {} | {} | 1 | {:.2} | {:.3} | {:.0} | - | - | - | - | {:.3} ({}) | from {} split, {} threads |\n",
+                x.method, x.precision, x.ms_per_frame, x.ms_per_frame, x.frames_per_s, x.psnr_db, x.frames, o.split, o.threads
+            );
+        }
+    }
+    s
+}

@@ -1,0 +1,471 @@
+//! ONNX export and import of the folded UNet, with tract-onnx's prost-generated protobuf types
+//! (`tract_onnx::pb`) and `prost` for the encoding.
+//!
+//! The graph (opset 17, IR version 8) uses only Conv, Relu, MaxPool, ConvTranspose, Concat and,
+//! in fp16 files, Cast. Input `input` is `[N, C, H, W]` float32 — the model's features *after*
+//! its input transform (metadata `lightspeed.transform`; `log1p` applies `ln(1 + max(x, 0))` to
+//! the `rgb` channels) — and output `output` is `[N, 3, H, W]` float32 in the same transformed
+//! space (`exp(y) − 1`, then clamp at 0, gives linear radiance). N, H and W are symbolic; H and
+//! W must be multiples of 2^depth.
+//!
+//! fp16 files keep float32 at the edge: a Cast to float16 after the input and a Cast back before
+//! the output, with float16 weights and every layer computed in float16. Why fp32 at the edge:
+//! every caller (EXR decoding, the transform, PSNR) works in f32, so one interface serves both
+//! precisions; the two casts touch 13 + 3 values per pixel against ~22 kFLOP per pixel of
+//! convolution; and the transformed inputs (log1p of radiance clamped at 256 ≤ 5.6, albedo,
+//! normals, roughness in [−1, 1]) fit float16's range with room to spare.
+//!
+//! `metadata_props` carry the model's config (`lightspeed.config`, JSON), so that `denoise` needs
+//! no other file, plus readable copies of its fields, the precision, a training data summary
+//! and the test PSNR.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use anyhow::{Context, Result};
+use candle_core::{DType, Device, Tensor};
+use prost::Message;
+use tract_onnx::pb;
+
+use crate::cli::UsageError;
+use crate::model::folded::{layers, FoldedUNet, LayerKind};
+use crate::model::ModelConfig;
+
+pub const OPSET: i64 = 17;
+pub const IR_VERSION: i64 = 8;
+const KEY_CONFIG: &str = "lightspeed.config";
+const KEY_PRECISION: &str = "lightspeed.precision";
+const KEY_TRAINING: &str = "lightspeed.training_data";
+const KEY_PSNR: &str = "lightspeed.test_psnr_db";
+
+/// Numeric precision of a model's weights and compute.
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize, clap::ValueEnum,
+)]
+#[serde(rename_all = "lowercase")]
+pub enum Precision {
+    Fp32,
+    Fp16,
+}
+
+impl Precision {
+    pub fn name(self) -> &'static str {
+        match self {
+            Precision::Fp32 => "fp32",
+            Precision::Fp16 => "fp16",
+        }
+    }
+    pub fn dtype(self) -> DType {
+        match self {
+            Precision::Fp32 => DType::F32,
+            Precision::Fp16 => DType::F16,
+        }
+    }
+}
+
+impl std::str::FromStr for Precision {
+    type Err = UsageError;
+    fn from_str(s: &str) -> Result<Self, UsageError> {
+        match s.trim() {
+            "fp32" => Ok(Precision::Fp32),
+            "fp16" => Ok(Precision::Fp16),
+            other => Err(UsageError(format!(
+                "unknown precision '{other}' (expected fp32 or fp16)"
+            ))),
+        }
+    }
+}
+
+/// What an exported file says about itself.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Metadata {
+    pub config: ModelConfig,
+    pub precision: Precision,
+    /// One line: where the model was trained and on how many views.
+    pub training_data: String,
+    /// Mean PSNR on the test split (dB, clamped sRGB, peak 1), if the training run measured it.
+    pub test_psnr_db: Option<f64>,
+}
+
+/// A model read from an ONNX file (or exported in memory): its bytes, metadata and weights.
+pub struct OnnxModel {
+    pub bytes: Vec<u8>,
+    pub meta: Metadata,
+    /// f32 weights as stored (fp16 files: the float16 values, widened).
+    pub folded: FoldedUNet,
+}
+
+fn attr_ints(name: &str, v: &[i64]) -> pb::AttributeProto {
+    pb::AttributeProto {
+        name: name.into(),
+        r#type: pb::attribute_proto::AttributeType::Ints as i32,
+        ints: v.to_vec(),
+        ..Default::default()
+    }
+}
+
+fn attr_int(name: &str, v: i64) -> pb::AttributeProto {
+    pb::AttributeProto {
+        name: name.into(),
+        r#type: pb::attribute_proto::AttributeType::Int as i32,
+        i: v,
+        ..Default::default()
+    }
+}
+
+fn node(op: &str, name: &str, inputs: &[&str], output: &str) -> pb::NodeProto {
+    pb::NodeProto {
+        op_type: op.into(),
+        name: name.into(),
+        input: inputs.iter().map(|s| s.to_string()).collect(),
+        output: vec![output.into()],
+        ..Default::default()
+    }
+}
+
+fn dim(d: Result<i64, &str>) -> pb::tensor_shape_proto::Dimension {
+    use pb::tensor_shape_proto::dimension::Value;
+    pb::tensor_shape_proto::Dimension {
+        value: Some(match d {
+            Ok(v) => Value::DimValue(v),
+            Err(p) => Value::DimParam(p.into()),
+        }),
+        ..Default::default()
+    }
+}
+
+fn value_info(name: &str, channels: usize) -> pb::ValueInfoProto {
+    pb::ValueInfoProto {
+        name: name.into(),
+        r#type: Some(pb::TypeProto {
+            value: Some(pb::type_proto::Value::TensorType(pb::type_proto::Tensor {
+                elem_type: pb::tensor_proto::DataType::Float as i32,
+                shape: Some(pb::TensorShapeProto {
+                    dim: vec![
+                        dim(Err("N")),
+                        dim(Ok(channels as i64)),
+                        dim(Err("H")),
+                        dim(Err("W")),
+                    ],
+                }),
+            })),
+            ..Default::default()
+        }),
+        ..Default::default()
+    }
+}
+
+fn initializer(name: &str, t: &Tensor, precision: Precision) -> Result<pb::TensorProto> {
+    let values: Vec<f32> = t.flatten_all()?.to_dtype(DType::F32)?.to_vec1()?;
+    let (data_type, raw_data) = match precision {
+        Precision::Fp32 => (
+            pb::tensor_proto::DataType::Float,
+            values.iter().flat_map(|v| v.to_le_bytes()).collect(),
+        ),
+        Precision::Fp16 => (
+            pb::tensor_proto::DataType::Float16,
+            values
+                .iter()
+                .flat_map(|v| half::f16::from_f32(*v).to_le_bytes())
+                .collect(),
+        ),
+    };
+    Ok(pb::TensorProto {
+        name: name.into(),
+        dims: t.dims().iter().map(|&d| d as i64).collect(),
+        data_type: data_type as i32,
+        raw_data,
+        ..Default::default()
+    })
+}
+
+/// The ONNX model of `model` in `meta.precision`.
+pub fn build(model: &FoldedUNet, meta: &Metadata) -> Result<pb::ModelProto> {
+    let cfg = &model.config;
+    let p = meta.precision;
+    let mut nodes = vec![];
+    let mut inits = vec![];
+    let mut cur = "input".to_string();
+    if p == Precision::Fp16 {
+        let mut n = node("Cast", "cast_in", &["input"], "input_f16");
+        n.attribute
+            .push(attr_int("to", pb::tensor_proto::DataType::Float16 as i64));
+        nodes.push(n);
+        cur = "input_f16".into();
+    }
+    let mut skips: BTreeMap<usize, String> = BTreeMap::new();
+    for (name, kind) in layers(cfg) {
+        let (w, b) = &model.params[&name];
+        let (wn, bn) = (format!("{name}.weight"), format!("{name}.bias"));
+        inits.push(initializer(&wn, w, p)?);
+        inits.push(initializer(&bn, b, p)?);
+        match kind {
+            LayerKind::Conv3x3Relu => {
+                let input = if let Some(i) = name
+                    .strip_prefix("dec")
+                    .and_then(|s| s.strip_suffix(".conv"))
+                {
+                    // the decoder conv reads [up, skip] concatenated along channels
+                    let i: usize = i.parse().expect("layer names are ours");
+                    let cat = format!("dec{i}.cat");
+                    let mut n = node("Concat", &cat, &[&cur, &skips[&i]], &cat);
+                    n.attribute.push(attr_int("axis", 1));
+                    nodes.push(n);
+                    cat
+                } else {
+                    cur.clone()
+                };
+                let mut n = node("Conv", &name, &[&input, &wn, &bn], &name);
+                n.attribute.push(attr_ints("kernel_shape", &[3, 3]));
+                n.attribute.push(attr_ints("pads", &[1, 1, 1, 1]));
+                nodes.push(n);
+                let relu = format!("{name}.relu");
+                nodes.push(node("Relu", &relu, &[&name], &relu));
+                cur = relu;
+                if let Some(i) = name
+                    .strip_prefix("enc")
+                    .and_then(|s| s.strip_suffix(".conv2"))
+                {
+                    let i: usize = i.parse().expect("layer names are ours");
+                    skips.insert(i, cur.clone());
+                    let pool = format!("enc{i}.pool");
+                    let mut n = node("MaxPool", &pool, &[&cur], &pool);
+                    n.attribute.push(attr_ints("kernel_shape", &[2, 2]));
+                    n.attribute.push(attr_ints("strides", &[2, 2]));
+                    nodes.push(n);
+                    cur = pool;
+                }
+            }
+            LayerKind::Up2x2 => {
+                let mut n = node("ConvTranspose", &name, &[&cur, &wn, &bn], &name);
+                n.attribute.push(attr_ints("kernel_shape", &[2, 2]));
+                n.attribute.push(attr_ints("strides", &[2, 2]));
+                nodes.push(n);
+                cur = name.clone();
+            }
+            LayerKind::Head => {
+                let out = if p == Precision::Fp16 {
+                    "output_f16"
+                } else {
+                    "output"
+                };
+                let mut n = node("Conv", "head", &[&cur, &wn, &bn], out);
+                n.attribute.push(attr_ints("kernel_shape", &[1, 1]));
+                nodes.push(n);
+                if p == Precision::Fp16 {
+                    let mut n = node("Cast", "cast_out", &["output_f16"], "output");
+                    n.attribute
+                        .push(attr_int("to", pb::tensor_proto::DataType::Float as i64));
+                    nodes.push(n);
+                }
+            }
+        }
+    }
+    let kv = |k: &str, v: String| pb::StringStringEntryProto {
+        key: k.into(),
+        value: v,
+    };
+    let mut props = vec![
+        kv(KEY_CONFIG, serde_json::to_string(cfg)?),
+        kv(KEY_PRECISION, p.name().into()),
+        kv("lightspeed.features", cfg.features.clone()),
+        kv(
+            "lightspeed.transform",
+            serde_json::to_value(cfg.transform)?
+                .as_str()
+                .unwrap_or_default()
+                .into(),
+        ),
+        kv("lightspeed.depth", cfg.depth.to_string()),
+        kv("lightspeed.width", cfg.width.to_string()),
+        kv(KEY_TRAINING, meta.training_data.clone()),
+    ];
+    if let Some(psnr) = meta.test_psnr_db {
+        props.push(kv(KEY_PSNR, format!("{psnr:.3}")));
+    }
+    Ok(pb::ModelProto {
+        ir_version: IR_VERSION,
+        opset_import: vec![pb::OperatorSetIdProto {
+            domain: String::new(),
+            version: OPSET,
+        }],
+        producer_name: "lightspeed".into(),
+        producer_version: env!("CARGO_PKG_VERSION").into(),
+        doc_string: format!(
+            "lightspeed UNet denoiser (depth {}, width {}, {}); input: features after the '{}' \
+             transform; output: transformed radiance",
+            cfg.depth,
+            cfg.width,
+            p.name(),
+            serde_json::to_value(cfg.transform)?
+                .as_str()
+                .unwrap_or_default()
+        ),
+        graph: Some(pb::GraphProto {
+            name: "lightspeed_unet".into(),
+            node: nodes,
+            initializer: inits,
+            input: vec![value_info("input", cfg.in_channels())],
+            output: vec![value_info("output", 3)],
+            ..Default::default()
+        }),
+        metadata_props: props,
+        ..Default::default()
+    })
+}
+
+/// Serialised ONNX bytes of `model` in `meta.precision`, read back into an [`OnnxModel`].
+pub fn export(model: &FoldedUNet, meta: &Metadata) -> Result<OnnxModel> {
+    let bytes = build(model, meta)?.encode_to_vec();
+    parse(bytes, Path::new("<in memory>"))
+}
+
+fn tensor_values(t: &pb::TensorProto) -> Option<Vec<f32>> {
+    use pb::tensor_proto::DataType;
+    let n: usize = t.dims.iter().map(|&d| d.max(0) as usize).product();
+    let v: Vec<f32> = if t.data_type == DataType::Float as i32 {
+        if !t.raw_data.is_empty() {
+            t.raw_data
+                .chunks_exact(4)
+                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                .collect()
+        } else {
+            t.float_data.clone()
+        }
+    } else if t.data_type == DataType::Float16 as i32 {
+        if !t.raw_data.is_empty() {
+            t.raw_data
+                .chunks_exact(2)
+                .map(|b| half::f16::from_le_bytes([b[0], b[1]]).to_f32())
+                .collect()
+        } else {
+            // float16 in int32_data is not produced by us; not supported
+            return None;
+        }
+    } else {
+        return None;
+    };
+    (v.len() == n).then_some(v)
+}
+
+/// Decode ONNX bytes and check they are a lightspeed model: config metadata and every layer.
+pub fn parse(bytes: Vec<u8>, path: &Path) -> Result<OnnxModel> {
+    let bad = |what: String| UsageError(format!("{}: {what}", path.display()));
+    let proto = pb::ModelProto::decode(bytes.as_slice())
+        .map_err(|e| bad(format!("not an ONNX model ({e})")))?;
+    let prop = |k: &str| {
+        proto
+            .metadata_props
+            .iter()
+            .find(|p| p.key == k)
+            .map(|p| p.value.clone())
+    };
+    let cfg_text = prop(KEY_CONFIG).ok_or_else(|| {
+        bad(format!(
+            "ONNX model without lightspeed metadata (no '{KEY_CONFIG}' in metadata_props); \
+             export one with `lightspeed export-onnx`"
+        ))
+    })?;
+    let config: ModelConfig = serde_json::from_str(&cfg_text)
+        .map_err(|e| bad(format!("bad '{KEY_CONFIG}' metadata: {e}")))?;
+    config
+        .feature_list()
+        .map_err(|e| bad(format!("bad '{KEY_CONFIG}' metadata: {e}")))?;
+    let precision: Precision = prop(KEY_PRECISION)
+        .unwrap_or_else(|| "fp32".into())
+        .parse()
+        .map_err(|e: UsageError| bad(e.0))?;
+    let meta = Metadata {
+        config: config.clone(),
+        precision,
+        training_data: prop(KEY_TRAINING).unwrap_or_default(),
+        test_psnr_db: prop(KEY_PSNR).and_then(|s| s.parse().ok()),
+    };
+    let graph = proto
+        .graph
+        .as_ref()
+        .ok_or_else(|| bad("ONNX model without a graph".into()))?;
+    let inits: BTreeMap<&str, &pb::TensorProto> = graph
+        .initializer
+        .iter()
+        .map(|t| (t.name.as_str(), t))
+        .collect();
+    let mut params = BTreeMap::new();
+    for (name, _) in layers(&config) {
+        let get = |suffix: &str| -> Result<Tensor> {
+            let key = format!("{name}.{suffix}");
+            let t = inits
+                .get(key.as_str())
+                .ok_or_else(|| bad(format!("initializer '{key}' is missing")))?;
+            let v = tensor_values(t)
+                .ok_or_else(|| bad(format!("initializer '{key}' is not float32/float16 data")))?;
+            let dims: Vec<usize> = t.dims.iter().map(|&d| d as usize).collect();
+            Ok(Tensor::from_vec(v, dims, &Device::Cpu)?)
+        };
+        let w = get("weight")?;
+        let b = get("bias")?;
+        params.insert(name, (w, b));
+    }
+    let folded = FoldedUNet::new(config, params).map_err(|e| bad(e.to_string()))?;
+    Ok(OnnxModel {
+        bytes,
+        meta,
+        folded,
+    })
+}
+
+/// Read an ONNX file written by `export-onnx`.
+pub fn load(path: &Path) -> Result<OnnxModel> {
+    let bytes = std::fs::read(path).map_err(|e| UsageError(format!("{}: {e}", path.display())))?;
+    parse(bytes, path)
+}
+
+/// Metadata of a training folder: its config, and from `report.json` / `train_config.json`
+/// the training data summary and test PSNR when present.
+pub fn training_metadata(dir: &Path, precision: Precision) -> Result<Metadata> {
+    let cfg_path = dir.join("config.json");
+    let text = std::fs::read_to_string(&cfg_path)
+        .map_err(|e| UsageError(format!("{}: {e}", cfg_path.display())))?;
+    let config: ModelConfig = serde_json::from_str(&text)
+        .map_err(|e| UsageError(format!("{}: {e}", cfg_path.display())))?;
+    let report: Option<crate::train::Report> = std::fs::read_to_string(dir.join("report.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str(&t).ok());
+    let data: Option<String> = std::fs::read_to_string(dir.join("train_config.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+        .and_then(|v| v.get("data").and_then(|d| d.as_str()).map(String::from));
+    let mut training_data = String::new();
+    if let Some(d) = &data {
+        let name = Path::new(d)
+            .file_name()
+            .and_then(|n| n.to_str())
+            .unwrap_or(d);
+        training_data.push_str(&format!("dataset {name}"));
+    }
+    if let Some(r) = &report {
+        let g = |k: &str| r.views.get(k).copied().unwrap_or(0);
+        training_data.push_str(&format!(
+            "; views: {} train (used {}), {} val, {} test; {} epochs",
+            g("train"),
+            g("train_used"),
+            g("val"),
+            g("test"),
+            r.epochs_run
+        ));
+    }
+    Ok(Metadata {
+        config,
+        precision,
+        training_data: training_data.trim_start_matches("; ").to_string(),
+        test_psnr_db: report.and_then(|r| r.test_psnr_model),
+    })
+}
+
+/// Export a training folder to ONNX bytes.
+pub fn export_training_dir(dir: &Path, precision: Precision) -> Result<OnnxModel> {
+    let meta = training_metadata(dir, precision)?;
+    let unet = crate::train::load_model(dir, &Device::Cpu)?;
+    let folded = unet.fold().context("folding batch norm")?;
+    export(&folded, &meta)
+}

@@ -1,0 +1,163 @@
+//! The ONNX Runtime runtime, through `ort` with `load-dynamic`: nothing is downloaded at build
+//! time; the `libonnxruntime.so.*` that the PyPI `onnxruntime` wheel ships in
+//! `onnxruntime/capi/` is loaded at run time, from `ORT_DYLIB_PATH` or found through Python.
+//!
+//! Fed in chunks of [`OrtDenoiser::chunk`] = 8 frames: the symbolic N, H and W of our files
+//! cost it nothing, and `cargo run --release --example feed` measured 0.85–0.90 ms per frame
+//! for chunks of 1–8 against 0.99 for 256 (large batches outgrow the caches).
+
+use std::path::PathBuf;
+use std::sync::{Mutex, OnceLock};
+
+use anyhow::Result;
+use ort::session::Session;
+use ort::value::TensorRef;
+
+use super::Denoiser;
+use crate::cli::UsageError;
+use crate::model::ModelConfig;
+use crate::onnx::OnnxModel;
+
+/// The one pip command that installs the library this runtime loads.
+pub const INSTALL_HINT: &str = "python3 -m pip install onnxruntime==1.31.1";
+
+/// Python interpreters asked where onnxruntime lives, in order.
+fn pythons() -> Vec<PathBuf> {
+    let mut v = vec![];
+    if let Ok(p) = std::env::var("LIGHTSPEED_PYTHON") {
+        v.push(PathBuf::from(p));
+    }
+    v.push("python3".into());
+    // the checks' virtual environment (python_check/.venv), relative to here or to the repo
+    for root in [
+        PathBuf::from("."),
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")),
+    ] {
+        let p = root.join("python_check/.venv/bin/python");
+        if p.is_file() {
+            v.push(p);
+        }
+    }
+    v
+}
+
+/// Find `libonnxruntime.so.*`: `ORT_DYLIB_PATH`, else next to Python's `onnxruntime` package.
+pub fn find_library() -> Result<PathBuf, UsageError> {
+    if let Ok(p) = std::env::var("ORT_DYLIB_PATH") {
+        let p = PathBuf::from(p);
+        if p.is_file() {
+            return Ok(p);
+        }
+        return Err(UsageError(format!(
+            "ORT_DYLIB_PATH={}: no such file (install the library with `{INSTALL_HINT}`)",
+            p.display()
+        )));
+    }
+    let script = "import onnxruntime, os; print(os.path.join(os.path.dirname(onnxruntime.__file__), 'capi'))";
+    for py in pythons() {
+        let Ok(out) = std::process::Command::new(&py)
+            .args(["-c", script])
+            .output()
+        else {
+            continue;
+        };
+        if !out.status.success() {
+            continue;
+        }
+        let dir = PathBuf::from(String::from_utf8_lossy(&out.stdout).trim());
+        if let Ok(rd) = std::fs::read_dir(&dir) {
+            let mut libs: Vec<PathBuf> = rd
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|p| {
+                    p.file_name()
+                        .and_then(|n| n.to_str())
+                        .is_some_and(|n| n.starts_with("libonnxruntime.so"))
+                })
+                .collect();
+            libs.sort();
+            if let Some(l) = libs.pop() {
+                return Ok(l);
+            }
+        }
+    }
+    Err(UsageError(format!(
+        "runtime ort: ONNX Runtime library not found (set ORT_DYLIB_PATH to a \
+         libonnxruntime.so, or install it with `{INSTALL_HINT}`)"
+    )))
+}
+
+static ENV: OnceLock<Result<(ort::environment::Environment, PathBuf), String>> = OnceLock::new();
+
+/// Load ONNX Runtime once per process; the environment and the library's path.
+pub fn init() -> Result<(&'static ort::environment::Environment, PathBuf)> {
+    let r = ENV.get_or_init(|| {
+        let path = find_library().map_err(|e| e.0)?;
+        let env = ort::init_from(&path)
+            .map_err(|e| format!("runtime ort: {e} (reinstall with `{INSTALL_HINT}`)"))?
+            .with_name("lightspeed")
+            .build()
+            .map_err(|e| format!("runtime ort: {e}"))?;
+        Ok((env, path))
+    });
+    match r {
+        Ok((env, p)) => Ok((env, p.clone())),
+        Err(e) => Err(UsageError(e.clone()).into()),
+    }
+}
+
+pub struct OrtDenoiser {
+    config: ModelConfig,
+    session: Mutex<Session>,
+    /// Frames per `run` call.
+    pub chunk: usize,
+}
+
+impl OrtDenoiser {
+    pub fn new(model: &OnnxModel, threads: usize) -> Result<Self> {
+        let (env, _) = init()?;
+        let session = Session::builder(env)
+            .map_err(|e| anyhow::anyhow!("ort: {e}"))?
+            .with_intra_threads(threads.max(1))
+            .map_err(|e| anyhow::anyhow!("ort: {e}"))?
+            .with_inter_threads(1)
+            .map_err(|e| anyhow::anyhow!("ort: {e}"))?
+            .commit_from_memory(&model.bytes)
+            .map_err(|e| anyhow::anyhow!("ort: loading the model: {e}"))?;
+        Ok(OrtDenoiser {
+            config: model.meta.config.clone(),
+            session: Mutex::new(session),
+            chunk: 8,
+        })
+    }
+}
+
+impl Denoiser for OrtDenoiser {
+    fn config(&self) -> &ModelConfig {
+        &self.config
+    }
+
+    fn run(&self, input: &[f32], n: usize, h: usize, w: usize) -> Result<Vec<f32>> {
+        super::check_input(&self.config, input, n, h, w)?;
+        let c = self.config.in_channels();
+        let mut x = input.to_vec();
+        super::transform_input(&self.config, &mut x, n, h * w);
+        let mut out = Vec::with_capacity(n * 3 * h * w);
+        let mut session = self.session.lock().expect("ort session lock");
+        for start in (0..n).step_by(self.chunk.max(1)) {
+            let b = self.chunk.min(n - start);
+            let xs = &x[start * c * h * w..(start + b) * c * h * w];
+            let t = TensorRef::from_array_view(([b, c, h, w], xs))?;
+            let outputs = session.run(ort::inputs!["input" => t])?;
+            let (_, y) = outputs["output"].try_extract_tensor::<f32>()?;
+            anyhow::ensure!(
+                y.len() == b * 3 * h * w,
+                "ort: output has {} values",
+                y.len()
+            );
+            out.extend_from_slice(y);
+        }
+        drop(session);
+        super::transform_output(&self.config, &mut out);
+        Ok(out)
+    }
+}

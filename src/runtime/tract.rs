@@ -1,0 +1,145 @@
+//! The tract runtime (`tract-onnx`, pure Rust): the default, because it needs nothing but cargo.
+//!
+//! tract optimises a model for concrete shapes: a plan is built per (batch, height, width) and
+//! cached, since a symbolic batch dimension cost it 2× here. How it is fed was chosen by
+//! measurement (`cargo run --release --example feed`, README "Runtimes"): one frame per call
+//! is fastest — it builds the whole im2col buffer of a batch, and larger chunks page-fault —
+//! and a batch's frames are split over `threads` single-threaded workers, which beat tract's
+//! own multithreaded matrix products (tract-linalg's `multithread-mm`, kept for
+//! `frame_parallel = false`).
+//!
+//! fp16: tract's float16 convolution falls back to a scalar generic kernel on x86 (≈ 5 s per
+//! 64×64 frame of the shipped model, `lightspeed bench`); results are correct, and `new` warns.
+
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
+
+use anyhow::{Context, Result};
+use tract_linalg::multithread::{multithread_tract_scope, Executor};
+use tract_onnx::prelude::*;
+
+use super::Denoiser;
+use crate::model::ModelConfig;
+use crate::onnx::{OnnxModel, Precision};
+
+type Plan = Arc<TypedRunnableModel>;
+
+pub struct TractDenoiser {
+    config: ModelConfig,
+    bytes: Vec<u8>,
+    plans: Mutex<HashMap<(usize, usize, usize), Plan>>,
+    executor: Executor,
+    threads: usize,
+    /// Frames per run (one plan per chunk size).
+    pub chunk: usize,
+    /// Split a batch's frames over `threads` single-threaded workers (true), or run one
+    /// chunk at a time with tract's own multithreaded matrix products (false).
+    pub frame_parallel: bool,
+}
+
+impl TractDenoiser {
+    pub fn new(model: &OnnxModel, threads: usize) -> Result<Self> {
+        if model.meta.precision == Precision::Fp16 {
+            eprintln!(
+                "lightspeed: warning: tract runs fp16 convolutions with a scalar kernel on x86 \
+                 (about 5 s per 64x64 frame here); use --precision fp32 or --runtime ort for speed"
+            );
+        }
+        Ok(TractDenoiser {
+            config: model.meta.config.clone(),
+            bytes: model.bytes.clone(),
+            plans: Mutex::new(HashMap::new()),
+            executor: if threads > 1 {
+                Executor::multithread(threads)
+            } else {
+                Executor::SingleThread
+            },
+            threads,
+            chunk: 1,
+            frame_parallel: true,
+        })
+    }
+
+    fn plan(&self, n: usize, h: usize, w: usize) -> Result<Plan> {
+        let mut plans = self.plans.lock().expect("tract plan cache");
+        if let Some(p) = plans.get(&(n, h, w)) {
+            return Ok(p.clone());
+        }
+        let c = self.config.in_channels();
+        let plan = tract_onnx::onnx()
+            .model_for_read(&mut self.bytes.as_slice())
+            .context("tract: reading the model")?
+            .with_input_fact(0, f32::fact([n, c, h, w]).into())?
+            .into_optimized()
+            .context("tract: optimising the model")?
+            .into_runnable()?;
+        plans.insert((n, h, w), plan.clone());
+        Ok(plan)
+    }
+}
+
+impl Denoiser for TractDenoiser {
+    fn config(&self) -> &ModelConfig {
+        &self.config
+    }
+
+    fn run(&self, input: &[f32], n: usize, h: usize, w: usize) -> Result<Vec<f32>> {
+        super::check_input(&self.config, input, n, h, w)?;
+        let c = self.config.in_channels();
+        let mut x = input.to_vec();
+        super::transform_input(&self.config, &mut x, n, h * w);
+        let (per_in, per_out) = (c * h * w, 3 * h * w);
+        let mut out = vec![0.0f32; n * per_out];
+        let chunk = self.chunk.max(1);
+        // frames [s, e) of the batch into their slot of `out`
+        let run_range = |s: usize, e: usize, dst: &mut [f32], exec: Executor| -> Result<()> {
+            for start in (s..e).step_by(chunk) {
+                let b = chunk.min(e - start);
+                let plan = self.plan(b, h, w)?;
+                let t =
+                    Tensor::from_shape(&[b, c, h, w], &x[start * per_in..(start + b) * per_in])?;
+                let y = multithread_tract_scope(exec.clone(), || plan.run(tvec!(t.into())))
+                    .context("tract: running the model")?;
+                let view = y[0].to_plain_array_view::<f32>()?;
+                let o = (start - s) * per_out;
+                for (d, v) in dst[o..o + b * per_out].iter_mut().zip(view.iter()) {
+                    *d = *v;
+                }
+            }
+            Ok(())
+        };
+        let workers = if self.frame_parallel {
+            self.threads.clamp(1, n.max(1))
+        } else {
+            1
+        };
+        if workers <= 1 {
+            let exec = if self.frame_parallel {
+                Executor::SingleThread
+            } else {
+                self.executor.clone()
+            };
+            run_range(0, n, &mut out, exec)?;
+        } else {
+            let per = n.div_ceil(workers);
+            std::thread::scope(|sc| -> Result<()> {
+                let handles: Vec<_> = out
+                    .chunks_mut(per * per_out)
+                    .enumerate()
+                    .map(|(k, dst)| {
+                        let (s, e) = (k * per, ((k + 1) * per).min(n));
+                        let run_range = &run_range;
+                        sc.spawn(move || run_range(s, e, dst, Executor::SingleThread))
+                    })
+                    .collect();
+                for h in handles {
+                    h.join()
+                        .map_err(|_| anyhow::anyhow!("tract: a worker panicked"))??;
+                }
+                Ok(())
+            })?;
+        }
+        super::transform_output(&self.config, &mut out);
+        Ok(out)
+    }
+}

@@ -1,0 +1,222 @@
+//! `lightspeed bench` and `lightspeed eval` end to end on the committed sample, the OIDN
+//! baseline script, and the metrics against their Python twin (python_check/metrics.py).
+//! Speed is reported, never asserted: only the table's arithmetic and shape are checked.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+
+use common::*;
+
+fn check_python() -> PathBuf {
+    if let Ok(p) = std::env::var("LIGHTSPEED_CHECK_PYTHON") {
+        return p.into();
+    }
+    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("python_check/.venv/bin/python");
+    assert!(
+        p.is_file(),
+        "{} is missing: run `python3 -m venv python_check/.venv && \
+         python_check/.venv/bin/pip install -r python_check/requirements.txt`",
+        p.display()
+    );
+    p
+}
+
+#[test]
+fn bench_writes_table_json_and_plot() {
+    let d = tempfile::tempdir().unwrap();
+    let (json, plot) = (d.path().join("b.json"), d.path().join("b.png"));
+    let (rc, out, err) = run_cli(&[
+        "bench",
+        "--runtimes",
+        "tract,ort,candle",
+        "--precisions",
+        "fp32",
+        "--batches",
+        "1,4",
+        "--budget",
+        "1",
+        "--min-runs",
+        "2",
+        "--json",
+        json.to_str().unwrap(),
+        "--plot",
+        plot.to_str().unwrap(),
+    ]);
+    assert_eq!(rc, 0, "{err}");
+    assert!(out.contains("| runtime | precision | batch |"), "{out}");
+    assert!(out.contains("fp32 peak"), "{out}");
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let rows = v["rows"].as_array().unwrap();
+    assert_eq!(rows.len(), 6);
+    for r in rows {
+        let (lat, b, fps) = (
+            r["latency_ms_median"].as_f64().unwrap(),
+            r["measured_batch"].as_f64().unwrap(),
+            r["frames_per_s"].as_f64().unwrap(),
+        );
+        assert!(lat > 0.0 && fps > 0.0);
+        // the published formula: frames/s = 1000 / latency_ms × batch
+        assert!((fps - 1000.0 / lat * b).abs() < 1e-6 * fps, "{r}");
+        assert!(
+            r["latency_ms_p5"].as_f64().unwrap() <= lat
+                && lat <= r["latency_ms_p95"].as_f64().unwrap()
+        );
+        assert!(r["model_bytes"].as_u64().unwrap() > 50_000);
+        assert!(r["psnr_db"].as_f64().unwrap() > 15.0, "{r}");
+        let gf = r["gflops"].as_f64().unwrap();
+        assert!((gf - r["flops_per_frame"].as_f64().unwrap() * fps / 1e9).abs() < 1e-6 * gf);
+    }
+    let png = image::open(&plot).unwrap();
+    assert!(png.width() > 100);
+}
+
+#[test]
+fn bench_and_eval_reject_bad_flags() {
+    let d = tempfile::tempdir().unwrap();
+    let s = sample_dir();
+    let s = s.to_str().unwrap();
+    let missing = d.path().join("none.json");
+    for args in [
+        vec!["bench", "--batches", "1,0"],
+        vec!["bench", "--runtimes", "tract,tpu"],
+        vec!["bench", "--precisions", "int3"],
+        vec!["bench", "--with-oidn", missing.to_str().unwrap()],
+        vec!["eval", s, "--runtimes", "gpu"],
+        vec!["eval", s, "--with-oidn", missing.to_str().unwrap()],
+        vec!["eval", d.path().to_str().unwrap()],
+    ] {
+        let (rc, _, err) = run_cli(&args);
+        assert_eq!(rc, 2, "{args:?}: {err}");
+        assert_eq!(err.trim().lines().count(), 1, "{args:?}: {err}");
+    }
+    // a split with no views: a manifest-less folder has no test split
+    let one = d.path().join("one");
+    std::fs::create_dir(&one).unwrap();
+    let f = std::fs::read_dir(sample_dir())
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .find(|p| p.to_str().unwrap().ends_with(".noisy.exr"))
+        .unwrap();
+    std::fs::copy(&f, one.join(f.file_name().unwrap())).unwrap();
+    let (rc, _, err) = run_cli(&["eval", one.to_str().unwrap(), "--split", "test"]);
+    assert_eq!(rc, 2, "{err}");
+    assert!(err.contains("test"), "{err}");
+}
+
+#[test]
+fn eval_with_oidn_rows_plots_and_json() {
+    let d = tempfile::tempdir().unwrap();
+    let s = sample_dir();
+    let oidn = d.path().join("oidn.json");
+    let o = std::process::Command::new(check_python())
+        .args([
+            Path::new(env!("CARGO_MANIFEST_DIR"))
+                .join("python_check/oidn_baseline.py")
+                .to_str()
+                .unwrap(),
+            s.to_str().unwrap(),
+            "--split",
+            "test",
+            "--qualities",
+            "fast",
+            "--out",
+            oidn.to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let (json, out) = (d.path().join("e.json"), d.path().join("plots"));
+    let (rc, stdout, err) = run_cli(&[
+        "eval",
+        s.to_str().unwrap(),
+        "--split",
+        "test",
+        "--runtimes",
+        "tract,ort",
+        "--precisions",
+        "fp32",
+        "--with-oidn",
+        oidn.to_str().unwrap(),
+        "--json",
+        json.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert_eq!(rc, 0, "{err}");
+    assert!(stdout.contains("| oidn fast |"), "{stdout}");
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let rows = v["rows"].as_array().unwrap();
+    let by = |m: &str| {
+        rows.iter()
+            .find(|r| r["method"] == m)
+            .unwrap_or_else(|| panic!("{m}: {v}"))
+    };
+    let (noisy, tract, ort, oidn_fast) = (
+        by("noisy (1 spp)"),
+        by("lightspeed tract fp32"),
+        by("lightspeed ort fp32"),
+        by("oidn fast"),
+    );
+    assert_eq!(tract["frames"], 10);
+    assert_eq!(oidn_fast["frames"], 10);
+    let p = |r: &serde_json::Value, k: &str| r[k].as_f64().unwrap();
+    assert!(p(tract, "psnr_db") > p(noisy, "psnr_db") + 5.0);
+    assert!((p(tract, "psnr_db") - p(ort, "psnr_db")).abs() < 0.01);
+    assert!(p(tract, "ssim") > p(noisy, "ssim"));
+    assert!(p(tract, "r") > p(noisy, "r") && p(tract, "r") <= 1.0);
+    // the noisy row of the OIDN script and of eval agree: same frames, same metric
+    let oidn_doc: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&oidn).unwrap()).unwrap();
+    assert!((oidn_doc["noisy_psnr_db"].as_f64().unwrap() - p(noisy, "psnr_db")).abs() < 1e-3);
+    for f in ["scatter.png", "contact_sheet.png"] {
+        assert!(image::open(out.join(f)).unwrap().width() > 100);
+    }
+}
+
+/// PSNR and SSIM of src/metrics.rs against python_check/metrics.py on the same images.
+#[test]
+fn rust_and_python_metrics_agree() {
+    let d = tempfile::tempdir().unwrap();
+    let (c, h, w) = (3, 20, 27);
+    let a: Vec<f32> = (0..c * h * w)
+        .map(|i| (i * 37 % 101) as f32 / 60.0)
+        .collect();
+    let b: Vec<f32> = (0..c * h * w)
+        .map(|i| (i * 53 % 97) as f32 / 70.0)
+        .collect();
+    let write = |p: &Path, v: &[f32]| {
+        std::fs::write(
+            p,
+            v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>(),
+        )
+        .unwrap()
+    };
+    let (pa, pb) = (d.path().join("a.f32"), d.path().join("b.f32"));
+    write(&pa, &a);
+    write(&pb, &b);
+    let o = std::process::Command::new(check_python())
+        .args([
+            Path::new(env!("CARGO_MANIFEST_DIR"))
+                .join("python_check/metrics.py")
+                .to_str()
+                .unwrap(),
+            pa.to_str().unwrap(),
+            pb.to_str().unwrap(),
+            &format!("{c},{h},{w}"),
+        ])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let text = String::from_utf8_lossy(&o.stdout);
+    let v: Vec<f64> = text
+        .split_whitespace()
+        .map(|x| x.parse().unwrap())
+        .collect();
+    let psnr = lightspeed::metrics::psnr_srgb(&a, &b);
+    let ssim = lightspeed::metrics::ssim_srgb(&a, &b, c, h, w);
+    assert!((psnr - v[0]).abs() < 1e-4, "{psnr} vs {}", v[0]);
+    assert!((ssim - v[1]).abs() < 1e-6, "{ssim} vs {}", v[1]);
+}

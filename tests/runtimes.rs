@@ -1,0 +1,385 @@
+//! ONNX export and the three runtimes, cross-checked against Python onnxruntime
+//! (python_check/ort_reference.py) and onnx.checker (python_check/check_model.py).
+//!
+//! Needs the checks' virtual environment: `python3 -m venv python_check/.venv &&
+//! python_check/.venv/bin/pip install -r python_check/requirements.txt` (.ci/run does it), or
+//! `LIGHTSPEED_CHECK_PYTHON` pointing at a Python with those packages.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Device, Tensor};
+use lightspeed::model::{self, ModelConfig, Transform};
+use lightspeed::onnx::{self, Metadata, Precision};
+use lightspeed::runtime::{self, RuntimeKind};
+use rand::{Rng, SeedableRng};
+
+use common::*;
+
+fn repo() -> &'static Path {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn check_python() -> PathBuf {
+    if let Ok(p) = std::env::var("LIGHTSPEED_CHECK_PYTHON") {
+        return p.into();
+    }
+    let p = repo().join("python_check/.venv/bin/python");
+    assert!(
+        p.is_file(),
+        "{} is missing: run `python3 -m venv python_check/.venv && \
+         python_check/.venv/bin/pip install -r python_check/requirements.txt`",
+        p.display()
+    );
+    p
+}
+
+fn python(args: &[&str]) -> String {
+    let out = std::process::Command::new(check_python())
+        .args(args)
+        .output()
+        .expect("run python");
+    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(
+        out.status.success(),
+        "python {args:?} failed:\n{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    stdout
+}
+
+/// A freshly initialised model whose batch norms are far from identity (random running
+/// statistics and affine parameters), so that folding is really exercised.
+fn random_bn_model(depth: usize, width: usize, seed: u64) -> model::UNet {
+    let cfg = ModelConfig {
+        depth,
+        width,
+        features: "rgb,albedo,roughness,normal".into(),
+        transform: Transform::Log1p,
+    };
+    let (unet, vm) = model::build(&cfg, seed, DType::F32, &Device::Cpu).unwrap();
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed + 100);
+    let data = vm.data().lock().unwrap();
+    let mut names: Vec<&String> = data.keys().collect();
+    names.sort();
+    for name in names {
+        if !name.contains(".bn") {
+            continue;
+        }
+        let var = &data[name];
+        let n = var.elem_count();
+        let (lo, hi) = if name.ends_with("running_mean") {
+            (-0.5, 0.5)
+        } else if name.ends_with("running_var") {
+            (0.3, 2.0)
+        } else if name.ends_with("weight") {
+            (0.5, 1.5)
+        } else {
+            (-0.2, 0.2)
+        };
+        let v: Vec<f32> = (0..n).map(|_| rng.random_range(lo..hi)).collect();
+        var.set(&Tensor::from_vec(v, n, &Device::Cpu).unwrap())
+            .unwrap();
+    }
+    drop(data);
+    unet
+}
+
+/// Raw features (before the transform): radiance in [0, 4], the rest in [−1, 1].
+fn raw_input(cfg: &ModelConfig, n: usize, h: usize, w: usize, seed: u64) -> Vec<f32> {
+    let c = cfg.in_channels();
+    let rad = cfg.radiance_channels();
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    let mut x = vec![0.0; n * c * h * w];
+    for i in 0..n {
+        for ch in 0..c {
+            for v in &mut x[(i * c + ch) * h * w..(i * c + ch + 1) * h * w] {
+                *v = if rad.contains(&ch) {
+                    rng.random_range(0.0..4.0)
+                } else {
+                    rng.random_range(-1.0..1.0)
+                };
+            }
+        }
+    }
+    x
+}
+
+/// (max |a − b|, value range of b).
+fn max_diff(a: &[f32], b: &[f32]) -> (f32, f32) {
+    assert_eq!(a.len(), b.len());
+    let d = a
+        .iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max);
+    let (lo, hi) = b
+        .iter()
+        .fold((f32::MAX, f32::MIN), |(l, h), &v| (l.min(v), h.max(v)));
+    (d, hi - lo)
+}
+
+fn meta(cfg: &ModelConfig, precision: Precision) -> Metadata {
+    Metadata {
+        config: cfg.clone(),
+        precision,
+        training_data: "test model".into(),
+        test_psnr_db: None,
+    }
+}
+
+#[test]
+fn folding_batch_norm_matches_eval_mode() {
+    for depth in [1, 2] {
+        let mut unet = random_bn_model(depth, 8, 3);
+        let cfg = unet.config.clone();
+        let folded = unet.fold().unwrap();
+        let (n, h, w) = (2, 16, 24);
+        let mut x = raw_input(&cfg, n, h, w, 9);
+        runtime::transform_input(&cfg, &mut x, n, h * w);
+        let xt = Tensor::from_vec(x, (n, cfg.in_channels(), h, w), &Device::Cpu).unwrap();
+        let got: Vec<f32> = folded
+            .forward(&xt)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        for k in [model::Kernels::Fast, model::Kernels::Candle] {
+            unet.kernels = k;
+            let want: Vec<f32> = unet
+                .forward_t(&xt, false)
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1()
+                .unwrap();
+            let (d, range) = max_diff(&got, &want);
+            assert!(range > 0.1, "degenerate output range {range}");
+            assert!(
+                d <= 1e-4 * range,
+                "depth {depth} {k:?}: max |Δ| {d} of range {range}"
+            );
+        }
+    }
+}
+
+#[test]
+fn exported_files_pass_the_onnx_checker() {
+    let d = tempfile::tempdir().unwrap();
+    let unet = random_bn_model(2, 8, 5);
+    let folded = unet.fold().unwrap();
+    let mut files = vec![];
+    for p in [Precision::Fp32, Precision::Fp16] {
+        let m = onnx::export(&folded, &meta(&unet.config, p)).unwrap();
+        let f = d.path().join(format!("random-{}.onnx", p.name()));
+        std::fs::write(&f, &m.bytes).unwrap();
+        files.push(f);
+    }
+    // the CLI export of the shipped model, and the committed files
+    for (p, name) in [("fp32", "plaza-w16.onnx"), ("fp16", "plaza-w16.fp16.onnx")] {
+        let f = d.path().join(name);
+        let (rc, out, err) = run_cli(&[
+            "export-onnx",
+            "--checkpoint",
+            repo().join("models/plaza-w16").to_str().unwrap(),
+            "--out",
+            f.to_str().unwrap(),
+            "--precision",
+            p,
+        ]);
+        assert_eq!(rc, 0, "{err}");
+        assert!(out.contains("wrote"), "{out}");
+        // export is deterministic: the committed file is this checkpoint's export
+        assert_eq!(
+            std::fs::read(&f).unwrap(),
+            std::fs::read(repo().join("models").join(name)).unwrap(),
+            "models/{name} is stale: re-export it from models/plaza-w16"
+        );
+        files.push(f);
+    }
+    let args: Vec<&str> = std::iter::once("python_check/check_model.py")
+        .chain(files.iter().map(|f| f.to_str().unwrap()))
+        .collect();
+    let out = {
+        let o = std::process::Command::new(check_python())
+            .current_dir(repo())
+            .args(&args)
+            .output()
+            .unwrap();
+        let s = String::from_utf8_lossy(&o.stdout).into_owned();
+        assert!(o.status.success(), "onnx.checker failed:\n{s}");
+        s
+    };
+    assert_eq!(out.matches(": ok").count(), files.len(), "{out}");
+    // the metadata carries the config: read back, it rebuilds the same model
+    let m = onnx::load(&files[0]).unwrap();
+    assert_eq!(m.meta.config, unet.config);
+    assert_eq!(m.meta.precision, Precision::Fp32);
+    let shipped = onnx::load(&repo().join("models/plaza-w16.onnx")).unwrap();
+    assert!(shipped.meta.test_psnr_db.is_some_and(|p| p > 15.0));
+    assert!(
+        shipped.meta.training_data.contains("train"),
+        "{}",
+        shipped.meta.training_data
+    );
+}
+
+/// Every runtime × precision against Python onnxruntime on the same file and input.
+#[test]
+fn every_runtime_matches_python_onnxruntime() {
+    let d = tempfile::tempdir().unwrap();
+    let random = random_bn_model(2, 8, 7).fold().unwrap();
+    let mut cases: Vec<(String, onnx::OnnxModel, usize, usize, usize)> = vec![];
+    for p in [Precision::Fp32, Precision::Fp16] {
+        let shipped = runtime::load_model(&repo().join("models/plaza-w16.onnx"), Some(p)).unwrap();
+        cases.push((format!("shipped {}", p.name()), shipped, 2, 64, 64));
+        let m = onnx::export(&random, &meta(&random.config, p)).unwrap();
+        cases.push((format!("random depth 2 {}", p.name()), m, 3, 32, 40));
+    }
+    for (i, (name, m, n, h, w)) in cases.iter().enumerate() {
+        let cfg = &m.meta.config;
+        let x = raw_input(cfg, *n, *h, *w, i as u64);
+        let mut xg = x.clone();
+        runtime::transform_input(cfg, &mut xg, *n, h * w);
+        let (mf, xf, yf) = (
+            d.path().join(format!("m{i}.onnx")),
+            d.path().join(format!("x{i}.f32")),
+            d.path().join(format!("y{i}.f32")),
+        );
+        std::fs::write(&mf, &m.bytes).unwrap();
+        std::fs::write(
+            &xf,
+            xg.iter().flat_map(|v| v.to_le_bytes()).collect::<Vec<u8>>(),
+        )
+        .unwrap();
+        let shape = format!("{n},{},{h},{w}", cfg.in_channels());
+        let printed = python(&[
+            repo()
+                .join("python_check/ort_reference.py")
+                .to_str()
+                .unwrap(),
+            mf.to_str().unwrap(),
+            xf.to_str().unwrap(),
+            &shape,
+            yf.to_str().unwrap(),
+        ]);
+        assert_eq!(printed.trim(), format!("{n},3,{h},{w}"));
+        let mut want: Vec<f32> = std::fs::read(&yf)
+            .unwrap()
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+            .collect();
+        runtime::transform_output(cfg, &mut want);
+        let tol = match m.meta.precision {
+            Precision::Fp32 => 1e-4,
+            Precision::Fp16 => 1e-2,
+        };
+        for rt in [RuntimeKind::Tract, RuntimeKind::Ort, RuntimeKind::Candle] {
+            let den = runtime::open(m, rt, 2).unwrap();
+            let got = den.run(&x, *n, *h, *w).unwrap();
+            let (dmax, range) = max_diff(&got, &want);
+            assert!(range > 0.01, "{name}: degenerate output range {range}");
+            assert!(
+                dmax <= tol * range,
+                "{name} on {}: max |Δ| {dmax} > {tol} of the output range {range}",
+                rt.name()
+            );
+        }
+    }
+}
+
+/// candle run natively from the training folder (batch norm folded at load) against the
+/// shipped ONNX file run by tract and ort.
+#[test]
+fn candle_from_the_checkpoint_matches_the_onnx_file() {
+    let dir = runtime::load_model(&repo().join("models/plaza-w16"), None).unwrap();
+    let file = runtime::load_model(&repo().join("models/plaza-w16.onnx"), None).unwrap();
+    let native = runtime::open(&dir, RuntimeKind::Candle, 2).unwrap();
+    let (n, h, w) = (2, 64, 64);
+    let x = raw_input(native.config(), n, h, w, 11);
+    let want = native.run(&x, n, h, w).unwrap();
+    for rt in [RuntimeKind::Tract, RuntimeKind::Ort, RuntimeKind::Candle] {
+        let got = runtime::open(&file, rt, 2)
+            .unwrap()
+            .run(&x, n, h, w)
+            .unwrap();
+        let (d, range) = max_diff(&got, &want);
+        assert!(
+            d <= 1e-4 * range,
+            "{}: max |Δ| {d} of range {range}",
+            rt.name()
+        );
+    }
+}
+
+fn denoise_psnr(input: &Path, runtime: &str, precision: &str) -> f64 {
+    let out = tempfile::tempdir().unwrap();
+    let (rc, stdout, err) = run_cli(&[
+        "denoise",
+        input.to_str().unwrap(),
+        "--out",
+        out.path().to_str().unwrap(),
+        "--runtime",
+        runtime,
+        "--precision",
+        precision,
+        "--format",
+        "png",
+    ]);
+    assert_eq!(rc, 0, "{runtime} {precision}: {err}");
+    let tail = stdout.split("denoised ").last().unwrap();
+    tail.split_whitespace()
+        .next()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("no PSNR in: {stdout}"))
+}
+
+/// The shipped model on the committed sample: PSNR of any two fp32 runtimes within 0.01 dB,
+/// fp16 within 0.1 dB. tract's fp16 path is slow on x86 (a scalar kernel), so it runs on the
+/// first 6 frames and is compared with ort fp16 on the same frames.
+#[test]
+fn sample_psnr_agrees_across_runtimes() {
+    let sample = sample_dir();
+    let fp32: Vec<(&str, f64)> = ["tract", "ort", "candle"]
+        .iter()
+        .map(|r| (*r, denoise_psnr(&sample, r, "fp32")))
+        .collect();
+    let fp16: Vec<(&str, f64)> = ["ort", "candle"]
+        .iter()
+        .map(|r| (*r, denoise_psnr(&sample, r, "fp16")))
+        .collect();
+    for (set, tol) in [(&fp32, 0.01), (&fp16, 0.1)] {
+        for a in set.iter() {
+            for b in set.iter() {
+                assert!((a.1 - b.1).abs() < tol, "{fp32:?} {fp16:?}");
+            }
+        }
+    }
+    assert!((fp32[0].1 - fp16[0].1).abs() < 0.1, "{fp32:?} {fp16:?}");
+    assert!(
+        fp32[0].1 > 15.0,
+        "the shipped model should denoise: {fp32:?}"
+    );
+    // tract fp16 on a subset
+    let sub = tempfile::tempdir().unwrap();
+    let mut noisy: Vec<PathBuf> = std::fs::read_dir(&sample)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.to_str().unwrap().ends_with(".noisy.exr"))
+        .collect();
+    noisy.sort();
+    for f in noisy.iter().take(6) {
+        let name = f.file_name().unwrap().to_str().unwrap();
+        let r = name.replace(".noisy.exr", ".ref.exr");
+        std::fs::copy(f, sub.path().join(name)).unwrap();
+        std::fs::copy(sample.join(&r), sub.path().join(&r)).unwrap();
+    }
+    let t16 = denoise_psnr(sub.path(), "tract", "fp16");
+    let o16 = denoise_psnr(sub.path(), "ort", "fp16");
+    assert!(
+        (t16 - o16).abs() < 0.1,
+        "tract fp16 {t16} vs ort fp16 {o16}"
+    );
+}
