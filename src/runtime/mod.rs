@@ -124,27 +124,39 @@ pub fn open_path(path: &Path, opts: &RunOptions) -> Result<Box<dyn Denoiser>> {
     open(&m, opts.runtime, opts.threads)
 }
 
-/// Apply the model's input transform to the radiance channels of an N×C×H×W batch in place.
+/// Apply the model's input transform to the radiance channels of an N×C×H×W batch in place
+/// (frames in parallel: at ~0.7 ms per frame in ONNX Runtime, a serial log1p pass would cost
+/// a tenth of the time).
 pub fn transform_input(config: &ModelConfig, x: &mut [f32], n: usize, hw: usize) {
+    use rayon::prelude::*;
     let c = config.in_channels();
-    for ch in config.radiance_channels() {
-        for i in 0..n {
-            for v in &mut x[(i * c + ch) * hw..(i * c + ch + 1) * hw] {
-                *v = crate::model::transform_in(config.transform, *v);
+    let rad = config.radiance_channels();
+    let t = config.transform;
+    if t == crate::model::Transform::None || n == 0 {
+        return;
+    }
+    x[..n * c * hw].par_chunks_mut(c * hw).for_each(|frame| {
+        for &ch in &rad {
+            for v in &mut frame[ch * hw..(ch + 1) * hw] {
+                *v = crate::model::transform_in(t, *v);
             }
         }
-    }
+    });
 }
 
 /// Network output (transformed radiance) → linear radiance, in place (clamped at 0).
 pub fn transform_output(config: &ModelConfig, y: &mut [f32]) {
-    for v in y {
-        *v = match config.transform {
-            crate::model::Transform::Log1p => v.exp_m1(),
-            crate::model::Transform::None => *v,
+    use rayon::prelude::*;
+    let t = config.transform;
+    y.par_chunks_mut(4096).for_each(|chunk| {
+        for v in chunk {
+            *v = match t {
+                crate::model::Transform::Log1p => v.exp_m1(),
+                crate::model::Transform::None => *v,
+            }
+            .max(0.0);
         }
-        .max(0.0);
-    }
+    });
 }
 
 /// Check a batch's size against the model.
