@@ -134,8 +134,9 @@ pub struct DenoiseArgs {
     pub batch: usize,
 }
 
+/// The model and the runtimes × precisions to compare (`bench`, `eval`).
 #[derive(Args, Debug)]
-pub struct BenchArgs {
+pub struct CompareArgs {
     /// Model (ONNX file or training folder); default models/plaza-w16.onnx. Each precision
     /// is exported from it in memory.
     #[arg(long)]
@@ -146,12 +147,18 @@ pub struct BenchArgs {
     /// Precisions, comma-separated: fp32, fp16.
     #[arg(long, default_value = "fp32,fp16")]
     pub precisions: String,
-    /// Batch sizes (frames per call), comma-separated.
-    #[arg(long, default_value = "1,32,256,1260")]
-    pub batches: String,
     /// Threads per runtime (0 = all cores).
     #[arg(long, default_value_t = 0)]
     pub threads: usize,
+}
+
+#[derive(Args, Debug)]
+pub struct BenchArgs {
+    #[command(flatten)]
+    pub cmp: CompareArgs,
+    /// Batch sizes (frames per call), comma-separated.
+    #[arg(long, default_value = "1,32,256,1260")]
+    pub batches: String,
     /// Frames to benchmark on (tiled to each batch) and to measure PSNR on: a dataset folder.
     #[arg(long, default_value = "samples/plaza48")]
     pub data: PathBuf,
@@ -186,18 +193,8 @@ pub struct EvalArgs {
     /// Split to evaluate: train, val, test or all.
     #[arg(long, default_value = "test")]
     pub split: String,
-    /// Model (ONNX file or training folder); default models/plaza-w16.onnx.
-    #[arg(long)]
-    pub model: Option<PathBuf>,
-    /// Runtimes, comma-separated: tract, ort, candle.
-    #[arg(long, default_value = "tract,ort,candle")]
-    pub runtimes: String,
-    /// Precisions, comma-separated: fp32, fp16.
-    #[arg(long, default_value = "fp32,fp16")]
-    pub precisions: String,
-    /// Threads per runtime (0 = all cores).
-    #[arg(long, default_value_t = 0)]
-    pub threads: usize,
+    #[command(flatten)]
+    pub cmp: CompareArgs,
     /// Use at most this many views, spread evenly over the split (0 = all).
     #[arg(long, default_value_t = 0)]
     pub limit: usize,
@@ -781,17 +778,18 @@ fn export_onnx(a: &ExportArgs) -> Result<()> {
     Ok(())
 }
 
-fn runtimes_and_precisions(
-    runtimes: &str,
-    precisions: &str,
-) -> Result<(
-    Vec<crate::runtime::RuntimeKind>,
-    Vec<crate::onnx::Precision>,
-)> {
-    Ok((
-        crate::bench::parse_list("--runtimes", runtimes, |s| s.parse())?,
-        crate::bench::parse_list("--precisions", precisions, |s| s.parse())?,
-    ))
+impl CompareArgs {
+    fn runtimes_and_precisions(
+        &self,
+    ) -> Result<(
+        Vec<crate::runtime::RuntimeKind>,
+        Vec<crate::onnx::Precision>,
+    )> {
+        Ok((
+            crate::bench::parse_list("--runtimes", &self.runtimes, |s| s.parse())?,
+            crate::bench::parse_list("--precisions", &self.precisions, |s| s.parse())?,
+        ))
+    }
 }
 
 fn resolve_model(model: &Option<PathBuf>) -> Result<PathBuf> {
@@ -823,7 +821,7 @@ fn write_json<T: serde::Serialize>(path: &Path, v: &T) -> Result<()> {
 }
 
 fn bench(a: &BenchArgs) -> Result<()> {
-    let (runtimes, precisions) = runtimes_and_precisions(&a.runtimes, &a.precisions)?;
+    let (runtimes, precisions) = a.cmp.runtimes_and_precisions()?;
     let batches = crate::bench::parse_list("--batches", &a.batches, crate::bench::parse_batch)?;
     if a.budget.is_nan() || a.budget <= 0.0 {
         return Err(UsageError("--budget must be positive".into()).into());
@@ -836,7 +834,7 @@ fn bench(a: &BenchArgs) -> Result<()> {
         .as_deref()
         .map(crate::bench::read_oidn)
         .transpose()?;
-    let model = resolve_model(&a.model)?;
+    let model = resolve_model(&a.cmp.model)?;
     let m = crate::runtime::load_model(&model, None)?;
     let frames = crate::bench::load_frames(&a.data, None, &m.meta.config, 0)?;
     let cpu = crate::bench::cpu_peak(a.ghz, a.peak_gflops);
@@ -845,7 +843,7 @@ fn bench(a: &BenchArgs) -> Result<()> {
         runtimes,
         precisions,
         batches,
-        threads: a.threads,
+        threads: a.cmp.threads,
         budget: std::time::Duration::from_secs_f64(a.budget),
         min_runs: a.min_runs,
         cpu: cpu.clone(),
@@ -900,7 +898,7 @@ fn bench(a: &BenchArgs) -> Result<()> {
 }
 
 fn eval(a: &EvalArgs) -> Result<()> {
-    let (runtimes, precisions) = runtimes_and_precisions(&a.runtimes, &a.precisions)?;
+    let (runtimes, precisions) = a.cmp.runtimes_and_precisions()?;
     let split = parse_split(&a.split)?;
     if a.budget.is_nan() || a.budget <= 0.0 {
         return Err(UsageError("--budget must be positive".into()).into());
@@ -918,7 +916,7 @@ fn eval(a: &EvalArgs) -> Result<()> {
         .as_deref()
         .map(crate::bench::read_oidn)
         .transpose()?;
-    let model = resolve_model(&a.model)?;
+    let model = resolve_model(&a.cmp.model)?;
     let m = crate::runtime::load_model(&model, None)?;
     let frames = crate::bench::load_frames(&a.dir, split, &m.meta.config, a.limit)?;
     if let Some(o) = &oidn {
@@ -938,7 +936,7 @@ fn eval(a: &EvalArgs) -> Result<()> {
         &model,
         &runtimes,
         &precisions,
-        a.threads,
+        a.cmp.threads,
         &frames,
         std::time::Duration::from_secs_f64(a.budget),
     )?;

@@ -4,23 +4,9 @@
 
 mod common;
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use common::*;
-
-fn check_python() -> PathBuf {
-    if let Ok(p) = std::env::var("LIGHTSPEED_CHECK_PYTHON") {
-        return p.into();
-    }
-    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("python_check/.venv/bin/python");
-    assert!(
-        p.is_file(),
-        "{} is missing: run `python3 -m venv python_check/.venv && \
-         python_check/.venv/bin/pip install -r python_check/requirements.txt`",
-        p.display()
-    );
-    p
-}
 
 #[test]
 fn bench_writes_table_json_and_plot() {

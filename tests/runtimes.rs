@@ -21,20 +21,6 @@ fn repo() -> &'static Path {
     Path::new(env!("CARGO_MANIFEST_DIR"))
 }
 
-fn check_python() -> PathBuf {
-    if let Ok(p) = std::env::var("LIGHTSPEED_CHECK_PYTHON") {
-        return p.into();
-    }
-    let p = repo().join("python_check/.venv/bin/python");
-    assert!(
-        p.is_file(),
-        "{} is missing: run `python3 -m venv python_check/.venv && \
-         python_check/.venv/bin/pip install -r python_check/requirements.txt`",
-        p.display()
-    );
-    p
-}
-
 fn python(args: &[&str]) -> String {
     let out = std::process::Command::new(check_python())
         .args(args)

@@ -50,10 +50,8 @@ impl Denoiser for CandleDenoiser {
 
     fn run(&self, input: &[f32], n: usize, h: usize, w: usize) -> Result<Vec<f32>> {
         let cfg = &self.model.config;
-        super::check_input(cfg, input, n, h, w)?;
+        let x = super::prepare_input(cfg, input, n, h, w)?;
         let c = cfg.in_channels();
-        let mut x = input.to_vec();
-        super::transform_input(cfg, &mut x, n, h * w);
         let dtype = self.model.dtype();
         let chunk = self.chunk.max(1);
         let forward = |start: usize| -> Result<Vec<f32>> {

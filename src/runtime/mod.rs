@@ -159,14 +159,15 @@ pub fn transform_output(config: &ModelConfig, y: &mut [f32]) {
     });
 }
 
-/// Check a batch's size against the model.
-pub(crate) fn check_input(
+/// Check a batch's size against the model and return it with the input transform applied:
+/// what every runtime feeds its engine.
+pub(crate) fn prepare_input(
     config: &ModelConfig,
     input: &[f32],
     n: usize,
     h: usize,
     w: usize,
-) -> Result<()> {
+) -> Result<Vec<f32>> {
     let c = config.in_channels();
     anyhow::ensure!(
         input.len() == n * c * h * w,
@@ -178,5 +179,7 @@ pub(crate) fn check_input(
         h.is_multiple_of(m) && w.is_multiple_of(m),
         "{h}x{w} is not a multiple of {m} (pad first)"
     );
-    Ok(())
+    let mut x = input.to_vec();
+    transform_input(config, &mut x, n, h * w);
+    Ok(x)
 }

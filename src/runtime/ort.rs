@@ -137,10 +137,8 @@ impl Denoiser for OrtDenoiser {
     }
 
     fn run(&self, input: &[f32], n: usize, h: usize, w: usize) -> Result<Vec<f32>> {
-        super::check_input(&self.config, input, n, h, w)?;
+        let x = super::prepare_input(&self.config, input, n, h, w)?;
         let c = self.config.in_channels();
-        let mut x = input.to_vec();
-        super::transform_input(&self.config, &mut x, n, h * w);
         let mut out = Vec::with_capacity(n * 3 * h * w);
         let mut session = self.session.lock().expect("ort session lock");
         for start in (0..n).step_by(self.chunk.max(1)) {

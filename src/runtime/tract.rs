@@ -84,10 +84,8 @@ impl Denoiser for TractDenoiser {
     }
 
     fn run(&self, input: &[f32], n: usize, h: usize, w: usize) -> Result<Vec<f32>> {
-        super::check_input(&self.config, input, n, h, w)?;
+        let x = super::prepare_input(&self.config, input, n, h, w)?;
         let c = self.config.in_channels();
-        let mut x = input.to_vec();
-        super::transform_input(&self.config, &mut x, n, h * w);
         let (per_in, per_out) = (c * h * w, 3 * h * w);
         let mut out = vec![0.0f32; n * per_out];
         let chunk = self.chunk.max(1);

@@ -118,3 +118,19 @@ pub fn run_cli(args: &[&str]) -> (i32, String, String) {
         String::from_utf8_lossy(&out.stderr).into_owned(),
     )
 }
+
+/// The Python of the ONNX checks: `LIGHTSPEED_CHECK_PYTHON`, else python_check/.venv (which
+/// .ci/run and the README's test command create). Missing is a failure with the fix, not a skip.
+pub fn check_python() -> PathBuf {
+    if let Ok(p) = std::env::var("LIGHTSPEED_CHECK_PYTHON") {
+        return p.into();
+    }
+    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("python_check/.venv/bin/python");
+    assert!(
+        p.is_file(),
+        "{} is missing: run `python3 -m venv python_check/.venv && \
+         python_check/.venv/bin/pip install -r python_check/requirements.txt`",
+        p.display()
+    );
+    p
+}
