@@ -148,13 +148,13 @@ pub fn transform_input(config: &ModelConfig, x: &mut [f32], n: usize, hw: usize)
 pub fn transform_output(config: &ModelConfig, y: &mut [f32]) {
     use rayon::prelude::*;
     let t = config.transform;
-    y.par_chunks_mut(4096).for_each(|chunk| {
+    // 64 Ki values (~5 frames) per task: one frame is done inline, without waking the pool
+    y.par_chunks_mut(1 << 16).for_each(|chunk| {
         for v in chunk {
             *v = match t {
-                crate::model::Transform::Log1p => v.exp_m1(),
-                crate::model::Transform::None => *v,
-            }
-            .max(0.0);
+                crate::model::Transform::Log1p => crate::model::fast_exp_m1_relu(*v),
+                crate::model::Transform::None => v.max(0.0),
+            };
         }
     });
 }
