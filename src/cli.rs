@@ -160,8 +160,9 @@ pub struct BenchArgs {
     #[arg(long, default_value = "1,32,256,1260")]
     pub batches: String,
     /// Frames to benchmark on (tiled to each batch) and to measure PSNR on: a dataset folder.
-    #[arg(long, default_value = "samples/plaza48")]
-    pub data: PathBuf,
+    /// Default: the committed sample, samples/plaza48.
+    #[arg(long)]
+    pub data: Option<PathBuf>,
     /// Time budget per runtime × precision × batch, seconds: a slow path is measured on as
     /// many frames as fit and marked.
     #[arg(long, default_value_t = 20.0)]
@@ -836,7 +837,17 @@ fn bench(a: &BenchArgs) -> Result<()> {
         .transpose()?;
     let model = resolve_model(&a.cmp.model)?;
     let m = crate::runtime::load_model(&model, None)?;
-    let frames = crate::bench::load_frames(&a.data, None, &m.meta.config, 0)?;
+    let data = match &a.data {
+        Some(d) => d.clone(),
+        None => [Path::new("."), Path::new(env!("CARGO_MANIFEST_DIR"))]
+            .iter()
+            .map(|b| b.join("samples/plaza48"))
+            .find(|p| p.is_dir())
+            .ok_or_else(|| {
+                UsageError("samples/plaza48: the default sample is missing; pass --data".into())
+            })?,
+    };
+    let frames = crate::bench::load_frames(&data, None, &m.meta.config, 0)?;
     let cpu = crate::bench::cpu_peak(a.ghz, a.peak_gflops);
     let plan = crate::bench::BenchPlan {
         model: model.clone(),
@@ -855,7 +866,7 @@ fn bench(a: &BenchArgs) -> Result<()> {
         frames.len(),
         frames.w,
         frames.h,
-        a.data.display(),
+        data.display(),
         report.threads,
         cpu.model,
         cpu.formula,

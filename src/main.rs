@@ -8,8 +8,17 @@ fn main() -> ExitCode {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             // One line: the outermost context, then its causes.
-            let msg: Vec<String> = e.chain().map(|c| c.to_string()).collect();
-            eprintln!("lightspeed: error: {}", msg.join(": "));
+            // (a cause that its context already quotes is not repeated)
+            let mut msg = String::new();
+            for c in e.chain().map(|c| c.to_string()) {
+                if !msg.contains(&c) {
+                    if !msg.is_empty() {
+                        msg.push_str(": ");
+                    }
+                    msg.push_str(&c);
+                }
+            }
+            eprintln!("lightspeed: error: {msg}");
             if e.is::<lightspeed::train::Interrupted>() {
                 ExitCode::from(130)
             } else if lightspeed::is_user_error(&e) {
