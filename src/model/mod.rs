@@ -93,8 +93,9 @@ pub fn transform_in(t: Transform, v: f32) -> f32 {
 }
 
 /// `ln(1 + x)` for `x ≥ 0` (radiance), branch-free so that loops over frames vectorise:
-/// libm's scalar `log1pf` cost ~0.1 ms per 64×64 frame at inference, a sixth of ONNX Runtime's
-/// time for the whole network. Cephes' `logf` polynomial on `1 + x`; absolute error ≤ 1e-6
+/// libm's scalar `ln_1p` + `exp_m1` over one 64×64 frame's radiance take 0.14 ms, these
+/// polynomials 0.04 ms (`cargo run --release --example ort_overhead`), against ONNX Runtime's
+/// ~0.6 ms for the whole network. Cephes' `logf` polynomial on `1 + x`; absolute error ≤ 1e-6
 /// against `f32::ln_1p` on [0, 1e4] (tested), far below what the network resolves.
 #[inline]
 pub fn fast_ln_1p(x: f32) -> f32 {

@@ -11,7 +11,7 @@
 //! fp16 files keep float32 at the edge: a Cast to float16 after the input and a Cast back before
 //! the output, with float16 weights and every layer computed in float16. Why fp32 at the edge:
 //! every caller (EXR decoding, the transform, PSNR) works in f32, so one interface serves both
-//! precisions; the two casts touch 13 + 3 values per pixel against ~22 kFLOP per pixel of
+//! precisions; the two casts touch 12 + 3 values per pixel against ~25 kFLOP per pixel of
 //! convolution; and the transformed inputs (log1p of radiance clamped at 256 ≤ 5.6, albedo,
 //! normals, roughness in [−1, 1]) fit float16's range with room to spare.
 //!

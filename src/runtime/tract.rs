@@ -1,7 +1,7 @@
 //! The tract runtime (`tract-onnx`, pure Rust): the default, because it needs nothing but cargo.
 //!
 //! tract optimises a model for concrete shapes: a plan is built per (batch, height, width) and
-//! cached, since a symbolic batch dimension cost it 2× here. How it is fed was chosen by
+//! cached, since a symbolic batch dimension cost it 2× (measured in the export/runtime issue). How it is fed was chosen by
 //! measurement (`cargo run --release --example feed`, README "Runtimes"): one frame per call
 //! is fastest — it builds the whole im2col buffer of a batch, and larger chunks page-fault —
 //! and a batch's frames are split over `threads` single-threaded workers, which beat tract's
