@@ -36,8 +36,25 @@ fn main() {
         y.sum_all()?.backward()?;
         Ok(y)
     });
-    time("maxpool reshape fwd+bwd", &|| {
+    time("maxpool 2x2 fwd+bwd", &|| {
         let y = max_pool2x2(&xt)?;
+        y.sum_all()?.backward()?;
+        Ok(y)
+    });
+    let x32 = Var::from_tensor(&Tensor::rand(0f32, 1f32, (32, 32, 32, 32), &dev).unwrap()).unwrap();
+    let x32t = x32.as_tensor().clone();
+    let wup = Var::from_tensor(&Tensor::rand(0f32, 0.1f32, (32, 16, 2, 2), &dev).unwrap()).unwrap();
+    let wupt = wup.as_tensor().clone();
+    time("fast conv_transpose2x2 32->16 fwd+bwd", &|| {
+        let y = fastconv::conv_transpose2x2(&x32t, &wupt, Some(&b))?;
+        y.sum_all()?.backward()?;
+        Ok(y)
+    });
+    let wh = Var::from_tensor(&Tensor::rand(0f32, 0.1f32, (3, 16, 1, 1), &dev).unwrap()).unwrap();
+    let wht = wh.as_tensor().clone();
+    let bh = Tensor::zeros(3, DType::F32, &dev).unwrap();
+    time("fast conv1x1 16->3 fwd+bwd", &|| {
+        let y = fastconv::conv1x1(&xt, &wht, Some(&bh))?;
         y.sum_all()?.backward()?;
         Ok(y)
     });

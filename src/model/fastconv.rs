@@ -1,22 +1,26 @@
-//! Faster CPU convolutions for the UNet, built from candle's matrix multiply.
+//! Fast CPU kernels for the UNet's training and inference, as candle custom ops.
 //!
 //! candle 0.11's CPU `conv2d` runs at 1–3 % of this CPU's peak, and its input gradient goes
-//! through a naive `conv_transpose2d` loop. Matrix multiplies run an order of magnitude
-//! faster, so each convolution here is a matmul plus a cheap, linear data rearrangement whose
-//! adjoint is its backward pass:
+//! through a naive `conv_transpose2d` loop. Every op here is a few calls of the `gemm` crate
+//! (candle's own matrix multiply) on cache-sized tiles, one tile per rayon task, plus a cheap
+//! linear rearrangement, with an explicit backward:
 //!
-//! - 3×3 conv, padding 1: `W[co, c·9] × im2col(x)[n, c·9, h·w]`; im2col's backward is col2im
-//!   (and col2im's is im2col), both custom ops below, so autograd gives exact gradients;
-//! - 2×2 stride-2 transposed conv: a 1×1 matmul to `4·co` channels, then depth-to-space
-//!   (reshape + permute), all candle ops;
-//! - 1×1 conv: a matmul.
+//! - 3×3 conv, padding 1 ([`conv3x3`]): per (image, band of rows), im2col of the band (a block
+//!   that stays in L2) × weights, written straight into the NCHW output; the input gradient is
+//!   the same kernel with the weights turned 180°, the weight gradient `dy × im2colᵀ` summed
+//!   per task;
+//! - 1×1 conv and 2×2 stride-2 transposed conv ([`conv1x1`], [`conv_transpose2x2`]): one
+//!   matmul per image (plus depth-to-space for the transposed conv);
+//! - 2×2 max-pool ([`max_pool2x2`]) and training-mode batch norm + ReLU ([`bn_relu_train`]):
+//!   single passes with closed-form backwards, loops the compiler vectorises.
 //!
 //! Each op is checked against candle's reference op (forward and gradients) and by finite
-//! differences in `tests/gradcheck.rs`; the measured step times are in the README.
+//! differences in `tests/gradcheck.rs`; the measured times that chose each kernel are in its
+//! doc comment and the README ("Training speed").
 
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
 
-/// Shape of the image that im2col reads / col2im writes.
+/// Shape of a `[n, c, h, w]` image batch.
 #[derive(Debug, Clone, Copy)]
 struct Geom {
     n: usize,
@@ -25,220 +29,21 @@ struct Geom {
     w: usize,
 }
 
-/// im2col into the layout `[c·9, n·h·w]` (row `c·9 + ky·3 + kx`, column `n·h·w + y·w + x`), so
-/// that one matrix multiply `W[co, c·9] × cols` covers the whole batch: measured here, one
-/// `[16,144]×[144,131072]` matmul took 13 ms where the batched `[16,144]×[32,144,4096]` took 53.
-fn im2col<T: Copy + Default + Send + Sync>(x: &[T], g: Geom) -> Vec<T> {
-    use rayon::prelude::*;
-    let hw = g.h * g.w;
-    let cols = g.n * hw;
-    let mut out = vec![T::default(); g.c * 9 * cols];
-    // one output row (channel c, tap ky,kx) at a time: rows are independent
-    out.par_chunks_mut(cols).enumerate().for_each(|(row, dst)| {
-        let (c, tap) = (row / 9, row % 9);
-        let (ky, kx) = (tap / 3, tap % 3);
-        for n in 0..g.n {
-            let src = &x[(n * g.c + c) * hw..(n * g.c + c + 1) * hw];
-            let d_img = &mut dst[n * hw..(n + 1) * hw];
-            for y in 0..g.h {
-                let sy = y as isize + ky as isize - 1;
-                if sy < 0 || sy >= g.h as isize {
-                    continue; // stays zero (padding)
-                }
-                let s = &src[sy as usize * g.w..(sy as usize + 1) * g.w];
-                let d = &mut d_img[y * g.w..(y + 1) * g.w];
-                match kx {
-                    0 => d[1..].copy_from_slice(&s[..g.w - 1]),
-                    1 => d.copy_from_slice(s),
-                    _ => d[..g.w - 1].copy_from_slice(&s[1..]),
-                }
-            }
-        }
-    });
-    out
-}
-
-/// The adjoint of [`im2col`]: `[c·9, n·h·w]` → `[n, c, h, w]`, summing the nine taps.
-fn col2im<T: Copy + Default + Send + Sync + std::ops::AddAssign>(cols: &[T], g: Geom) -> Vec<T> {
-    use rayon::prelude::*;
-    let hw = g.h * g.w;
-    let ncols = g.n * hw;
-    let mut out = vec![T::default(); g.n * g.c * hw];
-    out.par_chunks_mut(hw).enumerate().for_each(|(nc, dst)| {
-        let (n, c) = (nc / g.c, nc % g.c);
-        for tap in 0..9 {
-            let (ky, kx) = (tap / 3, tap % 3);
-            let row = &cols[(c * 9 + tap) * ncols + n * hw..(c * 9 + tap) * ncols + (n + 1) * hw];
-            for y in 0..g.h {
-                let sy = y as isize + ky as isize - 1;
-                if sy < 0 || sy >= g.h as isize {
-                    continue;
-                }
-                let d = &mut dst[sy as usize * g.w..(sy as usize + 1) * g.w];
-                let s = &row[y * g.w..(y + 1) * g.w];
-                match kx {
-                    0 => d[..g.w - 1]
-                        .iter_mut()
-                        .zip(&s[1..])
-                        .for_each(|(a, b)| *a += *b),
-                    1 => d.iter_mut().zip(s).for_each(|(a, b)| *a += *b),
-                    _ => d[1..]
-                        .iter_mut()
-                        .zip(&s[..g.w - 1])
-                        .for_each(|(a, b)| *a += *b),
-                }
-            }
-        }
-    });
-    out
-}
-
-fn contiguous<'a, T>(v: &'a [T], l: &Layout) -> Result<&'a [T]> {
-    match l.contiguous_offsets() {
-        Some((a, b)) => Ok(&v[a..b]),
-        None => candle_core::bail!("fastconv: input must be contiguous"),
-    }
-}
-
-/// `[n, c, h, w]` → `[c·9, n·h·w]` for a 3×3 kernel with zero padding 1.
-struct Im2Col3x3;
-
-/// `[c·9, n·h·w]` → `[n, c, h, w]`, summing overlapping taps: the adjoint of [`Im2Col3x3`].
-struct Col2Im3x3 {
-    n: usize,
-    h: usize,
-    w: usize,
-}
-
-impl CustomOp1 for Im2Col3x3 {
-    fn name(&self) -> &'static str {
-        "im2col3x3"
-    }
-    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (n, c, h, w) = l.shape().dims4()?;
-        let g = Geom { n, c, h, w };
-        let shape = Shape::from((c * 9, n * h * w));
-        Ok(match s {
-            CpuStorage::F32(v) => (CpuStorage::F32(im2col(contiguous(v, l)?, g)), shape),
-            CpuStorage::F64(v) => (CpuStorage::F64(im2col(contiguous(v, l)?, g)), shape),
-            _ => candle_core::bail!("im2col3x3: f32 or f64 only"),
-        })
-    }
-    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
-        let (n, _, h, w) = arg.dims4()?;
-        Ok(Some(grad.contiguous()?.apply_op1(Col2Im3x3 { n, h, w })?))
-    }
-}
-
-impl CustomOp1 for Col2Im3x3 {
-    fn name(&self) -> &'static str {
-        "col2im3x3"
-    }
-    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (k, cols) = l.shape().dims2()?;
-        if k % 9 != 0 || cols != self.n * self.h * self.w {
-            candle_core::bail!("col2im3x3: bad shape {:?}", l.shape());
-        }
-        let g = Geom {
-            n: self.n,
-            c: k / 9,
-            h: self.h,
-            w: self.w,
-        };
-        let shape = Shape::from((g.n, g.c, g.h, g.w));
-        Ok(match s {
-            CpuStorage::F32(v) => (CpuStorage::F32(col2im(contiguous(v, l)?, g)), shape),
-            CpuStorage::F64(v) => (CpuStorage::F64(col2im(contiguous(v, l)?, g)), shape),
-            _ => candle_core::bail!("col2im3x3: f32 or f64 only"),
-        })
-    }
-    fn bwd(&self, _arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
-        Ok(Some(grad.contiguous()?.apply_op1(Im2Col3x3)?))
-    }
-}
-
-/// 3×3 convolution, stride 1, zero padding 1, no bias: `x [n, c, h, w]`, `w [co, c, 3, 3]`.
-pub fn conv3x3(x: &Tensor, weight: &Tensor) -> Result<Tensor> {
-    let (n, c, h, w) = x.dims4()?;
-    let co = weight.dim(0)?;
-    let cols = x.contiguous()?.apply_op1(Im2Col3x3)?; // [c·9, n·h·w]
-    let y = weight.reshape((co, c * 9))?.matmul(&cols)?; // [co, n·h·w]
-    y.reshape((co, n, h, w))?.transpose(0, 1)?.contiguous()
-}
-
-/// 1×1 convolution with optional bias: `weight [co, c, 1, 1]`.
-pub fn conv1x1(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
-    let (n, c, h, w) = x.dims4()?;
-    let co = weight.dim(0)?;
-    let y = weight
-        .reshape((co, c))?
-        .broadcast_matmul(&x.reshape((n, c, h * w))?)?;
-    let y = match bias {
-        Some(b) => y.broadcast_add(&b.reshape((1, co, 1))?)?,
-        None => y,
-    };
-    y.reshape((n, co, h, w))
-}
-
-/// 2×2 transposed convolution, stride 2: `weight [c, co, 2, 2]` (candle / ONNX layout).
-pub fn conv_transpose2x2(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
-    let (n, c, h, w) = x.dims4()?;
-    let co = weight.dim(1)?;
-    // [co·4, c]: row co·4 + ky·2 + kx
-    let wm = weight.reshape((c, co * 4))?.t()?;
-    let y = wm.broadcast_matmul(&x.reshape((n, c, h * w))?)?; // [n, co·4, h·w]
-    let y = y
-        .reshape((n, co, 2, 2, h, w))?
-        .permute((0, 1, 4, 2, 5, 3))? // n, co, h, ky, w, kx
-        .contiguous()?
-        .reshape((n, co, 2 * h, 2 * w))?;
-    match bias {
-        Some(b) => y.broadcast_add(&b.reshape((1, co, 1, 1))?),
-        None => Ok(y),
-    }
-}
-
-/// Batch statistics of the last training-mode [`bn_relu_train`] call: per-channel mean and
-/// biased variance, for the running-statistics update.
-pub type BatchStats = Arc<Mutex<Option<(Vec<f64>, Vec<f64>)>>>;
-
-use std::sync::{Arc, Mutex};
-
-/// Per-channel mean and biased variance of a contiguous `[n, c, hw]` buffer (f64 sums).
-fn channel_stats<T: Copy + Into<f64> + Sync>(
-    x: &[T],
-    n: usize,
-    c: usize,
-    hw: usize,
-) -> (Vec<f64>, Vec<f64>) {
-    use rayon::prelude::*;
-    let m = (n * hw) as f64;
-    (0..c)
-        .into_par_iter()
-        .map(|ch| {
-            let (mut s, mut s2) = (0.0f64, 0.0f64);
-            for i in 0..n {
-                for &v in &x[(i * c + ch) * hw..(i * c + ch + 1) * hw] {
-                    let v: f64 = v.into();
-                    s += v;
-                    s2 += v * v;
-                }
-            }
-            let mean = s / m;
-            (mean, (s2 / m - mean * mean).max(0.0))
-        })
-        .unzip()
-}
-
-/// Training-mode batch norm followed by ReLU, as one op with a closed-form backward:
-/// candle's batch norm + ReLU took 160 + 44 ms (forward + backward) on a 32×16×64×64 batch,
-/// in a chain of broadcast element-wise ops; this fused op takes a few passes over the data.
-struct BnRelu {
-    eps: f64,
-    stats: BatchStats,
-}
-
-trait Float: Copy + Default + Send + Sync + Into<f64> + 'static {
+/// Element types the kernels run on: f32 for training and inference, f64 for the
+/// finite-difference gradient checks.
+trait Float:
+    Copy
+    + Default
+    + Send
+    + Sync
+    + Into<f64>
+    + PartialOrd
+    + std::ops::AddAssign
+    + std::ops::Add<Output = Self>
+    + std::ops::Sub<Output = Self>
+    + std::ops::Mul<Output = Self>
+    + 'static
+{
     fn from_f64(v: f64) -> Self;
 }
 impl Float for f32 {
@@ -250,6 +55,628 @@ impl Float for f64 {
     fn from_f64(v: f64) -> Self {
         v
     }
+}
+
+/// A raw pointer that may cross to rayon's workers: every task writes a disjoint region.
+#[derive(Clone, Copy)]
+struct SendPtr<T>(*mut T);
+unsafe impl<T> Send for SendPtr<T> {}
+unsafe impl<T> Sync for SendPtr<T> {}
+
+/// `dst[m×n] (+)= lhs[m×k] × rhs[k×n]`, every matrix given by (pointer, row stride, column
+/// stride), on the calling thread: the callers run one
+/// tile per rayon task, so gemm's own threading would only contend with them.
+///
+/// # Safety
+/// The pointers must cover the strided extents and `dst` must not alias the operands.
+#[allow(clippy::too_many_arguments)]
+unsafe fn gemm_into<T: Float>(
+    (m, n, k): (usize, usize, usize),
+    (dst, dst_rs, dst_cs): (*mut T, usize, usize),
+    accumulate: bool,
+    (lhs, lhs_rs, lhs_cs): (*const T, usize, usize),
+    (rhs, rhs_rs, rhs_cs): (*const T, usize, usize),
+) {
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst,
+            dst_cs as isize,
+            dst_rs as isize,
+            accumulate,
+            lhs,
+            lhs_cs as isize,
+            lhs_rs as isize,
+            rhs,
+            rhs_cs as isize,
+            rhs_rs as isize,
+            T::from_f64(1.0),
+            T::from_f64(1.0),
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        )
+    }
+}
+
+/// Image rows per tile, so that a tile's im2col block (`c·9 × rows·w` values) stays near
+/// `TILE_VALUES` and lives in L2 (2 MiB per core here) while gemm reads it.
+const TILE_VALUES: usize = 64 * 1024;
+
+fn tile_rows(c: usize, h: usize, w: usize) -> usize {
+    (TILE_VALUES / (c * 9 * w)).clamp(1, h)
+}
+
+/// im2col of image rows `r0..r0 + rows` of one image `x [c, h, w]` (zero padding 1) into
+/// `cols [c·9, rows·w]`: row `c·9 + ky·3 + kx`, column `(y − r0)·w + x`.
+fn im2col_rows<T: Float>(x: &[T], g: Geom, r0: usize, rows: usize, cols: &mut [T]) {
+    let (h, w) = (g.h, g.w);
+    let px = rows * w;
+    for (row, dst) in cols.chunks_exact_mut(px).enumerate().take(g.c * 9) {
+        let (c, tap) = (row / 9, row % 9);
+        let (ky, kx) = (tap / 3, tap % 3);
+        let src = &x[c * h * w..(c + 1) * h * w];
+        for y in 0..rows {
+            let d = &mut dst[y * w..(y + 1) * w];
+            let sy = (r0 + y) as isize + ky as isize - 1;
+            if sy < 0 || sy >= h as isize {
+                d.fill(T::default());
+                continue;
+            }
+            let s = &src[sy as usize * w..(sy as usize + 1) * w];
+            match kx {
+                0 => {
+                    d[0] = T::default();
+                    d[1..].copy_from_slice(&s[..w - 1]);
+                }
+                1 => d.copy_from_slice(s),
+                _ => {
+                    d[..w - 1].copy_from_slice(&s[1..]);
+                    d[w - 1] = T::default();
+                }
+            }
+        }
+    }
+}
+
+/// 3×3 convolution, padding 1, of `x [n, c, h, w]` with `wm [co, c·9]` into `[n, co, h, w]`.
+///
+/// One gemm per (image, tile of rows): `wm × im2col(tile)` written straight into the NCHW
+/// output (row stride `h·w`), so there is no batch-sized im2col buffer and no transpose
+/// afterwards. On a 32×16×64×64 batch, 16 → 16 channels (`cargo run --release --example
+/// op_time`): the whole-batch im2col + candle matmul + transpose this replaced took 35 ms
+/// forward and 156 ms forward + backward (col2im for the input gradient); this kernel 6–8 ms
+/// and 37–43 ms.
+fn conv3x3_fwd<T: Float>(x: &[T], wm: &[T], g: Geom, co: usize) -> Vec<T> {
+    use rayon::prelude::*;
+    let hw = g.h * g.w;
+    let k = g.c * 9;
+    let tr = tile_rows(g.c, g.h, g.w);
+    let tiles = g.h.div_ceil(tr);
+    let mut out = vec![T::default(); g.n * co * hw];
+    let dst = SendPtr(out.as_mut_ptr());
+    (0..g.n * tiles).into_par_iter().for_each_init(
+        || vec![T::default(); k * tr * g.w],
+        |cols, job| {
+            let (n, t) = (job / tiles, job % tiles);
+            let r0 = t * tr;
+            let rows = tr.min(g.h - r0);
+            let px = rows * g.w;
+            im2col_rows(&x[n * g.c * hw..(n + 1) * g.c * hw], g, r0, rows, cols);
+            let d = dst;
+            // SAFETY: job (n, t) writes rows r0..r0+rows of image n, in every output channel:
+            // disjoint from every other job; all extents lie inside `out`, `wm` and `cols`.
+            unsafe {
+                gemm_into(
+                    (co, px, k),
+                    (d.0.add(n * co * hw + r0 * g.w), hw, 1),
+                    false,
+                    (wm.as_ptr(), k, 1),
+                    (cols.as_ptr(), px, 1),
+                );
+            }
+        },
+    );
+    out
+}
+
+/// The weights of the adjoint convolution: `[co, c, 3, 3]` → `[c, co·9]` with the kernel
+/// turned by 180°, so that the input gradient of a 3×3 padding-1 convolution is
+/// `conv3x3_fwd(dy, flip(w))`.
+fn flip_weights<T: Float>(w: &[T], co: usize, c: usize) -> Vec<T> {
+    let mut out = vec![T::default(); w.len()];
+    for o in 0..co {
+        for i in 0..c {
+            for tap in 0..9 {
+                out[(i * co + o) * 9 + 8 - tap] = w[(o * c + i) * 9 + tap];
+            }
+        }
+    }
+    out
+}
+
+/// Weight gradient of the 3×3 convolution: `dW [co, c·9] = Σ_images dy [co, hw] ×
+/// im2col(x)ᵀ`, tile by tile as in [`conv3x3_fwd`], each rayon task accumulating its own
+/// `dW`; the partial sums are added at the end.
+fn conv3x3_dw<T: Float>(x: &[T], dy: &[T], g: Geom, co: usize) -> Vec<T> {
+    use rayon::prelude::*;
+    let hw = g.h * g.w;
+    let k = g.c * 9;
+    let tr = tile_rows(g.c, g.h, g.w);
+    let tiles = g.h.div_ceil(tr);
+    (0..g.n * tiles)
+        .into_par_iter()
+        .fold(
+            || (vec![T::default(); co * k], vec![T::default(); k * tr * g.w]),
+            |(mut dw, mut cols), job| {
+                let (n, t) = (job / tiles, job % tiles);
+                let r0 = t * tr;
+                let rows = tr.min(g.h - r0);
+                let px = rows * g.w;
+                im2col_rows(&x[n * g.c * hw..(n + 1) * g.c * hw], g, r0, rows, &mut cols);
+                // SAFETY: dw is this task's own [co, k]; dy's tile is co rows of px values
+                // with row stride hw; cols is [k, px], read transposed.
+                unsafe {
+                    gemm_into(
+                        (co, k, px),
+                        (dw.as_mut_ptr(), k, 1),
+                        true,
+                        (dy[n * co * hw + r0 * g.w..].as_ptr(), hw, 1),
+                        (cols.as_ptr(), 1, px),
+                    );
+                }
+                (dw, cols)
+            },
+        )
+        .map(|(dw, _)| dw)
+        .reduce_with(|mut a, b| {
+            a.iter_mut().zip(&b).for_each(|(x, y)| *x += *y);
+            a
+        })
+        .unwrap_or_else(|| vec![T::default(); co * k])
+}
+
+fn contiguous<'a, T>(v: &'a [T], l: &Layout) -> Result<&'a [T]> {
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&v[a..b]),
+        None => candle_core::bail!("fastconv: input must be contiguous"),
+    }
+}
+
+/// What a [`Conv3x3`] op computes from its two inputs.
+#[derive(Clone, Copy)]
+enum ConvPass {
+    /// `(x [n, c, h, w], w [co, c, 3, 3])` → `y [n, co, h, w]`
+    Forward,
+    /// `(dy [n, co, h, w], w [co, c, 3, 3])` → `dx [n, c, h, w]`
+    InputGrad,
+    /// `(x [n, c, h, w], dy [n, co, h, w])` → `dw [co, c, 3, 3]`
+    WeightGrad,
+}
+
+/// 3×3 convolution, stride 1, zero padding 1, and its two gradients, as candle ops.
+struct Conv3x3(ConvPass);
+
+fn conv3x3_pass<T: Float>(
+    pass: ConvPass,
+    a: &[T],
+    la: &Layout,
+    b: &[T],
+    lb: &Layout,
+) -> Result<(Vec<T>, Shape)> {
+    let (n, ca, h, w) = la.shape().dims4()?;
+    Ok(match pass {
+        ConvPass::Forward => {
+            let (co, c, _, _) = lb.shape().dims4()?;
+            if c != ca {
+                candle_core::bail!("conv3x3: input has {ca} channels, weights want {c}");
+            }
+            let g = Geom { n, c, h, w };
+            (conv3x3_fwd(a, b, g, co), Shape::from((n, co, h, w)))
+        }
+        ConvPass::InputGrad => {
+            let (co, c, _, _) = lb.shape().dims4()?;
+            let g = Geom { n, c: co, h, w };
+            let wf = flip_weights(b, co, c);
+            (conv3x3_fwd(a, &wf, g, c), Shape::from((n, c, h, w)))
+        }
+        ConvPass::WeightGrad => {
+            let co = lb.shape().dims4()?.1;
+            let g = Geom { n, c: ca, h, w };
+            (conv3x3_dw(a, b, g, co), Shape::from((co, ca, 3, 3)))
+        }
+    })
+}
+
+impl candle_core::CustomOp2 for Conv3x3 {
+    fn name(&self) -> &'static str {
+        match self.0 {
+            ConvPass::Forward => "conv3x3",
+            ConvPass::InputGrad => "conv3x3_dx",
+            ConvPass::WeightGrad => "conv3x3_dw",
+        }
+    }
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        Ok(match (s1, s2) {
+            (CpuStorage::F32(a), CpuStorage::F32(b)) => {
+                let (v, s) = conv3x3_pass(self.0, contiguous(a, l1)?, l1, contiguous(b, l2)?, l2)?;
+                (CpuStorage::F32(v), s)
+            }
+            (CpuStorage::F64(a), CpuStorage::F64(b)) => {
+                let (v, s) = conv3x3_pass(self.0, contiguous(a, l1)?, l1, contiguous(b, l2)?, l2)?;
+                (CpuStorage::F64(v), s)
+            }
+            _ => candle_core::bail!("conv3x3: f32 or f64 only, both alike"),
+        })
+    }
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let grad = grad.contiguous()?;
+        let dx = grad.apply_op2_no_bwd(w, &Conv3x3(ConvPass::InputGrad))?;
+        let dw = x.apply_op2_no_bwd(&grad, &Conv3x3(ConvPass::WeightGrad))?;
+        Ok((Some(dx), Some(dw)))
+    }
+}
+
+/// 3×3 convolution, stride 1, zero padding 1, no bias: `x [n, c, h, w]`, `w [co, c, 3, 3]`.
+pub fn conv3x3(x: &Tensor, weight: &Tensor) -> Result<Tensor> {
+    x.contiguous()?
+        .apply_op2(&weight.contiguous()?, Conv3x3(ConvPass::Forward))
+}
+
+/// A per-pixel matrix multiply `A [rows, c] × x_n [c, h·w]` per image plus a bias: the 1×1
+/// convolution (`A` = weight `[co, c]`, rows = co), or with `up` the 2×2 stride-2 transposed
+/// convolution (`A` = weightᵀ of `[c, co·4]`, rows = co·4, row `o·4 + ky·2 + kx`, followed by
+/// depth-to-space). One gemm per image; the backward is two more (`dx = Aᵀ × dy`, `dA = dy ×
+/// xᵀ`) and a row sum. Forward and backward of a 32×32×32×32 → 32×16×64×64 transposed
+/// convolution (`cargo run --release --example op_time`): candle's broadcast matmul, permute
+/// and broadcast add 47 ms, this op 18 ms.
+#[derive(Clone, Copy)]
+struct Pointwise {
+    up: bool,
+}
+
+/// Backward of [`Pointwise`]: inputs `(x, weight, dy)`, output `[dx, dweight, dbias]` flat.
+struct PointwiseBwd(Pointwise);
+
+/// Sizes of a [`Pointwise`] op: (n, c, h, w, rows, co, A's row stride, A's column stride).
+struct PwDims {
+    n: usize,
+    c: usize,
+    hw: usize,
+    w: usize,
+    rows: usize,
+    co: usize,
+    a_rs: usize,
+    a_cs: usize,
+}
+
+impl Pointwise {
+    fn dims(&self, lx: &Layout, lw: &Layout) -> Result<PwDims> {
+        let (n, c, h, w) = lx.shape().dims4()?;
+        let (w0, w1, kh, kw) = lw.shape().dims4()?;
+        let (cin, co, k) = if self.up { (w0, w1, 2) } else { (w1, w0, 1) };
+        if cin != c || kh != k || kw != k {
+            candle_core::bail!(
+                "pointwise conv: input {:?}, weight {:?}",
+                lx.shape(),
+                lw.shape()
+            );
+        }
+        let rows = co * k * k;
+        let (a_rs, a_cs) = if self.up { (1, rows) } else { (c, 1) };
+        Ok(PwDims {
+            n,
+            c,
+            hw: h * w,
+            w,
+            rows,
+            co,
+            a_rs,
+            a_cs,
+        })
+    }
+    /// Output pixels per image.
+    fn out_hw(&self, d: &PwDims) -> usize {
+        if self.up {
+            4 * d.hw
+        } else {
+            d.hw
+        }
+    }
+}
+
+fn pointwise_fwd<T: Float>(op: Pointwise, x: &[T], a: &[T], bias: &[T], d: &PwDims) -> Vec<T> {
+    use rayon::prelude::*;
+    let ohw = op.out_hw(d);
+    let mut out = vec![T::default(); d.n * d.co * ohw];
+    out.par_chunks_mut(d.co * ohw)
+        .zip(x.par_chunks(d.c * d.hw))
+        .for_each_init(
+            || vec![T::default(); if op.up { d.rows * d.hw } else { 0 }],
+            |tmp, (o, xn)| {
+                let dst = if op.up {
+                    tmp.as_mut_ptr()
+                } else {
+                    o.as_mut_ptr()
+                };
+                // SAFETY: dst is [rows, hw] (tmp, or this image's output when rows = co); A is
+                // [rows, c] with the given strides; x_n is [c, hw].
+                unsafe {
+                    gemm_into(
+                        (d.rows, d.hw, d.c),
+                        (dst, d.hw, 1),
+                        false,
+                        (a.as_ptr(), d.a_rs, d.a_cs),
+                        (xn.as_ptr(), d.hw, 1),
+                    )
+                };
+                if !op.up {
+                    for (plane, &b) in o.chunks_exact_mut(d.hw).zip(bias) {
+                        plane.iter_mut().for_each(|v| *v += b);
+                    }
+                    return;
+                }
+                // depth-to-space: row o·4 + ky·2 + kx, pixel (y, x) → (2y + ky, 2x + kx)
+                let (w, ow) = (d.w, 2 * d.w);
+                for (r, src) in tmp.chunks_exact(d.hw).enumerate() {
+                    let (oc, ky, kx) = (r / 4, (r / 2) % 2, r % 2);
+                    let plane = &mut o[oc * ohw..(oc + 1) * ohw];
+                    for (y, srow) in src.chunks_exact(w).enumerate() {
+                        let drow = &mut plane[(2 * y + ky) * ow..(2 * y + ky + 1) * ow];
+                        for (xx, &v) in srow.iter().enumerate() {
+                            drow[2 * xx + kx] = v + bias[oc];
+                        }
+                    }
+                }
+            },
+        );
+    out
+}
+
+fn pointwise_bwd<T: Float>(op: Pointwise, x: &[T], a: &[T], dy: &[T], d: &PwDims) -> Vec<T> {
+    use rayon::prelude::*;
+    let ohw = op.out_hw(d);
+    let xlen = d.n * d.c * d.hw;
+    let mut dx = vec![T::default(); xlen];
+    let (da, db) = dx
+        .par_chunks_mut(d.c * d.hw)
+        .zip(x.par_chunks(d.c * d.hw))
+        .zip(dy.par_chunks(d.co * ohw))
+        .fold(
+            || {
+                let g = vec![T::default(); if op.up { d.rows * d.hw } else { 0 }];
+                (vec![T::default(); a.len()], vec![T::default(); d.co], g)
+            },
+            |(mut da, mut db, mut g), ((dxn, xn), dyn_)| {
+                if op.up {
+                    // space-to-depth of dy: the inverse of the forward's scatter
+                    let (w, ow) = (d.w, 2 * d.w);
+                    for (r, dst) in g.chunks_exact_mut(d.hw).enumerate() {
+                        let (oc, ky, kx) = (r / 4, (r / 2) % 2, r % 2);
+                        let plane = &dyn_[oc * ohw..(oc + 1) * ohw];
+                        for (y, drow) in dst.chunks_exact_mut(w).enumerate() {
+                            let srow = &plane[(2 * y + ky) * ow..(2 * y + ky + 1) * ow];
+                            for (xx, v) in drow.iter_mut().enumerate() {
+                                *v = srow[2 * xx + kx];
+                            }
+                        }
+                    }
+                }
+                let gn: &[T] = if op.up { &g } else { dyn_ };
+                for (r, row) in gn.chunks_exact(d.hw).enumerate() {
+                    let oc = if op.up { r / 4 } else { r };
+                    db[oc] += row.iter().fold(T::default(), |s, &v| s + v);
+                }
+                // SAFETY: dx_n is [c, hw]; Aᵀ is A read with swapped strides; g_n is
+                // [rows, hw]; dA has A's layout and belongs to this task.
+                unsafe {
+                    gemm_into(
+                        (d.c, d.hw, d.rows),
+                        (dxn.as_mut_ptr(), d.hw, 1),
+                        false,
+                        (a.as_ptr(), d.a_cs, d.a_rs),
+                        (gn.as_ptr(), d.hw, 1),
+                    );
+                    gemm_into(
+                        (d.rows, d.c, d.hw),
+                        (da.as_mut_ptr(), d.a_rs, d.a_cs),
+                        true,
+                        (gn.as_ptr(), d.hw, 1),
+                        (xn.as_ptr(), 1, d.hw),
+                    );
+                }
+                (da, db, g)
+            },
+        )
+        .map(|(da, db, _)| (da, db))
+        .reduce_with(|(mut a1, mut b1), (a2, b2)| {
+            a1.iter_mut().zip(&a2).for_each(|(p, q)| *p += *q);
+            b1.iter_mut().zip(&b2).for_each(|(p, q)| *p += *q);
+            (a1, b1)
+        })
+        .unwrap_or_else(|| (vec![T::default(); a.len()], vec![T::default(); d.co]));
+    let mut out = dx;
+    out.extend_from_slice(&da);
+    out.extend_from_slice(&db);
+    out
+}
+
+impl candle_core::CustomOp3 for Pointwise {
+    fn name(&self) -> &'static str {
+        if self.up {
+            "conv_transpose2x2"
+        } else {
+            "conv1x1"
+        }
+    }
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let d = self.dims(l1, l2)?;
+        let k = if self.up { 2 } else { 1 };
+        let shape = Shape::from((d.n, d.co, d.hw / d.w * k, d.w * k));
+        let out = match (s1, s2, s3) {
+            (CpuStorage::F32(x), CpuStorage::F32(w), CpuStorage::F32(b)) => {
+                CpuStorage::F32(pointwise_fwd(
+                    *self,
+                    contiguous(x, l1)?,
+                    contiguous(w, l2)?,
+                    contiguous(b, l3)?,
+                    &d,
+                ))
+            }
+            (CpuStorage::F64(x), CpuStorage::F64(w), CpuStorage::F64(b)) => {
+                CpuStorage::F64(pointwise_fwd(
+                    *self,
+                    contiguous(x, l1)?,
+                    contiguous(w, l2)?,
+                    contiguous(b, l3)?,
+                    &d,
+                ))
+            }
+            _ => candle_core::bail!("{}: f32 or f64 only, all alike", self.name()),
+        };
+        Ok((out, shape))
+    }
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let flat = x.apply_op3_no_bwd(w, &grad.contiguous()?, &PointwiseBwd(*self))?;
+        let (xl, wl) = (x.elem_count(), w.elem_count());
+        Ok((
+            Some(flat.narrow(0, 0, xl)?.reshape(x.shape())?),
+            Some(flat.narrow(0, xl, wl)?.reshape(w.shape())?),
+            Some(flat.narrow(0, xl + wl, b.elem_count())?),
+        ))
+    }
+}
+
+impl candle_core::CustomOp3 for PointwiseBwd {
+    fn name(&self) -> &'static str {
+        "pointwise_bwd"
+    }
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let d = self.0.dims(l1, l2)?;
+        let len = l1.shape().elem_count() + l2.shape().elem_count() + d.co;
+        let out = match (s1, s2, s3) {
+            (CpuStorage::F32(x), CpuStorage::F32(w), CpuStorage::F32(g)) => {
+                CpuStorage::F32(pointwise_bwd(
+                    self.0,
+                    contiguous(x, l1)?,
+                    contiguous(w, l2)?,
+                    contiguous(g, l3)?,
+                    &d,
+                ))
+            }
+            (CpuStorage::F64(x), CpuStorage::F64(w), CpuStorage::F64(g)) => {
+                CpuStorage::F64(pointwise_bwd(
+                    self.0,
+                    contiguous(x, l1)?,
+                    contiguous(w, l2)?,
+                    contiguous(g, l3)?,
+                    &d,
+                ))
+            }
+            _ => candle_core::bail!("pointwise_bwd: f32 or f64 only, all alike"),
+        };
+        Ok((out, Shape::from(len)))
+    }
+}
+
+fn pointwise(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>, up: bool) -> Result<Tensor> {
+    let co = weight.dim(if up { 1 } else { 0 })?;
+    let bias = match bias {
+        Some(b) => b.clone(),
+        None => Tensor::zeros(co, x.dtype(), x.device())?,
+    };
+    x.contiguous()?
+        .apply_op3(&weight.contiguous()?, &bias.contiguous()?, Pointwise { up })
+}
+
+/// 1×1 convolution with optional bias: `weight [co, c, 1, 1]`.
+pub fn conv1x1(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
+    pointwise(x, weight, bias, false)
+}
+
+/// 2×2 transposed convolution, stride 2: `weight [c, co, 2, 2]` (candle / ONNX layout).
+pub fn conv_transpose2x2(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
+    pointwise(x, weight, bias, true)
+}
+
+/// Batch statistics of the last training-mode [`bn_relu_train`] call: per-channel mean and
+/// biased variance, for the running-statistics update.
+pub type BatchStats = Arc<Mutex<Option<(Vec<f64>, Vec<f64>)>>>;
+
+use std::sync::{Arc, Mutex};
+
+/// Per-channel mean and biased variance of a contiguous `[n, c, hw]` buffer: two passes
+/// (mean, then centred squares), each summed in `T` within an `hw` plane — loops the compiler
+/// vectorises — and in f64 across planes.
+fn channel_stats<T: Float>(x: &[T], n: usize, c: usize, hw: usize) -> (Vec<f64>, Vec<f64>) {
+    use rayon::prelude::*;
+    let m = (n * hw) as f64;
+    let plane = |i: usize, ch: usize| &x[(i * c + ch) * hw..(i * c + ch + 1) * hw];
+    (0..c)
+        .into_par_iter()
+        .map(|ch| {
+            let s: f64 = (0..n)
+                .map(|i| plane(i, ch).iter().fold(T::default(), |a, &v| a + v).into())
+                .sum();
+            let mean = s / m;
+            let mt = T::from_f64(mean);
+            let s2: f64 = (0..n)
+                .map(|i| {
+                    let p = plane(i, ch);
+                    p.iter()
+                        .fold(T::default(), |a, &v| a + (v - mt) * (v - mt))
+                        .into()
+                })
+                .sum();
+            (mean, s2 / m)
+        })
+        .unzip()
+}
+
+/// Training-mode batch norm followed by ReLU, as one op with a closed-form backward:
+/// candle's batch norm + ReLU took 160 + 44 ms (forward + backward) on a 32×16×64×64 batch,
+/// in a chain of broadcast element-wise ops; this fused op takes a few passes over the data.
+struct BnRelu {
+    eps: f64,
+    stats: BatchStats,
 }
 
 fn bn_relu_fwd<T: Float>(
@@ -267,9 +694,12 @@ fn bn_relu_fwd<T: Float>(
     y.par_chunks_mut(hw).enumerate().for_each(|(nc, dst)| {
         let ch = nc % c;
         let scale = g[ch].into() / (var[ch] + eps).sqrt();
-        let shift = b[ch].into() - mean[ch] * scale;
+        let shift = T::from_f64(b[ch].into() - mean[ch] * scale);
+        let scale = T::from_f64(scale);
+        let zero = T::default();
         for (d, &v) in dst.iter_mut().zip(&x[nc * hw..(nc + 1) * hw]) {
-            *d = T::from_f64((v.into() * scale + shift).max(0.0));
+            let t = v * scale + shift;
+            *d = if t > zero { t } else { zero };
         }
     });
     (y, mean, var)
@@ -362,29 +792,38 @@ fn bn_relu_bwd<T: Float>(
     let (mean, var) = channel_stats(x, n, c, hw);
     let m = (n * hw) as f64;
     let inv: Vec<f64> = var.iter().map(|v| 1.0 / (v + eps).sqrt()).collect();
-    // per channel: dbeta = Σ g, dgamma = Σ g·x̂, with g = dy·[y > 0]
+    // per channel: dbeta = Σ g, dgamma = Σ g·x̂, with g = dy·[y > 0]; sums in T within a
+    // plane (vectorised), in f64 across planes
+    let zero = T::default();
     let (dbeta, dgamma): (Vec<f64>, Vec<f64>) = (0..c)
         .into_par_iter()
         .map(|ch| {
-            let (mut sb, mut sg) = (0.0, 0.0);
+            let mt = T::from_f64(mean[ch]);
+            let (mut sb, mut sg) = (0.0f64, 0.0f64);
             for i in 0..n {
                 let r = (i * c + ch) * hw..(i * c + ch + 1) * hw;
-                for ((&xv, &yv), &d) in x[r.clone()].iter().zip(&y[r.clone()]).zip(&dy[r]) {
-                    if yv.into() > 0.0 {
-                        let d: f64 = d.into();
-                        sb += d;
-                        sg += d * (xv.into() - mean[ch]) * inv[ch];
-                    }
-                }
+                let (pb, pg) = x[r.clone()].iter().zip(&y[r.clone()]).zip(&dy[r]).fold(
+                    (zero, zero),
+                    |(b, g), ((&xv, &yv), &d)| {
+                        let d = if yv > zero { d } else { zero };
+                        (b + d, g + d * (xv - mt))
+                    },
+                );
+                sb += pb.into();
+                sg += pg.into();
             }
-            (sb, sg)
+            (sb, sg * inv[ch])
         })
         .unzip();
     let mut out = vec![T::default(); x.len() + 2 * c];
     let (dx, rest) = out.split_at_mut(x.len());
     dx.par_chunks_mut(hw).enumerate().for_each(|(nc, dst)| {
         let ch = nc % c;
+        // dx = k·(m·g − dbeta − x̂·dgamma) = a·g + b·x + c0, with x̂ = (x − mean)·inv
         let k = gamma[ch] * inv[ch] / m;
+        let a = T::from_f64(k * m);
+        let b = T::from_f64(-k * inv[ch] * dgamma[ch]);
+        let c0 = T::from_f64(k * (inv[ch] * dgamma[ch] * mean[ch] - dbeta[ch]));
         let r = nc * hw..(nc + 1) * hw;
         for (((o, &xv), &yv), &d) in dst
             .iter_mut()
@@ -392,9 +831,8 @@ fn bn_relu_bwd<T: Float>(
             .zip(&y[r.clone()])
             .zip(&dy[r])
         {
-            let g = if yv.into() > 0.0 { d.into() } else { 0.0 };
-            let xhat = (xv.into() - mean[ch]) * inv[ch];
-            *o = T::from_f64(k * (m * g - dbeta[ch] - xhat * dgamma[ch]));
+            let g = if yv > zero { d } else { zero };
+            *o = a * g + b * xv + c0;
         }
     });
     for ch in 0..c {
@@ -464,4 +902,131 @@ pub fn bn_relu_train(
         .take()
         .expect("forward ran");
     Ok((y, mean, var))
+}
+
+/// 2×2 max-pool, stride 2, with PyTorch's gradient convention: the whole output gradient goes
+/// to the first maximum of each window. (candle 0.11's `max_pool2d` backward returns 1/4 of
+/// it; the reshape + max formulation used before spreads it over tied maxima and took 50 ms
+/// forward + backward on a 32×16×64×64 batch, this op 6–9 ms (`op_time`). Ties here are zeros
+/// from the ReLU before the pool, whose gradient the ReLU masks anyway, so the parameter
+/// gradients are the same either way.)
+struct MaxPool2x2;
+
+/// Backward of [`MaxPool2x2`]: inputs `(x, dy)`, output `dx` shaped like `x`.
+struct MaxPool2x2Bwd;
+
+fn pool_windows<T: Float + PartialOrd>(
+    x: &[T],
+    (h, w): (usize, usize),
+    mut visit: impl FnMut(usize, usize, T),
+) {
+    // visit(output index, input index of the first maximum, maximum)
+    let (oh, ow) = (h / 2, w / 2);
+    for plane in 0..x.len() / (h * w) {
+        let xp = &x[plane * h * w..(plane + 1) * h * w];
+        for i in 0..oh {
+            let (r0, r1) = (
+                &xp[2 * i * w..(2 * i + 1) * w],
+                &xp[(2 * i + 1) * w..(2 * i + 2) * w],
+            );
+            for j in 0..ow {
+                let cand = [
+                    (r0[2 * j], 0),
+                    (r0[2 * j + 1], 1),
+                    (r1[2 * j], w),
+                    (r1[2 * j + 1], w + 1),
+                ];
+                let mut best = cand[0];
+                for &c in &cand[1..] {
+                    if c.0 > best.0 {
+                        best = c;
+                    }
+                }
+                visit(
+                    (plane * oh + i) * ow + j,
+                    plane * h * w + 2 * i * w + 2 * j + best.1,
+                    best.0,
+                );
+            }
+        }
+    }
+}
+
+fn pool_fwd<T: Float + PartialOrd>(x: &[T], h: usize, w: usize) -> Vec<T> {
+    use rayon::prelude::*;
+    let mut out = vec![T::default(); x.len() / 4];
+    out.par_chunks_mut(h * w / 4)
+        .zip(x.par_chunks(h * w))
+        .for_each(|(o, xp)| pool_windows(xp, (h, w), |oi, _, v| o[oi] = v));
+    out
+}
+
+fn pool_bwd<T: Float + PartialOrd>(x: &[T], dy: &[T], h: usize, w: usize) -> Vec<T> {
+    use rayon::prelude::*;
+    let mut dx = vec![T::default(); x.len()];
+    dx.par_chunks_mut(h * w)
+        .zip(x.par_chunks(h * w))
+        .zip(dy.par_chunks(h * w / 4))
+        .for_each(|((d, xp), g)| pool_windows(xp, (h, w), |oi, xi, _| d[xi] = g[oi]));
+    dx
+}
+
+fn pool_dims(l: &Layout) -> Result<(usize, usize, usize, usize)> {
+    let (n, c, h, w) = l.shape().dims4()?;
+    if h % 2 != 0 || w % 2 != 0 {
+        candle_core::bail!("max_pool2x2: height and width must be even, got {h}×{w}");
+    }
+    Ok((n, c, h, w))
+}
+
+impl CustomOp1 for MaxPool2x2 {
+    fn name(&self) -> &'static str {
+        "max_pool2x2"
+    }
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (n, c, h, w) = pool_dims(l)?;
+        let shape = Shape::from((n, c, h / 2, w / 2));
+        Ok(match s {
+            CpuStorage::F32(v) => (CpuStorage::F32(pool_fwd(contiguous(v, l)?, h, w)), shape),
+            CpuStorage::F64(v) => (CpuStorage::F64(pool_fwd(contiguous(v, l)?, h, w)), shape),
+            _ => candle_core::bail!("max_pool2x2: f32 or f64 only"),
+        })
+    }
+    fn bwd(&self, x: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(
+            x.apply_op2_no_bwd(&grad.contiguous()?, &MaxPool2x2Bwd)?,
+        ))
+    }
+}
+
+impl candle_core::CustomOp2 for MaxPool2x2Bwd {
+    fn name(&self) -> &'static str {
+        "max_pool2x2_bwd"
+    }
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (_, _, h, w) = pool_dims(l1)?;
+        let shape = l1.shape().clone();
+        Ok(match (s1, s2) {
+            (CpuStorage::F32(x), CpuStorage::F32(g)) => {
+                let dx = pool_bwd(contiguous(x, l1)?, contiguous(g, l2)?, h, w);
+                (CpuStorage::F32(dx), shape)
+            }
+            (CpuStorage::F64(x), CpuStorage::F64(g)) => {
+                let dx = pool_bwd(contiguous(x, l1)?, contiguous(g, l2)?, h, w);
+                (CpuStorage::F64(dx), shape)
+            }
+            _ => candle_core::bail!("max_pool2x2_bwd: f32 or f64 only, both alike"),
+        })
+    }
+}
+
+/// 2×2 max-pool, stride 2, of `[n, c, h, w]` (f32 or f64; even `h`, `w`).
+pub fn max_pool2x2(x: &Tensor) -> Result<Tensor> {
+    x.contiguous()?.apply_op1(MaxPool2x2)
 }

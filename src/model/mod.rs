@@ -222,9 +222,13 @@ pub struct UNet {
     head: Conv2d,
 }
 
-/// 2×2 max-pool, stride 2, as reshape + max. candle 0.11's `max_pool2d` backward returns 1/k²
-/// of the true gradient; the reduction's backward is exact (see tests/gradcheck.rs).
+/// 2×2 max-pool, stride 2: lightspeed's op for f32 / f64 (see [`fastconv::max_pool2x2`]),
+/// reshape + max for other dtypes. candle 0.11's `max_pool2d` backward returns 1/k² of the
+/// true gradient, so it is not used (see tests/gradcheck.rs).
 pub fn max_pool2x2(x: &Tensor) -> Result<Tensor> {
+    if matches!(x.dtype(), DType::F32 | DType::F64) {
+        return fastconv::max_pool2x2(x);
+    }
     let (n, c, h, w) = x.dims4()?;
     x.reshape((n, c, h / 2, 2, w / 2, 2))?.max(5)?.max(3)
 }
