@@ -1,4 +1,5 @@
-//! Time the UNet's ops one by one (forward and backward): `cargo run --release --example op_time`.
+//! Time the UNet's ops one by one (forward and backward) at base width `w` (default 16), batch
+//! 32, 64×64: `cargo run --release --example op_time -- [w]`.
 use std::time::Instant;
 
 use candle_core::{DType, Device, Tensor, Var};
@@ -19,12 +20,17 @@ fn time(name: &str, f: &dyn Fn() -> candle_core::Result<Tensor>) {
 
 fn main() {
     let dev = Device::Cpu;
-    let x = Var::from_tensor(&Tensor::rand(0f32, 1f32, (32, 16, 64, 64), &dev).unwrap()).unwrap();
-    let w = Var::from_tensor(&Tensor::rand(0f32, 0.1f32, (16, 16, 3, 3), &dev).unwrap()).unwrap();
+    let c: usize = std::env::args()
+        .nth(1)
+        .map(|s| s.parse().expect("a width"))
+        .unwrap_or(16);
+    println!("width {c}, batch 32, 64x64, ms per call:");
+    let x = Var::from_tensor(&Tensor::rand(0f32, 1f32, (32, c, 64, 64), &dev).unwrap()).unwrap();
+    let w = Var::from_tensor(&Tensor::rand(0f32, 0.1f32, (c, c, 3, 3), &dev).unwrap()).unwrap();
     let xt = x.as_tensor().clone();
     let wt = w.as_tensor().clone();
-    let g = Tensor::ones(16, DType::F32, &dev).unwrap();
-    let b = Tensor::zeros(16, DType::F32, &dev).unwrap();
+    let g = Tensor::ones(c, DType::F32, &dev).unwrap();
+    let b = Tensor::zeros(c, DType::F32, &dev).unwrap();
     time("fast conv3x3 fwd", &|| fastconv::conv3x3(&xt, &wt));
     time("fast conv3x3 fwd+bwd", &|| {
         let y = fastconv::conv3x3(&xt, &wt)?;
@@ -41,19 +47,21 @@ fn main() {
         y.sum_all()?.backward()?;
         Ok(y)
     });
-    let x32 = Var::from_tensor(&Tensor::rand(0f32, 1f32, (32, 32, 32, 32), &dev).unwrap()).unwrap();
+    let x32 =
+        Var::from_tensor(&Tensor::rand(0f32, 1f32, (32, 2 * c, 32, 32), &dev).unwrap()).unwrap();
     let x32t = x32.as_tensor().clone();
-    let wup = Var::from_tensor(&Tensor::rand(0f32, 0.1f32, (32, 16, 2, 2), &dev).unwrap()).unwrap();
+    let wup =
+        Var::from_tensor(&Tensor::rand(0f32, 0.1f32, (2 * c, c, 2, 2), &dev).unwrap()).unwrap();
     let wupt = wup.as_tensor().clone();
-    time("fast conv_transpose2x2 32->16 fwd+bwd", &|| {
+    time("fast conv_transpose2x2 2w->w fwd+bwd", &|| {
         let y = fastconv::conv_transpose2x2(&x32t, &wupt, Some(&b))?;
         y.sum_all()?.backward()?;
         Ok(y)
     });
-    let wh = Var::from_tensor(&Tensor::rand(0f32, 0.1f32, (3, 16, 1, 1), &dev).unwrap()).unwrap();
+    let wh = Var::from_tensor(&Tensor::rand(0f32, 0.1f32, (3, c, 1, 1), &dev).unwrap()).unwrap();
     let wht = wh.as_tensor().clone();
     let bh = Tensor::zeros(3, DType::F32, &dev).unwrap();
-    time("fast conv1x1 16->3 fwd+bwd", &|| {
+    time("fast conv1x1 w->3 fwd+bwd", &|| {
         let y = fastconv::conv1x1(&xt, &wht, Some(&bh))?;
         y.sum_all()?.backward()?;
         Ok(y)
@@ -70,7 +78,7 @@ fn main() {
     });
     let cfg = ModelConfig {
         depth: 1,
-        width: 16,
+        width: c,
         features: "rgb,albedo,roughness,normal".into(),
         transform: Transform::Log1p,
     };

@@ -1,5 +1,5 @@
 //! Time training steps of the default UNet with both kernel sets, side by side in one run:
-//! `cargo run --release --example step_time -- [width] [batch] [steps]`.
+//! `cargo run --release --example step_time -- [width] [batch] [steps] [fast|candle|both]`.
 use std::time::Instant;
 
 use candle_core::{DType, Device, Tensor};
@@ -7,8 +7,11 @@ use lightspeed::model::{self, Kernels, ModelConfig, Transform};
 use lightspeed::train::{adam::Adam, loss};
 
 fn main() -> anyhow::Result<()> {
-    let a: Vec<usize> = std::env::args()
-        .skip(1)
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let which = args.get(3).map(String::as_str).unwrap_or("both");
+    let a: Vec<usize> = args
+        .iter()
+        .take(3)
         .map(|s| s.parse().expect("numbers"))
         .collect();
     let (width, batch, steps) = (
@@ -25,7 +28,12 @@ fn main() -> anyhow::Result<()> {
     let dev = Device::Cpu;
     let x = Tensor::rand(0f32, 1f32, (batch, 12, 64, 64), &dev)?;
     let t = Tensor::rand(0f32, 1f32, (batch, 3, 64, 64), &dev)?;
-    for k in [Kernels::Fast, Kernels::Candle] {
+    let kernels = match which {
+        "fast" => vec![Kernels::Fast],
+        "candle" => vec![Kernels::Candle],
+        _ => vec![Kernels::Fast, Kernels::Candle],
+    };
+    for k in kernels {
         let (mut net, vm) = model::build(&cfg, 0, DType::F32, &dev)?;
         net.kernels = k;
         let vars = lightspeed::train::adam::trainable_vars(&vm);

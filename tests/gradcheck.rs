@@ -351,3 +351,67 @@ fn unet_fast_kernels_match_candle_kernels() {
         assert!(max_rel(a, b) < 1e-4, "gradient differs: {}", max_rel(a, b));
     }
 }
+
+/// conv3x3 vs candle's conv2d in forward and both gradients, f32, at a size where the kernel
+/// splits each image into several bands of rows (the last one shorter).
+fn conv3x3_vs_candle(shape: [usize; 4], co: usize, seed: u64) {
+    let x = Var::from_tensor(
+        &rand_tensor(&shape, seed, -1.0, 1.0)
+            .to_dtype(DType::F32)
+            .unwrap(),
+    )
+    .unwrap();
+    let w = Var::from_tensor(
+        &rand_tensor(&[co, shape[1], 3, 3], seed + 1, -0.3, 0.3)
+            .to_dtype(DType::F32)
+            .unwrap(),
+    )
+    .unwrap();
+    let r = rand_tensor(&[shape[0], co, shape[2], shape[3]], seed + 2, -1.0, 1.0)
+        .to_dtype(DType::F32)
+        .unwrap();
+    let ours = fastconv::conv3x3(x.as_tensor(), w.as_tensor()).unwrap();
+    let theirs = x.as_tensor().conv2d(w.as_tensor(), 1, 1, 1, 1).unwrap();
+    assert!(max_rel(&ours, &theirs) < 1e-4);
+    let g1 = (ours * &r).unwrap().sum_all().unwrap().backward().unwrap();
+    let g2 = (theirs * &r)
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        .backward()
+        .unwrap();
+    assert!(max_rel(g1.get(&x).unwrap(), g2.get(&x).unwrap()) < 1e-4);
+    assert!(max_rel(g1.get(&w).unwrap(), g2.get(&w).unwrap()) < 1e-4);
+}
+
+#[test]
+fn fast_conv3x3_many_row_bands_match_candle() {
+    conv3x3_vs_candle([2, 8, 64, 64], 5, 50); // 14-row bands: 4 full, one of 8 rows
+    conv3x3_vs_candle([1, 40, 33, 7], 3, 53); // one-row bands, odd sizes
+}
+
+#[test]
+fn fast_conv3x3_of_a_concatenation() {
+    // finite differences for both inputs and the weights (f64)
+    let a = Var::from_tensor(&rand_tensor(&[2, 2, 5, 6], 60, -1.0, 1.0)).unwrap();
+    let b = Var::from_tensor(&rand_tensor(&[2, 3, 5, 6], 61, -1.0, 1.0)).unwrap();
+    let w = Var::from_tensor(&rand_tensor(&[4, 5, 3, 3], 62, -0.5, 0.5)).unwrap();
+    let (at, bt, wt) = (
+        a.as_tensor().clone(),
+        b.as_tensor().clone(),
+        w.as_tensor().clone(),
+    );
+    assert!(check(&a, &|a| wsum(&fastconv::conv3x3_cat(a, &bt, &wt)?, 63)) < TOL);
+    assert!(check(&b, &|b| wsum(&fastconv::conv3x3_cat(&at, b, &wt)?, 63)) < TOL);
+    assert!(check(&w, &|w| wsum(&fastconv::conv3x3_cat(&at, &bt, w)?, 63)) < TOL);
+    // the same numbers as candle's cat + conv2d, forward and every gradient
+    let ours = fastconv::conv3x3_cat(&at, &bt, &wt).unwrap();
+    let cat = Tensor::cat(&[&at, &bt], 1).unwrap();
+    let theirs = cat.conv2d(&wt, 1, 1, 1, 1).unwrap();
+    assert!(max_rel(&ours, &theirs) < 1e-12);
+    let g1 = wsum(&ours, 64).unwrap().backward().unwrap();
+    let g2 = wsum(&theirs, 64).unwrap().backward().unwrap();
+    for v in [&a, &b, &w] {
+        assert!(max_rel(g1.get(v).unwrap(), g2.get(v).unwrap()) < 1e-10);
+    }
+}

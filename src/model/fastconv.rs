@@ -114,30 +114,38 @@ fn tile_rows(c: usize, h: usize, w: usize) -> usize {
 /// `cols [c·9, rows·w]`: row `c·9 + ky·3 + kx`, column `(y − r0)·w + x`.
 fn im2col_rows<T: Float>(x: &[T], g: Geom, r0: usize, rows: usize, cols: &mut [T]) {
     let (h, w) = (g.h, g.w);
-    let px = rows * w;
+    let (hw, px) = (h * w, rows * w);
+    let zero = T::default();
     for (row, dst) in cols.chunks_exact_mut(px).enumerate().take(g.c * 9) {
         let (c, tap) = (row / 9, row % 9);
         let (ky, kx) = (tap / 3, tap % 3);
-        let src = &x[c * h * w..(c + 1) * h * w];
-        for y in 0..rows {
-            let d = &mut dst[y * w..(y + 1) * w];
-            let sy = (r0 + y) as isize + ky as isize - 1;
-            if sy < 0 || sy >= h as isize {
-                d.fill(T::default());
-                continue;
-            }
-            let s = &src[sy as usize * w..(sy as usize + 1) * w];
-            match kx {
-                0 => {
-                    d[0] = T::default();
-                    d[1..].copy_from_slice(&s[..w - 1]);
-                }
-                1 => d.copy_from_slice(s),
-                _ => {
-                    d[..w - 1].copy_from_slice(&s[1..]);
-                    d[w - 1] = T::default();
-                }
-            }
+        let src = &x[c * hw..(c + 1) * hw];
+        // output rows whose source row r0 + y + ky − 1 lies inside the image
+        let y0 = (1 - ky as isize - r0 as isize).max(0) as usize;
+        let y1 = ((h + 1) as isize - ky as isize - r0 as isize).clamp(0, rows as isize) as usize;
+        dst[..y0 * w].fill(zero);
+        dst[y1 * w..].fill(zero);
+        if y1 <= y0 {
+            continue;
+        }
+        // one contiguous copy for the whole band, shifted by kx − 1; the element that would
+        // come from outside the image and the wrapped border column are zeroed after
+        let d = &mut dst[y0 * w..y1 * w];
+        let len = d.len() as isize;
+        let start = ((r0 + y0 + ky - 1) * w) as isize + kx as isize - 1;
+        let (lo, hi) = (start.max(0), (start + len).min(hw as isize));
+        let off = (lo - start) as usize;
+        d[off..off + (hi - lo) as usize].copy_from_slice(&src[lo as usize..hi as usize]);
+        if off > 0 {
+            d[0] = zero;
+        }
+        if (hi - start) < len {
+            d[len as usize - 1] = zero;
+        }
+        match kx {
+            0 => d.iter_mut().step_by(w).for_each(|v| *v = zero),
+            2 => d.iter_mut().skip(w - 1).step_by(w).for_each(|v| *v = zero),
+            _ => {}
         }
     }
 }
@@ -150,7 +158,7 @@ fn im2col_rows<T: Float>(x: &[T], g: Geom, r0: usize, rows: usize, cols: &mut [T
 /// op_time`): the whole-batch im2col + candle matmul + transpose this replaced took 35 ms
 /// forward and 156 ms forward + backward (col2im for the input gradient); this kernel 6–8 ms
 /// and 37–43 ms.
-fn conv3x3_fwd<T: Float>(x: &[T], wm: &[T], g: Geom, co: usize) -> Vec<T> {
+fn conv3x3_fwd<T: Float>(parts: &[(&[T], usize)], wm: &[T], g: Geom, co: usize) -> Vec<T> {
     use rayon::prelude::*;
     let hw = g.h * g.w;
     let k = g.c * 9;
@@ -165,7 +173,7 @@ fn conv3x3_fwd<T: Float>(x: &[T], wm: &[T], g: Geom, co: usize) -> Vec<T> {
             let r0 = t * tr;
             let rows = tr.min(g.h - r0);
             let px = rows * g.w;
-            im2col_rows(&x[n * g.c * hw..(n + 1) * g.c * hw], g, r0, rows, cols);
+            im2col_parts(parts, n, g, r0, rows, cols);
             let d = dst;
             // SAFETY: job (n, t) writes rows r0..r0+rows of image n, in every output channel:
             // disjoint from every other job; all extents lie inside `out`, `wm` and `cols`.
@@ -181,6 +189,32 @@ fn conv3x3_fwd<T: Float>(x: &[T], wm: &[T], g: Geom, co: usize) -> Vec<T> {
         },
     );
     out
+}
+
+/// im2col of rows `r0..r0 + rows` of image `n` of an input given in channel blocks
+/// (`(data [n, c_i, h, w], c_i)`, concatenated along channels), so that a convolution of a
+/// concatenation never materialises it. `g.c` is the total channel count.
+fn im2col_parts<T: Float>(
+    parts: &[(&[T], usize)],
+    n: usize,
+    g: Geom,
+    r0: usize,
+    rows: usize,
+    cols: &mut [T],
+) {
+    let (hw, px) = (g.h * g.w, rows * g.w);
+    let mut off = 0;
+    for &(x, c) in parts {
+        let gi = Geom { c, ..g };
+        im2col_rows(
+            &x[n * c * hw..(n + 1) * c * hw],
+            gi,
+            r0,
+            rows,
+            &mut cols[off * 9 * px..],
+        );
+        off += c;
+    }
 }
 
 /// The weights of the adjoint convolution: `[co, c, 3, 3]` → `[c, co·9]` with the kernel
@@ -201,7 +235,7 @@ fn flip_weights<T: Float>(w: &[T], co: usize, c: usize) -> Vec<T> {
 /// Weight gradient of the 3×3 convolution: `dW [co, c·9] = Σ_images dy [co, hw] ×
 /// im2col(x)ᵀ`, tile by tile as in [`conv3x3_fwd`], each rayon task accumulating its own
 /// `dW`; the partial sums are added at the end.
-fn conv3x3_dw<T: Float>(x: &[T], dy: &[T], g: Geom, co: usize) -> Vec<T> {
+fn conv3x3_dw<T: Float>(parts: &[(&[T], usize)], dy: &[T], g: Geom, co: usize) -> Vec<T> {
     use rayon::prelude::*;
     let hw = g.h * g.w;
     let k = g.c * 9;
@@ -216,7 +250,7 @@ fn conv3x3_dw<T: Float>(x: &[T], dy: &[T], g: Geom, co: usize) -> Vec<T> {
                 let r0 = t * tr;
                 let rows = tr.min(g.h - r0);
                 let px = rows * g.w;
-                im2col_rows(&x[n * g.c * hw..(n + 1) * g.c * hw], g, r0, rows, &mut cols);
+                im2col_parts(parts, n, g, r0, rows, &mut cols);
                 // SAFETY: dw is this task's own [co, k]; dy's tile is co rows of px values
                 // with row stride hw; cols is [k, px], read transposed.
                 unsafe {
@@ -246,58 +280,124 @@ fn contiguous<'a, T>(v: &'a [T], l: &Layout) -> Result<&'a [T]> {
     }
 }
 
-/// What a [`Conv3x3`] op computes from its two inputs.
-#[derive(Clone, Copy)]
-enum ConvPass {
-    /// `(x [n, c, h, w], w [co, c, 3, 3])` → `y [n, co, h, w]`
-    Forward,
-    /// `(dy [n, co, h, w], w [co, c, 3, 3])` → `dx [n, c, h, w]`
-    InputGrad,
-    /// `(x [n, c, h, w], dy [n, co, h, w])` → `dw [co, c, 3, 3]`
-    WeightGrad,
+/// 3×3 convolution, stride 1, zero padding 1, as a candle op: `(x, w)` (CustomOp2) or, for a
+/// convolution of a channel concatenation, `(a, b, w)` (CustomOp3) without building `cat(a, b)`
+/// (candle's `cat` + its backward took 113 ms on two 32×32×64×64 inputs, `op_time -- 32`).
+struct Conv3x3;
+
+/// Input gradient of [`Conv3x3`] for input channels `lo..hi`: `(dy, w)` → `dx`.
+struct Conv3x3Dx {
+    lo: usize,
+    hi: usize,
 }
 
-/// 3×3 convolution, stride 1, zero padding 1, and its two gradients, as candle ops.
-struct Conv3x3(ConvPass);
+/// Weight gradient of [`Conv3x3`]: `(x, dy)` or `(a, b, dy)` → `dw [co, c, 3, 3]`.
+struct Conv3x3Dw;
 
-fn conv3x3_pass<T: Float>(
-    pass: ConvPass,
-    a: &[T],
-    la: &Layout,
-    b: &[T],
-    lb: &Layout,
-) -> Result<(Vec<T>, Shape)> {
-    let (n, ca, h, w) = la.shape().dims4()?;
-    Ok(match pass {
-        ConvPass::Forward => {
-            let (co, c, _, _) = lb.shape().dims4()?;
-            if c != ca {
-                candle_core::bail!("conv3x3: input has {ca} channels, weights want {c}");
+fn conv_geom(parts: &[&Layout]) -> Result<Geom> {
+    let (n, _, h, w) = parts[0].shape().dims4()?;
+    let mut c = 0;
+    for l in parts {
+        let (ni, ci, hi, wi) = l.shape().dims4()?;
+        if (ni, hi, wi) != (n, h, w) {
+            candle_core::bail!(
+                "conv3x3: inputs {:?} and {:?} differ",
+                parts[0].shape(),
+                l.shape()
+            );
+        }
+        c += ci;
+    }
+    Ok(Geom { n, c, h, w })
+}
+
+/// The part list of [`conv3x3_fwd`] from candle storages: all f32 or all f64.
+macro_rules! dispatch {
+    ($name:expr, [$(($s:expr, $l:expr)),+], |$parts:ident, $last:ident| $body:expr) => {{
+        let all: Vec<(&CpuStorage, &Layout)> = vec![$(($s, $l)),+];
+        let (inputs, last) = all.split_at(all.len() - 1);
+        match last[0].0 {
+            CpuStorage::F32(v) => {
+                let $last = contiguous(v, last[0].1)?;
+                let mut $parts = vec![];
+                for (s, l) in inputs {
+                    match s {
+                        CpuStorage::F32(x) => $parts.push((contiguous(x, l)?, l.shape().dims4()?.1)),
+                        _ => candle_core::bail!("{}: inputs must all be f32", $name),
+                    }
+                }
+                CpuStorage::F32($body)
             }
-            let g = Geom { n, c, h, w };
-            (conv3x3_fwd(a, b, g, co), Shape::from((n, co, h, w)))
+            CpuStorage::F64(v) => {
+                let $last = contiguous(v, last[0].1)?;
+                let mut $parts = vec![];
+                for (s, l) in inputs {
+                    match s {
+                        CpuStorage::F64(x) => $parts.push((contiguous(x, l)?, l.shape().dims4()?.1)),
+                        _ => candle_core::bail!("{}: inputs must all be f64", $name),
+                    }
+                }
+                CpuStorage::F64($body)
+            }
+            _ => candle_core::bail!("{}: f32 or f64 only", $name),
         }
-        ConvPass::InputGrad => {
-            let (co, c, _, _) = lb.shape().dims4()?;
-            let g = Geom { n, c: co, h, w };
-            let wf = flip_weights(b, co, c);
-            (conv3x3_fwd(a, &wf, g, c), Shape::from((n, c, h, w)))
+    }};
+}
+
+fn conv_fwd_op(
+    ins: &[(&CpuStorage, &Layout)],
+    lw: &Layout,
+    sw: &CpuStorage,
+) -> Result<(CpuStorage, Shape)> {
+    let g = conv_geom(&ins.iter().map(|p| p.1).collect::<Vec<_>>())?;
+    let (co, c, kh, kw) = lw.shape().dims4()?;
+    if c != g.c || kh != 3 || kw != 3 {
+        candle_core::bail!(
+            "conv3x3: input has {} channels, weights are {:?}",
+            g.c,
+            lw.shape()
+        );
+    }
+    let shape = Shape::from((g.n, co, g.h, g.w));
+    let out = match ins {
+        [(s1, l1)] => dispatch!("conv3x3", [(*s1, *l1), (sw, lw)], |parts, w| conv3x3_fwd(
+            &parts, w, g, co
+        )),
+        [(s1, l1), (s2, l2)] => {
+            dispatch!("conv3x3", [(*s1, *l1), (*s2, *l2), (sw, lw)], |parts, w| {
+                conv3x3_fwd(&parts, w, g, co)
+            })
         }
-        ConvPass::WeightGrad => {
-            let co = lb.shape().dims4()?.1;
-            let g = Geom { n, c: ca, h, w };
-            (conv3x3_dw(a, b, g, co), Shape::from((co, ca, 3, 3)))
-        }
-    })
+        _ => candle_core::bail!("conv3x3: one or two inputs"),
+    };
+    Ok((out, shape))
+}
+
+fn conv_dw_op(
+    ins: &[(&CpuStorage, &Layout)],
+    ldy: &Layout,
+    sdy: &CpuStorage,
+) -> Result<(CpuStorage, Shape)> {
+    let g = conv_geom(&ins.iter().map(|p| p.1).collect::<Vec<_>>())?;
+    let co = ldy.shape().dims4()?.1;
+    let shape = Shape::from((co, g.c, 3, 3));
+    let out = match ins {
+        [(s1, l1)] => dispatch!("conv3x3_dw", [(*s1, *l1), (sdy, ldy)], |parts, dy| {
+            conv3x3_dw(&parts, dy, g, co)
+        }),
+        [(s1, l1), (s2, l2)] => dispatch!(
+            "conv3x3_dw",
+            [(*s1, *l1), (*s2, *l2), (sdy, ldy)],
+            |parts, dy| conv3x3_dw(&parts, dy, g, co)
+        ),
+        _ => candle_core::bail!("conv3x3_dw: one or two inputs"),
+    };
+    Ok((out, shape))
 }
 
 impl candle_core::CustomOp2 for Conv3x3 {
     fn name(&self) -> &'static str {
-        match self.0 {
-            ConvPass::Forward => "conv3x3",
-            ConvPass::InputGrad => "conv3x3_dx",
-            ConvPass::WeightGrad => "conv3x3_dw",
-        }
+        "conv3x3"
     }
     fn cpu_fwd(
         &self,
@@ -306,17 +406,7 @@ impl candle_core::CustomOp2 for Conv3x3 {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        Ok(match (s1, s2) {
-            (CpuStorage::F32(a), CpuStorage::F32(b)) => {
-                let (v, s) = conv3x3_pass(self.0, contiguous(a, l1)?, l1, contiguous(b, l2)?, l2)?;
-                (CpuStorage::F32(v), s)
-            }
-            (CpuStorage::F64(a), CpuStorage::F64(b)) => {
-                let (v, s) = conv3x3_pass(self.0, contiguous(a, l1)?, l1, contiguous(b, l2)?, l2)?;
-                (CpuStorage::F64(v), s)
-            }
-            _ => candle_core::bail!("conv3x3: f32 or f64 only, both alike"),
-        })
+        conv_fwd_op(&[(s1, l1)], l2, s2)
     }
     fn bwd(
         &self,
@@ -326,16 +416,118 @@ impl candle_core::CustomOp2 for Conv3x3 {
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let grad = grad.contiguous()?;
-        let dx = grad.apply_op2_no_bwd(w, &Conv3x3(ConvPass::InputGrad))?;
-        let dw = x.apply_op2_no_bwd(&grad, &Conv3x3(ConvPass::WeightGrad))?;
+        let c = x.dim(1)?;
+        let dx = grad.apply_op2_no_bwd(w, &Conv3x3Dx { lo: 0, hi: c })?;
+        let dw = x.apply_op2_no_bwd(&grad, &Conv3x3Dw)?;
         Ok((Some(dx), Some(dw)))
+    }
+}
+
+impl candle_core::CustomOp3 for Conv3x3 {
+    fn name(&self) -> &'static str {
+        "conv3x3_cat"
+    }
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        conv_fwd_op(&[(s1, l1), (s2, l2)], l3, s3)
+    }
+    fn bwd(
+        &self,
+        a: &Tensor,
+        b: &Tensor,
+        w: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let grad = grad.contiguous()?;
+        let (ca, cb) = (a.dim(1)?, b.dim(1)?);
+        let da = grad.apply_op2_no_bwd(w, &Conv3x3Dx { lo: 0, hi: ca })?;
+        let db = grad.apply_op2_no_bwd(
+            w,
+            &Conv3x3Dx {
+                lo: ca,
+                hi: ca + cb,
+            },
+        )?;
+        let dw = a.apply_op3_no_bwd(b, &grad, &Conv3x3Dw)?;
+        Ok((Some(da), Some(db), Some(dw)))
+    }
+}
+
+impl candle_core::CustomOp2 for Conv3x3Dx {
+    fn name(&self) -> &'static str {
+        "conv3x3_dx"
+    }
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (n, co, h, w) = l1.shape().dims4()?;
+        let (co2, c, _, _) = l2.shape().dims4()?;
+        if co2 != co || self.hi > c || self.lo >= self.hi {
+            candle_core::bail!("conv3x3_dx: dy {:?}, weights {:?}", l1.shape(), l2.shape());
+        }
+        let g = Geom { n, c: co, h, w };
+        let rows = self.lo * co * 9..self.hi * co * 9;
+        let out_c = self.hi - self.lo;
+        let out = dispatch!("conv3x3_dx", [(s1, l1), (s2, l2)], |parts, wt| {
+            conv3x3_fwd(&parts, &flip_weights(wt, co, c)[rows], g, out_c)
+        });
+        Ok((out, Shape::from((n, out_c, h, w))))
+    }
+}
+
+impl candle_core::CustomOp2 for Conv3x3Dw {
+    fn name(&self) -> &'static str {
+        "conv3x3_dw"
+    }
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        conv_dw_op(&[(s1, l1)], l2, s2)
+    }
+}
+
+impl candle_core::CustomOp3 for Conv3x3Dw {
+    fn name(&self) -> &'static str {
+        "conv3x3_dw_cat"
+    }
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        conv_dw_op(&[(s1, l1), (s2, l2)], l3, s3)
     }
 }
 
 /// 3×3 convolution, stride 1, zero padding 1, no bias: `x [n, c, h, w]`, `w [co, c, 3, 3]`.
 pub fn conv3x3(x: &Tensor, weight: &Tensor) -> Result<Tensor> {
-    x.contiguous()?
-        .apply_op2(&weight.contiguous()?, Conv3x3(ConvPass::Forward))
+    x.contiguous()?.apply_op2(&weight.contiguous()?, Conv3x3)
+}
+
+/// `conv3x3(cat([a, b], 1), weight)` without building the concatenation.
+pub fn conv3x3_cat(a: &Tensor, b: &Tensor, weight: &Tensor) -> Result<Tensor> {
+    a.contiguous()?
+        .apply_op3(&b.contiguous()?, &weight.contiguous()?, Conv3x3)
 }
 
 /// A per-pixel matrix multiply `A [rows, c] × x_n [c, h·w]` per image plus a bias: the 1×1

@@ -131,13 +131,14 @@ impl FoldedUNet {
             .ok_or_else(|| candle_core::Error::Msg(format!("layer {name} is missing")))
     }
 
-    fn conv3x3_relu(&self, name: &str, x: &Tensor) -> Result<Tensor> {
+    /// conv 3×3 + bias + ReLU of `cat(xs, 1)` (one or two inputs).
+    fn conv3x3_relu(&self, name: &str, xs: &[&Tensor]) -> Result<Tensor> {
         let (w, b) = self.layer(name)?;
         let co = w.dim(0)?;
-        let y = if x.dtype() == DType::F32 {
-            fastconv::conv3x3(x, w)?
-        } else {
-            x.conv2d(w, 1, 1, 1, 1)?
+        let y = match xs {
+            [a, b] if a.dtype() == DType::F32 => fastconv::conv3x3_cat(a, b, w)?,
+            [x] if x.dtype() == DType::F32 => fastconv::conv3x3(x, w)?,
+            _ => Tensor::cat(xs, 1)?.conv2d(w, 1, 1, 1, 1)?,
         };
         y.broadcast_add(&b.reshape((1, co, 1, 1))?)?.relu()
     }
@@ -149,13 +150,13 @@ impl FoldedUNet {
         let mut skips = vec![];
         let mut h = x.clone();
         for i in 0..self.config.depth {
-            h = self.conv3x3_relu(&format!("enc{i}.conv1"), &h)?;
-            h = self.conv3x3_relu(&format!("enc{i}.conv2"), &h)?;
+            h = self.conv3x3_relu(&format!("enc{i}.conv1"), &[&h])?;
+            h = self.conv3x3_relu(&format!("enc{i}.conv2"), &[&h])?;
             skips.push(h.clone());
             h = max_pool2x2(&h)?;
         }
-        h = self.conv3x3_relu("mid.conv1", &h)?;
-        h = self.conv3x3_relu("mid.conv2", &h)?;
+        h = self.conv3x3_relu("mid.conv1", &[&h])?;
+        h = self.conv3x3_relu("mid.conv2", &[&h])?;
         for i in (0..self.config.depth).rev() {
             let (w, b) = self.layer(&format!("dec{i}.up"))?;
             let up = if fast {
@@ -165,8 +166,7 @@ impl FoldedUNet {
                 h.conv_transpose2d(w, 0, 0, 2, 1)?
                     .broadcast_add(&b.reshape((1, co, 1, 1))?)?
             };
-            let cat = Tensor::cat(&[&up, &skips[i]], 1)?;
-            h = self.conv3x3_relu(&format!("dec{i}.conv"), &cat)?;
+            h = self.conv3x3_relu(&format!("dec{i}.conv"), &[&up, &skips[i]])?;
         }
         let (w, b) = self.layer("head")?;
         if fast {

@@ -168,32 +168,42 @@ impl ConvBn {
     fn forward_t(&self, x: &Tensor, train: bool, k: Kernels) -> Result<Tensor> {
         match k {
             Kernels::Candle => self.bn.forward_t(&self.conv.forward(x)?, train)?.relu(),
-            Kernels::Fast => {
-                let y = fastconv::conv3x3(x, self.conv.weight())?;
-                let (gamma, beta) = self.bn.weight_and_bias().expect("affine batch norm");
-                let (rm, rv) = (self.bn.running_mean(), self.bn.running_var());
-                if train {
-                    let (out, mean, var) = fastconv::bn_relu_train(&y, gamma, beta, BN_EPS)?;
-                    // running statistics as candle / PyTorch: momentum 0.1, unbiased variance
-                    let m = (y.elem_count() / mean.len()) as f64;
-                    let dev = y.device();
-                    let mean = Tensor::new(mean, dev)?.to_dtype(rm.dtype())?;
-                    let var = Tensor::new(var, dev)?.to_dtype(rv.dtype())?;
-                    let nm = ((rm * (1.0 - BN_MOMENTUM))? + (mean * BN_MOMENTUM)?)?;
-                    let nv =
-                        ((rv * (1.0 - BN_MOMENTUM))? + (var * (BN_MOMENTUM * m / (m - 1.0)))?)?;
-                    candle_core::Var::from_tensor(rm)?.set(&nm)?;
-                    candle_core::Var::from_tensor(rv)?.set(&nv)?;
-                    Ok(out)
-                } else {
-                    let scale = (gamma / (rv + BN_EPS)?.sqrt()?)?;
-                    let shift = (beta - (rm * &scale)?)?;
-                    let c = scale.dim(0)?;
-                    y.broadcast_mul(&scale.reshape((1, c, 1, 1))?)?
-                        .broadcast_add(&shift.reshape((1, c, 1, 1))?)?
-                        .relu()
-                }
-            }
+            Kernels::Fast => self.bn_relu(fastconv::conv3x3(x, self.conv.weight())?, train),
+        }
+    }
+
+    /// `forward_t(cat([a, b], 1))`; the fast kernels never build the concatenation.
+    fn forward_cat_t(&self, a: &Tensor, b: &Tensor, train: bool, k: Kernels) -> Result<Tensor> {
+        match k {
+            Kernels::Candle => self.forward_t(&Tensor::cat(&[a, b], 1)?, train, k),
+            Kernels::Fast => self.bn_relu(fastconv::conv3x3_cat(a, b, self.conv.weight())?, train),
+        }
+    }
+
+    /// Batch norm (batch statistics and a running-statistics update in training, running
+    /// statistics in evaluation) + ReLU with lightspeed's kernels.
+    fn bn_relu(&self, y: Tensor, train: bool) -> Result<Tensor> {
+        let (gamma, beta) = self.bn.weight_and_bias().expect("affine batch norm");
+        let (rm, rv) = (self.bn.running_mean(), self.bn.running_var());
+        if train {
+            let (out, mean, var) = fastconv::bn_relu_train(&y, gamma, beta, BN_EPS)?;
+            // running statistics as candle / PyTorch: momentum 0.1, unbiased variance
+            let m = (y.elem_count() / mean.len()) as f64;
+            let dev = y.device();
+            let mean = Tensor::new(mean, dev)?.to_dtype(rm.dtype())?;
+            let var = Tensor::new(var, dev)?.to_dtype(rv.dtype())?;
+            let nm = ((rm * (1.0 - BN_MOMENTUM))? + (mean * BN_MOMENTUM)?)?;
+            let nv = ((rv * (1.0 - BN_MOMENTUM))? + (var * (BN_MOMENTUM * m / (m - 1.0)))?)?;
+            candle_core::Var::from_tensor(rm)?.set(&nm)?;
+            candle_core::Var::from_tensor(rv)?.set(&nv)?;
+            Ok(out)
+        } else {
+            let scale = (gamma / (rv + BN_EPS)?.sqrt()?)?;
+            let shift = (beta - (rm * &scale)?)?;
+            let c = scale.dim(0)?;
+            y.broadcast_mul(&scale.reshape((1, c, 1, 1))?)?
+                .broadcast_add(&shift.reshape((1, c, 1, 1))?)?
+                .relu()
         }
     }
 }
@@ -333,8 +343,7 @@ impl UNet {
                 Kernels::Fast => fastconv::conv_transpose2x2(&h, d.up.weight(), d.up.bias())?,
                 Kernels::Candle => d.up.forward(&h)?,
             };
-            let cat = Tensor::cat(&[&up, &skips[i]], 1)?;
-            h = d.conv.forward_t(&cat, train, k)?;
+            h = d.conv.forward_cat_t(&up, &skips[i], train, k)?;
         }
         match k {
             Kernels::Fast => fastconv::conv1x1(&h, self.head.weight(), self.head.bias()),
