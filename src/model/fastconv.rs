@@ -102,122 +102,147 @@ unsafe fn gemm_into<T: Float>(
     }
 }
 
-/// Image rows per tile, so that a tile's im2col block (`c·9 × rows·w` values) stays near
-/// `TILE_VALUES` and lives in L2 (2 MiB per core here) while gemm reads it.
+/// Image rows per tile, so that a tile's block of shifted rows (`c·3 × (rows + 2)·w` values)
+/// stays near `TILE_VALUES` and lives in L2 (2 MiB per core here) while gemm reads it.
 const TILE_VALUES: usize = 64 * 1024;
 
 fn tile_rows(c: usize, h: usize, w: usize) -> usize {
-    (TILE_VALUES / (c * 9 * w)).clamp(1, h)
+    (TILE_VALUES / (c * 3 * w)).saturating_sub(2).clamp(1, h)
 }
 
-/// im2col of image rows `r0..r0 + rows` of one image `x [c, h, w]` (zero padding 1) into
-/// `cols [c·9, rows·w]`: row `c·9 + ky·3 + kx`, column `(y − r0)·w + x`.
-fn im2col_rows<T: Float>(x: &[T], g: Geom, r0: usize, rows: usize, cols: &mut [T]) {
-    let (h, w) = (g.h, g.w);
-    let (hw, px) = (h * w, rows * w);
+/// Rows `first..first + d.len() / w` of one channel plane `src [h, w]`, shifted left by
+/// `kx − 1` columns, into `d`; rows outside the image and the column shifted in from outside
+/// are zero (padding 1). One contiguous copy for the whole band, then the wrapped column is
+/// zeroed.
+fn shifted_band<T: Float>(src: &[T], (h, w): (usize, usize), first: isize, kx: usize, d: &mut [T]) {
     let zero = T::default();
-    for (row, dst) in cols.chunks_exact_mut(px).enumerate().take(g.c * 9) {
-        let (c, tap) = (row / 9, row % 9);
-        let (ky, kx) = (tap / 3, tap % 3);
-        let src = &x[c * hw..(c + 1) * hw];
-        // output rows whose source row r0 + y + ky − 1 lies inside the image
-        let y0 = (1 - ky as isize - r0 as isize).max(0) as usize;
-        let y1 = ((h + 1) as isize - ky as isize - r0 as isize).clamp(0, rows as isize) as usize;
-        dst[..y0 * w].fill(zero);
-        dst[y1 * w..].fill(zero);
-        if y1 <= y0 {
-            continue;
-        }
-        // one contiguous copy for the whole band, shifted by kx − 1; the element that would
-        // come from outside the image and the wrapped border column are zeroed after
-        let d = &mut dst[y0 * w..y1 * w];
-        let len = d.len() as isize;
-        let start = ((r0 + y0 + ky - 1) * w) as isize + kx as isize - 1;
-        let (lo, hi) = (start.max(0), (start + len).min(hw as isize));
-        let off = (lo - start) as usize;
-        d[off..off + (hi - lo) as usize].copy_from_slice(&src[lo as usize..hi as usize]);
-        if off > 0 {
-            d[0] = zero;
-        }
-        if (hi - start) < len {
-            d[len as usize - 1] = zero;
-        }
-        match kx {
-            0 => d.iter_mut().step_by(w).for_each(|v| *v = zero),
-            2 => d.iter_mut().skip(w - 1).step_by(w).for_each(|v| *v = zero),
-            _ => {}
-        }
+    let rows = (d.len() / w) as isize;
+    let y0 = (-first).clamp(0, rows) as usize;
+    let y1 = (h as isize - first).clamp(0, rows) as usize;
+    d[..y0 * w].fill(zero);
+    d[y1 * w..].fill(zero);
+    if y1 <= y0 {
+        return;
+    }
+    let d = &mut d[y0 * w..y1 * w];
+    let len = d.len() as isize;
+    let start = (first + y0 as isize) * w as isize + kx as isize - 1;
+    let (lo, hi) = (start.max(0), (start + len).min((h * w) as isize));
+    let off = (lo - start) as usize;
+    d[off..off + (hi - lo) as usize].copy_from_slice(&src[lo as usize..hi as usize]);
+    if off > 0 {
+        d[0] = zero;
+    }
+    if hi - start < len {
+        d[len as usize - 1] = zero;
+    }
+    match kx {
+        0 => d.iter_mut().step_by(w).for_each(|v| *v = zero),
+        2 => d.iter_mut().skip(w - 1).step_by(w).for_each(|v| *v = zero),
+        _ => {}
     }
 }
 
-/// 3×3 convolution, padding 1, of `x [n, c, h, w]` with `wm [co, c·9]` into `[n, co, h, w]`.
+/// The tile buffer of a convolution: for image rows `r0..r0 + rows`, row `ci·3 + kx` holds
+/// image rows `r0 − 1 .. r0 + rows + 1` of input channel `ci` shifted by `kx − 1` (stride
+/// `stride` between buffer rows). The vertical taps need no copy of their own: tap `ky` is the
+/// view starting `ky·w` further on, so this is 3 copies of the input where im2col makes 9.
+/// The input comes in channel blocks (`(data [n, c_i, h, w], c_i)`, concatenated along
+/// channels), so a convolution of a concatenation never materialises it.
+#[allow(clippy::too_many_arguments)]
+fn shifted_rows<T: Float>(
+    parts: &[(&[T], usize)],
+    n: usize,
+    g: Geom,
+    r0: usize,
+    rows: usize,
+    stride: usize,
+    buf: &mut [T],
+) {
+    let hw = g.h * g.w;
+    let len = (rows + 2) * g.w;
+    let mut ci = 0;
+    for &(x, c) in parts {
+        for i in 0..c {
+            let src = &x[(n * c + i) * hw..(n * c + i + 1) * hw];
+            for kx in 0..3 {
+                let row = (ci + i) * 3 + kx;
+                let d = &mut buf[row * stride..row * stride + len];
+                shifted_band(src, (g.h, g.w), r0 as isize - 1, kx, d);
+            }
+        }
+        ci += c;
+    }
+}
+
+/// `[co, c, 3, 3]` → `[3 (ky), co, c·3]` (column `ci·3 + kx`): one matrix per vertical tap.
+fn weights_by_ky<T: Float>(w: &[T], co: usize, c: usize) -> Vec<T> {
+    let mut out = vec![T::default(); w.len()];
+    for o in 0..co {
+        for i in 0..c {
+            for ky in 0..3 {
+                for kx in 0..3 {
+                    out[(ky * co + o) * c * 3 + i * 3 + kx] = w[((o * c + i) * 3 + ky) * 3 + kx];
+                }
+            }
+        }
+    }
+    out
+}
+
+/// Tiles of a convolution over `g`: (rows per tile, tiles per image, buffer row stride).
+fn tiling(g: Geom) -> (usize, usize, usize) {
+    let tr = tile_rows(g.c, g.h, g.w);
+    (tr, g.h.div_ceil(tr), (tr + 2) * g.w)
+}
+
+/// 3×3 convolution, padding 1, of `x [n, c, h, w]` (given in channel blocks) with `wm [co, c,
+/// 3, 3]` into `[n, co, h, w]`.
 ///
-/// One gemm per (image, tile of rows): `wm × im2col(tile)` written straight into the NCHW
-/// output (row stride `h·w`), so there is no batch-sized im2col buffer and no transpose
-/// afterwards. On a 32×16×64×64 batch, 16 → 16 channels (`cargo run --release --example
-/// op_time`): the whole-batch im2col + candle matmul + transpose this replaced took 35 ms
-/// forward and 156 ms forward + backward (col2im for the input gradient); this kernel 6–8 ms
-/// and 37–43 ms.
+/// Per (image, band of rows): the band's [`shifted_rows`] buffer, then three gemms (one per
+/// vertical tap, `k = 3c`) accumulating straight into the NCHW output (row stride `h·w`):
+/// no batch-sized buffer and no transpose afterwards. On a 32×16×64×64 batch, 16 → 16
+/// channels (`cargo run --release --example op_time`): the whole-batch im2col + candle matmul
+/// + transpose this replaced took 35 ms forward and 156 ms forward + backward (col2im for the
+/// input gradient); per-band im2col (9 shifted copies, one gemm with `k = 9c`) 6–8 and 37–43
+/// ms; this kernel: see the README's table.
 fn conv3x3_fwd<T: Float>(parts: &[(&[T], usize)], wm: &[T], g: Geom, co: usize) -> Vec<T> {
     use rayon::prelude::*;
     let hw = g.h * g.w;
-    let k = g.c * 9;
-    let tr = tile_rows(g.c, g.h, g.w);
-    let tiles = g.h.div_ceil(tr);
+    let k = g.c * 3;
+    let (tr, tiles, stride) = tiling(g);
+    let wk = weights_by_ky(wm, co, g.c);
     let mut out = vec![T::default(); g.n * co * hw];
     let dst = SendPtr(out.as_mut_ptr());
     (0..g.n * tiles).into_par_iter().for_each_init(
-        || vec![T::default(); k * tr * g.w],
-        |cols, job| {
+        || vec![T::default(); k * stride],
+        |buf, job| {
             let (n, t) = (job / tiles, job % tiles);
             let r0 = t * tr;
             let rows = tr.min(g.h - r0);
             let px = rows * g.w;
-            im2col_parts(parts, n, g, r0, rows, cols);
+            shifted_rows(parts, n, g, r0, rows, stride, buf);
             let d = dst;
-            // SAFETY: job (n, t) writes rows r0..r0+rows of image n, in every output channel:
-            // disjoint from every other job; all extents lie inside `out`, `wm` and `cols`.
-            unsafe {
-                gemm_into(
-                    (co, px, k),
-                    (d.0.add(n * co * hw + r0 * g.w), hw, 1),
-                    false,
-                    (wm.as_ptr(), k, 1),
-                    (cols.as_ptr(), px, 1),
-                );
+            for ky in 0..3 {
+                // SAFETY: job (n, t) writes rows r0..r0+rows of image n, in every output
+                // channel: disjoint from every other job. Tap ky reads buffer columns
+                // ky·w .. ky·w + px < (rows + 2)·w ≤ stride of every buffer row.
+                unsafe {
+                    gemm_into(
+                        (co, px, k),
+                        (d.0.add(n * co * hw + r0 * g.w), hw, 1),
+                        ky > 0,
+                        (wk[ky * co * k..].as_ptr(), k, 1),
+                        (buf[ky * g.w..].as_ptr(), stride, 1),
+                    );
+                }
             }
         },
     );
     out
 }
 
-/// im2col of rows `r0..r0 + rows` of image `n` of an input given in channel blocks
-/// (`(data [n, c_i, h, w], c_i)`, concatenated along channels), so that a convolution of a
-/// concatenation never materialises it. `g.c` is the total channel count.
-fn im2col_parts<T: Float>(
-    parts: &[(&[T], usize)],
-    n: usize,
-    g: Geom,
-    r0: usize,
-    rows: usize,
-    cols: &mut [T],
-) {
-    let (hw, px) = (g.h * g.w, rows * g.w);
-    let mut off = 0;
-    for &(x, c) in parts {
-        let gi = Geom { c, ..g };
-        im2col_rows(
-            &x[n * c * hw..(n + 1) * c * hw],
-            gi,
-            r0,
-            rows,
-            &mut cols[off * 9 * px..],
-        );
-        off += c;
-    }
-}
-
-/// The weights of the adjoint convolution: `[co, c, 3, 3]` → `[c, co·9]` with the kernel
+/// The weights of the adjoint convolution: `[co, c, 3, 3]` → `[c, co, 3, 3]` with the kernel
 /// turned by 180°, so that the input gradient of a 3×3 padding-1 convolution is
 /// `conv3x3_fwd(dy, flip(w))`.
 fn flip_weights<T: Float>(w: &[T], co: usize, c: usize) -> Vec<T> {
@@ -232,37 +257,44 @@ fn flip_weights<T: Float>(w: &[T], co: usize, c: usize) -> Vec<T> {
     out
 }
 
-/// Weight gradient of the 3×3 convolution: `dW [co, c·9] = Σ_images dy [co, hw] ×
-/// im2col(x)ᵀ`, tile by tile as in [`conv3x3_fwd`], each rayon task accumulating its own
-/// `dW`; the partial sums are added at the end.
+/// Weight gradient of the 3×3 convolution: per vertical tap `ky`, `dW_ky [co, c·3] +=
+/// dy_tile [co, px] × (tap ky's view of the tile buffer)ᵀ`, tile by tile as in
+/// [`conv3x3_fwd`], each rayon task accumulating its own sums; the partial sums are added at
+/// the end and put back in `[co, c, 3, 3]` order.
 fn conv3x3_dw<T: Float>(parts: &[(&[T], usize)], dy: &[T], g: Geom, co: usize) -> Vec<T> {
     use rayon::prelude::*;
     let hw = g.h * g.w;
-    let k = g.c * 9;
-    let tr = tile_rows(g.c, g.h, g.w);
-    let tiles = g.h.div_ceil(tr);
-    (0..g.n * tiles)
+    let k = g.c * 3;
+    let (tr, tiles, stride) = tiling(g);
+    let dwk = (0..g.n * tiles)
         .into_par_iter()
         .fold(
-            || (vec![T::default(); co * k], vec![T::default(); k * tr * g.w]),
-            |(mut dw, mut cols), job| {
+            || {
+                (
+                    vec![T::default(); 3 * co * k],
+                    vec![T::default(); k * stride],
+                )
+            },
+            |(mut dw, mut buf), job| {
                 let (n, t) = (job / tiles, job % tiles);
                 let r0 = t * tr;
                 let rows = tr.min(g.h - r0);
                 let px = rows * g.w;
-                im2col_parts(parts, n, g, r0, rows, &mut cols);
-                // SAFETY: dw is this task's own [co, k]; dy's tile is co rows of px values
-                // with row stride hw; cols is [k, px], read transposed.
-                unsafe {
-                    gemm_into(
-                        (co, k, px),
-                        (dw.as_mut_ptr(), k, 1),
-                        true,
-                        (dy[n * co * hw + r0 * g.w..].as_ptr(), hw, 1),
-                        (cols.as_ptr(), 1, px),
-                    );
+                shifted_rows(parts, n, g, r0, rows, stride, &mut buf);
+                for ky in 0..3 {
+                    // SAFETY: dw is this task's own [3, co, k]; dy's tile is co rows of px
+                    // values with row stride hw; the buffer view is [k, px], read transposed.
+                    unsafe {
+                        gemm_into(
+                            (co, k, px),
+                            (dw[ky * co * k..].as_mut_ptr(), k, 1),
+                            true,
+                            (dy[n * co * hw + r0 * g.w..].as_ptr(), hw, 1),
+                            (buf[ky * g.w..].as_ptr(), 1, stride),
+                        );
+                    }
                 }
-                (dw, cols)
+                (dw, buf)
             },
         )
         .map(|(dw, _)| dw)
@@ -270,7 +302,18 @@ fn conv3x3_dw<T: Float>(parts: &[(&[T], usize)], dy: &[T], g: Geom, co: usize) -
             a.iter_mut().zip(&b).for_each(|(x, y)| *x += *y);
             a
         })
-        .unwrap_or_else(|| vec![T::default(); co * k])
+        .unwrap_or_else(|| vec![T::default(); 3 * co * k]);
+    let mut out = vec![T::default(); co * g.c * 9];
+    for o in 0..co {
+        for i in 0..g.c {
+            for ky in 0..3 {
+                for kx in 0..3 {
+                    out[((o * g.c + i) * 3 + ky) * 3 + kx] = dwk[(ky * co + o) * k + i * 3 + kx];
+                }
+            }
+        }
+    }
+    out
 }
 
 fn contiguous<'a, T>(v: &'a [T], l: &Layout) -> Result<&'a [T]> {
