@@ -201,11 +201,11 @@ fn tiling(g: Geom) -> (usize, usize, usize) {
 ///
 /// Per (image, band of rows): the band's [`shifted_rows`] buffer, then three gemms (one per
 /// vertical tap, `k = 3c`) accumulating straight into the NCHW output (row stride `h·w`):
-/// no batch-sized buffer and no transpose afterwards. On a 32×16×64×64 batch, 16 → 16
-/// channels (`cargo run --release --example op_time`): the whole-batch im2col + candle matmul
-/// + transpose this replaced took 35 ms forward and 156 ms forward + backward (col2im for the
-/// input gradient); per-band im2col (9 shifted copies, one gemm with `k = 9c`) 6–8 and 37–43
-/// ms; this kernel: see the README's table.
+/// no batch-sized buffer and no transpose afterwards. Forward, and forward + backward, on a
+/// 32×16×64×64 batch, 16 → 16 channels (`cargo run --release --example op_time`): the
+/// whole-batch im2col, candle matmul and transpose this replaced, 35 and 156 ms (col2im for
+/// the input gradient); per-band im2col (9 shifted copies, one gemm with `k = 9c`), 6–8 and
+/// 37–43 ms; this kernel, 5.6 and 27 ms.
 fn conv3x3_fwd<T: Float>(parts: &[(&[T], usize)], wm: &[T], g: Geom, co: usize) -> Vec<T> {
     use rayon::prelude::*;
     let hw = g.h * g.w;
@@ -878,9 +878,10 @@ pub type BatchStats = Arc<Mutex<Option<(Vec<f64>, Vec<f64>)>>>;
 
 use std::sync::{Arc, Mutex};
 
-/// Per-channel mean and biased variance of a contiguous `[n, c, hw]` buffer: two passes
-/// (mean, then centred squares), each summed in `T` within an `hw` plane — loops the compiler
-/// vectorises — and in f64 across planes.
+/// Per-channel mean and biased variance of a contiguous `[n, c, hw]` buffer in one pass:
+/// sums of `v − K` and `(v − K)²` with `K` the channel's first value (so the variance does not
+/// cancel catastrophically when the mean is large against the spread), in `T` within an `hw`
+/// plane — loops the compiler vectorises — and in f64 across planes.
 fn channel_stats<T: Float>(x: &[T], n: usize, c: usize, hw: usize) -> (Vec<f64>, Vec<f64>) {
     use rayon::prelude::*;
     let m = (n * hw) as f64;
@@ -888,20 +889,21 @@ fn channel_stats<T: Float>(x: &[T], n: usize, c: usize, hw: usize) -> (Vec<f64>,
     (0..c)
         .into_par_iter()
         .map(|ch| {
-            let s: f64 = (0..n)
-                .map(|i| plane(i, ch).iter().fold(T::default(), |a, &v| a + v).into())
-                .sum();
-            let mean = s / m;
-            let mt = T::from_f64(mean);
-            let s2: f64 = (0..n)
-                .map(|i| {
-                    let p = plane(i, ch);
-                    p.iter()
-                        .fold(T::default(), |a, &v| a + (v - mt) * (v - mt))
-                        .into()
-                })
-                .sum();
-            (mean, s2 / m)
+            let k = plane(0, ch)[0];
+            let (mut s, mut s2) = (0.0f64, 0.0f64);
+            for i in 0..n {
+                let (a, b) =
+                    plane(i, ch)
+                        .iter()
+                        .fold((T::default(), T::default()), |(a, b), &v| {
+                            let d = v - k;
+                            (a + d, b + d * d)
+                        });
+                s += a.into();
+                s2 += b.into();
+            }
+            let (ms, ms2) = (s / m, s2 / m);
+            (k.into() + ms, (ms2 - ms * ms).max(0.0))
         })
         .unzip()
 }
@@ -994,11 +996,19 @@ impl candle_core::CustomOp3 for BnRelu {
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let (n, c, h, w) = x.dims4()?;
         let gam: Vec<f64> = gamma.to_dtype(candle_core::DType::F64)?.to_vec1()?;
+        let (mean, var) = self
+            .stats
+            .lock()
+            .expect("stats lock")
+            .clone()
+            .expect("forward ran");
         let flat = x.contiguous()?.apply_op3_no_bwd(
             &res.contiguous()?,
             &grad.contiguous()?,
             &BnReluBwd {
                 gamma: gam,
+                mean,
+                var,
                 eps: self.eps,
             },
         )?;
@@ -1014,17 +1024,19 @@ impl candle_core::CustomOp3 for BnRelu {
 /// Backward of [`BnRelu`]: inputs (x, y, dy); output `[dx (n·c·h·w), dgamma (c), dbeta (c)]`.
 struct BnReluBwd {
     gamma: Vec<f64>,
+    /// The forward's batch statistics (not recomputed: one pass fewer over `x`).
+    mean: Vec<f64>,
+    var: Vec<f64>,
     eps: f64,
 }
 
 fn bn_relu_bwd<T: Float>(
     (x, y, dy): (&[T], &[T], &[T]),
-    gamma: &[f64],
+    op: &BnReluBwd,
     (n, c, hw): (usize, usize, usize),
-    eps: f64,
 ) -> Vec<T> {
     use rayon::prelude::*;
-    let (mean, var) = channel_stats(x, n, c, hw);
+    let (gamma, mean, var, eps) = (&op.gamma, &op.mean, &op.var, op.eps);
     let m = (n * hw) as f64;
     let inv: Vec<f64> = var.iter().map(|v| 1.0 / (v + eps).sqrt()).collect();
     // per channel: dbeta = Σ g, dgamma = Σ g·x̂, with g = dy·[y > 0]; sums in T within a
@@ -1095,17 +1107,15 @@ impl candle_core::CustomOp3 for BnReluBwd {
             (CpuStorage::F32(x), CpuStorage::F32(y), CpuStorage::F32(d)) => {
                 CpuStorage::F32(bn_relu_bwd(
                     (contiguous(x, l1)?, contiguous(y, l2)?, contiguous(d, l3)?),
-                    &self.gamma,
+                    self,
                     (n, c, h * w),
-                    self.eps,
                 ))
             }
             (CpuStorage::F64(x), CpuStorage::F64(y), CpuStorage::F64(d)) => {
                 CpuStorage::F64(bn_relu_bwd(
                     (contiguous(x, l1)?, contiguous(y, l2)?, contiguous(d, l3)?),
-                    &self.gamma,
+                    self,
                     (n, c, h * w),
-                    self.eps,
                 ))
             }
             _ => candle_core::bail!("bn_relu_train_bwd: f32 or f64 only"),
@@ -1134,7 +1144,7 @@ pub fn bn_relu_train(
     let (mean, var) = stats
         .lock()
         .expect("stats lock")
-        .take()
+        .clone()
         .expect("forward ran");
     Ok((y, mean, var))
 }
