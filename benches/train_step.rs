@@ -3,7 +3,8 @@
 //! `cargo bench --bench train_step` (or a filter, e.g. `-- width16`).
 //!
 //! Criterion reports time per step; images/s = batch / time. Width 64 with candle's built-in
-//! ops takes ~20 s a step, so its group runs 10 samples only.
+//! ops takes ~12–20 s a step, so its group runs 10 samples only. The README's side-by-side
+//! table (with PyTorch) comes from `python_check/train_side_by_side.sh`.
 
 use candle_core::{DType, Device, Tensor};
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};

@@ -12,6 +12,8 @@ libraries, so it is not in python_check/requirements.txt and CI never installs i
 
     python3 -m venv /tmp/torchvenv && /tmp/torchvenv/bin/pip install torch numpy
     /tmp/torchvenv/bin/python python_check/torch_train_bench.py --widths 16,32,64
+
+python_check/train_side_by_side.sh runs it interleaved with lightspeed's examples/step_time.
 """
 
 import argparse
