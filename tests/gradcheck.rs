@@ -222,33 +222,7 @@ fn fast_conv3x3_gradcheck_and_matches_candle() {
     assert!(check(&x, &|x| wsum(&fastconv::conv3x3(x, &wt)?, 32)) < TOL);
     assert!(check(&w, &|w| wsum(&fastconv::conv3x3(&xt, w)?, 32)) < TOL);
     // f32, a realistic size: forward and both gradients against candle's conv2d
-    let x32 = Var::from_tensor(
-        &rand_tensor(&[4, 12, 16, 16], 33, -1.0, 1.0)
-            .to_dtype(DType::F32)
-            .unwrap(),
-    )
-    .unwrap();
-    let w32 = Var::from_tensor(
-        &rand_tensor(&[8, 12, 3, 3], 34, -0.3, 0.3)
-            .to_dtype(DType::F32)
-            .unwrap(),
-    )
-    .unwrap();
-    let r = rand_tensor(&[4, 8, 16, 16], 35, -1.0, 1.0)
-        .to_dtype(DType::F32)
-        .unwrap();
-    let ours = fastconv::conv3x3(x32.as_tensor(), w32.as_tensor()).unwrap();
-    let theirs = x32.as_tensor().conv2d(w32.as_tensor(), 1, 1, 1, 1).unwrap();
-    assert!(max_rel(&ours, &theirs) < 1e-4);
-    let g1 = (ours * &r).unwrap().sum_all().unwrap().backward().unwrap();
-    let g2 = (theirs * &r)
-        .unwrap()
-        .sum_all()
-        .unwrap()
-        .backward()
-        .unwrap();
-    assert!(max_rel(g1.get(&x32).unwrap(), g2.get(&x32).unwrap()) < 1e-4);
-    assert!(max_rel(g1.get(&w32).unwrap(), g2.get(&w32).unwrap()) < 1e-4);
+    conv3x3_vs_candle([4, 12, 16, 16], 8, 33);
 }
 
 #[test]

@@ -45,15 +45,29 @@ trait Float:
     + 'static
 {
     fn from_f64(v: f64) -> Self;
+    /// The storage's values when they are of this type.
+    fn slice(s: &CpuStorage) -> Option<&[Self]>;
 }
 impl Float for f32 {
     fn from_f64(v: f64) -> Self {
         v as f32
     }
+    fn slice(s: &CpuStorage) -> Option<&[Self]> {
+        match s {
+            CpuStorage::F32(v) => Some(v),
+            _ => None,
+        }
+    }
 }
 impl Float for f64 {
     fn from_f64(v: f64) -> Self {
         v
+    }
+    fn slice(s: &CpuStorage) -> Option<&[Self]> {
+        match s {
+            CpuStorage::F64(v) => Some(v),
+            _ => None,
+        }
     }
 }
 
@@ -354,32 +368,34 @@ fn conv_geom(parts: &[&Layout]) -> Result<Geom> {
     Ok(Geom { n, c, h, w })
 }
 
-/// The part list of [`conv3x3_fwd`] from candle storages: all f32 or all f64.
+/// The part list of [`conv3x3_fwd`] from candle storages, all of element type `T`.
+fn collect_parts<'a, T: Float>(
+    name: &str,
+    inputs: &[(&'a CpuStorage, &'a Layout)],
+) -> Result<Vec<(&'a [T], usize)>> {
+    let mut parts = vec![];
+    for (s, l) in inputs {
+        match T::slice(s) {
+            Some(x) => parts.push((contiguous(x, l)?, l.shape().dims4()?.1)),
+            None => candle_core::bail!("{name}: inputs must all have one float type"),
+        }
+    }
+    Ok(parts)
+}
+
+/// Run `$body` on the inputs' slices (`$parts`, all but the last storage) and the last
+/// storage's slice (`$last`), in f32 or f64.
 macro_rules! dispatch {
     ($name:expr, [$(($s:expr, $l:expr)),+], |$parts:ident, $last:ident| $body:expr) => {{
         let all: Vec<(&CpuStorage, &Layout)> = vec![$(($s, $l)),+];
         let (inputs, last) = all.split_at(all.len() - 1);
         match last[0].0 {
             CpuStorage::F32(v) => {
-                let $last = contiguous(v, last[0].1)?;
-                let mut $parts = vec![];
-                for (s, l) in inputs {
-                    match s {
-                        CpuStorage::F32(x) => $parts.push((contiguous(x, l)?, l.shape().dims4()?.1)),
-                        _ => candle_core::bail!("{}: inputs must all be f32", $name),
-                    }
-                }
+                let ($parts, $last) = (collect_parts::<f32>($name, inputs)?, contiguous(v, last[0].1)?);
                 CpuStorage::F32($body)
             }
             CpuStorage::F64(v) => {
-                let $last = contiguous(v, last[0].1)?;
-                let mut $parts = vec![];
-                for (s, l) in inputs {
-                    match s {
-                        CpuStorage::F64(x) => $parts.push((contiguous(x, l)?, l.shape().dims4()?.1)),
-                        _ => candle_core::bail!("{}: inputs must all be f64", $name),
-                    }
-                }
+                let ($parts, $last) = (collect_parts::<f64>($name, inputs)?, contiguous(v, last[0].1)?);
                 CpuStorage::F64($body)
             }
             _ => candle_core::bail!("{}: f32 or f64 only", $name),
