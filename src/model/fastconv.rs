@@ -368,38 +368,52 @@ fn conv_geom(parts: &[&Layout]) -> Result<Geom> {
     Ok(Geom { n, c, h, w })
 }
 
-/// The part list of [`conv3x3_fwd`] from candle storages, all of element type `T`.
-fn collect_parts<'a, T: Float>(
+/// The contiguous slices of storages that all hold `T`.
+fn float_slices<'a, T: Float>(
     name: &str,
-    inputs: &[(&'a CpuStorage, &'a Layout)],
-) -> Result<Vec<(&'a [T], usize)>> {
-    let mut parts = vec![];
-    for (s, l) in inputs {
-        match T::slice(s) {
-            Some(x) => parts.push((contiguous(x, l)?, l.shape().dims4()?.1)),
+    all: &[(&'a CpuStorage, &'a Layout)],
+) -> Result<Vec<&'a [T]>> {
+    all.iter()
+        .map(|(s, l)| match T::slice(s) {
+            Some(v) => contiguous(v, l),
             None => candle_core::bail!("{name}: inputs must all have one float type"),
-        }
-    }
-    Ok(parts)
+        })
+        .collect()
 }
 
-/// Run `$body` on the inputs' slices (`$parts`, all but the last storage) and the last
-/// storage's slice (`$last`), in f32 or f64.
-macro_rules! dispatch {
-    ($name:expr, [$(($s:expr, $l:expr)),+], |$parts:ident, $last:ident| $body:expr) => {{
+/// Run `$body` on the slices `$v` of every storage (all f32 or all f64) and wrap its `Vec`
+/// in a storage of the same type: the one place the ops below dispatch on the element type.
+macro_rules! float_op {
+    ($name:expr, [$(($s:expr, $l:expr)),+], |$v:ident| $body:expr) => {{
         let all: Vec<(&CpuStorage, &Layout)> = vec![$(($s, $l)),+];
-        let (inputs, last) = all.split_at(all.len() - 1);
-        match last[0].0 {
-            CpuStorage::F32(v) => {
-                let ($parts, $last) = (collect_parts::<f32>($name, inputs)?, contiguous(v, last[0].1)?);
+        match all[0].0 {
+            CpuStorage::F32(_) => {
+                let $v = float_slices::<f32>($name, &all)?;
                 CpuStorage::F32($body)
             }
-            CpuStorage::F64(v) => {
-                let ($parts, $last) = (collect_parts::<f64>($name, inputs)?, contiguous(v, last[0].1)?);
+            CpuStorage::F64(_) => {
+                let $v = float_slices::<f64>($name, &all)?;
                 CpuStorage::F64($body)
             }
             _ => candle_core::bail!("{}: f32 or f64 only", $name),
         }
+    }};
+}
+
+/// [`float_op`] for the convolutions: `$parts` are the input slices with their channel counts
+/// (all storages but the last), `$last` the last storage's slice.
+macro_rules! dispatch {
+    ($name:expr, [$(($s:expr, $l:expr)),+], |$parts:ident, $last:ident| $body:expr) => {{
+        let layouts: Vec<&Layout> = vec![$($l),+];
+        float_op!($name, [$(($s, $l)),+], |v| {
+            let (inputs, last) = v.split_at(v.len() - 1);
+            let $last = last[0];
+            let mut $parts = vec![];
+            for (x, l) in inputs.iter().zip(&layouts) {
+                $parts.push((*x, l.shape().dims4()?.1));
+            }
+            $body
+        })
     }};
 }
 
@@ -787,27 +801,9 @@ impl candle_core::CustomOp3 for Pointwise {
         let d = self.dims(l1, l2)?;
         let k = if self.up { 2 } else { 1 };
         let shape = Shape::from((d.n, d.co, d.hw / d.w * k, d.w * k));
-        let out = match (s1, s2, s3) {
-            (CpuStorage::F32(x), CpuStorage::F32(w), CpuStorage::F32(b)) => {
-                CpuStorage::F32(pointwise_fwd(
-                    *self,
-                    contiguous(x, l1)?,
-                    contiguous(w, l2)?,
-                    contiguous(b, l3)?,
-                    &d,
-                ))
-            }
-            (CpuStorage::F64(x), CpuStorage::F64(w), CpuStorage::F64(b)) => {
-                CpuStorage::F64(pointwise_fwd(
-                    *self,
-                    contiguous(x, l1)?,
-                    contiguous(w, l2)?,
-                    contiguous(b, l3)?,
-                    &d,
-                ))
-            }
-            _ => candle_core::bail!("{}: f32 or f64 only, all alike", self.name()),
-        };
+        let out = float_op!(self.name(), [(s1, l1), (s2, l2), (s3, l3)], |v| {
+            pointwise_fwd(*self, v[0], v[1], v[2], &d)
+        });
         Ok((out, shape))
     }
     fn bwd(
@@ -843,27 +839,9 @@ impl candle_core::CustomOp3 for PointwiseBwd {
     ) -> Result<(CpuStorage, Shape)> {
         let d = self.0.dims(l1, l2)?;
         let len = l1.shape().elem_count() + l2.shape().elem_count() + d.co;
-        let out = match (s1, s2, s3) {
-            (CpuStorage::F32(x), CpuStorage::F32(w), CpuStorage::F32(g)) => {
-                CpuStorage::F32(pointwise_bwd(
-                    self.0,
-                    contiguous(x, l1)?,
-                    contiguous(w, l2)?,
-                    contiguous(g, l3)?,
-                    &d,
-                ))
-            }
-            (CpuStorage::F64(x), CpuStorage::F64(w), CpuStorage::F64(g)) => {
-                CpuStorage::F64(pointwise_bwd(
-                    self.0,
-                    contiguous(x, l1)?,
-                    contiguous(w, l2)?,
-                    contiguous(g, l3)?,
-                    &d,
-                ))
-            }
-            _ => candle_core::bail!("pointwise_bwd: f32 or f64 only, all alike"),
-        };
+        let out = float_op!("pointwise_bwd", [(s1, l1), (s2, l2), (s3, l3)], |v| {
+            pointwise_bwd(self.0, v[0], v[1], v[2], &d)
+        });
         Ok((out, Shape::from(len)))
     }
 }
@@ -1119,23 +1097,9 @@ impl candle_core::CustomOp3 for BnReluBwd {
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
         let (n, c, h, w) = l1.shape().dims4()?;
-        let out = match (s1, s2, s3) {
-            (CpuStorage::F32(x), CpuStorage::F32(y), CpuStorage::F32(d)) => {
-                CpuStorage::F32(bn_relu_bwd(
-                    (contiguous(x, l1)?, contiguous(y, l2)?, contiguous(d, l3)?),
-                    self,
-                    (n, c, h * w),
-                ))
-            }
-            (CpuStorage::F64(x), CpuStorage::F64(y), CpuStorage::F64(d)) => {
-                CpuStorage::F64(bn_relu_bwd(
-                    (contiguous(x, l1)?, contiguous(y, l2)?, contiguous(d, l3)?),
-                    self,
-                    (n, c, h * w),
-                ))
-            }
-            _ => candle_core::bail!("bn_relu_train_bwd: f32 or f64 only"),
-        };
+        let out = float_op!("bn_relu_train_bwd", [(s1, l1), (s2, l2), (s3, l3)], |v| {
+            bn_relu_bwd((v[0], v[1], v[2]), self, (n, c, h * w))
+        });
         Ok((out, Shape::from(n * c * h * w + 2 * c)))
     }
 }
@@ -1168,7 +1132,7 @@ pub fn bn_relu_train(
 /// 2×2 max-pool, stride 2, with PyTorch's gradient convention: the whole output gradient goes
 /// to the first maximum of each window. (candle 0.11's `max_pool2d` backward returns 1/4 of
 /// it; the reshape + max formulation used before spreads it over tied maxima and took 50 ms
-/// forward + backward on a 32×16×64×64 batch, this op 6–9 ms (`op_time`). Ties here are zeros
+/// forward + backward on a 32×16×64×64 batch, this op 6–10 ms (`op_time`). Ties here are zeros
 /// from the ReLU before the pool, whose gradient the ReLU masks anyway, so the parameter
 /// gradients are the same either way.)
 struct MaxPool2x2;
@@ -1247,11 +1211,8 @@ impl CustomOp1 for MaxPool2x2 {
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let (n, c, h, w) = pool_dims(l)?;
         let shape = Shape::from((n, c, h / 2, w / 2));
-        Ok(match s {
-            CpuStorage::F32(v) => (CpuStorage::F32(pool_fwd(contiguous(v, l)?, h, w)), shape),
-            CpuStorage::F64(v) => (CpuStorage::F64(pool_fwd(contiguous(v, l)?, h, w)), shape),
-            _ => candle_core::bail!("max_pool2x2: f32 or f64 only"),
-        })
+        let out = float_op!("max_pool2x2", [(s, l)], |v| pool_fwd(v[0], h, w));
+        Ok((out, shape))
     }
     fn bwd(&self, x: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
         Ok(Some(
@@ -1273,17 +1234,10 @@ impl candle_core::CustomOp2 for MaxPool2x2Bwd {
     ) -> Result<(CpuStorage, Shape)> {
         let (_, _, h, w) = pool_dims(l1)?;
         let shape = l1.shape().clone();
-        Ok(match (s1, s2) {
-            (CpuStorage::F32(x), CpuStorage::F32(g)) => {
-                let dx = pool_bwd(contiguous(x, l1)?, contiguous(g, l2)?, h, w);
-                (CpuStorage::F32(dx), shape)
-            }
-            (CpuStorage::F64(x), CpuStorage::F64(g)) => {
-                let dx = pool_bwd(contiguous(x, l1)?, contiguous(g, l2)?, h, w);
-                (CpuStorage::F64(dx), shape)
-            }
-            _ => candle_core::bail!("max_pool2x2_bwd: f32 or f64 only, both alike"),
-        })
+        let out = float_op!("max_pool2x2_bwd", [(s1, l1), (s2, l2)], |v| {
+            pool_bwd(v[0], v[1], h, w)
+        });
+        Ok((out, shape))
     }
 }
 
