@@ -38,8 +38,8 @@ fn train_step(c: &mut Criterion) {
                 BenchmarkId::new(format!("{k:?}"), format!("width{width}")),
                 |b| {
                     b.iter(|| {
-                        let l = loss::l1(&net.forward_t(&x, true).unwrap(), &t).unwrap();
-                        opt.backward_step(&l).unwrap();
+                        let l1 = loss::Objective::Phase1 { alpha: 1.0 };
+                        lightspeed::train::train_step(&net, &mut opt, &x, &t, l1).unwrap()
                     })
                 },
             );

@@ -5,17 +5,19 @@ use std::time::Instant;
 use candle_core::{DType, Device, Tensor, Var};
 use lightspeed::model::{self, fastconv, max_pool2x2, ModelConfig, Transform};
 
+/// Median and fastest of 9 calls after a warm-up one (the machine is shared: the fastest is
+/// the steadier figure).
 fn time(name: &str, f: &dyn Fn() -> candle_core::Result<Tensor>) {
     let _ = f().unwrap();
-    let t0 = Instant::now();
-    let n = 3;
-    for _ in 0..n {
-        let _ = f().unwrap();
-    }
-    println!(
-        "{name:<40} {:>8.1} ms",
-        t0.elapsed().as_secs_f64() * 1000.0 / n as f64
-    );
+    let mut ms: Vec<f64> = (0..9)
+        .map(|_| {
+            let t0 = Instant::now();
+            let _ = f().unwrap();
+            t0.elapsed().as_secs_f64() * 1000.0
+        })
+        .collect();
+    ms.sort_by(|a, b| a.total_cmp(b));
+    println!("{name:<40} {:>8.1} ms (fastest {:.1})", ms[4], ms[0]);
 }
 
 fn main() {

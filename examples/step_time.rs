@@ -28,6 +28,7 @@ fn main() -> anyhow::Result<()> {
     let dev = Device::Cpu;
     let x = Tensor::rand(0f32, 1f32, (batch, 12, 64, 64), &dev)?;
     let t = Tensor::rand(0f32, 1f32, (batch, 3, 64, 64), &dev)?;
+    let l1 = loss::Objective::Phase1 { alpha: 1.0 };
     let kernels = match which {
         "fast" => vec![Kernels::Fast],
         "candle" => vec![Kernels::Candle],
@@ -41,13 +42,15 @@ fn main() -> anyhow::Result<()> {
         let mut times = vec![];
         for _ in 0..steps + 1 {
             let t0 = Instant::now();
-            let l = loss::l1(&net.forward_t(&x, true)?, &t)?;
-            opt.backward_step(&l)?;
+            lightspeed::train::train_step(&net, &mut opt, &x, &t, l1)?;
             times.push(t0.elapsed().as_secs_f64());
         }
-        times.remove(0);
-        times.sort_by(|a, b| a.partial_cmp(b).unwrap());
-        let med = times[times.len() / 2];
+        let median = |mut v: Vec<f64>| {
+            v.remove(0);
+            v.sort_by(|a, b| a.partial_cmp(b).unwrap());
+            v[v.len() / 2]
+        };
+        let med = median(times);
         let flops = 3.0 * model::flops_per_pixel(&cfg) * (64 * 64 * batch) as f64;
         println!("{k:?}: width {width} batch {batch}: median step {med:.3} s, {:.1} img/s, {:.1} GFLOP/s (3x forward FLOPs)", batch as f64 / med, flops / med / 1e9);
     }

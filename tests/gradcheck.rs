@@ -389,3 +389,94 @@ fn fast_conv3x3_of_a_concatenation() {
         assert!(max_rel(g1.get(v).unwrap(), g2.get(v).unwrap()) < 1e-10);
     }
 }
+
+/// The hand-written backward of `model::tape` against candle's autograd over the same fast
+/// kernels: the same output, loss and gradient for every trainable parameter, at depths 1 and
+/// 2, for each training objective (HFEN's part runs through candle's autograd in both).
+#[test]
+fn tape_backward_matches_autograd() {
+    use lightspeed::train::adam::trainable_vars;
+    use lightspeed::train::loss::Objective;
+    for (depth, objective) in [
+        (1, Objective::Phase1 { alpha: 1.0 }),
+        (2, Objective::L2),
+        (2, Objective::Phase1 { alpha: 0.4 }),
+    ] {
+        let cfg = ModelConfig {
+            depth,
+            width: 4,
+            features: "rgb,albedo,roughness,normal".into(),
+            transform: Transform::Log1p,
+        };
+        let x = rand_tensor(&[3, 12, 16, 16], 46, 0.0, 1.0)
+            .to_dtype(DType::F32)
+            .unwrap();
+        let t = rand_tensor(&[3, 3, 16, 16], 47, 0.0, 1.0)
+            .to_dtype(DType::F32)
+            .unwrap();
+        let (net, vm) = model::build(&cfg, 6, DType::F32, &Device::Cpu).unwrap();
+        assert!(net.tape_supported(&x));
+        let y1 = net.forward_t(&x, true).unwrap();
+        let l1 = objective.loss(&y1, &t).unwrap();
+        let g1 = l1.backward().unwrap();
+        let (y2, tape) = net.forward_tape(&x).unwrap();
+        let (l2, dy) = objective.value_and_grad(&y2, &t).unwrap();
+        let g2 = net.backward_tape(tape, &dy).unwrap();
+        assert!(max_rel(&y1, &y2) < 1e-6, "{}", max_rel(&y1, &y2));
+        let l1 = loss::scalar(&l1).unwrap();
+        assert!((l1 - l2).abs() <= 1e-5 * l1.abs(), "loss {l1} vs {l2}");
+        let vars = trainable_vars(&vm);
+        assert_eq!(g2.len(), vars.len(), "one gradient per trainable parameter");
+        for (name, var) in &vars {
+            let want = g1.get(var).expect("autograd gradient");
+            let (_, got) = g2
+                .iter()
+                .find(|(p, _)| p.id() == var.as_tensor().id())
+                .unwrap_or_else(|| panic!("no tape gradient for {name}"));
+            let err = max_rel(want, got);
+            assert!(err < 1e-5, "depth {depth} {objective:?} {name}: {err}");
+        }
+    }
+}
+
+/// A tape step and an autograd step change the parameters and the batch-norm running
+/// statistics alike.
+#[test]
+fn tape_train_step_matches_autograd_step() {
+    use lightspeed::train::adam::{trainable_vars, Adam};
+    use lightspeed::train::{loss::Objective, train_step};
+    let cfg = ModelConfig {
+        depth: 1,
+        width: 4,
+        features: "rgb,albedo,roughness,normal".into(),
+        transform: Transform::Log1p,
+    };
+    let x = rand_tensor(&[4, 12, 8, 8], 48, 0.0, 1.0)
+        .to_dtype(DType::F32)
+        .unwrap();
+    let t = rand_tensor(&[4, 3, 8, 8], 49, 0.0, 1.0)
+        .to_dtype(DType::F32)
+        .unwrap();
+    let run = |tape: bool| {
+        let (mut net, vm) = model::build(&cfg, 7, DType::F32, &Device::Cpu).unwrap();
+        if !tape {
+            net.kernels = model::Kernels::Candle;
+        }
+        assert_eq!(net.tape_supported(&x), tape);
+        let mut opt = Adam::new(trainable_vars(&vm), 1e-2).unwrap();
+        for _ in 0..3 {
+            train_step(&net, &mut opt, &x, &t, Objective::L2).unwrap();
+        }
+        let data = vm.data().lock().unwrap();
+        let mut names: Vec<_> = data.keys().cloned().collect();
+        names.sort();
+        names
+            .into_iter()
+            .map(|k| (k.clone(), data[&k].as_tensor().clone()))
+            .collect::<Vec<_>>()
+    };
+    for ((name, a), (_, b)) in run(true).iter().zip(&run(false)) {
+        let err = max_rel(a, b);
+        assert!(err < 1e-3, "{name} after 3 steps: {err}");
+    }
+}

@@ -22,16 +22,16 @@ use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
 
 /// Shape of a `[n, c, h, w]` image batch.
 #[derive(Debug, Clone, Copy)]
-struct Geom {
-    n: usize,
-    c: usize,
-    h: usize,
-    w: usize,
+pub(crate) struct Geom {
+    pub n: usize,
+    pub c: usize,
+    pub h: usize,
+    pub w: usize,
 }
 
 /// Element types the kernels run on: f32 for training and inference, f64 for the
 /// finite-difference gradient checks.
-trait Float:
+pub(crate) trait Float:
     Copy
     + Default
     + Send
@@ -220,7 +220,12 @@ fn tiling(g: Geom) -> (usize, usize, usize) {
 /// whole-batch im2col, candle matmul and transpose this replaced, 35 and 156 ms (col2im for
 /// the input gradient); per-band im2col (9 shifted copies, one gemm with `k = 9c`), 6–8 and
 /// 37–43 ms; this kernel, 5.6 and 27 ms.
-fn conv3x3_fwd<T: Float>(parts: &[(&[T], usize)], wm: &[T], g: Geom, co: usize) -> Vec<T> {
+pub(crate) fn conv3x3_fwd<T: Float>(
+    parts: &[(&[T], usize)],
+    wm: &[T],
+    g: Geom,
+    co: usize,
+) -> Vec<T> {
     use rayon::prelude::*;
     let hw = g.h * g.w;
     let k = g.c * 3;
@@ -259,7 +264,7 @@ fn conv3x3_fwd<T: Float>(parts: &[(&[T], usize)], wm: &[T], g: Geom, co: usize) 
 /// The weights of the adjoint convolution: `[co, c, 3, 3]` → `[c, co, 3, 3]` with the kernel
 /// turned by 180°, so that the input gradient of a 3×3 padding-1 convolution is
 /// `conv3x3_fwd(dy, flip(w))`.
-fn flip_weights<T: Float>(w: &[T], co: usize, c: usize) -> Vec<T> {
+pub(crate) fn flip_weights<T: Float>(w: &[T], co: usize, c: usize) -> Vec<T> {
     let mut out = vec![T::default(); w.len()];
     for o in 0..co {
         for i in 0..c {
@@ -275,7 +280,12 @@ fn flip_weights<T: Float>(w: &[T], co: usize, c: usize) -> Vec<T> {
 /// dy_tile [co, px] × (tap ky's view of the tile buffer)ᵀ`, tile by tile as in
 /// [`conv3x3_fwd`], each rayon task accumulating its own sums; the partial sums are added at
 /// the end and put back in `[co, c, 3, 3]` order.
-fn conv3x3_dw<T: Float>(parts: &[(&[T], usize)], dy: &[T], g: Geom, co: usize) -> Vec<T> {
+pub(crate) fn conv3x3_dw<T: Float>(
+    parts: &[(&[T], usize)],
+    dy: &[T],
+    g: Geom,
+    co: usize,
+) -> Vec<T> {
     use rayon::prelude::*;
     let hw = g.h * g.w;
     let k = g.c * 3;
@@ -611,27 +621,27 @@ pub fn conv3x3_cat(a: &Tensor, b: &Tensor, weight: &Tensor) -> Result<Tensor> {
 /// convolution (`cargo run --release --example op_time`): candle's broadcast matmul, permute
 /// and broadcast add 47 ms, this op 18 ms.
 #[derive(Clone, Copy)]
-struct Pointwise {
-    up: bool,
+pub(crate) struct Pointwise {
+    pub up: bool,
 }
 
 /// Backward of [`Pointwise`]: inputs `(x, weight, dy)`, output `[dx, dweight, dbias]` flat.
 struct PointwiseBwd(Pointwise);
 
 /// Sizes of a [`Pointwise`] op: (n, c, h, w, rows, co, A's row stride, A's column stride).
-struct PwDims {
+pub(crate) struct PwDims {
     n: usize,
     c: usize,
     hw: usize,
     w: usize,
     rows: usize,
-    co: usize,
+    pub co: usize,
     a_rs: usize,
     a_cs: usize,
 }
 
 impl Pointwise {
-    fn dims(&self, lx: &Layout, lw: &Layout) -> Result<PwDims> {
+    pub(crate) fn dims(&self, lx: &Layout, lw: &Layout) -> Result<PwDims> {
         let (n, c, h, w) = lx.shape().dims4()?;
         let (w0, w1, kh, kw) = lw.shape().dims4()?;
         let (cin, co, k) = if self.up { (w0, w1, 2) } else { (w1, w0, 1) };
@@ -665,7 +675,13 @@ impl Pointwise {
     }
 }
 
-fn pointwise_fwd<T: Float>(op: Pointwise, x: &[T], a: &[T], bias: &[T], d: &PwDims) -> Vec<T> {
+pub(crate) fn pointwise_fwd<T: Float>(
+    op: Pointwise,
+    x: &[T],
+    a: &[T],
+    bias: &[T],
+    d: &PwDims,
+) -> Vec<T> {
     use rayon::prelude::*;
     let ohw = op.out_hw(d);
     let mut out = vec![T::default(); d.n * d.co * ohw];
@@ -713,7 +729,13 @@ fn pointwise_fwd<T: Float>(op: Pointwise, x: &[T], a: &[T], bias: &[T], d: &PwDi
     out
 }
 
-fn pointwise_bwd<T: Float>(op: Pointwise, x: &[T], a: &[T], dy: &[T], d: &PwDims) -> Vec<T> {
+pub(crate) fn pointwise_bwd<T: Float>(
+    op: Pointwise,
+    x: &[T],
+    a: &[T],
+    dy: &[T],
+    d: &PwDims,
+) -> Vec<T> {
     use rayon::prelude::*;
     let ohw = op.out_hw(d);
     let xlen = d.n * d.c * d.hw;
@@ -910,7 +932,7 @@ struct BnRelu {
     stats: BatchStats,
 }
 
-fn bn_relu_fwd<T: Float>(
+pub(crate) fn bn_relu_fwd<T: Float>(
     x: &[T],
     g: &[T],
     b: &[T],
@@ -1016,15 +1038,15 @@ impl candle_core::CustomOp3 for BnRelu {
 }
 
 /// Backward of [`BnRelu`]: inputs (x, y, dy); output `[dx (n·c·h·w), dgamma (c), dbeta (c)]`.
-struct BnReluBwd {
-    gamma: Vec<f64>,
+pub(crate) struct BnReluBwd {
+    pub gamma: Vec<f64>,
     /// The forward's batch statistics (not recomputed: one pass fewer over `x`).
-    mean: Vec<f64>,
-    var: Vec<f64>,
-    eps: f64,
+    pub mean: Vec<f64>,
+    pub var: Vec<f64>,
+    pub eps: f64,
 }
 
-fn bn_relu_bwd<T: Float>(
+pub(crate) fn bn_relu_bwd<T: Float>(
     (x, y, dy): (&[T], &[T], &[T]),
     op: &BnReluBwd,
     (n, c, hw): (usize, usize, usize),
@@ -1177,7 +1199,7 @@ fn pool_windows<T: Float + PartialOrd>(
     }
 }
 
-fn pool_fwd<T: Float + PartialOrd>(x: &[T], h: usize, w: usize) -> Vec<T> {
+pub(crate) fn pool_fwd<T: Float + PartialOrd>(x: &[T], h: usize, w: usize) -> Vec<T> {
     use rayon::prelude::*;
     let mut out = vec![T::default(); x.len() / 4];
     out.par_chunks_mut(h * w / 4)
@@ -1186,7 +1208,7 @@ fn pool_fwd<T: Float + PartialOrd>(x: &[T], h: usize, w: usize) -> Vec<T> {
     out
 }
 
-fn pool_bwd<T: Float + PartialOrd>(x: &[T], dy: &[T], h: usize, w: usize) -> Vec<T> {
+pub(crate) fn pool_bwd<T: Float + PartialOrd>(x: &[T], dy: &[T], h: usize, w: usize) -> Vec<T> {
     use rayon::prelude::*;
     let mut dx = vec![T::default(); x.len()];
     dx.par_chunks_mut(h * w)

@@ -21,6 +21,7 @@ use crate::data::FeatureList;
 
 pub mod fastconv;
 pub mod folded;
+pub mod tape;
 
 /// Which convolution kernels the model runs on.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -180,6 +181,20 @@ impl ConvBn {
         }
     }
 
+    /// The running-statistics update of a training step, as candle / PyTorch: momentum 0.1,
+    /// unbiased variance (`m` values per channel).
+    fn update_running(&self, mean: &[f64], var: &[f64], m: f64) -> Result<()> {
+        let (rm, rv) = (self.bn.running_mean(), self.bn.running_var());
+        let dev = rm.device();
+        let mean = Tensor::new(mean, dev)?.to_dtype(rm.dtype())?;
+        let var = Tensor::new(var, dev)?.to_dtype(rv.dtype())?;
+        let nm = ((rm * (1.0 - BN_MOMENTUM))? + (mean * BN_MOMENTUM)?)?;
+        let nv = ((rv * (1.0 - BN_MOMENTUM))? + (var * (BN_MOMENTUM * m / (m - 1.0)))?)?;
+        candle_core::Var::from_tensor(rm)?.set(&nm)?;
+        candle_core::Var::from_tensor(rv)?.set(&nv)?;
+        Ok(())
+    }
+
     /// Batch norm (batch statistics and a running-statistics update in training, running
     /// statistics in evaluation) + ReLU with lightspeed's kernels.
     fn bn_relu(&self, y: Tensor, train: bool) -> Result<Tensor> {
@@ -187,15 +202,7 @@ impl ConvBn {
         let (rm, rv) = (self.bn.running_mean(), self.bn.running_var());
         if train {
             let (out, mean, var) = fastconv::bn_relu_train(&y, gamma, beta, BN_EPS)?;
-            // running statistics as candle / PyTorch: momentum 0.1, unbiased variance
-            let m = (y.elem_count() / mean.len()) as f64;
-            let dev = y.device();
-            let mean = Tensor::new(mean, dev)?.to_dtype(rm.dtype())?;
-            let var = Tensor::new(var, dev)?.to_dtype(rv.dtype())?;
-            let nm = ((rm * (1.0 - BN_MOMENTUM))? + (mean * BN_MOMENTUM)?)?;
-            let nv = ((rv * (1.0 - BN_MOMENTUM))? + (var * (BN_MOMENTUM * m / (m - 1.0)))?)?;
-            candle_core::Var::from_tensor(rm)?.set(&nm)?;
-            candle_core::Var::from_tensor(rv)?.set(&nv)?;
+            self.update_running(&mean, &var, (y.elem_count() / mean.len()) as f64)?;
             Ok(out)
         } else {
             let scale = (gamma / (rv + BN_EPS)?.sqrt()?)?;

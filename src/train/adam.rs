@@ -53,13 +53,24 @@ impl Adam {
 
     pub fn backward_step(&mut self, loss: &Tensor) -> Result<()> {
         let grads = loss.backward()?;
+        self.update(|var| grads.get(var).cloned())
+    }
+
+    /// One update from (parameter, gradient) pairs, e.g. [`crate::model::tape::Grads`];
+    /// parameters without a gradient are left alone, as in [`Adam::backward_step`].
+    pub fn step_with(&mut self, grads: &[(Tensor, Tensor)]) -> Result<()> {
+        let by_id: HashMap<_, _> = grads.iter().map(|(p, g)| (p.id(), g)).collect();
+        self.update(|var| by_id.get(&var.as_tensor().id()).map(|g| (*g).clone()))
+    }
+
+    fn update(&mut self, grad_of: impl Fn(&Var) -> Option<Tensor>) -> Result<()> {
         self.step += 1;
         let t = self.step as i32;
         let bc1 = 1.0 - self.beta1.powi(t);
         let bc2 = 1.0 - self.beta2.powi(t);
         for (i, (_, var)) in self.vars.iter().enumerate() {
-            let Some(g) = grads.get(var) else { continue };
-            let m = ((&self.m[i] * self.beta1)? + (g * (1.0 - self.beta1))?)?;
+            let Some(g) = grad_of(var) else { continue };
+            let m = ((&self.m[i] * self.beta1)? + (&g * (1.0 - self.beta1))?)?;
             let v = ((&self.v[i] * self.beta2)? + (g.sqr()? * (1.0 - self.beta2))?)?;
             let denom = ((&v / bc2)?.sqrt()? + self.eps)?;
             let update = ((&m / bc1)? / denom)?;

@@ -57,3 +57,66 @@ pub fn phase1(out: &Tensor, target: &Tensor, alpha: f64) -> Result<Tensor> {
 pub fn scalar(t: &Tensor) -> Result<f64> {
     t.to_dtype(DType::F64)?.to_scalar::<f64>()
 }
+
+/// The loss of a training phase.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Objective {
+    /// α·L1 + (1−α)·HFEN ([`phase1`]).
+    Phase1 { alpha: f64 },
+    /// L2 ([`l2`]).
+    L2,
+}
+
+impl Objective {
+    /// The loss as a candle graph (for candle's autograd).
+    pub fn loss(&self, out: &Tensor, target: &Tensor) -> Result<Tensor> {
+        match *self {
+            Objective::Phase1 { alpha } => phase1(out, target, alpha),
+            Objective::L2 => l2(out, target),
+        }
+    }
+
+    /// The loss and its gradient with respect to `out` (f32). The L1 and L2 terms are one
+    /// pass over the values: as a candle graph (subtract, abs, mean) with its backward they
+    /// took 17 ms of a 0.16 s width-16 step at batch 32 (`LS_TIMES=1` timing of the step).
+    /// HFEN's term goes through candle's autograd. The gradient of |d| at d = 0 is +1, as in
+    /// candle.
+    pub fn value_and_grad(&self, out: &Tensor, target: &Tensor) -> Result<(f64, Tensor)> {
+        let o = out.flatten_all()?.to_vec1::<f32>()?;
+        let t = target.flatten_all()?.to_vec1::<f32>()?;
+        if o.len() != t.len() {
+            candle_core::bail!(
+                "loss: output {:?}, target {:?}",
+                out.shape(),
+                target.shape()
+            );
+        }
+        let n = o.len() as f64;
+        let (w1, w2) = match *self {
+            Objective::Phase1 { alpha } => (alpha, 0.0),
+            Objective::L2 => (0.0, 1.0),
+        };
+        let (g1, g2) = ((w1 / n) as f32, (2.0 * w2 / n) as f32);
+        let mut grad = vec![0f32; o.len()];
+        let (mut s1, mut s2) = (0f64, 0f64);
+        for ((g, &a), &b) in grad.iter_mut().zip(&o).zip(&t) {
+            let d = a - b;
+            s1 += d.abs() as f64;
+            s2 += (d * d) as f64;
+            *g = if d >= 0.0 { g1 } else { -g1 } + g2 * d;
+        }
+        let mut value = (w1 * s1 + w2 * s2) / n;
+        let mut grad = Tensor::from_vec(grad, out.shape(), out.device())?;
+        if let Objective::Phase1 { alpha } = *self {
+            if alpha < 1.0 {
+                let v = candle_core::Var::from_tensor(out)?;
+                let h = hfen(v.as_tensor(), target)?;
+                let gh = h.backward()?;
+                let gh = gh.get(v.as_tensor()).expect("HFEN depends on the output");
+                grad = (grad + (gh * (1.0 - alpha))?)?;
+                value += (1.0 - alpha) * scalar(&h)?;
+            }
+        }
+        Ok((value, grad))
+    }
+}

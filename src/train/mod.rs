@@ -170,6 +170,29 @@ pub fn predict(model: &UNet, data: &Loaded, batch: usize) -> Result<Vec<Vec<f32>
 }
 
 /// Mean per-view PSNR (clamped sRGB, peak 1).
+/// One optimisation step: `objective(model(x), target)`, its gradients, one Adam update;
+/// returns the loss. On lightspeed's f32 kernels the network's backward is the hand-written
+/// one of [`crate::model::tape`] and the loss's gradient [`loss::Objective::value_and_grad`];
+/// otherwise candle's autograd runs the whole graph.
+pub fn train_step(
+    model: &UNet,
+    opt: &mut adam::Adam,
+    x: &Tensor,
+    target: &Tensor,
+    objective: loss::Objective,
+) -> candle_core::Result<f64> {
+    if !model.tape_supported(x) {
+        let l = objective.loss(&model.forward_t(x, true)?, target)?;
+        opt.backward_step(&l)?;
+        return loss::scalar(&l);
+    }
+    let (y, tape) = model.forward_tape(x)?;
+    let (value, dy) = objective.value_and_grad(&y, target)?;
+    let grads = model.backward_tape(tape, &dy)?;
+    opt.step_with(&grads)?;
+    Ok(value)
+}
+
 pub fn mean_psnr(pred: &[Vec<f32>], refs: &[Vec<f32>]) -> f64 {
     pred.iter()
         .zip(refs)
@@ -313,14 +336,12 @@ pub fn train(cfg: &TrainConfig, out: &Path, resume: bool, stop: Arc<AtomicBool>)
             let idx = Tensor::from_vec(chunk.to_vec(), chunk.len(), &dev)?;
             let x = train.inputs.index_select(&idx, 0)?;
             let t = train.targets.index_select(&idx, 0)?;
-            let y = model.forward_t(&x, true)?;
-            let l = if phase == 1 {
-                loss::phase1(&y, &t, cfg.alpha)?
+            let objective = if phase == 1 {
+                loss::Objective::Phase1 { alpha: cfg.alpha }
             } else {
-                loss::l2(&y, &t)?
+                loss::Objective::L2
             };
-            opt.backward_step(&l)?;
-            let lv = loss::scalar(&l)?;
+            let lv = train_step(&model, &mut opt, &x, &t, objective)?;
             loss_sum += lv * chunk.len() as f64;
             loss_n += chunk.len();
             pb.inc(chunk.len() as u64);
