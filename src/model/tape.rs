@@ -16,7 +16,7 @@ use candle_core::{DType, Layout, Result, Tensor};
 
 use super::fastconv::{
     bn_relu_bwd, bn_relu_fwd, conv3x3_dw, conv3x3_fwd, flip_weights, pointwise_bwd, pointwise_fwd,
-    pool_bwd, pool_fwd, BnReluBwd, Geom, Pointwise,
+    pool_bwd, pool_fwd, BnReluBwd, Geom, Pointwise, PwDims,
 };
 use super::{ConvBn, Level, UNet, BN_EPS};
 
@@ -128,6 +128,21 @@ impl ConvBn {
     }
 }
 
+/// The op and sizes of a 1×1 (`up` false) or 2×2 stride-2 transposed (`up` true) convolution
+/// of an `[n, c, h, w]` input.
+fn pw_op(
+    up: bool,
+    dims: (usize, usize, usize, usize),
+    weight: &Tensor,
+) -> Result<(Pointwise, PwDims)> {
+    let op = Pointwise { up };
+    let d = op.dims(
+        &Layout::contiguous(dims),
+        &Layout::contiguous(weight.shape()),
+    )?;
+    Ok((op, d))
+}
+
 /// The 1×1 convolution (`up` false) or 2×2 stride-2 transposed convolution (`up` true) of
 /// `x [n, c, h, w]`.
 fn pw_fwd(
@@ -137,11 +152,7 @@ fn pw_fwd(
     weight: &Tensor,
     bias: Option<&Tensor>,
 ) -> Result<Vec<f32>> {
-    let op = Pointwise { up };
-    let d = op.dims(
-        &Layout::contiguous(dims),
-        &Layout::contiguous(weight.shape()),
-    )?;
+    let (op, d) = pw_op(up, dims, weight)?;
     let b = match bias {
         Some(b) => values(b)?,
         None => vec![0.0; d.co],
@@ -158,11 +169,7 @@ fn pw_bwd(
     dy: &[f32],
     grads: &mut Grads,
 ) -> Result<Vec<f32>> {
-    let op = Pointwise { up };
-    let d = op.dims(
-        &Layout::contiguous(dims),
-        &Layout::contiguous(weight.shape()),
-    )?;
+    let (op, d) = pw_op(up, dims, weight)?;
     let a = values(weight)?;
     let mut flat = pointwise_bwd(op, x, &a, dy, &d);
     let xlen = x.len();
