@@ -45,12 +45,9 @@ fn main() -> anyhow::Result<()> {
             lightspeed::train::train_step(&net, &mut opt, &x, &t, l1)?;
             times.push(t0.elapsed().as_secs_f64());
         }
-        let median = |mut v: Vec<f64>| {
-            v.remove(0);
-            v.sort_by(|a, b| a.partial_cmp(b).unwrap());
-            v[v.len() / 2]
-        };
-        let med = median(times);
+        times.remove(0);
+        times.sort_by(|a, b| a.partial_cmp(b).unwrap());
+        let med = times[times.len() / 2];
         let flops = 3.0 * model::flops_per_pixel(&cfg) * (64 * 64 * batch) as f64;
         println!("{k:?}: width {width} batch {batch}: median step {med:.3} s, {:.1} img/s, {:.1} GFLOP/s (3x forward FLOPs)", batch as f64 / med, flops / med / 1e9);
     }

@@ -49,6 +49,23 @@ fn check(x: &Var, f: &dyn Fn(&Tensor) -> Result<Tensor>) -> f64 {
     worst
 }
 
+/// The 12-channel UNet of the training tests at base width 4.
+fn unet_config(depth: usize) -> ModelConfig {
+    ModelConfig {
+        depth,
+        width: 4,
+        features: "rgb,albedo,roughness,normal".into(),
+        transform: Transform::Log1p,
+    }
+}
+
+/// `rand_tensor` on [0, 1) as f32.
+fn rand_f32(shape: &[usize], seed: u64) -> Tensor {
+    rand_tensor(shape, seed, 0.0, 1.0)
+        .to_dtype(DType::F32)
+        .unwrap()
+}
+
 /// Weighted sum with fixed random weights, so that every output element matters differently.
 fn wsum(y: &Tensor, seed: u64) -> Result<Tensor> {
     let w = rand_tensor(y.dims(), seed, -1.0, 1.0);
@@ -299,16 +316,9 @@ fn fused_bn_relu_gradcheck_and_matches_candle() {
 
 #[test]
 fn unet_fast_kernels_match_candle_kernels() {
-    let cfg = ModelConfig {
-        depth: 2,
-        width: 4,
-        features: "rgb,albedo,roughness,normal".into(),
-        transform: Transform::Log1p,
-    };
+    let cfg = unet_config(2);
     let (mut net, vm) = model::build(&cfg, 5, DType::F32, &Device::Cpu).unwrap();
-    let x = rand_tensor(&[3, 12, 16, 16], 45, 0.0, 1.0)
-        .to_dtype(DType::F32)
-        .unwrap();
+    let x = rand_f32(&[3, 12, 16, 16], 45);
     let vars: Vec<Var> = vm.all_vars();
     let run = |net: &model::UNet| {
         let y = net.forward_t(&x, true).unwrap();
@@ -402,18 +412,9 @@ fn tape_backward_matches_autograd() {
         (2, Objective::L2),
         (2, Objective::Phase1 { alpha: 0.4 }),
     ] {
-        let cfg = ModelConfig {
-            depth,
-            width: 4,
-            features: "rgb,albedo,roughness,normal".into(),
-            transform: Transform::Log1p,
-        };
-        let x = rand_tensor(&[3, 12, 16, 16], 46, 0.0, 1.0)
-            .to_dtype(DType::F32)
-            .unwrap();
-        let t = rand_tensor(&[3, 3, 16, 16], 47, 0.0, 1.0)
-            .to_dtype(DType::F32)
-            .unwrap();
+        let cfg = unet_config(depth);
+        let x = rand_f32(&[3, 12, 16, 16], 46);
+        let t = rand_f32(&[3, 3, 16, 16], 47);
         let (net, vm) = model::build(&cfg, 6, DType::F32, &Device::Cpu).unwrap();
         assert!(net.tape_supported(&x));
         let y1 = net.forward_t(&x, true).unwrap();
@@ -445,18 +446,9 @@ fn tape_backward_matches_autograd() {
 fn tape_train_step_matches_autograd_step() {
     use lightspeed::train::adam::{trainable_vars, Adam};
     use lightspeed::train::{loss::Objective, train_step};
-    let cfg = ModelConfig {
-        depth: 1,
-        width: 4,
-        features: "rgb,albedo,roughness,normal".into(),
-        transform: Transform::Log1p,
-    };
-    let x = rand_tensor(&[4, 12, 8, 8], 48, 0.0, 1.0)
-        .to_dtype(DType::F32)
-        .unwrap();
-    let t = rand_tensor(&[4, 3, 8, 8], 49, 0.0, 1.0)
-        .to_dtype(DType::F32)
-        .unwrap();
+    let cfg = unet_config(1);
+    let x = rand_f32(&[4, 12, 8, 8], 48);
+    let t = rand_f32(&[4, 3, 8, 8], 49);
     let run = |tape: bool| {
         let (mut net, vm) = model::build(&cfg, 7, DType::F32, &Device::Cpu).unwrap();
         if !tape {

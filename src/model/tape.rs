@@ -365,7 +365,6 @@ fn level_fwd(l: &Level, input: &[f32], g: Geom, pool: bool) -> Result<LevelRec> 
 
 /// Backward of a level's two blocks from the gradient of its second block's output; returns
 /// the gradient of the level's input (empty when `need_dx` is false).
-#[allow(clippy::too_many_arguments)]
 fn level_bwd(
     l: &Level,
     input: &[f32],

@@ -78,7 +78,8 @@ impl Objective {
 
     /// The loss and its gradient with respect to `out` (f32). The L1 and L2 terms are one
     /// pass over the values: as a candle graph (subtract, abs, mean) with its backward they
-    /// took 17 ms of a 0.16 s width-16 step at batch 32 (`LS_TIMES=1` timing of the step).
+    /// took 17 ms of a 0.16 s width-16 step at batch 32 (timed around the loss and its backward
+    /// in `train_step` with a temporary timer).
     /// HFEN's term goes through candle's autograd. The gradient of |d| at d = 0 is +1, as in
     /// candle.
     pub fn value_and_grad(&self, out: &Tensor, target: &Tensor) -> Result<(f64, Tensor)> {

@@ -169,7 +169,6 @@ pub fn predict(model: &UNet, data: &Loaded, batch: usize) -> Result<Vec<Vec<f32>
     Ok(out)
 }
 
-/// Mean per-view PSNR (clamped sRGB, peak 1).
 /// One optimisation step: `objective(model(x), target)`, its gradients, one Adam update;
 /// returns the loss. On lightspeed's f32 kernels the network's backward is the hand-written
 /// one of [`crate::model::tape`] and the loss's gradient [`loss::Objective::value_and_grad`];
@@ -193,6 +192,7 @@ pub fn train_step(
     Ok(value)
 }
 
+/// Mean per-view PSNR (clamped sRGB, peak 1).
 pub fn mean_psnr(pred: &[Vec<f32>], refs: &[Vec<f32>]) -> f64 {
     pred.iter()
         .zip(refs)
