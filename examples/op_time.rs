@@ -78,6 +78,24 @@ fn main() {
         y.backward()?;
         Ok(y)
     });
+    // the UNet's 3×3 convolutions at this width (in → out channels, resolution)
+    for (ci, co, r) in [
+        (12, c, 64),
+        (c, c, 64),
+        (2 * c, c, 64),
+        (c, 2 * c, 32),
+        (2 * c, 2 * c, 32),
+    ] {
+        let x = Tensor::rand(0f32, 1f32, (32, ci, r, r), &dev).unwrap();
+        let w = Tensor::rand(0f32, 0.1f32, (co, ci, 3, 3), &dev).unwrap();
+        let dy = Tensor::rand(0f32, 1f32, (32, co, r, r), &dev).unwrap();
+        time(&format!("conv3x3 {ci}->{co} {r}x{r} fwd"), &|| {
+            fastconv::conv3x3(&x, &w)
+        });
+        time(&format!("conv3x3 {ci}->{co} {r}x{r} weight grad"), &|| {
+            fastconv::conv3x3_weight_grad(&x, &dy)
+        });
+    }
     let cfg = ModelConfig {
         depth: 1,
         width: c,

@@ -280,6 +280,16 @@ pub(crate) fn flip_weights<T: Float>(w: &[T], co: usize, c: usize) -> Vec<T> {
 /// dy_tile [co, px] × (tap ky's view of the tile buffer)ᵀ`, tile by tile as in
 /// [`conv3x3_fwd`], each rayon task accumulating its own sums; the partial sums are added at
 /// the end and put back in `[co, c, 3, 3]` order.
+///
+/// gemm wants the operand along `m` contiguous along `m`: given `dy`'s tile as it lies in
+/// the NCHW gradient (channels `h·w` apart) or the tile buffer (`3c` rows of pixels), it
+/// gathers that operand into a packed copy, once per tap. So each task transposes `dy`'s
+/// tile once into pixel-major `[px, co]` and keeps `dW_ky` column-major (`[3c, co]`): gemm
+/// runs with `m = co` and reads both operands in place. Weight gradient alone, batch 32,
+/// median of 9 (`op_time -- 16|32|64`, ms, gathered → this): 12→16 at 64×64 5.2 → 3.4,
+/// 16→16 6.5 → 4.7, 32→16 13.2 → 8.6, 32→32 at 32×32 3.9 → 3.0; 32→32 at 64×64 16.1 → 13.1,
+/// 64→32 32.1 → 26.5, 64→64 at 32×32 13.9 → 10.3; 64→64 at 64×64 55 → 38.5, 128→64 102 → 85;
+/// the only loss, 16→32 at 32×32, 2.0 → 2.4.
 pub(crate) fn conv3x3_dw<T: Float>(
     parts: &[(&[T], usize)],
     dy: &[T],
@@ -295,44 +305,56 @@ pub(crate) fn conv3x3_dw<T: Float>(
         .fold(
             || {
                 (
-                    vec![T::default(); 3 * co * k],
+                    vec![T::default(); 3 * k * co],
                     vec![T::default(); k * stride],
+                    vec![T::default(); tr * g.w * co],
                 )
             },
-            |(mut dw, mut buf), job| {
+            |(mut dw, mut buf, mut dyt), job| {
                 let (n, t) = (job / tiles, job % tiles);
                 let r0 = t * tr;
                 let rows = tr.min(g.h - r0);
                 let px = rows * g.w;
                 shifted_rows(parts, n, g, r0, rows, stride, &mut buf);
+                let tile = &dy[n * co * hw + r0 * g.w..];
+                for p0 in (0..px).step_by(16) {
+                    let p1 = (p0 + 16).min(px);
+                    for o in 0..co {
+                        let src = &tile[o * hw + p0..o * hw + p1];
+                        for (i, &v) in src.iter().enumerate() {
+                            dyt[(p0 + i) * co + o] = v;
+                        }
+                    }
+                }
                 for ky in 0..3 {
-                    // SAFETY: dw is this task's own [3, co, k]; dy's tile is co rows of px
-                    // values with row stride hw; the buffer view is [k, px], read transposed.
+                    // SAFETY: dw is this task's own [3, k, co] (dW_ky stored column-major);
+                    // dyt is [px, co]; the buffer view is [k, px] (row stride `stride`), read
+                    // transposed.
                     unsafe {
                         gemm_into(
                             (co, k, px),
-                            (dw[ky * co * k..].as_mut_ptr(), k, 1),
+                            (dw[ky * k * co..].as_mut_ptr(), 1, co),
                             true,
-                            (dy[n * co * hw + r0 * g.w..].as_ptr(), hw, 1),
+                            (dyt.as_ptr(), 1, co),
                             (buf[ky * g.w..].as_ptr(), 1, stride),
                         );
                     }
                 }
-                (dw, buf)
+                (dw, buf, dyt)
             },
         )
-        .map(|(dw, _)| dw)
+        .map(|(dw, _, _)| dw)
         .reduce_with(|mut a, b| {
             a.iter_mut().zip(&b).for_each(|(x, y)| *x += *y);
             a
         })
-        .unwrap_or_else(|| vec![T::default(); 3 * co * k]);
+        .unwrap_or_else(|| vec![T::default(); 3 * k * co]);
     let mut out = vec![T::default(); co * g.c * 9];
     for o in 0..co {
         for i in 0..g.c {
             for ky in 0..3 {
                 for kx in 0..3 {
-                    out[((o * g.c + i) * 3 + ky) * 3 + kx] = dwk[(ky * co + o) * k + i * 3 + kx];
+                    out[((o * g.c + i) * 3 + ky) * 3 + kx] = dwk[(ky * k + i * 3 + kx) * co + o];
                 }
             }
         }
@@ -501,7 +523,7 @@ impl candle_core::CustomOp2 for Conv3x3 {
         let grad = grad.contiguous()?;
         let c = x.dim(1)?;
         let dx = grad.apply_op2_no_bwd(w, &Conv3x3Dx { lo: 0, hi: c })?;
-        let dw = x.apply_op2_no_bwd(&grad, &Conv3x3Dw)?;
+        let dw = conv3x3_weight_grad(x, &grad)?;
         Ok((Some(dx), Some(dw)))
     }
 }
@@ -605,6 +627,12 @@ impl candle_core::CustomOp3 for Conv3x3Dw {
 /// 3×3 convolution, stride 1, zero padding 1, no bias: `x [n, c, h, w]`, `w [co, c, 3, 3]`.
 pub fn conv3x3(x: &Tensor, weight: &Tensor) -> Result<Tensor> {
     x.contiguous()?.apply_op2(&weight.contiguous()?, Conv3x3)
+}
+
+/// The weight gradient `[co, c, 3, 3]` of [`conv3x3`] at input `x [n, c, h, w]`, from the
+/// output's gradient `dy [n, co, h, w]` (what its backward computes).
+pub fn conv3x3_weight_grad(x: &Tensor, dy: &Tensor) -> Result<Tensor> {
+    x.apply_op2_no_bwd(&dy.contiguous()?, &Conv3x3Dw)
 }
 
 /// `conv3x3(cat([a, b], 1), weight)` without building the concatenation.
