@@ -19,6 +19,7 @@
 //! doc comment and the README ("Training speed").
 
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
+use std::mem::MaybeUninit;
 
 /// Shape of a `[n, c, h, w]` image batch.
 #[derive(Debug, Clone, Copy)]
@@ -231,8 +232,8 @@ pub(crate) fn conv3x3_fwd<T: Float>(
     let k = g.c * 3;
     let (tr, tiles, stride) = tiling(g);
     let wk = weights_by_ky(wm, co, g.c);
-    let mut out = vec![T::default(); g.n * co * hw];
-    let dst = SendPtr(out.as_mut_ptr());
+    let mut out = Vec::with_capacity(g.n * co * hw);
+    let dst = SendPtr(out.spare_capacity_mut().as_mut_ptr() as *mut T);
     (0..g.n * tiles).into_par_iter().for_each_init(
         || vec![T::default(); k * stride],
         |buf, job| {
@@ -258,6 +259,10 @@ pub(crate) fn conv3x3_fwd<T: Float>(
             }
         },
     );
+    // SAFETY: the jobs cover every (image, row) of every output channel, and the first tap's
+    // gemm writes its block without reading it. (Not zeroing the output first: 16→16 at
+    // 64×64, fastest of 9 in `op_time`, 3.7 → 3.0–3.2 ms; 16→32 at 32×32 1.8 → 1.4–1.5.)
+    unsafe { out.set_len(g.n * co * hw) };
     out
 }
 
@@ -712,49 +717,55 @@ pub(crate) fn pointwise_fwd<T: Float>(
 ) -> Vec<T> {
     use rayon::prelude::*;
     let ohw = op.out_hw(d);
-    let mut out = vec![T::default(); d.n * d.co * ohw];
-    out.par_chunks_mut(d.co * ohw)
-        .zip(x.par_chunks(d.c * d.hw))
-        .for_each_init(
-            || vec![T::default(); if op.up { d.rows * d.hw } else { 0 }],
-            |tmp, (o, xn)| {
-                let dst = if op.up {
-                    tmp.as_mut_ptr()
-                } else {
-                    o.as_mut_ptr()
-                };
-                // SAFETY: dst is [rows, hw] (tmp, or this image's output when rows = co); A is
-                // [rows, c] with the given strides; x_n is [c, hw].
-                unsafe {
-                    gemm_into(
-                        (d.rows, d.hw, d.c),
-                        (dst, d.hw, 1),
-                        false,
-                        (a.as_ptr(), d.a_rs, d.a_cs),
-                        (xn.as_ptr(), d.hw, 1),
-                    )
-                };
-                if !op.up {
-                    for (plane, &b) in o.chunks_exact_mut(d.hw).zip(bias) {
-                        plane.iter_mut().for_each(|v| *v += b);
+    let fill = |out: &mut [MaybeUninit<T>]| {
+        out.par_chunks_mut(d.co * ohw)
+            .zip(x.par_chunks(d.c * d.hw))
+            .for_each_init(
+                || vec![T::default(); if op.up { d.rows * d.hw } else { 0 }],
+                |tmp, (o, xn)| {
+                    let dst = if op.up {
+                        tmp.as_mut_ptr()
+                    } else {
+                        o.as_mut_ptr() as *mut T
+                    };
+                    // SAFETY: dst is [rows, hw] (tmp, or this image's output when rows = co); A is
+                    // [rows, c] with the given strides; x_n is [c, hw].
+                    unsafe {
+                        gemm_into(
+                            (d.rows, d.hw, d.c),
+                            (dst, d.hw, 1),
+                            false,
+                            (a.as_ptr(), d.a_rs, d.a_cs),
+                            (xn.as_ptr(), d.hw, 1),
+                        )
+                    };
+                    if !op.up {
+                        for (plane, &b) in o.chunks_exact_mut(d.hw).zip(bias) {
+                            // SAFETY: the gemm above wrote this image's [co, hw] output
+                            plane
+                                .iter_mut()
+                                .for_each(|v| unsafe { *v.assume_init_mut() += b });
+                        }
+                        return;
                     }
-                    return;
-                }
-                // depth-to-space: row o·4 + ky·2 + kx, pixel (y, x) → (2y + ky, 2x + kx)
-                let (w, ow) = (d.w, 2 * d.w);
-                for (r, src) in tmp.chunks_exact(d.hw).enumerate() {
-                    let (oc, ky, kx) = (r / 4, (r / 2) % 2, r % 2);
-                    let plane = &mut o[oc * ohw..(oc + 1) * ohw];
-                    for (y, srow) in src.chunks_exact(w).enumerate() {
-                        let drow = &mut plane[(2 * y + ky) * ow..(2 * y + ky + 1) * ow];
-                        for (xx, &v) in srow.iter().enumerate() {
-                            drow[2 * xx + kx] = v + bias[oc];
+                    // depth-to-space: row o·4 + ky·2 + kx, pixel (y, x) → (2y + ky, 2x + kx)
+                    let (w, ow) = (d.w, 2 * d.w);
+                    for (r, src) in tmp.chunks_exact(d.hw).enumerate() {
+                        let (oc, ky, kx) = (r / 4, (r / 2) % 2, r % 2);
+                        let plane = &mut o[oc * ohw..(oc + 1) * ohw];
+                        for (y, srow) in src.chunks_exact(w).enumerate() {
+                            let drow = &mut plane[(2 * y + ky) * ow..(2 * y + ky + 1) * ow];
+                            for (xx, &v) in srow.iter().enumerate() {
+                                drow[2 * xx + kx].write(v + bias[oc]);
+                            }
                         }
                     }
-                }
-            },
-        );
-    out
+                },
+            );
+    };
+    // SAFETY: per image, the gemm writes all [co, hw] outputs (1×1), or the depth-to-space
+    // writes each output pixel from one of the co·4 rows (transposed conv).
+    unsafe { written(d.n * d.co * ohw, fill) }
 }
 
 pub(crate) fn pointwise_bwd<T: Float>(
@@ -767,68 +778,72 @@ pub(crate) fn pointwise_bwd<T: Float>(
     use rayon::prelude::*;
     let ohw = op.out_hw(d);
     let xlen = d.n * d.c * d.hw;
-    let mut dx = vec![T::default(); xlen];
-    let (da, db) = dx
-        .par_chunks_mut(d.c * d.hw)
-        .zip(x.par_chunks(d.c * d.hw))
-        .zip(dy.par_chunks(d.co * ohw))
-        .fold(
-            || {
-                let g = vec![T::default(); if op.up { d.rows * d.hw } else { 0 }];
-                (vec![T::default(); a.len()], vec![T::default(); d.co], g)
-            },
-            |(mut da, mut db, mut g), ((dxn, xn), dyn_)| {
-                if op.up {
-                    // space-to-depth of dy: the inverse of the forward's scatter
-                    let (w, ow) = (d.w, 2 * d.w);
-                    for (r, dst) in g.chunks_exact_mut(d.hw).enumerate() {
-                        let (oc, ky, kx) = (r / 4, (r / 2) % 2, r % 2);
-                        let plane = &dyn_[oc * ohw..(oc + 1) * ohw];
-                        for (y, drow) in dst.chunks_exact_mut(w).enumerate() {
-                            let srow = &plane[(2 * y + ky) * ow..(2 * y + ky + 1) * ow];
-                            for (xx, v) in drow.iter_mut().enumerate() {
-                                *v = srow[2 * xx + kx];
+    let fill = |out: &mut [MaybeUninit<T>]| {
+        let (dx, rest) = out.split_at_mut(xlen);
+        let (da, db) = dx
+            .par_chunks_mut(d.c * d.hw)
+            .zip(x.par_chunks(d.c * d.hw))
+            .zip(dy.par_chunks(d.co * ohw))
+            .fold(
+                || {
+                    let g = vec![T::default(); if op.up { d.rows * d.hw } else { 0 }];
+                    (vec![T::default(); a.len()], vec![T::default(); d.co], g)
+                },
+                |(mut da, mut db, mut g), ((dxn, xn), dyn_)| {
+                    if op.up {
+                        // space-to-depth of dy: the inverse of the forward's scatter
+                        let (w, ow) = (d.w, 2 * d.w);
+                        for (r, dst) in g.chunks_exact_mut(d.hw).enumerate() {
+                            let (oc, ky, kx) = (r / 4, (r / 2) % 2, r % 2);
+                            let plane = &dyn_[oc * ohw..(oc + 1) * ohw];
+                            for (y, drow) in dst.chunks_exact_mut(w).enumerate() {
+                                let srow = &plane[(2 * y + ky) * ow..(2 * y + ky + 1) * ow];
+                                for (xx, v) in drow.iter_mut().enumerate() {
+                                    *v = srow[2 * xx + kx];
+                                }
                             }
                         }
                     }
-                }
-                let gn: &[T] = if op.up { &g } else { dyn_ };
-                for (r, row) in gn.chunks_exact(d.hw).enumerate() {
-                    let oc = if op.up { r / 4 } else { r };
-                    db[oc] += row.iter().fold(T::default(), |s, &v| s + v);
-                }
-                // SAFETY: dx_n is [c, hw]; Aᵀ is A read with swapped strides; g_n is
-                // [rows, hw]; dA has A's layout and belongs to this task.
-                unsafe {
-                    gemm_into(
-                        (d.c, d.hw, d.rows),
-                        (dxn.as_mut_ptr(), d.hw, 1),
-                        false,
-                        (a.as_ptr(), d.a_cs, d.a_rs),
-                        (gn.as_ptr(), d.hw, 1),
-                    );
-                    gemm_into(
-                        (d.rows, d.c, d.hw),
-                        (da.as_mut_ptr(), d.a_rs, d.a_cs),
-                        true,
-                        (gn.as_ptr(), d.hw, 1),
-                        (xn.as_ptr(), 1, d.hw),
-                    );
-                }
-                (da, db, g)
-            },
-        )
-        .map(|(da, db, _)| (da, db))
-        .reduce_with(|(mut a1, mut b1), (a2, b2)| {
-            a1.iter_mut().zip(&a2).for_each(|(p, q)| *p += *q);
-            b1.iter_mut().zip(&b2).for_each(|(p, q)| *p += *q);
-            (a1, b1)
-        })
-        .unwrap_or_else(|| (vec![T::default(); a.len()], vec![T::default(); d.co]));
-    let mut out = dx;
-    out.extend_from_slice(&da);
-    out.extend_from_slice(&db);
-    out
+                    let gn: &[T] = if op.up { &g } else { dyn_ };
+                    for (r, row) in gn.chunks_exact(d.hw).enumerate() {
+                        let oc = if op.up { r / 4 } else { r };
+                        db[oc] += row.iter().fold(T::default(), |s, &v| s + v);
+                    }
+                    // SAFETY: dx_n is [c, hw]; Aᵀ is A read with swapped strides; g_n is
+                    // [rows, hw]; dA has A's layout and belongs to this task.
+                    unsafe {
+                        gemm_into(
+                            (d.c, d.hw, d.rows),
+                            (dxn.as_mut_ptr() as *mut T, d.hw, 1),
+                            false,
+                            (a.as_ptr(), d.a_cs, d.a_rs),
+                            (gn.as_ptr(), d.hw, 1),
+                        );
+                        gemm_into(
+                            (d.rows, d.c, d.hw),
+                            (da.as_mut_ptr(), d.a_rs, d.a_cs),
+                            true,
+                            (gn.as_ptr(), d.hw, 1),
+                            (xn.as_ptr(), 1, d.hw),
+                        );
+                    }
+                    (da, db, g)
+                },
+            )
+            .map(|(da, db, _)| (da, db))
+            .reduce_with(|(mut a1, mut b1), (a2, b2)| {
+                a1.iter_mut().zip(&a2).for_each(|(p, q)| *p += *q);
+                b1.iter_mut().zip(&b2).for_each(|(p, q)| *p += *q);
+                (a1, b1)
+            })
+            .unwrap_or_else(|| (vec![T::default(); a.len()], vec![T::default(); d.co]));
+        for (o, &v) in rest.iter_mut().zip(da.iter().chain(&db)) {
+            o.write(v);
+        }
+    };
+    // SAFETY: each image's gemm writes its dx block without reading it (images cover dx);
+    // dA and db fill the rest.
+    unsafe { written(xlen + a.len() + d.co, fill) }
 }
 
 impl candle_core::CustomOp3 for Pointwise {
@@ -926,7 +941,44 @@ use std::sync::{Arc, Mutex};
 /// sums of `v − K` and `(v − K)²` with `K` the channel's first value (so the variance does not
 /// cancel catastrophically when the mean is large against the spread), in `T` within an `hw`
 /// plane — loops the compiler vectorises — and in f64 across planes.
-fn channel_stats<T: Float>(x: &[T], n: usize, c: usize, hw: usize) -> (Vec<f64>, Vec<f64>) {
+/// `(Σ f(x, y).0, Σ f(x, y).1)` over two equally long slices, summed in `T` in 16 independent
+/// lanes and in f64 across lanes. One running sum is a chain of dependent adds (4 cycles
+/// each) that the compiler may not reorder into vector lanes; 16 lanes are one AVX-512
+/// register of f32. Batch norm + ReLU backward on 32×16×64×64, old and new interleaved in
+/// one process (temporary harness, fastest of 25): 1.9–2.1 → 1.3–1.4 ms; the forward's
+/// statistics pass, level (0.65–0.70 ms either way).
+#[inline(always)]
+fn lane_sums<T: Float>(x: &[T], y: &[T], f: impl Fn(T, T) -> (T, T)) -> (f64, f64) {
+    const L: usize = 16;
+    let (mut a, mut b) = ([T::default(); L], [T::default(); L]);
+    let (xc, yc) = (x.chunks_exact(L), y.chunks_exact(L));
+    let (xr, yr) = (xc.remainder(), yc.remainder());
+    for (xs, ys) in xc.zip(yc) {
+        for l in 0..L {
+            let (p, q) = f(xs[l], ys[l]);
+            a[l] += p;
+            b[l] += q;
+        }
+    }
+    let (mut sa, mut sb) = (0.0f64, 0.0f64);
+    for l in 0..L {
+        sa += a[l].into();
+        sb += b[l].into();
+    }
+    for (&xv, &yv) in xr.iter().zip(yr) {
+        let (p, q) = f(xv, yv);
+        sa += p.into();
+        sb += q.into();
+    }
+    (sa, sb)
+}
+
+pub(crate) fn channel_stats<T: Float>(
+    x: &[T],
+    n: usize,
+    c: usize,
+    hw: usize,
+) -> (Vec<f64>, Vec<f64>) {
     use rayon::prelude::*;
     let m = (n * hw) as f64;
     let plane = |i: usize, ch: usize| &x[(i * c + ch) * hw..(i * c + ch + 1) * hw];
@@ -936,20 +988,40 @@ fn channel_stats<T: Float>(x: &[T], n: usize, c: usize, hw: usize) -> (Vec<f64>,
             let k = plane(0, ch)[0];
             let (mut s, mut s2) = (0.0f64, 0.0f64);
             for i in 0..n {
-                let (a, b) =
-                    plane(i, ch)
-                        .iter()
-                        .fold((T::default(), T::default()), |(a, b), &v| {
-                            let d = v - k;
-                            (a + d, b + d * d)
-                        });
-                s += a.into();
-                s2 += b.into();
+                let p = plane(i, ch);
+                let (a, b) = lane_sums(p, p, |v, _| {
+                    let d = v - k;
+                    (d, d * d)
+                });
+                s += a;
+                s2 += b;
             }
             let (ms, ms2) = (s / m, s2 / m);
             (k.into() + ms, (ms2 - ms * ms).max(0.0))
         })
         .unzip()
+}
+
+/// A `len`-element vector that `fill` writes in full, without zeroing it first as `vec![0;
+/// len]` does: that is one more pass over every activation. Batch norm + ReLU on
+/// 32×16×64×64 (interleaved A/B, fastest of 25): forward 1.34–1.39 → 1.01–1.07 ms, backward
+/// 1.3–1.4 → 0.95 ms.
+///
+/// # Safety
+/// `fill` must initialise every element of the slice it is given.
+unsafe fn written<T>(len: usize, fill: impl FnOnce(&mut [MaybeUninit<T>])) -> Vec<T> {
+    let mut v = Vec::with_capacity(len);
+    fill(&mut v.spare_capacity_mut()[..len]);
+    // SAFETY: the caller's promise: `fill` initialised all `len` elements.
+    unsafe { v.set_len(len) };
+    v
+}
+
+/// Batch norm of one channel as `x·scale + shift`, in `T`: the forward's ReLU input, which the
+/// backward recomputes bit for bit to know where the ReLU passed the gradient.
+fn bn_affine<T: Float>(gamma: f64, beta: f64, mean: f64, var: f64, eps: f64) -> (T, T) {
+    let scale = gamma / (var + eps).sqrt();
+    (T::from_f64(scale), T::from_f64(beta - mean * scale))
 }
 
 /// Training-mode batch norm followed by ReLU, as one op with a closed-form backward:
@@ -971,18 +1043,19 @@ pub(crate) fn bn_relu_fwd<T: Float>(
 ) -> (Vec<T>, Vec<f64>, Vec<f64>) {
     use rayon::prelude::*;
     let (mean, var) = channel_stats(x, n, c, hw);
-    let mut y = vec![T::default(); x.len()];
-    y.par_chunks_mut(hw).enumerate().for_each(|(nc, dst)| {
-        let ch = nc % c;
-        let scale = g[ch].into() / (var[ch] + eps).sqrt();
-        let shift = T::from_f64(b[ch].into() - mean[ch] * scale);
-        let scale = T::from_f64(scale);
-        let zero = T::default();
-        for (d, &v) in dst.iter_mut().zip(&x[nc * hw..(nc + 1) * hw]) {
-            let t = v * scale + shift;
-            *d = if t > zero { t } else { zero };
-        }
-    });
+    let fill = |y: &mut [MaybeUninit<T>]| {
+        y.par_chunks_mut(hw).enumerate().for_each(|(nc, dst)| {
+            let ch = nc % c;
+            let (scale, shift) = bn_affine(g[ch].into(), b[ch].into(), mean[ch], var[ch], eps);
+            let zero = T::default();
+            for (d, &v) in dst.iter_mut().zip(&x[nc * hw..(nc + 1) * hw]) {
+                let t = v * scale + shift;
+                d.write(if t > zero { t } else { zero });
+            }
+        })
+    };
+    // SAFETY: the planes of hw values cover y, and every value of a plane is written.
+    let y = unsafe { written(x.len(), fill) };
     (y, mean, var)
 }
 
@@ -1034,23 +1107,23 @@ impl candle_core::CustomOp3 for BnRelu {
         &self,
         x: &Tensor,
         gamma: &Tensor,
-        _beta: &Tensor,
-        res: &Tensor,
+        beta: &Tensor,
+        _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let (n, c, h, w) = x.dims4()?;
-        let gam: Vec<f64> = gamma.to_dtype(candle_core::DType::F64)?.to_vec1()?;
+        let f64s = |t: &Tensor| t.to_dtype(candle_core::DType::F64)?.to_vec1::<f64>();
         let (mean, var) = self
             .stats
             .lock()
             .expect("stats lock")
             .clone()
             .expect("forward ran");
-        let flat = x.contiguous()?.apply_op3_no_bwd(
-            &res.contiguous()?,
+        let flat = x.contiguous()?.apply_op2_no_bwd(
             &grad.contiguous()?,
             &BnReluBwd {
-                gamma: gam,
+                gamma: f64s(gamma)?,
+                beta: f64s(beta)?,
                 mean,
                 var,
                 eps: self.eps,
@@ -1065,9 +1138,13 @@ impl candle_core::CustomOp3 for BnRelu {
     }
 }
 
-/// Backward of [`BnRelu`]: inputs (x, y, dy); output `[dx (n·c·h·w), dgamma (c), dbeta (c)]`.
+/// Backward of [`BnRelu`]: inputs (x, dy); output `[dx (n·c·h·w), dgamma (c), dbeta (c)]`.
+/// Where the ReLU passed the gradient is recomputed from `x` ([`bn_affine`]) rather than read
+/// from the forward's output: two input streams per pass instead of three, so the backward
+/// needs only what the forward was given (the time is level: 1.99 vs 1.98 ms, interleaved).
 pub(crate) struct BnReluBwd {
     pub gamma: Vec<f64>,
+    pub beta: Vec<f64>,
     /// The forward's batch statistics (not recomputed: one pass fewer over `x`).
     pub mean: Vec<f64>,
     pub var: Vec<f64>,
@@ -1075,7 +1152,7 @@ pub(crate) struct BnReluBwd {
 }
 
 pub(crate) fn bn_relu_bwd<T: Float>(
-    (x, y, dy): (&[T], &[T], &[T]),
+    (x, dy): (&[T], &[T]),
     op: &BnReluBwd,
     (n, c, hw): (usize, usize, usize),
 ) -> Vec<T> {
@@ -1083,57 +1160,55 @@ pub(crate) fn bn_relu_bwd<T: Float>(
     let (gamma, mean, var, eps) = (&op.gamma, &op.mean, &op.var, op.eps);
     let m = (n * hw) as f64;
     let inv: Vec<f64> = var.iter().map(|v| 1.0 / (v + eps).sqrt()).collect();
-    // per channel: dbeta = Σ g, dgamma = Σ g·x̂, with g = dy·[y > 0]; sums in T within a
-    // plane (vectorised), in f64 across planes
+    let affine = |ch: usize| bn_affine::<T>(gamma[ch], op.beta[ch], mean[ch], var[ch], eps);
+    // per channel: dbeta = Σ g, dgamma = Σ g·x̂, with g = dy·[ReLU passed]; sums in T within
+    // a plane (vectorised), in f64 across planes
     let zero = T::default();
     let (dbeta, dgamma): (Vec<f64>, Vec<f64>) = (0..c)
         .into_par_iter()
         .map(|ch| {
             let mt = T::from_f64(mean[ch]);
+            let (scale, shift) = affine(ch);
             let (mut sb, mut sg) = (0.0f64, 0.0f64);
             for i in 0..n {
                 let r = (i * c + ch) * hw..(i * c + ch + 1) * hw;
-                let (pb, pg) = x[r.clone()].iter().zip(&y[r.clone()]).zip(&dy[r]).fold(
-                    (zero, zero),
-                    |(b, g), ((&xv, &yv), &d)| {
-                        let d = if yv > zero { d } else { zero };
-                        (b + d, g + d * (xv - mt))
-                    },
-                );
-                sb += pb.into();
-                sg += pg.into();
+                let (pb, pg) = lane_sums(&x[r.clone()], &dy[r], |xv, d| {
+                    let d = if xv * scale + shift > zero { d } else { zero };
+                    (d, d * (xv - mt))
+                });
+                sb += pb;
+                sg += pg;
             }
             (sb, sg * inv[ch])
         })
         .unzip();
-    let mut out = vec![T::default(); x.len() + 2 * c];
-    let (dx, rest) = out.split_at_mut(x.len());
-    dx.par_chunks_mut(hw).enumerate().for_each(|(nc, dst)| {
-        let ch = nc % c;
-        // dx = k·(m·g − dbeta − x̂·dgamma) = a·g + b·x + c0, with x̂ = (x − mean)·inv
-        let k = gamma[ch] * inv[ch] / m;
-        let a = T::from_f64(k * m);
-        let b = T::from_f64(-k * inv[ch] * dgamma[ch]);
-        let c0 = T::from_f64(k * (inv[ch] * dgamma[ch] * mean[ch] - dbeta[ch]));
-        let r = nc * hw..(nc + 1) * hw;
-        for (((o, &xv), &yv), &d) in dst
-            .iter_mut()
-            .zip(&x[r.clone()])
-            .zip(&y[r.clone()])
-            .zip(&dy[r])
-        {
-            let g = if yv > zero { d } else { zero };
-            *o = a * g + b * xv + c0;
+    let fill = |out: &mut [MaybeUninit<T>]| {
+        let (dx, rest) = out.split_at_mut(x.len());
+        dx.par_chunks_mut(hw).enumerate().for_each(|(nc, dst)| {
+            let ch = nc % c;
+            let (scale, shift) = affine(ch);
+            // dx = k·(m·g − dbeta − x̂·dgamma) = a·g + b·x + c0, with x̂ = (x − mean)·inv
+            let k = gamma[ch] * inv[ch] / m;
+            let a = T::from_f64(k * m);
+            let b = T::from_f64(-k * inv[ch] * dgamma[ch]);
+            let c0 = T::from_f64(k * (inv[ch] * dgamma[ch] * mean[ch] - dbeta[ch]));
+            let r = nc * hw..(nc + 1) * hw;
+            for ((o, &xv), &d) in dst.iter_mut().zip(&x[r.clone()]).zip(&dy[r]) {
+                let g = if xv * scale + shift > zero { d } else { zero };
+                o.write(a * g + b * xv + c0);
+            }
+        });
+        for ch in 0..c {
+            rest[ch].write(T::from_f64(dgamma[ch]));
+            rest[c + ch].write(T::from_f64(dbeta[ch]));
         }
-    });
-    for ch in 0..c {
-        rest[ch] = T::from_f64(dgamma[ch]);
-        rest[c + ch] = T::from_f64(dbeta[ch]);
-    }
-    out
+    };
+    // SAFETY: the planes of hw values cover dx, every value of a plane is written, and the
+    // 2c values after it are dgamma and dbeta.
+    unsafe { written(x.len() + 2 * c, fill) }
 }
 
-impl candle_core::CustomOp3 for BnReluBwd {
+impl candle_core::CustomOp2 for BnReluBwd {
     fn name(&self) -> &'static str {
         "bn_relu_train_bwd"
     }
@@ -1143,12 +1218,10 @@ impl candle_core::CustomOp3 for BnReluBwd {
         l1: &Layout,
         s2: &CpuStorage,
         l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
         let (n, c, h, w) = l1.shape().dims4()?;
-        let out = float_op!("bn_relu_train_bwd", [(s1, l1), (s2, l2), (s3, l3)], |v| {
-            bn_relu_bwd((v[0], v[1], v[2]), self, (n, c, h * w))
+        let out = float_op!("bn_relu_train_bwd", [(s1, l1), (s2, l2)], |v| {
+            bn_relu_bwd((v[0], v[1]), self, (n, c, h * w))
         });
         Ok((out, Shape::from(n * c * h * w + 2 * c)))
     }
@@ -1229,11 +1302,21 @@ fn pool_windows<T: Float + PartialOrd>(
 
 pub(crate) fn pool_fwd<T: Float + PartialOrd>(x: &[T], h: usize, w: usize) -> Vec<T> {
     use rayon::prelude::*;
-    let mut out = vec![T::default(); x.len() / 4];
-    out.par_chunks_mut(h * w / 4)
-        .zip(x.par_chunks(h * w))
-        .for_each(|(o, xp)| pool_windows(xp, (h, w), |oi, _, v| o[oi] = v));
-    out
+    assert!(
+        h.is_multiple_of(2) && w.is_multiple_of(2),
+        "max_pool2x2: {h}×{w} is not even"
+    );
+    let fill = |out: &mut [MaybeUninit<T>]| {
+        out.par_chunks_mut(h * w / 4)
+            .zip(x.par_chunks(h * w))
+            .for_each(|(o, xp)| {
+                pool_windows(xp, (h, w), |oi, _, v| {
+                    o[oi].write(v);
+                })
+            })
+    };
+    // SAFETY: every output pixel of every plane is one pooling window's maximum.
+    unsafe { written(x.len() / 4, fill) }
 }
 
 pub(crate) fn pool_bwd<T: Float + PartialOrd>(x: &[T], dy: &[T], h: usize, w: usize) -> Vec<T> {
