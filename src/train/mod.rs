@@ -180,6 +180,7 @@ pub fn train_step(
     target: &Tensor,
     objective: loss::Objective,
 ) -> candle_core::Result<f64> {
+    keep_freed_memory();
     if !model.tape_supported(x) {
         let l = objective.loss(&model.forward_t(x, true)?, target)?;
         opt.backward_step(&l)?;
@@ -190,6 +191,26 @@ pub fn train_step(
     let grads = model.backward_tape(tape, &dy)?;
     opt.step_with(&grads)?;
     Ok(value)
+}
+
+/// Have glibc keep freed memory for reuse (once, process-wide): a step allocates and frees
+/// its activations and gradients (8 MB each at width 16, batch 32), and glibc's adaptive
+/// thresholds at times hand such blocks back to the kernel, which faults them in again as
+/// fresh zeroed pages on the next step: about 8,200 page faults (32 MB) a step at width 16
+/// once the kernels stopped zeroing their outputs (`perf stat -e page-faults` over 3 and 13
+/// steps of `step_time`), none with this; step 0.117 → 0.103 s (6 interleaved rounds).
+/// Allocations under 1 GiB now come from the heap, and up to 1 GiB of free heap stays
+/// mapped.
+fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        static ONCE: std::sync::Once = std::sync::Once::new();
+        // SAFETY: mallopt only changes allocator parameters; any time is allowed.
+        ONCE.call_once(|| unsafe {
+            libc::mallopt(libc::M_MMAP_THRESHOLD, 1 << 30);
+            libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
+        });
+    }
 }
 
 /// Mean per-view PSNR (clamped sRGB, peak 1).
