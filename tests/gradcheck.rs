@@ -472,3 +472,31 @@ fn tape_train_step_matches_autograd_step() {
         assert!(err < 1e-3, "{name} after 3 steps: {err}");
     }
 }
+
+/// The weight gradients are sums over the batch, computed in parallel: each image's partial
+/// sum is added in image order, so repeated calls agree bit for bit whatever rayon's work
+/// stealing does. (Summing per rayon piece did not: the pieces follow the stealing, and a
+/// training run resumed from a checkpoint then differed from the uninterrupted one.)
+#[test]
+fn weight_gradients_are_bitwise_reproducible() {
+    let grads = |x: &Tensor, dy: &Tensor, wup: &Var| -> Vec<Vec<f32>> {
+        let dw3 = fastconv::conv3x3_weight_grad(x, dy).unwrap();
+        let y = fastconv::conv_transpose2x2(x, wup.as_tensor(), None).unwrap();
+        let r = rand_f32(y.dims(), 5);
+        let g = (y * r).unwrap().sum_all().unwrap().backward().unwrap();
+        let dwup = g.get(wup.as_tensor()).unwrap();
+        [dw3, dwup.clone()]
+            .iter()
+            .map(|t| t.flatten_all().unwrap().to_vec1::<f32>().unwrap())
+            .collect()
+    };
+    for (c, co) in [(12, 4), (16, 16)] {
+        let x = rand_f32(&[8, c, 64, 64], 1);
+        let dy = rand_f32(&[8, co, 64, 64], 2);
+        let wup = Var::from_tensor(&rand_f32(&[c, co, 2, 2], 3)).unwrap();
+        let first = grads(&x, &dy, &wup);
+        for i in 0..8 {
+            assert!(grads(&x, &dy, &wup) == first, "{c}→{co}: call {i} differs");
+        }
+    }
+}

@@ -305,55 +305,55 @@ pub(crate) fn conv3x3_dw<T: Float>(
     let hw = g.h * g.w;
     let k = g.c * 3;
     let (tr, tiles, stride) = tiling(g);
-    let dwk = (0..g.n * tiles)
+    // One partial sum per image, added in image order: the result must not depend on how
+    // rayon splits the work (a fold's pieces follow work stealing, and a float sum its order).
+    let partials: Vec<Vec<T>> = (0..g.n)
         .into_par_iter()
-        .fold(
+        .map_init(
             || {
-                (
-                    vec![T::default(); 3 * k * co],
-                    vec![T::default(); k * stride],
-                    vec![T::default(); tr * g.w * co],
-                )
+                let buf = vec![T::default(); k * stride];
+                (buf, vec![T::default(); tr * g.w * co])
             },
-            |(mut dw, mut buf, mut dyt), job| {
-                let (n, t) = (job / tiles, job % tiles);
-                let r0 = t * tr;
-                let rows = tr.min(g.h - r0);
-                let px = rows * g.w;
-                shifted_rows(parts, n, g, r0, rows, stride, &mut buf);
-                let tile = &dy[n * co * hw + r0 * g.w..];
-                for p0 in (0..px).step_by(16) {
-                    let p1 = (p0 + 16).min(px);
-                    for o in 0..co {
-                        let src = &tile[o * hw + p0..o * hw + p1];
-                        for (i, &v) in src.iter().enumerate() {
-                            dyt[(p0 + i) * co + o] = v;
+            |(buf, dyt), n| {
+                let mut dw = vec![T::default(); 3 * k * co];
+                for t in 0..tiles {
+                    let r0 = t * tr;
+                    let rows = tr.min(g.h - r0);
+                    let px = rows * g.w;
+                    shifted_rows(parts, n, g, r0, rows, stride, buf);
+                    let tile = &dy[n * co * hw + r0 * g.w..];
+                    for p0 in (0..px).step_by(16) {
+                        let p1 = (p0 + 16).min(px);
+                        for o in 0..co {
+                            let src = &tile[o * hw + p0..o * hw + p1];
+                            for (i, &v) in src.iter().enumerate() {
+                                dyt[(p0 + i) * co + o] = v;
+                            }
+                        }
+                    }
+                    for ky in 0..3 {
+                        // SAFETY: dw is this image's own [3, k, co] (dW_ky column-major); dyt
+                        // is [px, co]; the buffer view is [k, px] (row stride `stride`), read
+                        // transposed.
+                        unsafe {
+                            gemm_into(
+                                (co, k, px),
+                                (dw[ky * k * co..].as_mut_ptr(), 1, co),
+                                true,
+                                (dyt.as_ptr(), 1, co),
+                                (buf[ky * g.w..].as_ptr(), 1, stride),
+                            );
                         }
                     }
                 }
-                for ky in 0..3 {
-                    // SAFETY: dw is this task's own [3, k, co] (dW_ky stored column-major);
-                    // dyt is [px, co]; the buffer view is [k, px] (row stride `stride`), read
-                    // transposed.
-                    unsafe {
-                        gemm_into(
-                            (co, k, px),
-                            (dw[ky * k * co..].as_mut_ptr(), 1, co),
-                            true,
-                            (dyt.as_ptr(), 1, co),
-                            (buf[ky * g.w..].as_ptr(), 1, stride),
-                        );
-                    }
-                }
-                (dw, buf, dyt)
+                dw
             },
         )
-        .map(|(dw, _, _)| dw)
-        .reduce_with(|mut a, b| {
-            a.iter_mut().zip(&b).for_each(|(x, y)| *x += *y);
-            a
-        })
-        .unwrap_or_else(|| vec![T::default(); 3 * k * co]);
+        .collect();
+    let mut dwk = vec![T::default(); 3 * k * co];
+    for p in &partials {
+        dwk.iter_mut().zip(p).for_each(|(x, y)| *x += *y);
+    }
     let mut out = vec![T::default(); co * g.c * 9];
     for o in 0..co {
         for i in 0..g.c {
@@ -780,16 +780,15 @@ pub(crate) fn pointwise_bwd<T: Float>(
     let xlen = d.n * d.c * d.hw;
     let fill = |out: &mut [MaybeUninit<T>]| {
         let (dx, rest) = out.split_at_mut(xlen);
-        let (da, db) = dx
+        // one (dA, db) per image, added in image order: independent of rayon's splits
+        let per_image: Vec<(Vec<T>, Vec<T>)> = dx
             .par_chunks_mut(d.c * d.hw)
             .zip(x.par_chunks(d.c * d.hw))
             .zip(dy.par_chunks(d.co * ohw))
-            .fold(
-                || {
-                    let g = vec![T::default(); if op.up { d.rows * d.hw } else { 0 }];
-                    (vec![T::default(); a.len()], vec![T::default(); d.co], g)
-                },
-                |(mut da, mut db, mut g), ((dxn, xn), dyn_)| {
+            .map_init(
+                || vec![T::default(); if op.up { d.rows * d.hw } else { 0 }],
+                |g, ((dxn, xn), dyn_)| {
+                    let (mut da, mut db) = (vec![T::default(); a.len()], vec![T::default(); d.co]);
                     if op.up {
                         // space-to-depth of dy: the inverse of the forward's scatter
                         let (w, ow) = (d.w, 2 * d.w);
@@ -804,13 +803,13 @@ pub(crate) fn pointwise_bwd<T: Float>(
                             }
                         }
                     }
-                    let gn: &[T] = if op.up { &g } else { dyn_ };
+                    let gn: &[T] = if op.up { g } else { dyn_ };
                     for (r, row) in gn.chunks_exact(d.hw).enumerate() {
                         let oc = if op.up { r / 4 } else { r };
                         db[oc] += row.iter().fold(T::default(), |s, &v| s + v);
                     }
                     // SAFETY: dx_n is [c, hw]; Aᵀ is A read with swapped strides; g_n is
-                    // [rows, hw]; dA has A's layout and belongs to this task.
+                    // [rows, hw]; dA has A's layout and belongs to this image.
                     unsafe {
                         gemm_into(
                             (d.c, d.hw, d.rows),
@@ -822,21 +821,20 @@ pub(crate) fn pointwise_bwd<T: Float>(
                         gemm_into(
                             (d.rows, d.c, d.hw),
                             (da.as_mut_ptr(), d.a_rs, d.a_cs),
-                            true,
+                            false,
                             (gn.as_ptr(), d.hw, 1),
                             (xn.as_ptr(), 1, d.hw),
                         );
                     }
-                    (da, db, g)
+                    (da, db)
                 },
             )
-            .map(|(da, db, _)| (da, db))
-            .reduce_with(|(mut a1, mut b1), (a2, b2)| {
-                a1.iter_mut().zip(&a2).for_each(|(p, q)| *p += *q);
-                b1.iter_mut().zip(&b2).for_each(|(p, q)| *p += *q);
-                (a1, b1)
-            })
-            .unwrap_or_else(|| (vec![T::default(); a.len()], vec![T::default(); d.co]));
+            .collect();
+        let (mut da, mut db) = (vec![T::default(); a.len()], vec![T::default(); d.co]);
+        for (pa, pb) in &per_image {
+            da.iter_mut().zip(pa).for_each(|(p, q)| *p += *q);
+            db.iter_mut().zip(pb).for_each(|(p, q)| *p += *q);
+        }
         for (o, &v) in rest.iter_mut().zip(da.iter().chain(&db)) {
             o.write(v);
         }
@@ -973,12 +971,7 @@ fn lane_sums<T: Float>(x: &[T], y: &[T], f: impl Fn(T, T) -> (T, T)) -> (f64, f6
     (sa, sb)
 }
 
-pub(crate) fn channel_stats<T: Float>(
-    x: &[T],
-    n: usize,
-    c: usize,
-    hw: usize,
-) -> (Vec<f64>, Vec<f64>) {
+fn channel_stats<T: Float>(x: &[T], n: usize, c: usize, hw: usize) -> (Vec<f64>, Vec<f64>) {
     use rayon::prelude::*;
     let m = (n * hw) as f64;
     let plane = |i: usize, ch: usize| &x[(i * c + ch) * hw..(i * c + ch + 1) * hw];
