@@ -1105,7 +1105,6 @@ impl candle_core::CustomOp3 for BnRelu {
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let (n, c, h, w) = x.dims4()?;
-        let f64s = |t: &Tensor| t.to_dtype(candle_core::DType::F64)?.to_vec1::<f64>();
         let (mean, var) = self
             .stats
             .lock()
@@ -1114,13 +1113,7 @@ impl candle_core::CustomOp3 for BnRelu {
             .expect("forward ran");
         let flat = x.contiguous()?.apply_op2_no_bwd(
             &grad.contiguous()?,
-            &BnReluBwd {
-                gamma: f64s(gamma)?,
-                beta: f64s(beta)?,
-                mean,
-                var,
-                eps: self.eps,
-            },
+            &BnReluBwd::new(gamma, beta, mean, var, self.eps)?,
         )?;
         let len = n * c * h * w;
         Ok((
@@ -1142,6 +1135,26 @@ pub(crate) struct BnReluBwd {
     pub mean: Vec<f64>,
     pub var: Vec<f64>,
     pub eps: f64,
+}
+
+impl BnReluBwd {
+    /// From the layer's scale and shift and the forward's batch statistics.
+    pub(crate) fn new(
+        gamma: &Tensor,
+        beta: &Tensor,
+        mean: Vec<f64>,
+        var: Vec<f64>,
+        eps: f64,
+    ) -> Result<Self> {
+        let f64s = |t: &Tensor| t.to_dtype(candle_core::DType::F64)?.to_vec1::<f64>();
+        Ok(Self {
+            gamma: f64s(gamma)?,
+            beta: f64s(beta)?,
+            mean,
+            var,
+            eps,
+        })
+    }
 }
 
 pub(crate) fn bn_relu_bwd<T: Float>(

@@ -100,14 +100,7 @@ impl ConvBn {
         let co = wt.dim(0)?;
         let hw = g.h * g.w;
         let (gamma, beta) = self.bn.weight_and_bias().expect("affine batch norm");
-        let f64s = |t: &Tensor| t.to_dtype(DType::F64)?.to_vec1::<f64>();
-        let op = BnReluBwd {
-            gamma: f64s(gamma)?,
-            beta: f64s(beta)?,
-            mean: rec.mean,
-            var: rec.var,
-            eps: BN_EPS,
-        };
+        let op = BnReluBwd::new(gamma, beta, rec.mean, rec.var, BN_EPS)?;
         let mut dy = bn_relu_bwd((&rec.y, da), &op, (g.n, co, hw));
         let len = g.n * co * hw;
         push(grads, gamma, dy[len..len + co].to_vec())?;
