@@ -155,3 +155,80 @@ fn bad_input_exits_2_with_one_line() {
     ]);
     assert_eq!(rc, 2);
 }
+
+/// `dataset/repeat_views.py` (the timing runs' dataset, README "Training speed"): the repeated
+/// set reads back with the asked split sizes, keeps every split's key points, and a missing
+/// source manifest is one error line and exit 2.
+#[test]
+fn repeat_views_writes_a_readable_dataset_with_the_asked_sizes() {
+    let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("dataset/repeat_views.py");
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("repeated");
+    let py = |args: &[&str]| {
+        let o = std::process::Command::new(check_python())
+            .arg(&script)
+            .args(args)
+            .output()
+            .expect("run repeat_views.py");
+        (
+            o.status.code().unwrap_or(-1),
+            String::from_utf8_lossy(&o.stderr).into_owned(),
+        )
+    };
+    let (rc, err) = py(&[
+        "--src",
+        sample_dir().to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--train",
+        "61",
+        "--val",
+        "10",
+        "--test",
+        "3",
+    ]);
+    assert_eq!(rc, 0, "{err}");
+
+    let json = tmp.path().join("info.json");
+    let (rc, stdout, err) = run_cli(&[
+        "dataset",
+        "info",
+        out.to_str().unwrap(),
+        "--json",
+        json.to_str().unwrap(),
+    ]);
+    assert_eq!(rc, 0, "{err}");
+    assert!(stdout.contains("views        74 (manifest.csv"), "{stdout}");
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let count = |s: &str, i: usize| v["splits"][s][i].as_u64().unwrap();
+    // 61 rows over the sample's 28 train views (16 points) reach every one of them
+    assert_eq!((count("train", 0), count("train", 1)), (61, 16));
+    assert_eq!((count("val", 0), count("val", 1)), (10, 6));
+    assert_eq!(count("test", 0), 3);
+    assert!((1..=3).contains(&count("test", 1)));
+
+    // each repeated view's pixels are its source view's (the links resolve to the sample)
+    let manifest = std::fs::read_to_string(out.join("manifest.csv")).unwrap();
+    let ref_file = manifest
+        .lines()
+        .nth(1)
+        .unwrap()
+        .split(',')
+        .next_back()
+        .unwrap();
+    assert_eq!(
+        std::fs::read(out.join(ref_file)).unwrap(),
+        std::fs::read(sample_dir().join(ref_file)).unwrap()
+    );
+
+    let (rc, err) = py(&[
+        "--src",
+        tmp.path().join("nowhere").to_str().unwrap(),
+        "--out",
+        tmp.path().join("unused").to_str().unwrap(),
+    ]);
+    assert_eq!(rc, 2, "{err}");
+    one_line_error(&err, "nowhere/manifest.csv");
+    assert!(!tmp.path().join("unused").exists());
+}
