@@ -161,21 +161,10 @@ fn bad_input_exits_2_with_one_line() {
 /// source manifest is one error line and exit 2.
 #[test]
 fn repeat_views_writes_a_readable_dataset_with_the_asked_sizes() {
-    let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("dataset/repeat_views.py");
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("repeated");
-    let py = |args: &[&str]| {
-        let o = std::process::Command::new(check_python())
-            .arg(&script)
-            .args(args)
-            .output()
-            .expect("run repeat_views.py");
-        (
-            o.status.code().unwrap_or(-1),
-            String::from_utf8_lossy(&o.stderr).into_owned(),
-        )
-    };
-    let (rc, err) = py(&[
+    let py = |args: &[&str]| run_check_python("dataset/repeat_views.py", args);
+    let (rc, _, err) = py(&[
         "--src",
         sample_dir().to_str().unwrap(),
         "--out",
@@ -222,7 +211,7 @@ fn repeat_views_writes_a_readable_dataset_with_the_asked_sizes() {
         std::fs::read(sample_dir().join(ref_file)).unwrap()
     );
 
-    let (rc, err) = py(&[
+    let (rc, _, err) = py(&[
         "--src",
         tmp.path().join("nowhere").to_str().unwrap(),
         "--out",

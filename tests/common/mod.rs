@@ -119,6 +119,20 @@ pub fn run_cli(args: &[&str]) -> (i32, String, String) {
     )
 }
 
+/// Run a script of this repository with the checks' Python; (exit code, stdout, stderr).
+pub fn run_check_python(script: &str, args: &[&str]) -> (i32, String, String) {
+    let out = std::process::Command::new(check_python())
+        .arg(Path::new(env!("CARGO_MANIFEST_DIR")).join(script))
+        .args(args)
+        .output()
+        .expect("run python");
+    (
+        out.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
 /// The Python of the ONNX checks: `LIGHTSPEED_CHECK_PYTHON`, else python_check/.venv (which
 /// .ci/run and the README's test command create). Missing is a failure with the fix, not a skip.
 pub fn check_python() -> PathBuf {
