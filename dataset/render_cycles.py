@@ -59,7 +59,8 @@ NOISY_PASSES = [
     "Denoising Normal",
 ]
 MANIFEST_COLUMNS = (
-    ["view", "point", "height_index", "angle_index", "height_m", "yaw_deg", "pitch_deg", "split"]
+    ["view", "scene", "family", "point", "height_index", "angle_index", "height_m", "yaw_deg",
+     "pitch_deg", "split"]
     + [f"m{r}{c}" for r in range(4) for c in range(4)]
     + ["spp_noisy", "spp_ref", "seconds_noisy", "seconds_ref", "noisy_file", "ref_file"]
 )
@@ -76,6 +77,22 @@ def parse_args(argv):
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     p.add_argument("--out", required=True, help="output folder (created); rerunning resumes")
+    p.add_argument("--family", default="plaza",
+                   help="built-in scene family: 'plaza' (one procedural plaza, deterministic from "
+                        "--seed) or 'random' (a new randomized scene per scene id: rooms, corridors, "
+                        "courtyards, streets, terrain; see dataset/random_scenes.py)")
+    p.add_argument("--scenes", type=int, default=10,
+                   help="random family: number of scenes (ids --scene-start .. --scene-start+N-1)")
+    p.add_argument("--scene-start", type=int, default=0, help="random family: first scene id")
+    p.add_argument("--split-by", choices=["point", "scene"], default=None,
+                   help="put whole key points ('point', the plaza's default) or whole scenes "
+                        "('scene', the random family's default) in one split")
+    p.add_argument("--pitch-jitter", type=float, default=None,
+                   help="random family: add U(-J, J) degrees to each view's pitch, and a random yaw "
+                        "offset per key point (default 10; 0 for the plaza)")
+    p.add_argument("--spp-ref-train", type=int, default=0,
+                   help="samples per pixel of the reference for train-split views (0 = --spp-ref); "
+                        "val and test always get --spp-ref")
     p.add_argument("--scene", help="render this .blend instead of the built-in procedural plaza")
     p.add_argument("--points-file", help="CSV of key points x,y,z (ground position, metres); header optional")
     p.add_argument("--points", type=int, default=35, help="number of key points (ignored with --points-file)")
@@ -99,7 +116,26 @@ def parse_args(argv):
     p.add_argument("--save-blend", help="also save the built scene as this .blend (for inspection)")
     args = p.parse_args(argv)
 
-    for name in ("points", "heights", "angles", "spp_noisy", "spp_ref", "resolution"):
+    if args.family not in ("plaza", "random"):
+        die(f"--family must be 'plaza' or 'random', got {args.family!r}")
+    if args.scene and args.family == "random":
+        die("--scene renders a user's .blend; it cannot be combined with --family random")
+    if args.family == "random":
+        # a budget should buy many scenes, not many views of few scenes
+        for name, default in (("points", 2), ("heights", 2), ("angles", 3)):
+            if f"--{name}" not in argv:
+                setattr(args, name, default)
+    if args.split_by is None:
+        args.split_by = "scene" if args.family == "random" else "point"
+    if args.split_by == "scene" and args.family != "random":
+        die("--split-by scene needs --family random (the plaza and a .blend are one scene each)")
+    if args.pitch_jitter is None:
+        args.pitch_jitter = 10.0 if args.family == "random" else 0.0
+    if args.scene_start < 0:
+        die(f"--scene-start must be >= 0, got {args.scene_start}")
+    if args.spp_ref_train < 0:
+        die(f"--spp-ref-train must be >= 0, got {args.spp_ref_train}")
+    for name in ("points", "heights", "angles", "spp_noisy", "spp_ref", "resolution", "scenes"):
         if getattr(args, name) < 1:
             die(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     try:
@@ -668,7 +704,7 @@ def render_to(scene, path, spp, seed):
 def write_manifest(out_dir, meta_dir):
     rows = []
     for name in sorted(os.listdir(meta_dir)):
-        if name.endswith(".json"):
+        if name.startswith("view_") and name.endswith(".json"):
             with open(os.path.join(meta_dir, name)) as f:
                 rows.append(json.load(f))
     rows.sort(key=lambda r: r["view"])
@@ -677,6 +713,8 @@ def write_manifest(out_dir, meta_dir):
         w = csv.DictWriter(f, fieldnames=MANIFEST_COLUMNS)
         w.writeheader()
         for r in rows:
+            r.setdefault("scene", 0)
+            r.setdefault("family", "plaza")
             w.writerow({k: r[k] for k in MANIFEST_COLUMNS})
     os.replace(tmp, os.path.join(out_dir, "manifest.csv"))
     return len(rows)
@@ -687,14 +725,208 @@ def fmt_time(s):
     return f"{s // 3600}h{s % 3600 // 60:02d}m" if s >= 3600 else f"{s // 60}m{s % 60:02d}s"
 
 
+def scene_split(scene_id, parts, seed):
+    """The split of a random-family scene: scene ids come in blocks of 10 and each block is cut
+    by the percentages in a seeded order, so any prefix of the corpus is split evenly and a
+    scene's split never depends on how many scenes are rendered."""
+    block, rank = divmod(scene_id, 10)
+    return split_points(10, parts, seed * 1009 + block * 7 + 3)[rank]
+
+
+def random_views(args, scene_id, points):
+    """The views of one random-family scene. Ids are scene_id * V + local index (V views per
+    scene), so they are fixed before the scene is built; key point ids are global
+    (scene_id * points + p). Each point gets a random yaw offset and each view a pitch jitter."""
+    rng = random.Random(f"views:{args.seed}:{scene_id}")
+    per_scene = args.points * args.heights * args.angles
+    split = scene_split(scene_id, args.split_parts, args.seed)
+    views = []
+    for p, (px, py, pz, hs) in enumerate(points):
+        yaw0 = rng.uniform(0, 360.0 / args.angles)
+        for hi, h in enumerate(hs):
+            for ai in range(args.angles):
+                local = (p * args.heights + hi) * args.angles + ai
+                views.append(dict(view=scene_id * per_scene + local, scene=scene_id, family="random",
+                                  point=scene_id * args.points + p, height_index=hi, angle_index=ai,
+                                  height_m=h, yaw_deg=(yaw0 + ai * 360.0 / args.angles) % 360.0,
+                                  pitch_deg=round(args.pitch + rng.uniform(-args.pitch_jitter, args.pitch_jitter), 4),
+                                  split=split, pos=(px, py, pz + h)))
+    return views
+
+
+class Renderer:
+    """Renders views into one output folder: two EXRs and a metadata file per view, each written
+    under a temporary name and renamed; the manifest is rebuilt from the metadata."""
+
+    def __init__(self, args, scene):
+        self.args = args
+        self.meta_dir = os.path.join(args.out, ".meta")
+        os.makedirs(self.meta_dir, exist_ok=True)
+        self.scene = scene
+        self.vl = setup_render(scene, args)
+        self.cam = camera(scene, args)
+        self.done = 0
+        self.t_start = time.time()
+
+    def paths(self, view):
+        stem = os.path.join(self.args.out, f"view_{view:05d}")
+        return stem + ".noisy.exr", stem + ".ref.exr", os.path.join(self.meta_dir, f"view_{view:05d}.json")
+
+    def finished(self, view):
+        return all(os.path.exists(p) for p in self.paths(view))
+
+    def render(self, v, total):
+        args = self.args
+        noisy_p, ref_p, meta_p = self.paths(v["view"])
+        place(self.cam, v)
+        mw = self.cam.matrix_world
+        spp_ref = args.spp_ref_train if (args.spp_ref_train and v["split"] == "train") else args.spp_ref
+        set_passes(self.vl, True)
+        s_noisy = render_to(self.scene, noisy_p, args.spp_noisy, (args.seed * 100003 + v["view"] * 2) % 2**31)
+        set_passes(self.vl, False)
+        s_ref = render_to(self.scene, ref_p, spp_ref, (args.seed * 100003 + v["view"] * 2 + 1) % 2**31)
+        row = {k: v[k] for k in ("view", "scene", "family", "point", "height_index", "angle_index", "split")}
+        row.update(height_m=round(v["height_m"], 6), yaw_deg=round(v["yaw_deg"], 6), pitch_deg=v["pitch_deg"])
+        for r_ in range(4):
+            for c_ in range(4):
+                row[f"m{r_}{c_}"] = round(mw[r_][c_], 6)
+        row.update(spp_noisy=args.spp_noisy, spp_ref=spp_ref, seconds_noisy=round(s_noisy, 3),
+                   seconds_ref=round(s_ref, 3), noisy_file=os.path.basename(noisy_p),
+                   ref_file=os.path.basename(ref_p))
+        with open(meta_p + ".tmp", "w") as f:
+            json.dump(row, f)
+        os.replace(meta_p + ".tmp", meta_p)
+        self.done += 1
+        el = time.time() - self.t_start
+        eta = el / self.done * (total - self.done)
+        scene = f"scene {v['scene']} " if v["family"] == "random" else ""
+        print(f"[{self.done}/{total}] {scene}view {v['view']} ({v['split']}) noisy {s_noisy:.2f}s "
+              f"ref {s_ref:.2f}s | {el / self.done:.2f}s/view, ETA {fmt_time(eta)}", flush=True)
+        if self.done % 25 == 0:
+            write_manifest(args.out, self.meta_dir)
+
+
+def auto_exposure(rend, views, target):
+    """Set Cycles' film exposure so that the median luminance of a quick probe (32x32, 16 spp,
+    one view per key point) is `target`. Film exposure scales the radiance passes (Combined,
+    Glossy Direct / Indirect) and not the colour passes, so albedo stays the material's.
+    Without it a random scene's brightness spans ~10 stops (a blown-out overcast corridor, a
+    pitch-black night courtyard). Returns (exposure, probe median)."""
+    import numpy as np
+
+    scene, im = rend.scene, rend.scene.render.image_settings
+    res = scene.render.resolution_x
+    scene.cycles.film_exposure = 1.0
+    scene.render.resolution_x = scene.render.resolution_y = 32
+    set_passes(rend.vl, False)
+    im.media_type = "IMAGE"
+    im.file_format = "OPEN_EXR"
+    im.color_depth = "32"
+    lum = []
+    probe = os.path.join(rend.meta_dir, f"probe.{os.getpid()}.exr")
+    try:
+        for v in views:
+            place(rend.cam, v)
+            render_to(scene, probe, 16, 12345)
+            img = bpy.data.images.load(probe)
+            px = np.empty(len(img.pixels), dtype=np.float32)
+            img.pixels.foreach_get(px)
+            bpy.data.images.remove(img)
+            rgb = np.nan_to_num(px.reshape(-1, 4)[:, :3], nan=0.0, posinf=256.0).clip(0, 256)
+            lum.append(rgb @ np.array([0.2126, 0.7152, 0.0722], dtype=np.float32))
+    finally:
+        if os.path.exists(probe):
+            os.remove(probe)
+        scene.render.resolution_x = scene.render.resolution_y = res
+        im.media_type = "MULTI_LAYER_IMAGE"
+        im.file_format = "OPEN_EXR_MULTILAYER"
+        im.color_depth = "16"
+        im.exr_codec = "ZIP"
+    lum = np.concatenate(lum)
+    med = float(np.median(lum))
+    level = med if med > 1e-6 else float(lum.mean())
+    exposure = 1.0 if level <= 1e-6 else min(256.0, max(1 / 256.0, target / level))
+    scene.cycles.film_exposure = exposure
+    return exposure, med
+
+
+def main_random(args):
+    """--family random: scene by scene, each built from scratch, its views rendered, then
+    cleared. Shards take whole scenes (scene_id % N == K-1), so no scene is built twice."""
+    import random_scenes  # beside this script
+
+    scene = bpy.context.scene
+    random_scenes.clear_scene(scene)
+    rend = Renderer(args, scene)
+    per_scene = args.points * args.heights * args.angles
+    ids = [s for s in range(args.scene_start, args.scene_start + args.scenes)
+           if s % args.shard_n == args.shard_k - 1]
+    todo = [s for s in ids if not all(rend.finished(s * per_scene + i) for i in range(per_scene))]
+    todo_views = len(todo) * per_scene
+    if args.max_views:
+        todo_views = min(todo_views, args.max_views)
+    print(f"render_cycles: random family, {args.scenes} scenes x {per_scene} views "
+          f"({args.points} points x {args.heights} heights x {args.angles} angles), {len(ids)} scenes in "
+          f"shard {args.shard}, {len(ids) - len(todo)} done, {len(todo)} to render -> {args.out}", flush=True)
+    skipped = []
+    for sid in todo:
+        if args.max_views and rend.done >= args.max_views:
+            break
+        t0 = time.time()
+        try:
+            random_scenes.clear_scene(scene)
+            rend.cam = camera(scene, args)
+            points, info = random_scenes.RandomScene(args.seed, sid).build(scene, args.points, args.heights,
+                                                                           args.height_min, args.height_max)
+        except Exception as e:  # a scene that cannot be built is skipped, the run goes on
+            print(f"render_cycles: scene {sid}: build failed ({type(e).__name__}: {e}); skipped", flush=True)
+            skipped.append(sid)
+            continue
+        t_build = time.time() - t0
+        if len(points) < args.points:
+            print(f"render_cycles: scene {sid} ({info['layout']}): only {len(points)} of {args.points} key "
+                  f"points are free of geometry at every height; skipped", flush=True)
+            skipped.append(sid)
+            continue
+        views = random_views(args, sid, points)
+        split = views[0]["split"]
+        # brightness: a median luminance of 0.18 * 2^U(-1.5, 1.5), so scenes differ in exposure
+        # but none is black or blown out
+        target = 0.18 * 2 ** random.Random(f"exposure:{args.seed}:{sid}").uniform(-1.5, 1.5)
+        t1 = time.time()
+        exposure, med = auto_exposure(rend, [v for v in views if v["height_index"] == 0 and v["angle_index"] == 0],
+                                      target)
+        info.update(exposure=round(exposure, 5), probe_median=round(med, 6), target_median=round(target, 4),
+                    probe_seconds=round(time.time() - t1, 3))
+        print(f"render_cycles: scene {sid} ({info['layout']}, {info['lighting']}, {split}): built in "
+              f"{t_build:.2f}s, {info['objects']} objects, {info['materials']} materials, exposure "
+              f"{exposure:.3g} (probe {info['probe_seconds']:.2f}s)", flush=True)
+        meta = dict(scene=sid, seed=args.seed, split=split, build_seconds=round(t_build, 3), **info)
+        with open(os.path.join(rend.meta_dir, f"scene_{sid:05d}.json.tmp"), "w") as f:
+            json.dump(meta, f)
+        os.replace(os.path.join(rend.meta_dir, f"scene_{sid:05d}.json.tmp"),
+                   os.path.join(rend.meta_dir, f"scene_{sid:05d}.json"))
+        for v in views:
+            if args.max_views and rend.done >= args.max_views:
+                break
+            if not rend.finished(v["view"]):
+                rend.render(v, todo_views)
+        if args.save_blend and sid == todo[0]:
+            bpy.ops.wm.save_as_mainfile(filepath=os.path.abspath(args.save_blend))
+    n = write_manifest(args.out, rend.meta_dir)
+    if skipped:
+        print(f"render_cycles: skipped scenes {skipped} (see above)", flush=True)
+    print(f"render_cycles: manifest.csv has {n} views", flush=True)
+
+
 def main(argv):
     args = parse_args(argv)
     if bpy is None:
         die("this script needs Blender's Python module: pip install bpy==5.0.1 (Python 3.11)")
     args.builtin = args.scene is None
     os.makedirs(args.out, exist_ok=True)
-    meta_dir = os.path.join(args.out, ".meta")
-    os.makedirs(meta_dir, exist_ok=True)
+    if args.family == "random":
+        return main_random(args)
 
     if args.builtin:
         builder = SceneBuilder(args.seed)
@@ -717,52 +949,23 @@ def main(argv):
     if args.save_blend:
         bpy.ops.wm.save_as_mainfile(filepath=os.path.abspath(args.save_blend))
 
-    vl = setup_render(scene, args)
-    cam = camera(scene, args)
+    rend = Renderer(args, scene)
     views = sweep(args, points)
+    family = "plaza" if args.builtin else "blend"
+    for v in views:
+        v.update(scene=0, family=family)
     mine = [v for v in views if v["view"] % args.shard_n == args.shard_k - 1]
-
-    def paths(v):
-        stem = os.path.join(args.out, f"view_{v['view']:05d}")
-        return stem + ".noisy.exr", stem + ".ref.exr", os.path.join(meta_dir, f"view_{v['view']:05d}.json")
-
     if args.order == "random":  # one fixed permutation per seed, so reruns continue the same order
         random.Random(args.seed * 31 + 5).shuffle(mine)
-    todo = [v for v in mine if not all(os.path.exists(p) for p in paths(v))]
+    todo = [v for v in mine if not rend.finished(v["view"])]
     n_done = len(mine) - len(todo)
     if args.max_views:
         todo = todo[: args.max_views]
     print(f"render_cycles: {len(views)} views in the sweep, {len(mine)} in shard {args.shard}, "
           f"{n_done} done, {len(todo)} to render -> {args.out}", flush=True)
-
-    t_start, done = time.time(), 0
     for v in todo:
-        noisy_p, ref_p, meta_p = paths(v)
-        place(cam, v)
-        mw = cam.matrix_world
-        set_passes(vl, True)
-        s_noisy = render_to(scene, noisy_p, args.spp_noisy, (args.seed * 100003 + v["view"] * 2) % 2**31)
-        set_passes(vl, False)
-        s_ref = render_to(scene, ref_p, args.spp_ref, (args.seed * 100003 + v["view"] * 2 + 1) % 2**31)
-        row = {k: v[k] for k in ("view", "point", "height_index", "angle_index", "split")}
-        row.update(height_m=round(v["height_m"], 6), yaw_deg=round(v["yaw_deg"], 6), pitch_deg=v["pitch_deg"])
-        for r_ in range(4):
-            for c_ in range(4):
-                row[f"m{r_}{c_}"] = round(mw[r_][c_], 6)
-        row.update(spp_noisy=args.spp_noisy, spp_ref=args.spp_ref, seconds_noisy=round(s_noisy, 3),
-                   seconds_ref=round(s_ref, 3), noisy_file=os.path.basename(noisy_p),
-                   ref_file=os.path.basename(ref_p))
-        with open(meta_p + ".tmp", "w") as f:
-            json.dump(row, f)
-        os.replace(meta_p + ".tmp", meta_p)
-        done += 1
-        el = time.time() - t_start
-        eta = el / done * (len(todo) - done)
-        print(f"[{done}/{len(todo)}] view {v['view']} ({v['split']}) noisy {s_noisy:.2f}s ref {s_ref:.2f}s "
-              f"| {el / done:.2f}s/view, ETA {fmt_time(eta)}", flush=True)
-        if done % 25 == 0:
-            write_manifest(args.out, meta_dir)
-    n = write_manifest(args.out, meta_dir)
+        rend.render(v, len(todo))
+    n = write_manifest(args.out, rend.meta_dir)
     print(f"render_cycles: manifest.csv has {n} views", flush=True)
 
 
