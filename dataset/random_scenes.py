@@ -613,17 +613,19 @@ class RandomScene:
             getattr(self, f"layout_{layout}")()
         # candidate points first, props around them, then check with rays
         x0, y0, x1, y1 = self.free
-        cands = [(r.uniform(x0, x1), r.uniform(y0, y1), 0.0) for _ in range(max(8, 4 * n_points))]
+        # (the same scene for any n_points <= 2: the draws do not depend on it up to there)
+        keep = max(4, 2 * n_points)
+        cands = [(r.uniform(x0, x1), r.uniform(y0, y1), 0.0) for _ in range(2 * keep)]
         cands = [c for c in cands if all(math.hypot(c[0] - bx, c[1] - by) > br + 0.4
                                          for (bx, by, br, _) in self.blockers)]
-        self.props(cands[: n_points * 2])
+        self.props(cands[:keep])
         self.lights(lighting)
         hmax = max_height if self.ceiling is None else min(max_height, self.ceiling - 0.3)
         hmin = min(min_height, hmax)
         hs = ([hmin] if heights == 1 else
               [hmin + i * (hmax - hmin) / (heights - 1) for i in range(heights)])
         # near-field objects: something within arm's reach of some cameras
-        for (px, py, _) in cands[: n_points * 2]:
+        for (px, py, _) in cands[:keep]:
             if r.random() < 0.3:
                 a, dist = r.uniform(0, 2 * math.pi), r.uniform(0.6, 1.2)
                 s = r.uniform(0.1, 0.35)

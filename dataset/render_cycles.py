@@ -129,6 +129,9 @@ def parse_args(argv):
         args.split_by = "scene" if args.family == "random" else "point"
     if args.split_by == "scene" and args.family != "random":
         die("--split-by scene needs --family random (the plaza and a .blend are one scene each)")
+    if args.split_by == "point" and args.family == "random":
+        die("--family random is split by scene only: a held-out view of a training scene is not "
+            "a held-out scene")
     if args.pitch_jitter is None:
         args.pitch_jitter = 10.0 if args.family == "random" else 0.0
     if args.scene_start < 0:
@@ -807,8 +810,9 @@ class Renderer:
 
 
 def auto_exposure(rend, views, target):
-    """Set Cycles' film exposure so that the median luminance of a quick probe (32x32, 16 spp,
-    one view per key point) is `target`. Film exposure scales the radiance passes (Combined,
+    """Set Cycles' film exposure so that the 75th percentile of the luminance of a quick probe
+    (32x32, 16 spp, one view per key point) is `target` (the median left night scenes, whose
+    median pixel is near black, at 100x and more, blowing out every lamp-lit surface). Film exposure scales the radiance passes (Combined,
     Glossy Direct / Indirect) and not the colour passes, so albedo stays the material's.
     Without it a random scene's brightness spans ~10 stops (a blown-out overcast corridor, a
     pitch-black night courtyard). Returns (exposure, probe median)."""
@@ -843,7 +847,7 @@ def auto_exposure(rend, views, target):
         im.color_depth = "16"
         im.exr_codec = "ZIP"
     lum = np.concatenate(lum)
-    med = float(np.median(lum))
+    med = float(np.percentile(lum, 75))
     level = med if med > 1e-6 else float(lum.mean())
     exposure = 1.0 if level <= 1e-6 else min(256.0, max(1 / 256.0, target / level))
     scene.cycles.film_exposure = exposure
@@ -890,13 +894,13 @@ def main_random(args):
             continue
         views = random_views(args, sid, points)
         split = views[0]["split"]
-        # brightness: a median luminance of 0.18 * 2^U(-1.5, 1.5), so scenes differ in exposure
-        # but none is black or blown out
-        target = 0.18 * 2 ** random.Random(f"exposure:{args.seed}:{sid}").uniform(-1.5, 1.5)
+        # brightness: a 75th-percentile luminance of 0.25 * 2^U(-1.5, 1.5), so scenes differ in
+        # exposure but none is black or blown out
+        target = 0.25 * 2 ** random.Random(f"exposure:{args.seed}:{sid}").uniform(-1.5, 1.5)
         t1 = time.time()
         exposure, med = auto_exposure(rend, [v for v in views if v["height_index"] == 0 and v["angle_index"] == 0],
                                       target)
-        info.update(exposure=round(exposure, 5), probe_median=round(med, 6), target_median=round(target, 4),
+        info.update(exposure=round(exposure, 5), probe_p75=round(med, 6), target_p75=round(target, 4),
                     probe_seconds=round(time.time() - t1, 3))
         print(f"render_cycles: scene {sid} ({info['layout']}, {info['lighting']}, {split}): built in "
               f"{t_build:.2f}s, {info['objects']} objects, {info['materials']} materials, exposure "
