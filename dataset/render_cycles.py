@@ -84,6 +84,9 @@ def parse_args(argv):
     p.add_argument("--scenes", type=int, default=10,
                    help="random family: number of scenes (ids --scene-start .. --scene-start+N-1)")
     p.add_argument("--scene-start", type=int, default=0, help="random family: first scene id")
+    p.add_argument("--scene-ids", default="",
+                   help="random family: render exactly these scene ids (comma-separated) instead of "
+                        "--scene-start/--scenes, e.g. a few held-out scenes for a sample")
     p.add_argument("--split-by", choices=["point", "scene"], default=None,
                    help="put whole key points ('point', the plaza's default) or whole scenes "
                         "('scene', the random family's default) in one split")
@@ -136,6 +139,14 @@ def parse_args(argv):
         args.pitch_jitter = 10.0 if args.family == "random" else 0.0
     if args.scene_start < 0:
         die(f"--scene-start must be >= 0, got {args.scene_start}")
+    try:
+        args.scene_id_list = sorted({int(v) for v in args.scene_ids.split(",")}) if args.scene_ids else None
+        if args.scene_id_list and min(args.scene_id_list) < 0:
+            raise ValueError
+    except ValueError:
+        die(f"--scene-ids must be comma-separated scene ids >= 0, got {args.scene_ids!r}")
+    if args.scene_id_list and args.family != "random":
+        die("--scene-ids needs --family random")
     if args.spp_ref_train < 0:
         die(f"--spp-ref-train must be >= 0, got {args.spp_ref_train}")
     for name in ("points", "heights", "angles", "spp_noisy", "spp_ref", "resolution", "scenes"):
@@ -863,13 +874,13 @@ def main_random(args):
     random_scenes.clear_scene(scene)
     rend = Renderer(args, scene)
     per_scene = args.points * args.heights * args.angles
-    ids = [s for s in range(args.scene_start, args.scene_start + args.scenes)
-           if s % args.shard_n == args.shard_k - 1]
+    wanted = args.scene_id_list or range(args.scene_start, args.scene_start + args.scenes)
+    ids = [s for s in wanted if s % args.shard_n == args.shard_k - 1]
     todo = [s for s in ids if not all(rend.finished(s * per_scene + i) for i in range(per_scene))]
     todo_views = len(todo) * per_scene
     if args.max_views:
         todo_views = min(todo_views, args.max_views)
-    print(f"render_cycles: random family, {args.scenes} scenes x {per_scene} views "
+    print(f"render_cycles: random family, {len(wanted)} scenes x {per_scene} views "
           f"({args.points} points x {args.heights} heights x {args.angles} angles), {len(ids)} scenes in "
           f"shard {args.shard}, {len(ids) - len(todo)} done, {len(todo)} to render -> {args.out}", flush=True)
     skipped = []

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use anyhow::Result;
 use clap::{Args, Parser, Subcommand};
 
-use crate::data::dataset::{summarize_file, PassSummary};
+use crate::data::dataset::{summarize_file, PassSummary, SplitCount};
 use crate::data::{read_passes, DataError, Dataset, Feature, FeatureList, SanitizeStats, Split};
 
 /// A bad flag value or combination (exit code 2).
@@ -249,6 +249,16 @@ pub struct TrainArgs {
     /// HDR transform of radiance in and out of the network.
     #[arg(long, value_enum, default_value_t = crate::model::Transform::Log1p)]
     pub transform: crate::model::Transform,
+    /// Augment: one of the 8 rotations / mirror images of each training frame per step (the
+    /// camera-space `relnormal` turned to match).
+    #[arg(long)]
+    pub aug_flips: bool,
+    /// Augment: a random order of the colour channels of rgb, albedo, roughness and the target.
+    #[arg(long)]
+    pub aug_permute: bool,
+    /// Augment: scale radiance (rgb and the target) by 2^U(-A, A); 0 = off.
+    #[arg(long, default_value_t = 0.0, value_name = "A")]
+    pub aug_exposure: f64,
     /// Phase 1 loss weight: alpha·L1 + (1−alpha)·HFEN.
     #[arg(long, default_value_t = 1.0)]
     pub alpha: f64,
@@ -282,6 +292,21 @@ pub enum DatasetCommand {
     Info(InfoArgs),
     /// Write a contact sheet PNG: one strip per view, noisy | reference | albedo | normal.
     Preview(PreviewArgs),
+    /// Merge the folders of one sweep's shards (render_cycles.py --shard K/N on several
+    /// machines) into one new dataset folder; refuses a view id in two inputs, or a scene or key
+    /// point in two splits, before writing anything.
+    Merge(MergeArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct MergeArgs {
+    /// Shard folders, each with its manifest.csv.
+    #[arg(required = true, num_args = 1..)]
+    pub dirs: Vec<PathBuf>,
+    /// The merged folder: new, or an empty folder. Files are hard-linked where the file system
+    /// allows, else copied.
+    #[arg(long)]
+    pub out: PathBuf,
 }
 
 #[derive(Args, Debug)]
@@ -324,6 +349,7 @@ pub fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Dataset(DatasetCommand::Info(a)) => dataset_info(&a),
         Command::Dataset(DatasetCommand::Preview(a)) => dataset_preview(&a),
+        Command::Dataset(DatasetCommand::Merge(a)) => dataset_merge(&a),
         Command::Train(a) => train(&a),
         Command::Denoise(a) => denoise(&a),
         Command::ExportOnnx(a) => export_onnx(&a),
@@ -348,7 +374,7 @@ struct InfoReport {
     views_read: usize,
     manifest: bool,
     resolution: (usize, usize),
-    splits: BTreeMap<String, (usize, usize)>,
+    splits: BTreeMap<String, SplitCount>,
     spp_noisy: Vec<u32>,
     spp_ref: Vec<u32>,
     seconds_per_view: Option<f64>,
@@ -507,9 +533,13 @@ fn format_info(r: &InfoReport, features: &FeatureList) -> String {
                 "render time  {t:.2} s/view (noisy + reference, from the manifest)"
             );
         }
-        let _ = writeln!(s, "\nsplit   views  key points");
-        for (name, (v, p)) in &r.splits {
-            let _ = writeln!(s, "{name:<6} {v:>6}  {p:>10}");
+        let _ = writeln!(s, "\nsplit   views  key points  scenes");
+        for (name, c) in &r.splits {
+            let _ = writeln!(
+                s,
+                "{name:<6} {:>6}  {:>10}  {:>6}",
+                c.views, c.points, c.scenes
+            );
         }
     }
     let _ = writeln!(
@@ -587,6 +617,18 @@ fn dataset_preview(a: &PreviewArgs) -> Result<()> {
     Ok(())
 }
 
+fn dataset_merge(a: &MergeArgs) -> Result<()> {
+    let r = crate::data::merge::merge(&a.dirs, &a.out)?;
+    println!(
+        "merged {} views of {} scenes from {} folders into {}",
+        r.views,
+        r.scenes,
+        r.inputs,
+        a.out.display()
+    );
+    Ok(())
+}
+
 /// The folder an output goes to must exist and be a folder.
 pub fn check_out_dir(out: &Path) -> Result<()> {
     let dir = match out.parent() {
@@ -617,6 +659,13 @@ fn train(a: &TrainArgs) -> Result<()> {
     if !a.lr.is_finite() || a.lr <= 0.0 {
         return Err(UsageError(format!("--lr must be positive, got {}", a.lr)).into());
     }
+    if !(0.0..=16.0).contains(&a.aug_exposure) {
+        return Err(UsageError(format!(
+            "--aug-exposure must be in [0, 16] stops, got {}",
+            a.aug_exposure
+        ))
+        .into());
+    }
     if a.epochs1 + a.epochs2 == 0 {
         return Err(UsageError("--epochs1 + --epochs2 must be at least 1".into()).into());
     }
@@ -635,7 +684,13 @@ fn train(a: &TrainArgs) -> Result<()> {
         batch: a.batch,
         seed: a.seed,
         max_train_views: a.max_train_views,
+        augment: crate::train::augment::Augment {
+            flips: a.aug_flips,
+            permute: a.aug_permute,
+            exposure: a.aug_exposure,
+        },
     };
+    cfg.model.check_transform().map_err(UsageError)?;
     let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
     let flag = stop.clone();
     // A second Ctrl-C while stopping exits at once.

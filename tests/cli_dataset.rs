@@ -46,7 +46,7 @@ fn info_on_the_sample() {
     let splits = &v["splits"];
     let total: u64 = ["train", "val", "test"]
         .iter()
-        .map(|s| splits[s][0].as_u64().unwrap())
+        .map(|s| splits[s]["views"].as_u64().unwrap())
         .sum();
     assert_eq!(total, 48);
 }
@@ -190,7 +190,7 @@ fn repeat_views_writes_a_readable_dataset_with_the_asked_sizes() {
     assert!(stdout.contains("views        74 (manifest.csv"), "{stdout}");
     let v: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
-    let count = |s: &str, i: usize| v["splits"][s][i].as_u64().unwrap();
+    let count = |s: &str, i: usize| v["splits"][s][["views", "points"][i]].as_u64().unwrap();
     // 61 rows over the sample's 28 train views (16 points) reach every one of them
     assert_eq!((count("train", 0), count("train", 1)), (61, 16));
     assert_eq!((count("val", 0), count("val", 1)), (10, 6));

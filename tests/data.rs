@@ -273,7 +273,7 @@ fn manifest_integrity_no_point_in_two_splits() {
     }
     let counts = ds.split_counts();
     for s in Split::ALL {
-        assert!(counts[&s].0 > 0, "sample has no {s} views");
+        assert!(counts[&s].views > 0, "sample has no {s} views");
     }
     // A manifest that puts one point in two splits is rejected, naming the row.
     let dir = tempfile::tempdir().unwrap();

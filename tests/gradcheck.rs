@@ -174,12 +174,21 @@ fn losses_l1_l2_hfen_and_output_transform() {
     assert!(check(&o, &|o| loss::l2(o, &t)) < TOL);
     assert!(check(&o, &|o| loss::hfen(o, &t)) < TOL);
     assert!(check(&o, &|o| loss::phase1(o, &t, 0.3)) < TOL);
-    assert!(
-        check(&o, &|o| wsum(
-            &model::transform_out(Transform::Log1p, o)?,
-            23
-        )) < TOL
-    );
+    // the inverse transforms, log1p and albedo demodulation (whose albedo comes from the
+    // input batch x: features rgb, albedo)
+    let x = rand_tensor(&[2, 6, 10, 10], 24, 0.0, 1.0);
+    for transform in [Transform::Log1p, Transform::Demod] {
+        let cfg = ModelConfig {
+            depth: 1,
+            width: 2,
+            features: "rgb,albedo".into(),
+            transform,
+        };
+        assert!(
+            check(&o, &|o| wsum(&model::transform_out(&cfg, o, &x)?, 23)) < TOL,
+            "{transform:?}"
+        );
+    }
 }
 
 #[test]

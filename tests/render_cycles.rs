@@ -76,3 +76,255 @@ fn tiny_sweep_renders_resumes_and_reads_back() {
         "{info}"
     );
 }
+
+/// `render_cycles.py --family random` with the CI's tiny sweep: `n` scenes from `start`,
+/// 1 point x 1 height x 2 angles at 4 spp.
+fn render_random(out: &Path, start: u32, n: u32, extra: &[&str]) -> String {
+    let (s, n) = (start.to_string(), n.to_string());
+    render(
+        out,
+        &[
+            &["--family", "random", "--scene-start", &s, "--scenes", &n][..],
+            &["--points", "1", "--heights", "1"][..],
+            extra,
+        ]
+        .concat(),
+    )
+}
+
+/// The manifest without its render-time columns (which differ from run to run).
+fn manifest_without_timings(dir: &Path) -> Vec<String> {
+    let text = std::fs::read_to_string(dir.join("manifest.csv")).unwrap();
+    let header: Vec<&str> = text.lines().next().unwrap().split(',').collect();
+    let keep: Vec<usize> = (0..header.len())
+        .filter(|&i| !header[i].starts_with("seconds_"))
+        .collect();
+    text.lines()
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            keep.iter().map(|&i| f[i]).collect::<Vec<_>>().join(",")
+        })
+        .collect()
+}
+
+/// The mean of every pass over a folder, from `dataset info --json`.
+fn pass_means(dir: &Path) -> Vec<(String, f64)> {
+    let json = dir.with_extension("info.json");
+    let (rc, _, err) = common::run_cli(&[
+        "dataset",
+        "info",
+        dir.to_str().unwrap(),
+        "--json",
+        json.to_str().unwrap(),
+    ]);
+    assert_eq!(rc, 0, "{err}");
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(json).unwrap()).unwrap();
+    v["passes"]
+        .as_object()
+        .unwrap()
+        .iter()
+        .map(|(k, p)| (k.clone(), p["mean"].as_f64().unwrap()))
+        .collect()
+}
+
+#[test]
+fn random_family_is_deterministic_per_seed_and_differs_per_scene() {
+    let dir = tempfile::tempdir().unwrap();
+    let (a, b) = (dir.path().join("a"), dir.path().join("b"));
+    let log = render_random(&a, 0, 2, &[]);
+    assert!(
+        log.contains("2 scenes x 2 views (1 points x 1 heights x 2 angles)"),
+        "{log}"
+    );
+    assert!(log.contains("manifest.csv has 4 views"), "{log}");
+    render_random(&b, 0, 2, &[]);
+    let (ma, mb) = (manifest_without_timings(&a), manifest_without_timings(&b));
+    assert_eq!(ma, mb, "the same seed wrote different manifests");
+    assert!(ma[0].starts_with("view,scene,family,point,"), "{}", ma[0]);
+    assert_eq!(
+        pass_means(&a),
+        pass_means(&b),
+        "the same seed rendered different images"
+    );
+
+    // scene 0 and scene 1 are different scenes: their albedo and radiance statistics differ
+    let (s0, s1) = (dir.path().join("s0"), dir.path().join("s1"));
+    render_random(&s0, 0, 1, &[]);
+    render_random(&s1, 1, 1, &[]);
+    let (p0, p1) = (pass_means(&s0), pass_means(&s1));
+    for pass in ["noisy/Denoising Albedo", "ref/Combined"] {
+        let m = |p: &Vec<(String, f64)>| p.iter().find(|(k, _)| k == pass).unwrap().1;
+        assert!(
+            (m(&p0) - m(&p1)).abs() > 1e-4,
+            "{pass}: scenes 0 and 1 have the same mean {}",
+            m(&p0)
+        );
+    }
+    // a different seed gives a different scene 0
+    let c = dir.path().join("c");
+    render_random(&c, 0, 1, &["--seed", "7"]);
+    assert_ne!(pass_means(&c), p0, "seed 7 rendered seed 0's scene 0");
+
+    // the views of one scene share its split, and `dataset info` counts scenes per split
+    let (rc, info, err) = common::run_cli(&["dataset", "info", a.to_str().unwrap()]);
+    assert_eq!(rc, 0, "{err}");
+    assert!(info.contains("split   views  key points  scenes"), "{info}");
+    let rows: Vec<Vec<String>> = ma[1..]
+        .iter()
+        .map(|l| l.split(',').map(String::from).collect())
+        .collect();
+    for r in &rows {
+        let same_scene: Vec<&Vec<String>> = rows.iter().filter(|o| o[1] == r[1]).collect();
+        assert!(
+            same_scene.iter().all(|o| o[9] == r[9]),
+            "scene {} split apart",
+            r[1]
+        );
+        assert_eq!(r[2], "random");
+    }
+}
+
+#[test]
+fn shards_render_disjoint_scenes_and_merge_into_one_dataset() {
+    let dir = tempfile::tempdir().unwrap();
+    let (k1, k2, merged) = (
+        dir.path().join("k1"),
+        dir.path().join("k2"),
+        dir.path().join("merged"),
+    );
+    let l1 = render_random(&k1, 0, 2, &["--shard", "1/2"]);
+    let l2 = render_random(&k2, 0, 2, &["--shard", "2/2"]);
+    assert!(
+        l1.contains("1 scenes in shard 1/2") && l1.contains("manifest.csv has 2 views"),
+        "{l1}"
+    );
+    assert!(l2.contains("manifest.csv has 2 views"), "{l2}");
+    let (rc, out, err) = common::run_cli(&[
+        "dataset",
+        "merge",
+        k1.to_str().unwrap(),
+        k2.to_str().unwrap(),
+        "--out",
+        merged.to_str().unwrap(),
+    ]);
+    assert_eq!(rc, 0, "{err}");
+    assert!(
+        out.contains("merged 4 views of 2 scenes from 2 folders"),
+        "{out}"
+    );
+    // the merged folder is what one unsharded run writes (but for render times)
+    let whole = dir.path().join("whole");
+    render_random(&whole, 0, 2, &[]);
+    assert_eq!(
+        manifest_without_timings(&merged),
+        manifest_without_timings(&whole)
+    );
+    assert_eq!(pass_means(&merged), pass_means(&whole));
+    // the render script resumes in the merged folder: nothing left to do, nothing forgotten
+    let again = render_random(&merged, 0, 2, &[]);
+    assert!(
+        again.contains("2 done, 0 to render") && again.contains("has 4 views"),
+        "{again}"
+    );
+
+    // merging a shard twice is refused (view ids in two inputs), and writes nothing
+    let dup = dir.path().join("dup");
+    let (rc, _, err) = common::run_cli(&[
+        "dataset",
+        "merge",
+        k1.to_str().unwrap(),
+        k1.to_str().unwrap(),
+        "--out",
+        dup.to_str().unwrap(),
+    ]);
+    assert_eq!(rc, 2, "{err}");
+    assert!(err.contains("view 0 is also in"), "{err}");
+    assert_eq!(err.trim().lines().count(), 1, "{err}");
+    assert!(!dup.exists(), "a refused merge created its output folder");
+    // a scene in two splits across shards is refused
+    let text = std::fs::read_to_string(k2.join("manifest.csv")).unwrap();
+    let other = k2.with_extension("moved");
+    std::fs::create_dir(&other).unwrap();
+    for e in std::fs::read_dir(&k2).unwrap() {
+        let p = e.unwrap().path();
+        if p.is_file() {
+            std::fs::copy(&p, other.join(p.file_name().unwrap())).unwrap();
+        }
+    }
+    // give k2's scene 1 a view of scene 0 (id 4, another split)
+    let mut lines: Vec<String> = text.lines().map(String::from).collect();
+    let mut f: Vec<String> = lines[1].split(',').map(String::from).collect();
+    let k1_split = std::fs::read_to_string(k1.join("manifest.csv"))
+        .unwrap()
+        .lines()
+        .nth(1)
+        .unwrap()
+        .split(',')
+        .nth(9)
+        .unwrap()
+        .to_string();
+    f[0] = "4".into();
+    f[1] = "0".into();
+    f[9] = if k1_split == "train" { "test" } else { "train" }.into();
+    lines.push(f.join(","));
+    std::fs::write(other.join("manifest.csv"), lines.join("\n") + "\n").unwrap();
+    let (rc, _, err) = common::run_cli(&[
+        "dataset",
+        "merge",
+        k1.to_str().unwrap(),
+        other.to_str().unwrap(),
+        "--out",
+        dup.to_str().unwrap(),
+    ]);
+    assert_eq!(rc, 2, "{err}");
+    assert!(err.contains("scene 0 (random) is in both the"), "{err}");
+    assert!(!dup.exists());
+    // a non-empty output folder is refused
+    let (rc, _, err) = common::run_cli(&[
+        "dataset",
+        "merge",
+        k1.to_str().unwrap(),
+        "--out",
+        k2.to_str().unwrap(),
+    ]);
+    assert_eq!(rc, 2, "{err}");
+    assert!(err.contains("not empty"), "{err}");
+}
+
+#[test]
+fn random_family_bad_flags_are_one_line_and_exit_2() {
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("dataset/render_cycles.py");
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("x");
+    for (args, want) in [
+        (
+            &["--family", "forest"][..],
+            "--family must be 'plaza' or 'random'",
+        ),
+        (
+            &["--family", "random", "--scenes", "0"][..],
+            "--scenes must be >= 1",
+        ),
+        (
+            &["--family", "random", "--shard", "3/2"][..],
+            "--shard must be K/N",
+        ),
+        (
+            &["--split-by", "scene"][..],
+            "--split-by scene needs --family random",
+        ),
+    ] {
+        let o = Command::new(python())
+            .arg(&script)
+            .args(["--out", out.to_str().unwrap()])
+            .args(args)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{args:?}: {err}");
+        assert!(err.contains(want), "{args:?}: {err}");
+        assert_eq!(err.trim().lines().count(), 1, "{args:?}: {err}");
+    }
+    assert!(!out.exists(), "a refused run created its output folder");
+}

@@ -223,6 +223,12 @@ fn every_runtime_matches_python_onnxruntime() {
         cases.push((format!("shipped {}", p.name()), shipped, 2, 64, 64));
         let m = onnx::export(&random, &meta(&random.config, p)).unwrap();
         cases.push((format!("random depth 2 {}", p.name()), m, 3, 32, 40));
+        // albedo demodulation: the runtimes divide rgb by albedo going in, multiply coming out
+        let mut demod = random.clone();
+        demod.config.transform = Transform::Demod;
+        let m = onnx::export(&demod, &meta(&demod.config, p)).unwrap();
+        assert_eq!(m.meta.config.transform, Transform::Demod);
+        cases.push((format!("random depth 2 demod {}", p.name()), m, 2, 32, 32));
     }
     for (i, (name, m, n, h, w)) in cases.iter().enumerate() {
         let cfg = &m.meta.config;
@@ -257,10 +263,15 @@ fn every_runtime_matches_python_onnxruntime() {
             .chunks_exact(4)
             .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
             .collect();
-        runtime::transform_output(cfg, &mut want);
-        let tol = match m.meta.precision {
-            Precision::Fp32 => 1e-4,
-            Precision::Fp16 => 1e-2,
+        runtime::transform_output(cfg, &mut want, &x, h * w);
+        // fp16 under demodulation: zero albedos (half of these random inputs) put the network's
+        // output near ln(1 + 1/0.01) ≈ 4.6, where one fp16 step (2^-8) is 0.4 % of the linear
+        // value after exp, against 2^-11 near log1p's typical 0.5; measured 1.5 % of the range
+        // here, so its bound is 3 %
+        let tol = match (m.meta.precision, cfg.transform) {
+            (Precision::Fp32, _) => 1e-4,
+            (Precision::Fp16, Transform::Demod) => 3e-2,
+            (Precision::Fp16, _) => 1e-2,
         };
         for rt in [RuntimeKind::Tract, RuntimeKind::Ort, RuntimeKind::Candle] {
             let den = runtime::open(m, rt, 2).unwrap();

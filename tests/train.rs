@@ -216,3 +216,247 @@ fn cli_train_bad_input_exits_2() {
     ]);
     assert_eq!(rc, 2, "{err}");
 }
+
+use lightspeed::data::FeatureList;
+use lightspeed::train::augment::{self, Augment, Draw};
+
+/// A 1-frame input with features rgb, albedo, relnormal, depth (10 channels) on an n×n grid:
+/// every channel a distinct function of (row, col), so moves and mix-ups show.
+fn probe_frame(n: usize) -> (FeatureList, Vec<f32>, Vec<f32>) {
+    let f: FeatureList = "rgb,albedo,relnormal,depth".parse().unwrap();
+    let hw = n * n;
+    let mut x = vec![0f32; 10 * hw];
+    for c in 0..10 {
+        for p in 0..hw {
+            x[c * hw + p] = 0.1 + (c * 1000 + p) as f32 * 1e-4;
+        }
+    }
+    let t: Vec<f32> = (0..3 * hw).map(|p| 2.0 + p as f32 * 1e-3).collect();
+    (f, x, t)
+}
+
+#[test]
+fn augmentation_moves_pixels_channels_and_normals_consistently() {
+    let n = 4;
+    let hw = n * n;
+    let (f, x, t) = probe_frame(n);
+    let run = |d: &Draw| {
+        let (mut xo, mut to) = (vec![0f32; x.len()], vec![0f32; t.len()]);
+        augment::apply(d, &f, (&x, &t), (&mut xo, &mut to), n, n);
+        (xo, to)
+    };
+    // identity is a copy
+    assert_eq!(run(&Draw::IDENTITY), (x.clone(), t.clone()));
+    // a left-right mirror: pixel (r, c) comes from (r, n-1-c); relnormal x negated, y kept
+    let mirror = Draw {
+        flip_x: true,
+        ..Draw::IDENTITY
+    };
+    let (xo, to) = run(&mirror);
+    for ch in 0..10 {
+        for r in 0..n {
+            for c in 0..n {
+                let src = x[ch * hw + r * n + (n - 1 - c)];
+                let want = if ch == 6 { -src } else { src };
+                assert_eq!(xo[ch * hw + r * n + c], want, "channel {ch} ({r},{c})");
+            }
+        }
+    }
+    assert_eq!(to[1], t[n - 2], "target not mirrored");
+    // transpose: (r, c) from (c, r); relnormal (x, y) -> (-y, -x)
+    let tr = Draw {
+        transpose: true,
+        ..Draw::IDENTITY
+    };
+    let (xo, _) = run(&tr);
+    let (r, c) = (1, 3);
+    assert_eq!(xo[r * n + c], x[c * n + r]);
+    assert_eq!(xo[6 * hw + r * n + c], -x[7 * hw + c * n + r]);
+    assert_eq!(xo[7 * hw + r * n + c], -x[6 * hw + c * n + r]);
+    // the 8 draws are the 8 symmetries of the square: all different, each a permutation
+    let mut seen = vec![];
+    for bits in 0..8 {
+        let d = Draw {
+            transpose: bits & 1 != 0,
+            flip_x: bits & 2 != 0,
+            flip_y: bits & 4 != 0,
+            ..Draw::IDENTITY
+        };
+        let (xo, _) = run(&d);
+        let mut a: Vec<f32> = xo[9 * hw..].to_vec(); // depth: plain values
+        a.sort_by(f32::total_cmp);
+        let mut b: Vec<f32> = x[9 * hw..].to_vec();
+        b.sort_by(f32::total_cmp);
+        assert_eq!(a, b, "draw {bits} is not a permutation of the pixels");
+        assert!(!seen.contains(&xo), "draw {bits} repeats another");
+        seen.push(xo);
+    }
+    // a colour permutation moves rgb, albedo and target together, and nothing else;
+    // exposure scales rgb and the target only
+    let d = Draw {
+        perm: [2, 0, 1],
+        scale: 4.0,
+        ..Draw::IDENTITY
+    };
+    let (xo, to) = run(&d);
+    for k in 0..3 {
+        let from = d.perm[k];
+        assert_eq!(xo[k * hw + 5], 4.0 * x[from * hw + 5], "rgb {k}");
+        assert_eq!(xo[(3 + k) * hw + 5], x[(3 + from) * hw + 5], "albedo {k}");
+        assert_eq!(to[k * hw + 5], 4.0 * t[from * hw + 5], "target {k}");
+    }
+    assert_eq!(xo[6 * hw..], x[6 * hw..], "normals or depth changed");
+}
+
+#[test]
+fn augmented_batches_are_seeded_and_off_means_unchanged() {
+    let n = 4;
+    let (f, x, t) = probe_frame(n);
+    let cfg = ModelConfig {
+        depth: 1,
+        width: 2,
+        features: "rgb,albedo,relnormal,depth".into(),
+        transform: Transform::Demod,
+    };
+    let all = Augment {
+        flips: true,
+        permute: true,
+        exposure: 2.0,
+    };
+    let mk = |aug: &Augment, seed| {
+        augment::batch(
+            aug,
+            &cfg,
+            &f,
+            (&x, &t),
+            &[0, 0, 0, 0],
+            (n, n),
+            &mut augment::batch_rng(seed, 3, 1),
+        )
+    };
+    assert_eq!(mk(&all, 5), mk(&all, 5), "same seed, different batch");
+    assert_ne!(mk(&all, 5), mk(&all, 6), "seed ignored");
+    // off: the model's transform of the frame itself, which is what load_split feeds
+    let (xo, to) = mk(&Augment::default(), 5);
+    let hw = n * n;
+    let mut want = x.clone();
+    lightspeed::runtime::transform_input(&cfg, &mut want, 1, hw);
+    assert_eq!(xo[..x.len()], want[..]);
+    let a = x[3 * hw];
+    assert!((to[0] - (1.0 + t[0] / (a + model::DEMOD_EPS)).ln()).abs() < 1e-5);
+    // demodulated: rgb / albedo is what the network sees, so a colour permutation of a
+    // frame whose rgb = 2 * albedo changes nothing in the transformed rgb
+    let mut x2 = x.clone();
+    for p in 0..3 * hw {
+        x2[p] = 2.0 * x2[3 * hw + p];
+    }
+    let perm = Augment {
+        permute: true,
+        ..Augment::default()
+    };
+    let (xa, _) = augment::batch(
+        &perm,
+        &cfg,
+        &f,
+        (&x2, &t),
+        &[0, 0, 0, 0, 0, 0],
+        (n, n),
+        &mut augment::batch_rng(1, 0, 0),
+    );
+    let v = (1.0f32 + 2.0 * x2[3 * hw] / (x2[3 * hw] + model::DEMOD_EPS)).ln();
+    assert!(xa[0] > 0.0 && (xa[..3 * hw].iter().all(|&y| (y - v).abs() < 0.05)));
+}
+
+#[test]
+fn cli_train_with_demodulation_and_augmentation_resumes_exactly() {
+    let d = tempfile::tempdir().unwrap();
+    let (straight, split) = (d.path().join("straight"), d.path().join("split"));
+    let flags = [
+        "--transform",
+        "demod",
+        "--aug-flips",
+        "--aug-permute",
+        "--aug-exposure",
+        "1",
+    ];
+    let (rc, out, err) = train_cli(
+        &straight,
+        &[&flags[..], &["--epochs1", "1", "--epochs2", "1"]].concat(),
+    );
+    assert_eq!(rc, 0, "{err}");
+    assert!(out.contains("test PSNR noisy"), "{out}");
+    let cfg = std::fs::read_to_string(straight.join("config.json")).unwrap();
+    assert!(cfg.contains("\"demod\""), "{cfg}");
+    let (rc, _, err) = train_cli(
+        &split,
+        &[&flags[..], &["--epochs1", "1", "--epochs2", "0"]].concat(),
+    );
+    assert_eq!(rc, 0, "{err}");
+    let (rc, _, err) = train_cli(
+        &split,
+        &[
+            &flags[..],
+            &["--epochs1", "1", "--epochs2", "1", "--resume"],
+        ]
+        .concat(),
+    );
+    assert_eq!(rc, 0, "{err}");
+    let a = std::fs::read(straight.join("model.safetensors")).unwrap();
+    let b = std::fs::read(split.join("model.safetensors")).unwrap();
+    assert!(
+        a == b,
+        "resumed augmented run differs from the uninterrupted one"
+    );
+    // resuming with other augmentation flags is refused
+    let (rc, _, err) = train_cli(&split, &["--transform", "demod", "--resume"]);
+    assert_eq!(rc, 2, "{err}");
+    assert!(err.contains("do not match"), "{err}");
+    // demodulation without albedo, and a bad exposure range: one line, exit 2
+    for bad in [
+        &["--transform", "demod", "--features", "rgb,normal"][..],
+        &["--aug-exposure=-1"][..],
+        &["--aug-exposure", "NaN"][..],
+    ] {
+        let (rc, _, err) = train_cli(&d.path().join("bad"), bad);
+        assert_eq!(rc, 2, "{bad:?}: {err}");
+        assert_eq!(err.trim().lines().count(), 1, "{bad:?}: {err}");
+    }
+    // the trained demod model exports and denoises a frame, from its ONNX file on tract and
+    // from its training folder on candle, to the same image
+    let onnx = d.path().join("m.onnx");
+    let (rc, _, err) = run_cli(&[
+        "export-onnx",
+        "--checkpoint",
+        straight.to_str().unwrap(),
+        "--out",
+        onnx.to_str().unwrap(),
+    ]);
+    assert_eq!(rc, 0, "{err}");
+    let frame = sample_dir().join("view_00263.noisy.exr");
+    let mut outs = vec![];
+    for (model, rt) in [(&onnx, "tract"), (&straight, "candle")] {
+        let o = d.path().join(format!("den-{rt}"));
+        let (rc, _, err) = run_cli(&[
+            "denoise",
+            frame.to_str().unwrap(),
+            "--out",
+            o.to_str().unwrap(),
+            "--model",
+            model.to_str().unwrap(),
+            "--runtime",
+            rt,
+            "--format",
+            "png",
+        ]);
+        assert_eq!(rc, 0, "{rt}: {err}");
+        let img = image::open(o.join("view_00263.noisy.png"))
+            .unwrap()
+            .to_rgb8();
+        outs.push(img.into_raw());
+    }
+    let (a, b) = (&outs[0], &outs[1]);
+    assert_eq!(a.len(), 64 * 64 * 3);
+    assert!(a.iter().any(|&v| v > 0), "black output");
+    let dmax = a.iter().zip(b).map(|(x, y)| x.abs_diff(*y)).max().unwrap();
+    assert!(dmax <= 2, "tract and candle differ by {dmax} (8-bit sRGB)");
+}

@@ -48,6 +48,14 @@ impl FromStr for Split {
     }
 }
 
+/// How much of a dataset one split holds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+pub struct SplitCount {
+    pub views: usize,
+    pub points: usize,
+    pub scenes: usize,
+}
+
 /// One view of a dataset.
 #[derive(Debug, Clone)]
 pub struct View {
@@ -183,15 +191,29 @@ impl Dataset {
         Ok(v)
     }
 
-    /// Count of views per split, and of key points per split.
-    pub fn split_counts(&self) -> BTreeMap<Split, (usize, usize)> {
+    /// Views, key points and scenes per split.
+    pub fn split_counts(&self) -> BTreeMap<Split, SplitCount> {
         let mut out = BTreeMap::new();
         for s in Split::ALL {
             let views: Vec<&View> = self.views.iter().filter(|v| v.split == Some(s)).collect();
-            let mut points: Vec<u32> = views.iter().filter_map(|v| v.point).collect();
-            points.sort_unstable();
-            points.dedup();
-            out.insert(s, (views.len(), points.len()));
+            let distinct = |key: &dyn Fn(&manifest::Record) -> (String, u32)| {
+                let mut k: Vec<(String, u32)> = views
+                    .iter()
+                    .filter_map(|v| v.record.as_ref())
+                    .map(key)
+                    .collect();
+                k.sort_unstable();
+                k.dedup();
+                k.len()
+            };
+            out.insert(
+                s,
+                SplitCount {
+                    views: views.len(),
+                    points: distinct(&|r| (r.family.clone(), r.point)),
+                    scenes: distinct(&|r| (r.family.clone(), r.scene)),
+                },
+            );
         }
         out
     }

@@ -11,6 +11,14 @@ use super::DataError;
 #[derive(Debug, Clone, serde::Deserialize, serde::Serialize)]
 pub struct Record {
     pub view: u32,
+    /// The scene id within its family (0 for the plaza and for a user's .blend; manifests
+    /// written before scenes existed have no column and read as 0).
+    #[serde(default)]
+    pub scene: u32,
+    /// `plaza`, `random` or `blend` (absent in older manifests: `plaza`).
+    #[serde(default = "default_family")]
+    pub family: String,
+    /// Key point id, unique within the family (the random family numbers them globally).
     pub point: u32,
     pub height_index: u32,
     pub angle_index: u32,
@@ -42,6 +50,10 @@ pub struct Record {
     pub ref_file: String,
 }
 
+fn default_family() -> String {
+    "plaza".to_string()
+}
+
 impl Record {
     /// The camera-to-world matrix, row-major.
     pub fn camera(&self) -> Mat4 {
@@ -54,20 +66,34 @@ impl Record {
     }
 }
 
-/// Read and check a manifest: parseable rows, known splits, unique view ids, and every key
-/// point in exactly one split.
+/// Read and check a manifest: parseable rows, known splits, unique view ids, every key point
+/// in exactly one split, and every scene of the random family too.
 pub fn read(path: &Path) -> Result<Vec<(Record, Split)>, DataError> {
     let err = |msg: String| DataError::Manifest {
         path: path.to_path_buf(),
         msg,
     };
     let mut rdr = csv::Reader::from_path(path).map_err(|e| err(e.to_string()))?;
+    let mut rows = Vec::new();
+    for (i, row) in rdr.deserialize::<Record>().enumerate() {
+        rows.push(row.map_err(|e| err(format!("row {}: {e}", i + 2)))?);
+    }
+    check(path, rows)
+}
+
+/// The integrity rules of [`read`] on rows already parsed (row numbers count from 2, as in
+/// the file); `path` names the manifest in the errors.
+pub fn check(path: &Path, rows: Vec<Record>) -> Result<Vec<(Record, Split)>, DataError> {
+    let err = |msg: String| DataError::Manifest {
+        path: path.to_path_buf(),
+        msg,
+    };
     let mut out = Vec::new();
     let mut ids = HashSet::new();
-    let mut point_split: BTreeMap<u32, Split> = BTreeMap::new();
-    for (i, row) in rdr.deserialize::<Record>().enumerate() {
+    let mut point_split: BTreeMap<(String, u32), Split> = BTreeMap::new();
+    let mut scene_split: BTreeMap<(String, u32), Split> = BTreeMap::new();
+    for (i, rec) in rows.into_iter().enumerate() {
         let line = i + 2;
-        let rec = row.map_err(|e| err(format!("row {line}: {e}")))?;
         let split: Split = rec
             .split
             .parse()
@@ -75,7 +101,19 @@ pub fn read(path: &Path) -> Result<Vec<(Record, Split)>, DataError> {
         if !ids.insert(rec.view) {
             return Err(err(format!("row {line}: view {} listed twice", rec.view)));
         }
-        if let Some(prev) = point_split.insert(rec.point, split) {
+        // the random family is split by scene; the plaza and a user's .blend are one scene
+        // each, split by key point
+        if rec.family == "random" {
+            if let Some(prev) = scene_split.insert((rec.family.clone(), rec.scene), split) {
+                if prev != split {
+                    return Err(err(format!(
+                        "row {line}: scene {} ({}) is in both the {prev} and the {split} split",
+                        rec.scene, rec.family
+                    )));
+                }
+            }
+        }
+        if let Some(prev) = point_split.insert((rec.family.clone(), rec.point), split) {
             if prev != split {
                 return Err(err(format!(
                     "row {line}: key point {} is in both the {prev} and the {split} split",

@@ -10,11 +10,12 @@ pub mod dataset;
 pub mod exr;
 pub mod features;
 pub mod manifest;
+pub mod merge;
 pub mod preview;
 
 use std::path::PathBuf;
 
-pub use dataset::{Dataset, Sample, Split, View};
+pub use dataset::{Dataset, Sample, Split, SplitCount, View};
 pub use exr::{read_passes, PassImage};
 pub use features::{Feature, FeatureList, SanitizeStats};
 

@@ -42,7 +42,18 @@ pub enum Transform {
     Log1p,
     /// Linear radiance in and out.
     None,
+    /// Albedo demodulation: the `rgb` channels enter as `log(1 + rgb / (albedo + ε))` with the
+    /// `albedo` feature of the same pixel and colour channel, the target likewise, and the
+    /// output is `(exp(y) − 1) · (albedo + ε)`, ε = [`DEMOD_EPS`]. The network then denoises
+    /// lighting, not texture: the surface colour comes back from the (nearly noise-free)
+    /// albedo buffer instead of being painted from memory. Needs the `albedo` feature.
+    Demod,
 }
+
+/// ε of [`Transform::Demod`]: where the albedo is 0 (sky, emitters without a diffuse or glossy
+/// colour, glass seen through) the radiance is divided by ε and multiplied back by it, so no
+/// pixel is lost or special-cased; at 0.01 an albedo of 1 % is still half demodulated.
+pub const DEMOD_EPS: f32 = 0.01;
 
 /// Everything needed to rebuild a model and feed it: saved as `config.json` next to the
 /// weights, copied into the ONNX metadata by export, read back by every later stage.
@@ -79,17 +90,56 @@ impl ModelConfig {
         }
         out
     }
+    /// First channel of the `albedo` feature (3 channels, R, G, B), if the list has it.
+    pub fn albedo_channel(&self) -> Option<usize> {
+        let list = self.feature_list().ok()?;
+        let mut c = 0;
+        for f in list.0 {
+            if f == crate::data::Feature::Albedo {
+                return Some(c);
+            }
+            c += f.channels();
+        }
+        None
+    }
+    /// A transform that the feature list cannot feed: demodulation without albedo, or
+    /// without rgb.
+    pub fn check_transform(&self) -> std::result::Result<(), String> {
+        if self.transform == Transform::Demod
+            && (self.albedo_channel().is_none() || self.radiance_channels().len() != 3)
+        {
+            return Err(format!(
+                "transform 'demod' divides rgb by albedo: the features must include rgb and \
+                 albedo (got '{}')",
+                self.features
+            ));
+        }
+        Ok(())
+    }
     /// Height and width must be multiples of this.
     pub fn multiple(&self) -> usize {
         1 << self.depth
     }
 }
 
-/// Forward transform of radiance values (input rgb channels and targets).
-pub fn transform_in(t: Transform, v: f32) -> f32 {
+/// Forward transform of one radiance value (an input rgb channel or a target) whose pixel has
+/// albedo `albedo` in the same colour channel (used by [`Transform::Demod`] only).
+#[inline]
+pub fn transform_in(t: Transform, v: f32, albedo: f32) -> f32 {
     match t {
         Transform::Log1p => fast_ln_1p(v.max(0.0)),
         Transform::None => v,
+        Transform::Demod => fast_ln_1p(v.max(0.0) / (albedo.max(0.0) + DEMOD_EPS)),
+    }
+}
+
+/// Inverse of [`transform_in`] for one network output value (clamped at 0).
+#[inline]
+pub fn transform_out_value(t: Transform, y: f32, albedo: f32) -> f32 {
+    match t {
+        Transform::Log1p => fast_exp_m1_relu(y),
+        Transform::None => y.max(0.0),
+        Transform::Demod => fast_exp_m1_relu(y) * (albedo.max(0.0) + DEMOD_EPS),
     }
 }
 
@@ -142,11 +192,22 @@ pub fn fast_exp_m1_relu(y: f32) -> f32 {
     (ex - 1.0).max(0.0)
 }
 
-/// Inverse transform: network output → linear radiance.
-pub fn transform_out(t: Transform, y: &Tensor) -> Result<Tensor> {
-    match t {
+/// Inverse transform: network output (N×3×H×W) → linear radiance; `x` is the network's input
+/// batch (its albedo channels untouched by the transform), read by [`Transform::Demod`].
+pub fn transform_out(cfg: &ModelConfig, y: &Tensor, x: &Tensor) -> Result<Tensor> {
+    match cfg.transform {
         Transform::Log1p => y.exp()?.affine(1.0, -1.0)?.relu(),
         Transform::None => y.relu(),
+        Transform::Demod => {
+            let a = cfg
+                .albedo_channel()
+                .ok_or_else(|| candle_core::Error::Msg(cfg.check_transform().unwrap_err()))?;
+            let albedo = x
+                .narrow(1, a, 3)?
+                .relu()?
+                .affine(1.0, f64::from(DEMOD_EPS))?;
+            y.exp()?.affine(1.0, -1.0)?.relu()?.mul(&albedo)
+        }
     }
 }
 

@@ -4,15 +4,17 @@
 //! The graph (opset 17, IR version 8) uses only Conv, Relu, MaxPool, ConvTranspose, Concat and,
 //! in fp16 files, Cast. Input `input` is `[N, C, H, W]` float32 — the model's features *after*
 //! its input transform (metadata `lightspeed.transform`; `log1p` applies `ln(1 + max(x, 0))` to
-//! the `rgb` channels) — and output `output` is `[N, 3, H, W]` float32 in the same transformed
-//! space (`exp(y) − 1`, then clamp at 0, gives linear radiance). N, H and W are symbolic; H and
-//! W must be multiples of 2^depth.
+//! the `rgb` channels, `demod` `ln(1 + max(x, 0) / (albedo + 0.01))` with the pixel's `albedo`
+//! channel of the same colour) — and output `output` is `[N, 3, H, W]` float32 in the same
+//! transformed space (`exp(y) − 1`, clamped at 0, and for `demod` times `albedo + 0.01`, gives
+//! linear radiance). N, H and W are symbolic; H and W must be multiples of 2^depth.
 //!
 //! fp16 files keep float32 at the edge: a Cast to float16 after the input and a Cast back before
 //! the output, with float16 weights and every layer computed in float16. Why fp32 at the edge:
 //! every caller (EXR decoding, the transform, PSNR) works in f32, so one interface serves both
 //! precisions; the two casts touch 12 + 3 values per pixel against ~25 kFLOP per pixel of
-//! convolution; and the transformed inputs (log1p of radiance clamped at 256 ≤ 5.6, albedo,
+//! convolution; and the transformed inputs (log1p of radiance clamped at 256 ≤ 5.6, ≤ 10.2
+//! demodulated, albedo,
 //! normals, roughness in [−1, 1]) fit float16's range with room to spare.
 //!
 //! `metadata_props` carry the model's config (`lightspeed.config`, JSON), so that `denoise` needs

@@ -79,7 +79,7 @@ impl Denoiser for CandleDenoiser {
                 .install(|| starts.iter().map(|&s| forward(s)).collect::<Result<_>>())?
         };
         let mut out: Vec<f32> = parts.into_iter().flatten().collect();
-        super::transform_output(cfg, &mut out);
+        super::transform_output(cfg, &mut out, input, h * w);
         Ok(out)
     }
 }

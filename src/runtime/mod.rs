@@ -135,26 +135,52 @@ pub fn transform_input(config: &ModelConfig, x: &mut [f32], n: usize, hw: usize)
     if t == crate::model::Transform::None || n == 0 {
         return;
     }
+    // demodulation reads the albedo channel of the same colour (rgb channel k ↔ albedo k)
+    let alb = config.albedo_channel();
     x[..n * c * hw].par_chunks_mut(c * hw).for_each(|frame| {
-        for &ch in &rad {
-            for v in &mut frame[ch * hw..(ch + 1) * hw] {
-                *v = crate::model::transform_in(t, *v);
+        for (k, &ch) in rad.iter().enumerate() {
+            match (t, alb) {
+                (crate::model::Transform::Demod, Some(a)) => {
+                    // a copy of one channel (16 KB at 64×64) keeps the borrows simple
+                    let al = frame[(a + k) * hw..(a + k + 1) * hw].to_vec();
+                    for (v, &al) in frame[ch * hw..(ch + 1) * hw].iter_mut().zip(&al) {
+                        *v = crate::model::transform_in(t, *v, al);
+                    }
+                }
+                _ => {
+                    for v in &mut frame[ch * hw..(ch + 1) * hw] {
+                        *v = crate::model::transform_in(t, *v, 0.0);
+                    }
+                }
             }
         }
     });
 }
 
-/// Network output (transformed radiance) → linear radiance, in place (clamped at 0).
-pub fn transform_output(config: &ModelConfig, y: &mut [f32]) {
+/// Network output (transformed radiance, N×3×H×W) → linear radiance, in place (clamped at 0).
+/// `input` is the batch the network was given (N×C×H×W, before or after [`transform_input`]:
+/// the albedo channels are the same), read by the demodulating transform.
+pub fn transform_output(config: &ModelConfig, y: &mut [f32], input: &[f32], hw: usize) {
     use rayon::prelude::*;
     let t = config.transform;
+    if let (crate::model::Transform::Demod, Some(a)) = (t, config.albedo_channel()) {
+        let c = config.in_channels();
+        y.par_chunks_mut(3 * hw)
+            .zip(input.par_chunks(c * hw))
+            .for_each(|(out, inp)| {
+                for (k, ch) in out.chunks_mut(hw).enumerate() {
+                    let al = &inp[(a + k) * hw..(a + k + 1) * hw];
+                    for (v, &al) in ch.iter_mut().zip(al) {
+                        *v = crate::model::transform_out_value(t, *v, al);
+                    }
+                }
+            });
+        return;
+    }
     // 64 Ki values (~5 frames) per task: one frame is done inline, without waking the pool
     y.par_chunks_mut(1 << 16).for_each(|chunk| {
         for v in chunk {
-            *v = match t {
-                crate::model::Transform::Log1p => crate::model::fast_exp_m1_relu(*v),
-                crate::model::Transform::None => v.max(0.0),
-            };
+            *v = crate::model::transform_out_value(t, *v, 0.0);
         }
     });
 }
@@ -169,6 +195,7 @@ pub(crate) fn prepare_input(
     w: usize,
 ) -> Result<Vec<f32>> {
     let c = config.in_channels();
+    config.check_transform().map_err(anyhow::Error::msg)?;
     anyhow::ensure!(
         input.len() == n * c * h * w,
         "input has {} values, expected {n}x{c}x{h}x{w}",

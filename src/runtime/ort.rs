@@ -155,7 +155,7 @@ impl Denoiser for OrtDenoiser {
             out.extend_from_slice(y);
         }
         drop(session);
-        super::transform_output(&self.config, &mut out);
+        super::transform_output(&self.config, &mut out, input, h * w);
         Ok(out)
     }
 }

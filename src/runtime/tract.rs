@@ -137,7 +137,7 @@ impl Denoiser for TractDenoiser {
                 Ok(())
             })?;
         }
-        super::transform_output(&self.config, &mut out);
+        super::transform_output(&self.config, &mut out, input, h * w);
         Ok(out)
     }
 }

@@ -11,6 +11,7 @@
 //! - `report.json`: the final report (test split PSNR of the noisy input and of the model).
 
 pub mod adam;
+pub mod augment;
 pub mod loss;
 pub mod plot;
 
@@ -29,7 +30,7 @@ use crate::cli::UsageError;
 use crate::data::dataset::load_view;
 use crate::data::{Dataset, FeatureList, Split};
 use crate::metrics::psnr_srgb;
-use crate::model::{self, transform_in, transform_out, ModelConfig, UNet};
+use crate::model::{self, transform_out, ModelConfig, UNet};
 
 /// Everything that defines a training run; saved as `train_config.json`.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -44,6 +45,9 @@ pub struct TrainConfig {
     pub seed: u64,
     /// Use at most this many training views, spread evenly over the split (0 = all).
     pub max_train_views: usize,
+    /// Training-time augmentation (absent in older configs: none).
+    #[serde(default)]
+    pub augment: augment::Augment,
 }
 
 impl TrainConfig {
@@ -87,6 +91,11 @@ pub struct Loaded {
     /// Linear references and the linear noisy rgb, per view (for PSNR).
     pub refs: Vec<Vec<f32>>,
     pub noisy_rgb: Vec<Vec<f32>>,
+    /// Linear inputs (N×C×H×W) and references (N×3×H×W), kept for augmentation.
+    pub raw_inputs: Vec<f32>,
+    pub raw_targets: Vec<f32>,
+    /// Frame height and width.
+    pub size: (usize, usize),
     pub len: usize,
 }
 
@@ -109,6 +118,7 @@ pub fn load_split(
     let pb = crate::progress_bar(views.len() as u64, &format!("loading {split}"));
     let radiance = config.radiance_channels();
     let (mut inputs, mut targets, mut refs, mut noisy) = (vec![], vec![], vec![], vec![]);
+    let (mut raw_inputs, mut raw_targets) = (vec![], vec![]);
     let mut size = None;
     for v in &views {
         let s = load_view(v, &features, true, size)?;
@@ -128,13 +138,14 @@ pub fn load_split(
             .iter()
             .flat_map(|&c| x[c * n..(c + 1) * n].to_vec())
             .collect();
-        for &c in &radiance {
-            for val in &mut x[c * n..(c + 1) * n] {
-                *val = transform_in(config.transform, *val);
-            }
-        }
         let t = s.target.expect("loaded with target");
-        targets.extend(t.iter().map(|&v| transform_in(config.transform, v)));
+        // the target is transformed like the input's rgb (demodulated by the input's albedo)
+        let mut tt = t.clone();
+        augment::transform_target(config, &mut tt, &x, n);
+        targets.extend(tt);
+        raw_inputs.extend_from_slice(&x);
+        raw_targets.extend_from_slice(&t);
+        crate::runtime::transform_input(config, &mut x, 1, n);
         inputs.extend(x);
         refs.push(t);
         noisy.push(rgb_lin);
@@ -149,6 +160,9 @@ pub fn load_split(
         targets: Tensor::from_vec(targets, (len, 3, h, w), dev)?,
         refs,
         noisy_rgb: noisy,
+        raw_inputs,
+        raw_targets,
+        size: (h, w),
         len,
     })
 }
@@ -160,7 +174,7 @@ pub fn predict(model: &UNet, data: &Loaded, batch: usize) -> Result<Vec<Vec<f32>
     while i < data.len {
         let b = batch.min(data.len - i);
         let x = data.inputs.narrow(0, i, b)?;
-        let y = transform_out(model.config.transform, &model.forward_t(&x, false)?)?;
+        let y = transform_out(&model.config, &model.forward_t(&x, false)?, &x)?;
         for k in 0..b {
             out.push(y.get(k)?.flatten_all()?.to_vec1::<f32>()?);
         }
@@ -281,6 +295,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, resume: bool, stop: Arc<AtomicBool>)
             || old.lr != cfg.lr
             || old.batch != cfg.batch
             || old.seed != cfg.seed
+            || old.augment != cfg.augment
         {
             return Err(UsageError(format!(
                 "--resume: the flags do not match the checkpoint in {} (checkpoint: {}; flags: {})",
@@ -346,7 +361,8 @@ pub fn train(cfg: &TrainConfig, out: &Path, resume: bool, stop: Arc<AtomicBool>)
         let pb = crate::progress_bar(train.len as u64, "");
         let t0 = Instant::now();
         let (mut loss_sum, mut loss_n) = (0.0, 0usize);
-        for chunk in order.chunks(cfg.batch) {
+        let features = cfg.model.feature_list()?;
+        for (bi, chunk) in order.chunks(cfg.batch).enumerate() {
             if chunk.len() < 2 {
                 continue; // batch norm needs at least two samples
             }
@@ -354,9 +370,30 @@ pub fn train(cfg: &TrainConfig, out: &Path, resume: bool, stop: Arc<AtomicBool>)
                 pb.abandon();
                 anyhow::bail!(Interrupted(out.to_path_buf(), state.epochs_done));
             }
-            let idx = Tensor::from_vec(chunk.to_vec(), chunk.len(), &dev)?;
-            let x = train.inputs.index_select(&idx, 0)?;
-            let t = train.targets.index_select(&idx, 0)?;
+            let (x, t) = if cfg.augment.any() {
+                let (h, w) = train.size;
+                let mut rng = augment::batch_rng(cfg.seed, epoch, bi);
+                let (x, t) = augment::batch(
+                    &cfg.augment,
+                    &cfg.model,
+                    &features,
+                    (&train.raw_inputs, &train.raw_targets),
+                    chunk,
+                    (h, w),
+                    &mut rng,
+                );
+                let c = features.channels();
+                (
+                    Tensor::from_vec(x, (chunk.len(), c, h, w), &dev)?,
+                    Tensor::from_vec(t, (chunk.len(), 3, h, w), &dev)?,
+                )
+            } else {
+                let idx = Tensor::from_vec(chunk.to_vec(), chunk.len(), &dev)?;
+                (
+                    train.inputs.index_select(&idx, 0)?,
+                    train.targets.index_select(&idx, 0)?,
+                )
+            };
             let objective = if phase == 1 {
                 loss::Objective::Phase1 { alpha: cfg.alpha }
             } else {
@@ -413,8 +450,8 @@ pub fn train(cfg: &TrainConfig, out: &Path, resume: bool, stop: Arc<AtomicBool>)
 
     // Final report: the test split is touched only here.
     let mut views = HashMap::new();
-    for (s, (n, _)) in ds.split_counts() {
-        views.insert(s.name().to_string(), n);
+    for (s, c) in ds.split_counts() {
+        views.insert(s.name().to_string(), c.views);
     }
     views.insert("train_used".into(), train.len);
     let (tn, tm) = match load_split(&ds, Split::Test, &cfg.model, 0, &dev) {
