@@ -1020,11 +1020,12 @@ fn eval(a: &EvalArgs) -> Result<()> {
     if let Some(dir) = &a.out {
         std::fs::create_dir_all(dir)
             .map_err(|e| UsageError(format!("{}: cannot create the folder: {e}", dir.display())))?;
-        // the best of lightspeed's rows (on all frames) for the plots
-        let best = (1..outputs.len())
+        // the best of lightspeed's rows (on all frames) for the plots: rows 0 and 1 are the
+        // noisy input and its blur
+        let best = (2..outputs.len())
             .filter(|&i| rows[i].frames == frames.len())
             .max_by(|&i, &j| rows[i].psnr_db.total_cmp(&rows[j].psnr_db))
-            .unwrap_or(1);
+            .unwrap_or(2);
         crate::bench::plot::scatter(
             &dir.join("scatter.png"),
             &frames.refs,

@@ -153,6 +153,11 @@ fn eval_with_oidn_rows_plots_and_json() {
     assert!((p(tract, "psnr_db") - p(ort, "psnr_db")).abs() < 0.01);
     assert!(p(tract, "ssim") > p(noisy, "ssim"));
     assert!(p(tract, "r") > p(noisy, "r") && p(tract, "r") <= 1.0);
+    // the blur baseline: better than the noise it smooths, worse than the model on its scene
+    let blur = by("Gaussian blur σ=3 px");
+    assert_eq!(blur["frames"], 10);
+    assert!(p(blur, "psnr_db") > p(noisy, "psnr_db") + 3.0, "{blur}");
+    assert!(p(blur, "psnr_db") < p(tract, "psnr_db"), "{blur}");
     // the noisy row of the OIDN script and of eval agree: same frames, same metric
     let oidn_doc: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&oidn).unwrap()).unwrap();

@@ -129,7 +129,62 @@ pub fn denoise_frames(
 /// The frames one row produced, 3×H×W each.
 pub type Denoised = Vec<Vec<f32>>;
 
-/// Evaluate every runtime × precision, plus the noisy input.
+/// σ of the blur baseline, in pixels: the σ at which a blur of the 1-spp frame scored best
+/// among 1, 2, 3 px on the four scenes of the generalisation issue (17.8 / 24.9 / 19.4 / 17.4 dB).
+pub const BLUR_SIGMA: f32 = 3.0;
+
+/// A Gaussian blur of one 3×H×W frame (separable, kernel radius ⌈3σ⌉, borders mirrored):
+/// the feature-free baseline that a learned denoiser must beat on scenes it never saw.
+pub fn gaussian_blur(frame: &[f32], h: usize, w: usize, sigma: f32) -> Vec<f32> {
+    let r = (3.0 * sigma).ceil() as isize;
+    let k: Vec<f32> = (-r..=r)
+        .map(|i| (-(i * i) as f32 / (2.0 * sigma * sigma)).exp())
+        .collect();
+    let sum: f32 = k.iter().sum();
+    let k: Vec<f32> = k.iter().map(|v| v / sum).collect();
+    // mirror without repeating the edge (…, 2, 1, | 0, 1, 2, …), folded until inside
+    let mirror = |mut i: isize, n: usize| -> usize {
+        let n = n as isize;
+        if n == 1 {
+            return 0;
+        }
+        loop {
+            if i < 0 {
+                i = -i;
+            } else if i >= n {
+                i = 2 * (n - 1) - i;
+            } else {
+                return i as usize;
+            }
+        }
+    };
+    let mut tmp = vec![0f32; frame.len()];
+    let mut out = vec![0f32; frame.len()];
+    for c in 0..frame.len() / (h * w) {
+        let (src, t) = (
+            &frame[c * h * w..(c + 1) * h * w],
+            &mut tmp[c * h * w..(c + 1) * h * w],
+        );
+        for y in 0..h {
+            for x in 0..w {
+                t[y * w + x] = (-r..=r)
+                    .map(|d| k[(d + r) as usize] * src[y * w + mirror(x as isize + d, w)])
+                    .sum();
+            }
+        }
+        let o = &mut out[c * h * w..(c + 1) * h * w];
+        for y in 0..h {
+            for x in 0..w {
+                o[y * w + x] = (-r..=r)
+                    .map(|d| k[(d + r) as usize] * t[mirror(y as isize + d, h) * w + x])
+                    .sum();
+            }
+        }
+    }
+    out
+}
+
+/// Evaluate every runtime × precision, plus the noisy input and its Gaussian blur.
 pub fn eval(
     model_path: &std::path::Path,
     runtimes: &[RuntimeKind],
@@ -140,6 +195,20 @@ pub fn eval(
 ) -> Result<(Vec<EvalRow>, Vec<Denoised>)> {
     let mut rows = vec![score("noisy (1 spp)", "-", "-", frames, &frames.noisy, 0.0)];
     let mut outputs = vec![frames.noisy.clone()];
+    let blurred: Vec<Vec<f32>> = frames
+        .noisy
+        .iter()
+        .map(|f| gaussian_blur(f, frames.h, frames.w, BLUR_SIGMA))
+        .collect();
+    rows.push(score(
+        &format!("Gaussian blur σ={BLUR_SIGMA} px"),
+        "-",
+        "-",
+        frames,
+        &blurred,
+        0.0,
+    ));
+    outputs.push(blurred);
     let threads = runtime::thread_count(threads);
     for &p in precisions {
         let model = runtime::load_model(model_path, Some(p))?;
