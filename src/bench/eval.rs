@@ -129,8 +129,8 @@ pub fn denoise_frames(
 /// The frames one row produced, 3×H×W each.
 pub type Denoised = Vec<Vec<f32>>;
 
-/// σ of the blur baseline, in pixels: the σ at which a blur of the 1-spp frame scored best
-/// among 1, 2, 3 px on the four scenes of the generalisation issue (17.8 / 24.9 / 19.4 / 17.4 dB).
+/// σ of the blur baseline, in pixels: the blur the generalisation issue measured on four
+/// scenes outside the plaza (17.8 / 24.9 / 19.4 / 17.4 dB there); no other σ was tried.
 pub const BLUR_SIGMA: f32 = 3.0;
 
 /// A Gaussian blur of one 3×H×W frame (separable, kernel radius ⌈3σ⌉, borders mirrored):
