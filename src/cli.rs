@@ -809,6 +809,34 @@ fn export_onnx(a: &ExportArgs) -> Result<()> {
         ))
         .into());
     }
+    // the training folder's own files are never an export's output (an ONNX file written over
+    // model.safetensors loses the weights)
+    if let (Ok(out), Ok(d)) = (
+        a.out
+            .parent()
+            .filter(|p| !p.as_os_str().is_empty())
+            .unwrap_or(Path::new("."))
+            .canonicalize(),
+        dir.canonicalize(),
+    ) {
+        let name = a.out.file_name().and_then(|n| n.to_str()).unwrap_or("");
+        let own = [
+            "config.json",
+            "train_config.json",
+            "model.safetensors",
+            "checkpoint.safetensors",
+            "train_state.json",
+            "train_log.csv",
+            "report.json",
+        ];
+        if out == d && own.contains(&name) {
+            return Err(UsageError(format!(
+                "{}: is the training folder's own {name}; give another --out",
+                a.out.display()
+            ))
+            .into());
+        }
+    }
     let m = crate::onnx::export_training_dir(dir, a.precision)?;
     if let Some(parent) = a.out.parent().filter(|p| !p.as_os_str().is_empty()) {
         if !parent.is_dir() {

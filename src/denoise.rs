@@ -24,7 +24,11 @@ pub fn expand_inputs(inputs: &[PathBuf]) -> Result<Vec<PathBuf>> {
                 })?
                 .filter_map(|e| e.ok().map(|e| e.path()))
                 .filter(|f| {
-                    let name = f.file_name().and_then(|n| n.to_str()).unwrap_or("");
+                    // lossy only for the suffix test: a non-UTF-8 name keeps its bytes
+                    let name = f
+                        .file_name()
+                        .map(|n| n.to_string_lossy().into_owned())
+                        .unwrap_or_default();
                     f.is_file()
                         && name.to_ascii_lowercase().ends_with(".exr")
                         && !name.ends_with(".ref.exr")
@@ -46,6 +50,81 @@ pub fn expand_inputs(inputs: &[PathBuf]) -> Result<Vec<PathBuf>> {
         return Err(UsageError("no EXR inputs found".into()).into());
     }
     Ok(out)
+}
+
+/// The output files of each input: `OUT/STEM.exr` and / or `OUT/STEM.png`, STEM the input's
+/// file name without `.exr` (bytes kept as they are, non-UTF-8 too). Refused before anything
+/// is read or written: two inputs with one STEM (one output would silently replace the other)
+/// and an output that is one of the inputs.
+pub fn output_paths(files: &[PathBuf], out: &Outputs) -> Result<Vec<Vec<PathBuf>>> {
+    use std::ffi::OsString;
+    let stem = |f: &Path| -> OsString {
+        let name = f.file_name().map(|n| n.to_os_string()).unwrap_or_default();
+        let lossy = name.to_string_lossy();
+        if lossy.to_ascii_lowercase().ends_with(".exr") {
+            #[cfg(unix)]
+            {
+                use std::os::unix::ffi::{OsStrExt, OsStringExt};
+                let b = name.as_bytes();
+                return OsString::from_vec(b[..b.len() - 4].to_vec());
+            }
+            #[cfg(not(unix))]
+            return OsString::from(&lossy[..lossy.len() - 4]);
+        }
+        name
+    };
+    let canon = |p: &Path| -> PathBuf {
+        // an output does not exist yet: canonicalise its folder, keep its name
+        match (p.parent(), p.file_name()) {
+            (Some(d), Some(n)) => {
+                let d = if d.as_os_str().is_empty() {
+                    Path::new(".")
+                } else {
+                    d
+                };
+                d.canonicalize().unwrap_or_else(|_| d.to_path_buf()).join(n)
+            }
+            _ => p.to_path_buf(),
+        }
+    };
+    let inputs: Vec<PathBuf> = files.iter().map(|f| canon(f)).collect();
+    let mut seen: HashMap<PathBuf, &Path> = HashMap::new();
+    let mut all = Vec::with_capacity(files.len());
+    for f in files {
+        let s = stem(f);
+        let mut paths = vec![];
+        for (on, ext) in [(out.exr, "exr"), (out.png, "png")] {
+            if !on {
+                continue;
+            }
+            let mut name = s.clone();
+            name.push(".");
+            name.push(ext);
+            let p = out.dir.join(name);
+            let c = canon(&p);
+            if let Some(i) = inputs.iter().position(|x| *x == c) {
+                return Err(UsageError(format!(
+                    "{}: denoising {} would overwrite this input; choose another --out",
+                    files[i].display(),
+                    f.display()
+                ))
+                .into());
+            }
+            if let Some(other) = seen.insert(c, f) {
+                return Err(UsageError(format!(
+                    "{} and {} would both be written to {}: denoise them into separate --out \
+                     folders",
+                    other.display(),
+                    f.display(),
+                    p.display()
+                ))
+                .into());
+            }
+            paths.push(p);
+        }
+        all.push(paths);
+    }
+    Ok(all)
 }
 
 /// Camera matrices from a `manifest.csv` beside an input, keyed by file name.
@@ -160,6 +239,7 @@ pub fn denoise(model: &dyn Denoiser, files: &[PathBuf], out: &Outputs) -> Result
     let m = cfg.multiple();
     let mut cams = HashMap::new();
     let mut inputs: Vec<Input> = Vec::new();
+    let outputs = output_paths(files, out)?;
     // 1. read and check every input before writing anything
     let pb = crate::progress_bar(files.len() as u64, "reading");
     for f in files {
@@ -229,21 +309,12 @@ pub fn denoise(model: &dyn Denoiser, files: &[PathBuf], out: &Outputs) -> Result
         let y = model.run(&flat, end - start, ph, pw)?;
         for (k, i) in (start..end).enumerate() {
             let img = crop(&y[k * 3 * ph * pw..(k + 1) * 3 * ph * pw], 3, ph, pw, h, w);
-            let stem = files[i]
-                .file_name()
-                .and_then(|s| s.to_str())
-                .map(|n| {
-                    n.strip_suffix(".exr")
-                        .or_else(|| n.strip_suffix(".EXR"))
-                        .unwrap_or(n)
-                })
-                .unwrap_or("out")
-                .to_string();
-            if out.exr {
-                write_exr(&out.dir.join(format!("{stem}.exr")), &img, w, h)?;
-            }
-            if out.png {
-                write_png(&out.dir.join(format!("{stem}.png")), &img, w, h)?;
+            for p in &outputs[i] {
+                if p.extension().is_some_and(|e| e == "png") {
+                    write_png(p, &img, w, h)?;
+                } else {
+                    write_exr(p, &img, w, h)?;
+                }
             }
             if let (Some(noisy), Some(r)) = (&inputs[i].noisy, &inputs[i].reference) {
                 pn += psnr_srgb(noisy, r).min(100.0);

@@ -268,3 +268,111 @@ fn reflect_pad_mirrors_without_repeating_the_edge() {
     assert_eq!(p, want);
     assert_eq!(crop(&p, 1, 4, 4, 2, 3), x);
 }
+
+/// Outputs never clobber: an output that is an input, two inputs with one output name, non-UTF-8
+/// names, and an export over the training folder's own weights are refused before anything is
+/// written (issue 17, items 1-4).
+#[test]
+fn outputs_never_replace_inputs_or_each_other() {
+    let d = tempfile::tempdir().unwrap();
+    let model = d.path().join("model");
+    tiny_model(&model);
+    let m = model.to_str().unwrap();
+    let frame = sample_dir().join("view_00263.noisy.exr");
+    let bytes = std::fs::read(&frame).unwrap();
+    // 1. --out is the input's folder: the output view_00263.noisy.exr would be the input
+    let inp = d.path().join("in");
+    std::fs::create_dir(&inp).unwrap();
+    std::fs::write(inp.join("view_00263.noisy.exr"), &bytes).unwrap();
+    for arg in [inp.clone(), inp.join("view_00263.noisy.exr")] {
+        let (rc, _, err) = run_cli(&[
+            "denoise",
+            arg.to_str().unwrap(),
+            "--out",
+            inp.to_str().unwrap(),
+            "--model",
+            m,
+        ]);
+        assert_eq!(rc, 2, "{err}");
+        assert!(err.contains("would overwrite this input"), "{err}");
+        assert_eq!(err.trim().lines().count(), 1, "{err}");
+    }
+    assert_eq!(
+        std::fs::read(inp.join("view_00263.noisy.exr")).unwrap(),
+        bytes
+    );
+    assert_eq!(
+        std::fs::read_dir(&inp).unwrap().count(),
+        1,
+        "something was written"
+    );
+    // 2. the same file name in two folders: one output would replace the other
+    let other = d.path().join("other");
+    std::fs::create_dir(&other).unwrap();
+    std::fs::write(other.join("view_00263.noisy.exr"), &bytes).unwrap();
+    let out = d.path().join("out");
+    let (rc, _, err) = run_cli(&[
+        "denoise",
+        inp.to_str().unwrap(),
+        other.join("view_00263.noisy.exr").to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--model",
+        m,
+    ]);
+    assert_eq!(rc, 2, "{err}");
+    assert!(err.contains("would both be written to"), "{err}");
+    assert!(!out.exists(), "output folder created for a refused run");
+    // 3. non-UTF-8 names: found in a folder, and each keeps its own bytes in its output name
+    #[cfg(unix)]
+    {
+        use std::os::unix::ffi::OsStrExt;
+        let raw = d.path().join("raw");
+        std::fs::create_dir(&raw).unwrap();
+        for n in [&b"a\xff.exr"[..], &b"b\xfe.exr"[..]] {
+            std::fs::write(raw.join(std::ffi::OsStr::from_bytes(n)), &bytes).unwrap();
+        }
+        let o = d.path().join("raw-out");
+        let (rc, out_text, err) = run_cli(&[
+            "denoise",
+            raw.to_str().unwrap(),
+            "--out",
+            o.to_str().unwrap(),
+            "--model",
+            m,
+        ]);
+        assert_eq!(rc, 0, "{err}");
+        assert!(out_text.contains("denoised 2 frames"), "{out_text}");
+        let mut names: Vec<Vec<u8>> = std::fs::read_dir(&o)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().as_bytes().to_vec())
+            .collect();
+        names.sort();
+        assert_eq!(
+            names,
+            vec![
+                b"a\xff.exr".to_vec(),
+                b"a\xff.png".to_vec(),
+                b"b\xfe.exr".to_vec(),
+                b"b\xfe.png".to_vec()
+            ]
+        );
+    }
+    // 4. export-onnx over the training folder's own files
+    let weights = std::fs::read(model.join("model.safetensors")).unwrap();
+    for name in ["model.safetensors", "checkpoint.safetensors", "config.json"] {
+        let (rc, _, err) = run_cli(&[
+            "export-onnx",
+            "--checkpoint",
+            m,
+            "--out",
+            model.join(name).to_str().unwrap(),
+        ]);
+        assert_eq!(rc, 2, "{name}: {err}");
+        assert!(err.contains("training folder's own"), "{err}");
+    }
+    assert_eq!(
+        std::fs::read(model.join("model.safetensors")).unwrap(),
+        weights
+    );
+}
