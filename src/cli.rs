@@ -66,8 +66,8 @@ pub struct ModelArgs {
     /// precision is converted in memory.
     #[arg(long, value_enum)]
     pub precision: Option<crate::onnx::Precision>,
-    /// Threads for the runtime (0 = all cores).
-    #[arg(long, default_value_t = 0)]
+    /// Threads for the runtime (0 = all cores; at most 8 × the cores).
+    #[arg(long, default_value_t = 0, value_parser = parse_threads)]
     pub threads: usize,
 }
 
@@ -147,8 +147,8 @@ pub struct CompareArgs {
     /// Precisions, comma-separated: fp32, fp16.
     #[arg(long, default_value = "fp32,fp16")]
     pub precisions: String,
-    /// Threads per runtime (0 = all cores).
-    #[arg(long, default_value_t = 0)]
+    /// Threads per runtime (0 = all cores; at most 8 × the cores).
+    #[arg(long, default_value_t = 0, value_parser = parse_threads)]
     pub threads: usize,
 }
 
@@ -718,6 +718,34 @@ fn train(a: &TrainArgs) -> Result<()> {
     Ok(())
 }
 
+/// `--budget`: a positive, finite number of seconds, at most a million (`inf` or `1e300` would
+/// overflow the Duration it becomes).
+fn check_budget(b: f64) -> Result<()> {
+    if !b.is_finite() || b <= 0.0 || b > 1e6 {
+        return Err(UsageError(format!(
+            "--budget must be a positive number of seconds up to 1e6, got {b}"
+        ))
+        .into());
+    }
+    Ok(())
+}
+
+/// `--threads`: 0 (all cores) up to 8 × the cores this machine has; more only oversubscribes
+/// (100,000 threads spawned for minutes before this check).
+fn parse_threads(s: &str) -> std::result::Result<usize, String> {
+    let n: usize = s
+        .parse()
+        .map_err(|_| format!("threads must be a whole number, got {s}"))?;
+    let cores = std::thread::available_parallelism().map_or(1, |c| c.get());
+    if n > 8 * cores {
+        return Err(format!(
+            "at most 8 x the {cores} cores ({}) threads, got {n}",
+            8 * cores
+        ));
+    }
+    Ok(n)
+}
+
 fn parse_depth(s: &str) -> std::result::Result<usize, String> {
     match s {
         "1" | "2" | "4" => Ok(s.parse().expect("checked")),
@@ -907,9 +935,7 @@ fn write_json<T: serde::Serialize>(path: &Path, v: &T) -> Result<()> {
 fn bench(a: &BenchArgs) -> Result<()> {
     let (runtimes, precisions) = a.cmp.runtimes_and_precisions()?;
     let batches = crate::bench::parse_list("--batches", &a.batches, crate::bench::parse_batch)?;
-    if a.budget.is_nan() || a.budget <= 0.0 {
-        return Err(UsageError("--budget must be positive".into()).into());
-    }
+    check_budget(a.budget)?;
     for p in [&a.json, &a.plot].into_iter().flatten() {
         check_output_parent(p)?;
     }
@@ -994,9 +1020,7 @@ fn bench(a: &BenchArgs) -> Result<()> {
 fn eval(a: &EvalArgs) -> Result<()> {
     let (runtimes, precisions) = a.cmp.runtimes_and_precisions()?;
     let split = parse_split(&a.split)?;
-    if a.budget.is_nan() || a.budget <= 0.0 {
-        return Err(UsageError("--budget must be positive".into()).into());
-    }
+    check_budget(a.budget)?;
     if let Some(p) = &a.json {
         check_output_parent(p)?;
     }

@@ -72,11 +72,19 @@ fn bench_and_eval_reject_bad_flags() {
         vec!["eval", s, "--runtimes", "gpu"],
         vec!["eval", s, "--with-oidn", missing.to_str().unwrap()],
         vec!["eval", d.path().to_str().unwrap()],
+        // budgets that would overflow a Duration (issue 17, item 6)
+        vec!["eval", s, "--budget", "inf"],
+        vec!["eval", s, "--budget", "1e300"],
+        vec!["bench", "--budget", "inf"],
     ] {
         let (rc, _, err) = run_cli(&args);
         assert_eq!(rc, 2, "{args:?}: {err}");
         assert_eq!(err.trim().lines().count(), 1, "{args:?}: {err}");
     }
+    // thousands of threads are refused before any is spawned (issue 17, item 8)
+    let (rc, _, err) = run_cli(&["eval", s, "--threads", "100000"]);
+    assert_eq!(rc, 2, "{err}");
+    assert!(err.contains("at most 8 x the"), "{err}");
     // a split with no views: a manifest-less folder has no test split
     let one = d.path().join("one");
     std::fs::create_dir(&one).unwrap();

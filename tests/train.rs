@@ -460,3 +460,66 @@ fn cli_train_with_demodulation_and_augmentation_resumes_exactly() {
     let dmax = a.iter().zip(b).map(|(x, y)| x.abs_diff(*y)).max().unwrap();
     assert!(dmax <= 2, "tract and candle differ by {dmax} (8-bit sRGB)");
 }
+
+/// Hostile configs and checkpoints (issue 17, items 6 and 7): one line, exit 2, no panic.
+#[test]
+fn train_and_export_refuse_broken_configs_and_checkpoints() {
+    let d = tempfile::tempdir().unwrap();
+    // features without rgb: trains, and the report has no noisy baseline instead of a panic
+    let norgb = d.path().join("norgb");
+    let (rc, _, err) = train_cli(
+        &norgb,
+        &[
+            "--features",
+            "albedo,normal",
+            "--epochs1",
+            "1",
+            "--epochs2",
+            "0",
+        ],
+    );
+    assert_eq!(rc, 0, "{err}");
+    let report = std::fs::read_to_string(norgb.join("report.json")).unwrap();
+    assert!(report.contains("\"test_psnr_noisy\": null"), "{report}");
+    // a checkpoint without its epoch counter
+    std::fs::copy(
+        norgb.join("model.safetensors"),
+        norgb.join("checkpoint.safetensors"),
+    )
+    .unwrap();
+    let (rc, _, err) = train_cli(
+        &norgb,
+        &[
+            "--features",
+            "albedo,normal",
+            "--epochs1",
+            "2",
+            "--epochs2",
+            "0",
+            "--resume",
+        ],
+    );
+    assert_eq!(rc, 2, "{err}");
+    assert!(err.contains("no 'meta.epoch' tensor"), "{err}");
+    assert_eq!(err.lines().filter(|l| l.contains("error")).count(), 1, "{err}");
+    // config.json out of range: refused at once, not after minutes of allocation
+    for (field, value, want) in [
+        ("\"depth\": 1", "\"depth\": 40", "depth must be 1, 2 or 4"),
+        ("\"width\": 4", "\"width\": 0", "width must be 1..=1024"),
+    ] {
+        let cfg = norgb.join("config.json");
+        let text = std::fs::read_to_string(&cfg).unwrap();
+        assert!(text.contains(field), "{text}");
+        std::fs::write(&cfg, text.replace(field, value)).unwrap();
+        let (rc, _, err) = run_cli(&[
+            "export-onnx",
+            "--checkpoint",
+            norgb.to_str().unwrap(),
+            "--out",
+            d.path().join("x.onnx").to_str().unwrap(),
+        ]);
+        assert_eq!(rc, 2, "{value}: {err}");
+        assert!(err.contains(want), "{value}: {err}");
+        std::fs::write(&cfg, text).unwrap();
+    }
+}

@@ -102,6 +102,19 @@ impl ModelConfig {
         }
         None
     }
+    /// Every field in range, checked whenever a config is read from a file (config.json, ONNX
+    /// metadata): depth 1, 2 or 4, width 1..=1024, a feature list that parses, a transform its
+    /// features can feed. A depth of 40 would otherwise allocate until the process dies.
+    pub fn validate(&self) -> std::result::Result<(), String> {
+        if ![1, 2, 4].contains(&self.depth) {
+            return Err(format!("depth must be 1, 2 or 4, got {}", self.depth));
+        }
+        if !(1..=1024).contains(&self.width) {
+            return Err(format!("width must be 1..=1024, got {}", self.width));
+        }
+        self.feature_list().map_err(|e| e.to_string())?;
+        self.check_transform()
+    }
     /// A transform that the feature list cannot feed: demodulation without albedo, or
     /// without rgb.
     pub fn check_transform(&self) -> std::result::Result<(), String> {

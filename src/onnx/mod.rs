@@ -371,7 +371,7 @@ pub fn parse(bytes: Vec<u8>, path: &Path) -> Result<OnnxModel> {
     let config: ModelConfig = serde_json::from_str(&cfg_text)
         .map_err(|e| bad(format!("bad '{KEY_CONFIG}' metadata: {e}")))?;
     config
-        .feature_list()
+        .validate()
         .map_err(|e| bad(format!("bad '{KEY_CONFIG}' metadata: {e}")))?;
     let precision: Precision = prop(KEY_PRECISION)
         .unwrap_or_else(|| "fp32".into())

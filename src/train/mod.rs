@@ -259,6 +259,9 @@ pub fn load_model(dir: &Path, dev: &Device) -> Result<UNet> {
         .map_err(|e| UsageError(format!("{}: {e}", cfg_path.display())))?;
     let config: ModelConfig = serde_json::from_str(&text)
         .map_err(|e| UsageError(format!("{}: {e}", cfg_path.display())))?;
+    config
+        .validate()
+        .map_err(|e| UsageError(format!("{}: {e}", cfg_path.display())))?;
     let (model, mut varmap) = model::build(&config, 0, DType::F32, dev)?;
     let w = dir.join("model.safetensors");
     varmap
@@ -334,8 +337,20 @@ pub fn train(cfg: &TrainConfig, out: &Path, resume: bool, stop: Arc<AtomicBool>)
             .load(&ck)
             .map_err(|e| UsageError(format!("{}: {e}", ck.display())))?;
         let tensors = candle_core::safetensors::load(&ck, &dev)?;
-        let epoch = tensors["meta.epoch"].to_vec1::<u32>()?[0] as usize;
-        let step = tensors["meta.step"].to_vec1::<u32>()?[0] as u64;
+        let meta = |k: &str| -> Result<u32> {
+            let t = tensors.get(k).ok_or_else(|| {
+                UsageError(format!(
+                    "{}: no '{k}' tensor: not a checkpoint written by lightspeed train",
+                    ck.display()
+                ))
+            })?;
+            t.to_vec1::<u32>()
+                .ok()
+                .and_then(|v| v.first().copied())
+                .ok_or_else(|| UsageError(format!("{}: bad '{k}' tensor", ck.display())).into())
+        };
+        let epoch = meta("meta.epoch")? as usize;
+        let step = u64::from(meta("meta.step")?);
         opt.load_state(&tensors, step)?;
         let st: TrainState =
             serde_json::from_str(&std::fs::read_to_string(out.join("train_state.json"))?)?;
@@ -456,9 +471,11 @@ pub fn train(cfg: &TrainConfig, out: &Path, resume: bool, stop: Arc<AtomicBool>)
     views.insert("train_used".into(), train.len);
     let (tn, tm) = match load_split(&ds, Split::Test, &cfg.model, 0, &dev) {
         Ok(test) => {
-            let noisy = mean_psnr(&test.noisy_rgb, &test.refs);
+            // without the rgb feature there is no noisy frame to score
+            let has_rgb = test.noisy_rgb.first().is_some_and(|v| !v.is_empty());
+            let noisy = has_rgb.then(|| mean_psnr(&test.noisy_rgb, &test.refs));
             let m = mean_psnr(&predict(&model, &test, 64)?, &test.refs);
-            (Some(noisy), Some(m))
+            (noisy, Some(m))
         }
         Err(e) => {
             eprintln!("train: no test report: {e}");
