@@ -340,7 +340,7 @@ pub struct PreviewArgs {
     /// Strips (views) per row of the sheet.
     #[arg(long, default_value_t = 4)]
     pub columns: usize,
-    /// Integer upscaling of every tile (nearest neighbour).
+    /// Integer upscaling of every tile (nearest neighbour), 1 to 16.
     #[arg(long, default_value_t = 1)]
     pub scale: usize,
 }
@@ -596,6 +596,14 @@ fn format_info(r: &InfoReport, features: &FeatureList) -> String {
 fn dataset_preview(a: &PreviewArgs) -> Result<()> {
     if a.count == 0 {
         return Err(UsageError("--count must be at least 1".into()).into());
+    }
+    // 16× makes a 64×64 tile 1024×1024; --scale 1000 asked for gigabytes and aborted
+    if !(1..=16).contains(&a.scale) || a.columns == 0 {
+        return Err(UsageError(format!(
+            "--scale must be 1..=16 and --columns at least 1, got {} and {}",
+            a.scale, a.columns
+        ))
+        .into());
     }
     let ds = Dataset::open(&a.dir)?;
     let split = parse_split(&a.split)?;

@@ -101,6 +101,20 @@ fn bad_input_exits_2_with_one_line() {
     assert_eq!(rc, 2);
     one_line_error(&err, "sparkle");
 
+    // a contact sheet of gigabytes (issue 17, item 5: it aborted)
+    let (rc, _, err) = run_cli(&[
+        "dataset",
+        "preview",
+        sample_dir().to_str().unwrap(),
+        "--out",
+        d.join("big.png").to_str().unwrap(),
+        "--scale",
+        "1000",
+    ]);
+    assert_eq!(rc, 2);
+    one_line_error(&err, "--scale must be 1..=16");
+    assert!(!d.join("big.png").exists());
+
     // a Blender 4 file without the roughness AOV, asked for it
     let e = tempfile::tempdir().unwrap();
     write_blender_exr(

@@ -331,3 +331,33 @@ fn differing_resolution_is_an_error_naming_the_file() {
         "{err}"
     );
 }
+
+/// A small file whose headers declare a huge data window is refused from its headers, before
+/// any pixel buffer is allocated (issue 17, item 5: it aborted asking for 20 GB); the CLI
+/// gives one line and exit 2 for it.
+#[test]
+fn huge_declared_data_window_is_an_error_not_an_abort() {
+    let dir = tempfile::tempdir().unwrap();
+    let noisy = Dataset::open(&sample_dir()).unwrap().views[0].noisy.clone();
+    let mut b = std::fs::read(&noisy).unwrap();
+    // every part's dataWindow (box2i: xMin, yMin, xMax, yMax) set to 0..99999
+    let key = b"dataWindow\0box2i\0";
+    let mut patched = 0;
+    let mut i = 0;
+    while let Some(at) = b[i..].windows(key.len()).position(|w| w == key) {
+        let v = i + at + key.len() + 4; // after the attribute's byte size
+        for (k, val) in [0i32, 0, 99_999, 99_999].iter().enumerate() {
+            b[v + 4 * k..v + 4 * k + 4].copy_from_slice(&val.to_le_bytes());
+        }
+        patched += 1;
+        i = v + 16;
+    }
+    assert!(patched > 0, "no dataWindow attribute found");
+    let p = dir.path().join("huge.exr");
+    std::fs::write(&p, &b).unwrap();
+    let e = read_passes(&p).unwrap_err().to_string();
+    assert!(e.contains("huge.exr") && e.contains("100000x100000"), "{e}");
+    let (rc, _, err) = run_cli(&["dataset", "info", dir.path().to_str().unwrap()]);
+    assert_eq!(rc, 2, "{err}");
+    assert_eq!(err.trim().lines().count(), 1, "{err}");
+}

@@ -501,7 +501,11 @@ fn train_and_export_refuse_broken_configs_and_checkpoints() {
     );
     assert_eq!(rc, 2, "{err}");
     assert!(err.contains("no 'meta.epoch' tensor"), "{err}");
-    assert_eq!(err.lines().filter(|l| l.contains("error")).count(), 1, "{err}");
+    assert_eq!(
+        err.lines().filter(|l| l.contains("error")).count(),
+        1,
+        "{err}"
+    );
     // config.json out of range: refused at once, not after minutes of allocation
     for (field, value, want) in [
         ("\"depth\": 1", "\"depth\": 40", "depth must be 1, 2 or 4"),

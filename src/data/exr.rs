@@ -147,6 +147,14 @@ fn split_name(full: &str) -> Option<(&str, &str, &str)> {
     Some((&head[..first], &head[first + 1..], letter))
 }
 
+/// Most pixels one part of an EXR may declare (8192 × 8192), and most values (pixels ×
+/// channels, over all parts) a file may declare: checked on the headers, before any pixel
+/// buffer exists. A 1 MB file declaring a 100000×100000 window made the decoder ask for 20 GB
+/// and abort the process (an abort, which `catch_unwind` cannot catch). lightspeed's frames
+/// are 64×64; 8192² leaves room for any render a user would denoise.
+pub const MAX_PART_PIXELS: usize = 8192 * 8192;
+pub const MAX_FILE_VALUES: usize = 1 << 30;
+
 /// Read every pass of a Blender multilayer EXR file (either layout).
 pub fn read_passes(path: &Path) -> Result<PassImage, DataError> {
     use exr::prelude::*;
@@ -158,6 +166,28 @@ pub fn read_passes(path: &Path) -> Result<PassImage, DataError> {
         path: path.to_path_buf(),
         source: e,
     })?;
+    // Sizes first, from the headers alone.
+    let meta = std::panic::catch_unwind(|| {
+        exr::meta::MetaData::read_from_buffered(std::io::Cursor::new(&bytes[..]), false)
+    })
+    .map_err(|_| bad("the EXR decoder failed on this file's headers".into()))?
+    .map_err(|e| bad(e.to_string()))?;
+    let mut values = 0usize;
+    for h in &meta.headers {
+        let (w, ht) = (h.layer_size.0, h.layer_size.1);
+        let px = w.checked_mul(ht).filter(|&n| n > 0 && n <= MAX_PART_PIXELS);
+        let Some(px) = px else {
+            return Err(bad(format!(
+                "declares a {w}x{ht} data window (at most {MAX_PART_PIXELS} pixels per part)"
+            )));
+        };
+        values = values.saturating_add(px.saturating_mul(h.channels.list.len()));
+    }
+    if values > MAX_FILE_VALUES {
+        return Err(bad(format!(
+            "declares {values} pixel values (at most {MAX_FILE_VALUES})"
+        )));
+    }
     // The exr crate reports malformed files as errors; a panic on some unforeseen input is
     // still turned into an error naming the file rather than aborting a long job.
     let image = std::panic::catch_unwind(|| {
