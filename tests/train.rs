@@ -527,3 +527,22 @@ fn train_and_export_refuse_broken_configs_and_checkpoints() {
         std::fs::write(&cfg, text).unwrap();
     }
 }
+
+/// Demodulation and its inverse round-trip (to 1e-5 relative), zero and negative albedos
+/// included: those divide and multiply by ε alone.
+#[test]
+fn demodulation_round_trips_including_zero_albedo() {
+    for &albedo in &[0.0f32, -0.3, 1e-4, 0.02, 0.5, 1.0, 3.0] {
+        for &v in &[0.0f32, 1e-3, 0.18, 1.0, 7.5, 256.0] {
+            let y = model::transform_in(Transform::Demod, v, albedo);
+            let back = model::transform_out_value(Transform::Demod, y, albedo);
+            assert!(
+                (back - v).abs() <= 1e-5 * v.max(1.0),
+                "albedo {albedo}, radiance {v}: {back}"
+            );
+            // the network sees radiance over (albedo + ε), ε where the albedo is 0 or less
+            let want = (1.0 + v / (albedo.max(0.0) + model::DEMOD_EPS)).ln();
+            assert!((y - want).abs() <= 1e-5 * want.max(1.0), "{y} vs {want}");
+        }
+    }
+}
