@@ -922,17 +922,40 @@ fn resolve_model(model: &Option<PathBuf>) -> Result<PathBuf> {
     .model_path()
 }
 
+/// An output file's place, checked before the work that fills it: its folder exists and takes
+/// a new file, and the path itself is not a folder (bench and eval found out only after
+/// minutes of work).
 fn check_output_parent(p: &Path) -> Result<()> {
-    if let Some(parent) = p.parent().filter(|p| !p.as_os_str().is_empty()) {
-        if !parent.is_dir() {
-            return Err(UsageError(format!(
-                "{}: output folder does not exist",
-                parent.display()
-            ))
-            .into());
-        }
+    if p.is_dir() {
+        return Err(UsageError(format!("{}: is a folder; give a file name", p.display())).into());
     }
-    Ok(())
+    let parent = p
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    if !parent.is_dir() {
+        return Err(UsageError(format!(
+            "{}: output folder does not exist",
+            parent.display()
+        ))
+        .into());
+    }
+    let probe = parent.join(format!(".lightspeed-write-probe.{}", std::process::id()));
+    match std::fs::OpenOptions::new()
+        .write(true)
+        .create_new(true)
+        .open(&probe)
+    {
+        Ok(_) => {
+            let _ = std::fs::remove_file(&probe);
+            Ok(())
+        }
+        Err(e) => Err(UsageError(format!(
+            "{}: cannot write in this folder: {e}",
+            parent.display()
+        ))
+        .into()),
+    }
 }
 
 fn write_json<T: serde::Serialize>(path: &Path, v: &T) -> Result<()> {
@@ -965,6 +988,11 @@ fn bench(a: &BenchArgs) -> Result<()> {
             })?,
     };
     let frames = crate::bench::load_frames(&data, None, &m.meta.config, 0)?;
+    for (flag, v) in [("--ghz", a.ghz), ("--peak-gflops", a.peak_gflops)] {
+        if let Some(v) = v.filter(|v| !v.is_finite() || *v <= 0.0) {
+            return Err(UsageError(format!("{flag} must be a positive number, got {v}")).into());
+        }
+    }
     let cpu = crate::bench::cpu_peak(a.ghz, a.peak_gflops);
     let plan = crate::bench::BenchPlan {
         model: model.clone(),

@@ -76,6 +76,10 @@ fn bench_and_eval_reject_bad_flags() {
         vec!["eval", s, "--budget", "inf"],
         vec!["eval", s, "--budget", "1e300"],
         vec!["bench", "--budget", "inf"],
+        // output places checked before the work (issue 17): a folder as --json, a bad peak
+        vec!["eval", s, "--json", d.path().to_str().unwrap()],
+        vec!["bench", "--json", d.path().to_str().unwrap()],
+        vec!["bench", "--peak-gflops=-1"],
     ] {
         let (rc, _, err) = run_cli(&args);
         assert_eq!(rc, 2, "{args:?}: {err}");

@@ -481,6 +481,31 @@ fn train_and_export_refuse_broken_configs_and_checkpoints() {
     assert_eq!(rc, 0, "{err}");
     let report = std::fs::read_to_string(norgb.join("report.json")).unwrap();
     assert!(report.contains("\"test_psnr_noisy\": null"), "{report}");
+    // a corrupt train_state.json on --resume names the file
+    let state = norgb.join("train_state.json");
+    let good = std::fs::read(&state).unwrap();
+    std::fs::write(&state, b"{ not json").unwrap();
+    let (rc, _, err) = train_cli(
+        &norgb,
+        &[
+            "--features",
+            "albedo,normal",
+            "--epochs1",
+            "2",
+            "--epochs2",
+            "0",
+            "--resume",
+        ],
+    );
+    assert_eq!(rc, 2, "{err}");
+    assert!(err.contains("train_state.json"), "{err}");
+    std::fs::write(&state, good).unwrap();
+    // --out an existing file
+    let file = d.path().join("a-file");
+    std::fs::write(&file, b"x").unwrap();
+    let (rc, _, err) = train_cli(&file, &["--epochs1", "1", "--epochs2", "0"]);
+    assert_eq!(rc, 2, "{err}");
+    assert!(err.contains("exists and is not a folder"), "{err}");
     // a checkpoint without its epoch counter
     std::fs::copy(
         norgb.join("model.safetensors"),

@@ -21,7 +21,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Instant;
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use candle_core::{DType, Device, Tensor};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
@@ -286,7 +286,11 @@ pub struct Report {
 /// batch, leaving the last epoch's checkpoint in place.
 pub fn train(cfg: &TrainConfig, out: &Path, resume: bool, stop: Arc<AtomicBool>) -> Result<Report> {
     let dev = Device::Cpu;
-    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    if out.exists() && !out.is_dir() {
+        return Err(UsageError(format!("{}: exists and is not a folder", out.display())).into());
+    }
+    std::fs::create_dir_all(out)
+        .map_err(|e| UsageError(format!("{}: cannot create the folder: {e}", out.display())))?;
     if resume {
         let p = out.join("train_config.json");
         let text = std::fs::read_to_string(&p)
@@ -352,8 +356,13 @@ pub fn train(cfg: &TrainConfig, out: &Path, resume: bool, stop: Arc<AtomicBool>)
         let epoch = meta("meta.epoch")? as usize;
         let step = u64::from(meta("meta.step")?);
         opt.load_state(&tensors, step)?;
-        let st: TrainState =
-            serde_json::from_str(&std::fs::read_to_string(out.join("train_state.json"))?)?;
+        let st: TrainState = {
+            let p = out.join("train_state.json");
+            std::fs::read_to_string(&p)
+                .map_err(|e| e.to_string())
+                .and_then(|t| serde_json::from_str(&t).map_err(|e| e.to_string()))
+                .map_err(|e| UsageError(format!("--resume: {}: {e}", p.display())))?
+        };
         state = st;
         state.history.truncate(epoch);
         state.epochs_done = epoch;
