@@ -43,6 +43,22 @@ pub enum Command {
     /// Quality of each runtime × precision on a dataset split: PSNR, SSIM and R against the
     /// 512-spp references, with the noisy input (and OIDN, --with-oidn) as baselines.
     Eval(EvalArgs),
+    /// Train several configurations (a JSON plan) with one schedule and score each on held-out
+    /// scenes: one table (OUT/study.md, study.json) and one plot (study.png); a rerun resumes.
+    Study(StudyArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct StudyArgs {
+    /// The plan: {"data": DIR, "held_out": [DIR...], "schedule": {"epochs1", "epochs2",
+    /// "batch", "lr", "seed", "max_train_views"}, "runs": [{"name", "depth", "width",
+    /// "features", "transform", "alpha", "aug_flips", "aug_permute", "aug_exposure"}...]};
+    /// omitted run fields take train's defaults (see src/study.rs).
+    #[arg(long)]
+    pub plan: PathBuf,
+    /// Study folder: runs/NAME (one training folder per run), study.md, study.json, study.png.
+    #[arg(long)]
+    pub out: PathBuf,
 }
 
 /// The default model: the shipped ONNX export of models/plaza-w16.
@@ -355,6 +371,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::ExportOnnx(a) => export_onnx(&a),
         Command::Bench(a) => bench(&a),
         Command::Eval(a) => eval(&a),
+        Command::Study(a) => study(&a),
     }
 }
 
@@ -632,6 +649,29 @@ fn dataset_merge(a: &MergeArgs) -> Result<()> {
         r.views,
         r.scenes,
         r.inputs,
+        a.out.display()
+    );
+    Ok(())
+}
+
+fn study(a: &StudyArgs) -> Result<()> {
+    let plan = crate::study::Plan::read(&a.plan)?;
+    if a.out.exists() && !a.out.is_dir() {
+        return Err(UsageError(format!("{}: exists and is not a folder", a.out.display())).into());
+    }
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let flag = stop.clone();
+    let _ = ctrlc::set_handler(move || {
+        if flag.swap(true, std::sync::atomic::Ordering::SeqCst) {
+            std::process::exit(130);
+        }
+        eprintln!("\nstudy: stopping after this batch (Ctrl-C again to quit now); rerun to resume");
+    });
+    let rows = crate::study::study(&plan, &a.out, stop)?;
+    print!("{}", crate::study::table(&plan, &rows));
+    eprintln!(
+        "study: {} runs; wrote {}/study.md, study.json, study.png",
+        rows.len(),
         a.out.display()
     );
     Ok(())

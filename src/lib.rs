@@ -12,6 +12,7 @@ pub mod metrics;
 pub mod model;
 pub mod onnx;
 pub mod runtime;
+pub mod study;
 pub mod train;
 
 /// An error caused by the user's input (a bad file, flag or folder): the CLI exits with code 2.

@@ -571,3 +571,107 @@ fn demodulation_round_trips_including_zero_albedo() {
         }
     }
 }
+
+/// `lightspeed study`: two tiny runs on the committed sample give a two-row table, plot and
+/// JSON; an interrupted run resumes from its checkpoint, finished ones are not retrained; bad
+/// plans are one line and exit 2.
+#[test]
+fn study_tables_two_runs_and_resumes() {
+    let d = tempfile::tempdir().unwrap();
+    let plan = d.path().join("plan.json");
+    let held = sample_dir().parent().unwrap().join("random-test60");
+    std::fs::write(
+        &plan,
+        serde_json::json!({
+            "data": sample_dir(),
+            "held_out": [held],
+            "schedule": {"epochs1": 1, "epochs2": 1, "batch": 8, "max_train_views": 16},
+            "runs": [
+                {"name": "log", "width": 4},
+                {"name": "dem", "width": 4, "transform": "demod", "aug_flips": true}
+            ]
+        })
+        .to_string(),
+    )
+    .unwrap();
+    let out = d.path().join("study");
+    let args = [
+        "study",
+        "--plan",
+        plan.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ];
+    let (rc, table, err) = run_cli(&args);
+    assert_eq!(rc, 0, "{err}");
+    let rows: Vec<&str> = table
+        .lines()
+        .filter(|l| l.starts_with("| log |") || l.starts_with("| dem |"))
+        .collect();
+    assert_eq!(rows.len(), 2, "{table}");
+    assert!(table.contains("random-test60 PSNR"), "{table}");
+    for f in ["study.md", "study.json", "study.png"] {
+        assert!(out.join(f).is_file(), "missing {f}");
+    }
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("study.json")).unwrap()).unwrap();
+    assert_eq!(json["rows"].as_array().unwrap().len(), 2);
+    assert!(json["rows"][1]["scores"][1]["psnr_db"].as_f64().unwrap() > 0.0);
+    // an interrupted second run (no report yet): resumed, the first not retrained
+    let weights = std::fs::read(out.join("runs/log/model.safetensors")).unwrap();
+    std::fs::remove_file(out.join("runs/dem/study_row.json")).unwrap();
+    std::fs::remove_file(out.join("runs/dem/report.json")).unwrap();
+    let (rc, _, err) = run_cli(&args);
+    assert_eq!(rc, 0, "{err}");
+    assert!(
+        err.contains("run 1/2 log: done") && err.contains("dem (resuming)"),
+        "{err}"
+    );
+    assert_eq!(
+        std::fs::read(out.join("runs/log/model.safetensors")).unwrap(),
+        weights
+    );
+    // bad plans
+    for (text, want) in [
+        (
+            r#"{"data": ".", "schedule": {}, "runs": [{"name": "a", "widht": 4}]}"#,
+            "unknown field",
+        ),
+        (
+            r#"{"data": ".", "schedule": {}, "runs": [{"name": "a"}, {"name": "a"}]}"#,
+            "listed twice",
+        ),
+        (
+            r#"{"data": ".", "schedule": {}, "runs": [{"name": "../x"}]}"#,
+            "run name",
+        ),
+        (
+            r#"{"data": ".", "schedule": {}, "runs": [{"name": "a", "transform": "sqrt"}]}"#,
+            "unknown variant",
+        ),
+    ] {
+        std::fs::write(&plan, text).unwrap();
+        let (rc, _, err) = run_cli(&args);
+        assert_eq!(rc, 2, "{text}: {err}");
+        assert!(
+            err.contains(want) && err.trim().lines().count() == 1,
+            "{text}: {err}"
+        );
+    }
+    // a dataset without held-out views
+    let flat = d.path().join("flat");
+    std::fs::create_dir(&flat).unwrap();
+    std::fs::copy(
+        sample_dir().join("view_00263.noisy.exr"),
+        flat.join("a.noisy.exr"),
+    )
+    .unwrap();
+    std::fs::write(
+        &plan,
+        serde_json::json!({"data": flat, "schedule": {}, "runs": [{"name": "a"}]}).to_string(),
+    )
+    .unwrap();
+    let (rc, _, err) = run_cli(&args);
+    assert_eq!(rc, 2, "{err}");
+    assert!(err.contains("no val views"), "{err}");
+}
