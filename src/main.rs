@@ -10,7 +10,12 @@ fn main() -> ExitCode {
             // One line: the outermost context, then its causes.
             // (a cause that its context already quotes is not repeated)
             let mut msg = String::new();
-            for c in e.chain().map(|c| c.to_string()) {
+            // first lines only: some causes (candle's, with RUST_BACKTRACE set) carry a
+            // backtrace after their message
+            for c in e
+                .chain()
+                .map(|c| c.to_string().lines().next().unwrap_or_default().to_string())
+            {
                 if !msg.contains(&c) {
                     if !msg.is_empty() {
                         msg.push_str(": ");

@@ -101,6 +101,15 @@ fn bad_input_exits_2_with_one_line() {
     assert_eq!(rc, 2);
     one_line_error(&err, "sparkle");
 
+    // a manifest with a header and no rows says so (it said "no EXR views found")
+    let empty = d.join("empty");
+    std::fs::create_dir(&empty).unwrap();
+    let header = std::fs::read_to_string(sample_dir().join("manifest.csv")).unwrap();
+    std::fs::write(empty.join("manifest.csv"), header.lines().next().unwrap()).unwrap();
+    let (rc, _, err) = run_cli(&["dataset", "info", empty.to_str().unwrap()]);
+    assert_eq!(rc, 2);
+    one_line_error(&err, "lists no views");
+
     // a contact sheet of gigabytes (issue 17, item 5: it aborted)
     let (rc, _, err) = run_cli(&[
         "dataset",

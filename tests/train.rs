@@ -531,6 +531,29 @@ fn train_and_export_refuse_broken_configs_and_checkpoints() {
         1,
         "{err}"
     );
+    // NaN weights: refused by export (and by every loader) instead of written out
+    let w = norgb.join("model.safetensors");
+    let good_w = std::fs::read(&w).unwrap();
+    let mut t = candle_core::safetensors::load(&w, &Device::Cpu).unwrap();
+    let (name, v) = t
+        .iter()
+        .next()
+        .map(|(k, v)| (k.clone(), v.clone()))
+        .unwrap();
+    let nan = v.ones_like().unwrap().affine(f64::NAN, 0.0).unwrap();
+    t.insert(name, nan);
+    candle_core::safetensors::save(&t, &w).unwrap();
+    let (rc, _, err) = run_cli(&[
+        "export-onnx",
+        "--checkpoint",
+        norgb.to_str().unwrap(),
+        "--out",
+        d.path().join("nan.onnx").to_str().unwrap(),
+    ]);
+    assert_eq!(rc, 2, "{err}");
+    assert!(err.contains("non-finite value"), "{err}");
+    assert!(!d.path().join("nan.onnx").exists());
+    std::fs::write(&w, good_w).unwrap();
     // config.json out of range: refused at once, not after minutes of allocation
     for (field, value, want) in [
         ("\"depth\": 1", "\"depth\": 40", "depth must be 1, 2 or 4"),

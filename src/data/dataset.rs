@@ -163,6 +163,12 @@ impl Dataset {
                 });
             }
         }
+        if views.is_empty() && has_manifest {
+            return Err(DataError::Manifest {
+                path: manifest_path,
+                msg: "lists no views".into(),
+            });
+        }
         if views.is_empty() {
             return Err(DataError::NoViews {
                 dir: dir.to_path_buf(),

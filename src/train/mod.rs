@@ -267,6 +267,7 @@ pub fn load_model(dir: &Path, dev: &Device) -> Result<UNet> {
     varmap
         .load(&w)
         .map_err(|e| UsageError(format!("{}: {e}", w.display())))?;
+    check_finite(&varmap, &w)?;
     Ok(model)
 }
 
@@ -340,6 +341,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, resume: bool, stop: Arc<AtomicBool>)
         varmap
             .load(&ck)
             .map_err(|e| UsageError(format!("{}: {e}", ck.display())))?;
+        check_finite(&varmap, &ck)?;
         let tensors = candle_core::safetensors::load(&ck, &dev)?;
         let meta = |k: &str| -> Result<u32> {
             let t = tensors.get(k).ok_or_else(|| {
@@ -514,10 +516,51 @@ pub fn train(cfg: &TrainConfig, out: &Path, resume: bool, stop: Arc<AtomicBool>)
     Ok(report)
 }
 
-/// Ctrl-C: the run stopped; the checkpoint of the last finished epoch is intact.
-#[derive(Debug, thiserror::Error)]
-#[error("interrupted; {} holds the checkpoint after epoch {}: continue with --resume", .0.display(), .1)]
+/// Ctrl-C: the run stopped; the checkpoint of the last finished epoch is intact (before the
+/// first epoch there is none, and the message says so).
+#[derive(Debug)]
 pub struct Interrupted(pub PathBuf, pub usize);
+
+impl std::fmt::Display for Interrupted {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        if self.1 == 0 {
+            write!(
+                f,
+                "interrupted before the first epoch ended; no checkpoint in {}: start again \
+                 without --resume",
+                self.0.display()
+            )
+        } else {
+            write!(
+                f,
+                "interrupted; {} holds the checkpoint after epoch {}: continue with --resume",
+                self.0.display(),
+                self.1
+            )
+        }
+    }
+}
+
+impl std::error::Error for Interrupted {}
+
+/// Every weight finite: a checkpoint with NaN or Inf weights (a diverged run, a damaged file)
+/// is refused where it is loaded, not exported or resumed into garbage.
+fn check_finite(varmap: &candle_nn::VarMap, path: &Path) -> Result<()> {
+    let data = varmap.data().lock().expect("varmap lock");
+    let mut names: Vec<&String> = data.keys().collect();
+    names.sort();
+    for name in names {
+        let v = data[name].as_tensor().flatten_all()?.to_vec1::<f32>()?;
+        if let Some(x) = v.iter().find(|x| !x.is_finite()) {
+            return Err(UsageError(format!(
+                "{}: tensor '{name}' holds a non-finite value ({x})",
+                path.display()
+            ))
+            .into());
+        }
+    }
+    Ok(())
+}
 
 fn write_log_csv(path: &Path, history: &[EpochLog]) -> Result<()> {
     crate::io::write_atomic(path, |tmp| -> Result<()> {
