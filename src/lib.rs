@@ -7,6 +7,7 @@ pub mod bench;
 pub mod cli;
 pub mod data;
 pub mod denoise;
+pub mod fuzz;
 pub mod io;
 pub mod metrics;
 pub mod model;

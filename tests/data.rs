@@ -361,3 +361,51 @@ fn huge_declared_data_window_is_an_error_not_an_abort() {
     assert_eq!(rc, 2, "{err}");
     assert_eq!(err.trim().lines().count(), 1, "{err}");
 }
+
+/// The seeded mutation fuzzer (`lightspeed::fuzz`) over the EXR reader and the ONNX import
+/// finds no panic in a few hundred cases, and every crasher kept in `tests/fuzz_corpus/` is an
+/// error now. Long campaigns: `cargo run --release --example fuzz` (README).
+#[test]
+fn fuzzed_exr_and_onnx_inputs_are_errors_not_panics() {
+    use lightspeed::fuzz::{campaign, exr_target, onnx_target};
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let read_all = |dir: &std::path::Path, suffix: &str, max: usize| -> Vec<Vec<u8>> {
+        let mut v: Vec<_> = std::fs::read_dir(dir)
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .filter(|p| p.to_string_lossy().ends_with(suffix))
+            .collect();
+        v.sort();
+        v.truncate(max);
+        v.iter().map(|p| std::fs::read(p).unwrap()).collect()
+    };
+    let corpus_dir = root.join("tests/fuzz_corpus");
+    // the kept crashers, each refused with an error
+    let exr_crashers = read_all(&corpus_dir, ".exr", 100);
+    let onnx_crashers = read_all(&corpus_dir, ".onnx", 100);
+    assert!(!exr_crashers.is_empty() && onnx_crashers.len() >= 2);
+    for b in &exr_crashers {
+        assert!(!exr_target(b), "a kept EXR crasher was read as valid");
+    }
+    for b in &onnx_crashers {
+        assert!(!onnx_target(b), "a kept ONNX crasher was read as valid");
+    }
+    // fresh mutations of the samples and models
+    let mut exr = read_all(&sample_dir(), ".exr", 4);
+    exr.extend(exr_crashers);
+    let mut onnx = read_all(&root.join("models"), ".onnx", 2);
+    assert!(
+        onnx_target(&onnx[0]),
+        "the shipped model does not pass the ONNX target"
+    );
+    onnx.extend(onnx_crashers);
+    let e = campaign(&exr, 300, 42, None, &exr_target);
+    assert_eq!(e.cases, 300);
+    assert!(e.panics.is_empty(), "EXR panics: {:?}", e.panics);
+    let o = campaign(&onnx, 100, 42, None, &onnx_target);
+    assert!(o.panics.is_empty(), "ONNX panics: {:?}", o.panics);
+    assert!(
+        e.errors > 0 && o.errors > 0,
+        "no mutation was refused: the fuzzer is not mutating"
+    );
+}

@@ -157,18 +157,23 @@ pub const MAX_FILE_VALUES: usize = 1 << 30;
 
 /// Read every pass of a Blender multilayer EXR file (either layout).
 pub fn read_passes(path: &Path) -> Result<PassImage, DataError> {
+    let bytes = std::fs::read(path).map_err(|e| DataError::Io {
+        path: path.to_path_buf(),
+        source: e,
+    })?;
+    parse_passes(&bytes, path)
+}
+
+/// [`read_passes`] on a file's bytes already in memory (`path` names it in errors).
+pub fn parse_passes(bytes: &[u8], path: &Path) -> Result<PassImage, DataError> {
     use exr::prelude::*;
     let bad = |msg: String| DataError::BadExr {
         path: path.to_path_buf(),
         msg,
     };
-    let bytes = std::fs::read(path).map_err(|e| DataError::Io {
-        path: path.to_path_buf(),
-        source: e,
-    })?;
     // Sizes first, from the headers alone.
     let meta = std::panic::catch_unwind(|| {
-        exr::meta::MetaData::read_from_buffered(std::io::Cursor::new(&bytes[..]), false)
+        exr::meta::MetaData::read_from_buffered(std::io::Cursor::new(bytes), false)
     })
     .map_err(|_| bad("the EXR decoder failed on this file's headers".into()))?
     .map_err(|e| bad(e.to_string()))?;
@@ -198,7 +203,7 @@ pub fn read_passes(path: &Path) -> Result<PassImage, DataError> {
             .all_layers()
             .all_attributes()
             .non_parallel()
-            .from_buffered(std::io::Cursor::new(&bytes[..]))
+            .from_buffered(std::io::Cursor::new(bytes))
     })
     .map_err(|_| bad("the EXR decoder failed on this file".into()))?
     .map_err(|e| bad(e.to_string()))?;

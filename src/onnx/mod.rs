@@ -409,11 +409,57 @@ pub fn parse(bytes: Vec<u8>, path: &Path) -> Result<OnnxModel> {
         params.insert(name, (w, b));
     }
     let folded = FoldedUNet::new(config, params).map_err(|e| bad(e.to_string()))?;
+    check_canonical(&proto, &folded, &meta).map_err(bad)?;
     Ok(OnnxModel {
         bytes,
         meta,
         folded,
     })
+}
+
+/// The file's graph must be the one `export-onnx` writes for its config and precision: the
+/// same nodes (ops, attributes, wiring), inputs, outputs and initializer names, types and
+/// shapes (the weights are the file's own). The runtimes run the file's graph, and tract-onnx
+/// 0.23 panics on some malformed ones instead of returning an error — a graph output that no
+/// node makes, a Conv whose pads list is too short (both found by the fuzzer, kept in
+/// `tests/fuzz_corpus/`) — so any other graph is refused here, for every runtime.
+fn check_canonical(
+    proto: &pb::ModelProto,
+    folded: &FoldedUNet,
+    meta: &Metadata,
+) -> std::result::Result<(), String> {
+    let g = proto.graph.as_ref().ok_or("the model has no graph")?;
+    let want = build(folded, meta).map_err(|e| e.to_string())?;
+    let w = want.graph.as_ref().ok_or("no graph")?;
+    let shape = |t: &[pb::TensorProto]| -> Vec<(String, Vec<i64>, i32)> {
+        t.iter()
+            .map(|t| (t.name.clone(), t.dims.clone(), t.data_type))
+            .collect()
+    };
+    if g.node != w.node {
+        let at = g
+            .node
+            .iter()
+            .zip(&w.node)
+            .position(|(a, b)| a != b)
+            .unwrap_or(g.node.len().min(w.node.len()));
+        return Err(format!(
+            "the graph differs from the one lightspeed writes for this config at node {at} \
+             ('{}'); re-export it with `lightspeed export-onnx`",
+            g.node.get(at).map(|n| n.name.as_str()).unwrap_or("missing")
+        ));
+    }
+    if g.input != w.input || g.output != w.output {
+        return Err("the graph's inputs or outputs differ from the ones lightspeed writes".into());
+    }
+    if shape(&g.initializer) != shape(&w.initializer) {
+        return Err(
+            "the graph's initializers (names, types or shapes) differ from the ones \
+                    lightspeed writes for this config"
+                .into(),
+        );
+    }
+    Ok(())
 }
 
 /// Read an ONNX file written by `export-onnx`.
