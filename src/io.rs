@@ -3,7 +3,9 @@
 
 use std::path::{Path, PathBuf};
 
-/// Write `path` by calling `write` on a temporary path beside it, then renaming.
+/// Write `path` by calling `write` on a temporary path beside it, then renaming. A failure
+/// names the path and counts as the environment's (exit 2): a full disk, a permission, a
+/// read-only file system ("No space left on device" used to come with no path, exit 1).
 pub fn write_atomic<E>(
     path: &Path,
     write: impl FnOnce(&Path) -> Result<(), E>,
@@ -14,11 +16,14 @@ where
     let tmp = temp_path(path);
     if let Err(e) = write(&tmp) {
         let _ = std::fs::remove_file(&tmp);
-        return Err(e.into());
+        let e: anyhow::Error = e.into();
+        return Err(
+            crate::cli::UsageError(format!("{}: cannot write: {e}", path.display())).into(),
+        );
     }
     std::fs::rename(&tmp, path).map_err(|e| {
         let _ = std::fs::remove_file(&tmp);
-        anyhow::anyhow!("{}: {e}", path.display())
+        crate::cli::UsageError(format!("{}: cannot write: {e}", path.display())).into()
     })
 }
 
