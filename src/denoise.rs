@@ -101,6 +101,14 @@ pub fn output_paths(files: &[PathBuf], out: &Outputs) -> Result<Vec<Vec<PathBuf>
             name.push(".");
             name.push(ext);
             let p = out.dir.join(name);
+            if p.is_dir() {
+                return Err(UsageError(format!(
+                    "{}: is a folder where the output of {} must go",
+                    p.display(),
+                    f.display()
+                ))
+                .into());
+            }
             let c = canon(&p);
             if let Some(i) = inputs.iter().position(|x| *x == c) {
                 return Err(UsageError(format!(

@@ -323,6 +323,23 @@ fn outputs_never_replace_inputs_or_each_other() {
     assert_eq!(rc, 2, "{err}");
     assert!(err.contains("would both be written to"), "{err}");
     assert!(!out.exists(), "output folder created for a refused run");
+    // a folder where an output PNG must go: refused before the EXR is written
+    let blocked = d.path().join("blocked");
+    std::fs::create_dir_all(blocked.join("view_00263.noisy.png")).unwrap();
+    let (rc, _, err) = run_cli(&[
+        "denoise",
+        frame.to_str().unwrap(),
+        "--out",
+        blocked.to_str().unwrap(),
+        "--model",
+        m,
+    ]);
+    assert_eq!(rc, 2, "{err}");
+    assert!(err.contains("is a folder where the output"), "{err}");
+    assert!(
+        !blocked.join("view_00263.noisy.exr").exists(),
+        "EXR written before the refusal"
+    );
     // 3. non-UTF-8 names: found in a folder, and each keeps its own bytes in its output name
     #[cfg(unix)]
     {
