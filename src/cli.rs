@@ -132,7 +132,9 @@ pub struct DenoiseArgs {
     /// EXR files, or folders of them (`*.ref.exr` references in a folder are skipped).
     #[arg(required = true)]
     pub inputs: Vec<PathBuf>,
-    /// Output folder (created if missing).
+    /// Output folder (created if missing). OUT/NAME.exr and .png of an earlier run are
+    /// replaced, as ffmpeg -y or oidnDenoise would; an output that would be one of the inputs,
+    /// or that two inputs would share, is refused before anything is written.
     #[arg(long)]
     pub out: PathBuf,
     #[command(flatten)]
