@@ -20,6 +20,10 @@ pub struct UsageError(pub String);
 pub struct Cli {
     #[command(subcommand)]
     pub command: Command,
+    /// Largest EXR part read, in pixels (width × height), checked on the headers before any
+    /// pixel buffer exists; raise it for larger renders.
+    #[arg(long, global = true, default_value_t = crate::data::exr::MAX_PART_PIXELS)]
+    pub max_exr_pixels: usize,
 }
 
 #[derive(Subcommand, Debug)]
@@ -364,6 +368,7 @@ pub struct PreviewArgs {
 }
 
 pub fn run(cli: Cli) -> Result<()> {
+    crate::data::exr::set_part_pixel_limit(cli.max_exr_pixels);
     match cli.command {
         Command::Dataset(DatasetCommand::Info(a)) => dataset_info(&a),
         Command::Dataset(DatasetCommand::Preview(a)) => dataset_preview(&a),

@@ -360,6 +360,20 @@ fn huge_declared_data_window_is_an_error_not_an_abort() {
     let (rc, _, err) = run_cli(&["dataset", "info", dir.path().to_str().unwrap()]);
     assert_eq!(rc, 2, "{err}");
     assert_eq!(err.trim().lines().count(), 1, "{err}");
+    // the limit is a flag: lowered below the sample's 64x64, a real file is refused the same way
+    let small = tempfile::tempdir().unwrap();
+    std::fs::copy(&noisy, small.path().join("a.exr")).unwrap();
+    let (rc, _, err) = run_cli(&[
+        "--max-exr-pixels",
+        "1000",
+        "dataset",
+        "info",
+        small.path().to_str().unwrap(),
+    ]);
+    assert_eq!(rc, 2, "{err}");
+    assert!(err.contains("at most 1000 pixels per part"), "{err}");
+    let (rc, _, err) = run_cli(&["dataset", "info", small.path().to_str().unwrap()]);
+    assert_eq!(rc, 0, "{err}");
 }
 
 /// The seeded mutation fuzzer (`lightspeed::fuzz`) over the EXR reader and the ONNX import

@@ -155,6 +155,21 @@ fn split_name(full: &str) -> Option<(&str, &str, &str)> {
 pub const MAX_PART_PIXELS: usize = 8192 * 8192;
 pub const MAX_FILE_VALUES: usize = 1 << 30;
 
+static PART_PIXEL_LIMIT: std::sync::atomic::AtomicUsize =
+    std::sync::atomic::AtomicUsize::new(MAX_PART_PIXELS);
+
+/// Raise (or lower) the per-part pixel limit for this process (`lightspeed --max-exr-pixels`).
+pub fn set_part_pixel_limit(n: usize) {
+    PART_PIXEL_LIMIT.store(n.max(1), std::sync::atomic::Ordering::Relaxed);
+}
+
+/// The file-wide value limit follows a raised part limit (32 channels per pixel).
+fn limit_values() -> usize {
+    PART_PIXEL_LIMIT
+        .load(std::sync::atomic::Ordering::Relaxed)
+        .saturating_mul(32)
+}
+
 /// Read every pass of a Blender multilayer EXR file (either layout).
 pub fn read_passes(path: &Path) -> Result<PassImage, DataError> {
     let bytes = std::fs::read(path).map_err(|e| DataError::Io {
@@ -180,15 +195,17 @@ pub fn parse_passes(bytes: &[u8], path: &Path) -> Result<PassImage, DataError> {
     let mut values = 0usize;
     for h in &meta.headers {
         let (w, ht) = (h.layer_size.0, h.layer_size.1);
-        let px = w.checked_mul(ht).filter(|&n| n > 0 && n <= MAX_PART_PIXELS);
+        let limit = PART_PIXEL_LIMIT.load(std::sync::atomic::Ordering::Relaxed);
+        let px = w.checked_mul(ht).filter(|&n| n > 0 && n <= limit);
         let Some(px) = px else {
             return Err(bad(format!(
-                "declares a {w}x{ht} data window (at most {MAX_PART_PIXELS} pixels per part)"
+                "declares a {w}x{ht} data window (at most {limit} pixels per part; \
+                 lightspeed --max-exr-pixels N raises it)"
             )));
         };
         values = values.saturating_add(px.saturating_mul(h.channels.list.len()));
     }
-    if values > MAX_FILE_VALUES {
+    if values > MAX_FILE_VALUES.max(limit_values()) {
         return Err(bad(format!(
             "declares {values} pixel values (at most {MAX_FILE_VALUES})"
         )));
