@@ -481,22 +481,20 @@ fn train_and_export_refuse_broken_configs_and_checkpoints() {
     assert_eq!(rc, 0, "{err}");
     let report = std::fs::read_to_string(norgb.join("report.json")).unwrap();
     assert!(report.contains("\"test_psnr_noisy\": null"), "{report}");
+    let resume_norgb = [
+        "--features",
+        "albedo,normal",
+        "--epochs1",
+        "2",
+        "--epochs2",
+        "0",
+        "--resume",
+    ];
     // a corrupt train_state.json on --resume names the file
     let state = norgb.join("train_state.json");
     let good = std::fs::read(&state).unwrap();
     std::fs::write(&state, b"{ not json").unwrap();
-    let (rc, _, err) = train_cli(
-        &norgb,
-        &[
-            "--features",
-            "albedo,normal",
-            "--epochs1",
-            "2",
-            "--epochs2",
-            "0",
-            "--resume",
-        ],
-    );
+    let (rc, _, err) = train_cli(&norgb, &resume_norgb);
     assert_eq!(rc, 2, "{err}");
     assert!(err.contains("train_state.json"), "{err}");
     std::fs::write(&state, good).unwrap();
@@ -512,18 +510,7 @@ fn train_and_export_refuse_broken_configs_and_checkpoints() {
         norgb.join("checkpoint.safetensors"),
     )
     .unwrap();
-    let (rc, _, err) = train_cli(
-        &norgb,
-        &[
-            "--features",
-            "albedo,normal",
-            "--epochs1",
-            "2",
-            "--epochs2",
-            "0",
-            "--resume",
-        ],
-    );
+    let (rc, _, err) = train_cli(&norgb, &resume_norgb);
     assert_eq!(rc, 2, "{err}");
     assert!(err.contains("no 'meta.epoch' tensor"), "{err}");
     assert_eq!(
