@@ -17,6 +17,7 @@ fn config(width: usize) -> ModelConfig {
         width,
         features: "rgb,albedo,roughness,normal".into(),
         transform: Transform::Log1p,
+        ..Default::default()
     }
 }
 

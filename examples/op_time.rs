@@ -101,6 +101,7 @@ fn main() {
         width: c,
         features: "rgb,albedo,roughness,normal".into(),
         transform: Transform::Log1p,
+        ..Default::default()
     };
     let (net, _vm) = model::build(&cfg, 0, DType::F32, &dev).unwrap();
     let inp = Tensor::rand(0f32, 1f32, (32, 12, 64, 64), &dev).unwrap();

@@ -24,6 +24,7 @@ fn main() -> anyhow::Result<()> {
         width,
         features: "rgb,albedo,roughness,normal".into(),
         transform: Transform::Log1p,
+        ..Default::default()
     };
     let dev = Device::Cpu;
     let x = Tensor::rand(0f32, 1f32, (batch, 12, 64, 64), &dev)?;

@@ -56,7 +56,8 @@ pub enum Command {
 pub struct StudyArgs {
     /// The plan: {"data": DIR, "held_out": [DIR...], "schedule": {"epochs1", "epochs2",
     /// "batch", "lr", "seed", "max_train_views"}, "runs": [{"name", "depth", "width",
-    /// "features", "transform", "alpha", "aug_flips", "aug_permute", "aug_exposure"}...]};
+    /// "features", "transform", "alpha", "aug_flips", "aug_permute", "aug_exposure", "head",
+    /// "kernel_size", "kernel_dilation"}...]};
     /// omitted run fields take train's defaults (see src/study.rs).
     #[arg(long)]
     pub plan: PathBuf,
@@ -271,6 +272,16 @@ pub struct TrainArgs {
     /// HDR transform of radiance in and out of the network.
     #[arg(long, value_enum, default_value_t = crate::model::Transform::Log1p)]
     pub transform: crate::model::Transform,
+    /// Output head: `direct` paints the 3 output channels; `kernel` predicts a k×k filter
+    /// per pixel that averages the frame's own noisy radiance (see --kernel-size).
+    #[arg(long, value_enum, default_value_t = crate::model::Head::Direct)]
+    pub head: crate::model::Head,
+    /// Kernel head: taps per side, odd, 3 to 15 (the head emits its square per pixel).
+    #[arg(long, default_value_t = 5, value_name = "K")]
+    pub kernel_size: usize,
+    /// Kernel head: pixels between taps, 1 to 4 (a 5-tap kernel at dilation 2 spans 9 px).
+    #[arg(long, default_value_t = 1, value_name = "D")]
+    pub kernel_dilation: usize,
     /// Augment: one of the 8 rotations / mirror images of each training frame per step (the
     /// camera-space `relnormal` turned to match).
     #[arg(long)]
@@ -731,6 +742,9 @@ fn train(a: &TrainArgs) -> Result<()> {
             width: a.width,
             features: features.to_string(),
             transform: a.transform,
+            head: a.head,
+            kernel_size: a.kernel_size,
+            kernel_dilation: a.kernel_dilation,
         },
         alpha: a.alpha,
         epochs_phase1: a.epochs1,
@@ -746,6 +760,9 @@ fn train(a: &TrainArgs) -> Result<()> {
         },
     };
     cfg.model.check_transform().map_err(UsageError)?;
+    cfg.model
+        .check_head()
+        .map_err(|e| UsageError(format!("--head/--kernel-size/--kernel-dilation: {e}")))?;
     let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
     let flag = stop.clone();
     // A second Ctrl-C while stopping exits at once.

@@ -13,7 +13,8 @@
 //! ```
 //!
 //! A run's fields default to `lightspeed train`'s defaults (depth 1, width 16, the four default
-//! features, log1p, alpha 1). Unknown keys are errors. Each run trains into `OUT/runs/NAME`
+//! features, log1p, alpha 1, `"head": "direct"`; `"head": "kernel"` takes `kernel_size` (5)
+//! and `kernel_dilation` (1)). Unknown keys are errors. Each run trains into `OUT/runs/NAME`
 //! (resumed from its checkpoint when it was interrupted, skipped when finished), then is scored:
 //! PSNR and SSIM on the dataset's val and test splits (which a scene-split dataset holds out
 //! by scene) and on the test split of every `held_out` folder, FLOPs per frame, frames/s of the
@@ -32,7 +33,7 @@ use candle_core::Device;
 use crate::cli::UsageError;
 use crate::data::{Dataset, Split};
 use crate::metrics::{psnr_srgb, ssim_srgb};
-use crate::model::{ModelConfig, Transform};
+use crate::model::{Head, ModelConfig, Transform};
 use crate::train::{self, augment::Augment, TrainConfig};
 
 fn d_depth() -> usize {
@@ -72,6 +73,19 @@ pub struct RunSpec {
     pub aug_permute: bool,
     #[serde(default)]
     pub aug_exposure: f64,
+    #[serde(default)]
+    pub head: Head,
+    #[serde(default = "d_kernel_size")]
+    pub kernel_size: usize,
+    #[serde(default = "d_kernel_dilation")]
+    pub kernel_dilation: usize,
+}
+
+fn d_kernel_size() -> usize {
+    ModelConfig::default().kernel_size
+}
+fn d_kernel_dilation() -> usize {
+    ModelConfig::default().kernel_dilation
 }
 
 fn d_e1() -> usize {
@@ -191,6 +205,9 @@ impl RunSpec {
             width: self.width,
             features: self.features.clone(),
             transform: self.transform,
+            head: self.head,
+            kernel_size: self.kernel_size,
+            kernel_dilation: self.kernel_dilation,
         }
     }
     fn train_config(&self, plan: &Plan) -> TrainConfig {
@@ -364,7 +381,7 @@ pub fn table(plan: &Plan, rows: &[Row]) -> String {
         .unwrap_or_default();
     let mut s = format!(
         "Schedule: {} + {} epochs, batch {}, lr {}, seed {}{} on {}; PSNR (dB) / SSIM on clamped \
-         sRGB, peak 1.\n\n| run | transform | aug | depth | width | features |",
+         sRGB, peak 1.\n\n| run | transform | head | aug | depth | width | features |",
         plan.schedule.epochs1,
         plan.schedule.epochs2,
         plan.schedule.batch,
@@ -380,7 +397,7 @@ pub fn table(plan: &Plan, rows: &[Row]) -> String {
     for set in &sets {
         s += &format!(" {set} PSNR | {set} SSIM |");
     }
-    s += " MFLOP/frame | frames/s | train s |\n|---|---|---|---:|---:|---|";
+    s += " MFLOP/frame | frames/s | train s |\n|---|---|---|---|---:|---:|---|";
     s += &"---:|".repeat(2 * sets.len() + 3);
     s += "\n";
     for r in rows {
@@ -397,13 +414,19 @@ pub fn table(plan: &Plan, rows: &[Row]) -> String {
         .map(|(_, n)| n)
         .collect::<Vec<_>>()
         .join(", ");
+        let head = match r.run.head {
+            Head::Direct => "direct".to_string(),
+            Head::Kernel if r.run.kernel_dilation == 1 => format!("kernel {}", r.run.kernel_size),
+            Head::Kernel => format!("kernel {} dil {}", r.run.kernel_size, r.run.kernel_dilation),
+        };
         s += &format!(
-            "| {} | {} | {} | {} | {} | {} |",
+            "| {} | {} | {} | {} | {} | {} | {} |",
             r.run.name,
             serde_json::to_value(r.run.transform)
                 .ok()
                 .and_then(|v| v.as_str().map(String::from))
                 .unwrap_or_default(),
+            head,
             if aug.is_empty() { "-".into() } else { aug },
             r.run.depth,
             r.run.width,

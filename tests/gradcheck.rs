@@ -56,6 +56,7 @@ fn unet_config(depth: usize) -> ModelConfig {
         width: 4,
         features: "rgb,albedo,roughness,normal".into(),
         transform: Transform::Log1p,
+        ..Default::default()
     }
 }
 
@@ -183,6 +184,7 @@ fn losses_l1_l2_hfen_and_output_transform() {
             width: 2,
             features: "rgb,albedo".into(),
             transform,
+            ..Default::default()
         };
         assert!(
             check(&o, &|o| wsum(&model::transform_out(&cfg, o, &x)?, 23)) < TOL,
@@ -198,6 +200,7 @@ fn whole_unet_depth2() {
         width: 2,
         features: "rgb,depth".into(),
         transform: Transform::Log1p,
+        ..Default::default()
     };
     let (net, _vm) = model::build(&cfg, 3, DType::F64, &Device::Cpu).unwrap();
     let x = Var::from_tensor(&rand_tensor(&[2, 4, 4, 4], 24, 0.0, 1.0)).unwrap();
@@ -507,5 +510,137 @@ fn weight_gradients_are_bitwise_reproducible() {
         for i in 0..8 {
             assert!(grads(&x, &dy, &wup) == first, "{c}→{co}: call {i} differs");
         }
+    }
+}
+
+// --- the kernel-predicting head
+
+use lightspeed::model::{kernel_head, Head};
+
+fn kernel_cfg(transform: Transform, k: usize, dilation: usize) -> ModelConfig {
+    ModelConfig {
+        depth: 1,
+        width: 4,
+        features: "rgb,albedo,roughness,normal".into(),
+        transform,
+        head: Head::Kernel,
+        kernel_size: k,
+        kernel_dilation: dilation,
+    }
+}
+
+/// The reference head (candle ops) by finite differences in f64, for each transform and a
+/// dilated kernel whose reach (4 px) exceeds the 5×6 frame, so the edge padding is exercised.
+#[test]
+fn kernel_head_reference_gradcheck() {
+    for (transform, k, dil) in [
+        (Transform::Log1p, 3, 1),
+        (Transform::Demod, 5, 2),
+        (Transform::None, 3, 2),
+    ] {
+        let cfg = kernel_cfg(transform, k, dil);
+        let x = rand_tensor(&[2, 12, 5, 6], 70, 0.0, 1.5);
+        let l = Var::from_tensor(&rand_tensor(&[2, k * k, 5, 6], 71, -2.0, 2.0)).unwrap();
+        let err = check(&l, &|l| wsum(&kernel_head::reference(&cfg, l, &x)?, 72));
+        assert!(err < TOL, "{transform:?} k {k} dilation {dil}: {err}");
+    }
+}
+
+/// The fast head (plain f32 loops) against the reference: forward, and the logits' gradient
+/// against the reference's autograd, at a training size.
+#[test]
+fn kernel_head_fast_matches_reference() {
+    for (transform, k, dil) in [(Transform::Demod, 5, 1), (Transform::Log1p, 3, 3)] {
+        let cfg = kernel_cfg(transform, k, dil);
+        let (n, h, w) = (3, 16, 12);
+        let x = rand_f32(&[n, 12, h, w], 73).affine(2.0, 0.0).unwrap();
+        let l = Var::from_tensor(
+            &rand_tensor(&[n, k * k, h, w], 74, -3.0, 3.0)
+                .to_dtype(DType::F32)
+                .unwrap(),
+        )
+        .unwrap();
+        let want = kernel_head::reference(&cfg, l.as_tensor(), &x).unwrap();
+        let got = kernel_head::apply(&cfg, l.as_tensor(), &x).unwrap();
+        assert!(max_rel(&got, &want) < 1e-5, "{}", max_rel(&got, &want));
+        let r = rand_f32(&[n, 3, h, w], 75);
+        let g = (want * &r).unwrap().sum_all().unwrap().backward().unwrap();
+        let want_dl = g.get(&l).unwrap();
+        let g = kernel_head::Geom::of(&cfg, n, h, w);
+        let xv = x.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let lin = kernel_head::linear_rgb(&xv, 12, 0, &g);
+        let lv = l
+            .as_tensor()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        let f = kernel_head::forward(&lv, &lin, &g);
+        let rv = r.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let dl = kernel_head::backward(&rv, &lin, &f, &g);
+        let dl = Tensor::from_vec(dl, (n, k * k, h, w), &Device::Cpu).unwrap();
+        assert!(max_rel(&dl, want_dl) < 1e-5, "{}", max_rel(&dl, want_dl));
+    }
+}
+
+/// The head is a weighted mean of the frame's own samples: a constant frame comes back
+/// unchanged whatever the logits, and one-hot logits on the centre tap return the frame.
+#[test]
+fn kernel_head_averages_the_frame() {
+    let cfg = kernel_cfg(Transform::Log1p, 5, 1);
+    let (n, h, w) = (1, 8, 8);
+    let mut x = rand_f32(&[n, 12, h, w], 76);
+    let rgb = Tensor::full(0.7f32, (n, 3, h, w), &Device::Cpu).unwrap();
+    x = Tensor::cat(&[&rgb, &x.narrow(1, 3, 9).unwrap()], 1).unwrap();
+    let l = rand_f32(&[n, 25, h, w], 77).affine(10.0, -5.0).unwrap();
+    let y = kernel_head::apply(&cfg, &l, &x).unwrap();
+    assert!(
+        max_rel(&y, &rgb) < 1e-5,
+        "constant frame: {}",
+        max_rel(&y, &rgb)
+    );
+    let x = rand_f32(&[n, 12, h, w], 78);
+    let mut onehot = vec![-30.0f32; 25 * h * w];
+    onehot[12 * h * w..13 * h * w].fill(30.0);
+    let l = Tensor::from_vec(onehot, (n, 25, h, w), &Device::Cpu).unwrap();
+    let y = kernel_head::apply(&cfg, &l, &x).unwrap();
+    let want = x.narrow(1, 0, 3).unwrap();
+    assert!(
+        max_rel(&y, &want) < 1e-5,
+        "centre tap: {}",
+        max_rel(&y, &want)
+    );
+}
+
+/// The whole kernel-head UNet: the hand-written tape (fast head forward and backward) gives
+/// the autograd gradients of the reference head, for demodulation.
+#[test]
+fn tape_backward_matches_autograd_with_a_kernel_head() {
+    use lightspeed::train::adam::trainable_vars;
+    use lightspeed::train::loss::Objective;
+    let cfg = kernel_cfg(Transform::Demod, 5, 1);
+    let objective = Objective::Phase1 { alpha: 0.7 };
+    let x = rand_f32(&[3, 12, 16, 16], 79);
+    let t = rand_f32(&[3, 3, 16, 16], 80);
+    let (net, vm) = model::build(&cfg, 8, DType::F32, &Device::Cpu).unwrap();
+    let y1 = net.forward_t(&x, true).unwrap();
+    let l1 = objective.loss(&y1, &t).unwrap();
+    let g1 = l1.backward().unwrap();
+    let (y2, tape) = net.forward_tape(&x).unwrap();
+    let (l2, dy) = objective.value_and_grad(&y2, &t).unwrap();
+    let g2 = net.backward_tape(tape, &dy).unwrap();
+    assert!(max_rel(&y1, &y2) < 1e-5, "{}", max_rel(&y1, &y2));
+    let l1 = loss::scalar(&l1).unwrap();
+    assert!((l1 - l2).abs() <= 1e-5 * l1.abs(), "loss {l1} vs {l2}");
+    let vars = trainable_vars(&vm);
+    assert_eq!(g2.len(), vars.len());
+    for (name, var) in &vars {
+        let want = g1.get(var).expect("autograd gradient");
+        let (_, got) = g2
+            .iter()
+            .find(|(p, _)| p.id() == var.as_tensor().id())
+            .unwrap_or_else(|| panic!("no tape gradient for {name}"));
+        let err = max_rel(want, got);
+        assert!(err < 1e-4, "{name}: {err}");
     }
 }

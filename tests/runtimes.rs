@@ -10,7 +10,7 @@ mod common;
 use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device, Tensor};
-use lightspeed::model::{self, ModelConfig, Transform};
+use lightspeed::model::{self, Head, ModelConfig, Transform};
 use lightspeed::onnx::{self, Metadata, Precision};
 use lightspeed::runtime::{self, RuntimeKind};
 use rand::{Rng, SeedableRng};
@@ -43,8 +43,14 @@ fn random_bn_model(depth: usize, width: usize, seed: u64) -> model::UNet {
         width,
         features: "rgb,albedo,roughness,normal".into(),
         transform: Transform::Log1p,
+        ..Default::default()
     };
-    let (unet, vm) = model::build(&cfg, seed, DType::F32, &Device::Cpu).unwrap();
+    random_bn_model_of(&cfg, seed)
+}
+
+/// [`random_bn_model`] of any config.
+fn random_bn_model_of(cfg: &ModelConfig, seed: u64) -> model::UNet {
+    let (unet, vm) = model::build(cfg, seed, DType::F32, &Device::Cpu).unwrap();
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed + 100);
     let data = vm.data().lock().unwrap();
     let mut names: Vec<&String> = data.keys().collect();
@@ -70,6 +76,19 @@ fn random_bn_model(depth: usize, width: usize, seed: u64) -> model::UNet {
     }
     drop(data);
     unet
+}
+
+/// A kernel-head config: depth 2, width 8, the default features.
+fn kernel_cfg(transform: Transform, k: usize, dilation: usize) -> ModelConfig {
+    ModelConfig {
+        depth: 2,
+        width: 8,
+        transform,
+        head: Head::Kernel,
+        kernel_size: k,
+        kernel_dilation: dilation,
+        ..Default::default()
+    }
 }
 
 /// Raw features (before the transform): radiance in [0, 4], the rest in [−1, 1].
@@ -117,8 +136,12 @@ fn meta(cfg: &ModelConfig, precision: Precision) -> Metadata {
 
 #[test]
 fn folding_batch_norm_matches_eval_mode() {
-    for depth in [1, 2] {
-        let mut unet = random_bn_model(depth, 8, 3);
+    for depth in [1, 2, 0] {
+        // depth 0 stands for a kernel-head model (depth 2, demodulation, 5×5 dilated)
+        let mut unet = match depth {
+            0 => random_bn_model_of(&kernel_cfg(Transform::Demod, 5, 2), 3),
+            d => random_bn_model(d, 8, 3),
+        };
         let cfg = unet.config.clone();
         let folded = unet.fold().unwrap();
         let (n, h, w) = (2, 16, 24);
@@ -156,10 +179,23 @@ fn exported_files_pass_the_onnx_checker() {
     let d = tempfile::tempdir().unwrap();
     let unet = random_bn_model(2, 8, 5);
     let folded = unet.fold().unwrap();
+    let kernel = random_bn_model_of(&kernel_cfg(Transform::Demod, 5, 2), 5)
+        .fold()
+        .unwrap();
     let mut files = vec![];
     for p in [Precision::Fp32, Precision::Fp16] {
         let m = onnx::export(&folded, &meta(&unet.config, p)).unwrap();
         let f = d.path().join(format!("random-{}.onnx", p.name()));
+        std::fs::write(&f, &m.bytes).unwrap();
+        files.push(f);
+    }
+    for p in [Precision::Fp32, Precision::Fp16] {
+        let m = onnx::export(&kernel, &meta(&kernel.config, p)).unwrap();
+        assert_eq!(
+            m.meta.config, kernel.config,
+            "the kernel head survives the metadata"
+        );
+        let f = d.path().join(format!("kernel-{}.onnx", p.name()));
         std::fs::write(&f, &m.bytes).unwrap();
         files.push(f);
     }
@@ -229,6 +265,15 @@ fn every_runtime_matches_python_onnxruntime() {
         let m = onnx::export(&demod, &meta(&demod.config, p)).unwrap();
         assert_eq!(m.meta.config.transform, Transform::Demod);
         cases.push((format!("random depth 2 demod {}", p.name()), m, 2, 32, 32));
+        // kernel heads: the softmax-weighted mean of the shifted noisy rgb, in the graph
+        for (t, k, dil) in [(Transform::Demod, 5, 1), (Transform::Log1p, 3, 2)] {
+            let km = random_bn_model_of(&kernel_cfg(t, k, dil), 9)
+                .fold()
+                .unwrap();
+            let m = onnx::export(&km, &meta(&km.config, p)).unwrap();
+            let name = format!("kernel {k}x{k} dilation {dil} {t:?} {}", p.name());
+            cases.push((name, m, 2, 32, 24));
+        }
     }
     for (i, (name, m, n, h, w)) in cases.iter().enumerate() {
         let cfg = &m.meta.config;

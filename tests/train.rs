@@ -14,6 +14,7 @@ fn tiny() -> ModelConfig {
         width: 4,
         features: "rgb,albedo,roughness,normal".into(),
         transform: Transform::Log1p,
+        ..Default::default()
     }
 }
 
@@ -317,6 +318,7 @@ fn augmented_batches_are_seeded_and_off_means_unchanged() {
         width: 2,
         features: "rgb,albedo,relnormal,depth".into(),
         transform: Transform::Demod,
+        ..Default::default()
     };
     let all = Augment {
         flips: true,
@@ -545,6 +547,21 @@ fn train_and_export_refuse_broken_configs_and_checkpoints() {
     for (field, value, want) in [
         ("\"depth\": 1", "\"depth\": 40", "depth must be 1, 2 or 4"),
         ("\"width\": 4", "\"width\": 0", "width must be 1..=1024"),
+        (
+            "\"width\": 4",
+            "\"width\": 4, \"head\": \"bogus\"",
+            "unknown variant `bogus`",
+        ),
+        (
+            "\"width\": 4",
+            "\"width\": 4, \"head\": \"kernel\", \"kernel_size\": 4",
+            "kernel size must be odd and 3..=15, got 4",
+        ),
+        (
+            "\"width\": 4",
+            "\"width\": 4, \"head\": \"kernel\"",
+            "the kernel head averages the noisy rgb",
+        ),
     ] {
         let cfg = norgb.join("config.json");
         let text = std::fs::read_to_string(&cfg).unwrap();
@@ -684,4 +701,123 @@ fn study_tables_two_runs_and_resumes() {
     let (rc, _, err) = run_cli(&args);
     assert_eq!(rc, 2, "{err}");
     assert!(err.contains("no val views"), "{err}");
+}
+
+/// `train --head kernel` end to end as a user runs it: trains with demodulation, resumes to the
+/// same weights, exports fp32 and fp16, and denoises a frame on tract, ONNX Runtime and candle
+/// (from the training folder) to the same image; bad head flags exit 2 with one line.
+#[test]
+fn cli_train_kernel_head_end_to_end() {
+    let d = tempfile::tempdir().unwrap();
+    let (straight, split) = (d.path().join("straight"), d.path().join("split"));
+    let flags = [
+        "--transform",
+        "demod",
+        "--head",
+        "kernel",
+        "--kernel-size",
+        "3",
+        "--kernel-dilation",
+        "2",
+    ];
+    let (rc, out, err) = train_cli(
+        &straight,
+        &[&flags[..], &["--epochs1", "1", "--epochs2", "1"]].concat(),
+    );
+    assert_eq!(rc, 0, "{err}");
+    assert!(out.contains("test PSNR noisy"), "{out}");
+    let cfg = std::fs::read_to_string(straight.join("config.json")).unwrap();
+    assert!(cfg.contains("\"head\": \"kernel\""), "{cfg}");
+    let (rc, _, err) = train_cli(
+        &split,
+        &[&flags[..], &["--epochs1", "1", "--epochs2", "0"]].concat(),
+    );
+    assert_eq!(rc, 0, "{err}");
+    let (rc, _, err) = train_cli(
+        &split,
+        &[
+            &flags[..],
+            &["--epochs1", "1", "--epochs2", "1", "--resume"],
+        ]
+        .concat(),
+    );
+    assert_eq!(rc, 0, "{err}");
+    let a = std::fs::read(straight.join("model.safetensors")).unwrap();
+    let b = std::fs::read(split.join("model.safetensors")).unwrap();
+    assert!(
+        a == b,
+        "resumed kernel-head run differs from the uninterrupted one"
+    );
+    // a checkpoint trained with another head is not resumed with these flags
+    let (rc, _, err) = train_cli(&split, &["--transform", "demod", "--resume"]);
+    assert_eq!(rc, 2, "{err}");
+    assert!(err.contains("do not match"), "{err}");
+    let frame = sample_dir().join("view_00263.noisy.exr");
+    let mut outs = vec![];
+    for p in ["fp32", "fp16"] {
+        let onnx = d.path().join(format!("k-{p}.onnx"));
+        let (rc, _, err) = run_cli(&[
+            "export-onnx",
+            "--checkpoint",
+            straight.to_str().unwrap(),
+            "--out",
+            onnx.to_str().unwrap(),
+            "--precision",
+            p,
+        ]);
+        assert_eq!(rc, 0, "{err}");
+        let mut runs: Vec<(&std::path::Path, &str)> = vec![(&onnx, "tract"), (&onnx, "ort")];
+        if p == "fp32" {
+            runs.push((&straight, "candle"));
+        }
+        for (model, rt) in runs {
+            let o = d.path().join(format!("den-{p}-{rt}"));
+            let (rc, _, err) = run_cli(&[
+                "denoise",
+                frame.to_str().unwrap(),
+                "--out",
+                o.to_str().unwrap(),
+                "--model",
+                model.to_str().unwrap(),
+                "--runtime",
+                rt,
+                "--format",
+                "png",
+            ]);
+            assert_eq!(rc, 0, "{p} {rt}: {err}");
+            let img = image::open(o.join("view_00263.noisy.png"))
+                .unwrap()
+                .to_rgb8();
+            outs.push((format!("{p} {rt}"), img.into_raw()));
+        }
+    }
+    let (_, a) = &outs[0];
+    assert_eq!(a.len(), 64 * 64 * 3);
+    assert!(a.iter().any(|&v| v > 0), "black output");
+    for (name, b) in &outs[1..] {
+        let dmax = a.iter().zip(b).map(|(x, y)| x.abs_diff(*y)).max().unwrap();
+        let tol = if name.starts_with("fp16") { 6 } else { 2 };
+        assert!(
+            dmax <= tol,
+            "{name} differs from fp32 tract by {dmax} (8-bit sRGB)"
+        );
+    }
+    for bad in [
+        &["--head", "bogus"][..],
+        &["--head", "kernel", "--kernel-size", "4"][..],
+        &["--head", "kernel", "--kernel-size", "0"][..],
+        &["--head", "kernel", "--kernel-size", "17"][..],
+        &["--head", "kernel", "--kernel-dilation", "0"][..],
+        &["--head", "kernel", "--features", "albedo,normal"][..],
+    ] {
+        let (rc, _, err) = train_cli(&d.path().join("bad"), bad);
+        assert_eq!(rc, 2, "{bad:?}: {err}");
+        assert!(
+            !d.path().join("bad").exists(),
+            "{bad:?} left an output folder"
+        );
+        if bad[1] != "bogus" {
+            assert_eq!(err.trim().lines().count(), 1, "{bad:?}: {err}");
+        }
+    }
 }

@@ -6,7 +6,7 @@
 //! `enc{i}.conv1`, `enc{i}.conv2` (3×3, then ReLU; 2×2 max-pool after `conv2`),
 //! `mid.conv1`, `mid.conv2`, then for `i` from deepest to 0: `dec{i}.up` (ConvTranspose 2×2
 //! stride 2, concatenated with the output of `enc{i}.conv2`), `dec{i}.conv` (3×3, ReLU), and
-//! the 1×1 `head`.
+//! the 1×1 `head` (3 channels, or k² logits that [`kernel_head`] turns into the output).
 //!
 //! Only 3×3 convolutions carry batch norm in this UNet. The transposed convolutions feed a
 //! concatenation, not a batch norm, so there is nothing to fold into them; they keep their own
@@ -16,7 +16,7 @@ use std::collections::BTreeMap;
 
 use candle_core::{DType, Device, Result, Tensor};
 
-use super::{fastconv, max_pool2x2, ModelConfig};
+use super::{fastconv, kernel_head, max_pool2x2, Head, ModelConfig};
 
 /// The kind of one layer.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -63,7 +63,7 @@ pub fn weight_shapes(config: &ModelConfig) -> BTreeMap<String, [usize; 4]> {
         m.insert(format!("dec{i}.up"), [w(i + 1), w(i), 2, 2]);
         m.insert(format!("dec{i}.conv"), [w(i), 2 * w(i), 3, 3]);
     }
-    m.insert("head".into(), [3, w(0), 1, 1]);
+    m.insert("head".into(), [config.head_channels(), w(0), 1, 1]);
     m
 }
 
@@ -146,6 +146,15 @@ impl FoldedUNet {
     /// Input N×C×H×W (transformed features, in the model's dtype) → N×3×H×W (transformed
     /// radiance). f32 runs the trainer's matmul kernels; other dtypes candle's own ops.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let y = self.forward_head(x)?;
+        match self.config.head {
+            Head::Direct => Ok(y),
+            Head::Kernel => kernel_head::apply(&self.config, &y, x),
+        }
+    }
+
+    /// Up to the last 1×1 convolution: N×[`ModelConfig::head_channels`]×H×W.
+    fn forward_head(&self, x: &Tensor) -> Result<Tensor> {
         let fast = x.dtype() == DType::F32;
         let mut skips = vec![];
         let mut h = x.clone();
@@ -173,7 +182,7 @@ impl FoldedUNet {
             fastconv::conv1x1(&h, w, Some(b))
         } else {
             h.conv2d(w, 0, 1, 1, 1)?
-                .broadcast_add(&b.reshape((1, 3, 1, 1))?)
+                .broadcast_add(&b.reshape((1, w.dim(0)?, 1, 1))?)
         }
     }
 }

@@ -4,8 +4,10 @@
 //! Bottleneck: the same block without pooling at twice the deepest width (`w·2^depth`).
 //! Decoder level `i`: ConvTranspose 2×2 stride 2 to width `w·2^i`, concatenate the encoder
 //! output of level `i` (skip connection), then conv 3×3 → batch norm → ReLU. A final 1×1 conv
-//! maps to 3 channels. Convolutions followed by batch norm have no bias (batch norm's shift
-//! makes it redundant; export folds batch norm into the convolution anyway).
+//! maps to 3 channels (direct head) or to k² per-pixel filter weights that average the noisy
+//! frame ([`Head::Kernel`], see [`kernel_head`]). Convolutions followed by batch norm have no
+//! bias (batch norm's shift makes it redundant; export folds batch norm into the convolution
+//! anyway).
 //!
 //! Checkpoint layout (VarBuilder paths): `enc{i}.conv{1,2}`, `enc{i}.bn{1,2}`,
 //! `mid.conv{1,2}`, `mid.bn{1,2}`, `dec{i}.up`, `dec{i}.conv`, `dec{i}.bn`, `head`.
@@ -21,6 +23,7 @@ use crate::data::FeatureList;
 
 pub mod fastconv;
 pub mod folded;
+pub mod kernel_head;
 pub mod tape;
 
 /// Which convolution kernels the model runs on.
@@ -55,8 +58,52 @@ pub enum Transform {
 /// pixel is lost or special-cased; at 0.01 an albedo of 1 % is still half demodulated.
 pub const DEMOD_EPS: f32 = 0.01;
 
+/// What the network's last layer produces (see [`kernel_head`]).
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    Default,
+    PartialEq,
+    Eq,
+    serde::Serialize,
+    serde::Deserialize,
+    clap::ValueEnum,
+)]
+#[serde(rename_all = "lowercase")]
+pub enum Head {
+    /// A 1×1 convolution paints the 3 output channels (the published design).
+    #[default]
+    Direct,
+    /// A 1×1 convolution predicts k² weights per pixel; their softmax averages the k×k
+    /// neighbourhood of the frame's own noisy radiance (kernel-predicting, Bako et al. 2017).
+    Kernel,
+}
+
+impl Head {
+    fn is_direct(&self) -> bool {
+        *self == Head::Direct
+    }
+}
+
+fn d_kernel_size() -> usize {
+    5
+}
+fn is_d_kernel_size(k: &usize) -> bool {
+    *k == d_kernel_size()
+}
+fn d_kernel_dilation() -> usize {
+    1
+}
+fn is_d_kernel_dilation(d: &usize) -> bool {
+    *d == d_kernel_dilation()
+}
+
 /// Everything needed to rebuild a model and feed it: saved as `config.json` next to the
 /// weights, copied into the ONNX metadata by export, read back by every later stage.
+///
+/// The head fields are written only when they differ from their defaults, so a direct-head
+/// config serialises exactly as before they existed (and older files read as direct).
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct ModelConfig {
     /// Encoder levels (1, 2 or 4).
@@ -66,9 +113,43 @@ pub struct ModelConfig {
     /// Input features, in channel order (see `data::features`).
     pub features: String,
     pub transform: Transform,
+    #[serde(default, skip_serializing_if = "Head::is_direct")]
+    pub head: Head,
+    /// Kernel head: taps per side (odd, 3..=[`kernel_head::MAX_KERNEL_SIZE`]).
+    #[serde(default = "d_kernel_size", skip_serializing_if = "is_d_kernel_size")]
+    pub kernel_size: usize,
+    /// Kernel head: pixels between taps (1..=[`kernel_head::MAX_KERNEL_DILATION`]); the
+    /// kernel spans `(size − 1) · dilation + 1` pixels.
+    #[serde(
+        default = "d_kernel_dilation",
+        skip_serializing_if = "is_d_kernel_dilation"
+    )]
+    pub kernel_dilation: usize,
+}
+
+impl Default for ModelConfig {
+    /// `lightspeed train`'s defaults.
+    fn default() -> Self {
+        ModelConfig {
+            depth: 1,
+            width: 16,
+            features: "rgb,albedo,roughness,normal".into(),
+            transform: Transform::Log1p,
+            head: Head::Direct,
+            kernel_size: d_kernel_size(),
+            kernel_dilation: d_kernel_dilation(),
+        }
+    }
 }
 
 impl ModelConfig {
+    /// Channels of the last 1×1 convolution: 3 (direct) or `kernel_size²` (kernel).
+    pub fn head_channels(&self) -> usize {
+        match self.head {
+            Head::Direct => 3,
+            Head::Kernel => self.kernel_size * self.kernel_size,
+        }
+    }
     pub fn feature_list(&self) -> std::result::Result<FeatureList, crate::data::DataError> {
         self.features.parse()
     }
@@ -113,7 +194,34 @@ impl ModelConfig {
             return Err(format!("width must be 1..=1024, got {}", self.width));
         }
         self.feature_list().map_err(|e| e.to_string())?;
-        self.check_transform()
+        self.check_transform()?;
+        self.check_head()
+    }
+    /// A kernel size that is even, under 3 or over [`kernel_head::MAX_KERNEL_SIZE`], a
+    /// dilation outside 1..=[`kernel_head::MAX_KERNEL_DILATION`], or a kernel head without
+    /// the `rgb` feature it averages.
+    pub fn check_head(&self) -> std::result::Result<(), String> {
+        let k = self.kernel_size;
+        if k.is_multiple_of(2) || !(3..=kernel_head::MAX_KERNEL_SIZE).contains(&k) {
+            return Err(format!(
+                "kernel size must be odd and 3..={}, got {k}",
+                kernel_head::MAX_KERNEL_SIZE
+            ));
+        }
+        if !(1..=kernel_head::MAX_KERNEL_DILATION).contains(&self.kernel_dilation) {
+            return Err(format!(
+                "kernel dilation must be 1..={}, got {}",
+                kernel_head::MAX_KERNEL_DILATION,
+                self.kernel_dilation
+            ));
+        }
+        if self.head == Head::Kernel && self.radiance_channels().len() != 3 {
+            return Err(format!(
+                "the kernel head averages the noisy rgb: the features must include rgb (got '{}')",
+                self.features
+            ));
+        }
+        Ok(())
     }
     /// A transform that the feature list cannot feed: demodulation without albedo, or
     /// without rgb.
@@ -191,6 +299,13 @@ pub fn fast_ln_1p(x: f32) -> f32 {
 /// `f32::exp_m1` on [−20, 10] (tested).
 #[inline]
 pub fn fast_exp_m1_relu(y: f32) -> f32 {
+    (fast_exp(y) - 1.0).max(0.0)
+}
+
+/// `exp(y)`, branch-free, for `y` clamped to [−87, 88] (the polynomial of
+/// [`fast_exp_m1_relu`]; relative error ≤ 2e-7, tested).
+#[inline]
+pub fn fast_exp(y: f32) -> f32 {
     let y = y.clamp(-87.0, 88.0);
     let t = y * std::f32::consts::LOG2_E;
     let n = (t + 12_582_912.0) - 12_582_912.0;
@@ -201,8 +316,7 @@ pub fn fast_exp_m1_relu(y: f32) -> f32 {
     let p = p * g + 4.166_579_6e-2;
     let p = p * g + 1.666_666_5e-1;
     let p = p * g + 0.5;
-    let ex = (p * g * g + g + 1.0) * f32::from_bits(((n as i32 + 127) << 23) as u32);
-    (ex - 1.0).max(0.0)
+    (p * g * g + g + 1.0) * f32::from_bits(((n as i32 + 127) << 23) as u32)
 }
 
 /// Inverse transform: network output (N×3×H×W) → linear radiance; `x` is the network's input
@@ -330,6 +444,7 @@ impl UNet {
         if cin == 0 {
             candle_core::bail!("model config has no valid features: '{}'", config.features);
         }
+        config.check_head().map_err(candle_core::Error::Msg)?;
         let w = |i: usize| config.width << i;
         let mut enc = vec![];
         let mut prev = cin;
@@ -359,7 +474,8 @@ impl UNet {
                 conv: ConvBn::new(2 * w(i), w(i), &v, "conv", "bn")?,
             });
         }
-        let head = candle_nn::conv2d(w(0), 3, 1, Default::default(), vb.pp("head"))?;
+        let hc = config.head_channels();
+        let head = candle_nn::conv2d(w(0), hc, 1, Default::default(), vb.pp("head"))?;
         Ok(UNet {
             config: config.clone(),
             kernels: Kernels::Fast,
@@ -399,14 +515,31 @@ impl UNet {
         }
         let hb = match self.head.bias() {
             Some(b) => b.clone(),
-            None => Tensor::zeros(3, self.head.weight().dtype(), self.head.weight().device())?,
+            None => {
+                let w = self.head.weight();
+                Tensor::zeros(w.dim(0)?, w.dtype(), w.device())?
+            }
         };
         p.insert("head".into(), (self.head.weight().clone(), hb));
         folded::FoldedUNet::new(self.config.clone(), p)
     }
 
-    /// Input N×C×H×W (transformed features) → N×3×H×W (transformed radiance).
+    /// Input N×C×H×W (transformed features) → N×3×H×W (transformed radiance). A kernel head
+    /// runs [`kernel_head::apply`] in evaluation and [`kernel_head::reference`] (candle ops,
+    /// differentiable) in training mode.
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        let y = self.forward_head(x, train)?;
+        match self.config.head {
+            Head::Direct => Ok(y),
+            Head::Kernel if train || self.kernels == Kernels::Candle => {
+                kernel_head::reference(&self.config, &y, x)
+            }
+            Head::Kernel => kernel_head::apply(&self.config, &y, x),
+        }
+    }
+
+    /// The network up to its last 1×1 convolution: N×[`ModelConfig::head_channels`]×H×W.
+    fn forward_head(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         let k = self.kernels;
         let mut skips = vec![];
         let mut h = x.clone();
@@ -503,7 +636,11 @@ pub fn flops_per_pixel(config: &ModelConfig) -> f64 {
     let area = 1.0 / 4f64.powi(config.depth as i32);
     let mw = w(config.depth);
     total += area * 9.0 * (prev * mw + mw * mw);
-    total += w(0) * 3.0;
+    total += w(0) * config.head_channels() as f64;
+    if config.head == Head::Kernel {
+        // the weighted sum of k² shifted copies of 3 channels (softmax, exp and log not counted)
+        total += 3.0 * config.head_channels() as f64;
+    }
     2.0 * total
 }
 

@@ -18,7 +18,7 @@ use super::fastconv::{
     bn_relu_bwd, bn_relu_fwd, conv3x3_dw, conv3x3_fwd, flip_weights, pointwise_bwd, pointwise_fwd,
     pool_bwd, pool_fwd, BnReluBwd, Geom, Pointwise, PwDims,
 };
-use super::{ConvBn, Level, UNet, BN_EPS};
+use super::{kernel_head, ConvBn, Head, Level, UNet, BN_EPS};
 
 /// What the backward needs of one conv → batch norm → ReLU block.
 struct Block {
@@ -53,6 +53,8 @@ pub struct Tape {
     mid: LevelRec,
     /// Decoder level `i` at index `i`.
     dec: Vec<UpRec>,
+    /// Kernel head: the linear noisy rgb and the head's forward record.
+    kernel: Option<(Vec<f32>, kernel_head::Fwd)>,
 }
 
 /// (parameter, its gradient) pairs.
@@ -240,6 +242,16 @@ impl UNet {
             self.head.weight(),
             self.head.bias(),
         )?;
+        let (out, kernel) = match self.config.head {
+            Head::Direct => (out, None),
+            Head::Kernel => {
+                let g = kernel_head::Geom::of(&self.config, n, h, w);
+                let rgb0 = self.config.radiance_channels()[0];
+                let lin = kernel_head::linear_rgb(&xv, cin, rgb0, &g);
+                let mut f = kernel_head::forward(&out, &lin, &g);
+                (std::mem::take(&mut f.out), Some((lin, f)))
+            }
+        };
         let out = Tensor::from_vec(out, (n, 3, h, w), x.device())?;
         let tape = Tape {
             x: xv,
@@ -249,6 +261,7 @@ impl UNet {
             enc,
             mid,
             dec,
+            kernel,
         };
         Ok((out, tape))
     }
@@ -264,11 +277,15 @@ impl UNet {
             mut enc,
             mid,
             dec,
+            kernel,
         } = tape;
         let res = |i: usize| (h >> i, w >> i);
         let d = self.enc.len();
         let mut grads = Grads::new();
-        let dy = values(dout)?;
+        let mut dy = values(dout)?;
+        if let Some((lin, f)) = &kernel {
+            dy = kernel_head::backward(&dy, lin, f, &kernel_head::Geom::of(&self.config, n, h, w));
+        }
         let wc = |c: &ConvBn| c.conv.weight().dim(0);
         let c0 = match self.dec.first() {
             Some(u) => wc(&u.conv)?,

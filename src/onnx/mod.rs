@@ -2,7 +2,8 @@
 //! (`tract_onnx::pb`) and `prost` for the encoding.
 //!
 //! The graph (opset 17, IR version 8) uses only Conv, Relu, MaxPool, ConvTranspose, Concat and,
-//! in fp16 files, Cast. Input `input` is `[N, C, H, W]` float32 — the model's features *after*
+//! in fp16 files, Cast; a kernel head (`model::kernel_head`) adds Constant, Slice, Exp, Sub,
+//! Pad, ReduceMax, ReduceSum, Div, Mul, Sum, Add and Log after its logits. Input `input` is `[N, C, H, W]` float32 — the model's features *after*
 //! its input transform (metadata `lightspeed.transform`; `log1p` applies `ln(1 + max(x, 0))` to
 //! the `rgb` channels, `demod` `ln(1 + max(x, 0) / (albedo + 0.01))` with the pixel's `albedo`
 //! channel of the same colour) — and output `output` is `[N, 3, H, W]` float32 in the same
@@ -31,7 +32,7 @@ use tract_onnx::pb;
 
 use crate::cli::UsageError;
 use crate::model::folded::{layers, FoldedUNet, LayerKind};
-use crate::model::ModelConfig;
+use crate::model::{kernel_head, Head, ModelConfig};
 
 pub const OPSET: i64 = 17;
 pub const IR_VERSION: i64 = 8;
@@ -181,6 +182,172 @@ fn initializer(name: &str, t: &Tensor, precision: Precision) -> Result<pb::Tenso
     })
 }
 
+fn const_node(
+    name: &str,
+    data_type: pb::tensor_proto::DataType,
+    dims: &[i64],
+    raw: Vec<u8>,
+) -> pb::NodeProto {
+    let mut n = node("Constant", name, &[], name);
+    n.attribute.push(pb::AttributeProto {
+        name: "value".into(),
+        r#type: pb::attribute_proto::AttributeType::Tensor as i32,
+        t: Some(pb::TensorProto {
+            name: name.into(),
+            dims: dims.to_vec(),
+            data_type: data_type as i32,
+            raw_data: raw,
+            ..Default::default()
+        }),
+        ..Default::default()
+    });
+    n
+}
+
+fn const_i64(name: &str, v: &[i64]) -> pb::NodeProto {
+    let raw = v.iter().flat_map(|x| x.to_le_bytes()).collect();
+    const_node(
+        name,
+        pb::tensor_proto::DataType::Int64,
+        &[v.len() as i64],
+        raw,
+    )
+}
+
+fn const_f32(name: &str, v: &[f32], dims: &[i64]) -> pb::NodeProto {
+    let raw = v.iter().flat_map(|x| x.to_le_bytes()).collect();
+    const_node(name, pb::tensor_proto::DataType::Float, dims, raw)
+}
+
+/// The kernel head (see `model::kernel_head`) after the logits `logits` (float32), making
+/// `output`: the rgb channels of `input`, back to linear (`Exp`, `Sub 1`), edge-padded by the
+/// kernel's reach; the softmax of the logits over the taps written out (`ReduceMax`, `Sub`,
+/// `Exp`, `ReduceSum`, `Div`); per tap one `Slice` of the padded rgb (the shifted copy) times
+/// that tap's weight plane, the products added by one `Sum`; then `Log(1 + s)`.
+///
+/// Why this form: one-off timings of hand-edited variants of one width-16, kernel-5 graph at
+/// 64×64, batch 1, on a loaded machine (a build and the corpus render running). The network
+/// without the head: Python onnxruntime 1.8–2.0 ms, tract 3.0–3.2 ms. The first export (ONNX
+/// `Softmax` over the channel axis, one Conv per colour with k² one-hot filters): onnxruntime
+/// 4.3–6.0 ms, tract 40.6 ms. Softmax written out: onnxruntime 3.0–3.8 ms, tract 6.1 ms. Both
+/// changes (this form): onnxruntime 2.4–2.6 ms, tract 4.3–4.4 ms. Always float32 (fp16 files cast the logits back
+/// first): the exp of demodulated radiance reaches 2.6e4, near float16's limit. The
+/// constants are `Constant` nodes, so the graph check compares their values too.
+fn kernel_head_nodes(cfg: &ModelConfig, logits: &str, nodes: &mut Vec<pb::NodeProto>) {
+    let rgb0 = cfg.radiance_channels()[0] as i64;
+    let r = kernel_head::reach(cfg) as i64;
+    let log = kernel_head::log_space(cfg.transform);
+    nodes.push(const_i64("kernel.rgb_start", &[rgb0]));
+    nodes.push(const_i64("kernel.rgb_end", &[rgb0 + 3]));
+    nodes.push(const_i64("kernel.axis1", &[1]));
+    let slice = [
+        "input",
+        "kernel.rgb_start",
+        "kernel.rgb_end",
+        "kernel.axis1",
+    ];
+    nodes.push(node("Slice", "kernel.rgb", &slice, "kernel.rgb"));
+    let lin = if log {
+        nodes.push(node("Exp", "kernel.exp", &["kernel.rgb"], "kernel.exp"));
+        nodes.push(const_f32("kernel.one", &[1.0], &[]));
+        nodes.push(node(
+            "Sub",
+            "kernel.lin",
+            &["kernel.exp", "kernel.one"],
+            "kernel.lin",
+        ));
+        "kernel.lin"
+    } else {
+        "kernel.rgb"
+    };
+    nodes.push(const_i64("kernel.pads", &[0, 0, r, r, 0, 0, r, r]));
+    let mut n = node(
+        "Pad",
+        "kernel.padded",
+        &[lin, "kernel.pads"],
+        "kernel.padded",
+    );
+    n.attribute.push(pb::AttributeProto {
+        name: "mode".into(),
+        r#type: pb::attribute_proto::AttributeType::String as i32,
+        s: b"edge".to_vec(),
+        ..Default::default()
+    });
+    nodes.push(n);
+    // softmax over the taps (axis 1)
+    let mut n = node("ReduceMax", "kernel.max", &[logits], "kernel.max");
+    n.attribute.push(attr_ints("axes", &[1]));
+    n.attribute.push(attr_int("keepdims", 1));
+    nodes.push(n);
+    nodes.push(node(
+        "Sub",
+        "kernel.centred",
+        &[logits, "kernel.max"],
+        "kernel.centred",
+    ));
+    nodes.push(node("Exp", "kernel.e", &["kernel.centred"], "kernel.e"));
+    let mut n = node(
+        "ReduceSum",
+        "kernel.esum",
+        &["kernel.e", "kernel.axis1"],
+        "kernel.esum",
+    );
+    n.attribute.push(attr_int("keepdims", 1));
+    nodes.push(n);
+    nodes.push(node(
+        "Div",
+        "kernel.weights",
+        &["kernel.e", "kernel.esum"],
+        "kernel.weights",
+    ));
+    nodes.push(const_i64("kernel.axes23", &[2, 3]));
+    let mut prods = vec![];
+    for (j, (dy, dx)) in kernel_head::taps(cfg.kernel_size, cfg.kernel_dilation)
+        .into_iter()
+        .enumerate()
+    {
+        // rows (dy + r) .. (dy + r) + H of the padded frame; the end counts from its far edge
+        let (oy, ox) = (dy as i64 + r, dx as i64 + r);
+        let end = |o: i64| if o == 2 * r { i64::MAX } else { o - 2 * r };
+        let t = format!("kernel.t{j}");
+        let (st, en) = (format!("{t}.start"), format!("{t}.end"));
+        nodes.push(const_i64(&st, &[oy, ox]));
+        nodes.push(const_i64(&en, &[end(oy), end(ox)]));
+        let shift = format!("{t}.shift");
+        nodes.push(node(
+            "Slice",
+            &shift,
+            &["kernel.padded", &st, &en, "kernel.axes23"],
+            &shift,
+        ));
+        let (ws, we) = (format!("{t}.w_start"), format!("{t}.w_end"));
+        nodes.push(const_i64(&ws, &[j as i64]));
+        nodes.push(const_i64(&we, &[j as i64 + 1]));
+        let wt = format!("{t}.weight");
+        nodes.push(node(
+            "Slice",
+            &wt,
+            &["kernel.weights", &ws, &we, "kernel.axis1"],
+            &wt,
+        ));
+        let prod = format!("{t}.prod");
+        nodes.push(node("Mul", &prod, &[&shift, &wt], &prod));
+        prods.push(prod);
+    }
+    let sum_out = if log { "kernel.sum" } else { "output" };
+    let refs: Vec<&str> = prods.iter().map(|s| s.as_str()).collect();
+    nodes.push(node("Sum", "kernel.sum", &refs, sum_out));
+    if log {
+        nodes.push(node(
+            "Add",
+            "kernel.sum_plus1",
+            &["kernel.sum", "kernel.one"],
+            "kernel.sum_plus1",
+        ));
+        nodes.push(node("Log", "kernel.log", &["kernel.sum_plus1"], "output"));
+    }
+}
+
 /// The ONNX model of `model` in `meta.precision`.
 pub fn build(model: &FoldedUNet, meta: &Metadata) -> Result<pb::ModelProto> {
     let cfg = &model.config;
@@ -246,19 +413,27 @@ pub fn build(model: &FoldedUNet, meta: &Metadata) -> Result<pb::ModelProto> {
                 cur = name.clone();
             }
             LayerKind::Head => {
-                let out = if p == Precision::Fp16 {
-                    "output_f16"
-                } else {
-                    "output"
+                // the direct head's conv makes the output; the kernel head's its logits
+                let f32_out = match cfg.head {
+                    Head::Direct => "output",
+                    Head::Kernel => "head.logits",
+                };
+                let out = match (cfg.head, p) {
+                    (_, Precision::Fp32) => f32_out,
+                    (Head::Direct, Precision::Fp16) => "output_f16",
+                    (Head::Kernel, Precision::Fp16) => "head.logits_f16",
                 };
                 let mut n = node("Conv", "head", &[&cur, &wn, &bn], out);
                 n.attribute.push(attr_ints("kernel_shape", &[1, 1]));
                 nodes.push(n);
                 if p == Precision::Fp16 {
-                    let mut n = node("Cast", "cast_out", &["output_f16"], "output");
+                    let mut n = node("Cast", "cast_out", &[out], f32_out);
                     n.attribute
                         .push(attr_int("to", pb::tensor_proto::DataType::Float as i64));
                     nodes.push(n);
+                }
+                if cfg.head == Head::Kernel {
+                    kernel_head_nodes(cfg, f32_out, &mut nodes);
                 }
             }
         }
@@ -282,6 +457,15 @@ pub fn build(model: &FoldedUNet, meta: &Metadata) -> Result<pb::ModelProto> {
         kv("lightspeed.width", cfg.width.to_string()),
         kv(KEY_TRAINING, meta.training_data.clone()),
     ];
+    if cfg.head == Head::Kernel {
+        props.push(kv(
+            "lightspeed.head",
+            format!(
+                "kernel {}x{} dilation {}",
+                cfg.kernel_size, cfg.kernel_size, cfg.kernel_dilation
+            ),
+        ));
+    }
     if let Some(psnr) = meta.test_psnr_db {
         props.push(kv(KEY_PSNR, format!("{psnr:.3}")));
     }

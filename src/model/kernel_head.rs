@@ -1,0 +1,329 @@
+//! The kernel-predicting output head (Bako et al. 2017, "Kernel-Predicting Convolutional
+//! Networks for Denoising Monte Carlo Renderings").
+//!
+//! The last 1×1 convolution emits k² logits per pixel; their softmax over the k² taps weighs
+//! the k×k neighbourhood (taps `dilation` pixels apart, edge pixels repeated beyond the frame)
+//! of the frame's own noisy radiance. The average is taken in *linear* (for `demod`:
+//! demodulated) radiance, so that it is by construction an energy-preserving weighted mean of
+//! the frame's samples: the network's transformed rgb input `r` is first mapped back,
+//! `lin = exp(r) − 1` (`log1p`, `demod`; `none` uses `r`), averaged, `s = Σ_j w_j · lin_j`,
+//! and returned in the transformed space the loss and the runtimes expect, `ln(1 + s)`. The
+//! model's inverse transform then applies as for the direct head (`exp(y) − 1`, times
+//! `albedo + ε` for `demod`). Averaging the log values instead would darken: the mean of
+//! `ln(1 + x)` over 1-spp samples is below `ln(1 + mean x)` wherever they are noisy.
+//!
+//! Two implementations with the same numbers: [`reference`] on candle's ops (any dtype,
+//! differentiable by autograd; the training path of `Kernels::Candle` and the check of the
+//! other), and [`forward`] / [`backward`] on plain f32 buffers for the hand-written training
+//! step and inference ([`apply`]). The fast one is checked against the reference's forward
+//! and autograd gradients in `tests/gradcheck.rs`, the reference by finite differences. The
+//! ONNX form (a Slice per tap of the edge-padded rgb, the softmax written out, Mul, Sum)
+//! is in `onnx::build`.
+
+use candle_core::{DType, Result, Tensor};
+use rayon::prelude::*;
+
+use super::{fast_exp, fast_ln_1p, ModelConfig, Transform};
+
+/// Largest kernel size (taps per side): 15² = 225 logits per pixel, 14× the direct head's
+/// share of a width-16 network's work.
+pub const MAX_KERNEL_SIZE: usize = 15;
+/// Largest spacing between taps.
+pub const MAX_KERNEL_DILATION: usize = 4;
+
+/// The offsets (dy, dx) of the taps, row-major: tap `j` is row `j / k`, column `j % k`.
+pub fn taps(k: usize, dilation: usize) -> Vec<(isize, isize)> {
+    let r = (k / 2) as isize;
+    let d = dilation as isize;
+    (0..k * k)
+        .map(|j| (((j / k) as isize - r) * d, ((j % k) as isize - r) * d))
+        .collect()
+}
+
+/// Padding on each side that the kernel needs: `(k / 2) · dilation`.
+pub fn reach(cfg: &ModelConfig) -> usize {
+    cfg.kernel_size / 2 * cfg.kernel_dilation
+}
+
+/// Whether the rgb input is log-transformed (and the average is taken after `exp − 1`).
+pub fn log_space(t: Transform) -> bool {
+    matches!(t, Transform::Log1p | Transform::Demod)
+}
+
+/// Sizes of one application: `n` images of `h × w`, `k × k` taps `dilation` apart.
+#[derive(Debug, Clone, Copy)]
+pub struct Geom {
+    pub n: usize,
+    pub h: usize,
+    pub w: usize,
+    pub k: usize,
+    pub dilation: usize,
+    pub log: bool,
+}
+
+impl Geom {
+    pub fn of(cfg: &ModelConfig, n: usize, h: usize, w: usize) -> Geom {
+        Geom {
+            n,
+            h,
+            w,
+            k: cfg.kernel_size,
+            dilation: cfg.kernel_dilation,
+            log: log_space(cfg.transform),
+        }
+    }
+    fn kk(&self) -> usize {
+        self.k * self.k
+    }
+    fn hw(&self) -> usize {
+        self.h * self.w
+    }
+}
+
+/// The noisy frame in linear radiance, `[n, 3, h, w]`: the 3 rgb channels (from `rgb0`) of
+/// the network input `x` (`[n, c, h, w]`), with the log undone when `log`.
+pub fn linear_rgb(x: &[f32], c: usize, rgb0: usize, g: &Geom) -> Vec<f32> {
+    let hw = g.hw();
+    assert_eq!(x.len(), g.n * c * hw, "kernel head: input length");
+    assert!(rgb0 + 3 <= c, "kernel head: rgb channels");
+    let mut lin = Vec::with_capacity(g.n * 3 * hw);
+    for i in 0..g.n {
+        let src = &x[(i * c + rgb0) * hw..(i * c + rgb0 + 3) * hw];
+        if g.log {
+            lin.extend(src.iter().map(|&r| fast_exp(r) - 1.0));
+        } else {
+            lin.extend_from_slice(src);
+        }
+    }
+    lin
+}
+
+/// What [`backward`] needs of a forward pass.
+pub struct Fwd {
+    /// The head's output, `[n, 3, h, w]`, in the transformed space.
+    pub out: Vec<f32>,
+    /// Softmax weights, `[n, k², h, w]`.
+    pub weights: Vec<f32>,
+    /// The weighted sums in linear radiance, `[n, 3, h, w]`.
+    pub sums: Vec<f32>,
+}
+
+/// `acc[x] += wt[x] · src[clamp(x + dx)]` over one row of width `w`: the interior as a
+/// contiguous (vectorised) zip, the clamped ends separately.
+#[inline]
+fn shifted_fma(acc: &mut [f32], wt: &[f32], src: &[f32], dx: isize) {
+    let w = acc.len() as isize;
+    let lo = (-dx).clamp(0, w) as usize;
+    let hi = (w - dx).clamp(0, w) as usize;
+    let lo = lo.min(hi);
+    let at = |x: usize| (x as isize + dx).clamp(0, w - 1) as usize;
+    for x in (0..lo).chain(hi..acc.len()) {
+        acc[x] += wt[x] * src[at(x)];
+    }
+    let s = (lo as isize + dx) as usize;
+    for ((a, &b), &v) in acc[lo..hi]
+        .iter_mut()
+        .zip(&wt[lo..hi])
+        .zip(&src[s..s + (hi - lo)])
+    {
+        *a += b * v;
+    }
+}
+
+/// Softmax over the `kk` planes of one image's logits (`[kk, hw]`), written to `wts`.
+fn softmax_planes(logits: &[f32], wts: &mut [f32], kk: usize, hw: usize) {
+    let mut m = logits[..hw].to_vec();
+    for j in 1..kk {
+        for (a, &b) in m.iter_mut().zip(&logits[j * hw..(j + 1) * hw]) {
+            *a = a.max(b);
+        }
+    }
+    let mut sum = vec![0.0f32; hw];
+    for j in 0..kk {
+        let (l, o) = (
+            &logits[j * hw..(j + 1) * hw],
+            &mut wts[j * hw..(j + 1) * hw],
+        );
+        for p in 0..hw {
+            let e = fast_exp(l[p] - m[p]);
+            o[p] = e;
+            sum[p] += e;
+        }
+    }
+    for s in &mut sum {
+        *s = 1.0 / *s;
+    }
+    for j in 0..kk {
+        for (o, &r) in wts[j * hw..(j + 1) * hw].iter_mut().zip(&sum) {
+            *o *= r;
+        }
+    }
+}
+
+/// The head on plain buffers: `logits` `[n, k², h, w]`, `lin` from [`linear_rgb`].
+pub fn forward(logits: &[f32], lin: &[f32], g: &Geom) -> Fwd {
+    let (kk, hw, w) = (g.kk(), g.hw(), g.w);
+    assert_eq!(logits.len(), g.n * kk * hw, "kernel head: logits length");
+    assert_eq!(lin.len(), g.n * 3 * hw, "kernel head: rgb length");
+    let taps = taps(g.k, g.dilation);
+    let mut weights = vec![0.0f32; g.n * kk * hw];
+    let mut sums = vec![0.0f32; g.n * 3 * hw];
+    weights
+        .par_chunks_mut(kk * hw)
+        .zip(sums.par_chunks_mut(3 * hw))
+        .enumerate()
+        .for_each(|(i, (wts, s))| {
+            softmax_planes(&logits[i * kk * hw..(i + 1) * kk * hw], wts, kk, hw);
+            let img = &lin[i * 3 * hw..(i + 1) * 3 * hw];
+            for (j, &(dy, dx)) in taps.iter().enumerate() {
+                for y in 0..g.h {
+                    let sy = (y as isize + dy).clamp(0, g.h as isize - 1) as usize;
+                    let wrow = &wts[j * hw + y * w..j * hw + (y + 1) * w];
+                    for c in 0..3 {
+                        let src = &img[c * hw + sy * w..c * hw + (sy + 1) * w];
+                        shifted_fma(&mut s[c * hw + y * w..c * hw + (y + 1) * w], wrow, src, dx);
+                    }
+                }
+            }
+        });
+    let out = if g.log {
+        sums.iter().map(|&v| fast_ln_1p(v)).collect()
+    } else {
+        sums.clone()
+    };
+    Fwd { out, weights, sums }
+}
+
+/// The gradient of the logits from `dout`, the gradient of [`Fwd::out`] (the rgb input is
+/// data: no gradient flows to it).
+pub fn backward(dout: &[f32], lin: &[f32], fwd: &Fwd, g: &Geom) -> Vec<f32> {
+    let (kk, hw, w) = (g.kk(), g.hw(), g.w);
+    assert_eq!(
+        dout.len(),
+        g.n * 3 * hw,
+        "kernel head: output gradient length"
+    );
+    assert_eq!(lin.len(), g.n * 3 * hw, "kernel head: rgb length");
+    assert_eq!(
+        fwd.weights.len(),
+        g.n * kk * hw,
+        "kernel head: weights length"
+    );
+    let taps = taps(g.k, g.dilation);
+    let mut dlogits = vec![0.0f32; g.n * kk * hw];
+    dlogits
+        .par_chunks_mut(kk * hw)
+        .enumerate()
+        .for_each(|(i, dl)| {
+            let r3 = i * 3 * hw..(i + 1) * 3 * hw;
+            // d loss / d s: through ln(1 + s) when the output is log-transformed
+            let ds: Vec<f32> = if g.log {
+                dout[r3.clone()]
+                    .iter()
+                    .zip(&fwd.sums[r3.clone()])
+                    .map(|(&d, &s)| d / (1.0 + s))
+                    .collect()
+            } else {
+                dout[r3.clone()].to_vec()
+            };
+            let img = &lin[r3];
+            // d loss / d w_j = Σ_c ds_c · lin_c(shifted by tap j), into dl
+            for (j, &(dy, dx)) in taps.iter().enumerate() {
+                for y in 0..g.h {
+                    let sy = (y as isize + dy).clamp(0, g.h as isize - 1) as usize;
+                    let row = &mut dl[j * hw + y * w..j * hw + (y + 1) * w];
+                    for c in 0..3 {
+                        let src = &img[c * hw + sy * w..c * hw + (sy + 1) * w];
+                        shifted_fma(row, &ds[c * hw + y * w..c * hw + (y + 1) * w], src, dx);
+                    }
+                }
+            }
+            // softmax: dl_j = w_j · (dw_j − Σ_i w_i dw_i)
+            let wts = &fwd.weights[i * kk * hw..(i + 1) * kk * hw];
+            let mut dot = vec![0.0f32; hw];
+            for j in 0..kk {
+                for ((a, &wv), &d) in dot
+                    .iter_mut()
+                    .zip(&wts[j * hw..(j + 1) * hw])
+                    .zip(&dl[j * hw..(j + 1) * hw])
+                {
+                    *a += wv * d;
+                }
+            }
+            for j in 0..kk {
+                for ((d, &wv), &t) in dl[j * hw..(j + 1) * hw]
+                    .iter_mut()
+                    .zip(&wts[j * hw..(j + 1) * hw])
+                    .zip(&dot)
+                {
+                    *d = wv * (*d - t);
+                }
+            }
+        });
+    dlogits
+}
+
+fn rgb0(cfg: &ModelConfig) -> Result<usize> {
+    cfg.radiance_channels()
+        .first()
+        .copied()
+        .ok_or_else(|| candle_core::Error::Msg(cfg.check_head().unwrap_err()))
+}
+
+/// The head on tensors: `logits` `[n, k², h, w]`, `x` the network's (transformed) input →
+/// `[n, 3, h, w]` transformed radiance. f32 on the CPU runs [`forward`]; anything else the
+/// [`reference`] (f16 in f32: the exp of demodulated radiance nears float16's range).
+pub fn apply(cfg: &ModelConfig, logits: &Tensor, x: &Tensor) -> Result<Tensor> {
+    if logits.dtype() != DType::F32 || !logits.device().is_cpu() {
+        let dt = logits.dtype();
+        return reference(cfg, &logits.to_dtype(DType::F32)?, &x.to_dtype(DType::F32)?)?
+            .to_dtype(dt);
+    }
+    let (n, c, h, w) = x.dims4()?;
+    let g = Geom::of(cfg, n, h, w);
+    let lin = linear_rgb(&x.flatten_all()?.to_vec1::<f32>()?, c, rgb0(cfg)?, &g);
+    let l = logits.flatten_all()?.to_vec1::<f32>()?;
+    if l.len() != n * g.kk() * h * w {
+        candle_core::bail!(
+            "kernel head: logits {:?} for input {:?}",
+            logits.dims(),
+            x.dims()
+        );
+    }
+    let f = forward(&l, &lin, &g);
+    Tensor::from_vec(f.out, (n, 3, h, w), x.device())
+}
+
+/// The head with candle's ops (differentiable): pad the linear rgb by repeating its edges,
+/// then sum the k² shifted copies weighted by the softmax of the logits.
+pub fn reference(cfg: &ModelConfig, logits: &Tensor, x: &Tensor) -> Result<Tensor> {
+    let (_, _, h, w) = x.dims4()?;
+    let r = x.narrow(1, rgb0(cfg)?, 3)?;
+    let log = log_space(cfg.transform);
+    let lin = if log { r.exp()?.affine(1.0, -1.0)? } else { r };
+    let p = reach(cfg);
+    let padded = lin.pad_with_same(2, p, p)?.pad_with_same(3, p, p)?;
+    let wts = candle_nn::ops::softmax(logits, 1)?;
+    let mut s: Option<Tensor> = None;
+    for (j, (dy, dx)) in taps(cfg.kernel_size, cfg.kernel_dilation)
+        .into_iter()
+        .enumerate()
+    {
+        let shifted = padded.narrow(2, (p as isize + dy) as usize, h)?.narrow(
+            3,
+            (p as isize + dx) as usize,
+            w,
+        )?;
+        let term = shifted.broadcast_mul(&wts.narrow(1, j, 1)?)?;
+        s = Some(match s {
+            None => term,
+            Some(a) => (a + term)?,
+        });
+    }
+    let s = s.expect("at least one tap");
+    if log {
+        s.affine(1.0, 1.0)?.log()
+    } else {
+        Ok(s)
+    }
+}
