@@ -6,8 +6,10 @@
 - R: Pearson correlation of the sRGB pixel values.
 
 Images are float arrays shaped (3, H, W) (planar, as lightspeed stores them).
-Run as a script, `python metrics.py A.f32 B.f32 C,H,W` prints "psnr ssim" of two raw
-little-endian float32 images (tests/eval.rs checks it against the Rust implementation).
+- FLIP: NVIDIA's LDR FLIP (flip-evaluator) on the same values quantised to 8 bits.
+
+Run as a script, `python metrics.py A.f32 B.f32 C,H,W` prints "psnr ssim flip" of two raw
+little-endian float32 images (A the test image, B the reference) (tests/eval.rs checks it against the Rust implementation).
 """
 import sys
 
@@ -58,6 +60,20 @@ def pearson_r(a, b):
     return float(np.corrcoef(np.ravel(a), np.ravel(b))[0, 1])
 
 
+def flip_srgb(test, reference):
+    """Mean LDR FLIP (NVIDIA's flip-evaluator) of two linear CxHxW images, compared as 8-bit
+    sRGB after clamping, at the default 67 pixels per degree: lightspeed's `flip_srgb`."""
+    import flip_evaluator
+
+    def srgb8(x):
+        v = np.round(linear_to_srgb(np.asarray(x, dtype=np.float32)) * 255.0) / 255.0
+        return np.ascontiguousarray(np.transpose(v, (1, 2, 0)).astype(np.float32))
+
+    _, mean, _ = flip_evaluator.evaluate(srgb8(reference), srgb8(test), "LDR",
+                                         applyMagma=False)
+    return float(mean)
+
+
 if __name__ == "__main__":
     if len(sys.argv) != 4:
         print(__doc__.strip(), file=sys.stderr)
@@ -65,4 +81,4 @@ if __name__ == "__main__":
     shape = [int(v) for v in sys.argv[3].split(",")]
     a = np.fromfile(sys.argv[1], dtype="<f4").reshape(shape)
     b = np.fromfile(sys.argv[2], dtype="<f4").reshape(shape)
-    print(f"{psnr_srgb(a, b):.9f} {ssim_srgb(a, b):.9f}")
+    print(f"{psnr_srgb(a, b):.9f} {ssim_srgb(a, b):.9f} {flip_srgb(a, b):.9f}")

@@ -7,9 +7,9 @@ Usage: python oidn_baseline.py DATASET_DIR --split test --out oidn.json [--quali
 For each view of the split (manifest.csv) it reads the 1-spp render's Combined, Denoising
 Albedo and Denoising Normal passes (Cycles' denoising data, what Blender itself feeds OIDN) and
 the 512-spp reference's Combined pass, runs OIDN's RT filter (hdr=True, albedo + normal, CPU)
-at each quality, and records PSNR, SSIM, R (python_check/metrics.py: the same definitions as
-lightspeed's) and the per-frame latency (median over frames of the `denoise` call, after one
-warm-up call). Radiance is sanitised as lightspeed does (NaN/inf → 0, clamped to [0, 256]).
+at each quality, and records PSNR, SSIM, R, FLIP (python_check/metrics.py: the same
+definitions as lightspeed's; FLIP by NVIDIA's flip-evaluator) and the per-frame latency
+(median over frames of the `denoise` call, after one warm-up call). Radiance is sanitised as lightspeed does (NaN/inf → 0, clamped to [0, 256]).
 """
 import argparse
 import csv
@@ -93,7 +93,7 @@ def main():
     for q in [s.strip() for s in a.qualities.split(",") if s.strip()]:
         name, c, al, nm, _ = frames[0]
         pyoidn.denoise(c, al, nm, hdr=True, quality=q)  # warm-up (builds the filter)
-        psnr, ssim, ms, xs, ys = [], [], [], [], []
+        psnr, ssim, flip, ms, xs, ys = [], [], [], [], [], []
         for name, c, al, nm, t in frames:
             t0 = time.perf_counter()
             y = pyoidn.denoise(c, al, nm, hdr=True, quality=q)
@@ -101,6 +101,7 @@ def main():
             y, t = planar(y), planar(t)
             psnr.append(metrics.psnr_srgb(y, t))
             ssim.append(metrics.ssim_srgb(y, t))
+            flip.append(metrics.flip_srgb(y, t))
             xs.append(metrics.linear_to_srgb(y).ravel())
             ys.append(metrics.linear_to_srgb(t).ravel())
         med = float(np.median(ms))
@@ -111,6 +112,7 @@ def main():
             "frames": len(frames),
             "psnr_db": float(np.mean(psnr)),
             "ssim": float(np.mean(ssim)),
+            "flip": float(np.mean(flip)),
             "r": metrics.pearson_r(np.concatenate(xs), np.concatenate(ys)),
             "ms_per_frame": med,
             "frames_per_s": 1000.0 / med,

@@ -16,6 +16,36 @@ pub fn linear_to_srgb(v: f32) -> f32 {
     }
 }
 
+/// One linear CHW image (3 channels) as interleaved 8-bit sRGB (clamped, rounded).
+pub fn srgb8_interleaved(a: &[f32], h: usize, w: usize) -> Vec<u8> {
+    assert_eq!(a.len(), 3 * h * w, "srgb8 of a {h}x{w} image: wrong length");
+    let hw = h * w;
+    let mut out = vec![0u8; 3 * hw];
+    for p in 0..hw {
+        for c in 0..3 {
+            out[3 * p + c] = (linear_to_srgb(a[c * hw + p]) * 255.0).round() as u8;
+        }
+    }
+    out
+}
+
+/// Mean LDR ꟻLIP error (Andersson et al. 2020; 0 = identical, 1 = maximal) of `test` against
+/// `reference`, both linear CHW RGB, compared as 8-bit sRGB after clamping (as PSNR) at
+/// NVIDIA's default 67 pixels per degree (a 0.7 m view of a 0.7 m wide 4K monitor), with the
+/// `nv-flip` crate. `tests/bench.rs` checks it against NVIDIA's Python `flip-evaluator`.
+pub fn flip_srgb(test: &[f32], reference: &[f32], h: usize, w: usize) -> f64 {
+    let img = |a: &[f32]| {
+        nv_flip::FlipImageRgb8::with_data(w as u32, h as u32, &srgb8_interleaved(a, h, w))
+    };
+    let map = nv_flip::flip(
+        img(reference),
+        img(test),
+        nv_flip::DEFAULT_PIXELS_PER_DEGREE,
+    );
+    let v = map.to_vec();
+    v.iter().map(|&e| f64::from(e)).sum::<f64>() / v.len().max(1) as f64
+}
+
 /// PSNR (dB, peak 1) of two linear images after clamping to [0, 1] and sRGB encoding.
 /// Returns +inf for identical images.
 ///

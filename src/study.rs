@@ -16,7 +16,7 @@
 //! features, log1p, alpha 1, `"head": "direct"`; `"head": "kernel"` takes `kernel_size` (5)
 //! and `kernel_dilation` (1)). Unknown keys are errors. Each run trains into `OUT/runs/NAME`
 //! (resumed from its checkpoint when it was interrupted, skipped when finished), then is scored:
-//! PSNR and SSIM on the dataset's val and test splits (which a scene-split dataset holds out
+//! PSNR, SSIM and ꟻLIP on the dataset's val and test splits (which a scene-split dataset holds out
 //! by scene) and on the test split of every `held_out` folder, FLOPs per frame, frames/s of the
 //! faster of tract and ONNX Runtime at batch 32, training wall time. Rows are cached in
 //! `OUT/runs/NAME/study_row.json`; `OUT/study.md`, `study.json` and `study.png` (quality
@@ -32,7 +32,7 @@ use candle_core::Device;
 
 use crate::cli::UsageError;
 use crate::data::{Dataset, Split};
-use crate::metrics::{psnr_srgb, ssim_srgb};
+use crate::metrics::{flip_srgb, psnr_srgb, ssim_srgb};
 use crate::model::{Head, ModelConfig, Transform};
 use crate::train::{self, augment::Augment, TrainConfig};
 
@@ -129,13 +129,16 @@ pub struct Plan {
     pub runs: Vec<RunSpec>,
 }
 
-/// PSNR and SSIM (clamped sRGB, peak 1) over one set of views.
+/// PSNR, SSIM and ꟻLIP (clamped sRGB, peak 1) over one set of views.
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct Score {
     pub set: String,
     pub views: usize,
     pub psnr_db: f64,
     pub ssim: f64,
+    /// Mean LDR ꟻLIP (absent in rows cached before it was measured).
+    #[serde(default)]
+    pub flip: Option<f64>,
 }
 
 /// One row of the study table.
@@ -249,11 +252,18 @@ fn score(model: &crate::model::UNet, ds: &Dataset, split: Split, set: String) ->
         .map(|(p, r)| ssim_srgb(p, r, 3, h, w))
         .sum::<f64>()
         / n;
+    let flip = pred
+        .iter()
+        .zip(&data.refs)
+        .map(|(p, r)| flip_srgb(p, r, h, w))
+        .sum::<f64>()
+        / n;
     Ok(Score {
         set,
         views: data.len,
         psnr_db: psnr,
         ssim,
+        flip: Some(flip),
     })
 }
 
@@ -395,10 +405,10 @@ pub fn table(plan: &Plan, rows: &[Row]) -> String {
         plan.data.display()
     );
     for set in &sets {
-        s += &format!(" {set} PSNR | {set} SSIM |");
+        s += &format!(" {set} PSNR | {set} SSIM | {set} ꟻLIP |");
     }
     s += " MFLOP/frame | frames/s | train s |\n|---|---|---|---|---:|---:|---|";
-    s += &"---:|".repeat(2 * sets.len() + 3);
+    s += &"---:|".repeat(3 * sets.len() + 3);
     s += "\n";
     for r in rows {
         let aug = [
@@ -433,7 +443,8 @@ pub fn table(plan: &Plan, rows: &[Row]) -> String {
             r.run.features
         );
         for sc in &r.scores {
-            s += &format!(" {:.2} | {:.4} |", sc.psnr_db, sc.ssim);
+            let flip = sc.flip.map_or("-".into(), |f| format!("{f:.4}"));
+            s += &format!(" {:.2} | {:.4} | {flip} |", sc.psnr_db, sc.ssim);
         }
         s += &format!(
             " {:.1} | {} ({}) | {:.0} |\n",

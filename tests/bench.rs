@@ -165,6 +165,12 @@ fn eval_with_oidn_rows_plots_and_json() {
     assert!((p(tract, "psnr_db") - p(ort, "psnr_db")).abs() < 0.01);
     assert!(p(tract, "ssim") > p(noisy, "ssim"));
     assert!(p(tract, "r") > p(noisy, "r") && p(tract, "r") <= 1.0);
+    // ꟻLIP (lower is better) in every row, OIDN's from flip-evaluator
+    for r in [noisy, tract, ort, oidn_fast] {
+        assert!((0.0..1.0).contains(&p(r, "flip")), "{r}");
+    }
+    assert!(p(tract, "flip") < p(noisy, "flip"), "{tract}");
+    assert!(p(oidn_fast, "flip") < p(noisy, "flip"), "{oidn_fast}");
     // the blur baseline: better than the noise it smooths, worse than the model on its scene
     let blur = by("Gaussian blur σ=3 px");
     assert_eq!(blur["frames"], 10);
@@ -179,7 +185,12 @@ fn eval_with_oidn_rows_plots_and_json() {
     }
 }
 
-/// PSNR and SSIM of src/metrics.rs against python_check/metrics.py on the same images.
+/// nv-flip 0.1.2 (NVIDIA's C++ FLIP, as the crate bundles it) against flip-evaluator 1.7 (the
+/// Python package of FLIP's current release): 0.284781 vs 0.284739 on the pair below, 4.2e-5
+/// apart (the two releases' float paths differ slightly).
+const FLIP_TOL: f64 = 2e-4;
+
+/// PSNR, SSIM and ꟻLIP of src/metrics.rs against python_check/metrics.py on the same images.
 #[test]
 fn rust_and_python_metrics_agree() {
     let d = tempfile::tempdir().unwrap();
@@ -222,4 +233,12 @@ fn rust_and_python_metrics_agree() {
     let ssim = lightspeed::metrics::ssim_srgb(&a, &b, c, h, w);
     assert!((psnr - v[0]).abs() < 1e-4, "{psnr} vs {}", v[0]);
     assert!((ssim - v[1]).abs() < 1e-6, "{ssim} vs {}", v[1]);
+    let flip = lightspeed::metrics::flip_srgb(&a, &b, h, w);
+    assert!(flip > 0.05, "degenerate FLIP {flip}");
+    assert!(
+        (flip - v[2]).abs() < FLIP_TOL,
+        "FLIP {flip} vs flip-evaluator {}",
+        v[2]
+    );
+    assert_eq!(lightspeed::metrics::flip_srgb(&b, &b, h, w), 0.0);
 }

@@ -1,5 +1,5 @@
-//! `lightspeed eval`: quality of each runtime × precision on a dataset split — PSNR and SSIM
-//! (clamped sRGB, peak 1), R of denoised against reference pixel values — with the noisy input
+//! `lightspeed eval`: quality of each runtime × precision on a dataset split — PSNR, SSIM and
+//! ꟻLIP (clamped sRGB, peak 1), R of denoised against reference pixel values — with the noisy input
 //! and, from python_check/oidn_baseline.py, OIDN as baseline rows.
 
 use std::time::{Duration, Instant};
@@ -7,7 +7,7 @@ use std::time::{Duration, Instant};
 use anyhow::Result;
 
 use super::Frames;
-use crate::metrics::{linear_to_srgb, pearson_r, psnr_srgb, ssim_srgb};
+use crate::metrics::{flip_srgb, linear_to_srgb, pearson_r, psnr_srgb, ssim_srgb};
 use crate::onnx::Precision;
 use crate::runtime::{self, RuntimeKind};
 
@@ -22,6 +22,9 @@ pub struct EvalRow {
     pub psnr_db: f64,
     pub ssim: f64,
     pub r: f64,
+    /// Mean LDR ꟻLIP (lower is better; absent in JSON written before it was measured).
+    #[serde(default)]
+    pub flip: Option<f64>,
     pub ms_per_frame: f64,
     pub frames_per_s: f64,
     #[serde(default)]
@@ -74,6 +77,10 @@ pub fn score(
         .map(|i| ssim_srgb(&y[i], &frames.refs[i], 3, h, w))
         .sum::<f64>()
         / n as f64;
+    let flip = (0..n)
+        .map(|i| flip_srgb(&y[i], &frames.refs[i], h, w))
+        .sum::<f64>()
+        / n as f64;
     let (xs, ys): (Vec<f64>, Vec<f64>) = (0..n)
         .flat_map(|i| {
             y[i].iter()
@@ -90,6 +97,7 @@ pub fn score(
         psnr_db: per_frame_psnr.iter().sum::<f64>() / n as f64,
         ssim,
         r: pearson_r(&xs, &ys),
+        flip: Some(flip),
         ms_per_frame: ms,
         frames_per_s: if ms > 0.0 { 1000.0 / ms } else { 0.0 },
         per_frame_psnr,
@@ -232,7 +240,7 @@ pub fn eval(
 /// The markdown table of quality rows.
 pub fn eval_table(rows: &[EvalRow]) -> String {
     let mut s = String::from(
-        "| method | frames | PSNR dB | SSIM | R | ms/frame | frames/s |\n|---|---:|---:|---:|---:|---:|---:|\n",
+        "| method | frames | PSNR dB | SSIM | ꟻLIP | R | ms/frame | frames/s |\n|---|---:|---:|---:|---:|---:|---:|---:|\n",
     );
     for r in rows {
         let speed = if r.ms_per_frame > 0.0 {
@@ -240,9 +248,10 @@ pub fn eval_table(rows: &[EvalRow]) -> String {
         } else {
             "- | -".into()
         };
+        let flip = r.flip.map_or("-".into(), |f| format!("{f:.4}"));
         s += &format!(
-            "| {} | {} | {:.3} | {:.4} | {:.4} | {} |\n",
-            r.method, r.frames, r.psnr_db, r.ssim, r.r, speed
+            "| {} | {} | {:.3} | {:.4} | {} | {:.4} | {} |\n",
+            r.method, r.frames, r.psnr_db, r.ssim, flip, r.r, speed
         );
     }
     s
