@@ -66,17 +66,20 @@ pub struct StudyArgs {
     pub out: PathBuf,
 }
 
-/// The default model: the shipped ONNX export of models/plaza-w16.
-pub const DEFAULT_MODEL: &str = "models/plaza-w16.onnx";
+/// The default model: the shipped ONNX export of models/random-k9-w32 (trained on 21 scenes of
+/// the random family, kernel head; models/README.md). models/plaza-w16.onnx, trained on the
+/// plaza alone, stays for that scene, where it is still the better model.
+pub const DEFAULT_MODEL: &str = "models/random-k9-w32.onnx";
 /// The same model exported in fp16.
-pub const DEFAULT_MODEL_FP16: &str = "models/plaza-w16.fp16.onnx";
+pub const DEFAULT_MODEL_FP16: &str = "models/random-k9-w32.fp16.onnx";
 
 /// Which model to run, and how: shared by every command that runs a model.
 #[derive(Args, Debug, Clone)]
 pub struct ModelArgs {
     /// Model: an ONNX file from `export-onnx`, or a training folder (config.json +
-    /// model.safetensors). Default: models/plaza-w16.onnx (models/plaza-w16.fp16.onnx with
-    /// --precision fp16).
+    /// model.safetensors). Default: models/random-k9-w32.onnx (models/random-k9-w32.fp16.onnx
+    /// with --precision fp16), trained on many scenes; models/plaza-w16.onnx is better on the
+    /// plaza scene it was trained on.
     #[arg(long)]
     pub model: Option<PathBuf>,
     /// Inference runtime: tract (pure Rust), ort (ONNX Runtime, loaded from the PyPI
@@ -160,7 +163,7 @@ pub struct DenoiseArgs {
 /// The model and the runtimes × precisions to compare (`bench`, `eval`).
 #[derive(Args, Debug)]
 pub struct CompareArgs {
-    /// Model (ONNX file or training folder); default models/plaza-w16.onnx. Each precision
+    /// Model (ONNX file or training folder); default models/random-k9-w32.onnx. Each precision
     /// is exported from it in memory.
     #[arg(long)]
     pub model: Option<PathBuf>,

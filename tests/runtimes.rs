@@ -200,12 +200,17 @@ fn exported_files_pass_the_onnx_checker() {
         files.push(f);
     }
     // the CLI export of the shipped model, and the committed files
-    for (p, name) in [("fp32", "plaza-w16.onnx"), ("fp16", "plaza-w16.fp16.onnx")] {
+    for (p, dir, name) in [
+        ("fp32", "plaza-w16", "plaza-w16.onnx"),
+        ("fp16", "plaza-w16", "plaza-w16.fp16.onnx"),
+        ("fp32", "random-k9-w32", "random-k9-w32.onnx"),
+        ("fp16", "random-k9-w32", "random-k9-w32.fp16.onnx"),
+    ] {
         let f = d.path().join(name);
         let (rc, out, err) = run_cli(&[
             "export-onnx",
             "--checkpoint",
-            repo().join("models/plaza-w16").to_str().unwrap(),
+            repo().join("models").join(dir).to_str().unwrap(),
             "--out",
             f.to_str().unwrap(),
             "--precision",
@@ -217,7 +222,7 @@ fn exported_files_pass_the_onnx_checker() {
         assert_eq!(
             std::fs::read(&f).unwrap(),
             std::fs::read(repo().join("models").join(name)).unwrap(),
-            "models/{name} is stale: re-export it from models/plaza-w16"
+            "models/{name} is stale: re-export it from models/{dir}"
         );
         files.push(f);
     }
@@ -257,6 +262,9 @@ fn every_runtime_matches_python_onnxruntime() {
     for p in [Precision::Fp32, Precision::Fp16] {
         let shipped = runtime::load_model(&repo().join("models/plaza-w16.onnx"), Some(p)).unwrap();
         cases.push((format!("shipped {}", p.name()), shipped, 2, 64, 64));
+        let default =
+            runtime::load_model(&repo().join("models/random-k9-w32.onnx"), Some(p)).unwrap();
+        cases.push((format!("default {}", p.name()), default, 2, 64, 64));
         let m = onnx::export(&random, &meta(&random.config, p)).unwrap();
         cases.push((format!("random depth 2 {}", p.name()), m, 3, 32, 40));
         // albedo demodulation: the runtimes divide rgb by albedo going in, multiply coming out
@@ -424,4 +432,68 @@ fn sample_psnr_agrees_across_runtimes() {
         (t16 - o16).abs() < 0.1,
         "tract fp16 {t16} vs ort fp16 {o16}"
     );
+}
+
+/// A kernel head config in an ONNX file's metadata that is out of range (an even or oversized
+/// kernel, an unknown head): one error line naming the file, exit 2, from every command that
+/// reads models.
+#[test]
+fn onnx_metadata_with_a_bad_head_is_refused() {
+    use prost::Message;
+    let d = tempfile::tempdir().unwrap();
+    let km = random_bn_model_of(&kernel_cfg(Transform::Log1p, 3, 1), 4)
+        .fold()
+        .unwrap();
+    let good = onnx::export(&km, &meta(&km.config, Precision::Fp32)).unwrap();
+    let frame = repo().join("samples/plaza48/view_00263.noisy.exr");
+    for (from, to, want) in [
+        (
+            "\"head\":\"kernel\"",
+            "\"head\":\"kernels\"",
+            "unknown variant `kernels`",
+        ),
+        (
+            "\"kernel_size\":3",
+            "\"kernel_size\":4",
+            "kernel size must be odd and 3..=15, got 4",
+        ),
+        (
+            "\"kernel_size\":3",
+            "\"kernel_size\":17",
+            "kernel size must be odd and 3..=15, got 17",
+        ),
+        (
+            "\"kernel_size\":3",
+            "\"kernel_size\":3,\"kernel_dilation\":0",
+            "kernel dilation",
+        ),
+    ] {
+        let mut proto = tract_onnx::pb::ModelProto::decode(good.bytes.as_slice()).unwrap();
+        let prop = proto
+            .metadata_props
+            .iter_mut()
+            .find(|p| p.key == "lightspeed.config")
+            .unwrap();
+        assert!(prop.value.contains(from), "{}", prop.value);
+        prop.value = prop.value.replace(from, to);
+        let f = d.path().join("bad.onnx");
+        std::fs::write(&f, proto.encode_to_vec()).unwrap();
+        let err = onnx::load(&f).err().expect("refused").to_string();
+        assert!(
+            err.contains(want) && err.contains("bad.onnx"),
+            "{to}: {err}"
+        );
+        let out = d.path().join("out");
+        let (rc, _, err) = run_cli(&[
+            "denoise",
+            frame.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--model",
+            f.to_str().unwrap(),
+        ]);
+        assert_eq!(rc, 2, "{to}: {err}");
+        assert_eq!(err.trim().lines().count(), 1, "{to}: {err}");
+        assert!(!out.exists(), "{to}: wrote output");
+    }
 }
