@@ -412,43 +412,54 @@ fn fast_conv3x3_of_a_concatenation() {
     }
 }
 
+/// One tape forward/backward of `cfg` (seeds `net_seed` for the weights, 46/47 for the batch)
+/// against candle's autograd of `forward_t(x, true)`: output within `tol_y`, the same loss,
+/// and every trainable parameter's gradient within `tol_g` (relative to its largest value).
+fn check_tape_against_autograd(
+    cfg: &ModelConfig,
+    net_seed: u64,
+    objective: lightspeed::train::loss::Objective,
+    (tol_y, tol_g): (f64, f64),
+) {
+    use lightspeed::train::adam::trainable_vars;
+    let x = rand_f32(&[3, 12, 16, 16], 46);
+    let t = rand_f32(&[3, 3, 16, 16], 47);
+    let (net, vm) = model::build(cfg, net_seed, DType::F32, &Device::Cpu).unwrap();
+    assert!(net.tape_supported(&x));
+    let y1 = net.forward_t(&x, true).unwrap();
+    let l1 = objective.loss(&y1, &t).unwrap();
+    let g1 = l1.backward().unwrap();
+    let (y2, tape) = net.forward_tape(&x).unwrap();
+    let (l2, dy) = objective.value_and_grad(&y2, &t).unwrap();
+    let g2 = net.backward_tape(tape, &dy).unwrap();
+    assert!(max_rel(&y1, &y2) < tol_y, "{}", max_rel(&y1, &y2));
+    let l1 = loss::scalar(&l1).unwrap();
+    assert!((l1 - l2).abs() <= 1e-5 * l1.abs(), "loss {l1} vs {l2}");
+    let vars = trainable_vars(&vm);
+    assert_eq!(g2.len(), vars.len(), "one gradient per trainable parameter");
+    for (name, var) in &vars {
+        let want = g1.get(var).expect("autograd gradient");
+        let (_, got) = g2
+            .iter()
+            .find(|(p, _)| p.id() == var.as_tensor().id())
+            .unwrap_or_else(|| panic!("no tape gradient for {name}"));
+        let err = max_rel(want, got);
+        assert!(err < tol_g, "{cfg:?} {objective:?} {name}: {err}");
+    }
+}
+
 /// The hand-written backward of `model::tape` against candle's autograd over the same fast
 /// kernels: the same output, loss and gradient for every trainable parameter, at depths 1 and
 /// 2, for each training objective (HFEN's part runs through candle's autograd in both).
 #[test]
 fn tape_backward_matches_autograd() {
-    use lightspeed::train::adam::trainable_vars;
     use lightspeed::train::loss::Objective;
     for (depth, objective) in [
         (1, Objective::Phase1 { alpha: 1.0 }),
         (2, Objective::L2),
         (2, Objective::Phase1 { alpha: 0.4 }),
     ] {
-        let cfg = unet_config(depth);
-        let x = rand_f32(&[3, 12, 16, 16], 46);
-        let t = rand_f32(&[3, 3, 16, 16], 47);
-        let (net, vm) = model::build(&cfg, 6, DType::F32, &Device::Cpu).unwrap();
-        assert!(net.tape_supported(&x));
-        let y1 = net.forward_t(&x, true).unwrap();
-        let l1 = objective.loss(&y1, &t).unwrap();
-        let g1 = l1.backward().unwrap();
-        let (y2, tape) = net.forward_tape(&x).unwrap();
-        let (l2, dy) = objective.value_and_grad(&y2, &t).unwrap();
-        let g2 = net.backward_tape(tape, &dy).unwrap();
-        assert!(max_rel(&y1, &y2) < 1e-6, "{}", max_rel(&y1, &y2));
-        let l1 = loss::scalar(&l1).unwrap();
-        assert!((l1 - l2).abs() <= 1e-5 * l1.abs(), "loss {l1} vs {l2}");
-        let vars = trainable_vars(&vm);
-        assert_eq!(g2.len(), vars.len(), "one gradient per trainable parameter");
-        for (name, var) in &vars {
-            let want = g1.get(var).expect("autograd gradient");
-            let (_, got) = g2
-                .iter()
-                .find(|(p, _)| p.id() == var.as_tensor().id())
-                .unwrap_or_else(|| panic!("no tape gradient for {name}"));
-            let err = max_rel(want, got);
-            assert!(err < 1e-5, "depth {depth} {objective:?} {name}: {err}");
-        }
+        check_tape_against_autograd(&unet_config(depth), 6, objective, (1e-6, 1e-5));
     }
 }
 
@@ -616,31 +627,7 @@ fn kernel_head_averages_the_frame() {
 /// the autograd gradients of the reference head, for demodulation.
 #[test]
 fn tape_backward_matches_autograd_with_a_kernel_head() {
-    use lightspeed::train::adam::trainable_vars;
-    use lightspeed::train::loss::Objective;
+    let objective = lightspeed::train::loss::Objective::Phase1 { alpha: 0.7 };
     let cfg = kernel_cfg(Transform::Demod, 5, 1);
-    let objective = Objective::Phase1 { alpha: 0.7 };
-    let x = rand_f32(&[3, 12, 16, 16], 79);
-    let t = rand_f32(&[3, 3, 16, 16], 80);
-    let (net, vm) = model::build(&cfg, 8, DType::F32, &Device::Cpu).unwrap();
-    let y1 = net.forward_t(&x, true).unwrap();
-    let l1 = objective.loss(&y1, &t).unwrap();
-    let g1 = l1.backward().unwrap();
-    let (y2, tape) = net.forward_tape(&x).unwrap();
-    let (l2, dy) = objective.value_and_grad(&y2, &t).unwrap();
-    let g2 = net.backward_tape(tape, &dy).unwrap();
-    assert!(max_rel(&y1, &y2) < 1e-5, "{}", max_rel(&y1, &y2));
-    let l1 = loss::scalar(&l1).unwrap();
-    assert!((l1 - l2).abs() <= 1e-5 * l1.abs(), "loss {l1} vs {l2}");
-    let vars = trainable_vars(&vm);
-    assert_eq!(g2.len(), vars.len());
-    for (name, var) in &vars {
-        let want = g1.get(var).expect("autograd gradient");
-        let (_, got) = g2
-            .iter()
-            .find(|(p, _)| p.id() == var.as_tensor().id())
-            .unwrap_or_else(|| panic!("no tape gradient for {name}"));
-        let err = max_rel(want, got);
-        assert!(err < 1e-4, "{name}: {err}");
-    }
+    check_tape_against_autograd(&cfg, 8, objective, (1e-5, 1e-4));
 }

@@ -369,10 +369,41 @@ fn augmented_batches_are_seeded_and_off_means_unchanged() {
     assert!(xa[0] > 0.0 && (xa[..3 * hw].iter().all(|&y| (y - v).abs() < 0.05)));
 }
 
+/// Train with `flags` for 1 + 1 epochs into `DIR/straight`, and again in two parts (phase 1,
+/// then resumed with the full schedule) into `DIR/split`; the two must end with the same
+/// weights. Returns (straight, split, stdout of the straight run).
+fn train_and_resume(
+    d: &std::path::Path,
+    flags: &[&str],
+) -> (std::path::PathBuf, std::path::PathBuf, String) {
+    let (straight, split) = (d.join("straight"), d.join("split"));
+    let (rc, out, err) = train_cli(
+        &straight,
+        &[flags, &["--epochs1", "1", "--epochs2", "1"]].concat(),
+    );
+    assert_eq!(rc, 0, "{err}");
+    let (rc, _, err) = train_cli(
+        &split,
+        &[flags, &["--epochs1", "1", "--epochs2", "0"]].concat(),
+    );
+    assert_eq!(rc, 0, "{err}");
+    let (rc, _, err) = train_cli(
+        &split,
+        &[flags, &["--epochs1", "1", "--epochs2", "1", "--resume"]].concat(),
+    );
+    assert_eq!(rc, 0, "{err}");
+    let a = std::fs::read(straight.join("model.safetensors")).unwrap();
+    let b = std::fs::read(split.join("model.safetensors")).unwrap();
+    assert!(
+        a == b,
+        "{flags:?}: the resumed run differs from the uninterrupted one"
+    );
+    (straight, split, out)
+}
+
 #[test]
 fn cli_train_with_demodulation_and_augmentation_resumes_exactly() {
     let d = tempfile::tempdir().unwrap();
-    let (straight, split) = (d.path().join("straight"), d.path().join("split"));
     let flags = [
         "--transform",
         "demod",
@@ -381,34 +412,10 @@ fn cli_train_with_demodulation_and_augmentation_resumes_exactly() {
         "--aug-exposure",
         "1",
     ];
-    let (rc, out, err) = train_cli(
-        &straight,
-        &[&flags[..], &["--epochs1", "1", "--epochs2", "1"]].concat(),
-    );
-    assert_eq!(rc, 0, "{err}");
+    let (straight, split, out) = train_and_resume(d.path(), &flags);
     assert!(out.contains("test PSNR noisy"), "{out}");
     let cfg = std::fs::read_to_string(straight.join("config.json")).unwrap();
     assert!(cfg.contains("\"demod\""), "{cfg}");
-    let (rc, _, err) = train_cli(
-        &split,
-        &[&flags[..], &["--epochs1", "1", "--epochs2", "0"]].concat(),
-    );
-    assert_eq!(rc, 0, "{err}");
-    let (rc, _, err) = train_cli(
-        &split,
-        &[
-            &flags[..],
-            &["--epochs1", "1", "--epochs2", "1", "--resume"],
-        ]
-        .concat(),
-    );
-    assert_eq!(rc, 0, "{err}");
-    let a = std::fs::read(straight.join("model.safetensors")).unwrap();
-    let b = std::fs::read(split.join("model.safetensors")).unwrap();
-    assert!(
-        a == b,
-        "resumed augmented run differs from the uninterrupted one"
-    );
     // resuming with other augmentation flags is refused
     let (rc, _, err) = train_cli(&split, &["--transform", "demod", "--resume"]);
     assert_eq!(rc, 2, "{err}");
@@ -709,7 +716,6 @@ fn study_tables_two_runs_and_resumes() {
 #[test]
 fn cli_train_kernel_head_end_to_end() {
     let d = tempfile::tempdir().unwrap();
-    let (straight, split) = (d.path().join("straight"), d.path().join("split"));
     let flags = [
         "--transform",
         "demod",
@@ -720,34 +726,10 @@ fn cli_train_kernel_head_end_to_end() {
         "--kernel-dilation",
         "2",
     ];
-    let (rc, out, err) = train_cli(
-        &straight,
-        &[&flags[..], &["--epochs1", "1", "--epochs2", "1"]].concat(),
-    );
-    assert_eq!(rc, 0, "{err}");
+    let (straight, split, out) = train_and_resume(d.path(), &flags);
     assert!(out.contains("test PSNR noisy"), "{out}");
     let cfg = std::fs::read_to_string(straight.join("config.json")).unwrap();
     assert!(cfg.contains("\"head\": \"kernel\""), "{cfg}");
-    let (rc, _, err) = train_cli(
-        &split,
-        &[&flags[..], &["--epochs1", "1", "--epochs2", "0"]].concat(),
-    );
-    assert_eq!(rc, 0, "{err}");
-    let (rc, _, err) = train_cli(
-        &split,
-        &[
-            &flags[..],
-            &["--epochs1", "1", "--epochs2", "1", "--resume"],
-        ]
-        .concat(),
-    );
-    assert_eq!(rc, 0, "{err}");
-    let a = std::fs::read(straight.join("model.safetensors")).unwrap();
-    let b = std::fs::read(split.join("model.safetensors")).unwrap();
-    assert!(
-        a == b,
-        "resumed kernel-head run differs from the uninterrupted one"
-    );
     // a checkpoint trained with another head is not resumed with these flags
     let (rc, _, err) = train_cli(&split, &["--transform", "demod", "--resume"]);
     assert_eq!(rc, 2, "{err}");
