@@ -369,6 +369,29 @@ fn augmented_batches_are_seeded_and_off_means_unchanged() {
     assert!(xa[0] > 0.0 && (xa[..3 * hw].iter().all(|&y| (y - v).abs() < 0.05)));
 }
 
+/// `denoise` the plaza sample's view 263 with `model` on `rt` into `out` (PNG only); its
+/// 8-bit sRGB pixels.
+fn denoise_sample_png(model: &std::path::Path, rt: &str, out: &std::path::Path) -> Vec<u8> {
+    let frame = sample_dir().join("view_00263.noisy.exr");
+    let (rc, _, err) = run_cli(&[
+        "denoise",
+        frame.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--model",
+        model.to_str().unwrap(),
+        "--runtime",
+        rt,
+        "--format",
+        "png",
+    ]);
+    assert_eq!(rc, 0, "{} on {rt}: {err}", model.display());
+    image::open(out.join("view_00263.noisy.png"))
+        .unwrap()
+        .to_rgb8()
+        .into_raw()
+}
+
 /// Train with `flags` for 1 + 1 epochs into `DIR/straight`, and again in two parts (phase 1,
 /// then resumed with the full schedule) into `DIR/split`; the two must end with the same
 /// weights. Returns (straight, split, stdout of the straight run).
@@ -441,27 +464,13 @@ fn cli_train_with_demodulation_and_augmentation_resumes_exactly() {
         onnx.to_str().unwrap(),
     ]);
     assert_eq!(rc, 0, "{err}");
-    let frame = sample_dir().join("view_00263.noisy.exr");
     let mut outs = vec![];
     for (model, rt) in [(&onnx, "tract"), (&straight, "candle")] {
-        let o = d.path().join(format!("den-{rt}"));
-        let (rc, _, err) = run_cli(&[
-            "denoise",
-            frame.to_str().unwrap(),
-            "--out",
-            o.to_str().unwrap(),
-            "--model",
-            model.to_str().unwrap(),
-            "--runtime",
+        outs.push(denoise_sample_png(
+            model,
             rt,
-            "--format",
-            "png",
-        ]);
-        assert_eq!(rc, 0, "{rt}: {err}");
-        let img = image::open(o.join("view_00263.noisy.png"))
-            .unwrap()
-            .to_rgb8();
-        outs.push(img.into_raw());
+            &d.path().join(format!("den-{rt}")),
+        ));
     }
     let (a, b) = (&outs[0], &outs[1]);
     assert_eq!(a.len(), 64 * 64 * 3);
@@ -734,7 +743,6 @@ fn cli_train_kernel_head_end_to_end() {
     let (rc, _, err) = train_cli(&split, &["--transform", "demod", "--resume"]);
     assert_eq!(rc, 2, "{err}");
     assert!(err.contains("do not match"), "{err}");
-    let frame = sample_dir().join("view_00263.noisy.exr");
     let mut outs = vec![];
     for p in ["fp32", "fp16"] {
         let onnx = d.path().join(format!("k-{p}.onnx"));
@@ -754,23 +762,7 @@ fn cli_train_kernel_head_end_to_end() {
         }
         for (model, rt) in runs {
             let o = d.path().join(format!("den-{p}-{rt}"));
-            let (rc, _, err) = run_cli(&[
-                "denoise",
-                frame.to_str().unwrap(),
-                "--out",
-                o.to_str().unwrap(),
-                "--model",
-                model.to_str().unwrap(),
-                "--runtime",
-                rt,
-                "--format",
-                "png",
-            ]);
-            assert_eq!(rc, 0, "{p} {rt}: {err}");
-            let img = image::open(o.join("view_00263.noisy.png"))
-                .unwrap()
-                .to_rgb8();
-            outs.push((format!("{p} {rt}"), img.into_raw()));
+            outs.push((format!("{p} {rt}"), denoise_sample_png(model, rt, &o)));
         }
     }
     let (_, a) = &outs[0];
