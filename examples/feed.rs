@@ -1,13 +1,17 @@
-//! How each runtime should be fed: ms per 64×64 frame of the shipped model (fp32) for
-//! chunk sizes (frames per call into the engine), at batch 256 of the committed sample:
-//! `cargo run --release --example feed [THREADS]`. The chunk defaults in src/runtime/ come
-//! from this measurement (README "Runtimes").
+//! How each runtime should be fed: ms per 64×64 frame of a model (fp32; default the plaza
+//! model) for chunk sizes (frames per call into the engine), at batch 256 of the committed
+//! sample: `cargo run --release --example feed [THREADS] [MODEL] [openvino]`. With `openvino`
+//! last, only OpenVINO is measured (fp32 and bf16 compute). The chunk defaults in
+//! src/runtime/ come from this measurement (README "Runtimes").
 
 use std::path::Path;
 use std::time::Instant;
 
 use lightspeed::runtime::Denoiser;
-use lightspeed::runtime::{self, candle::CandleDenoiser, ort::OrtDenoiser, tract::TractDenoiser};
+use lightspeed::runtime::{
+    self, candle::CandleDenoiser, openvino::OpenvinoDenoiser, ort::OrtDenoiser,
+    tract::TractDenoiser, ComputePrecision,
+};
 
 fn main() -> anyhow::Result<()> {
     let threads: usize = std::env::args()
@@ -16,7 +20,11 @@ fn main() -> anyhow::Result<()> {
         .unwrap_or(0);
     let threads = runtime::thread_count(threads);
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-    let model = runtime::load_model(&root.join("models/plaza-w16.onnx"), None)?;
+    let model_path = std::env::args()
+        .nth(2)
+        .map_or(root.join("models/plaza-w16.onnx"), Into::into);
+    let only_openvino = std::env::args().nth(3).as_deref() == Some("openvino");
+    let model = runtime::load_model(&model_path, None)?;
     let f =
         lightspeed::bench::load_frames(&root.join("samples/plaza48"), None, &model.meta.config, 0)?;
     let per = model.meta.config.in_channels() * f.w * f.h;
@@ -38,7 +46,24 @@ fn main() -> anyhow::Result<()> {
         }
         Ok(best)
     };
-    println!("threads {threads}; ms per frame (best of 3) at batch {n}");
+    println!(
+        "{}: threads {threads}; ms per frame (best of 3) at batch {n}",
+        model_path.display()
+    );
+    if only_openvino {
+        for chunk in [1usize, 2, 4, 8, 16, 32, 64, 256] {
+            let mut o = OpenvinoDenoiser::new(&model, threads, ComputePrecision::Fp32)?;
+            o.chunk = chunk;
+            let mut b = OpenvinoDenoiser::new(&model, threads, ComputePrecision::Bf16)?;
+            b.chunk = chunk;
+            println!(
+                "chunk {chunk:>3}: openvino fp32 {:.3}  openvino bf16 {:.3}",
+                time(&o)?,
+                time(&b)?
+            );
+        }
+        return Ok(());
+    }
     for chunk in [1usize, 2, 4, 8, 16, 32, 64, 256] {
         let mut t = TractDenoiser::new(&model, threads)?;
         t.chunk = chunk;

@@ -83,13 +83,15 @@ pub struct ModelArgs {
     #[arg(long)]
     pub model: Option<PathBuf>,
     /// Inference runtime: tract (pure Rust), ort (ONNX Runtime, loaded from the PyPI
-    /// onnxruntime wheel or ORT_DYLIB_PATH) or candle (lightspeed's kernels).
+    /// onnxruntime wheel or ORT_DYLIB_PATH), candle (lightspeed's kernels) or openvino
+    /// (Intel's, loaded from the PyPI openvino wheel or LIGHTSPEED_OPENVINO_LIB).
     #[arg(long, value_enum, default_value_t = crate::runtime::RuntimeKind::Tract)]
     pub runtime: crate::runtime::RuntimeKind,
-    /// Precision to run in: fp32 or fp16. Default: the model file's own. A model of the other
-    /// precision is converted in memory.
+    /// Precision to run in: fp32, fp16, or bf16 (fp32 weights, bfloat16 compute; openvino
+    /// only, on CPUs with AMX or AVX512-BF16). Default: the model file's own. A model of the
+    /// other precision is converted in memory.
     #[arg(long, value_enum)]
-    pub precision: Option<crate::onnx::Precision>,
+    pub precision: Option<crate::runtime::ComputePrecision>,
     /// Threads for the runtime (0 = all cores; at most 8 × the cores).
     #[arg(long, default_value_t = 0, value_parser = parse_threads)]
     pub threads: usize,
@@ -108,7 +110,7 @@ impl ModelArgs {
             return Ok(m.clone());
         }
         let name = match self.precision {
-            Some(crate::onnx::Precision::Fp16) => DEFAULT_MODEL_FP16,
+            Some(crate::runtime::ComputePrecision::Fp16) => DEFAULT_MODEL_FP16,
             _ => DEFAULT_MODEL,
         };
         for base in [Path::new("."), Path::new(env!("CARGO_MANIFEST_DIR"))] {
@@ -167,11 +169,12 @@ pub struct CompareArgs {
     /// is exported from it in memory.
     #[arg(long)]
     pub model: Option<PathBuf>,
-    /// Runtimes, comma-separated: tract, ort, candle.
-    #[arg(long, default_value = "tract,ort,candle")]
+    /// Runtimes, comma-separated: tract, ort, candle, openvino.
+    #[arg(long, default_value = "tract,ort,candle,openvino")]
     pub runtimes: String,
-    /// Precisions, comma-separated: fp32, fp16.
-    #[arg(long, default_value = "fp32,fp16")]
+    /// Precisions, comma-separated: fp32, fp16, bf16 (bf16 runs on openvino only; the other
+    /// runtimes' bf16 rows, and openvino's on a CPU without bf16, are skipped with a note).
+    #[arg(long, default_value = "fp32,fp16,bf16")]
     pub precisions: String,
     /// Threads per runtime (0 = all cores; at most 8 × the cores).
     #[arg(long, default_value_t = 0, value_parser = parse_threads)]
@@ -970,7 +973,7 @@ impl CompareArgs {
         &self,
     ) -> Result<(
         Vec<crate::runtime::RuntimeKind>,
-        Vec<crate::onnx::Precision>,
+        Vec<crate::runtime::ComputePrecision>,
     )> {
         Ok((
             crate::bench::parse_list("--runtimes", &self.runtimes, |s| s.parse())?,

@@ -208,6 +208,50 @@ fn bad_input_exits_2_and_writes_nothing() {
     assert_eq!(out_ort.status.code(), Some(2), "{err}");
     assert!(err.contains("pip install onnxruntime"), "{err}");
     assert!(!out.exists());
+    // the same for OpenVINO's library
+    let out_ov = std::process::Command::new(bin())
+        .args([
+            "denoise",
+            s,
+            "--out",
+            o,
+            "--model",
+            m,
+            "--runtime",
+            "openvino",
+        ])
+        .env("LIGHTSPEED_OPENVINO_LIB", d.path().join("missing.so"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out_ov.stderr);
+    assert_eq!(out_ov.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("pip install openvino") && err.lines().count() == 1,
+        "{err}"
+    );
+    assert!(!out.exists());
+    // bf16 compute on a runtime that has none, and an unknown precision
+    for (rt, p, want) in [
+        ("tract", "bf16", "no bf16 compute"),
+        ("ort", "bf16", "no bf16 compute"),
+        ("openvino", "int4", "invalid value 'int4'"),
+    ] {
+        let (rc, _, err) = run_cli(&[
+            "denoise",
+            s,
+            "--out",
+            o,
+            "--model",
+            m,
+            "--runtime",
+            rt,
+            "--precision",
+            p,
+        ]);
+        assert_eq!(rc, 2, "{rt} {p}: {err}");
+        assert!(err.contains(want), "{rt} {p}: {err}");
+        assert!(!out.exists());
+    }
     // an output folder that cannot be created (its parent is a file)
     let under_file = readme.join("sub");
     let (rc, _, err) = run_cli(&[

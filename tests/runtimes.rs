@@ -1,4 +1,4 @@
-//! ONNX export and the three runtimes, cross-checked against Python onnxruntime
+//! ONNX export and the four runtimes, cross-checked against Python onnxruntime
 //! (python_check/ort_reference.py) and onnx.checker (python_check/check_model.py).
 //!
 //! Needs the checks' virtual environment: `python3 -m venv python_check/.venv &&
@@ -326,7 +326,12 @@ fn every_runtime_matches_python_onnxruntime() {
             (Precision::Fp16, Transform::Demod) => 3e-2,
             (Precision::Fp16, _) => 1e-2,
         };
-        for rt in [RuntimeKind::Tract, RuntimeKind::Ort, RuntimeKind::Candle] {
+        for rt in [
+            RuntimeKind::Tract,
+            RuntimeKind::Ort,
+            RuntimeKind::Candle,
+            RuntimeKind::Openvino,
+        ] {
             let den = runtime::open(m, rt, 2).unwrap();
             let got = den.run(&x, *n, *h, *w).unwrap();
             let (dmax, range) = max_diff(&got, &want);
@@ -350,7 +355,12 @@ fn candle_from_the_checkpoint_matches_the_onnx_file() {
     let (n, h, w) = (2, 64, 64);
     let x = raw_input(native.config(), n, h, w, 11);
     let want = native.run(&x, n, h, w).unwrap();
-    for rt in [RuntimeKind::Tract, RuntimeKind::Ort, RuntimeKind::Candle] {
+    for rt in [
+        RuntimeKind::Tract,
+        RuntimeKind::Ort,
+        RuntimeKind::Candle,
+        RuntimeKind::Openvino,
+    ] {
         let got = runtime::open(&file, rt, 2)
             .unwrap()
             .run(&x, n, h, w)
@@ -387,19 +397,21 @@ fn denoise_psnr(input: &Path, runtime: &str, precision: &str) -> f64 {
 }
 
 /// The shipped model on the committed sample: PSNR of any two fp32 runtimes within 0.01 dB,
-/// fp16 within 0.1 dB. tract's fp16 path is slow on x86 (a scalar kernel), so it runs on the
-/// first 6 frames and is compared with ort fp16 on the same frames.
+/// fp16 and bf16 (OpenVINO's bfloat16 compute) within 0.1 dB of each other and of fp32. tract's
+/// fp16 path is slow on x86 (a scalar kernel), so it runs on the first 6 frames and is
+/// compared with ort fp16 on the same frames.
 #[test]
 fn sample_psnr_agrees_across_runtimes() {
     let sample = sample_dir();
-    let fp32: Vec<(&str, f64)> = ["tract", "ort", "candle"]
+    let fp32: Vec<(&str, f64)> = ["tract", "ort", "candle", "openvino"]
         .iter()
         .map(|r| (*r, denoise_psnr(&sample, r, "fp32")))
         .collect();
-    let fp16: Vec<(&str, f64)> = ["ort", "candle"]
+    let mut fp16: Vec<(&str, f64)> = ["ort", "candle", "openvino"]
         .iter()
         .map(|r| (*r, denoise_psnr(&sample, r, "fp16")))
         .collect();
+    fp16.push(("openvino bf16", denoise_psnr(&sample, "openvino", "bf16")));
     for (set, tol) in [(&fp32, 0.01), (&fp16, 0.1)] {
         for a in set.iter() {
             for b in set.iter() {

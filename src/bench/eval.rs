@@ -8,7 +8,7 @@ use anyhow::Result;
 
 use super::Frames;
 use crate::metrics::{flip_srgb, linear_to_srgb, pearson_r, psnr_srgb, ssim_srgb};
-use crate::onnx::Precision;
+use crate::runtime::ComputePrecision;
 use crate::runtime::{self, RuntimeKind};
 
 /// One quality row (the schema python_check/oidn_baseline.py writes too).
@@ -110,13 +110,14 @@ pub fn denoise_frames(
     model: &crate::onnx::OnnxModel,
     rt: RuntimeKind,
     threads: usize,
+    compute: Option<ComputePrecision>,
     frames: &Frames,
     budget: Duration,
 ) -> Result<(Vec<Vec<f32>>, f64)> {
     let (w, h) = (frames.w, frames.h);
     let c = model.meta.config.in_channels();
     let per = c * w * h;
-    let den = runtime::open(model, rt, threads)?;
+    let den = runtime::open_as(model, rt, threads, compute)?;
     let t0 = Instant::now();
     den.run(&frames.inputs[..per], 1, h, w)?; // warm-up
     let probe = t0.elapsed().as_secs_f64();
@@ -196,7 +197,7 @@ pub fn gaussian_blur(frame: &[f32], h: usize, w: usize, sigma: f32) -> Vec<f32> 
 pub fn eval(
     model_path: &std::path::Path,
     runtimes: &[RuntimeKind],
-    precisions: &[Precision],
+    precisions: &[ComputePrecision],
     threads: usize,
     frames: &Frames,
     budget: Duration,
@@ -219,10 +220,14 @@ pub fn eval(
     outputs.push(blurred);
     let threads = runtime::thread_count(threads);
     for &p in precisions {
-        let model = runtime::load_model(model_path, Some(p))?;
+        let model = runtime::load_model(model_path, Some(p.file_precision()))?;
         for &rt in runtimes {
+            if let Some(why) = runtime::unsupported(rt, p)? {
+                eprintln!("eval: {} {}: skipped ({why})", rt.name(), p.name());
+                continue;
+            }
             eprintln!("eval: {} {} ...", rt.name(), p.name());
-            let (y, secs) = denoise_frames(&model, rt, threads, frames, budget)?;
+            let (y, secs) = denoise_frames(&model, rt, threads, Some(p), frames, budget)?;
             rows.push(score(
                 &format!("lightspeed {} {}", rt.name(), p.name()),
                 rt.name(),

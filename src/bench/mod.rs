@@ -14,7 +14,7 @@ use crate::cli::UsageError;
 use crate::data::dataset::load_view;
 use crate::data::{Dataset, Split};
 use crate::model::ModelConfig;
-use crate::onnx::Precision;
+use crate::runtime::ComputePrecision;
 use crate::runtime::{self, RuntimeKind};
 
 /// This CPU's fp32 peak: `cores × GHz × f32 lanes per vector × 2 (FMA) × FMA units`.
@@ -333,7 +333,7 @@ fn tiled(frames: &Frames, c: usize, n: usize) -> Vec<f32> {
 pub struct BenchPlan {
     pub model: PathBuf,
     pub runtimes: Vec<RuntimeKind>,
-    pub precisions: Vec<Precision>,
+    pub precisions: Vec<ComputePrecision>,
     pub batches: Vec<usize>,
     pub threads: usize,
     /// Seconds per runtime × precision × batch (warm-up included).
@@ -352,14 +352,19 @@ pub fn bench(plan: &BenchPlan, frames: &Frames) -> Result<BenchReport> {
     let threads = runtime::thread_count(plan.threads);
     let budget = plan.budget.as_secs_f64();
     for &p in &plan.precisions {
-        let model = runtime::load_model(&plan.model, Some(p))?;
+        let model = runtime::load_model(&plan.model, Some(p.file_precision()))?;
         let cfg = model.meta.config.clone();
         let c = cfg.in_channels();
         let flops_frame = crate::model::flops_per_pixel(&cfg) * (w * h) as f64;
         for &rt in &plan.runtimes {
             pb.set_message(format!("{} {}", rt.name(), p.name()));
+            if let Some(why) = runtime::unsupported(rt, p)? {
+                pb.suspend(|| eprintln!("bench: {} {}: skipped ({why})", rt.name(), p.name()));
+                pb.inc(plan.batches.len() as u64);
+                continue;
+            }
             reset_peak_rss();
-            let den = runtime::open(&model, rt, threads)?;
+            let den = runtime::open_as(&model, rt, threads, Some(p))?;
             // probe: one frame, twice (the first builds plans), for the per-frame cost
             let x1 = tiled(frames, c, 1);
             den.run(&x1, 1, h, w)?;
@@ -407,7 +412,7 @@ pub fn bench(plan: &BenchPlan, frames: &Frames) -> Result<BenchReport> {
                 if mb < batch {
                     note = format!("budget: measured at batch {mb}");
                 }
-                if rt == RuntimeKind::Tract && p == Precision::Fp16 {
+                if rt == RuntimeKind::Tract && p == ComputePrecision::Fp16 {
                     note = [note.as_str(), "tract f16 conv is a scalar kernel on x86"]
                         .iter()
                         .filter(|s| !s.is_empty())

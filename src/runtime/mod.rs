@@ -1,12 +1,14 @@
 //! Inference runtimes behind one trait: tract (pure Rust, the default), ONNX Runtime through
-//! `ort`, and candle (native, with lightspeed's kernels). All three run the same folded model,
-//! from an ONNX file written by `export-onnx` or from a training folder (exported in memory).
+//! `ort`, candle (native, with lightspeed's kernels) and OpenVINO (Intel's runtime, bf16 on
+//! AMX). All four run the same folded model, from an ONNX file written by `export-onnx` or from
+//! a training folder (exported in memory).
 
 pub mod candle;
+pub mod openvino;
 pub mod ort;
 pub mod tract;
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use anyhow::Result;
 
@@ -32,6 +34,8 @@ pub enum RuntimeKind {
     Ort,
     /// candle with lightspeed's matmul kernels (fp32) or candle's own ops (fp16).
     Candle,
+    /// OpenVINO, loaded from the PyPI openvino wheel's library; the only runtime with bf16.
+    Openvino,
 }
 
 impl RuntimeKind {
@@ -40,7 +44,13 @@ impl RuntimeKind {
             RuntimeKind::Tract => "tract",
             RuntimeKind::Ort => "ort",
             RuntimeKind::Candle => "candle",
+            RuntimeKind::Openvino => "openvino",
         }
+    }
+
+    /// Whether this runtime computes in `p` (bf16 is OpenVINO's alone).
+    pub fn supports(self, p: ComputePrecision) -> bool {
+        p != ComputePrecision::Bf16 || self == RuntimeKind::Openvino
     }
 }
 
@@ -51,8 +61,63 @@ impl std::str::FromStr for RuntimeKind {
             "tract" => Ok(RuntimeKind::Tract),
             "ort" => Ok(RuntimeKind::Ort),
             "candle" => Ok(RuntimeKind::Candle),
+            "openvino" => Ok(RuntimeKind::Openvino),
             other => Err(crate::cli::UsageError(format!(
-                "unknown runtime '{other}' (expected tract, ort or candle)"
+                "unknown runtime '{other}' (expected tract, ort, candle or openvino)"
+            ))),
+        }
+    }
+}
+
+/// The precision a runtime computes in. fp32 and fp16 are also the precisions of the ONNX
+/// file's weights; bf16 runs the fp32 file with bfloat16 compute (OpenVINO's inference
+/// precision hint, on AMX or AVX512-BF16 units).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, clap::ValueEnum, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ComputePrecision {
+    /// float32 weights and compute.
+    Fp32,
+    /// float16 weights (and float16 compute where the runtime has it).
+    Fp16,
+    /// float32 weights, bfloat16 compute (--runtime openvino only).
+    Bf16,
+}
+
+impl ComputePrecision {
+    pub fn name(self) -> &'static str {
+        match self {
+            ComputePrecision::Fp32 => "fp32",
+            ComputePrecision::Fp16 => "fp16",
+            ComputePrecision::Bf16 => "bf16",
+        }
+    }
+
+    /// The precision of the ONNX file this compute precision runs.
+    pub fn file_precision(self) -> Precision {
+        match self {
+            ComputePrecision::Fp16 => Precision::Fp16,
+            ComputePrecision::Fp32 | ComputePrecision::Bf16 => Precision::Fp32,
+        }
+    }
+
+    /// The compute precision of a file's own precision.
+    pub fn of_file(p: Precision) -> Self {
+        match p {
+            Precision::Fp32 => ComputePrecision::Fp32,
+            Precision::Fp16 => ComputePrecision::Fp16,
+        }
+    }
+}
+
+impl std::str::FromStr for ComputePrecision {
+    type Err = crate::cli::UsageError;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s.trim() {
+            "fp32" => Ok(ComputePrecision::Fp32),
+            "fp16" => Ok(ComputePrecision::Fp16),
+            "bf16" => Ok(ComputePrecision::Bf16),
+            other => Err(crate::cli::UsageError(format!(
+                "unknown precision '{other}' (expected fp32, fp16 or bf16)"
             ))),
         }
     }
@@ -63,7 +128,7 @@ impl std::str::FromStr for RuntimeKind {
 pub struct RunOptions {
     pub runtime: RuntimeKind,
     /// None: the model file's own precision (fp32 for a training folder).
-    pub precision: Option<Precision>,
+    pub precision: Option<ComputePrecision>,
     /// Threads (0 = all cores).
     pub threads: usize,
 }
@@ -108,20 +173,156 @@ pub fn load_model(path: &Path, precision: Option<Precision>) -> Result<OnnxModel
     }
 }
 
-/// Open `model` on a runtime.
+/// Open `model` on a runtime, computing in the model's own precision.
 pub fn open(model: &OnnxModel, runtime: RuntimeKind, threads: usize) -> Result<Box<dyn Denoiser>> {
+    open_as(model, runtime, threads, None)
+}
+
+/// Open `model` on a runtime computing in `compute` (None: the model's own precision). The
+/// model must already be in `compute`'s file precision ([`load_model`] with
+/// [`ComputePrecision::file_precision`]).
+pub fn open_as(
+    model: &OnnxModel,
+    runtime: RuntimeKind,
+    threads: usize,
+    compute: Option<ComputePrecision>,
+) -> Result<Box<dyn Denoiser>> {
     let threads = thread_count(threads);
+    let compute = compute.unwrap_or(ComputePrecision::of_file(model.meta.precision));
+    if !runtime.supports(compute) {
+        return Err(crate::cli::UsageError(format!(
+            "runtime {}: no {} compute (bf16 runs on --runtime openvino)",
+            runtime.name(),
+            compute.name()
+        ))
+        .into());
+    }
+    anyhow::ensure!(
+        compute.file_precision() == model.meta.precision,
+        "{} compute needs a {} model, got {}",
+        compute.name(),
+        compute.file_precision().name(),
+        model.meta.precision.name()
+    );
     Ok(match runtime {
         RuntimeKind::Tract => Box::new(tract::TractDenoiser::new(model, threads)?),
         RuntimeKind::Ort => Box::new(ort::OrtDenoiser::new(model, threads)?),
         RuntimeKind::Candle => Box::new(candle::CandleDenoiser::new(model, threads)?),
+        RuntimeKind::Openvino => {
+            Box::new(openvino::OpenvinoDenoiser::new(model, threads, compute)?)
+        }
     })
+}
+
+/// Why `runtime` cannot compute in `p` on this machine (None: it can). For `bench` and `eval`,
+/// which skip such a pair of their lists with a note instead of failing.
+pub fn unsupported(runtime: RuntimeKind, p: ComputePrecision) -> Result<Option<String>> {
+    if !runtime.supports(p) {
+        return Ok(Some(format!(
+            "{} has no {} compute",
+            runtime.name(),
+            p.name()
+        )));
+    }
+    if runtime == RuntimeKind::Openvino && !openvino::cpu_supports(p)? {
+        return Ok(Some(format!("this CPU has no {} units", p.name())));
+    }
+    Ok(None)
 }
 
 /// Load a model from `path` and open it as `opts` say.
 pub fn open_path(path: &Path, opts: &RunOptions) -> Result<Box<dyn Denoiser>> {
-    let m = load_model(path, opts.precision)?;
-    open(&m, opts.runtime, opts.threads)
+    let m = load_model(path, opts.precision.map(ComputePrecision::file_precision))?;
+    open_as(&m, opts.runtime, opts.threads, opts.precision)
+}
+
+/// Where a runtime's native library comes from: a PyPI wheel's package folder.
+pub(crate) struct WheelLibrary {
+    /// The runtime's name, for messages.
+    pub runtime: &'static str,
+    /// What the library is, for messages.
+    pub what: &'static str,
+    /// An environment variable that names the library file (checked first).
+    pub env_var: &'static str,
+    /// The Python package that ships it, and the folder inside the package.
+    pub package: &'static str,
+    pub subdir: &'static str,
+    /// The start of the library's file name (`libonnxruntime.so`).
+    pub prefix: &'static str,
+    /// The one pip command that installs it.
+    pub install_hint: &'static str,
+}
+
+/// Python interpreters asked where a package lives, in order: `LIGHTSPEED_PYTHON`, `python3`,
+/// and the checks' virtual environment (python_check/.venv) relative to here or to the repo.
+fn pythons() -> Vec<PathBuf> {
+    let mut v = vec![];
+    if let Ok(p) = std::env::var("LIGHTSPEED_PYTHON") {
+        v.push(PathBuf::from(p));
+    }
+    v.push("python3".into());
+    for root in [
+        PathBuf::from("."),
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")),
+    ] {
+        let p = root.join("python_check/.venv/bin/python");
+        if p.is_file() {
+            v.push(p);
+        }
+    }
+    v
+}
+
+/// Find a wheel's native library: the environment variable, else the newest file named
+/// `prefix*` in the package's folder, asking each of [`pythons`] where the package is.
+pub(crate) fn find_wheel_library(lib: &WheelLibrary) -> Result<PathBuf, crate::cli::UsageError> {
+    use crate::cli::UsageError;
+    if let Ok(p) = std::env::var(lib.env_var) {
+        let p = PathBuf::from(p);
+        if p.is_file() {
+            return Ok(p);
+        }
+        return Err(UsageError(format!(
+            "{}={}: no such file (install the library with `{}`)",
+            lib.env_var,
+            p.display(),
+            lib.install_hint
+        )));
+    }
+    let script = format!(
+        "import {0}, os; print(os.path.join(os.path.dirname({0}.__file__), '{1}'))",
+        lib.package, lib.subdir
+    );
+    for py in pythons() {
+        let Ok(out) = std::process::Command::new(&py)
+            .args(["-c", &script])
+            .output()
+        else {
+            continue;
+        };
+        if !out.status.success() {
+            continue;
+        }
+        let dir = PathBuf::from(String::from_utf8_lossy(&out.stdout).trim());
+        if let Ok(rd) = std::fs::read_dir(&dir) {
+            let mut libs: Vec<PathBuf> = rd
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|p| {
+                    p.file_name()
+                        .and_then(|n| n.to_str())
+                        .is_some_and(|n| n.starts_with(lib.prefix))
+                })
+                .collect();
+            libs.sort();
+            if let Some(l) = libs.pop() {
+                return Ok(l);
+            }
+        }
+    }
+    Err(UsageError(format!(
+        "runtime {}: {} not found (set {} to a {}, or install it with `{}`)",
+        lib.runtime, lib.what, lib.env_var, lib.prefix, lib.install_hint
+    )))
 }
 
 /// Apply the model's input transform to the radiance channels of an N×C×H×W batch in place

@@ -21,69 +21,17 @@ use crate::onnx::OnnxModel;
 /// The one pip command that installs the library this runtime loads.
 pub const INSTALL_HINT: &str = "python3 -m pip install onnxruntime==1.31.1";
 
-/// Python interpreters asked where onnxruntime lives, in order.
-fn pythons() -> Vec<PathBuf> {
-    let mut v = vec![];
-    if let Ok(p) = std::env::var("LIGHTSPEED_PYTHON") {
-        v.push(PathBuf::from(p));
-    }
-    v.push("python3".into());
-    // the checks' virtual environment (python_check/.venv), relative to here or to the repo
-    for root in [
-        PathBuf::from("."),
-        PathBuf::from(env!("CARGO_MANIFEST_DIR")),
-    ] {
-        let p = root.join("python_check/.venv/bin/python");
-        if p.is_file() {
-            v.push(p);
-        }
-    }
-    v
-}
-
 /// Find `libonnxruntime.so.*`: `ORT_DYLIB_PATH`, else next to Python's `onnxruntime` package.
 pub fn find_library() -> Result<PathBuf, UsageError> {
-    if let Ok(p) = std::env::var("ORT_DYLIB_PATH") {
-        let p = PathBuf::from(p);
-        if p.is_file() {
-            return Ok(p);
-        }
-        return Err(UsageError(format!(
-            "ORT_DYLIB_PATH={}: no such file (install the library with `{INSTALL_HINT}`)",
-            p.display()
-        )));
-    }
-    let script = "import onnxruntime, os; print(os.path.join(os.path.dirname(onnxruntime.__file__), 'capi'))";
-    for py in pythons() {
-        let Ok(out) = std::process::Command::new(&py)
-            .args(["-c", script])
-            .output()
-        else {
-            continue;
-        };
-        if !out.status.success() {
-            continue;
-        }
-        let dir = PathBuf::from(String::from_utf8_lossy(&out.stdout).trim());
-        if let Ok(rd) = std::fs::read_dir(&dir) {
-            let mut libs: Vec<PathBuf> = rd
-                .filter_map(|e| e.ok().map(|e| e.path()))
-                .filter(|p| {
-                    p.file_name()
-                        .and_then(|n| n.to_str())
-                        .is_some_and(|n| n.starts_with("libonnxruntime.so"))
-                })
-                .collect();
-            libs.sort();
-            if let Some(l) = libs.pop() {
-                return Ok(l);
-            }
-        }
-    }
-    Err(UsageError(format!(
-        "runtime ort: ONNX Runtime library not found (set ORT_DYLIB_PATH to a \
-         libonnxruntime.so, or install it with `{INSTALL_HINT}`)"
-    )))
+    super::find_wheel_library(&super::WheelLibrary {
+        runtime: "ort",
+        what: "ONNX Runtime library",
+        env_var: "ORT_DYLIB_PATH",
+        package: "onnxruntime",
+        subdir: "capi",
+        prefix: "libonnxruntime.so",
+        install_hint: INSTALL_HINT,
+    })
 }
 
 static ENV: OnceLock<Result<(ort::environment::Environment, PathBuf), String>> = OnceLock::new();
