@@ -205,9 +205,12 @@ pub struct BenchArgs {
     /// Write a PNG plot of frames/s against batch per runtime × precision.
     #[arg(long)]
     pub plot: Option<PathBuf>,
-    /// Add OIDN rows from python_check/oidn_baseline.py's JSON.
-    #[arg(long)]
-    pub with_oidn: Option<PathBuf>,
+    /// Time OIDN in this run with OIDN's own C++ benchmark (oidnBenchmark from the PyPI
+    /// pyoidn wheel, or LIGHTSPEED_OIDN_BENCHMARK), fast and high, one 64x64 frame per call and
+    /// 16x16 frames tiled into one image; the ratio line uses the faster. With a PATH, also
+    /// add the quality rows of python_check/oidn_baseline.py's JSON.
+    #[arg(long, num_args = 0..=1, value_name = "PATH")]
+    pub with_oidn: Option<Option<PathBuf>>,
     /// CPU clock in GHz for the peak (default: /proc/cpuinfo's "cpu MHz").
     #[arg(long)]
     pub ghz: Option<f64>,
@@ -1042,9 +1045,13 @@ fn bench(a: &BenchArgs) -> Result<()> {
     }
     let oidn = a
         .with_oidn
-        .as_deref()
+        .as_ref()
+        .and_then(|p| p.as_deref())
         .map(crate::bench::read_oidn)
         .transpose()?;
+    if a.with_oidn.is_some() {
+        crate::bench::oidn::find_benchmark()?;
+    }
     let model = resolve_model(&a.cmp.model)?;
     let m = crate::runtime::load_model(&model, None)?;
     let data = match &a.data {
@@ -1074,9 +1081,13 @@ fn bench(a: &BenchArgs) -> Result<()> {
         min_runs: a.min_runs,
         cpu: cpu.clone(),
     };
-    let report = crate::bench::bench(&plan, &frames)?;
+    let mut report = crate::bench::bench(&plan, &frames)?;
+    if a.with_oidn.is_some() {
+        eprintln!("bench: timing OIDN with oidnBenchmark ...");
+        report.oidn_benchmark = crate::bench::oidn::run(frames.w, frames.h, 16, report.threads)?;
+    }
     println!(
-        "lightspeed bench: {} on {} {}x{} frames from {} ({} threads)\nCPU: {}; fp32 peak (% peak below): {}\nFLOPs per frame: {:.1} M (2 × multiply-adds of the convolutions)\n",
+        "lightspeed bench: {} on {} {}x{} frames from {} ({} threads)\nCPU: {}; fp32 peak (% peak below): {}\nlow-precision peaks: {}\nFLOPs per frame: {:.1} M (2 × multiply-adds of the convolutions)\n",
         model.display(),
         frames.len(),
         frames.w,
@@ -1085,6 +1096,11 @@ fn bench(a: &BenchArgs) -> Result<()> {
         report.threads,
         cpu.model,
         cpu.formula,
+        if cpu.low_precision_formula.is_empty() {
+            "none detected"
+        } else {
+            &cpu.low_precision_formula
+        },
         report.rows.first().map(|r| r.flops_per_frame / 1e6).unwrap_or(0.0)
     );
     print!("{}", crate::bench::bench_table(&report, oidn.as_ref()));
@@ -1097,6 +1113,19 @@ fn bench(a: &BenchArgs) -> Result<()> {
             "\nfastest: {} {} at batch {}: {:.0} frames/s ({:.1} % of peak)",
             best.runtime, best.precision, best.batch, best.frames_per_s, best.pct_of_peak
         );
+        if let Some(o) = report
+            .oidn_benchmark
+            .iter()
+            .filter(|o| o.quality == "fast")
+            .max_by(|x, y| x.frames_per_s.total_cmp(&y.frames_per_s))
+        {
+            println!(
+                "fastest / OIDN fast ({} frame(s) per call, the faster way, {:.0} frames/s): {:.2}x",
+                o.frames_per_image,
+                o.frames_per_s,
+                best.frames_per_s / o.frames_per_s
+            );
+        }
     }
     if let Some(p) = &a.json {
         #[derive(serde::Serialize)]
@@ -1117,6 +1146,12 @@ fn bench(a: &BenchArgs) -> Result<()> {
         let lines: Vec<(String, f64)> = oidn
             .iter()
             .flat_map(|o| o.rows.iter().map(|r| (r.method.clone(), r.frames_per_s)))
+            .chain(report.oidn_benchmark.iter().map(|r| {
+                (
+                    format!("OIDN {} x{}/call", r.quality, r.frames_per_image),
+                    r.frames_per_s,
+                )
+            }))
             .collect();
         crate::bench::plot::fps_vs_batch(p, &report, &lines)?;
     }

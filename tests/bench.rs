@@ -58,6 +58,112 @@ fn bench_writes_table_json_and_plot() {
     assert!(png.width() > 100);
 }
 
+/// `bench --with-oidn`: OIDN's own benchmark timed in the same run (one frame per call and
+/// 256 frames tiled into one image, fast and high), OpenVINO's bf16 rows beside fp32, and a
+/// runtime without bf16 skipped with a note, not failed.
+#[test]
+fn bench_times_oidn_and_openvino_bf16_in_one_run() {
+    let d = tempfile::tempdir().unwrap();
+    let json = d.path().join("b.json");
+    let (rc, out, err) = run_cli(&[
+        "bench",
+        "--model",
+        "models/plaza-w16.onnx",
+        "--runtimes",
+        "ort,openvino",
+        "--precisions",
+        "fp32,bf16",
+        "--batches",
+        "1,8",
+        "--budget",
+        "0.5",
+        "--min-runs",
+        "2",
+        "--with-oidn",
+        "--json",
+        json.to_str().unwrap(),
+    ]);
+    assert_eq!(rc, 0, "{err}");
+    assert!(
+        err.contains("ort bf16: skipped (ort has no bf16 compute)"),
+        "{err}"
+    );
+    assert!(out.contains("fastest / OIDN fast"), "{out}");
+    assert!(out.contains("bf16 GFLOP/s"), "{out}");
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let rows = v["rows"].as_array().unwrap();
+    let key = |r: &serde_json::Value| {
+        format!(
+            "{} {} {}",
+            r["runtime"].as_str().unwrap(),
+            r["precision"].as_str().unwrap(),
+            r["batch"]
+        )
+    };
+    let keys: Vec<String> = rows.iter().map(key).collect();
+    assert_eq!(
+        keys,
+        [
+            "ort fp32 1",
+            "ort fp32 8",
+            "openvino fp32 1",
+            "openvino fp32 8",
+            "openvino bf16 1",
+            "openvino bf16 8"
+        ]
+    );
+    let psnr = |i: usize| rows[i]["psnr_db"].as_f64().unwrap();
+    // bf16 compute costs the plaza model less than 0.1 dB on the sample (the same frames)
+    assert_eq!(rows[4]["psnr_frames"], rows[2]["psnr_frames"]);
+    assert!((psnr(4) - psnr(2)).abs() < 0.1, "{rows:?}");
+    assert!(rows[4]["note"]
+        .as_str()
+        .unwrap()
+        .contains("of the bf16 peak"));
+    let oidn = v["oidn_benchmark"].as_array().unwrap();
+    let shape: Vec<(String, u64)> = oidn
+        .iter()
+        .map(|o| {
+            (
+                o["quality"].as_str().unwrap().to_string(),
+                o["frames_per_image"].as_u64().unwrap(),
+            )
+        })
+        .collect();
+    assert_eq!(
+        shape,
+        [
+            ("fast".to_string(), 1),
+            ("fast".to_string(), 256),
+            ("high".to_string(), 1),
+            ("high".to_string(), 256)
+        ]
+    );
+    for o in oidn {
+        let (img, per, fps, n) = (
+            o["ms_per_image"].as_f64().unwrap(),
+            o["ms_per_frame"].as_f64().unwrap(),
+            o["frames_per_s"].as_f64().unwrap(),
+            o["frames_per_image"].as_f64().unwrap(),
+        );
+        assert!(img > 0.0 && (per * n - img).abs() < 1e-9 * img, "{o}");
+        assert!((fps * per - 1000.0).abs() < 1e-6 * 1000.0, "{o}");
+    }
+    // without the program: one line that says how to get it, before any work
+    let out = std::process::Command::new(bin())
+        .args(["bench", "--with-oidn"])
+        .env("LIGHTSPEED_OIDN_BENCHMARK", d.path().join("none"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("pip install pyoidn") && err.trim().lines().count() == 1,
+        "{err}"
+    );
+}
+
 #[test]
 fn bench_and_eval_reject_bad_flags() {
     let d = tempfile::tempdir().unwrap();

@@ -283,6 +283,12 @@ fn every_runtime_matches_python_onnxruntime() {
             cases.push((name, m, 2, 32, 24));
         }
     }
+    // 9 frames: OpenVINO runs two chunks of 4 on parallel streams and one frame alone (last,
+    // so that the cases above keep their inputs' seeds)
+    for p in [Precision::Fp32, Precision::Fp16] {
+        let m = runtime::load_model(&repo().join("models/plaza-w16.onnx"), Some(p)).unwrap();
+        cases.push((format!("shipped {} batch 9", p.name()), m, 9, 32, 32));
+    }
     for (i, (name, m, n, h, w)) in cases.iter().enumerate() {
         let cfg = &m.meta.config;
         let x = raw_input(cfg, *n, *h, *w, i as u64);

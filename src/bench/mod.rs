@@ -3,6 +3,7 @@
 //! precisions, with Intel Open Image Denoise rows from python_check/oidn_baseline.py.
 
 pub mod eval;
+pub mod oidn;
 pub mod plot;
 
 use std::path::{Path, PathBuf};
@@ -30,6 +31,44 @@ pub struct CpuPeak {
     /// What a loop of independent FMAs at the detected vector width reaches on all cores
     /// (the clock under load and the FMA ports, measured), GFLOP/s.
     pub measured_fma_gflops: Option<f64>,
+    /// The bf16 peak (GFLOP/s) and int8 peak (GOP/s) of the CPU's matrix units, when it has
+    /// them, and how they were computed.
+    #[serde(default)]
+    pub bf16_gflops: Option<f64>,
+    #[serde(default)]
+    pub int8_gops: Option<f64>,
+    #[serde(default)]
+    pub low_precision_formula: String,
+}
+
+/// Operations per cycle per core of a unit, and the unit's name.
+type LowUnit = Option<(f64, &'static str)>;
+
+/// bf16 and int8 operations per cycle per core of the best unit in `flags` (/proc/cpuinfo):
+/// AMX's TDPBF16PS multiplies 16×32 by 32×16 bf16 tiles (8,192 multiply-adds) every 16 cycles
+/// = 1,024 FLOP/cycle, TDPBSSD 16×64 by 64×16 int8 = 2,048 OP/cycle (Intel's optimisation
+/// manual, AMX chapter); without AMX, AVX512-BF16's VDPBF16PS does 16 lanes × 2 pairs × 2 per
+/// FMA unit (64 FLOP/cycle each) and VNNI's VPDPBUSD 16 lanes × 4 × 2 (128 OP/cycle each).
+fn low_precision_ops_per_cycle(
+    flags: &str,
+    fma_units: usize,
+) -> (Option<(f64, &'static str)>, Option<(f64, &'static str)>) {
+    let has = |f: &str| flags.split_whitespace().any(|x| x == f);
+    let bf16 = if has("amx_bf16") {
+        Some((1024.0, "AMX-BF16"))
+    } else if has("avx512_bf16") {
+        Some((64.0 * fma_units as f64, "AVX512-BF16"))
+    } else {
+        None
+    };
+    let int8 = if has("amx_int8") {
+        Some((2048.0, "AMX-INT8"))
+    } else if has("avx512_vnni") {
+        Some((128.0 * fma_units as f64, "AVX512-VNNI"))
+    } else {
+        None
+    };
+    (bf16, int8)
 }
 
 /// GFLOP/s of one core running independent 512-bit FMAs for about `secs` seconds.
@@ -123,7 +162,20 @@ pub fn cpu_peak(ghz: Option<f64>, override_gflops: Option<f64>) -> CpuPeak {
     // the larger of the formula (nominal clock) and the measured FMA loop (turbo clock):
     // a percentage of the lower one would flatter
     let gflops = override_gflops.unwrap_or(formula_gflops.max(measured.unwrap_or(0.0)));
+    let (bf16, int8) = low_precision_ops_per_cycle(&field("flags").unwrap_or_default(), fma_units);
+    let mut low = vec![];
+    for (what, unit) in [("bf16 GFLOP/s", bf16), ("int8 GOP/s", int8)] {
+        if let Some((per, name)) = unit {
+            low.push(format!(
+                "{what}: {cores} cores × {ghz:.2} GHz × {per:.0} per cycle ({name}) = {:.0}",
+                cores as f64 * ghz * per
+            ));
+        }
+    }
     CpuPeak {
+        bf16_gflops: bf16.map(|(per, _)| cores as f64 * ghz * per),
+        int8_gops: int8.map(|(per, _)| cores as f64 * ghz * per),
+        low_precision_formula: low.join("; "),
         model,
         cores,
         ghz,
@@ -308,6 +360,9 @@ pub struct BenchReport {
     pub cpu: CpuPeak,
     pub budget_s: f64,
     pub rows: Vec<BenchRow>,
+    /// OIDN timed by oidnBenchmark in the same run (`--with-oidn`).
+    #[serde(default)]
+    pub oidn_benchmark: Vec<oidn::OidnSpeedRow>,
 }
 
 fn percentile(sorted: &[f64], p: f64) -> f64 {
@@ -412,6 +467,16 @@ pub fn bench(plan: &BenchPlan, frames: &Frames) -> Result<BenchReport> {
                 if mb < batch {
                     note = format!("budget: measured at batch {mb}");
                 }
+                if let (ComputePrecision::Bf16, Some(peak)) = (p, plan.cpu.bf16_gflops) {
+                    note = [
+                        note,
+                        format!("{:.1} % of the bf16 peak", 100.0 * gflops / peak),
+                    ]
+                    .into_iter()
+                    .filter(|s| !s.is_empty())
+                    .collect::<Vec<_>>()
+                    .join("; ");
+                }
                 if rt == RuntimeKind::Tract && p == ComputePrecision::Fp16 {
                     note = [note.as_str(), "tract f16 conv is a scalar kernel on x86"]
                         .iter()
@@ -455,6 +520,7 @@ pub fn bench(plan: &BenchPlan, frames: &Frames) -> Result<BenchReport> {
         cpu: plan.cpu.clone(),
         budget_s: budget,
         rows,
+        oidn_benchmark: vec![],
     })
 }
 
@@ -513,6 +579,7 @@ pub fn bench_table(r: &BenchReport, oidn: Option<&eval::OidnDoc>) -> String {
             x.note
         );
     }
+    s += &oidn::table_rows(&r.oidn_benchmark, r.threads);
     if let Some(o) = oidn {
         for x in &o.rows {
             s += &format!(

@@ -10,13 +10,16 @@
 //! `OPTIMIZATION_CAPABILITIES`; a precision the CPU lacks is refused rather than silently run
 //! in f32.
 //!
-//! Fed in chunks of [`OpenvinoDenoiser::chunk`] frames, chosen by
-//! `cargo run --release --example feed 2 MODEL openvino` (ms per frame at batch 256, best of 3,
-//! render paused, two runs each; this machine was noisy, ±20 %): in f32 the largest chunk was
-//! fastest for both shipped models (plaza-w16 0.80–0.85 ms at 256 against 1.0 at 1;
-//! random-k9-w32 3.5–3.6 against 4.3–4.4), in bf16 small chunks were (random-k9-w32 1.6 ms at
-//! 1–2 against 2.3–2.5 at 256; plaza-w16 0.42–0.62 with no clear order). So f32 and f16 run
-//! 256 frames per call and bf16 runs 2.
+//! How it is fed was chosen by `cargo run --release --example feed 2 MODEL openvino` (ms per
+//! frame at batch 256, best of 3, render paused; this machine was noisy, ±15 %). One request
+//! at a time on both threads (OpenVINO's LATENCY hint) ran plaza-w16 at 0.80–1.0 ms per frame
+//! in f32 and 0.42–0.62 in bf16, whatever the chunk; one stream per thread with a request in
+//! flight on each (THROUGHPUT, the same frame-parallel idea as tract's workers) ran it at
+//! 0.65 / 0.32–0.38 with chunks of 4 frames, and random-k9-w32 at 1.9–2.2 / 0.90–1.1 (against
+//! 3.5–4.4 / 1.6–2.4 one at a time). Chunks of 16–64 were no better for plaza-w16 and worse
+//! for random-k9-w32 (bf16 1.15–1.45), so a batch runs as chunks of 4 frames on
+//! `threads` streams, and a batch of at most 4 frames (a single frame's latency) as one
+//! request on every thread.
 
 use std::collections::HashMap;
 use std::path::PathBuf;
@@ -93,16 +96,24 @@ fn ov<E: std::fmt::Display>(what: &str) -> impl Fn(E) -> anyhow::Error + '_ {
     move |e| anyhow::anyhow!("openvino: {what}: {e}")
 }
 
+/// How a compiled model runs: one inference at a time on every thread (for a batch that fits
+/// one chunk), or one stream per thread with a request in flight on each (for larger batches).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+enum Mode {
+    Latency,
+    Throughput,
+}
+
 struct Plan {
-    // the request borrows nothing from the compiled model in the C API, but keep it alive
+    // the requests borrow nothing from the compiled model in the C API, but keep it alive
     _compiled: CompiledModel,
-    request: InferRequest,
-    input: Tensor,
+    /// One request (and its input tensor) per stream.
+    requests: Vec<(InferRequest, Tensor)>,
 }
 
 struct State {
     core: Core,
-    plans: HashMap<(usize, usize, usize), Plan>,
+    plans: HashMap<(Mode, usize, usize, usize), Plan>,
 }
 
 pub struct OpenvinoDenoiser {
@@ -111,7 +122,9 @@ pub struct OpenvinoDenoiser {
     compute: ComputePrecision,
     threads: usize,
     state: Mutex<State>,
-    /// Frames per inference call (one compiled model per chunk size).
+    /// Frames per inference request (one compiled model per chunk size). A batch of at most
+    /// this many frames is one request on every thread; a larger one is split into chunks
+    /// run `threads` at a time, one stream of one thread each.
     pub chunk: usize,
 }
 
@@ -138,15 +151,11 @@ impl OpenvinoDenoiser {
                 core,
                 plans: HashMap::new(),
             }),
-            chunk: if compute == ComputePrecision::Bf16 {
-                2
-            } else {
-                256
-            },
+            chunk: 4,
         })
     }
 
-    fn compile(&self, core: &mut Core, n: usize, h: usize, w: usize) -> Result<Plan> {
+    fn compile(&self, core: &mut Core, mode: Mode, n: usize, h: usize, w: usize) -> Result<Plan> {
         let c = self.config.in_channels();
         let mut model = core
             .read_model_from_buffer(&self.bytes, None)
@@ -158,31 +167,42 @@ impl OpenvinoDenoiser {
             .map_err(ov("reshaping the model"))?;
         let cpu = DeviceType::CPU;
         let threads = self.threads.to_string();
+        let (streams, perf) = match mode {
+            Mode::Latency => (1, "LATENCY"),
+            Mode::Throughput => (self.threads, "THROUGHPUT"),
+        };
+        let streams_s = streams.to_string();
         core.set_properties(
             &cpu,
             [
                 (RwPropertyKey::HintInferencePrecision, hint(self.compute).0),
                 (RwPropertyKey::InferenceNumThreads, threads.as_str()),
-                (RwPropertyKey::NumStreams, "1"),
-                (RwPropertyKey::HintPerformanceMode, "LATENCY"),
+                (RwPropertyKey::NumStreams, streams_s.as_str()),
+                (RwPropertyKey::HintPerformanceMode, perf),
             ],
         )
         .map_err(ov("setting CPU properties"))?;
         let mut compiled = core
             .compile_model(&model, cpu)
             .map_err(ov("compiling the model"))?;
-        let request = compiled
-            .create_infer_request()
-            .map_err(ov("creating an infer request"))?;
-        let input = Tensor::new(ElementType::F32, &Shape::new(&dims).map_err(ov("shape"))?)
-            .map_err(ov("allocating the input"))?;
+        let mut requests = vec![];
+        for _ in 0..streams {
+            let request = compiled
+                .create_infer_request()
+                .map_err(ov("creating an infer request"))?;
+            let input = Tensor::new(ElementType::F32, &Shape::new(&dims).map_err(ov("shape"))?)
+                .map_err(ov("allocating the input"))?;
+            requests.push((request, input));
+        }
         Ok(Plan {
             _compiled: compiled,
-            request,
-            input,
+            requests,
         })
     }
 }
+
+/// Longest wait for one inference request, ms (a 64×64 frame takes about a millisecond).
+const WAIT_MS: i64 = 600_000;
 
 impl Denoiser for OpenvinoDenoiser {
     fn config(&self) -> &ModelConfig {
@@ -192,37 +212,75 @@ impl Denoiser for OpenvinoDenoiser {
     fn run(&self, input: &[f32], n: usize, h: usize, w: usize) -> Result<Vec<f32>> {
         let x = super::prepare_input(&self.config, input, n, h, w)?;
         let c = self.config.in_channels();
-        let mut out = Vec::with_capacity(n * 3 * h * w);
+        let (fin, fout) = (c * h * w, 3 * h * w);
+        let chunk = self.chunk.max(1);
+        let mut out = vec![0f32; n * fout];
         let mut guard = self.state.lock().expect("openvino state lock");
         let state = &mut *guard;
-        for start in (0..n).step_by(self.chunk.max(1)) {
-            let b = self.chunk.min(n - start);
-            if !state.plans.contains_key(&(b, h, w)) {
+        // (first frame, frames) of each request; full chunks in throughput mode when there
+        // are several, the rest (or a batch that fits one chunk) in latency mode
+        let full = if n > chunk { n / chunk } else { 0 };
+        let mut jobs: Vec<(Mode, usize, usize)> = (0..full)
+            .map(|i| (Mode::Throughput, i * chunk, chunk))
+            .collect();
+        if n > full * chunk {
+            jobs.push((Mode::Latency, full * chunk, n - full * chunk));
+        }
+        for &(mode, _, b) in &jobs {
+            if !state.plans.contains_key(&(mode, b, h, w)) {
                 let plan = self
-                    .compile(&mut state.core, b, h, w)
+                    .compile(&mut state.core, mode, b, h, w)
                     .with_context(|| format!("openvino: a plan for {b}x{c}x{h}x{w}"))?;
-                state.plans.insert((b, h, w), plan);
+                state.plans.insert((mode, b, h, w), plan);
             }
-            let plan = state.plans.get_mut(&(b, h, w)).expect("plan just made");
-            plan.input
-                .get_data_mut::<f32>()
-                .map_err(ov("input buffer"))?
-                .copy_from_slice(&x[start * c * h * w..(start + b) * c * h * w]);
-            plan.request
-                .set_input_tensor(&plan.input)
-                .map_err(ov("setting the input"))?;
-            plan.request.infer().map_err(ov("inference"))?;
-            let y = plan
-                .request
-                .get_output_tensor()
-                .map_err(ov("reading the output"))?;
-            let y = y.get_data::<f32>().map_err(ov("output buffer"))?;
-            anyhow::ensure!(
-                y.len() == b * 3 * h * w,
-                "openvino: output has {} values, expected {b}x3x{h}x{w}",
-                y.len()
-            );
-            out.extend_from_slice(y);
+        }
+        // jobs of one plan in a pipeline: each request is refilled as soon as it is read
+        let mut i = 0;
+        while i < jobs.len() {
+            let (mode, _, b) = jobs[i];
+            let plan = state
+                .plans
+                .get_mut(&(mode, b, h, w))
+                .expect("plan just made");
+            let group: Vec<usize> = jobs[i..]
+                .iter()
+                .take_while(|j| j.0 == mode && j.2 == b)
+                .map(|j| j.1)
+                .collect();
+            let slots = plan.requests.len();
+            let submit = |(req, tensor): &mut (InferRequest, Tensor), start: usize| -> Result<()> {
+                tensor
+                    .get_data_mut::<f32>()
+                    .map_err(ov("input buffer"))?
+                    .copy_from_slice(&x[start * fin..(start + b) * fin]);
+                req.set_input_tensor(tensor)
+                    .map_err(ov("setting the input"))?;
+                req.infer_async().map_err(ov("starting inference"))
+            };
+            for (k, &start) in group.iter().enumerate().take(slots) {
+                submit(&mut plan.requests[k], start)?;
+            }
+            for (k, &start) in group.iter().enumerate() {
+                let slot = &mut plan.requests[k % slots];
+                slot.0.wait(WAIT_MS).map_err(ov("inference"))?;
+                {
+                    let y = slot
+                        .0
+                        .get_output_tensor()
+                        .map_err(ov("reading the output"))?;
+                    let y = y.get_data::<f32>().map_err(ov("output buffer"))?;
+                    anyhow::ensure!(
+                        y.len() == b * fout,
+                        "openvino: output has {} values, expected {b}x3x{h}x{w}",
+                        y.len()
+                    );
+                    out[start * fout..(start + b) * fout].copy_from_slice(y);
+                }
+                if let Some(&next) = group.get(k + slots) {
+                    submit(slot, next)?;
+                }
+            }
+            i += group.len();
         }
         drop(guard);
         super::transform_output(&self.config, &mut out, input, h * w);
