@@ -49,10 +49,7 @@ type LowUnit = Option<(f64, &'static str)>;
 /// = 1,024 FLOP/cycle, TDPBSSD 16×64 by 64×16 int8 = 2,048 OP/cycle (Intel's optimisation
 /// manual, AMX chapter); without AMX, AVX512-BF16's VDPBF16PS does 16 lanes × 2 pairs × 2 per
 /// FMA unit (64 FLOP/cycle each) and VNNI's VPDPBUSD 16 lanes × 4 × 2 (128 OP/cycle each).
-fn low_precision_ops_per_cycle(
-    flags: &str,
-    fma_units: usize,
-) -> (Option<(f64, &'static str)>, Option<(f64, &'static str)>) {
+fn low_precision_ops_per_cycle(flags: &str, fma_units: usize) -> (LowUnit, LowUnit) {
     let has = |f: &str| flags.split_whitespace().any(|x| x == f);
     let bf16 = if has("amx_bf16") {
         Some((1024.0, "AMX-BF16"))
