@@ -87,9 +87,10 @@ pub struct ModelArgs {
     /// (Intel's, loaded from the PyPI openvino wheel or LIGHTSPEED_OPENVINO_LIB).
     #[arg(long, value_enum, default_value_t = crate::runtime::RuntimeKind::Tract)]
     pub runtime: crate::runtime::RuntimeKind,
-    /// Precision to run in: fp32, fp16, or bf16 (fp32 weights, bfloat16 compute; openvino
-    /// only, on CPUs with AMX or AVX512-BF16). Default: the model file's own. A model of the
-    /// other precision is converted in memory.
+    /// Precision to run in: fp32, fp16, bf16 (fp32 weights, bfloat16 compute; openvino
+    /// only, on CPUs with AMX or AVX512-BF16), or int8 (a file from `export-onnx --precision
+    /// int8`; ort, openvino, tract). Default: the model file's own. fp32/fp16 models are
+    /// converted to each other in memory.
     #[arg(long, value_enum)]
     pub precision: Option<crate::runtime::ComputePrecision>,
     /// Threads for the runtime (0 = all cores; at most 8 × the cores).
@@ -172,8 +173,9 @@ pub struct CompareArgs {
     /// Runtimes, comma-separated: tract, ort, candle, openvino.
     #[arg(long, default_value = "tract,ort,candle,openvino")]
     pub runtimes: String,
-    /// Precisions, comma-separated: fp32, fp16, bf16 (bf16 runs on openvino only; the other
-    /// runtimes' bf16 rows, and openvino's on a CPU without bf16, are skipped with a note).
+    /// Precisions, comma-separated: fp32, fp16, bf16, int8 (bf16 runs on openvino only; the
+    /// other runtimes' bf16 rows, openvino's on a CPU without bf16 and candle's int8 rows are
+    /// skipped with a note; int8 needs an int8 --model).
     #[arg(long, default_value = "fp32,fp16,bf16")]
     pub precisions: String,
     /// Threads per runtime (0 = all cores; at most 8 × the cores).
@@ -256,9 +258,18 @@ pub struct ExportArgs {
     /// Output ONNX file.
     #[arg(long)]
     pub out: PathBuf,
-    /// Weight and compute precision: fp32, or fp16 (float32 input and output, cast inside).
+    /// Weight and compute precision: fp32, fp16 (float32 input and output, cast inside), or
+    /// int8 (QDQ: int8 weights per output channel, uint8 activations with calibrated ranges;
+    /// needs --calibrate).
     #[arg(long, value_enum, default_value_t = crate::onnx::Precision::Fp32)]
     pub precision: crate::onnx::Precision,
+    /// int8: a dataset folder whose frames calibrate the activation ranges (the fp32 model is
+    /// run on them): its train split when it has a manifest with one, else all its frames.
+    #[arg(long, value_name = "DIR")]
+    pub calibrate: Option<PathBuf>,
+    /// int8: how many frames of --calibrate to run, spread evenly over the folder.
+    #[arg(long, default_value_t = 64)]
+    pub calib_frames: usize,
 }
 
 #[derive(Args, Debug)]
@@ -946,7 +957,59 @@ fn export_onnx(a: &ExportArgs) -> Result<()> {
             .into());
         }
     }
-    let m = crate::onnx::export_training_dir(dir, a.precision)?;
+    let int8 = a.precision == crate::onnx::Precision::Int8;
+    match (&a.calibrate, int8) {
+        (None, true) => {
+            return Err(UsageError(
+                "--precision int8 needs --calibrate DIR (frames to calibrate the activations)"
+                    .into(),
+            )
+            .into())
+        }
+        (Some(_), false) => {
+            return Err(UsageError("--calibrate is for --precision int8".into()).into())
+        }
+        _ => {}
+    }
+    if a.calib_frames == 0 {
+        return Err(UsageError("--calib-frames must be at least 1".into()).into());
+    }
+    let m = match &a.calibrate {
+        Some(data) => {
+            let f32m = crate::onnx::export_training_dir(dir, crate::onnx::Precision::Fp32)?;
+            let cfg = &f32m.meta.config;
+            // the train split where the folder has one (calibration must not see test frames)
+            let ds = crate::data::Dataset::open(data)?;
+            let split = ds
+                .split_counts()
+                .get(&crate::data::Split::Train)
+                .is_some_and(|c| c.views > 0)
+                .then_some(crate::data::Split::Train);
+            let frames = crate::bench::load_frames(data, split, cfg, a.calib_frames)?;
+            if frames.is_empty() {
+                return Err(
+                    UsageError(format!("{}: no frames to calibrate with", data.display())).into(),
+                );
+            }
+            let (n, c, h, w) = (frames.len(), cfg.in_channels(), frames.h, frames.w);
+            let mut x = frames.inputs.clone();
+            crate::runtime::transform_input(cfg, &mut x, n, h * w);
+            let x = candle_core::Tensor::from_vec(x, (n, c, h, w), &candle_core::Device::Cpu)?;
+            eprintln!(
+                "export-onnx: calibrating on {n} frames of {}",
+                data.display()
+            );
+            let calib =
+                crate::onnx::quant::calibrate(&f32m.folded, &x, &data.display().to_string())?;
+            let meta = crate::onnx::Metadata {
+                precision: crate::onnx::Precision::Int8,
+                calibration: Some(calib),
+                ..f32m.meta.clone()
+            };
+            crate::onnx::export(&f32m.folded, &meta)?
+        }
+        None => crate::onnx::export_training_dir(dir, a.precision)?,
+    };
     if let Some(parent) = a.out.parent().filter(|p| !p.as_os_str().is_empty()) {
         if !parent.is_dir() {
             return Err(UsageError(format!(

@@ -131,6 +131,7 @@ fn meta(cfg: &ModelConfig, precision: Precision) -> Metadata {
         precision,
         training_data: "test model".into(),
         test_psnr_db: None,
+        calibration: None,
     }
 }
 
@@ -289,6 +290,22 @@ fn every_runtime_matches_python_onnxruntime() {
         let m = runtime::load_model(&repo().join("models/plaza-w16.onnx"), Some(p)).unwrap();
         cases.push((format!("shipped {} batch 9", p.name()), m, 9, 32, 32));
     }
+    // int8 QDQ of the default model, calibrated on random features
+    {
+        let f = runtime::load_model(&repo().join("models/random-k9-w32.onnx"), None).unwrap();
+        let cfg = &f.meta.config;
+        let mut x = raw_input(cfg, 8, 32, 32, 77);
+        runtime::transform_input(cfg, &mut x, 8, 32 * 32);
+        let x = Tensor::from_vec(x, (8, cfg.in_channels(), 32, 32), &Device::Cpu).unwrap();
+        let calib = onnx::quant::calibrate(&f.folded, &x, "random features").unwrap();
+        let meta = Metadata {
+            precision: Precision::Int8,
+            calibration: Some(calib),
+            ..f.meta.clone()
+        };
+        let m = onnx::export(&f.folded, &meta).unwrap();
+        cases.push(("default int8".into(), m, 2, 32, 32));
+    }
     for (i, (name, m, n, h, w)) in cases.iter().enumerate() {
         let cfg = &m.meta.config;
         let x = raw_input(cfg, *n, *h, *w, i as u64);
@@ -331,6 +348,9 @@ fn every_runtime_matches_python_onnxruntime() {
             (Precision::Fp32, _) => 1e-4,
             (Precision::Fp16, Transform::Demod) => 3e-2,
             (Precision::Fp16, _) => 1e-2,
+            // int8: runtimes may round an activation to the neighbouring uint8 level (tract:
+            // 0.27 % of the range measured)
+            (Precision::Int8, _) => 1e-2,
         };
         for rt in [
             RuntimeKind::Tract,
@@ -338,6 +358,9 @@ fn every_runtime_matches_python_onnxruntime() {
             RuntimeKind::Candle,
             RuntimeKind::Openvino,
         ] {
+            if !rt.supports(runtime::ComputePrecision::of_file(m.meta.precision)) {
+                continue; // candle has no int8
+            }
             let den = runtime::open(m, rt, 2).unwrap();
             let got = den.run(&x, *n, *h, *w).unwrap();
             let (dmax, range) = max_diff(&got, &want);
@@ -513,5 +536,141 @@ fn onnx_metadata_with_a_bad_head_is_refused() {
         assert_eq!(rc, 2, "{to}: {err}");
         assert_eq!(err.trim().lines().count(), 1, "{to}: {err}");
         assert!(!out.exists(), "{to}: wrote output");
+    }
+}
+
+/// `export-onnx --precision int8 --calibrate`: a checker-clean QDQ file that records its
+/// calibration, runs on ort, openvino and tract within 0.1 dB of fp32 on the committed sample
+/// (candle refuses it), reads back to the same graph, and re-exports to fp32; bad flags and
+/// an empty calibration folder are one line, exit 2, nothing written.
+#[test]
+fn int8_export_is_calibrated_checked_and_close_to_fp32() {
+    let d = tempfile::tempdir().unwrap();
+    let f = d.path().join("plaza-w16.int8.onnx");
+    let ckpt = repo().join("models/plaza-w16");
+    let sample = sample_dir();
+    let (rc, out, err) = run_cli(&[
+        "export-onnx",
+        "--checkpoint",
+        ckpt.to_str().unwrap(),
+        "--out",
+        f.to_str().unwrap(),
+        "--precision",
+        "int8",
+        "--calibrate",
+        sample.to_str().unwrap(),
+        "--calib-frames",
+        "16",
+    ]);
+    assert_eq!(rc, 0, "{err}");
+    assert!(out.contains("int8"), "{out}");
+    let printed = python(&[
+        repo().join("python_check/check_model.py").to_str().unwrap(),
+        f.to_str().unwrap(),
+    ]);
+    assert!(
+        printed.contains("QuantizeLinear") && printed.contains("ok"),
+        "{printed}"
+    );
+    let m = onnx::load(&f).unwrap();
+    assert_eq!(m.meta.precision, Precision::Int8);
+    let c = m
+        .meta
+        .calibration
+        .as_ref()
+        .expect("calibration in the metadata");
+    assert_eq!(c.frames, 16);
+    // every 3×3 conv's input and output, and the head's input, has a range holding 0
+    let layers = lightspeed::model::folded::layers(&m.meta.config);
+    for (name, kind) in &layers {
+        if *kind == lightspeed::model::folded::LayerKind::Up2x2 {
+            continue;
+        }
+        let (lo, hi) = c.ranges[name.as_str()];
+        assert!(lo <= 0.0 && hi > 0.0, "{name}: [{lo}, {hi}]");
+    }
+    // dequantized weights are within half a quantization step of the fp32 ones
+    let fp32 = runtime::load_model(&repo().join("models/plaza-w16.onnx"), None).unwrap();
+    let (w8, _) = &m.folded.params["enc0.conv1"];
+    let (w32, _) = &fp32.folded.params["enc0.conv1"];
+    let (d8, range) = max_diff(
+        &w8.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+        &w32.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+    );
+    assert!(d8 <= range / 2.0 / 127.0 + 1e-6, "{d8} of {range}");
+    // the sample's PSNR on each int8 runtime against fp32 on ort
+    let psnr = |rt: &str, model: &Path, p: &str| -> (i32, f64, String) {
+        let o = d.path().join(format!("out-{rt}-{p}"));
+        let (rc, stdout, err) = run_cli(&[
+            "denoise",
+            sample.to_str().unwrap(),
+            "--out",
+            o.to_str().unwrap(),
+            "--model",
+            model.to_str().unwrap(),
+            "--runtime",
+            rt,
+            "--precision",
+            p,
+            "--format",
+            "png",
+        ]);
+        let v = stdout
+            .split("denoised ")
+            .last()
+            .and_then(|t| t.split_whitespace().next())
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(f64::NAN);
+        (rc, v, err)
+    };
+    let (_, base, _) = psnr("ort", &repo().join("models/plaza-w16.onnx"), "fp32");
+    for rt in ["ort", "openvino", "tract"] {
+        let (rc, v, err) = psnr(rt, &f, "int8");
+        assert_eq!(rc, 0, "{rt}: {err}");
+        assert!((v - base).abs() < 0.1, "{rt} int8 {v} against fp32 {base}");
+    }
+    // fp32 from the int8 file (its dequantized weights) runs anywhere
+    let (rc, v, err) = psnr("candle", &f, "fp32");
+    assert_eq!(rc, 0, "{err}");
+    assert!((v - base).abs() < 0.1, "{v} {base}");
+    let (rc, _, err) = psnr("candle", &f, "int8");
+    assert_eq!(rc, 2, "{err}");
+    assert!(err.contains("no int8 compute"), "{err}");
+    // int8 asked of an fp32 file: it needs a calibrated export
+    let (rc, _, err) = psnr("ort", &repo().join("models/plaza-w16.onnx"), "int8");
+    assert_eq!(rc, 2, "{err}");
+    assert!(
+        err.contains("--calibrate") && err.trim().lines().count() == 1,
+        "{err}"
+    );
+    // bad flags and an empty calibration folder
+    let empty = d.path().join("empty");
+    std::fs::create_dir(&empty).unwrap();
+    let bad = d.path().join("bad.onnx");
+    let (c, b, e, s) = (
+        ckpt.to_str().unwrap(),
+        bad.to_str().unwrap(),
+        empty.to_str().unwrap(),
+        sample.to_str().unwrap(),
+    );
+    for args in [
+        vec!["--precision", "int8"],
+        vec!["--calibrate", s],
+        vec![
+            "--precision",
+            "int8",
+            "--calibrate",
+            s,
+            "--calib-frames",
+            "0",
+        ],
+        vec!["--precision", "int8", "--calibrate", e],
+    ] {
+        let mut all = vec!["export-onnx", "--checkpoint", c, "--out", b];
+        all.extend(args.iter());
+        let (rc, _, err) = run_cli(&all);
+        assert_eq!(rc, 2, "{args:?}: {err}");
+        assert_eq!(err.trim().lines().count(), 1, "{args:?}: {err}");
+        assert!(!bad.exists(), "{args:?}");
     }
 }

@@ -67,6 +67,9 @@ pub fn weight_shapes(config: &ModelConfig) -> BTreeMap<String, [usize; 4]> {
     m
 }
 
+/// Sees a convolution's inputs (layer name, the tensors concatenated along channels).
+pub type Observer<'a> = dyn FnMut(&str, &[&Tensor]) -> Result<()> + 'a;
+
 /// A UNet with batch norm folded in: one (weight, bias) per layer.
 #[derive(Debug, Clone)]
 pub struct FoldedUNet {
@@ -131,8 +134,9 @@ impl FoldedUNet {
             .ok_or_else(|| candle_core::Error::Msg(format!("layer {name} is missing")))
     }
 
-    /// conv 3×3 + bias + ReLU of `cat(xs, 1)` (one or two inputs).
-    fn conv3x3_relu(&self, name: &str, xs: &[&Tensor]) -> Result<Tensor> {
+    /// conv 3×3 + bias + ReLU of `cat(xs, 1)` (one or two inputs); `obs` sees the inputs.
+    fn conv3x3_relu(&self, name: &str, xs: &[&Tensor], obs: &mut Observer) -> Result<Tensor> {
+        obs(name, xs)?;
         let (w, b) = self.layer(name)?;
         let co = w.dim(0)?;
         let y = match xs {
@@ -140,32 +144,42 @@ impl FoldedUNet {
             [x] if x.dtype() == DType::F32 => fastconv::conv3x3(x, w)?,
             _ => Tensor::cat(xs, 1)?.conv2d(w, 1, 1, 1, 1)?,
         };
-        y.broadcast_add(&b.reshape((1, co, 1, 1))?)?.relu()
+        let y = y.broadcast_add(&b.reshape((1, co, 1, 1))?)?.relu()?;
+        obs(&format!("{name}.out"), &[&y])?;
+        Ok(y)
     }
 
     /// Input N×C×H×W (transformed features, in the model's dtype) → N×3×H×W (transformed
     /// radiance). f32 runs the trainer's matmul kernels; other dtypes candle's own ops.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let y = self.forward_head(x)?;
+        let y = self.forward_head(x, &mut |_, _| Ok(()))?;
         match self.config.head {
             Head::Direct => Ok(y),
             Head::Kernel => kernel_head::apply(&self.config, &y, x),
         }
     }
 
+    /// Run the network (without the kernel head's filter) and show `obs` the input of every
+    /// convolution (3×3 and the 1×1 head; not the transposed ones), by layer name, and each
+    /// 3×3 convolution's output after its ReLU as `NAME.out`: what int8 calibration measures
+    /// (`onnx::quant`).
+    pub fn observe_conv_inputs(&self, x: &Tensor, obs: &mut Observer) -> Result<()> {
+        self.forward_head(x, obs).map(|_| ())
+    }
+
     /// Up to the last 1×1 convolution: N×[`ModelConfig::head_channels`]×H×W.
-    fn forward_head(&self, x: &Tensor) -> Result<Tensor> {
+    fn forward_head(&self, x: &Tensor, obs: &mut Observer) -> Result<Tensor> {
         let fast = x.dtype() == DType::F32;
         let mut skips = vec![];
         let mut h = x.clone();
         for i in 0..self.config.depth {
-            h = self.conv3x3_relu(&format!("enc{i}.conv1"), &[&h])?;
-            h = self.conv3x3_relu(&format!("enc{i}.conv2"), &[&h])?;
+            h = self.conv3x3_relu(&format!("enc{i}.conv1"), &[&h], obs)?;
+            h = self.conv3x3_relu(&format!("enc{i}.conv2"), &[&h], obs)?;
             skips.push(h.clone());
             h = max_pool2x2(&h)?;
         }
-        h = self.conv3x3_relu("mid.conv1", &[&h])?;
-        h = self.conv3x3_relu("mid.conv2", &[&h])?;
+        h = self.conv3x3_relu("mid.conv1", &[&h], obs)?;
+        h = self.conv3x3_relu("mid.conv2", &[&h], obs)?;
         for i in (0..self.config.depth).rev() {
             let (w, b) = self.layer(&format!("dec{i}.up"))?;
             let up = if fast {
@@ -175,8 +189,9 @@ impl FoldedUNet {
                 h.conv_transpose2d(w, 0, 0, 2, 1)?
                     .broadcast_add(&b.reshape((1, co, 1, 1))?)?
             };
-            h = self.conv3x3_relu(&format!("dec{i}.conv"), &[&up, &skips[i]])?;
+            h = self.conv3x3_relu(&format!("dec{i}.conv"), &[&up, &skips[i]], obs)?;
         }
+        obs("head", &[&h])?;
         let (w, b) = self.layer("head")?;
         if fast {
             fastconv::conv1x1(&h, w, Some(b))

@@ -40,6 +40,9 @@ const KEY_CONFIG: &str = "lightspeed.config";
 const KEY_PRECISION: &str = "lightspeed.precision";
 const KEY_TRAINING: &str = "lightspeed.training_data";
 const KEY_PSNR: &str = "lightspeed.test_psnr_db";
+const KEY_CALIBRATION: &str = "lightspeed.calibration";
+
+pub mod quant;
 
 /// Numeric precision of a model's weights and compute.
 #[derive(
@@ -49,6 +52,8 @@ const KEY_PSNR: &str = "lightspeed.test_psnr_db";
 pub enum Precision {
     Fp32,
     Fp16,
+    /// int8 QDQ (`export-onnx --precision int8 --calibrate DIR`; see [`quant`]).
+    Int8,
 }
 
 impl Precision {
@@ -56,11 +61,13 @@ impl Precision {
         match self {
             Precision::Fp32 => "fp32",
             Precision::Fp16 => "fp16",
+            Precision::Int8 => "int8",
         }
     }
+    /// The dtype of the folded weights as read back (int8 weights are dequantized to f32).
     pub fn dtype(self) -> DType {
         match self {
-            Precision::Fp32 => DType::F32,
+            Precision::Fp32 | Precision::Int8 => DType::F32,
             Precision::Fp16 => DType::F16,
         }
     }
@@ -72,8 +79,9 @@ impl std::str::FromStr for Precision {
         match s.trim() {
             "fp32" => Ok(Precision::Fp32),
             "fp16" => Ok(Precision::Fp16),
+            "int8" => Ok(Precision::Int8),
             other => Err(UsageError(format!(
-                "unknown precision '{other}' (expected fp32 or fp16)"
+                "unknown precision '{other}' (expected fp32, fp16 or int8)"
             ))),
         }
     }
@@ -88,6 +96,8 @@ pub struct Metadata {
     pub training_data: String,
     /// Mean PSNR on the test split (dB, clamped sRGB, peak 1), if the training run measured it.
     pub test_psnr_db: Option<f64>,
+    /// int8 files: the activation ranges their scales come from.
+    pub calibration: Option<quant::Calibration>,
 }
 
 /// A model read from an ONNX file (or exported in memory): its bytes, metadata and weights.
@@ -161,7 +171,7 @@ fn value_info(name: &str, channels: usize) -> pb::ValueInfoProto {
 fn initializer(name: &str, t: &Tensor, precision: Precision) -> Result<pb::TensorProto> {
     let values: Vec<f32> = t.flatten_all()?.to_dtype(DType::F32)?.to_vec1()?;
     let (data_type, raw_data) = match precision {
-        Precision::Fp32 => (
+        Precision::Fp32 | Precision::Int8 => (
             pb::tensor_proto::DataType::Float,
             values.iter().flat_map(|v| v.to_le_bytes()).collect(),
         ),
@@ -180,6 +190,90 @@ fn initializer(name: &str, t: &Tensor, precision: Precision) -> Result<pb::Tenso
         raw_data,
         ..Default::default()
     })
+}
+
+/// QuantizeLinear → DequantizeLinear of `input` over [lo, hi] (uint8), with its scale and zero
+/// point initializers named after `key`; returns the dequantized tensor's name.
+fn qdq_nodes(
+    key: &str,
+    input: &str,
+    lo: f32,
+    hi: f32,
+    inits: &mut Vec<pb::TensorProto>,
+    nodes: &mut Vec<pb::NodeProto>,
+) -> String {
+    let (scale, zp) = quant::act_qparams(lo, hi);
+    let (sn, zn) = (format!("{key}.x_scale"), format!("{key}.x_zero_point"));
+    inits.push(scalar_init(
+        &sn,
+        pb::tensor_proto::DataType::Float,
+        scale.to_le_bytes().to_vec(),
+    ));
+    inits.push(scalar_init(
+        &zn,
+        pb::tensor_proto::DataType::Uint8,
+        vec![zp],
+    ));
+    let (q, dq) = (format!("{key}.x_q"), format!("{key}.x_dq"));
+    nodes.push(node("QuantizeLinear", &q, &[input, &sn, &zn], &q));
+    nodes.push(node("DequantizeLinear", &dq, &[&q, &sn, &zn], &dq));
+    dq
+}
+
+/// A scalar initializer of `data_type` from its little-endian bytes.
+fn scalar_init(name: &str, data_type: pb::tensor_proto::DataType, raw: Vec<u8>) -> pb::TensorProto {
+    pb::TensorProto {
+        name: name.into(),
+        dims: vec![],
+        data_type: data_type as i32,
+        raw_data: raw,
+        ..Default::default()
+    }
+}
+
+/// `{name}.weight` as per-channel int8 with its scales and zero points, and the
+/// DequantizeLinear node that makes `{name}.weight_dq` (float) from them.
+fn int8_weight(
+    name: &str,
+    w: &Tensor,
+    inits: &mut Vec<pb::TensorProto>,
+    nodes: &mut Vec<pb::NodeProto>,
+) -> Result<()> {
+    use pb::tensor_proto::DataType;
+    let co = w.dim(0)?;
+    let values: Vec<f32> = w.flatten_all()?.to_dtype(DType::F32)?.to_vec1()?;
+    let (q, scales) = quant::quantize_weights(&values, co);
+    let (wn, sn, zn) = (
+        format!("{name}.weight"),
+        format!("{name}.weight_scale"),
+        format!("{name}.weight_zero_point"),
+    );
+    inits.push(pb::TensorProto {
+        name: wn.clone(),
+        dims: w.dims().iter().map(|&d| d as i64).collect(),
+        data_type: DataType::Int8 as i32,
+        raw_data: q.iter().map(|&v| v as u8).collect(),
+        ..Default::default()
+    });
+    inits.push(pb::TensorProto {
+        name: sn.clone(),
+        dims: vec![co as i64],
+        data_type: DataType::Float as i32,
+        raw_data: scales.iter().flat_map(|v| v.to_le_bytes()).collect(),
+        ..Default::default()
+    });
+    inits.push(pb::TensorProto {
+        name: zn.clone(),
+        dims: vec![co as i64],
+        data_type: DataType::Int8 as i32,
+        raw_data: vec![0; co],
+        ..Default::default()
+    });
+    let dq = format!("{name}.weight_dq");
+    let mut n = node("DequantizeLinear", &dq, &[&wn, &sn, &zn], &dq);
+    n.attribute.push(attr_int("axis", 0));
+    nodes.push(n);
+    Ok(())
 }
 
 fn const_node(
@@ -363,11 +457,46 @@ pub fn build(model: &FoldedUNet, meta: &Metadata) -> Result<pb::ModelProto> {
         cur = "input_f16".into();
     }
     let mut skips: BTreeMap<usize, String> = BTreeMap::new();
+    let calib = match (p, &meta.calibration) {
+        (Precision::Int8, Some(c)) => Some(c),
+        (Precision::Int8, None) => anyhow::bail!("an int8 export needs a calibration"),
+        _ => None,
+    };
     for (name, kind) in layers(cfg) {
         let (w, b) = &model.params[&name];
         let (wn, bn) = (format!("{name}.weight"), format!("{name}.bias"));
-        inits.push(initializer(&wn, w, p)?);
+        // int8: the weights of every Conv quantized per output channel (their DequantizeLinear
+        // feeds the Conv); the transposed convolutions stay float
+        let wn = match calib {
+            Some(_) if kind != LayerKind::Up2x2 => {
+                let dq = format!("{name}.weight_dq");
+                int8_weight(&name, w, &mut inits, &mut nodes)?;
+                dq
+            }
+            _ => {
+                inits.push(initializer(&wn, w, p)?);
+                wn
+            }
+        };
         inits.push(initializer(&bn, b, p)?);
+        // int8: QuantizeLinear → DequantizeLinear on a Conv's input
+        let qdq = |input: String,
+                   inits: &mut Vec<pb::TensorProto>,
+                   nodes: &mut Vec<pb::NodeProto>|
+         -> Result<String> {
+            let Some(c) = calib else {
+                return Ok(input);
+            };
+            // already quantized where it was made (a ReLU's output): once is enough
+            if input.ends_with(".x_dq") {
+                return Ok(input);
+            }
+            let &(lo, hi) = c
+                .ranges
+                .get(&name)
+                .with_context(|| format!("the calibration has no range for {name}"))?;
+            Ok(qdq_nodes(&name, &input, lo, hi, inits, nodes))
+        };
         match kind {
             LayerKind::Conv3x3Relu => {
                 let input = if let Some(i) = name
@@ -384,6 +513,7 @@ pub fn build(model: &FoldedUNet, meta: &Metadata) -> Result<pb::ModelProto> {
                 } else {
                     cur.clone()
                 };
+                let input = qdq(input, &mut inits, &mut nodes)?;
                 let mut n = node("Conv", &name, &[&input, &wn, &bn], &name);
                 n.attribute.push(attr_ints("kernel_shape", &[3, 3]));
                 n.attribute.push(attr_ints("pads", &[1, 1, 1, 1]));
@@ -391,6 +521,16 @@ pub fn build(model: &FoldedUNet, meta: &Metadata) -> Result<pb::ModelProto> {
                 let relu = format!("{name}.relu");
                 nodes.push(node("Relu", &relu, &[&name], &relu));
                 cur = relu;
+                // int8: the ReLU's output quantized too, so that each Conv is DQ → Conv →
+                // Relu → Q, the unit ONNX Runtime fuses into one QLinearConv
+                if let Some(c) = calib {
+                    let key = format!("{name}.out");
+                    let &(lo, hi) = c
+                        .ranges
+                        .get(&key)
+                        .with_context(|| format!("the calibration has no range for {key}"))?;
+                    cur = qdq_nodes(&key, &cur, lo, hi, &mut inits, &mut nodes);
+                }
                 if let Some(i) = name
                     .strip_prefix("enc")
                     .and_then(|s| s.strip_suffix(".conv2"))
@@ -419,11 +559,12 @@ pub fn build(model: &FoldedUNet, meta: &Metadata) -> Result<pb::ModelProto> {
                     Head::Kernel => "head.logits",
                 };
                 let out = match (cfg.head, p) {
-                    (_, Precision::Fp32) => f32_out,
+                    (_, Precision::Fp32 | Precision::Int8) => f32_out,
                     (Head::Direct, Precision::Fp16) => "output_f16",
                     (Head::Kernel, Precision::Fp16) => "head.logits_f16",
                 };
-                let mut n = node("Conv", "head", &[&cur, &wn, &bn], out);
+                let input = qdq(cur.clone(), &mut inits, &mut nodes)?;
+                let mut n = node("Conv", "head", &[&input, &wn, &bn], out);
                 n.attribute.push(attr_ints("kernel_shape", &[1, 1]));
                 nodes.push(n);
                 if p == Precision::Fp16 {
@@ -468,6 +609,9 @@ pub fn build(model: &FoldedUNet, meta: &Metadata) -> Result<pb::ModelProto> {
     }
     if let Some(psnr) = meta.test_psnr_db {
         props.push(kv(KEY_PSNR, format!("{psnr:.3}")));
+    }
+    if let Some(c) = calib {
+        props.push(kv(KEY_CALIBRATION, serde_json::to_string(c)?));
     }
     Ok(pb::ModelProto {
         ir_version: IR_VERSION,
@@ -561,11 +705,25 @@ pub fn parse(bytes: Vec<u8>, path: &Path) -> Result<OnnxModel> {
         .unwrap_or_else(|| "fp32".into())
         .parse()
         .map_err(|e: UsageError| bad(e.0))?;
+    let calibration = match prop(KEY_CALIBRATION) {
+        Some(t) => Some(
+            serde_json::from_str::<quant::Calibration>(&t)
+                .map_err(|e| bad(format!("bad '{KEY_CALIBRATION}' metadata: {e}")))?,
+        ),
+        None if precision == Precision::Int8 => {
+            return Err(bad(format!(
+                "an int8 model without '{KEY_CALIBRATION}' metadata"
+            ))
+            .into())
+        }
+        None => None,
+    };
     let meta = Metadata {
         config: config.clone(),
         precision,
         training_data: prop(KEY_TRAINING).unwrap_or_default(),
         test_psnr_db: prop(KEY_PSNR).and_then(|s| s.parse().ok()),
+        calibration,
     };
     let graph = proto
         .graph
@@ -583,9 +741,25 @@ pub fn parse(bytes: Vec<u8>, path: &Path) -> Result<OnnxModel> {
             let t = inits
                 .get(key.as_str())
                 .ok_or_else(|| bad(format!("initializer '{key}' is missing")))?;
-            let v = tensor_values(t)
-                .ok_or_else(|| bad(format!("initializer '{key}' is not float32/float16 data")))?;
             let dims: Vec<usize> = t.dims.iter().map(|&d| d as usize).collect();
+            let v = if t.data_type == pb::tensor_proto::DataType::Int8 as i32 {
+                // per-channel int8 weights: dequantized with their scales
+                let skey = format!("{key}_scale");
+                let scales = inits
+                    .get(skey.as_str())
+                    .and_then(|s| tensor_values(s))
+                    .ok_or_else(|| bad(format!("int8 initializer '{key}' without '{skey}'")))?;
+                let n: usize = dims.iter().product();
+                if t.raw_data.len() != n || scales.len() != dims.first().copied().unwrap_or(0) {
+                    return Err(bad(format!("int8 initializer '{key}' has the wrong size")).into());
+                }
+                let q: Vec<i8> = t.raw_data.iter().map(|&b| b as i8).collect();
+                quant::dequantize_weights(&q, &scales)
+            } else {
+                tensor_values(t).ok_or_else(|| {
+                    bad(format!("initializer '{key}' is not float32/float16 data"))
+                })?
+            };
             Ok(Tensor::from_vec(v, dims, &Device::Cpu)?)
         };
         let w = get("weight")?;
@@ -691,6 +865,7 @@ pub fn training_metadata(dir: &Path, precision: Precision) -> Result<Metadata> {
         precision,
         training_data: training_data.trim_start_matches("; ").to_string(),
         test_psnr_db: report.and_then(|r| r.test_psnr_model),
+        calibration: None,
     })
 }
 

@@ -48,9 +48,14 @@ impl RuntimeKind {
         }
     }
 
-    /// Whether this runtime computes in `p` (bf16 is OpenVINO's alone).
+    /// Whether this runtime computes in `p` (bf16 is OpenVINO's alone; candle has no int8:
+    /// it would run the dequantized weights without the activations' quantization).
     pub fn supports(self, p: ComputePrecision) -> bool {
-        p != ComputePrecision::Bf16 || self == RuntimeKind::Openvino
+        match p {
+            ComputePrecision::Bf16 => self == RuntimeKind::Openvino,
+            ComputePrecision::Int8 => self != RuntimeKind::Candle,
+            _ => true,
+        }
     }
 }
 
@@ -81,6 +86,8 @@ pub enum ComputePrecision {
     Fp16,
     /// float32 weights, bfloat16 compute (--runtime openvino only).
     Bf16,
+    /// int8 QDQ file (from `export-onnx --precision int8`): ort, openvino, tract.
+    Int8,
 }
 
 impl ComputePrecision {
@@ -89,6 +96,7 @@ impl ComputePrecision {
             ComputePrecision::Fp32 => "fp32",
             ComputePrecision::Fp16 => "fp16",
             ComputePrecision::Bf16 => "bf16",
+            ComputePrecision::Int8 => "int8",
         }
     }
 
@@ -97,6 +105,7 @@ impl ComputePrecision {
         match self {
             ComputePrecision::Fp16 => Precision::Fp16,
             ComputePrecision::Fp32 | ComputePrecision::Bf16 => Precision::Fp32,
+            ComputePrecision::Int8 => Precision::Int8,
         }
     }
 
@@ -105,6 +114,7 @@ impl ComputePrecision {
         match p {
             Precision::Fp32 => ComputePrecision::Fp32,
             Precision::Fp16 => ComputePrecision::Fp16,
+            Precision::Int8 => ComputePrecision::Int8,
         }
     }
 }
@@ -116,8 +126,9 @@ impl std::str::FromStr for ComputePrecision {
             "fp32" => Ok(ComputePrecision::Fp32),
             "fp16" => Ok(ComputePrecision::Fp16),
             "bf16" => Ok(ComputePrecision::Bf16),
+            "int8" => Ok(ComputePrecision::Int8),
             other => Err(crate::cli::UsageError(format!(
-                "unknown precision '{other}' (expected fp32, fp16 or bf16)"
+                "unknown precision '{other}' (expected fp32, fp16, bf16 or int8)"
             ))),
         }
     }
@@ -158,10 +169,16 @@ pub fn load_model(path: &Path, precision: Option<Precision>) -> Result<OnnxModel
             ))
             .into());
         }
+        if precision == Some(Precision::Int8) {
+            return Err(int8_needs_a_file(path).into());
+        }
         return crate::onnx::export_training_dir(path, precision.unwrap_or(Precision::Fp32));
     }
     let m = crate::onnx::load(path)?;
     match precision {
+        Some(Precision::Int8) if m.meta.precision != Precision::Int8 => {
+            Err(int8_needs_a_file(path).into())
+        }
         Some(p) if p != m.meta.precision => {
             let meta = crate::onnx::Metadata {
                 precision: p,
@@ -171,6 +188,14 @@ pub fn load_model(path: &Path, precision: Option<Precision>) -> Result<OnnxModel
         }
         _ => Ok(m),
     }
+}
+
+fn int8_needs_a_file(path: &Path) -> crate::cli::UsageError {
+    crate::cli::UsageError(format!(
+        "{}: int8 runs a calibrated int8 file; make one with `lightspeed export-onnx \
+         --checkpoint DIR --precision int8 --calibrate DATA --out FILE` and pass it as --model",
+        path.display()
+    ))
 }
 
 /// Open `model` on a runtime, computing in the model's own precision.
@@ -191,7 +216,8 @@ pub fn open_as(
     let compute = compute.unwrap_or(ComputePrecision::of_file(model.meta.precision));
     if !runtime.supports(compute) {
         return Err(crate::cli::UsageError(format!(
-            "runtime {}: no {} compute (bf16 runs on --runtime openvino)",
+            "runtime {}: no {} compute (bf16 runs on --runtime openvino, int8 on ort, openvino \
+             and tract)",
             runtime.name(),
             compute.name()
         ))

@@ -75,6 +75,8 @@ fn hint(p: ComputePrecision) -> (&'static str, &'static str) {
         ComputePrecision::Fp32 => ("f32", "FP32"),
         ComputePrecision::Fp16 => ("f16", "FP16"),
         ComputePrecision::Bf16 => ("bf16", "BF16"),
+        // a QDQ file: OpenVINO fuses its int8 convolutions whatever the hint
+        ComputePrecision::Int8 => ("f32", "INT8"),
     }
 }
 

@@ -1,0 +1,156 @@
+//! int8 export: QDQ graphs (QuantizeLinear → DequantizeLinear around every convolution's input,
+//! DequantizeLinear on its int8 weights), the form ONNX Runtime and OpenVINO fuse into int8
+//! convolutions.
+//!
+//! - Weights: per output channel, symmetric int8 (zero point 0, scale = max |w| / 127), for the
+//!   3×3 convolutions and the 1×1 head. The 2×2 transposed convolutions stay float32: ONNX
+//!   Runtime's CPU provider has no int8 ConvTranspose (QDQ around it runs in float anyway), and
+//!   it is 1 of the model's ~10 layers by FLOPs.
+//! - Activations: per tensor, asymmetric uint8 over a calibrated range [lo, hi] (lo ≤ 0 ≤ hi),
+//!   measured in Rust by running the fp32 folded model on the calibration frames
+//!   ([`calibrate`]). The range is the 0.01st–99.99th percentile of the tensor's values, not
+//!   its min–max: the inputs and early activations carry firefly outliers (radiance clamped at
+//!   256 is 5.5 after log1p against a median near 0.3), and a min–max range would spend most
+//!   of the 256 levels on values that a few pixels in a thousand frames reach; the percentile
+//!   clips those few to the range's end. Which tensors: the graph's input, every 3×3
+//!   convolution's ReLU output (quantized where it is made, so that each convolution is the
+//!   DQ → Conv → Relu → Q unit that ONNX Runtime fuses into one QLinearConv), and the inputs of
+//!   convolutions that are not such an output (after a MaxPool, the decoder's concatenation).
+//!   Measured on plaza-w16 (`lightspeed bench --precisions int8,fp32`, render paused, noisy
+//!   machine, two runs each): with Q/DQ on the convolutions' inputs only, ONNX Runtime int8 ran
+//!   at 1.02–1.03× its fp32 (its Conv units had no Q after them, so they ran in float); with
+//!   the ReLU outputs quantized too, 1.25–1.8× at batch 1; OpenVINO 2.1–2.5× either way.
+//!
+//! The calibration (method, frames, source and each range) is recorded in the file's
+//! `metadata_props` (`lightspeed.calibration`), which is also how a file's scales are rebuilt
+//! when it is read back and checked.
+
+use std::collections::BTreeMap;
+
+use anyhow::Result;
+use candle_core::Tensor;
+
+use crate::model::folded::FoldedUNet;
+
+/// The percentile at each end of an activation's range.
+pub const PERCENTILE: f64 = 99.99;
+
+/// Calibrated activation ranges of one model.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Calibration {
+    /// How the ranges were chosen.
+    pub method: String,
+    /// Frames the fp32 model ran on, and where they came from.
+    pub frames: usize,
+    pub source: String,
+    /// Layer name → [lo, hi] of that convolution's input.
+    pub ranges: BTreeMap<String, (f32, f32)>,
+}
+
+/// uint8 scale and zero point of the range [lo, hi] (widened to hold 0).
+pub fn act_qparams(lo: f32, hi: f32) -> (f32, u8) {
+    let (lo, hi) = (lo.min(0.0), hi.max(0.0));
+    let scale = if hi > lo { (hi - lo) / 255.0 } else { 1.0 };
+    let zp = (-lo / scale).round().clamp(0.0, 255.0) as u8;
+    (scale, zp)
+}
+
+/// Symmetric per-channel int8 weights along axis 0: (values, one scale per channel).
+pub fn quantize_weights(w: &[f32], channels: usize) -> (Vec<i8>, Vec<f32>) {
+    let per = w.len() / channels.max(1);
+    let mut q = Vec::with_capacity(w.len());
+    let mut scales = Vec::with_capacity(channels);
+    for c in w.chunks(per.max(1)) {
+        let m = c.iter().fold(0f32, |m, v| m.max(v.abs()));
+        let s = if m > 0.0 { m / 127.0 } else { 1.0 };
+        scales.push(s);
+        q.extend(c.iter().map(|v| (v / s).round().clamp(-127.0, 127.0) as i8));
+    }
+    (q, scales)
+}
+
+/// Dequantized per-channel int8 weights (the inverse of [`quantize_weights`]).
+pub fn dequantize_weights(q: &[i8], scales: &[f32]) -> Vec<f32> {
+    let per = q.len() / scales.len().max(1);
+    q.chunks(per.max(1))
+        .zip(scales)
+        .flat_map(|(c, &s)| c.iter().map(move |&v| v as f32 * s))
+        .collect()
+}
+
+/// The value at percentile `p` (0–100) of `v` (sorted in place).
+fn percentile(v: &mut [f32], p: f64) -> f32 {
+    if v.is_empty() {
+        return 0.0;
+    }
+    v.sort_unstable_by(f32::total_cmp);
+    let i = ((p / 100.0) * (v.len() - 1) as f64).round() as usize;
+    v[i.min(v.len() - 1)]
+}
+
+/// Ranges of every convolution's input over `x` (N×C×H×W features after the model's input
+/// transform), run through `model` in batches of 8 frames.
+pub fn calibrate(model: &FoldedUNet, x: &Tensor, source: &str) -> Result<Calibration> {
+    let n = x.dim(0)?;
+    anyhow::ensure!(n > 0, "no calibration frames");
+    let mut values: BTreeMap<String, Vec<f32>> = BTreeMap::new();
+    for start in (0..n).step_by(8) {
+        let b = 8.min(n - start);
+        let xb = x.narrow(0, start, b)?;
+        model.observe_conv_inputs(&xb, &mut |name, xs| {
+            let v = values.entry(name.to_string()).or_default();
+            for t in xs {
+                v.extend(t.flatten_all()?.to_vec1::<f32>()?);
+            }
+            Ok(())
+        })?;
+    }
+    let ranges = values
+        .into_iter()
+        .map(|(k, mut v)| {
+            let lo = percentile(&mut v, 100.0 - PERCENTILE);
+            let hi = percentile(&mut v, PERCENTILE);
+            (k, (lo, hi))
+        })
+        .collect();
+    Ok(Calibration {
+        method: format!(
+            "per-tensor uint8 over the {:.2}th-{PERCENTILE}th percentile of each convolution \
+             input; per-channel symmetric int8 weights; ConvTranspose in float",
+            100.0 - PERCENTILE
+        ),
+        frames: n,
+        source: source.into(),
+        ranges,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn weights_round_trip_within_half_a_step() {
+        let w: Vec<f32> = (0..36)
+            .map(|i| ((i * 37 % 17) as f32 - 8.0) * 0.013)
+            .collect();
+        let (q, s) = quantize_weights(&w, 4);
+        assert_eq!(s.len(), 4);
+        let back = dequantize_weights(&q, &s);
+        for (k, (a, b)) in w.iter().zip(&back).enumerate() {
+            assert!((a - b).abs() <= 0.5 * s[k / 9] + 1e-7, "{a} {b}");
+        }
+        // the largest magnitude of each channel maps to ±127
+        assert!(q.chunks(9).all(|c| c.iter().any(|v| v.abs() == 127)));
+    }
+
+    #[test]
+    fn activation_range_holds_zero_exactly() {
+        let (s, zp) = act_qparams(-1.0, 3.0);
+        assert!((s - 4.0 / 255.0).abs() < 1e-7);
+        assert_eq!(zp, 64);
+        // a non-negative range (after ReLU) starts at 0
+        assert_eq!(act_qparams(0.2, 2.0).1, 0);
+        assert!(act_qparams(0.0, 0.0).0 > 0.0);
+    }
+}
