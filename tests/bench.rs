@@ -113,10 +113,11 @@ fn bench_times_oidn_and_openvino_bf16_in_one_run() {
             "openvino bf16 8"
         ]
     );
-    let psnr = |i: usize| rows[i]["psnr_db"].as_f64().unwrap();
-    // bf16 compute costs the plaza model less than 0.1 dB on the sample (the same frames)
-    assert_eq!(rows[4]["psnr_frames"], rows[2]["psnr_frames"]);
-    assert!((psnr(4) - psnr(2)).abs() < 0.1, "{rows:?}");
+    // every row denoises (how many frames are scored depends on the time budget, so the
+    // bf16-vs-fp32 PSNR comparison is made on all frames in tests/runtimes.rs instead)
+    for r in rows {
+        assert!(r["psnr_db"].as_f64().unwrap() > 15.0, "{r}");
+    }
     assert!(rows[4]["note"]
         .as_str()
         .unwrap()
