@@ -66,8 +66,8 @@ pub struct StudyArgs {
     pub out: PathBuf,
 }
 
-/// The default model: the shipped ONNX export of models/random-k9-w32 (trained on 21 scenes of
-/// the random family, kernel head; models/README.md). models/plaza-w16.onnx, trained on the
+/// The default model: the shipped ONNX export of models/random-k9-w32 (trained on 48 scenes of
+/// the random family, kernel head; models/README.md), also built into the binary. models/plaza-w16.onnx, trained on the
 /// plaza alone, stays for that scene, where it is still the better model.
 pub const DEFAULT_MODEL: &str = "models/random-k9-w32.onnx";
 /// The same model exported in fp16.
@@ -99,8 +99,9 @@ pub struct ModelArgs {
 }
 
 impl ModelArgs {
-    /// The model path: --model, or the shipped default for the precision (looked up in the
-    /// current folder, then in the source tree this binary was built from).
+    /// The model path: --model, or the shipped default for the precision: the checkout's file
+    /// (the working directory's, or the checkout this binary sits in), else the copy built
+    /// into the binary (`runtime::BUILTIN`), so an installed binary runs anywhere.
     pub fn model_path(&self) -> Result<PathBuf> {
         if let Some(m) = &self.model {
             if !m.exists() {
@@ -114,16 +115,17 @@ impl ModelArgs {
             Some(crate::runtime::ComputePrecision::Fp16) => DEFAULT_MODEL_FP16,
             _ => DEFAULT_MODEL,
         };
-        for base in [Path::new("."), Path::new(env!("CARGO_MANIFEST_DIR"))] {
-            let p = base.join(name);
-            if p.is_file() {
-                return Ok(p);
-            }
-        }
-        Err(UsageError(format!(
-            "{name}: the default model is missing; pass --model"
-        ))
-        .into())
+        // the checkout's file (the working directory's, or the one this binary was built in),
+        // else the copy built into the binary
+        crate::runtime::find_shipped(name)
+            .filter(|p| p.is_file())
+            .or_else(|| crate::runtime::builtin_path(name))
+            .ok_or_else(|| {
+                UsageError(format!(
+                    "{name}: the default model is missing; pass --model"
+                ))
+                .into()
+            })
     }
 
     pub fn open(&self) -> Result<Box<dyn crate::runtime::Denoiser>> {
@@ -1119,10 +1121,8 @@ fn bench(a: &BenchArgs) -> Result<()> {
     let m = crate::runtime::load_model(&model, None)?;
     let data = match &a.data {
         Some(d) => d.clone(),
-        None => [Path::new("."), Path::new(env!("CARGO_MANIFEST_DIR"))]
-            .iter()
-            .map(|b| b.join("samples/plaza48"))
-            .find(|p| p.is_dir())
+        None => crate::runtime::find_shipped("samples/plaza48")
+            .filter(|p| p.is_dir())
             .ok_or_else(|| {
                 UsageError("samples/plaza48: the default sample is missing; pass --data".into())
             })?,

@@ -437,3 +437,66 @@ fn outputs_never_replace_inputs_or_each_other() {
         weights
     );
 }
+
+/// An installed binary (a copy outside the checkout, run from another folder, as
+/// `cargo install --path .` leaves it) denoises with the default model built into it, to the
+/// same PSNR as the checkout's file.
+#[test]
+fn an_installed_binary_uses_its_built_in_default_model() {
+    let d = tempfile::tempdir().unwrap();
+    let (bin_dir, work) = (d.path().join("bin"), d.path().join("work"));
+    std::fs::create_dir_all(&bin_dir).unwrap();
+    std::fs::create_dir_all(&work).unwrap();
+    let exe = bin_dir.join("lightspeed");
+    std::fs::copy(bin(), &exe).unwrap();
+    let sample = sample_dir();
+    let run = |exe: &Path, cwd: &Path, out: &str| {
+        let o = std::process::Command::new(exe)
+            .args([
+                "denoise",
+                sample.to_str().unwrap(),
+                "--out",
+                out,
+                "--format",
+                "png",
+            ])
+            .current_dir(cwd)
+            .output()
+            .unwrap();
+        let stdout = String::from_utf8_lossy(&o.stdout).into_owned();
+        assert_eq!(
+            o.status.code(),
+            Some(0),
+            "{}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        stdout.split("denoised ").last().unwrap().to_string()
+    };
+    let installed = run(&exe, &work, "out");
+    assert!(work.join("out").is_dir());
+    let checkout = run(
+        Path::new(bin()),
+        Path::new(env!("CARGO_MANIFEST_DIR")),
+        d.path().join("ref").to_str().unwrap(),
+    );
+    assert_eq!(installed, checkout);
+    assert!(installed.contains("dB"), "{installed}");
+    // and it says which copy it ran
+    let o = std::process::Command::new(&exe)
+        .args(["eval", sample.to_str().unwrap(), "--runtimes", "tract"])
+        .args(["--precisions", "fp32", "--limit", "2"])
+        .current_dir(&work)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(
+        stdout.contains("<built-in>/models/random-k9-w32.onnx"),
+        "{stdout}"
+    );
+}

@@ -174,7 +174,10 @@ pub fn load_model(path: &Path, precision: Option<Precision>) -> Result<OnnxModel
         }
         return crate::onnx::export_training_dir(path, precision.unwrap_or(Precision::Fp32));
     }
-    let m = crate::onnx::load(path)?;
+    let m = match builtin_bytes(path) {
+        Some(b) => crate::onnx::parse(b.to_vec(), path)?,
+        None => crate::onnx::load(path)?,
+    };
     match precision {
         Some(Precision::Int8) if m.meta.precision != Precision::Int8 => {
             Err(int8_needs_a_file(path).into())
@@ -279,24 +282,66 @@ pub(crate) struct WheelLibrary {
     pub install_hint: &'static str,
 }
 
+/// A file of the repository (`rel`, e.g. `samples/plaza48`) found from where lightspeed runs:
+/// the working directory, then the executable's folder and its parents (a binary in
+/// `target/release/` or `target/debug/deps/` finds the checkout it was built in, wherever it
+/// is run from; nothing of the build machine's path is baked into the binary).
+pub fn find_shipped(rel: &str) -> Option<PathBuf> {
+    let here = PathBuf::from(".").join(rel);
+    if here.exists() {
+        return Some(here);
+    }
+    let exe = std::env::current_exe().ok()?;
+    exe.ancestors()
+        .skip(1)
+        .take(5)
+        .map(|d| d.join(rel))
+        .find(|p| p.exists())
+}
+
 /// Python interpreters asked where a package lives, in order: `LIGHTSPEED_PYTHON`, `python3`,
-/// and the checks' virtual environment (python_check/.venv) relative to here or to the repo.
+/// and the checks' virtual environment (python_check/.venv, see [`find_shipped`]).
 fn pythons() -> Vec<PathBuf> {
     let mut v = vec![];
     if let Ok(p) = std::env::var("LIGHTSPEED_PYTHON") {
         v.push(PathBuf::from(p));
     }
     v.push("python3".into());
-    for root in [
-        PathBuf::from("."),
-        PathBuf::from(env!("CARGO_MANIFEST_DIR")),
-    ] {
-        let p = root.join("python_check/.venv/bin/python");
-        if p.is_file() {
-            v.push(p);
-        }
+    if let Some(p) = find_shipped("python_check/.venv/bin/python") {
+        v.push(p);
     }
     v
+}
+
+/// The shipped default model, built into the binary (an installed `lightspeed` has no
+/// `models/` folder beside it): its name, as `BUILTIN/models/...`, and bytes.
+pub const BUILTIN: &str = "<built-in>";
+const BUILTIN_MODELS: [(&str, &[u8]); 2] = [
+    (
+        "models/random-k9-w32.onnx",
+        include_bytes!("../../models/random-k9-w32.onnx"),
+    ),
+    (
+        "models/random-k9-w32.fp16.onnx",
+        include_bytes!("../../models/random-k9-w32.fp16.onnx"),
+    ),
+];
+
+/// The built-in copy of `rel` (one of the default model's files), as a path that
+/// [`load_model`] reads from the binary.
+pub fn builtin_path(rel: &str) -> Option<PathBuf> {
+    BUILTIN_MODELS
+        .iter()
+        .any(|(n, _)| *n == rel)
+        .then(|| Path::new(BUILTIN).join(rel))
+}
+
+fn builtin_bytes(path: &Path) -> Option<&'static [u8]> {
+    let rel = path.strip_prefix(BUILTIN).ok()?;
+    BUILTIN_MODELS
+        .iter()
+        .find(|(n, _)| Path::new(n) == rel)
+        .map(|(_, b)| *b)
 }
 
 /// Find a wheel's native library: the environment variable, else the newest file named
