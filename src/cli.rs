@@ -10,10 +10,8 @@ use clap::{Args, Parser, Subcommand};
 use crate::data::dataset::{summarize_file, PassSummary, SplitCount};
 use crate::data::{read_passes, DataError, Dataset, Feature, FeatureList, SanitizeStats, Split};
 
-/// A bad flag value or combination (exit code 2).
-#[derive(Debug, thiserror::Error)]
-#[error("{0}")]
-pub struct UsageError(pub String);
+/// Bad input (exit code 2); defined in [`crate::error`], re-exported for the binary.
+pub use crate::error::UsageError;
 
 #[derive(Parser, Debug)]
 #[command(name = "lightspeed", version, about = "Real-time denoising of low-resolution path-traced images with a tiny UNet", long_about = None)]

@@ -7,8 +7,8 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Result;
 
-use crate::cli::UsageError;
 use crate::data::{features, manifest, read_passes, DataError};
+use crate::error::UsageError;
 use crate::metrics::{linear_to_srgb, psnr_srgb};
 use crate::runtime::Denoiser;
 

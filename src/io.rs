@@ -18,12 +18,12 @@ where
         let _ = std::fs::remove_file(&tmp);
         let e: anyhow::Error = e.into();
         return Err(
-            crate::cli::UsageError(format!("{}: cannot write: {e}", path.display())).into(),
+            crate::error::UsageError(format!("{}: cannot write: {e}", path.display())).into(),
         );
     }
     std::fs::rename(&tmp, path).map_err(|e| {
         let _ = std::fs::remove_file(&tmp);
-        crate::cli::UsageError(format!("{}: cannot write: {e}", path.display())).into()
+        crate::error::UsageError(format!("{}: cannot write: {e}", path.display())).into()
     })
 }
 

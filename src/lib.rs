@@ -7,6 +7,7 @@ pub mod bench;
 pub mod cli;
 pub mod data;
 pub mod denoise;
+pub mod error;
 pub mod fuzz;
 pub mod io;
 pub mod metrics;
@@ -20,7 +21,7 @@ pub mod train;
 /// Anything else is an internal failure (exit code 1).
 pub fn is_user_error(e: &anyhow::Error) -> bool {
     e.chain()
-        .any(|c| c.is::<data::DataError>() || c.is::<cli::UsageError>())
+        .any(|c| c.is::<data::DataError>() || c.is::<error::UsageError>())
 }
 
 /// The progress bar of every long job: message, bar, count, rate and ETA (drawn on stderr,

@@ -30,8 +30,8 @@ use std::time::Instant;
 use anyhow::Result;
 use candle_core::Device;
 
-use crate::cli::UsageError;
 use crate::data::{Dataset, Split};
+use crate::error::UsageError;
 use crate::metrics::{flip_srgb, psnr_srgb, ssim_srgb};
 use crate::model::{Head, ModelConfig, Transform};
 use crate::train::{self, augment::Augment, TrainConfig};

@@ -11,9 +11,9 @@ use std::time::{Duration, Instant};
 
 use anyhow::Result;
 
-use crate::cli::UsageError;
 use crate::data::dataset::load_view;
 use crate::data::{Dataset, Split};
+use crate::error::UsageError;
 use crate::model::ModelConfig;
 use crate::runtime::ComputePrecision;
 use crate::runtime::{self, RuntimeKind};

@@ -13,7 +13,7 @@ use std::process::Command;
 
 use anyhow::{Context, Result};
 
-use crate::cli::UsageError;
+use crate::error::UsageError;
 
 /// The one pip command that installs `oidnBenchmark`.
 pub const INSTALL_HINT: &str = "python3 -m pip install pyoidn==2.5.1.0";

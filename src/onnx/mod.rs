@@ -30,7 +30,7 @@ use candle_core::{DType, Device, Tensor};
 use prost::Message;
 use tract_onnx::pb;
 
-use crate::cli::UsageError;
+use crate::error::UsageError;
 use crate::model::folded::{layers, FoldedUNet, LayerKind};
 use crate::model::{kernel_head, Head, ModelConfig};
 

@@ -60,14 +60,14 @@ impl RuntimeKind {
 }
 
 impl std::str::FromStr for RuntimeKind {
-    type Err = crate::cli::UsageError;
+    type Err = crate::error::UsageError;
     fn from_str(s: &str) -> Result<Self, Self::Err> {
         match s.trim() {
             "tract" => Ok(RuntimeKind::Tract),
             "ort" => Ok(RuntimeKind::Ort),
             "candle" => Ok(RuntimeKind::Candle),
             "openvino" => Ok(RuntimeKind::Openvino),
-            other => Err(crate::cli::UsageError(format!(
+            other => Err(crate::error::UsageError(format!(
                 "unknown runtime '{other}' (expected tract, ort, candle or openvino)"
             ))),
         }
@@ -120,14 +120,14 @@ impl ComputePrecision {
 }
 
 impl std::str::FromStr for ComputePrecision {
-    type Err = crate::cli::UsageError;
+    type Err = crate::error::UsageError;
     fn from_str(s: &str) -> Result<Self, Self::Err> {
         match s.trim() {
             "fp32" => Ok(ComputePrecision::Fp32),
             "fp16" => Ok(ComputePrecision::Fp16),
             "bf16" => Ok(ComputePrecision::Bf16),
             "int8" => Ok(ComputePrecision::Int8),
-            other => Err(crate::cli::UsageError(format!(
+            other => Err(crate::error::UsageError(format!(
                 "unknown precision '{other}' (expected fp32, fp16, bf16 or int8)"
             ))),
         }
@@ -162,7 +162,7 @@ pub fn thread_count(requested: usize) -> usize {
 pub fn load_model(path: &Path, precision: Option<Precision>) -> Result<OnnxModel> {
     if path.is_dir() {
         if !path.join("config.json").is_file() || !path.join("model.safetensors").is_file() {
-            return Err(crate::cli::UsageError(format!(
+            return Err(crate::error::UsageError(format!(
                 "{}: not a trained model folder (needs config.json and model.safetensors) \
                  nor an ONNX file",
                 path.display()
@@ -193,8 +193,8 @@ pub fn load_model(path: &Path, precision: Option<Precision>) -> Result<OnnxModel
     }
 }
 
-fn int8_needs_a_file(path: &Path) -> crate::cli::UsageError {
-    crate::cli::UsageError(format!(
+fn int8_needs_a_file(path: &Path) -> crate::error::UsageError {
+    crate::error::UsageError(format!(
         "{}: int8 runs a calibrated int8 file; make one with `lightspeed export-onnx \
          --checkpoint DIR --precision int8 --calibrate DATA --out FILE` and pass it as --model",
         path.display()
@@ -218,7 +218,7 @@ pub fn open_as(
     let threads = thread_count(threads);
     let compute = compute.unwrap_or(ComputePrecision::of_file(model.meta.precision));
     if !runtime.supports(compute) {
-        return Err(crate::cli::UsageError(format!(
+        return Err(crate::error::UsageError(format!(
             "runtime {}: no {} compute (bf16 runs on --runtime openvino, int8 on ort, openvino \
              and tract)",
             runtime.name(),
@@ -346,8 +346,8 @@ fn builtin_bytes(path: &Path) -> Option<&'static [u8]> {
 
 /// Find a wheel's native library: the environment variable, else the newest file named
 /// `prefix*` in the package's folder, asking each of [`pythons`] where the package is.
-pub(crate) fn find_wheel_library(lib: &WheelLibrary) -> Result<PathBuf, crate::cli::UsageError> {
-    use crate::cli::UsageError;
+pub(crate) fn find_wheel_library(lib: &WheelLibrary) -> Result<PathBuf, crate::error::UsageError> {
+    use crate::error::UsageError;
     if let Ok(p) = std::env::var(lib.env_var) {
         let p = PathBuf::from(p);
         if p.is_file() {

@@ -32,7 +32,7 @@ use openvino::{
 };
 
 use super::{ComputePrecision, Denoiser};
-use crate::cli::UsageError;
+use crate::error::UsageError;
 use crate::model::ModelConfig;
 use crate::onnx::OnnxModel;
 

@@ -14,7 +14,7 @@ use ort::session::Session;
 use ort::value::TensorRef;
 
 use super::Denoiser;
-use crate::cli::UsageError;
+use crate::error::UsageError;
 use crate::model::ModelConfig;
 use crate::onnx::OnnxModel;
 

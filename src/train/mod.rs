@@ -26,9 +26,9 @@ use candle_core::{DType, Device, Tensor};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 
-use crate::cli::UsageError;
 use crate::data::dataset::load_view;
 use crate::data::{Dataset, FeatureList, Split};
+use crate::error::UsageError;
 use crate::metrics::psnr_srgb;
 use crate::model::{self, transform_out, ModelConfig, UNet};
 
