@@ -403,9 +403,16 @@ fn candle_from_the_checkpoint_matches_the_onnx_file() {
     }
 }
 
-fn denoise_psnr(input: &Path, runtime: &str, precision: &str) -> f64 {
+/// `denoise` `input` (PNG only, into a fresh folder) with `model` (None: the default) on
+/// `runtime` × `precision`: exit code, the denoised PSNR it printed, stderr.
+fn denoise_cli(
+    input: &Path,
+    model: Option<&Path>,
+    runtime: &str,
+    precision: &str,
+) -> (i32, Option<f64>, String) {
     let out = tempfile::tempdir().unwrap();
-    let (rc, stdout, err) = run_cli(&[
+    let mut args = vec![
         "denoise",
         input.to_str().unwrap(),
         "--out",
@@ -416,13 +423,23 @@ fn denoise_psnr(input: &Path, runtime: &str, precision: &str) -> f64 {
         precision,
         "--format",
         "png",
-    ]);
+    ];
+    if let Some(m) = model {
+        args.extend(["--model", m.to_str().unwrap()]);
+    }
+    let (rc, stdout, err) = run_cli(&args);
+    let psnr = stdout
+        .split("denoised ")
+        .last()
+        .and_then(|t| t.split_whitespace().next())
+        .and_then(|v| v.parse().ok());
+    (rc, psnr, err)
+}
+
+fn denoise_psnr(input: &Path, runtime: &str, precision: &str) -> f64 {
+    let (rc, psnr, err) = denoise_cli(input, None, runtime, precision);
     assert_eq!(rc, 0, "{runtime} {precision}: {err}");
-    let tail = stdout.split("denoised ").last().unwrap();
-    tail.split_whitespace()
-        .next()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or_else(|| panic!("no PSNR in: {stdout}"))
+    psnr.unwrap_or_else(|| panic!("no PSNR printed: {err}"))
 }
 
 /// The shipped model on the committed sample: PSNR of any two fp32 runtimes within 0.01 dB,
@@ -600,28 +617,8 @@ fn int8_export_is_calibrated_checked_and_close_to_fp32() {
     assert!(d8 <= range / 2.0 / 127.0 + 1e-6, "{d8} of {range}");
     // the sample's PSNR on each int8 runtime against fp32 on ort
     let psnr = |rt: &str, model: &Path, p: &str| -> (i32, f64, String) {
-        let o = d.path().join(format!("out-{rt}-{p}"));
-        let (rc, stdout, err) = run_cli(&[
-            "denoise",
-            sample.to_str().unwrap(),
-            "--out",
-            o.to_str().unwrap(),
-            "--model",
-            model.to_str().unwrap(),
-            "--runtime",
-            rt,
-            "--precision",
-            p,
-            "--format",
-            "png",
-        ]);
-        let v = stdout
-            .split("denoised ")
-            .last()
-            .and_then(|t| t.split_whitespace().next())
-            .and_then(|v| v.parse().ok())
-            .unwrap_or(f64::NAN);
-        (rc, v, err)
+        let (rc, v, err) = denoise_cli(&sample, Some(model), rt, p);
+        (rc, v.unwrap_or(f64::NAN), err)
     };
     let (_, base, _) = psnr("ort", &repo().join("models/plaza-w16.onnx"), "fp32");
     for rt in ["ort", "openvino", "tract"] {

@@ -19,7 +19,7 @@
 //!   Measured on plaza-w16 (`lightspeed bench --precisions int8,fp32`, render paused, noisy
 //!   machine, two runs each): with Q/DQ on the convolutions' inputs only, ONNX Runtime int8 ran
 //!   at 1.02–1.03× its fp32 (its Conv units had no Q after them, so they ran in float); with
-//!   the ReLU outputs quantized too, 1.25–1.8× at batch 1; OpenVINO 2.1–2.5× either way.
+//!   the ReLU outputs quantized too, 1.25–1.85× at batch 1; OpenVINO 2.1–2.5× either way.
 //!
 //! The calibration (method, frames, source and each range) is recorded in the file's
 //! `metadata_props` (`lightspeed.calibration`), which is also how a file's scales are rebuilt
