@@ -3,7 +3,8 @@
 use std::time::Instant;
 
 use candle_core::{DType, Device, Tensor, Var};
-use lightspeed::model::{self, fastconv, max_pool2x2, ModelConfig, Transform};
+use lightspeed::kernels;
+use lightspeed::model::{self, max_pool2x2, ModelConfig, Transform};
 
 /// Median and fastest of 9 calls after a warm-up one (the machine is shared: the fastest is
 /// the steadier figure).
@@ -33,14 +34,14 @@ fn main() {
     let wt = w.as_tensor().clone();
     let g = Tensor::ones(c, DType::F32, &dev).unwrap();
     let b = Tensor::zeros(c, DType::F32, &dev).unwrap();
-    time("fast conv3x3 fwd", &|| fastconv::conv3x3(&xt, &wt));
+    time("fast conv3x3 fwd", &|| kernels::conv3x3(&xt, &wt));
     time("fast conv3x3 fwd+bwd", &|| {
-        let y = fastconv::conv3x3(&xt, &wt)?;
+        let y = kernels::conv3x3(&xt, &wt)?;
         y.sum_all()?.backward()?;
         Ok(y)
     });
     time("fused bn+relu fwd+bwd", &|| {
-        let y = fastconv::bn_relu_train(&xt, &g, &b, 1e-5)?.0;
+        let y = kernels::bn_relu_train(&xt, &g, &b, 1e-5)?.0;
         y.sum_all()?.backward()?;
         Ok(y)
     });
@@ -56,7 +57,7 @@ fn main() {
         Var::from_tensor(&Tensor::rand(0f32, 0.1f32, (2 * c, c, 2, 2), &dev).unwrap()).unwrap();
     let wupt = wup.as_tensor().clone();
     time("fast conv_transpose2x2 2w->w fwd+bwd", &|| {
-        let y = fastconv::conv_transpose2x2(&x32t, &wupt, Some(&b))?;
+        let y = kernels::conv_transpose2x2(&x32t, &wupt, Some(&b))?;
         y.sum_all()?.backward()?;
         Ok(y)
     });
@@ -64,7 +65,7 @@ fn main() {
     let wht = wh.as_tensor().clone();
     let bh = Tensor::zeros(3, DType::F32, &dev).unwrap();
     time("fast conv1x1 w->3 fwd+bwd", &|| {
-        let y = fastconv::conv1x1(&xt, &wht, Some(&bh))?;
+        let y = kernels::conv1x1(&xt, &wht, Some(&bh))?;
         y.sum_all()?.backward()?;
         Ok(y)
     });
@@ -90,10 +91,10 @@ fn main() {
         let w = Tensor::rand(0f32, 0.1f32, (co, ci, 3, 3), &dev).unwrap();
         let dy = Tensor::rand(0f32, 1f32, (32, co, r, r), &dev).unwrap();
         time(&format!("conv3x3 {ci}->{co} {r}x{r} fwd"), &|| {
-            fastconv::conv3x3(&x, &w)
+            kernels::conv3x3(&x, &w)
         });
         time(&format!("conv3x3 {ci}->{co} {r}x{r} weight grad"), &|| {
-            fastconv::conv3x3_weight_grad(&x, &dy)
+            kernels::conv3x3_weight_grad(&x, &dy)
         });
     }
     let cfg = ModelConfig {

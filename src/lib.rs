@@ -4,12 +4,13 @@
 //! passes and assembles features; [`metrics`] holds PSNR; [`io`] the write-then-rename rule.
 
 pub mod bench;
-pub mod cli;
+pub mod checkpoint;
 pub mod data;
 pub mod denoise;
 pub mod error;
 pub mod fuzz;
 pub mod io;
+pub mod kernels;
 pub mod metrics;
 pub mod model;
 pub mod onnx;

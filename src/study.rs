@@ -22,6 +22,7 @@
 //! `OUT/runs/NAME/study_row.json`; `OUT/study.md`, `study.json` and `study.png` (quality
 //! against cost) are rewritten from all rows after each run.
 
+use crate::checkpoint;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
@@ -342,7 +343,7 @@ pub fn study(plan: &Plan, out: &Path, stop: Arc<AtomicBool>) -> Result<Vec<Row>>
             ))
             .into());
         }
-        let resume = dir.join("checkpoint.safetensors").is_file();
+        let resume = dir.join(checkpoint::CHECKPOINT).is_file();
         eprintln!(
             "study: run {}/{} {}{}",
             i + 1,
@@ -350,14 +351,12 @@ pub fn study(plan: &Plan, out: &Path, stop: Arc<AtomicBool>) -> Result<Vec<Row>>
             r.name,
             if resume { " (resuming)" } else { "" }
         );
-        let report = if dir.join("report.json").is_file() {
-            serde_json::from_str::<train::Report>(&std::fs::read_to_string(
-                dir.join("report.json"),
-            )?)?
+        let report = if dir.join(checkpoint::REPORT).is_file() {
+            checkpoint::require_report(&dir)?
         } else {
             train::train(&cfg, &dir, resume, stop.clone())?
         };
-        let model = train::load_model(&dir, &Device::Cpu)?;
+        let model = checkpoint::load_model(&dir, &Device::Cpu)?;
         let mut scores = vec![
             score(&model, &ds, Split::Val, "val".into())?,
             score(&model, &ds, Split::Test, "test".into())?,

@@ -143,7 +143,7 @@ fn bad_input_exits_2_and_writes_nothing() {
         d.path().to_str().unwrap(),
     ]);
     assert_eq!(rc, 2, "{err}");
-    assert!(err.contains("not a trained model folder"), "{err}");
+    assert!(err.contains("not a training folder"), "{err}");
     // the output path is a file
     let (rc, _, err) = run_cli(&[
         "denoise",

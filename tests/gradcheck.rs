@@ -219,7 +219,7 @@ fn check_catches_candles_max_pool2d_gradient() {
 
 // --- lightspeed's fast kernels: finite differences, and agreement with candle's reference ops
 
-use lightspeed::model::fastconv;
+use lightspeed::kernels;
 
 fn max_rel(a: &Tensor, b: &Tensor) -> f64 {
     let a = a
@@ -248,8 +248,8 @@ fn fast_conv3x3_gradcheck_and_matches_candle() {
     let x = Var::from_tensor(&rand_tensor(&[2, 3, 5, 6], 30, -1.0, 1.0)).unwrap();
     let w = Var::from_tensor(&rand_tensor(&[4, 3, 3, 3], 31, -0.5, 0.5)).unwrap();
     let (xt, wt) = (x.as_tensor().clone(), w.as_tensor().clone());
-    assert!(check(&x, &|x| wsum(&fastconv::conv3x3(x, &wt)?, 32)) < TOL);
-    assert!(check(&w, &|w| wsum(&fastconv::conv3x3(&xt, w)?, 32)) < TOL);
+    assert!(check(&x, &|x| wsum(&kernels::conv3x3(x, &wt)?, 32)) < TOL);
+    assert!(check(&w, &|w| wsum(&kernels::conv3x3(&xt, w)?, 32)) < TOL);
     // f32, a realistic size: forward and both gradients against candle's conv2d
     conv3x3_vs_candle([4, 12, 16, 16], 8, 33);
 }
@@ -262,17 +262,17 @@ fn fast_conv_transpose_and_1x1_match_candle() {
     let (xt, wt) = (x.as_tensor().clone(), w.as_tensor().clone());
     assert!(
         check(&x, &|x| wsum(
-            &fastconv::conv_transpose2x2(x, &wt, Some(&b))?,
+            &kernels::conv_transpose2x2(x, &wt, Some(&b))?,
             39
         )) < TOL
     );
     assert!(
         check(&w, &|w| wsum(
-            &fastconv::conv_transpose2x2(&xt, w, Some(&b))?,
+            &kernels::conv_transpose2x2(&xt, w, Some(&b))?,
             39
         )) < TOL
     );
-    let ours = fastconv::conv_transpose2x2(&xt, &wt, Some(&b)).unwrap();
+    let ours = kernels::conv_transpose2x2(&xt, &wt, Some(&b)).unwrap();
     let theirs = xt
         .conv_transpose2d(&wt, 0, 0, 2, 1)
         .unwrap()
@@ -280,7 +280,7 @@ fn fast_conv_transpose_and_1x1_match_candle() {
         .unwrap();
     assert!(max_rel(&ours, &theirs) < 1e-12);
     let w1 = rand_tensor(&[3, 4, 1, 1], 40, -0.5, 0.5);
-    let ours = fastconv::conv1x1(&xt, &w1, Some(&b)).unwrap();
+    let ours = kernels::conv1x1(&xt, &w1, Some(&b)).unwrap();
     let theirs = xt
         .conv2d(&w1, 0, 1, 1, 1)
         .unwrap()
@@ -299,8 +299,7 @@ fn fused_bn_relu_gradcheck_and_matches_candle() {
         g.as_tensor().clone(),
         b.as_tensor().clone(),
     );
-    let f =
-        |x: &Tensor, g: &Tensor, b: &Tensor| fastconv::bn_relu_train(x, g, b, 1e-5).map(|r| r.0);
+    let f = |x: &Tensor, g: &Tensor, b: &Tensor| kernels::bn_relu_train(x, g, b, 1e-5).map(|r| r.0);
     assert!(check(&x, &|x| wsum(&f(x, &gt, &bt)?, 44)) < TOL);
     assert!(check(&g, &|g| wsum(&f(&xt, g, &bt)?, 44)) < TOL);
     assert!(check(&b, &|b| wsum(&f(&xt, &gt, b)?, 44)) < TOL);
@@ -312,7 +311,7 @@ fn fused_bn_relu_gradcheck_and_matches_candle() {
         VarBuilder::from_varmap(&vm, DType::F64, &Device::Cpu),
     )
     .unwrap();
-    let (ours, mean, var) = fastconv::bn_relu_train(
+    let (ours, mean, var) = kernels::bn_relu_train(
         &xt,
         &Tensor::ones(2, DType::F64, &Device::Cpu).unwrap(),
         &Tensor::zeros(2, DType::F64, &Device::Cpu).unwrap(),
@@ -366,7 +365,7 @@ fn conv3x3_vs_candle(shape: [usize; 4], co: usize, seed: u64) {
     let r = rand_tensor(&[shape[0], co, shape[2], shape[3]], seed + 2, -1.0, 1.0)
         .to_dtype(DType::F32)
         .unwrap();
-    let ours = fastconv::conv3x3(x.as_tensor(), w.as_tensor()).unwrap();
+    let ours = kernels::conv3x3(x.as_tensor(), w.as_tensor()).unwrap();
     let theirs = x.as_tensor().conv2d(w.as_tensor(), 1, 1, 1, 1).unwrap();
     assert!(max_rel(&ours, &theirs) < 1e-4);
     let g1 = (ours * &r).unwrap().sum_all().unwrap().backward().unwrap();
@@ -397,11 +396,11 @@ fn fast_conv3x3_of_a_concatenation() {
         b.as_tensor().clone(),
         w.as_tensor().clone(),
     );
-    assert!(check(&a, &|a| wsum(&fastconv::conv3x3_cat(a, &bt, &wt)?, 63)) < TOL);
-    assert!(check(&b, &|b| wsum(&fastconv::conv3x3_cat(&at, b, &wt)?, 63)) < TOL);
-    assert!(check(&w, &|w| wsum(&fastconv::conv3x3_cat(&at, &bt, w)?, 63)) < TOL);
+    assert!(check(&a, &|a| wsum(&kernels::conv3x3_cat(a, &bt, &wt)?, 63)) < TOL);
+    assert!(check(&b, &|b| wsum(&kernels::conv3x3_cat(&at, b, &wt)?, 63)) < TOL);
+    assert!(check(&w, &|w| wsum(&kernels::conv3x3_cat(&at, &bt, w)?, 63)) < TOL);
     // the same numbers as candle's cat + conv2d, forward and every gradient
-    let ours = fastconv::conv3x3_cat(&at, &bt, &wt).unwrap();
+    let ours = kernels::conv3x3_cat(&at, &bt, &wt).unwrap();
     let cat = Tensor::cat(&[&at, &bt], 1).unwrap();
     let theirs = cat.conv2d(&wt, 1, 1, 1, 1).unwrap();
     assert!(max_rel(&ours, &theirs) < 1e-12);
@@ -449,8 +448,8 @@ fn check_tape_against_autograd(
 }
 
 /// The hand-written backward of `model::tape` against candle's autograd over the same fast
-/// kernels: the same output, loss and gradient for every trainable parameter, at depths 1 and
-/// 2, for each training objective (HFEN's part runs through candle's autograd in both).
+/// kernels: the same output, loss and gradient for every trainable parameter, at depths 1 to
+/// 4, for each training objective (HFEN's part runs through candle's autograd in both).
 #[test]
 fn tape_backward_matches_autograd() {
     use lightspeed::train::loss::Objective;
@@ -458,6 +457,8 @@ fn tape_backward_matches_autograd() {
         (1, Objective::Phase1 { alpha: 1.0 }),
         (2, Objective::L2),
         (2, Objective::Phase1 { alpha: 0.4 }),
+        (3, Objective::L2),
+        (4, Objective::Phase1 { alpha: 0.7 }),
     ] {
         check_tape_against_autograd(&unet_config(depth), 6, objective, (1e-6, 1e-5));
     }
@@ -503,8 +504,8 @@ fn tape_train_step_matches_autograd_step() {
 #[test]
 fn weight_gradients_are_bitwise_reproducible() {
     let grads = |x: &Tensor, dy: &Tensor, wup: &Var| -> Vec<Vec<f32>> {
-        let dw3 = fastconv::conv3x3_weight_grad(x, dy).unwrap();
-        let y = fastconv::conv_transpose2x2(x, wup.as_tensor(), None).unwrap();
+        let dw3 = kernels::conv3x3_weight_grad(x, dy).unwrap();
+        let y = kernels::conv_transpose2x2(x, wup.as_tensor(), None).unwrap();
         let r = rand_f32(y.dims(), 5);
         let g = (y * r).unwrap().sum_all().unwrap().backward().unwrap();
         let dwup = g.get(wup.as_tensor()).unwrap();
@@ -630,4 +631,117 @@ fn tape_backward_matches_autograd_with_a_kernel_head() {
     let objective = lightspeed::train::loss::Objective::Phase1 { alpha: 0.7 };
     let cfg = kernel_cfg(Transform::Demod, 5, 1);
     check_tape_against_autograd(&cfg, 8, objective, (1e-5, 1e-4));
+}
+
+/// FLOPs per pixel counted from the ONNX graph alone: every Conv and ConvTranspose node's
+/// weight initializer, at the resolution the graph has reached there (each MaxPool halves
+/// it, each ConvTranspose doubles it; nodes are in evaluation order).
+fn onnx_flops_per_pixel(bytes: &[u8]) -> f64 {
+    use prost::Message;
+    let m = tract_onnx::pb::ModelProto::decode(bytes).unwrap();
+    let g = m.graph.unwrap();
+    let dims = |name: &str| -> Vec<i64> {
+        g.initializer
+            .iter()
+            .find(|t| t.name == name)
+            .map(|t| t.dims.clone())
+            .unwrap_or_else(|| panic!("no initializer {name}"))
+    };
+    let mut level = 0i32;
+    let mut macs = 0.0;
+    for n in &g.node {
+        match n.op_type.as_str() {
+            "MaxPool" => level += 1,
+            "Conv" | "ConvTranspose" => {
+                if n.op_type == "ConvTranspose" {
+                    level -= 1;
+                }
+                let d = dims(&n.input[1]);
+                let area = 1.0 / 4f64.powi(level);
+                macs += area * d.iter().product::<i64>() as f64
+                    / if n.op_type == "ConvTranspose" {
+                        4.0
+                    } else {
+                        1.0
+                    };
+            }
+            _ => {}
+        }
+    }
+    2.0 * macs
+}
+
+/// The layer table is the one description of the architecture: for depth 1, 2, 3 and 4 the
+/// trainable UNet, its folded form, the exported ONNX graph run by tract, the training tape
+/// and the FLOP count all agree.
+#[test]
+fn every_form_of_the_unet_agrees_at_depths_1_to_4() {
+    use lightspeed::model::Head;
+    use lightspeed::onnx::{Metadata, Precision};
+    let (h, w) = (32, 32);
+    for depth in 1..=4 {
+        for head in [Head::Direct, Head::Kernel] {
+            let cfg = ModelConfig {
+                head,
+                kernel_size: 3,
+                ..unet_config(depth)
+            };
+            cfg.validate().unwrap();
+            let x = rand_f32(&[2, 12, h, w], 50 + depth as u64);
+            let (net, _vm) = model::build(&cfg, 8, DType::F32, &Device::Cpu).unwrap();
+            // a training step's batch statistics move the running ones off their (0, 1) start,
+            // so that folding has something to fold; the tape's output is the training one
+            let y_train = net.forward_t(&x, true).unwrap();
+            let (y_tape, _) = net.forward_tape(&x).unwrap();
+            assert!(max_rel(&y_train, &y_tape) < 1e-5, "depth {depth} tape");
+            let y = net.forward_t(&x, false).unwrap();
+            let folded = net.fold().unwrap();
+            let yf = folded.forward(&x).unwrap();
+            assert!(
+                max_rel(&y, &yf) < 1e-4,
+                "depth {depth} folded: {}",
+                max_rel(&y, &yf)
+            );
+            // ONNX, run by tract on the raw features: compare in linear radiance
+            let meta = Metadata {
+                config: cfg.clone(),
+                precision: Precision::Fp32,
+                training_data: String::new(),
+                test_psnr_db: None,
+                calibration: None,
+            };
+            let m = lightspeed::onnx::export(&folded, &meta).unwrap();
+            let xv = x.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let mut raw = xv.clone();
+            // the features above are already "transformed"; invert log1p on rgb so the runtime
+            // sees raw radiance and applies the transform itself
+            let hw = h * w;
+            for f in 0..2 {
+                for c in 0..3 {
+                    for v in &mut raw[(f * 12 + c) * hw..(f * 12 + c + 1) * hw] {
+                        *v = v.exp_m1();
+                    }
+                }
+            }
+            let rt =
+                lightspeed::runtime::open(&m, lightspeed::runtime::RuntimeKind::Tract, 1).unwrap();
+            let got = rt.run(&raw, 2, h, w).unwrap();
+            let want = model::transform_out(&cfg, &y, &x).unwrap();
+            let got = Tensor::from_vec(got, (2, 3, h, w), &Device::Cpu).unwrap();
+            let err = max_rel(&want, &got);
+            assert!(err < 1e-3, "depth {depth} {head:?} ONNX on tract: {err}");
+            // FLOPs: the table's count against the graph's own
+            let table = model::flops_per_pixel(&cfg);
+            let extra = if head == Head::Kernel {
+                2.0 * 3.0 * 9.0
+            } else {
+                0.0
+            };
+            let graph = onnx_flops_per_pixel(&m.bytes) + extra;
+            assert!(
+                (table - graph).abs() < 1e-9 * table,
+                "depth {depth} {head:?}: table {table} vs graph {graph}"
+            );
+        }
+    }
 }

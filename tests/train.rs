@@ -90,7 +90,7 @@ fn reloaded_checkpoint_gives_identical_outputs() {
         serde_json::to_string(&tiny()).unwrap(),
     )
     .unwrap();
-    let again = lightspeed::train::load_model(dir.path(), &Device::Cpu).unwrap();
+    let again = lightspeed::checkpoint::load_model(dir.path(), &Device::Cpu).unwrap();
     let a = eval_out(&net, &x);
     let b = eval_out(&again, &x);
     assert_eq!(a, b);
@@ -211,11 +211,13 @@ fn cli_train_bad_input_exits_2() {
         "--data",
         e.to_str().unwrap(),
         "--out",
-        "x",
+        d.path().join("o3").to_str().unwrap(),
         "--depth",
-        "3",
+        "5",
     ]);
     assert_eq!(rc, 2, "{err}");
+    assert!(err.contains("depth must be 1..=4"), "{err}");
+    assert!(!d.path().join("o3").exists());
 }
 
 use lightspeed::data::FeatureList;
@@ -561,7 +563,7 @@ fn train_and_export_refuse_broken_configs_and_checkpoints() {
     std::fs::write(&w, good_w).unwrap();
     // config.json out of range: refused at once, not after minutes of allocation
     for (field, value, want) in [
-        ("\"depth\": 1", "\"depth\": 40", "depth must be 1, 2 or 4"),
+        ("\"depth\": 1", "\"depth\": 40", "depth must be 1..=4"),
         ("\"width\": 4", "\"width\": 0", "width must be 1..=1024"),
         (
             "\"width\": 4",

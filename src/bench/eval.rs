@@ -31,6 +31,32 @@ pub struct EvalRow {
     pub per_frame_psnr: Vec<f64>,
 }
 
+/// The best of lightspeed's rows evaluated on all `frames` (rows 0 and 1 are the noisy input
+/// and its blur; pass only the rows that have outputs), by PSNR: the row the scatter plot and
+/// the contact sheet show.
+pub fn best_model_row(rows: &[EvalRow], frames: usize) -> usize {
+    (2..rows.len())
+        .filter(|&i| rows[i].frames == frames)
+        .max_by(|&i, &j| rows[i].psnr_db.total_cmp(&rows[j].psnr_db))
+        .unwrap_or(2)
+}
+
+/// Frame indices for a contact sheet, worst first: the `k` lowest of `per_frame` (PSNR) in
+/// rising order, then up to `k` of the highest not already picked (fewer frames than 2k: k
+/// shrinks to half of them, at least 1). Returns the indices and how many are "worst".
+pub fn worst_and_best(per_frame: &[f64], k: usize) -> (Vec<usize>, usize) {
+    let mut order: Vec<usize> = (0..per_frame.len()).collect();
+    order.sort_by(|&i, &j| per_frame[i].total_cmp(&per_frame[j]));
+    let k = k.min(order.len() / 2).max(1).min(order.len());
+    let mut pick: Vec<usize> = order[..k].to_vec();
+    for &i in &order[order.len().saturating_sub(k)..] {
+        if !pick.contains(&i) {
+            pick.push(i);
+        }
+    }
+    (pick, k)
+}
+
 /// python_check/oidn_baseline.py's output.
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct OidnDoc {
@@ -260,4 +286,18 @@ pub fn eval_table(rows: &[EvalRow]) -> String {
         );
     }
     s
+}
+
+#[cfg(test)]
+mod picks {
+    use super::*;
+
+    #[test]
+    fn contact_sheet_picks_the_worst_first_then_the_best() {
+        let psnr = [20.0, 10.0, 30.0, 25.0, 15.0];
+        let (pick, k) = worst_and_best(&psnr, 4);
+        assert_eq!(k, 2);
+        assert_eq!(pick, vec![1, 4, 3, 2]);
+        assert_eq!(worst_and_best(&[7.0], 4), (vec![0], 1));
+    }
 }

@@ -221,11 +221,7 @@ pub fn load_frames(
     limit: usize,
 ) -> Result<Frames> {
     let ds = Dataset::open(dir)?;
-    let mut views = ds.split(split)?;
-    if limit > 0 && views.len() > limit {
-        let all = std::mem::take(&mut views);
-        views = (0..limit).map(|i| all[i * all.len() / limit]).collect();
-    }
+    let views = crate::data::spread_evenly(&ds.split(split)?, limit);
     let list = config.feature_list()?;
     let rad = config.radiance_channels();
     let c = config.in_channels();
@@ -272,33 +268,6 @@ pub fn load_frames(
     }
     pb.finish_and_clear();
     Ok(f)
-}
-
-/// Parse a comma-separated list with `parse`, rejecting empty lists and duplicates.
-pub fn parse_list<T: PartialEq + std::fmt::Debug>(
-    flag: &str,
-    s: &str,
-    parse: impl Fn(&str) -> Result<T, UsageError>,
-) -> Result<Vec<T>, UsageError> {
-    let mut out = vec![];
-    for part in s.split(',').map(str::trim).filter(|p| !p.is_empty()) {
-        let v = parse(part).map_err(|e| UsageError(format!("{flag}: {}", e.0)))?;
-        if !out.contains(&v) {
-            out.push(v);
-        }
-    }
-    if out.is_empty() {
-        return Err(UsageError(format!("{flag}: the list is empty")));
-    }
-    Ok(out)
-}
-
-pub fn parse_batch(s: &str) -> Result<usize, UsageError> {
-    match s.parse::<usize>() {
-        Ok(0) => Err(UsageError("a batch size of 0 is not allowed".into())),
-        Ok(b) => Ok(b),
-        Err(_) => Err(UsageError(format!("'{s}' is not a batch size"))),
-    }
 }
 
 /// Peak resident memory of this process since the last [`reset_peak_rss`] (Linux), MiB.

@@ -4,7 +4,9 @@
 //! - [`features`]: the feature table, sanitising rules, tensor assembly;
 //! - [`manifest`]: `manifest.csv` written by `dataset/render_cycles.py`;
 //! - [`dataset`]: a folder of views, its splits, loading, and the `dataset info` summary;
-//! - [`preview`]: contact sheets.
+//! - [`preview`]: contact sheets;
+//! - [`summary`]: what `dataset info` reports;
+//! - [`spread_evenly`]: the one way a `--limit` picks views.
 
 pub mod dataset;
 pub mod exr;
@@ -12,12 +14,24 @@ pub mod features;
 pub mod manifest;
 pub mod merge;
 pub mod preview;
+pub mod summary;
 
 use std::path::PathBuf;
 
 pub use dataset::{Dataset, Sample, Split, SplitCount, View};
 pub use exr::{read_passes, PassImage};
 pub use features::{Feature, FeatureList, SanitizeStats};
+
+/// At most `n` of `items` (all when `n` is 0 or covers them), spread evenly from first to
+/// last: view ids are point-major (and scene-major), so the first `n` would be a few key
+/// points or scenes. Every `--limit`, `--count`, `--max-train-views` and `--calib-frames` picks
+/// views this way.
+pub fn spread_evenly<T: Clone>(items: &[T], n: usize) -> Vec<T> {
+    if n == 0 || n >= items.len() {
+        return items.to_vec();
+    }
+    (0..n).map(|i| items[i * items.len() / n].clone()).collect()
+}
 
 /// Everything that can be wrong with a dataset; every variant names the file at fault and is
 /// a user-input error (the CLI exits with code 2).

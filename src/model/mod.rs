@@ -21,15 +21,20 @@ use rand::{Rng, SeedableRng};
 
 use crate::data::FeatureList;
 
-pub mod fastconv;
+pub mod arch;
 pub mod folded;
 pub mod kernel_head;
 pub mod tape;
+pub mod transform;
+
+pub use transform::{
+    fast_exp, fast_exp_m1_relu, fast_ln_1p, transform_in, transform_out, transform_out_value,
+};
 
 /// Which convolution kernels the model runs on.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum Kernels {
-    /// lightspeed's matmul-based convolutions (`fastconv`), the default.
+    /// lightspeed's matmul-based convolutions (`crate::kernels`), the default.
     Fast,
     /// candle's built-in `conv2d` / `conv_transpose2d` (the reference).
     Candle,
@@ -99,6 +104,9 @@ fn is_d_kernel_dilation(d: &usize) -> bool {
     *d == d_kernel_dilation()
 }
 
+/// The deepest UNet accepted (a 64×64 frame is 4×4 at its bottleneck).
+pub const MAX_DEPTH: usize = 4;
+
 /// Everything needed to rebuild a model and feed it: saved as `config.json` next to the
 /// weights, copied into the ONNX metadata by export, read back by every later stage.
 ///
@@ -106,7 +114,7 @@ fn is_d_kernel_dilation(d: &usize) -> bool {
 /// config serialises exactly as before they existed (and older files read as direct).
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct ModelConfig {
-    /// Encoder levels (1, 2 or 4).
+    /// Encoder levels (1..=[`MAX_DEPTH`]).
     pub depth: usize,
     /// Base width: channels of the first encoder level.
     pub width: usize,
@@ -184,11 +192,11 @@ impl ModelConfig {
         None
     }
     /// Every field in range, checked whenever a config is read from a file (config.json, ONNX
-    /// metadata): depth 1, 2 or 4, width 1..=1024, a feature list that parses, a transform its
+    /// metadata): depth 1..=[`MAX_DEPTH`], width 1..=1024, a feature list that parses, a transform its
     /// features can feed. A depth of 40 would otherwise allocate until the process dies.
     pub fn validate(&self) -> std::result::Result<(), String> {
-        if ![1, 2, 4].contains(&self.depth) {
-            return Err(format!("depth must be 1, 2 or 4, got {}", self.depth));
+        if !(1..=MAX_DEPTH).contains(&self.depth) {
+            return Err(format!("depth must be 1..={MAX_DEPTH}, got {}", self.depth));
         }
         if !(1..=1024).contains(&self.width) {
             return Err(format!("width must be 1..=1024, got {}", self.width));
@@ -243,101 +251,6 @@ impl ModelConfig {
     }
 }
 
-/// Forward transform of one radiance value (an input rgb channel or a target) whose pixel has
-/// albedo `albedo` in the same colour channel (used by [`Transform::Demod`] only).
-#[inline]
-pub fn transform_in(t: Transform, v: f32, albedo: f32) -> f32 {
-    match t {
-        Transform::Log1p => fast_ln_1p(v.max(0.0)),
-        Transform::None => v,
-        Transform::Demod => fast_ln_1p(v.max(0.0) / (albedo.max(0.0) + DEMOD_EPS)),
-    }
-}
-
-/// Inverse of [`transform_in`] for one network output value (clamped at 0).
-#[inline]
-pub fn transform_out_value(t: Transform, y: f32, albedo: f32) -> f32 {
-    match t {
-        Transform::Log1p => fast_exp_m1_relu(y),
-        Transform::None => y.max(0.0),
-        Transform::Demod => fast_exp_m1_relu(y) * (albedo.max(0.0) + DEMOD_EPS),
-    }
-}
-
-/// `ln(1 + x)` for `x ≥ 0` (radiance), branch-free so that loops over frames vectorise:
-/// libm's scalar `ln_1p` + `exp_m1` over one 64×64 frame's radiance take 0.14 ms, these
-/// polynomials 0.04 ms (`cargo run --release --example ort_overhead`), against ONNX Runtime's
-/// ~0.6 ms for the whole network. Cephes' `logf` polynomial on `1 + x`; absolute error ≤ 1e-6
-/// against `f32::ln_1p` on [0, 1e4] (tested), far below what the network resolves.
-#[inline]
-pub fn fast_ln_1p(x: f32) -> f32 {
-    let u = 1.0 + x.max(0.0);
-    let bits = u.to_bits();
-    let mut e = ((bits >> 23) & 0xff) as i32 - 127;
-    let mut m = f32::from_bits((bits & 0x007f_ffff) | 0x3f80_0000); // [1, 2)
-    let big = m > std::f32::consts::SQRT_2;
-    m = if big { m * 0.5 } else { m };
-    e += big as i32;
-    let f = m - 1.0;
-    let z = f * f;
-    let p = 7.037_683_6e-2;
-    let p = p * f - 1.151_461e-1;
-    let p = p * f + 1.167_699_9e-1;
-    let p = p * f - 1.242_014_1e-1;
-    let p = p * f + 1.424_932_3e-1;
-    let p = p * f - 1.666_805_8e-1;
-    let p = p * f + 2.000_071_5e-1;
-    let p = p * f - 2.499_999_4e-1;
-    let p = p * f + 0.333_333_33;
-    let ef = e as f32;
-    let y = f * z * p + ef * -2.121_944_4e-4 - 0.5 * z;
-    f + y + ef * 0.693_359_4
-}
-
-/// `max(exp(y) − 1, 0)`, branch-free (see [`fast_ln_1p`]): Cephes' `expf` polynomial with a
-/// round-to-nearest by the 1.5·2^23 trick. Absolute error ≤ 1e-6·max(1, e^y) against
-/// `f32::exp_m1` on [−20, 10] (tested).
-#[inline]
-pub fn fast_exp_m1_relu(y: f32) -> f32 {
-    (fast_exp(y) - 1.0).max(0.0)
-}
-
-/// `exp(y)`, branch-free, for `y` clamped to [−87, 88] (the polynomial of
-/// [`fast_exp_m1_relu`]; relative error ≤ 2e-7, tested).
-#[inline]
-pub fn fast_exp(y: f32) -> f32 {
-    let y = y.clamp(-87.0, 88.0);
-    let t = y * std::f32::consts::LOG2_E;
-    let n = (t + 12_582_912.0) - 12_582_912.0;
-    let g = y - n * 0.693_359_4 - n * -2.121_944_4e-4;
-    let p = 1.987_569_1e-4;
-    let p = p * g + 1.398_2e-3;
-    let p = p * g + 8.333_452e-3;
-    let p = p * g + 4.166_579_6e-2;
-    let p = p * g + 1.666_666_5e-1;
-    let p = p * g + 0.5;
-    (p * g * g + g + 1.0) * f32::from_bits(((n as i32 + 127) << 23) as u32)
-}
-
-/// Inverse transform: network output (N×3×H×W) → linear radiance; `x` is the network's input
-/// batch (its albedo channels untouched by the transform), read by [`Transform::Demod`].
-pub fn transform_out(cfg: &ModelConfig, y: &Tensor, x: &Tensor) -> Result<Tensor> {
-    match cfg.transform {
-        Transform::Log1p => y.exp()?.affine(1.0, -1.0)?.relu(),
-        Transform::None => y.relu(),
-        Transform::Demod => {
-            let a = cfg
-                .albedo_channel()
-                .ok_or_else(|| candle_core::Error::Msg(cfg.check_transform().unwrap_err()))?;
-            let albedo = x
-                .narrow(1, a, 3)?
-                .relu()?
-                .affine(1.0, f64::from(DEMOD_EPS))?;
-            y.exp()?.affine(1.0, -1.0)?.relu()?.mul(&albedo)
-        }
-    }
-}
-
 struct ConvBn {
     conv: Conv2d,
     bn: BatchNorm,
@@ -357,7 +270,7 @@ impl ConvBn {
     fn forward_t(&self, x: &Tensor, train: bool, k: Kernels) -> Result<Tensor> {
         match k {
             Kernels::Candle => self.bn.forward_t(&self.conv.forward(x)?, train)?.relu(),
-            Kernels::Fast => self.bn_relu(fastconv::conv3x3(x, self.conv.weight())?, train),
+            Kernels::Fast => self.bn_relu(crate::kernels::conv3x3(x, self.conv.weight())?, train),
         }
     }
 
@@ -365,7 +278,10 @@ impl ConvBn {
     fn forward_cat_t(&self, a: &Tensor, b: &Tensor, train: bool, k: Kernels) -> Result<Tensor> {
         match k {
             Kernels::Candle => self.forward_t(&Tensor::cat(&[a, b], 1)?, train, k),
-            Kernels::Fast => self.bn_relu(fastconv::conv3x3_cat(a, b, self.conv.weight())?, train),
+            Kernels::Fast => self.bn_relu(
+                crate::kernels::conv3x3_cat(a, b, self.conv.weight())?,
+                train,
+            ),
         }
     }
 
@@ -389,7 +305,7 @@ impl ConvBn {
         let (gamma, beta) = self.bn.weight_and_bias().expect("affine batch norm");
         let (rm, rv) = (self.bn.running_mean(), self.bn.running_var());
         if train {
-            let (out, mean, var) = fastconv::bn_relu_train(&y, gamma, beta, BN_EPS)?;
+            let (out, mean, var) = crate::kernels::bn_relu_train(&y, gamma, beta, BN_EPS)?;
             self.update_running(&mean, &var, (y.elem_count() / mean.len()) as f64)?;
             Ok(out)
         } else {
@@ -407,32 +323,27 @@ impl ConvBn {
 pub const BN_EPS: f64 = 1e-5;
 pub const BN_MOMENTUM: f64 = 0.1;
 
-struct Level {
-    a: ConvBn,
-    b: ConvBn,
+/// One layer's trainable parts, at the same index as its row of [`arch::layers`].
+enum Block {
+    Conv(ConvBn),
+    Up(ConvTranspose2d),
+    Head(Conv2d),
 }
 
-struct Up {
-    up: ConvTranspose2d,
-    conv: ConvBn,
-}
-
-/// The UNet of the published design.
+/// The UNet of the published design: the blocks of [`arch::layers`], in its order.
 pub struct UNet {
     pub config: ModelConfig,
     pub kernels: Kernels,
-    enc: Vec<Level>,
-    mid: Level,
-    dec: Vec<Up>,
-    head: Conv2d,
+    arch: Vec<arch::Layer>,
+    blocks: Vec<Block>,
 }
 
-/// 2×2 max-pool, stride 2: lightspeed's op for f32 / f64 (see [`fastconv::max_pool2x2`]),
+/// 2×2 max-pool, stride 2: lightspeed's op for f32 / f64 (see [`crate::kernels::max_pool2x2`]),
 /// reshape + max for other dtypes. candle 0.11's `max_pool2d` backward returns 1/k² of the
 /// true gradient, so it is not used (see tests/gradcheck.rs).
 pub fn max_pool2x2(x: &Tensor) -> Result<Tensor> {
     if matches!(x.dtype(), DType::F32 | DType::F64) {
-        return fastconv::max_pool2x2(x);
+        return crate::kernels::max_pool2x2(x);
     }
     let (n, c, h, w) = x.dims4()?;
     x.reshape((n, c, h / 2, 2, w / 2, 2))?.max(5)?.max(3)
@@ -440,87 +351,79 @@ pub fn max_pool2x2(x: &Tensor) -> Result<Tensor> {
 
 impl UNet {
     pub fn new(config: &ModelConfig, vb: VarBuilder) -> Result<Self> {
-        let cin = config.in_channels();
-        if cin == 0 {
+        if config.in_channels() == 0 {
             candle_core::bail!("model config has no valid features: '{}'", config.features);
         }
         config.check_head().map_err(candle_core::Error::Msg)?;
-        let w = |i: usize| config.width << i;
-        let mut enc = vec![];
-        let mut prev = cin;
-        for i in 0..config.depth {
-            let v = vb.pp(format!("enc{i}"));
-            enc.push(Level {
-                a: ConvBn::new(prev, w(i), &v, "conv1", "bn1")?,
-                b: ConvBn::new(w(i), w(i), &v, "conv2", "bn2")?,
+        let arch = arch::layers(config);
+        let mut blocks = vec![];
+        for l in &arch {
+            blocks.push(match l.kind {
+                arch::LayerKind::Conv3x3Relu => {
+                    let bn = l.bn_name().expect("a 3x3 conv has a batch norm");
+                    Block::Conv(ConvBn::new(l.cin, l.cout, &vb, &l.name, &bn)?)
+                }
+                arch::LayerKind::Up2x2 => {
+                    let cfg = ConvTranspose2dConfig {
+                        stride: 2,
+                        ..Default::default()
+                    };
+                    Block::Up(candle_nn::conv_transpose2d(
+                        l.cin,
+                        l.cout,
+                        2,
+                        cfg,
+                        vb.pp(&l.name),
+                    )?)
+                }
+                arch::LayerKind::Head => Block::Head(candle_nn::conv2d(
+                    l.cin,
+                    l.cout,
+                    1,
+                    Default::default(),
+                    vb.pp(&l.name),
+                )?),
             });
-            prev = w(i);
         }
-        let mw = w(config.depth);
-        let v = vb.pp("mid");
-        let mid = Level {
-            a: ConvBn::new(prev, mw, &v, "conv1", "bn1")?,
-            b: ConvBn::new(mw, mw, &v, "conv2", "bn2")?,
-        };
-        let mut dec = vec![];
-        for i in 0..config.depth {
-            let v = vb.pp(format!("dec{i}"));
-            let up_cfg = ConvTranspose2dConfig {
-                stride: 2,
-                ..Default::default()
-            };
-            dec.push(Up {
-                up: candle_nn::conv_transpose2d(w(i + 1), w(i), 2, up_cfg, v.pp("up"))?,
-                conv: ConvBn::new(2 * w(i), w(i), &v, "conv", "bn")?,
-            });
-        }
-        let hc = config.head_channels();
-        let head = candle_nn::conv2d(w(0), hc, 1, Default::default(), vb.pp("head"))?;
         Ok(UNet {
             config: config.clone(),
             kernels: Kernels::Fast,
-            enc,
-            mid,
-            dec,
-            head,
+            arch,
+            blocks,
         })
+    }
+
+    /// The last 1×1 convolution.
+    fn head(&self) -> &Conv2d {
+        match self.blocks.last() {
+            Some(Block::Head(h)) => h,
+            _ => unreachable!("the table ends with the head"),
+        }
     }
 
     /// The inference form: each batch norm folded into its convolution with candle-nn's
     /// `Conv2d::absorb_bn` (running statistics, as in evaluation mode).
     pub fn fold(&self) -> Result<folded::FoldedUNet> {
         let mut p = std::collections::BTreeMap::new();
-        let mut put_cb = |name: String, cb: &ConvBn| -> Result<()> {
-            let c = cb.conv.absorb_bn(&cb.bn)?;
-            let bias = c.bias().expect("absorb_bn sets a bias").clone();
-            p.insert(name, (c.weight().clone(), bias));
-            Ok(())
-        };
-        for (i, l) in self.enc.iter().enumerate() {
-            put_cb(format!("enc{i}.conv1"), &l.a)?;
-            put_cb(format!("enc{i}.conv2"), &l.b)?;
-        }
-        put_cb("mid.conv1".into(), &self.mid.a)?;
-        put_cb("mid.conv2".into(), &self.mid.b)?;
-        for (i, d) in self.dec.iter().enumerate() {
-            put_cb(format!("dec{i}.conv"), &d.conv)?;
-        }
-        for (i, d) in self.dec.iter().enumerate() {
-            let w = d.up.weight().clone();
-            let b = match d.up.bias() {
+        let with_bias = |w: &Tensor, b: Option<&Tensor>, co: usize| -> Result<(Tensor, Tensor)> {
+            let b = match b {
                 Some(b) => b.clone(),
-                None => Tensor::zeros(w.dim(1)?, w.dtype(), w.device())?,
+                None => Tensor::zeros(co, w.dtype(), w.device())?,
             };
-            p.insert(format!("dec{i}.up"), (w, b));
-        }
-        let hb = match self.head.bias() {
-            Some(b) => b.clone(),
-            None => {
-                let w = self.head.weight();
-                Tensor::zeros(w.dim(0)?, w.dtype(), w.device())?
-            }
+            Ok((w.clone(), b))
         };
-        p.insert("head".into(), (self.head.weight().clone(), hb));
+        for (l, b) in self.arch.iter().zip(&self.blocks) {
+            let wb = match b {
+                Block::Conv(cb) => {
+                    let c = cb.conv.absorb_bn(&cb.bn)?;
+                    let bias = c.bias().expect("absorb_bn sets a bias").clone();
+                    (c.weight().clone(), bias)
+                }
+                Block::Up(u) => with_bias(u.weight(), u.bias(), l.cout)?,
+                Block::Head(h) => with_bias(h.weight(), h.bias(), l.cout)?,
+            };
+            p.insert(l.name.clone(), wb);
+        }
         folded::FoldedUNet::new(self.config.clone(), p)
     }
 
@@ -541,28 +444,38 @@ impl UNet {
     /// The network up to its last 1×1 convolution: N×[`ModelConfig::head_channels`]×H×W.
     fn forward_head(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         let k = self.kernels;
-        let mut skips = vec![];
+        let mut skips: Vec<Option<Tensor>> = vec![None; self.config.depth];
         let mut h = x.clone();
-        for l in &self.enc {
-            h = l.b.forward_t(&l.a.forward_t(&h, train, k)?, train, k)?;
-            skips.push(h.clone());
-            h = max_pool2x2(&h)?;
-        }
-        h = self
-            .mid
-            .b
-            .forward_t(&self.mid.a.forward_t(&h, train, k)?, train, k)?;
-        for (i, d) in self.dec.iter().enumerate().rev() {
-            let up = match k {
-                Kernels::Fast => fastconv::conv_transpose2x2(&h, d.up.weight(), d.up.bias())?,
-                Kernels::Candle => d.up.forward(&h)?,
+        for (l, b) in self.arch.iter().zip(&self.blocks) {
+            h = match b {
+                Block::Conv(cb) => {
+                    let y = match l.cat_skip {
+                        Some(i) => {
+                            let skip = skips[i].as_ref().expect("the skip comes first");
+                            cb.forward_cat_t(&h, skip, train, k)?
+                        }
+                        None => cb.forward_t(&h, train, k)?,
+                    };
+                    match l.skip_then_pool {
+                        Some(i) => {
+                            let pooled = max_pool2x2(&y)?;
+                            skips[i] = Some(y);
+                            pooled
+                        }
+                        None => y,
+                    }
+                }
+                Block::Up(u) => match k {
+                    Kernels::Fast => crate::kernels::conv_transpose2x2(&h, u.weight(), u.bias())?,
+                    Kernels::Candle => u.forward(&h)?,
+                },
+                Block::Head(hd) => match k {
+                    Kernels::Fast => crate::kernels::conv1x1(&h, hd.weight(), hd.bias())?,
+                    Kernels::Candle => hd.forward(&h)?,
+                },
             };
-            h = d.conv.forward_cat_t(&up, &skips[i], train, k)?;
         }
-        match k {
-            Kernels::Fast => fastconv::conv1x1(&h, self.head.weight(), self.head.bias()),
-            Kernels::Candle => self.head.forward(&h),
-        }
+        Ok(h)
     }
 }
 
@@ -620,60 +533,4 @@ pub fn build(
     Ok((model, varmap))
 }
 
-/// Multiply-accumulates per pixel ×2 = FLOPs per output pixel of a forward pass.
-pub fn flops_per_pixel(config: &ModelConfig) -> f64 {
-    let w = |i: usize| (config.width << i) as f64;
-    let cin = config.in_channels() as f64;
-    let mut total = 0.0;
-    let mut prev = cin;
-    for i in 0..config.depth {
-        let area = 1.0 / 4f64.powi(i as i32);
-        total += area * 9.0 * (prev * w(i) + w(i) * w(i));
-        total += area * 9.0 * 2.0 * w(i) * w(i); // decoder conv 3×3, 2w → w
-        total += area * w(i + 1) * w(i); // transpose conv: 4 outputs per input pixel, /4 area
-        prev = w(i);
-    }
-    let area = 1.0 / 4f64.powi(config.depth as i32);
-    let mw = w(config.depth);
-    total += area * 9.0 * (prev * mw + mw * mw);
-    total += w(0) * config.head_channels() as f64;
-    if config.head == Head::Kernel {
-        // the weighted sum of k² shifted copies of 3 channels (softmax, exp and log not counted)
-        total += 3.0 * config.head_channels() as f64;
-    }
-    2.0 * total
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn fast_transforms_match_libm() {
-        // ln(1 + x) on [0, 1e4], dense near 0 and log-spaced above
-        let mut worst: f32 = 0.0;
-        for i in 0..200_000 {
-            let x = if i < 100_000 {
-                i as f32 * 1e-5
-            } else {
-                10f32.powf((i - 100_000) as f32 / 100_000.0 * 4.0)
-            };
-            worst = worst.max((fast_ln_1p(x) - x.ln_1p()).abs());
-        }
-        assert!(worst <= 1e-6, "ln_1p: max abs error {worst}");
-        assert_eq!(fast_ln_1p(0.0), 0.0);
-        // max(exp(y) − 1, 0) on [−20, 10]
-        let mut worst: f32 = 0.0;
-        for i in 0..300_001 {
-            let y = -20.0 + i as f32 * 1e-4;
-            let want = y.exp_m1().max(0.0);
-            worst = worst.max((fast_exp_m1_relu(y) - want).abs() / want.max(1.0));
-        }
-        assert!(worst <= 1e-6, "exp_m1: max error {worst}");
-        // round trip over the radiance range
-        for &v in &[0.0f32, 1e-4, 0.5, 1.0, 7.3, 255.9] {
-            let r = fast_exp_m1_relu(fast_ln_1p(v));
-            assert!((r - v).abs() <= 1e-5 * v.max(1.0), "{v} -> {r}");
-        }
-    }
-}
+pub use arch::flops_per_pixel;

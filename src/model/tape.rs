@@ -14,14 +14,15 @@
 
 use candle_core::{DType, Layout, Result, Tensor};
 
-use super::fastconv::{
+use super::arch::Layer;
+use super::{kernel_head, Block, ConvBn, Head, UNet, BN_EPS};
+use crate::kernels::{
     bn_relu_bwd, bn_relu_fwd, conv3x3_dw, conv3x3_fwd, flip_weights, pointwise_bwd, pointwise_fwd,
     pool_bwd, pool_fwd, BnReluBwd, Geom, Pointwise, PwDims,
 };
-use super::{kernel_head, ConvBn, Head, Level, UNet, BN_EPS};
 
 /// What the backward needs of one conv → batch norm → ReLU block.
-struct Block {
+struct ConvRec {
     /// The convolution's output (batch norm's input).
     y: Vec<f32>,
     /// The block's output.
@@ -30,17 +31,35 @@ struct Block {
     var: Vec<f64>,
 }
 
-struct LevelRec {
-    first: Block,
-    second: Block,
-    /// The level's output after 2×2 max-pooling (encoder levels only).
-    pooled: Vec<f32>,
+/// What the backward needs of one layer of [`super::arch::layers`].
+enum Rec {
+    Conv {
+        block: ConvRec,
+        /// An encoder level's output after 2×2 max-pooling (what the next layer reads).
+        pooled: Option<Vec<f32>>,
+    },
+    /// A transposed or 1×1 convolution's output.
+    Out(Vec<f32>),
 }
 
-struct UpRec {
-    /// The transposed convolution's output.
-    up: Vec<f32>,
-    conv: Block,
+impl Rec {
+    /// What the next layer reads.
+    fn output(&self) -> &[f32] {
+        match self {
+            Rec::Conv {
+                pooled: Some(p), ..
+            } => p,
+            Rec::Conv { block, .. } => &block.a,
+            Rec::Out(v) => v,
+        }
+    }
+    /// A conv's own output (before pooling): an encoder level's skip.
+    fn activation(&self) -> &[f32] {
+        match self {
+            Rec::Conv { block, .. } => &block.a,
+            Rec::Out(v) => v,
+        }
+    }
 }
 
 /// The activations of one training-mode forward pass ([`UNet::forward_tape`]).
@@ -49,10 +68,8 @@ pub struct Tape {
     n: usize,
     h: usize,
     w: usize,
-    enc: Vec<LevelRec>,
-    mid: LevelRec,
-    /// Decoder level `i` at index `i`.
-    dec: Vec<UpRec>,
+    /// One record per layer, in table order.
+    recs: Vec<Rec>,
     /// Kernel head: the linear noisy rgb and the head's forward record.
     kernel: Option<(Vec<f32>, kernel_head::Fwd)>,
 }
@@ -75,7 +92,7 @@ fn geom(n: usize, c: usize, (h, w): (usize, usize)) -> Geom {
 }
 
 impl ConvBn {
-    fn tape_fwd(&self, parts: &[(&[f32], usize)], g: Geom) -> Result<Block> {
+    fn tape_fwd(&self, parts: &[(&[f32], usize)], g: Geom) -> Result<ConvRec> {
         let wt = self.conv.weight();
         let co = wt.dim(0)?;
         let (gamma, beta) = self.bn.weight_and_bias().expect("affine batch norm");
@@ -84,7 +101,7 @@ impl ConvBn {
         let (gv, bv) = (values(gamma)?, values(beta)?);
         let (a, mean, var) = bn_relu_fwd(&y, &gv, &bv, g.n, co, hw, BN_EPS);
         self.update_running(&mean, &var, (g.n * hw) as f64)?;
-        Ok(Block { y, a, mean, var })
+        Ok(ConvRec { y, a, mean, var })
     }
 
     /// Gradients of the weights, batch norm's scale and shift, and (when `need_dx`) of each
@@ -93,7 +110,7 @@ impl ConvBn {
         &self,
         parts: &[(&[f32], usize)],
         g: Geom,
-        rec: Block,
+        rec: ConvRec,
         da: &[f32],
         need_dx: bool,
         grads: &mut Grads,
@@ -178,70 +195,85 @@ fn pw_bwd(
     Ok(flat)
 }
 
+/// The input of layer `k`: the previous layer's output (the features for the first), and
+/// for a decoder conv the skip it concatenates, each with its channels.
+fn parts<'a>(table: &[Layer], recs: &'a [Rec], x: &'a [f32], k: usize) -> Vec<(&'a [f32], usize)> {
+    let l = &table[k];
+    let prev = match k {
+        0 => x,
+        _ => recs[k - 1].output(),
+    };
+    match l.cat_skip {
+        Some(i) => {
+            let s = skip_layer(table, i);
+            let cs = table[s].cout;
+            vec![(prev, l.cin - cs), (recs[s].activation(), cs)]
+        }
+        None => vec![(prev, l.cin)],
+    }
+}
+
+/// The index of the layer whose output is encoder level `i`'s skip.
+fn skip_layer(table: &[Layer], i: usize) -> usize {
+    table
+        .iter()
+        .position(|l| l.skip_then_pool == Some(i))
+        .expect("every skip has its encoder conv")
+}
+
 impl UNet {
     /// Whether [`UNet::forward_tape`] runs this model on `x` (lightspeed's kernels, f32).
     pub fn tape_supported(&self, x: &Tensor) -> bool {
         self.kernels == super::Kernels::Fast
             && x.dtype() == DType::F32
-            && self.head.weight().dtype() == DType::F32
+            && self.head().weight().dtype() == DType::F32
             && x.device().is_cpu()
     }
 
     /// Training-mode forward pass (batch statistics, running statistics updated) that keeps
-    /// what [`UNet::backward_tape`] needs. The output equals `forward_t(x, true)`.
+    /// what [`UNet::backward_tape`] needs, walking [`super::arch::layers`]. The output equals
+    /// `forward_t(x, true)`.
     pub fn forward_tape(&self, x: &Tensor) -> Result<(Tensor, Tape)> {
         let (n, cin, h, w) = x.dims4()?;
         let xv = values(x)?;
-        let res = |i: usize| (h >> i, w >> i);
-        let mut enc: Vec<LevelRec> = vec![];
-        let mut c = cin;
-        for (i, l) in self.enc.iter().enumerate() {
-            let input: &[f32] = match enc.last() {
-                Some(prev) => &prev.pooled,
-                None => &xv,
+        let table = &self.arch;
+        let mut recs: Vec<Rec> = Vec::with_capacity(table.len());
+        for (k, (l, b)) in table.iter().zip(&self.blocks).enumerate() {
+            let res = (h >> l.level, w >> l.level);
+            let rec = {
+                let parts = parts(table, &recs, &xv, k);
+                let g = geom(n, l.cin, res);
+                match b {
+                    Block::Conv(cb) => {
+                        let block = cb.tape_fwd(&parts, g)?;
+                        let pooled = l.skip_then_pool.map(|_| pool_fwd(&block.a, res.0, res.1));
+                        Rec::Conv { block, pooled }
+                    }
+                    Block::Up(u) => {
+                        let (bh, bw) = (res.0 / 2, res.1 / 2);
+                        Rec::Out(pw_fwd(
+                            true,
+                            parts[0].0,
+                            (n, l.cin, bh, bw),
+                            u.weight(),
+                            u.bias(),
+                        )?)
+                    }
+                    Block::Head(hd) => Rec::Out(pw_fwd(
+                        false,
+                        parts[0].0,
+                        (n, l.cin, res.0, res.1),
+                        hd.weight(),
+                        hd.bias(),
+                    )?),
+                }
             };
-            let rec = level_fwd(l, input, geom(n, c, res(i)), true)?;
-            c = l.b.conv.weight().dim(0)?;
-            enc.push(rec);
+            recs.push(rec);
         }
-        let d = self.enc.len();
-        let input: &[f32] = match enc.last() {
-            Some(prev) => &prev.pooled,
-            None => &xv,
+        let out = match recs.pop() {
+            Some(Rec::Out(v)) => v,
+            _ => unreachable!("the table ends with the head"),
         };
-        let mid = level_fwd(&self.mid, input, geom(n, c, res(d)), false)?;
-        c = self.mid.b.conv.weight().dim(0)?;
-        let mut dec: Vec<Option<UpRec>> = (0..d).map(|_| None).collect();
-        for i in (0..d).rev() {
-            let up_w = self.dec[i].up.weight();
-            let below: &[f32] = match dec.get(i + 1).and_then(|r| r.as_ref()) {
-                Some(r) => &r.conv.a,
-                None => &mid.second.a,
-            };
-            let (bh, bw) = res(i + 1);
-            let up = pw_fwd(true, below, (n, c, bh, bw), up_w, self.dec[i].up.bias())?;
-            let cu = up_w.dim(1)?;
-            let skip = &enc[i].second.a;
-            let parts = [(&up[..], cu), (&skip[..], cu)];
-            let conv = self.dec[i].conv.tape_fwd(&parts, geom(n, 2 * cu, res(i)))?;
-            c = cu;
-            dec[i] = Some(UpRec { up, conv });
-        }
-        let dec: Vec<UpRec> = dec
-            .into_iter()
-            .map(|r| r.expect("decoder level ran"))
-            .collect();
-        let top = match dec.first() {
-            Some(r) => &r.conv.a,
-            None => &mid.second.a,
-        };
-        let out = pw_fwd(
-            false,
-            top,
-            (n, c, h, w),
-            self.head.weight(),
-            self.head.bias(),
-        )?;
         let (out, kernel) = match self.config.head {
             Head::Direct => (out, None),
             Head::Kernel => {
@@ -258,141 +290,80 @@ impl UNet {
             n,
             h,
             w,
-            enc,
-            mid,
-            dec,
+            recs,
             kernel,
         };
         Ok((out, tape))
     }
 
     /// The gradient of every trainable parameter from `dout`, the loss's gradient with respect
-    /// to the output of [`UNet::forward_tape`].
+    /// to the output of [`UNet::forward_tape`]: the table walked backwards, each gradient
+    /// written once; a skip's gradient waits for its encoder level and is added there to
+    /// max-pool's.
     pub fn backward_tape(&self, tape: Tape, dout: &Tensor) -> Result<Grads> {
         let Tape {
             x,
             n,
             h,
             w,
-            mut enc,
-            mid,
-            dec,
+            mut recs,
             kernel,
         } = tape;
-        let res = |i: usize| (h >> i, w >> i);
-        let d = self.enc.len();
+        let table = &self.arch;
         let mut grads = Grads::new();
-        let mut dy = values(dout)?;
+        let mut dh = values(dout)?;
         if let Some((lin, f)) = &kernel {
-            dy = kernel_head::backward(&dy, lin, f, &kernel_head::Geom::of(&self.config, n, h, w));
+            dh = kernel_head::backward(&dh, lin, f, &kernel_head::Geom::of(&self.config, n, h, w));
         }
-        let wc = |c: &ConvBn| c.conv.weight().dim(0);
-        let c0 = match self.dec.first() {
-            Some(u) => wc(&u.conv)?,
-            None => wc(&self.mid.b)?,
-        };
-        let head = (self.head.weight(), self.head.bias());
-        let mut dec = dec.into_iter().map(Some).collect::<Vec<_>>();
-        let top: &[f32] = match dec.first().and_then(|r| r.as_ref()) {
-            Some(r) => &r.conv.a,
-            None => &mid.second.a,
-        };
-        let mut dh = pw_bwd(false, top, (n, c0, h, w), head, &dy, &mut grads)?;
-        // decoder, top to bottom: the gradients of the skip connections wait for their level
-        let mut dskips: Vec<Vec<f32>> = vec![];
-        for i in 0..d {
-            let rec = dec[i].take().expect("decoder level recorded");
-            let cu = self.dec[i].up.weight().dim(1)?;
-            let UpRec { up, conv } = rec;
-            let skip = &enc[i].second.a;
-            let parts = [(&up[..], cu), (&skip[..], cu)];
-            let g = geom(n, 2 * cu, res(i));
-            let mut dparts = self.dec[i]
-                .conv
-                .tape_bwd(&parts, g, conv, &dh, true, &mut grads)?;
-            let dskip = dparts.pop().expect("two parts");
-            let dup = dparts.pop().expect("two parts");
-            dskips.push(dskip);
-            let below: &[f32] = match dec.get(i + 1).and_then(|r| r.as_ref()) {
-                Some(r) => &r.conv.a,
-                None => &mid.second.a,
+        let mut dskips: Vec<Option<Vec<f32>>> = vec![None; self.config.depth];
+        for k in (0..table.len()).rev() {
+            let l = &table[k];
+            let res = (h >> l.level, w >> l.level);
+            let need_dx = k > 0;
+            // the head's record was taken by the forward pass (it made the output)
+            let rec = if k + 1 == table.len() {
+                None
+            } else {
+                Some(recs.pop().expect("one record per layer"))
             };
-            let cb = self.dec[i].up.weight().dim(0)?;
-            let (bh, bw) = res(i + 1);
-            let up_p = (self.dec[i].up.weight(), self.dec[i].up.bias());
-            dh = pw_bwd(true, below, (n, cb, bh, bw), up_p, &dup, &mut grads)?;
-        }
-        // bottleneck
-        let input_mid: &[f32] = match enc.last() {
-            Some(l) => &l.pooled,
-            None => &x,
-        };
-        let cm = match self.enc.last() {
-            Some(l) => wc(&l.b)?,
-            None => self.config.in_channels(),
-        };
-        dh = level_bwd(
-            &self.mid,
-            input_mid,
-            geom(n, cm, res(d)),
-            mid,
-            dh,
-            d > 0,
-            &mut grads,
-        )?;
-        // encoder, bottom to top: max-pool's gradient plus the skip connection's
-        for i in (0..d).rev() {
-            let rec = enc.pop().expect("encoder level recorded");
-            let l = &self.enc[i];
-            let (lh, lw) = res(i);
-            let mut da = pool_bwd(&rec.second.a, &dh, lh, lw);
-            let dskip = &dskips[i];
-            da.iter_mut().zip(dskip).for_each(|(a, b)| *a += *b);
-            let (input, cin): (&[f32], usize) = match enc.last() {
-                Some(prev) => (&prev.pooled, wc(&self.enc[i - 1].b)?),
-                None => (&x, self.config.in_channels()),
+            let parts = parts(table, &recs, &x, k);
+            let g = geom(n, l.cin, res);
+            dh = match (&self.blocks[k], rec) {
+                (Block::Head(hd), None) => pw_bwd(
+                    false,
+                    parts[0].0,
+                    (n, l.cin, res.0, res.1),
+                    (hd.weight(), hd.bias()),
+                    &dh,
+                    &mut grads,
+                )?,
+                (Block::Up(u), Some(Rec::Out(_))) => pw_bwd(
+                    true,
+                    parts[0].0,
+                    (n, l.cin, res.0 / 2, res.1 / 2),
+                    (u.weight(), u.bias()),
+                    &dh,
+                    &mut grads,
+                )?,
+                (Block::Conv(cb), Some(Rec::Conv { block, pooled })) => {
+                    let da = match (l.skip_then_pool, pooled) {
+                        (Some(i), Some(_)) => {
+                            let mut da = pool_bwd(&block.a, &dh, res.0, res.1);
+                            let dskip = dskips[i].take().expect("the decoder ran first");
+                            da.iter_mut().zip(&dskip).for_each(|(a, b)| *a += *b);
+                            da
+                        }
+                        _ => std::mem::take(&mut dh),
+                    };
+                    let mut d = cb.tape_bwd(&parts, g, block, &da, need_dx, &mut grads)?;
+                    if let Some(i) = l.cat_skip {
+                        dskips[i] = d.pop();
+                    }
+                    d.pop().unwrap_or_default()
+                }
+                _ => unreachable!("records match the table"),
             };
-            dh = level_bwd(l, input, geom(n, cin, res(i)), rec, da, i > 0, &mut grads)?;
         }
         Ok(grads)
     }
-}
-
-/// Two blocks, then (encoder levels) 2×2 max-pooling.
-fn level_fwd(l: &Level, input: &[f32], g: Geom, pool: bool) -> Result<LevelRec> {
-    let first = l.a.tape_fwd(&[(input, g.c)], g)?;
-    let c1 = l.a.conv.weight().dim(0)?;
-    let second = l.b.tape_fwd(&[(&first.a, c1)], Geom { c: c1, ..g })?;
-    let pooled = if pool {
-        pool_fwd(&second.a, g.h, g.w)
-    } else {
-        vec![]
-    };
-    Ok(LevelRec {
-        first,
-        second,
-        pooled,
-    })
-}
-
-/// Backward of a level's two blocks from the gradient of its second block's output; returns
-/// the gradient of the level's input (empty when `need_dx` is false).
-fn level_bwd(
-    l: &Level,
-    input: &[f32],
-    g: Geom,
-    rec: LevelRec,
-    da: Vec<f32>,
-    need_dx: bool,
-    grads: &mut Grads,
-) -> Result<Vec<f32>> {
-    let c1 = l.a.conv.weight().dim(0)?;
-    let LevelRec { first, second, .. } = rec;
-    let g2 = Geom { c: c1, ..g };
-    let mut d1 =
-        l.b.tape_bwd(&[(&first.a, c1)], g2, second, &da, true, grads)?;
-    let d1 = d1.pop().expect("one part");
-    let mut d0 =
-        l.a.tape_bwd(&[(input, g.c)], g, first, &d1, need_dx, grads)?;
-    Ok(d0.pop().unwrap_or_default())
 }

@@ -1,5 +1,5 @@
 //! The candle runtime: the folded UNet run natively. fp32 uses the trainer's matmul kernels
-//! (`model::fastconv`); fp16 runs candle's own f16 conv ops (there is no fp16 fastconv).
+//! (`kernels`); fp16 runs candle's own f16 conv ops (the kernels have no fp16 path).
 //!
 //! Fed in chunks of 4 frames, one after another, each chunk's matmuls split over the pool:
 //! the fastest of `cargo run --release --example feed` (3.2 ms per frame at 2 threads, against

@@ -59,21 +59,6 @@ impl RuntimeKind {
     }
 }
 
-impl std::str::FromStr for RuntimeKind {
-    type Err = crate::error::UsageError;
-    fn from_str(s: &str) -> Result<Self, Self::Err> {
-        match s.trim() {
-            "tract" => Ok(RuntimeKind::Tract),
-            "ort" => Ok(RuntimeKind::Ort),
-            "candle" => Ok(RuntimeKind::Candle),
-            "openvino" => Ok(RuntimeKind::Openvino),
-            other => Err(crate::error::UsageError(format!(
-                "unknown runtime '{other}' (expected tract, ort, candle or openvino)"
-            ))),
-        }
-    }
-}
-
 /// The precision a runtime computes in. fp32 and fp16 are also the precisions of the ONNX
 /// file's weights; bf16 runs the fp32 file with bfloat16 compute (OpenVINO's inference
 /// precision hint, on AMX or AVX512-BF16 units).
@@ -119,21 +104,6 @@ impl ComputePrecision {
     }
 }
 
-impl std::str::FromStr for ComputePrecision {
-    type Err = crate::error::UsageError;
-    fn from_str(s: &str) -> Result<Self, Self::Err> {
-        match s.trim() {
-            "fp32" => Ok(ComputePrecision::Fp32),
-            "fp16" => Ok(ComputePrecision::Fp16),
-            "bf16" => Ok(ComputePrecision::Bf16),
-            "int8" => Ok(ComputePrecision::Int8),
-            other => Err(crate::error::UsageError(format!(
-                "unknown precision '{other}' (expected fp32, fp16, bf16 or int8)"
-            ))),
-        }
-    }
-}
-
 /// How to run a model.
 #[derive(Debug, Clone, Copy)]
 pub struct RunOptions {
@@ -161,14 +131,7 @@ pub fn thread_count(requested: usize) -> usize {
 /// widening of the float16 values).
 pub fn load_model(path: &Path, precision: Option<Precision>) -> Result<OnnxModel> {
     if path.is_dir() {
-        if !path.join("config.json").is_file() || !path.join("model.safetensors").is_file() {
-            return Err(crate::error::UsageError(format!(
-                "{}: not a trained model folder (needs config.json and model.safetensors) \
-                 nor an ONNX file",
-                path.display()
-            ))
-            .into());
-        }
+        crate::checkpoint::check_training_dir(path)?;
         if precision == Some(Precision::Int8) {
             return Err(int8_needs_a_file(path).into());
         }

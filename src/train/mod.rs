@@ -1,14 +1,8 @@
 //! Training: the two-phase schedule (phase 1 α·L1 + (1−α)·HFEN, phase 2 L2) with Adam, on the
 //! train split only; validation PSNR after every epoch; the test split only in the final report.
 //!
-//! Files in the output folder (each written to a temporary file and renamed):
-//! - `config.json`: the [`ModelConfig`] (read back by export and inference);
-//! - `train_config.json`: the full training configuration;
-//! - `model.safetensors`: the weights (batch-norm running statistics included);
-//! - `checkpoint.safetensors`: weights + Adam moments + epoch/step, one file so that it is
-//!   always consistent; `--resume` continues from it exactly;
-//! - `train_state.json`, `train_log.csv`: per-epoch history; `val_psnr.png`, `train_loss.png`;
-//! - `report.json`: the final report (test split PSNR of the noisy input and of the model).
+//! The output folder's files and their readers are in [`crate::checkpoint`] (export and
+//! inference read a training folder there, not here).
 
 pub mod adam;
 pub mod augment;
@@ -26,6 +20,11 @@ use candle_core::{DType, Device, Tensor};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 
+pub use crate::checkpoint::Report;
+use crate::checkpoint::{
+    check_finite, save_json, save_tensors, CHECKPOINT, CONFIG, LOG, REPORT, STATE, TRAIN_CONFIG,
+    WEIGHTS,
+};
 use crate::data::dataset::load_view;
 use crate::data::{Dataset, FeatureList, Split};
 use crate::error::UsageError;
@@ -108,13 +107,7 @@ pub fn load_split(
     dev: &Device,
 ) -> Result<Loaded> {
     let features: FeatureList = config.feature_list()?;
-    let mut views = ds.split(Some(split))?;
-    if max > 0 && views.len() > max {
-        // spread evenly over the split: view ids are point-major, so the first `max` would
-        // come from a few key points only
-        let all = std::mem::take(&mut views);
-        views = (0..max).map(|i| all[i * all.len() / max]).collect();
-    }
+    let views = crate::data::spread_evenly(&ds.split(Some(split))?, max);
     let pb = crate::progress_bar(views.len() as u64, &format!("loading {split}"));
     let radiance = config.radiance_channels();
     let (mut inputs, mut targets, mut refs, mut noisy) = (vec![], vec![], vec![], vec![]);
@@ -236,51 +229,11 @@ pub fn mean_psnr(pred: &[Vec<f32>], refs: &[Vec<f32>]) -> f64 {
         / pred.len().max(1) as f64
 }
 
-fn save_json<T: serde::Serialize>(path: &Path, v: &T) -> Result<()> {
-    let text = serde_json::to_string_pretty(v)?;
-    crate::io::write_atomic(path, |tmp| std::fs::write(tmp, text.as_bytes()))
-}
-
-fn save_tensors(path: &Path, map: &HashMap<String, Tensor>) -> Result<()> {
-    crate::io::write_atomic(path, |tmp| candle_core::safetensors::save(map, tmp))
-}
-
 fn var_tensors(varmap: &candle_nn::VarMap) -> HashMap<String, Tensor> {
     let data = varmap.data().lock().expect("varmap lock");
     data.iter()
         .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
         .collect()
-}
-
-/// Load `model.safetensors` + `config.json` from a training folder.
-pub fn load_model(dir: &Path, dev: &Device) -> Result<UNet> {
-    let cfg_path = dir.join("config.json");
-    let text = std::fs::read_to_string(&cfg_path)
-        .map_err(|e| UsageError(format!("{}: {e}", cfg_path.display())))?;
-    let config: ModelConfig = serde_json::from_str(&text)
-        .map_err(|e| UsageError(format!("{}: {e}", cfg_path.display())))?;
-    config
-        .validate()
-        .map_err(|e| UsageError(format!("{}: {e}", cfg_path.display())))?;
-    let (model, mut varmap) = model::build(&config, 0, DType::F32, dev)?;
-    let w = dir.join("model.safetensors");
-    varmap
-        .load(&w)
-        .map_err(|e| UsageError(format!("{}: {e}", w.display())))?;
-    check_finite(&varmap, &w)?;
-    Ok(model)
-}
-
-/// The final report.
-#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
-pub struct Report {
-    pub views: HashMap<String, usize>,
-    pub test_psnr_noisy: Option<f64>,
-    pub test_psnr_model: Option<f64>,
-    pub best_val_psnr: f64,
-    pub epochs_run: usize,
-    pub wall_seconds: f64,
-    pub train_images_per_s: f64,
 }
 
 /// Train (or resume) into `out`. `stop` is set by Ctrl-C: the run stops after the current
@@ -293,7 +246,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, resume: bool, stop: Arc<AtomicBool>)
     std::fs::create_dir_all(out)
         .map_err(|e| UsageError(format!("{}: cannot create the folder: {e}", out.display())))?;
     if resume {
-        let p = out.join("train_config.json");
+        let p = out.join(TRAIN_CONFIG);
         let text = std::fs::read_to_string(&p)
             .map_err(|e| UsageError(format!("--resume: {}: {e}", p.display())))?;
         let old: TrainConfig =
@@ -313,7 +266,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, resume: bool, stop: Arc<AtomicBool>)
             ))
             .into());
         }
-    } else if out.join("checkpoint.safetensors").exists() {
+    } else if out.join(CHECKPOINT).exists() {
         return Err(UsageError(format!(
             "{} already holds a checkpoint: pass --resume to continue it, or choose another --out",
             out.display()
@@ -337,7 +290,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, resume: bool, stop: Arc<AtomicBool>)
     let mut opt = adam::Adam::new(adam::trainable_vars(&varmap), cfg.lr)?;
     let mut state = TrainState::default();
     if resume {
-        let ck = out.join("checkpoint.safetensors");
+        let ck = out.join(CHECKPOINT);
         varmap
             .load(&ck)
             .map_err(|e| UsageError(format!("{}: {e}", ck.display())))?;
@@ -359,7 +312,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, resume: bool, stop: Arc<AtomicBool>)
         let step = u64::from(meta("meta.step")?);
         opt.load_state(&tensors, step)?;
         let st: TrainState = {
-            let p = out.join("train_state.json");
+            let p = out.join(STATE);
             std::fs::read_to_string(&p)
                 .map_err(|e| e.to_string())
                 .and_then(|t| serde_json::from_str(&t).map_err(|e| e.to_string()))
@@ -371,8 +324,8 @@ pub fn train(cfg: &TrainConfig, out: &Path, resume: bool, stop: Arc<AtomicBool>)
         state.step = step;
         eprintln!("train: resuming after epoch {epoch} (step {step})");
     }
-    save_json(&out.join("config.json"), &cfg.model)?;
-    save_json(&out.join("train_config.json"), cfg)?;
+    save_json(&out.join(CONFIG), &cfg.model)?;
+    save_json(&out.join(TRAIN_CONFIG), cfg)?;
 
     let total_epochs = cfg.epochs();
     let t_run = Instant::now();
@@ -465,10 +418,10 @@ pub fn train(cfg: &TrainConfig, out: &Path, resume: bool, stop: Arc<AtomicBool>)
             Tensor::new(&[state.epochs_done as u32], &dev)?,
         );
         ck.insert("meta.step".into(), Tensor::new(&[state.step as u32], &dev)?);
-        save_tensors(&out.join("checkpoint.safetensors"), &ck)?;
-        save_tensors(&out.join("model.safetensors"), &var_tensors(&varmap))?;
-        save_json(&out.join("train_state.json"), &state)?;
-        write_log_csv(&out.join("train_log.csv"), &state.history)?;
+        save_tensors(&out.join(CHECKPOINT), &ck)?;
+        save_tensors(&out.join(WEIGHTS), &var_tensors(&varmap))?;
+        save_json(&out.join(STATE), &state)?;
+        write_log_csv(&out.join(LOG), &state.history)?;
         if let Err(e) = plot::plots(out, &state.history, cfg.epochs_phase1) {
             eprintln!("train: warning: plots not written: {e}");
         }
@@ -512,7 +465,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, resume: bool, stop: Arc<AtomicBool>)
         wall_seconds: state.wall_seconds,
         train_images_per_s: if t_img > 0.0 { n_img / t_img } else { 0.0 },
     };
-    save_json(&out.join("report.json"), &report)?;
+    save_json(&out.join(REPORT), &report)?;
     Ok(report)
 }
 
@@ -545,23 +498,6 @@ impl std::error::Error for Interrupted {}
 
 /// Every weight finite: a checkpoint with NaN or Inf weights (a diverged run, a damaged file)
 /// is refused where it is loaded, not exported or resumed into garbage.
-fn check_finite(varmap: &candle_nn::VarMap, path: &Path) -> Result<()> {
-    let data = varmap.data().lock().expect("varmap lock");
-    let mut names: Vec<&String> = data.keys().collect();
-    names.sort();
-    for name in names {
-        let v = data[name].as_tensor().flatten_all()?.to_vec1::<f32>()?;
-        if let Some(x) = v.iter().find(|x| !x.is_finite()) {
-            return Err(UsageError(format!(
-                "{}: tensor '{name}' holds a non-finite value ({x})",
-                path.display()
-            ))
-            .into());
-        }
-    }
-    Ok(())
-}
-
 fn write_log_csv(path: &Path, history: &[EpochLog]) -> Result<()> {
     crate::io::write_atomic(path, |tmp| -> Result<()> {
         let mut w = csv::Writer::from_path(tmp)?;

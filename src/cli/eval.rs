@@ -1,0 +1,156 @@
+//! `lightspeed eval`.
+
+use std::path::PathBuf;
+
+use anyhow::Result;
+use clap::Args;
+
+use lightspeed::error::UsageError;
+
+use super::{
+    check_budget, check_out_folder, check_output_parent, resolve_model, write_json, CompareArgs,
+    SplitArg,
+};
+
+#[derive(Args, Debug)]
+pub struct EvalArgs {
+    /// Dataset folder with manifest.csv.
+    pub dir: PathBuf,
+    /// Split to evaluate: train, val, test or all.
+    #[arg(long, value_enum, default_value = "test")]
+    pub split: SplitArg,
+    #[command(flatten)]
+    pub cmp: CompareArgs,
+    /// Use at most this many views, spread evenly over the split (0 = all).
+    #[arg(long, default_value_t = 0)]
+    pub limit: usize,
+    /// Seconds per runtime × precision: a slow path evaluates only the frames that fit
+    /// (its row says how many).
+    #[arg(long, default_value_t = 120.0)]
+    pub budget: f64,
+    /// Add OIDN rows from python_check/oidn_baseline.py's JSON (same dataset and split).
+    #[arg(long)]
+    pub with_oidn: Option<PathBuf>,
+    /// Write the results as JSON.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+    /// Folder for scatter.png (denoised against reference pixel values) and
+    /// contact_sheet.png (the worst and best frames).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
+pub fn eval(a: &EvalArgs) -> Result<()> {
+    let (runtimes, precisions) = a.cmp.runtimes_and_precisions();
+    let split = a.split.split();
+    check_budget(a.budget)?;
+    if let Some(p) = &a.json {
+        check_output_parent(p)?;
+    }
+    if let Some(o) = &a.out {
+        check_out_folder(o)?;
+    }
+    let oidn = a
+        .with_oidn
+        .as_deref()
+        .map(lightspeed::bench::read_oidn)
+        .transpose()?;
+    let model = resolve_model(&a.cmp.model)?;
+    let m = lightspeed::runtime::load_model(&model, None)?;
+    let frames = lightspeed::bench::load_frames(&a.dir, split, &m.meta.config, a.limit)?;
+    if let Some(o) = &oidn {
+        if o.split != a.split.name() || (!o.files.is_empty() && o.files != frames.names) {
+            return Err(UsageError(format!(
+                "{}: OIDN results are for another set of frames (split '{}', {} frames; this eval: split '{}', {} frames)",
+                a.with_oidn.as_ref().expect("given").display(),
+                o.split,
+                o.frames,
+                a.split.name(),
+                frames.len()
+            ))
+            .into());
+        }
+    }
+    let (mut rows, outputs) = lightspeed::bench::eval::eval(
+        &model,
+        &runtimes,
+        &precisions,
+        a.cmp.threads,
+        &frames,
+        std::time::Duration::from_secs_f64(a.budget),
+    )?;
+    if let Some(o) = &oidn {
+        rows.extend(o.rows.iter().cloned());
+    }
+    println!(
+        "lightspeed eval: {} on {} views of the {} split of {} (PSNR and SSIM on clamped sRGB, peak 1)\n",
+        model.display(),
+        frames.len(),
+        a.split.name(),
+        a.dir.display()
+    );
+    print!("{}", lightspeed::bench::eval::eval_table(&rows));
+    if let Some(dir) = &a.out {
+        std::fs::create_dir_all(dir)
+            .map_err(|e| UsageError(format!("{}: cannot create the folder: {e}", dir.display())))?;
+        // the best of lightspeed's rows for the plots (OIDN's rows, appended, have no
+        // outputs here)
+        let best = lightspeed::bench::eval::best_model_row(&rows[..outputs.len()], frames.len());
+        lightspeed::bench::plot::scatter(
+            &dir.join("scatter.png"),
+            &frames.refs,
+            (&rows[0], &outputs[0]),
+            (&rows[best], &outputs[best]),
+        )?;
+        let (pick, k) = lightspeed::bench::eval::worst_and_best(&rows[best].per_frame_psnr, 4);
+        let sheet: Vec<(String, [&[f32]; 3])> = pick
+            .iter()
+            .enumerate()
+            .map(|(r, &i)| {
+                (
+                    format!(
+                        "{} {}: noisy {:.2} dB | {} {:.2} dB | reference",
+                        if r < k { "worst" } else { "best" },
+                        frames.names[i],
+                        rows[0].per_frame_psnr[i],
+                        rows[best].method,
+                        rows[best].per_frame_psnr[i]
+                    ),
+                    [
+                        frames.noisy[i].as_slice(),
+                        outputs[best][i].as_slice(),
+                        frames.refs[i].as_slice(),
+                    ],
+                )
+            })
+            .collect();
+        lightspeed::bench::plot::contact_sheet(
+            &dir.join("contact_sheet.png"),
+            frames.w,
+            frames.h,
+            3,
+            &sheet,
+        )?;
+        println!(
+            "\nwrote {}/scatter.png and {}/contact_sheet.png ({})",
+            dir.display(),
+            dir.display(),
+            rows[best].method
+        );
+    }
+    if let Some(p) = &a.json {
+        write_json(
+            p,
+            &lightspeed::bench::eval::EvalReport {
+                schema: "lightspeed-eval-1".into(),
+                dataset: a.dir.display().to_string(),
+                split: a.split.name().into(),
+                model: model.display().to_string(),
+                frames: frames.len(),
+                files: frames.names.clone(),
+                rows,
+            },
+        )?;
+    }
+    Ok(())
+}

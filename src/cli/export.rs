@@ -1,0 +1,125 @@
+//! `lightspeed export-onnx`.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Result;
+use clap::Args;
+
+use lightspeed::error::UsageError;
+
+use super::check_output_parent;
+
+#[derive(Args, Debug)]
+pub struct ExportArgs {
+    /// Training folder (config.json + model.safetensors, with report.json and
+    /// train_config.json for the metadata when present).
+    #[arg(long)]
+    pub checkpoint: PathBuf,
+    /// Output ONNX file.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Weight and compute precision: fp32, fp16 (float32 input and output, cast inside), or
+    /// int8 (QDQ: int8 weights per output channel, uint8 activations with calibrated ranges;
+    /// needs --calibrate).
+    #[arg(long, value_enum, default_value_t = lightspeed::onnx::Precision::Fp32)]
+    pub precision: lightspeed::onnx::Precision,
+    /// int8: a dataset folder whose frames calibrate the activation ranges (the fp32 model is
+    /// run on them): its train split when it has a manifest with one, else all its frames.
+    #[arg(long, value_name = "DIR")]
+    pub calibrate: Option<PathBuf>,
+    /// int8: how many frames of --calibrate to run, spread evenly over the folder.
+    #[arg(long, default_value_t = 64)]
+    pub calib_frames: usize,
+}
+
+pub fn export_onnx(a: &ExportArgs) -> Result<()> {
+    let dir = &a.checkpoint;
+    lightspeed::checkpoint::check_training_dir(dir)?;
+    check_output_parent(&a.out)?;
+    // the training folder's own files are never an export's output (an ONNX file written over
+    // model.safetensors loses the weights)
+    if let (Ok(out), Ok(d)) = (
+        a.out
+            .parent()
+            .filter(|p| !p.as_os_str().is_empty())
+            .unwrap_or(Path::new("."))
+            .canonicalize(),
+        dir.canonicalize(),
+    ) {
+        let name = a.out.file_name().and_then(|n| n.to_str()).unwrap_or("");
+        if out == d && lightspeed::checkpoint::OWN_FILES.contains(&name) {
+            return Err(UsageError(format!(
+                "{}: is the training folder's own {name}; give another --out",
+                a.out.display()
+            ))
+            .into());
+        }
+    }
+    let int8 = a.precision == lightspeed::onnx::Precision::Int8;
+    match (&a.calibrate, int8) {
+        (None, true) => {
+            return Err(UsageError(
+                "--precision int8 needs --calibrate DIR (frames to calibrate the activations)"
+                    .into(),
+            )
+            .into())
+        }
+        (Some(_), false) => {
+            return Err(UsageError("--calibrate is for --precision int8".into()).into())
+        }
+        _ => {}
+    }
+    if a.calib_frames == 0 {
+        return Err(UsageError("--calib-frames must be at least 1".into()).into());
+    }
+    let m = match &a.calibrate {
+        Some(data) => {
+            let f32m =
+                lightspeed::onnx::export_training_dir(dir, lightspeed::onnx::Precision::Fp32)?;
+            let cfg = &f32m.meta.config;
+            // the train split where the folder has one (calibration must not see test frames)
+            let ds = lightspeed::data::Dataset::open(data)?;
+            let split = ds
+                .split_counts()
+                .get(&lightspeed::data::Split::Train)
+                .is_some_and(|c| c.views > 0)
+                .then_some(lightspeed::data::Split::Train);
+            let frames = lightspeed::bench::load_frames(data, split, cfg, a.calib_frames)?;
+            if frames.is_empty() {
+                return Err(
+                    UsageError(format!("{}: no frames to calibrate with", data.display())).into(),
+                );
+            }
+            let (n, c, h, w) = (frames.len(), cfg.in_channels(), frames.h, frames.w);
+            let mut x = frames.inputs.clone();
+            lightspeed::runtime::transform_input(cfg, &mut x, n, h * w);
+            let x = candle_core::Tensor::from_vec(x, (n, c, h, w), &candle_core::Device::Cpu)?;
+            eprintln!(
+                "export-onnx: calibrating on {n} frames of {}",
+                data.display()
+            );
+            let calib =
+                lightspeed::onnx::quant::calibrate(&f32m.folded, &x, &data.display().to_string())?;
+            let meta = lightspeed::onnx::Metadata {
+                precision: lightspeed::onnx::Precision::Int8,
+                calibration: Some(calib),
+                ..f32m.meta.clone()
+            };
+            lightspeed::onnx::export(&f32m.folded, &meta)?
+        }
+        None => lightspeed::onnx::export_training_dir(dir, a.precision)?,
+    };
+    // the place was checked before the work; a failure now (a full disk) is not bad input
+    lightspeed::io::write_atomic(&a.out, |tmp| std::fs::write(tmp, &m.bytes))?;
+    println!(
+        "wrote {} ({} bytes, {}, opset {}; features {}, depth {}, width {})",
+        a.out.display(),
+        m.bytes.len(),
+        a.precision.name(),
+        lightspeed::onnx::OPSET,
+        m.meta.config.features,
+        m.meta.config.depth,
+        m.meta.config.width
+    );
+    Ok(())
+}

@@ -1,0 +1,201 @@
+//! `lightspeed train` and `lightspeed study`.
+
+use std::path::PathBuf;
+
+use anyhow::Result;
+use clap::Args;
+
+use lightspeed::data::FeatureList;
+use lightspeed::error::UsageError;
+
+#[derive(Args, Debug)]
+pub struct TrainArgs {
+    /// Dataset folder with manifest.csv (train and val splits are required).
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Output folder for the checkpoint, config, logs and plots.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Encoder levels of the UNet: 1 to 4 (height and width must be multiples of 2^depth).
+    #[arg(long, default_value_t = 1, value_parser = parse_depth)]
+    pub depth: usize,
+    /// Base width (channels of the first level; the bottleneck has twice the deepest width).
+    #[arg(long, default_value_t = 16)]
+    pub width: usize,
+    /// Input features, comma-separated, in channel order.
+    #[arg(long, default_value = "rgb,albedo,roughness,normal")]
+    pub features: String,
+    /// HDR transform of radiance in and out of the network.
+    #[arg(long, value_enum, default_value_t = lightspeed::model::Transform::Log1p)]
+    pub transform: lightspeed::model::Transform,
+    /// Output head: `direct` paints the 3 output channels; `kernel` predicts a k×k filter
+    /// per pixel that averages the frame's own noisy radiance (see --kernel-size).
+    #[arg(long, value_enum, default_value_t = lightspeed::model::Head::Direct)]
+    pub head: lightspeed::model::Head,
+    /// Kernel head: taps per side, odd, 3 to 15 (the head emits its square per pixel).
+    #[arg(long, default_value_t = 5, value_name = "K")]
+    pub kernel_size: usize,
+    /// Kernel head: pixels between taps, 1 to 4 (a 5-tap kernel at dilation 2 spans 9 px).
+    #[arg(long, default_value_t = 1, value_name = "D")]
+    pub kernel_dilation: usize,
+    /// Augment: one of the 8 rotations / mirror images of each training frame per step (the
+    /// camera-space `relnormal` turned to match).
+    #[arg(long)]
+    pub aug_flips: bool,
+    /// Augment: a random order of the colour channels of rgb, albedo, roughness and the target.
+    #[arg(long)]
+    pub aug_permute: bool,
+    /// Augment: scale radiance (rgb and the target) by 2^U(-A, A); 0 = off.
+    #[arg(long, default_value_t = 0.0, value_name = "A")]
+    pub aug_exposure: f64,
+    /// Phase 1 loss weight: alpha·L1 + (1−alpha)·HFEN.
+    #[arg(long, default_value_t = 1.0)]
+    pub alpha: f64,
+    /// Epochs of phase 1 (L1/HFEN).
+    #[arg(long, default_value_t = 30)]
+    pub epochs1: usize,
+    /// Epochs of phase 2 (L2).
+    #[arg(long, default_value_t = 20)]
+    pub epochs2: usize,
+    /// Adam learning rate (betas 0.9, 0.999; no weight decay).
+    #[arg(long, default_value_t = 0.001)]
+    pub lr: f64,
+    /// Images per batch.
+    #[arg(long, default_value_t = 32)]
+    pub batch: usize,
+    /// Seed of the initialisation and of the batch order.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Use at most this many training views, spread evenly over the split (0 = all).
+    #[arg(long, default_value_t = 0)]
+    pub max_train_views: usize,
+    /// Continue the checkpoint in --out (the flags must match it).
+    #[arg(long)]
+    pub resume: bool,
+}
+
+pub fn train(a: &TrainArgs) -> Result<()> {
+    let features: FeatureList = a.features.parse()?;
+    if a.width == 0 || a.width > 1024 {
+        return Err(UsageError(format!("--width must be 1..=1024, got {}", a.width)).into());
+    }
+    if a.batch < 2 {
+        return Err(UsageError(format!(
+            "--batch must be at least 2 (batch norm), got {}",
+            a.batch
+        ))
+        .into());
+    }
+    if !(0.0..=1.0).contains(&a.alpha) {
+        return Err(UsageError(format!("--alpha must be in [0, 1], got {}", a.alpha)).into());
+    }
+    if !a.lr.is_finite() || a.lr <= 0.0 {
+        return Err(UsageError(format!("--lr must be positive, got {}", a.lr)).into());
+    }
+    if !(0.0..=16.0).contains(&a.aug_exposure) {
+        return Err(UsageError(format!(
+            "--aug-exposure must be in [0, 16] stops, got {}",
+            a.aug_exposure
+        ))
+        .into());
+    }
+    if a.epochs1 + a.epochs2 == 0 {
+        return Err(UsageError("--epochs1 + --epochs2 must be at least 1".into()).into());
+    }
+    let cfg = lightspeed::train::TrainConfig {
+        data: a.data.clone(),
+        model: lightspeed::model::ModelConfig {
+            depth: a.depth,
+            width: a.width,
+            features: features.to_string(),
+            transform: a.transform,
+            head: a.head,
+            kernel_size: a.kernel_size,
+            kernel_dilation: a.kernel_dilation,
+        },
+        alpha: a.alpha,
+        epochs_phase1: a.epochs1,
+        epochs_phase2: a.epochs2,
+        lr: a.lr,
+        batch: a.batch,
+        seed: a.seed,
+        max_train_views: a.max_train_views,
+        augment: lightspeed::train::augment::Augment {
+            flips: a.aug_flips,
+            permute: a.aug_permute,
+            exposure: a.aug_exposure,
+        },
+    };
+    cfg.model.check_transform().map_err(UsageError)?;
+    cfg.model
+        .check_head()
+        .map_err(|e| UsageError(format!("--head/--kernel-size/--kernel-dilation: {e}")))?;
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let flag = stop.clone();
+    // A second Ctrl-C while stopping exits at once.
+    let _ = ctrlc::set_handler(move || {
+        if flag.swap(true, std::sync::atomic::Ordering::SeqCst) {
+            std::process::exit(130);
+        }
+        eprintln!("\ntrain: stopping after this batch (Ctrl-C again to quit now)");
+    });
+    let r = lightspeed::train::train(&cfg, &a.out, a.resume, stop)?;
+    let fmt = |v: Option<f64>| {
+        v.map(|x| format!("{x:.2} dB"))
+            .unwrap_or_else(|| "n/a".into())
+    };
+    println!(
+        "trained {} epochs in {:.0} s ({:.1} img/s); best val PSNR {:.2} dB; test PSNR noisy {} -> model {} (clamped sRGB, peak 1); wrote {}",
+        r.epochs_run,
+        r.wall_seconds,
+        r.train_images_per_s,
+        r.best_val_psnr,
+        fmt(r.test_psnr_noisy),
+        fmt(r.test_psnr_model),
+        a.out.display()
+    );
+    Ok(())
+}
+
+fn parse_depth(s: &str) -> std::result::Result<usize, String> {
+    let max = lightspeed::model::MAX_DEPTH;
+    match s.parse::<usize>() {
+        Ok(d) if (1..=max).contains(&d) => Ok(d),
+        _ => Err(format!("depth must be 1..={max}, got {s}")),
+    }
+}
+
+#[derive(Args, Debug)]
+pub struct StudyArgs {
+    /// The plan: {"data": DIR, "held_out": [DIR...], "schedule": {"epochs1", "epochs2",
+    /// "batch", "lr", "seed", "max_train_views"}, "runs": [{"name", "depth", "width",
+    /// "features", "transform", "alpha", "aug_flips", "aug_permute", "aug_exposure", "head",
+    /// "kernel_size", "kernel_dilation"}...]};
+    /// omitted run fields take train's defaults (see src/study.rs).
+    #[arg(long)]
+    pub plan: PathBuf,
+    /// Study folder: runs/NAME (one training folder per run), study.md, study.json, study.png.
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+pub fn study(a: &StudyArgs) -> Result<()> {
+    let plan = lightspeed::study::Plan::read(&a.plan)?;
+    super::check_out_folder(&a.out)?;
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let flag = stop.clone();
+    let _ = ctrlc::set_handler(move || {
+        if flag.swap(true, std::sync::atomic::Ordering::SeqCst) {
+            std::process::exit(130);
+        }
+        eprintln!("\nstudy: stopping after this batch (Ctrl-C again to quit now); rerun to resume");
+    });
+    let rows = lightspeed::study::study(&plan, &a.out, stop)?;
+    print!("{}", lightspeed::study::table(&plan, &rows));
+    eprintln!(
+        "study: {} runs; wrote {}/study.md, study.json, study.png",
+        rows.len(),
+        a.out.display()
+    );
+    Ok(())
+}

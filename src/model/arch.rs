@@ -1,0 +1,188 @@
+//! The one description of the UNet: a table of layers in evaluation order, with their names
+//! (the checkpoint's VarBuilder paths and the ONNX initializer names), channel counts,
+//! resolution levels and the two connections a UNet has besides "the previous layer's
+//! output": an encoder level's skip (kept, then max-pooled) and the decoder conv that reads it
+//! concatenated after its input. The trainable UNet ([`super::UNet`]: its variables, forward
+//! pass and batch-norm folding), the folded inference form ([`super::folded`]), the ONNX
+//! builder, the training tape ([`super::tape`]), the weight shapes and the FLOP count all walk
+//! this table; a new depth or block type is a change here.
+//!
+//! For depth `d` and base width `w` (level `i` has width `w·2^i`):
+//! `enc{i}.conv1`, `enc{i}.conv2` for `i` in `0..d` (3×3 + batch norm + ReLU; `conv2`'s output
+//! is level `i`'s skip, then 2×2 max-pooled), `mid.conv1`, `mid.conv2` at level `d` and width
+//! `w·2^d`, then for `i` from `d − 1` down to 0: `dec{i}.up` (2×2 stride-2 transposed conv to
+//! width `w·2^i`) and `dec{i}.conv` (3×3 + batch norm + ReLU of `[up, skip i]`), and the 1×1
+//! `head` ([`super::ModelConfig::head_channels`] outputs).
+
+use super::{Head, ModelConfig};
+
+/// The kind of one layer.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LayerKind {
+    /// 3×3 convolution, padding 1, then (batch norm in training and) ReLU. Weight
+    /// `[co, ci, 3, 3]`.
+    Conv3x3Relu,
+    /// 2×2 transposed convolution, stride 2, with bias. Weight `[ci, co, 2, 2]`.
+    Up2x2,
+    /// 1×1 convolution with bias. Weight `[co, ci, 1, 1]`.
+    Head,
+}
+
+/// One row of the table.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Layer {
+    /// `enc0.conv1`, …: checkpoint path and ONNX initializer prefix.
+    pub name: String,
+    pub kind: LayerKind,
+    /// Input channels (for a decoder conv: its input's plus the skip's).
+    pub cin: usize,
+    pub cout: usize,
+    /// Resolution of the output: `H / 2^level × W / 2^level`.
+    pub level: usize,
+    /// A decoder conv reads `[previous output, skip of this encoder level]` (channels in that
+    /// order).
+    pub cat_skip: Option<usize>,
+    /// An encoder level's last conv: its output is that level's skip, and the next layer reads
+    /// it 2×2 max-pooled.
+    pub skip_then_pool: Option<usize>,
+}
+
+impl Layer {
+    fn new(name: String, kind: LayerKind, cin: usize, cout: usize, level: usize) -> Layer {
+        Layer {
+            name,
+            kind,
+            cin,
+            cout,
+            level,
+            cat_skip: None,
+            skip_then_pool: None,
+        }
+    }
+
+    /// The batch norm of a 3×3 conv in the checkpoint: `enc0.conv1` → `enc0.bn1`,
+    /// `dec0.conv` → `dec0.bn`.
+    pub fn bn_name(&self) -> Option<String> {
+        if self.kind != LayerKind::Conv3x3Relu {
+            return None;
+        }
+        let (block, conv) = self.name.rsplit_once('.')?;
+        Some(format!("{block}.{}", conv.replacen("conv", "bn", 1)))
+    }
+
+    /// The weight's shape as stored (candle and ONNX agree).
+    pub fn weight_shape(&self) -> [usize; 4] {
+        match self.kind {
+            LayerKind::Conv3x3Relu => [self.cout, self.cin, 3, 3],
+            LayerKind::Up2x2 => [self.cin, self.cout, 2, 2],
+            LayerKind::Head => [self.cout, self.cin, 1, 1],
+        }
+    }
+
+    /// Multiply-accumulates per pixel of the full-resolution output.
+    pub fn macs_per_pixel(&self) -> f64 {
+        let area = 1.0 / 4f64.powi(self.level as i32);
+        let per_output = match self.kind {
+            LayerKind::Conv3x3Relu => 9.0,
+            // each output pixel takes one input pixel's channels
+            LayerKind::Up2x2 | LayerKind::Head => 1.0,
+        };
+        area * per_output * (self.cin * self.cout) as f64
+    }
+}
+
+/// The table for `config`, in evaluation order.
+pub fn layers(config: &ModelConfig) -> Vec<Layer> {
+    use LayerKind::*;
+    let w = |i: usize| config.width << i;
+    let d = config.depth;
+    let mut v = vec![];
+    let mut prev = config.in_channels();
+    for i in 0..d {
+        v.push(Layer::new(
+            format!("enc{i}.conv1"),
+            Conv3x3Relu,
+            prev,
+            w(i),
+            i,
+        ));
+        let mut l = Layer::new(format!("enc{i}.conv2"), Conv3x3Relu, w(i), w(i), i);
+        l.skip_then_pool = Some(i);
+        v.push(l);
+        prev = w(i);
+    }
+    v.push(Layer::new("mid.conv1".into(), Conv3x3Relu, prev, w(d), d));
+    v.push(Layer::new("mid.conv2".into(), Conv3x3Relu, w(d), w(d), d));
+    for i in (0..d).rev() {
+        v.push(Layer::new(format!("dec{i}.up"), Up2x2, w(i + 1), w(i), i));
+        let mut l = Layer::new(format!("dec{i}.conv"), Conv3x3Relu, 2 * w(i), w(i), i);
+        l.cat_skip = Some(i);
+        v.push(l);
+    }
+    v.push(Layer::new(
+        "head".into(),
+        Head,
+        w(0),
+        config.head_channels(),
+        0,
+    ));
+    v
+}
+
+/// Multiply-accumulates per pixel ×2 = FLOPs per output pixel of a forward pass: the
+/// convolutions of [`layers`], plus the kernel head's weighted sum of k² shifted copies of 3
+/// channels (its softmax, exp and log not counted).
+pub fn flops_per_pixel(config: &ModelConfig) -> f64 {
+    let mut total: f64 = layers(config).iter().map(Layer::macs_per_pixel).sum();
+    if config.head == Head::Kernel {
+        total += 3.0 * config.head_channels() as f64;
+    }
+    2.0 * total
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_table_names_shapes_and_connects_every_layer() {
+        let cfg = ModelConfig {
+            depth: 2,
+            width: 8,
+            ..Default::default()
+        };
+        let t = layers(&cfg);
+        let names: Vec<&str> = t.iter().map(|l| l.name.as_str()).collect();
+        assert_eq!(
+            names,
+            [
+                "enc0.conv1",
+                "enc0.conv2",
+                "enc1.conv1",
+                "enc1.conv2",
+                "mid.conv1",
+                "mid.conv2",
+                "dec1.up",
+                "dec1.conv",
+                "dec0.up",
+                "dec0.conv",
+                "head"
+            ]
+        );
+        assert_eq!(t[0].weight_shape(), [8, 12, 3, 3]);
+        assert_eq!(t[4].weight_shape(), [32, 16, 3, 3]);
+        assert_eq!(t[6].weight_shape(), [32, 16, 2, 2]);
+        assert_eq!(t[7].weight_shape(), [16, 32, 3, 3]);
+        assert_eq!(t[10].weight_shape(), [3, 8, 1, 1]);
+        assert_eq!(t[1].skip_then_pool, Some(0));
+        assert_eq!(t[9].cat_skip, Some(0));
+        assert_eq!(t[1].bn_name().as_deref(), Some("enc0.bn2"));
+        assert_eq!(t[9].bn_name().as_deref(), Some("dec0.bn"));
+        assert_eq!(t[8].bn_name(), None);
+        // each layer reads what the one before it makes (a decoder conv: plus its skip)
+        for k in 1..t.len() {
+            let skip = t[k].cat_skip.map_or(0, |i| t[2 * i + 1].cout);
+            assert_eq!(t[k].cin, t[k - 1].cout + skip, "{}", t[k].name);
+        }
+    }
+}

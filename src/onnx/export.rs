@@ -1,0 +1,594 @@
+//! ONNX export: the graph of a folded UNet, walked from the model's layer table.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use anyhow::{Context, Result};
+use candle_core::{DType, Device, Tensor};
+use prost::Message;
+use tract_onnx::pb;
+
+use super::{
+    parse, quant, Metadata, OnnxModel, Precision, IR_VERSION, KEY_CALIBRATION, KEY_CONFIG,
+    KEY_PRECISION, KEY_PSNR, KEY_TRAINING, OPSET,
+};
+use crate::model::folded::{FoldedUNet, LayerKind};
+use crate::model::{kernel_head, Head, ModelConfig};
+
+fn attr_ints(name: &str, v: &[i64]) -> pb::AttributeProto {
+    pb::AttributeProto {
+        name: name.into(),
+        r#type: pb::attribute_proto::AttributeType::Ints as i32,
+        ints: v.to_vec(),
+        ..Default::default()
+    }
+}
+
+fn attr_int(name: &str, v: i64) -> pb::AttributeProto {
+    pb::AttributeProto {
+        name: name.into(),
+        r#type: pb::attribute_proto::AttributeType::Int as i32,
+        i: v,
+        ..Default::default()
+    }
+}
+
+fn node(op: &str, name: &str, inputs: &[&str], output: &str) -> pb::NodeProto {
+    pb::NodeProto {
+        op_type: op.into(),
+        name: name.into(),
+        input: inputs.iter().map(|s| s.to_string()).collect(),
+        output: vec![output.into()],
+        ..Default::default()
+    }
+}
+
+fn dim(d: Result<i64, &str>) -> pb::tensor_shape_proto::Dimension {
+    use pb::tensor_shape_proto::dimension::Value;
+    pb::tensor_shape_proto::Dimension {
+        value: Some(match d {
+            Ok(v) => Value::DimValue(v),
+            Err(p) => Value::DimParam(p.into()),
+        }),
+        ..Default::default()
+    }
+}
+
+fn value_info(name: &str, channels: usize) -> pb::ValueInfoProto {
+    pb::ValueInfoProto {
+        name: name.into(),
+        r#type: Some(pb::TypeProto {
+            value: Some(pb::type_proto::Value::TensorType(pb::type_proto::Tensor {
+                elem_type: pb::tensor_proto::DataType::Float as i32,
+                shape: Some(pb::TensorShapeProto {
+                    dim: vec![
+                        dim(Err("N")),
+                        dim(Ok(channels as i64)),
+                        dim(Err("H")),
+                        dim(Err("W")),
+                    ],
+                }),
+            })),
+            ..Default::default()
+        }),
+        ..Default::default()
+    }
+}
+
+fn initializer(name: &str, t: &Tensor, precision: Precision) -> Result<pb::TensorProto> {
+    let values: Vec<f32> = t.flatten_all()?.to_dtype(DType::F32)?.to_vec1()?;
+    let (data_type, raw_data) = match precision {
+        Precision::Fp32 | Precision::Int8 => (
+            pb::tensor_proto::DataType::Float,
+            values.iter().flat_map(|v| v.to_le_bytes()).collect(),
+        ),
+        Precision::Fp16 => (
+            pb::tensor_proto::DataType::Float16,
+            values
+                .iter()
+                .flat_map(|v| half::f16::from_f32(*v).to_le_bytes())
+                .collect(),
+        ),
+    };
+    Ok(pb::TensorProto {
+        name: name.into(),
+        dims: t.dims().iter().map(|&d| d as i64).collect(),
+        data_type: data_type as i32,
+        raw_data,
+        ..Default::default()
+    })
+}
+
+/// QuantizeLinear → DequantizeLinear of `input` over [lo, hi] (uint8), with its scale and zero
+/// point initializers named after `key`; returns the dequantized tensor's name.
+fn qdq_nodes(
+    key: &str,
+    input: &str,
+    lo: f32,
+    hi: f32,
+    inits: &mut Vec<pb::TensorProto>,
+    nodes: &mut Vec<pb::NodeProto>,
+) -> String {
+    let (scale, zp) = quant::act_qparams(lo, hi);
+    let (sn, zn) = (format!("{key}.x_scale"), format!("{key}.x_zero_point"));
+    inits.push(scalar_init(
+        &sn,
+        pb::tensor_proto::DataType::Float,
+        scale.to_le_bytes().to_vec(),
+    ));
+    inits.push(scalar_init(
+        &zn,
+        pb::tensor_proto::DataType::Uint8,
+        vec![zp],
+    ));
+    let (q, dq) = (format!("{key}.x_q"), format!("{key}.x_dq"));
+    nodes.push(node("QuantizeLinear", &q, &[input, &sn, &zn], &q));
+    nodes.push(node("DequantizeLinear", &dq, &[&q, &sn, &zn], &dq));
+    dq
+}
+
+/// A scalar initializer of `data_type` from its little-endian bytes.
+fn scalar_init(name: &str, data_type: pb::tensor_proto::DataType, raw: Vec<u8>) -> pb::TensorProto {
+    pb::TensorProto {
+        name: name.into(),
+        dims: vec![],
+        data_type: data_type as i32,
+        raw_data: raw,
+        ..Default::default()
+    }
+}
+
+/// `{name}.weight` as per-channel int8 with its scales and zero points, and the
+/// DequantizeLinear node that makes `{name}.weight_dq` (float) from them.
+fn int8_weight(
+    name: &str,
+    w: &Tensor,
+    inits: &mut Vec<pb::TensorProto>,
+    nodes: &mut Vec<pb::NodeProto>,
+) -> Result<()> {
+    use pb::tensor_proto::DataType;
+    let co = w.dim(0)?;
+    let values: Vec<f32> = w.flatten_all()?.to_dtype(DType::F32)?.to_vec1()?;
+    let (q, scales) = quant::quantize_weights(&values, co);
+    let (wn, sn, zn) = (
+        format!("{name}.weight"),
+        format!("{name}.weight_scale"),
+        format!("{name}.weight_zero_point"),
+    );
+    inits.push(pb::TensorProto {
+        name: wn.clone(),
+        dims: w.dims().iter().map(|&d| d as i64).collect(),
+        data_type: DataType::Int8 as i32,
+        raw_data: q.iter().map(|&v| v as u8).collect(),
+        ..Default::default()
+    });
+    inits.push(pb::TensorProto {
+        name: sn.clone(),
+        dims: vec![co as i64],
+        data_type: DataType::Float as i32,
+        raw_data: scales.iter().flat_map(|v| v.to_le_bytes()).collect(),
+        ..Default::default()
+    });
+    inits.push(pb::TensorProto {
+        name: zn.clone(),
+        dims: vec![co as i64],
+        data_type: DataType::Int8 as i32,
+        raw_data: vec![0; co],
+        ..Default::default()
+    });
+    let dq = format!("{name}.weight_dq");
+    let mut n = node("DequantizeLinear", &dq, &[&wn, &sn, &zn], &dq);
+    n.attribute.push(attr_int("axis", 0));
+    nodes.push(n);
+    Ok(())
+}
+
+fn const_node(
+    name: &str,
+    data_type: pb::tensor_proto::DataType,
+    dims: &[i64],
+    raw: Vec<u8>,
+) -> pb::NodeProto {
+    let mut n = node("Constant", name, &[], name);
+    n.attribute.push(pb::AttributeProto {
+        name: "value".into(),
+        r#type: pb::attribute_proto::AttributeType::Tensor as i32,
+        t: Some(pb::TensorProto {
+            name: name.into(),
+            dims: dims.to_vec(),
+            data_type: data_type as i32,
+            raw_data: raw,
+            ..Default::default()
+        }),
+        ..Default::default()
+    });
+    n
+}
+
+fn const_i64(name: &str, v: &[i64]) -> pb::NodeProto {
+    let raw = v.iter().flat_map(|x| x.to_le_bytes()).collect();
+    const_node(
+        name,
+        pb::tensor_proto::DataType::Int64,
+        &[v.len() as i64],
+        raw,
+    )
+}
+
+fn const_f32(name: &str, v: &[f32], dims: &[i64]) -> pb::NodeProto {
+    let raw = v.iter().flat_map(|x| x.to_le_bytes()).collect();
+    const_node(name, pb::tensor_proto::DataType::Float, dims, raw)
+}
+
+/// The kernel head (see `model::kernel_head`) after the logits `logits` (float32), making
+/// `output`: the rgb channels of `input`, back to linear (`Exp`, `Sub 1`), edge-padded by the
+/// kernel's reach; the softmax of the logits over the taps written out (`ReduceMax`, `Sub`,
+/// `Exp`, `ReduceSum`, `Div`); per tap one `Slice` of the padded rgb (the shifted copy) times
+/// that tap's weight plane, the products added by one `Sum`; then `Log(1 + s)`.
+///
+/// Why this form: one-off timings of hand-edited variants of one width-16, kernel-5 graph at
+/// 64×64, batch 1, on a loaded machine (a build and the corpus render running). The network
+/// without the head: Python onnxruntime 1.8–2.0 ms, tract 3.0–3.2 ms. The first export (ONNX
+/// `Softmax` over the channel axis, one Conv per colour with k² one-hot filters): onnxruntime
+/// 4.3–6.0 ms, tract 40.6 ms. Softmax written out: onnxruntime 3.0–3.8 ms, tract 6.1 ms. Both
+/// changes (this form): onnxruntime 2.4–2.6 ms, tract 4.3–4.4 ms. Always float32 (fp16 files cast the logits back
+/// first): the exp of demodulated radiance reaches 2.6e4, near float16's limit. The
+/// constants are `Constant` nodes, so the graph check compares their values too.
+fn kernel_head_nodes(cfg: &ModelConfig, logits: &str, nodes: &mut Vec<pb::NodeProto>) {
+    let rgb0 = cfg.radiance_channels()[0] as i64;
+    let r = kernel_head::reach(cfg) as i64;
+    let log = kernel_head::log_space(cfg.transform);
+    nodes.push(const_i64("kernel.rgb_start", &[rgb0]));
+    nodes.push(const_i64("kernel.rgb_end", &[rgb0 + 3]));
+    nodes.push(const_i64("kernel.axis1", &[1]));
+    let slice = [
+        "input",
+        "kernel.rgb_start",
+        "kernel.rgb_end",
+        "kernel.axis1",
+    ];
+    nodes.push(node("Slice", "kernel.rgb", &slice, "kernel.rgb"));
+    let lin = if log {
+        nodes.push(node("Exp", "kernel.exp", &["kernel.rgb"], "kernel.exp"));
+        nodes.push(const_f32("kernel.one", &[1.0], &[]));
+        nodes.push(node(
+            "Sub",
+            "kernel.lin",
+            &["kernel.exp", "kernel.one"],
+            "kernel.lin",
+        ));
+        "kernel.lin"
+    } else {
+        "kernel.rgb"
+    };
+    nodes.push(const_i64("kernel.pads", &[0, 0, r, r, 0, 0, r, r]));
+    let mut n = node(
+        "Pad",
+        "kernel.padded",
+        &[lin, "kernel.pads"],
+        "kernel.padded",
+    );
+    n.attribute.push(pb::AttributeProto {
+        name: "mode".into(),
+        r#type: pb::attribute_proto::AttributeType::String as i32,
+        s: b"edge".to_vec(),
+        ..Default::default()
+    });
+    nodes.push(n);
+    // softmax over the taps (axis 1)
+    let mut n = node("ReduceMax", "kernel.max", &[logits], "kernel.max");
+    n.attribute.push(attr_ints("axes", &[1]));
+    n.attribute.push(attr_int("keepdims", 1));
+    nodes.push(n);
+    nodes.push(node(
+        "Sub",
+        "kernel.centred",
+        &[logits, "kernel.max"],
+        "kernel.centred",
+    ));
+    nodes.push(node("Exp", "kernel.e", &["kernel.centred"], "kernel.e"));
+    let mut n = node(
+        "ReduceSum",
+        "kernel.esum",
+        &["kernel.e", "kernel.axis1"],
+        "kernel.esum",
+    );
+    n.attribute.push(attr_int("keepdims", 1));
+    nodes.push(n);
+    nodes.push(node(
+        "Div",
+        "kernel.weights",
+        &["kernel.e", "kernel.esum"],
+        "kernel.weights",
+    ));
+    nodes.push(const_i64("kernel.axes23", &[2, 3]));
+    let mut prods = vec![];
+    for (j, (dy, dx)) in kernel_head::taps(cfg.kernel_size, cfg.kernel_dilation)
+        .into_iter()
+        .enumerate()
+    {
+        // rows (dy + r) .. (dy + r) + H of the padded frame; the end counts from its far edge
+        let (oy, ox) = (dy as i64 + r, dx as i64 + r);
+        let end = |o: i64| if o == 2 * r { i64::MAX } else { o - 2 * r };
+        let t = format!("kernel.t{j}");
+        let (st, en) = (format!("{t}.start"), format!("{t}.end"));
+        nodes.push(const_i64(&st, &[oy, ox]));
+        nodes.push(const_i64(&en, &[end(oy), end(ox)]));
+        let shift = format!("{t}.shift");
+        nodes.push(node(
+            "Slice",
+            &shift,
+            &["kernel.padded", &st, &en, "kernel.axes23"],
+            &shift,
+        ));
+        let (ws, we) = (format!("{t}.w_start"), format!("{t}.w_end"));
+        nodes.push(const_i64(&ws, &[j as i64]));
+        nodes.push(const_i64(&we, &[j as i64 + 1]));
+        let wt = format!("{t}.weight");
+        nodes.push(node(
+            "Slice",
+            &wt,
+            &["kernel.weights", &ws, &we, "kernel.axis1"],
+            &wt,
+        ));
+        let prod = format!("{t}.prod");
+        nodes.push(node("Mul", &prod, &[&shift, &wt], &prod));
+        prods.push(prod);
+    }
+    let sum_out = if log { "kernel.sum" } else { "output" };
+    let refs: Vec<&str> = prods.iter().map(|s| s.as_str()).collect();
+    nodes.push(node("Sum", "kernel.sum", &refs, sum_out));
+    if log {
+        nodes.push(node(
+            "Add",
+            "kernel.sum_plus1",
+            &["kernel.sum", "kernel.one"],
+            "kernel.sum_plus1",
+        ));
+        nodes.push(node("Log", "kernel.log", &["kernel.sum_plus1"], "output"));
+    }
+}
+
+/// The ONNX model of `model` in `meta.precision`.
+pub fn build(model: &FoldedUNet, meta: &Metadata) -> Result<pb::ModelProto> {
+    let cfg = &model.config;
+    let p = meta.precision;
+    let mut nodes = vec![];
+    let mut inits = vec![];
+    let mut cur = "input".to_string();
+    if p == Precision::Fp16 {
+        let mut n = node("Cast", "cast_in", &["input"], "input_f16");
+        n.attribute
+            .push(attr_int("to", pb::tensor_proto::DataType::Float16 as i64));
+        nodes.push(n);
+        cur = "input_f16".into();
+    }
+    let mut skips: BTreeMap<usize, String> = BTreeMap::new();
+    let table = crate::model::arch::layers(cfg);
+    let calib = match (p, &meta.calibration) {
+        (Precision::Int8, Some(c)) => Some(c),
+        (Precision::Int8, None) => anyhow::bail!("an int8 export needs a calibration"),
+        _ => None,
+    };
+    for layer in &table {
+        let (name, kind) = (layer.name.clone(), layer.kind);
+        let (w, b) = &model.params[&name];
+        let (wn, bn) = (format!("{name}.weight"), format!("{name}.bias"));
+        // int8: the weights of every Conv quantized per output channel (their DequantizeLinear
+        // feeds the Conv); the transposed convolutions stay float
+        let wn = match calib {
+            Some(_) if kind != LayerKind::Up2x2 => {
+                let dq = format!("{name}.weight_dq");
+                int8_weight(&name, w, &mut inits, &mut nodes)?;
+                dq
+            }
+            _ => {
+                inits.push(initializer(&wn, w, p)?);
+                wn
+            }
+        };
+        inits.push(initializer(&bn, b, p)?);
+        // int8: QuantizeLinear → DequantizeLinear on a Conv's input
+        let qdq = |input: String,
+                   inits: &mut Vec<pb::TensorProto>,
+                   nodes: &mut Vec<pb::NodeProto>|
+         -> Result<String> {
+            let Some(c) = calib else {
+                return Ok(input);
+            };
+            // already quantized where it was made (a ReLU's output): once is enough
+            if input.ends_with(".x_dq") {
+                return Ok(input);
+            }
+            let &(lo, hi) = c
+                .ranges
+                .get(&name)
+                .with_context(|| format!("the calibration has no range for {name}"))?;
+            Ok(qdq_nodes(&name, &input, lo, hi, inits, nodes))
+        };
+        match kind {
+            LayerKind::Conv3x3Relu => {
+                let input = if let Some(i) = layer.cat_skip {
+                    // the decoder conv reads [up, skip] concatenated along channels
+                    let cat = format!("dec{i}.cat");
+                    let mut n = node("Concat", &cat, &[&cur, &skips[&i]], &cat);
+                    n.attribute.push(attr_int("axis", 1));
+                    nodes.push(n);
+                    cat
+                } else {
+                    cur.clone()
+                };
+                let input = qdq(input, &mut inits, &mut nodes)?;
+                let mut n = node("Conv", &name, &[&input, &wn, &bn], &name);
+                n.attribute.push(attr_ints("kernel_shape", &[3, 3]));
+                n.attribute.push(attr_ints("pads", &[1, 1, 1, 1]));
+                nodes.push(n);
+                let relu = format!("{name}.relu");
+                nodes.push(node("Relu", &relu, &[&name], &relu));
+                cur = relu;
+                // int8: the ReLU's output quantized too, so that each Conv is DQ → Conv →
+                // Relu → Q, the unit ONNX Runtime fuses into one QLinearConv
+                if let Some(c) = calib {
+                    let key = format!("{name}.out");
+                    let &(lo, hi) = c
+                        .ranges
+                        .get(&key)
+                        .with_context(|| format!("the calibration has no range for {key}"))?;
+                    cur = qdq_nodes(&key, &cur, lo, hi, &mut inits, &mut nodes);
+                }
+                if let Some(i) = layer.skip_then_pool {
+                    skips.insert(i, cur.clone());
+                    let pool = format!("enc{i}.pool");
+                    let mut n = node("MaxPool", &pool, &[&cur], &pool);
+                    n.attribute.push(attr_ints("kernel_shape", &[2, 2]));
+                    n.attribute.push(attr_ints("strides", &[2, 2]));
+                    nodes.push(n);
+                    cur = pool;
+                }
+            }
+            LayerKind::Up2x2 => {
+                let mut n = node("ConvTranspose", &name, &[&cur, &wn, &bn], &name);
+                n.attribute.push(attr_ints("kernel_shape", &[2, 2]));
+                n.attribute.push(attr_ints("strides", &[2, 2]));
+                nodes.push(n);
+                cur = name.clone();
+            }
+            LayerKind::Head => {
+                // the direct head's conv makes the output; the kernel head's its logits
+                let f32_out = match cfg.head {
+                    Head::Direct => "output",
+                    Head::Kernel => "head.logits",
+                };
+                let out = match (cfg.head, p) {
+                    (_, Precision::Fp32 | Precision::Int8) => f32_out,
+                    (Head::Direct, Precision::Fp16) => "output_f16",
+                    (Head::Kernel, Precision::Fp16) => "head.logits_f16",
+                };
+                let input = qdq(cur.clone(), &mut inits, &mut nodes)?;
+                let mut n = node("Conv", "head", &[&input, &wn, &bn], out);
+                n.attribute.push(attr_ints("kernel_shape", &[1, 1]));
+                nodes.push(n);
+                if p == Precision::Fp16 {
+                    let mut n = node("Cast", "cast_out", &[out], f32_out);
+                    n.attribute
+                        .push(attr_int("to", pb::tensor_proto::DataType::Float as i64));
+                    nodes.push(n);
+                }
+                if cfg.head == Head::Kernel {
+                    kernel_head_nodes(cfg, f32_out, &mut nodes);
+                }
+            }
+        }
+    }
+    let kv = |k: &str, v: String| pb::StringStringEntryProto {
+        key: k.into(),
+        value: v,
+    };
+    let mut props = vec![
+        kv(KEY_CONFIG, serde_json::to_string(cfg)?),
+        kv(KEY_PRECISION, p.name().into()),
+        kv("lightspeed.features", cfg.features.clone()),
+        kv(
+            "lightspeed.transform",
+            serde_json::to_value(cfg.transform)?
+                .as_str()
+                .unwrap_or_default()
+                .into(),
+        ),
+        kv("lightspeed.depth", cfg.depth.to_string()),
+        kv("lightspeed.width", cfg.width.to_string()),
+        kv(KEY_TRAINING, meta.training_data.clone()),
+    ];
+    if cfg.head == Head::Kernel {
+        props.push(kv(
+            "lightspeed.head",
+            format!(
+                "kernel {}x{} dilation {}",
+                cfg.kernel_size, cfg.kernel_size, cfg.kernel_dilation
+            ),
+        ));
+    }
+    if let Some(psnr) = meta.test_psnr_db {
+        props.push(kv(KEY_PSNR, format!("{psnr:.3}")));
+    }
+    if let Some(c) = calib {
+        props.push(kv(KEY_CALIBRATION, serde_json::to_string(c)?));
+    }
+    Ok(pb::ModelProto {
+        ir_version: IR_VERSION,
+        opset_import: vec![pb::OperatorSetIdProto {
+            domain: String::new(),
+            version: OPSET,
+        }],
+        producer_name: "lightspeed".into(),
+        producer_version: env!("CARGO_PKG_VERSION").into(),
+        doc_string: format!(
+            "lightspeed UNet denoiser (depth {}, width {}, {}); input: features after the '{}' \
+             transform; output: transformed radiance",
+            cfg.depth,
+            cfg.width,
+            p.name(),
+            serde_json::to_value(cfg.transform)?
+                .as_str()
+                .unwrap_or_default()
+        ),
+        graph: Some(pb::GraphProto {
+            name: "lightspeed_unet".into(),
+            node: nodes,
+            initializer: inits,
+            input: vec![value_info("input", cfg.in_channels())],
+            output: vec![value_info("output", 3)],
+            ..Default::default()
+        }),
+        metadata_props: props,
+        ..Default::default()
+    })
+}
+
+/// Serialised ONNX bytes of `model` in `meta.precision`, read back into an [`OnnxModel`].
+pub fn export(model: &FoldedUNet, meta: &Metadata) -> Result<OnnxModel> {
+    let bytes = build(model, meta)?.encode_to_vec();
+    parse(bytes, Path::new("<in memory>"))
+}
+
+/// Metadata of a training folder: its config, and from `report.json` / `train_config.json`
+/// the training data summary and test PSNR when present.
+pub fn training_metadata(dir: &Path, precision: Precision) -> Result<Metadata> {
+    let config = crate::checkpoint::read_config(dir)?;
+    let report = crate::checkpoint::read_report(dir);
+    let data = crate::checkpoint::training_data_dir(dir);
+    let mut training_data = String::new();
+    if let Some(d) = &data {
+        let name = Path::new(d)
+            .file_name()
+            .and_then(|n| n.to_str())
+            .unwrap_or(d);
+        training_data.push_str(&format!("dataset {name}"));
+    }
+    if let Some(r) = &report {
+        let g = |k: &str| r.views.get(k).copied().unwrap_or(0);
+        training_data.push_str(&format!(
+            "; views: {} train (used {}), {} val, {} test; {} epochs",
+            g("train"),
+            g("train_used"),
+            g("val"),
+            g("test"),
+            r.epochs_run
+        ));
+    }
+    Ok(Metadata {
+        config,
+        precision,
+        training_data: training_data.trim_start_matches("; ").to_string(),
+        test_psnr_db: report.and_then(|r| r.test_psnr_model),
+        calibration: None,
+    })
+}
+
+/// Export a training folder to ONNX bytes.
+pub fn export_training_dir(dir: &Path, precision: Precision) -> Result<OnnxModel> {
+    let meta = training_metadata(dir, precision)?;
+    let unet = crate::checkpoint::load_model(dir, &Device::Cpu)?;
+    let folded = unet.fold().context("folding batch norm")?;
+    export(&folded, &meta)
+}
