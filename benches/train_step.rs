@@ -15,7 +15,7 @@ fn config(width: usize) -> ModelConfig {
     ModelConfig {
         depth: 1,
         width,
-        features: "rgb,albedo,roughness,normal".into(),
+        features: "rgb,albedo,roughness,normal".parse().unwrap(),
         transform: Transform::Log1p,
         ..Default::default()
     }

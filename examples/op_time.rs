@@ -100,7 +100,7 @@ fn main() {
     let cfg = ModelConfig {
         depth: 1,
         width: c,
-        features: "rgb,albedo,roughness,normal".into(),
+        features: "rgb,albedo,roughness,normal".parse().unwrap(),
         transform: Transform::Log1p,
         ..Default::default()
     };

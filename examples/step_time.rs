@@ -22,7 +22,7 @@ fn main() -> anyhow::Result<()> {
     let cfg = ModelConfig {
         depth: 1,
         width,
-        features: "rgb,albedo,roughness,normal".into(),
+        features: "rgb,albedo,roughness,normal".parse().unwrap(),
         transform: Transform::Log1p,
         ..Default::default()
     };

@@ -242,7 +242,7 @@ struct Input {
 /// multiple of 2^depth and cropped back; consecutive frames of one size are batched together.
 pub fn denoise(model: &dyn Denoiser, files: &[PathBuf], out: &Outputs) -> Result<Summary> {
     let cfg = model.config().clone();
-    let list = cfg.feature_list()?;
+    let list = cfg.feature_list();
     let c = cfg.in_channels();
     let m = cfg.multiple();
     let mut cams = HashMap::new();

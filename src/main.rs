@@ -7,7 +7,20 @@ mod cli;
 fn main() -> ExitCode {
     let args = match cli::Cli::try_parse() {
         Ok(a) => a,
-        Err(e) => return cli::clap_exit(e),
+        Err(e) => {
+            return match cli::clap_error_line(&e) {
+                // --help and --version (exit 0); the help for a missing command (exit 2)
+                None => {
+                    let _ = e.print();
+                    ExitCode::from(e.exit_code().clamp(0, 255) as u8)
+                }
+                // bad flags are bad input: one line, exit 2
+                Some(line) => {
+                    eprintln!("lightspeed: error: {line}");
+                    ExitCode::from(2)
+                }
+            };
+        }
     };
     match cli::run(args) {
         Ok(()) => ExitCode::SUCCESS,

@@ -22,7 +22,6 @@
 //! `OUT/runs/NAME/study_row.json`; `OUT/study.md`, `study.json` and `study.png` (quality
 //! against cost) are rewritten from all rows after each run.
 
-use crate::checkpoint;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
@@ -31,7 +30,8 @@ use std::time::Instant;
 use anyhow::Result;
 use candle_core::Device;
 
-use crate::data::{Dataset, Split};
+use crate::checkpoint;
+use crate::data::{Dataset, FeatureList, Split};
 use crate::error::UsageError;
 use crate::metrics::{flip_srgb, psnr_srgb, ssim_srgb};
 use crate::model::{Head, ModelConfig, Transform};
@@ -43,8 +43,8 @@ fn d_depth() -> usize {
 fn d_width() -> usize {
     16
 }
-fn d_features() -> String {
-    "rgb,albedo,roughness,normal".into()
+fn d_features() -> FeatureList {
+    FeatureList::default_list()
 }
 fn d_transform() -> Transform {
     Transform::Log1p
@@ -63,7 +63,7 @@ pub struct RunSpec {
     #[serde(default = "d_width")]
     pub width: usize,
     #[serde(default = "d_features")]
-    pub features: String,
+    pub features: FeatureList,
     #[serde(default = "d_transform")]
     pub transform: Transform,
     #[serde(default = "d_alpha")]

@@ -187,6 +187,11 @@ fn bench_and_eval_reject_bad_flags() {
         vec!["eval", s, "--json", d.path().to_str().unwrap()],
         vec!["bench", "--json", d.path().to_str().unwrap()],
         vec!["bench", "--peak-gflops=-1"],
+        // clap's own errors are one line too (issue 16: the lists are typed clap values)
+        vec!["bench", "--runtimes="],
+        vec!["eval", s, "--split", "holdout"],
+        vec!["train", "--data", s],
+        vec!["denoise", s, "--out", "o", "--format", "jpg,png"],
     ] {
         let (rc, _, err) = run_cli(&args);
         assert_eq!(rc, 2, "{args:?}: {err}");

@@ -54,7 +54,7 @@ fn unet_config(depth: usize) -> ModelConfig {
     ModelConfig {
         depth,
         width: 4,
-        features: "rgb,albedo,roughness,normal".into(),
+        features: "rgb,albedo,roughness,normal".parse().unwrap(),
         transform: Transform::Log1p,
         ..Default::default()
     }
@@ -182,7 +182,7 @@ fn losses_l1_l2_hfen_and_output_transform() {
         let cfg = ModelConfig {
             depth: 1,
             width: 2,
-            features: "rgb,albedo".into(),
+            features: "rgb,albedo".parse().unwrap(),
             transform,
             ..Default::default()
         };
@@ -198,7 +198,7 @@ fn whole_unet_depth2() {
     let cfg = ModelConfig {
         depth: 2,
         width: 2,
-        features: "rgb,depth".into(),
+        features: "rgb,depth".parse().unwrap(),
         transform: Transform::Log1p,
         ..Default::default()
     };
@@ -533,7 +533,7 @@ fn kernel_cfg(transform: Transform, k: usize, dilation: usize) -> ModelConfig {
     ModelConfig {
         depth: 1,
         width: 4,
-        features: "rgb,albedo,roughness,normal".into(),
+        features: "rgb,albedo,roughness,normal".parse().unwrap(),
         transform,
         head: Head::Kernel,
         kernel_size: k,

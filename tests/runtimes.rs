@@ -41,7 +41,7 @@ fn random_bn_model(depth: usize, width: usize, seed: u64) -> model::UNet {
     let cfg = ModelConfig {
         depth,
         width,
-        features: "rgb,albedo,roughness,normal".into(),
+        features: "rgb,albedo,roughness,normal".parse().unwrap(),
         transform: Transform::Log1p,
         ..Default::default()
     };

@@ -12,7 +12,7 @@ fn tiny() -> ModelConfig {
     ModelConfig {
         depth: 1,
         width: 4,
-        features: "rgb,albedo,roughness,normal".into(),
+        features: "rgb,albedo,roughness,normal".parse().unwrap(),
         transform: Transform::Log1p,
         ..Default::default()
     }
@@ -318,7 +318,7 @@ fn augmented_batches_are_seeded_and_off_means_unchanged() {
     let cfg = ModelConfig {
         depth: 1,
         width: 2,
-        features: "rgb,albedo,relnormal,depth".into(),
+        features: "rgb,albedo,relnormal,depth".parse().unwrap(),
         transform: Transform::Demod,
         ..Default::default()
     };
@@ -485,7 +485,8 @@ fn cli_train_with_demodulation_and_augmentation_resumes_exactly() {
 #[test]
 fn train_and_export_refuse_broken_configs_and_checkpoints() {
     let d = tempfile::tempdir().unwrap();
-    // features without rgb: trains, and the report has no noisy baseline instead of a panic
+    // features without rgb: trains, and the report's noisy baseline is the files' own 1-spp rgb
+    // (the one frame loader reads it; the trainer's own loader once left it empty)
     let norgb = d.path().join("norgb");
     let (rc, _, err) = train_cli(
         &norgb,
@@ -500,7 +501,9 @@ fn train_and_export_refuse_broken_configs_and_checkpoints() {
     );
     assert_eq!(rc, 0, "{err}");
     let report = std::fs::read_to_string(norgb.join("report.json")).unwrap();
-    assert!(report.contains("\"test_psnr_noisy\": null"), "{report}");
+    let r: serde_json::Value = serde_json::from_str(&report).unwrap();
+    let noisy = r["test_psnr_noisy"].as_f64().expect("a noisy baseline");
+    assert!((5.0..30.0).contains(&noisy), "{report}");
     let resume_norgb = [
         "--features",
         "albedo,normal",
@@ -565,6 +568,12 @@ fn train_and_export_refuse_broken_configs_and_checkpoints() {
     for (field, value, want) in [
         ("\"depth\": 1", "\"depth\": 40", "depth must be 1..=4"),
         ("\"width\": 4", "\"width\": 0", "width must be 1..=1024"),
+        // the feature list is parsed when the config is read, not on every later use
+        (
+            "\"features\": \"",
+            "\"features\": \"glow,",
+            "unknown feature 'glow'",
+        ),
         (
             "\"width\": 4",
             "\"width\": 4, \"head\": \"bogus\"",

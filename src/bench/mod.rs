@@ -11,7 +11,6 @@ use std::time::{Duration, Instant};
 
 use anyhow::Result;
 
-use crate::data::dataset::load_view;
 use crate::data::{Dataset, Split};
 use crate::error::UsageError;
 use crate::model::ModelConfig;
@@ -192,28 +191,10 @@ pub fn cpu_peak(ghz: Option<f64>, override_gflops: Option<f64>) -> CpuPeak {
     }
 }
 
-/// Frames of a dataset split, assembled for one model.
-pub struct Frames {
-    pub w: usize,
-    pub h: usize,
-    pub names: Vec<String>,
-    /// N×C×H×W raw features.
-    pub inputs: Vec<f32>,
-    /// 1-spp radiance (the noisy baseline), 3×H×W each.
-    pub noisy: Vec<Vec<f32>>,
-    pub refs: Vec<Vec<f32>>,
-}
+pub use crate::data::Frames;
 
-impl Frames {
-    pub fn len(&self) -> usize {
-        self.names.len()
-    }
-    pub fn is_empty(&self) -> bool {
-        self.names.is_empty()
-    }
-}
-
-/// Load up to `limit` views (0 = all, spread evenly) of `split` with their references.
+/// Up to `limit` views (0 = all, spread evenly) of `split` of the dataset in `dir`, with
+/// their references, assembled for `config`'s features ([`crate::data::load_frames`]).
 pub fn load_frames(
     dir: &Path,
     split: Option<Split>,
@@ -221,53 +202,13 @@ pub fn load_frames(
     limit: usize,
 ) -> Result<Frames> {
     let ds = Dataset::open(dir)?;
-    let views = crate::data::spread_evenly(&ds.split(split)?, limit);
-    let list = config.feature_list()?;
-    let rad = config.radiance_channels();
-    let c = config.in_channels();
-    let pb = crate::progress_bar(views.len() as u64, "loading");
-    let mut f = Frames {
-        w: 0,
-        h: 0,
-        names: vec![],
-        inputs: vec![],
-        noisy: vec![],
-        refs: vec![],
-    };
-    let mut size = None;
-    for v in views {
-        let s = load_view(v, &list, true, size)?;
-        size = Some((s.width, s.height));
-        let hw = s.width * s.height;
-        let noisy = if rad.len() == 3 {
-            rad.iter()
-                .flat_map(|&ch| s.input[ch * hw..(ch + 1) * hw].iter().copied())
-                .collect()
-        } else {
-            crate::data::features::assemble(
-                &crate::data::read_passes(&v.noisy)?,
-                &"rgb".parse()?,
-                None,
-            )?
-            .0
-        };
-        debug_assert_eq!(s.input.len(), c * hw);
-        f.w = s.width;
-        f.h = s.height;
-        f.names.push(
-            v.noisy
-                .file_name()
-                .and_then(|n| n.to_str())
-                .unwrap_or("?")
-                .to_string(),
-        );
-        f.inputs.extend(s.input);
-        f.noisy.push(noisy);
-        f.refs.push(s.target.expect("loaded with target"));
-        pb.inc(1);
-    }
-    pb.finish_and_clear();
-    Ok(f)
+    Ok(crate::data::load_frames(
+        &ds,
+        split,
+        &config.features,
+        limit,
+        1,
+    )?)
 }
 
 /// Peak resident memory of this process since the last [`reset_peak_rss`] (Linux), MiB.

@@ -182,10 +182,10 @@ pub fn run(cli: Cli) -> Result<()> {
     }
 }
 
-/// A clap error as one line on stderr, exit code 2 (`--help` and `--version` print as clap
-/// prints them, exit 0): the message and the valid values, without the blank line and the
-/// "For more information" hint clap adds, so that every bad input is one line.
-pub fn clap_exit(e: clap::Error) -> std::process::ExitCode {
+/// A clap error as one line (the message and the valid values, without the blank line and
+/// the "For more information" hint clap adds), so that every bad input is one line; None for
+/// `--help`, `--version` and a bare `lightspeed` (the help), which print as clap prints them.
+pub fn clap_error_line(e: &clap::Error) -> Option<String> {
     use clap::error::ErrorKind;
     if matches!(
         e.kind(),
@@ -193,12 +193,7 @@ pub fn clap_exit(e: clap::Error) -> std::process::ExitCode {
             | ErrorKind::DisplayVersion
             | ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand
     ) {
-        let _ = e.print();
-        return if e.kind() == ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand {
-            std::process::ExitCode::from(2)
-        } else {
-            std::process::ExitCode::SUCCESS
-        };
+        return None;
     }
     let text = e.render().to_string();
     let parts: Vec<&str> = text
@@ -210,13 +205,12 @@ pub fn clap_exit(e: clap::Error) -> std::process::ExitCode {
     let mut msg = String::new();
     for p in parts {
         if !msg.is_empty() {
-            msg.push_str(if p.starts_with('[') { " " } else { "; " });
+            let same_line = p.starts_with('[') || msg.ends_with(':');
+            msg.push_str(if same_line { " " } else { "; " });
         }
         msg.push_str(p);
     }
-    let msg = msg.strip_prefix("error: ").unwrap_or(&msg);
-    eprintln!("lightspeed: error: {msg}");
-    std::process::ExitCode::from(2)
+    Some(msg.strip_prefix("error: ").unwrap_or(&msg).to_string())
 }
 
 /// A split flag's value: one split, or all of them.

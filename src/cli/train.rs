@@ -107,7 +107,7 @@ pub fn train(a: &TrainArgs) -> Result<()> {
         model: lightspeed::model::ModelConfig {
             depth: a.depth,
             width: a.width,
-            features: features.to_string(),
+            features,
             transform: a.transform,
             head: a.head,
             kernel_size: a.kernel_size,

@@ -169,6 +169,21 @@ impl FromStr for FeatureList {
     }
 }
 
+/// Written as its comma-separated names (`"rgb,albedo,roughness,normal"`, as `config.json`
+/// and the ONNX metadata have always held it), parsed and checked when read.
+impl serde::Serialize for FeatureList {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(&self.to_string())
+    }
+}
+
+impl<'de> serde::Deserialize<'de> for FeatureList {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        let s = String::deserialize(d)?;
+        s.parse().map_err(serde::de::Error::custom)
+    }
+}
+
 /// How many values the sanitiser changed, by rule.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
 pub struct SanitizeStats {

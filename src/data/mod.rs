@@ -4,6 +4,7 @@
 //! - [`features`]: the feature table, sanitising rules, tensor assembly;
 //! - [`manifest`]: `manifest.csv` written by `dataset/render_cycles.py`;
 //! - [`dataset`]: a folder of views, its splits, loading, and the `dataset info` summary;
+//! - [`frames`]: the one frame loader (bench, eval, calibration, training);
 //! - [`preview`]: contact sheets;
 //! - [`summary`]: what `dataset info` reports;
 //! - [`spread_evenly`]: the one way a `--limit` picks views.
@@ -11,6 +12,7 @@
 pub mod dataset;
 pub mod exr;
 pub mod features;
+pub mod frames;
 pub mod manifest;
 pub mod merge;
 pub mod preview;
@@ -21,6 +23,7 @@ use std::path::PathBuf;
 pub use dataset::{Dataset, Sample, Split, SplitCount, View};
 pub use exr::{read_passes, PassImage};
 pub use features::{Feature, FeatureList, SanitizeStats};
+pub use frames::{load_frames, Frames};
 
 /// At most `n` of `items` (all when `n` is 0 or covers them), spread evenly from first to
 /// last: view ids are point-major (and scene-major), so the first `n` would be a few key
@@ -64,6 +67,13 @@ pub enum DataError {
         got_h: usize,
         want_w: usize,
         want_h: usize,
+    },
+    #[error("{}: {w}x{h} is not a multiple of {multiple} (2^depth)", path.display())]
+    Multiple {
+        path: PathBuf,
+        w: usize,
+        h: usize,
+        multiple: usize,
     },
     #[error("{}: {msg}", path.display())]
     Manifest { path: PathBuf, msg: String },

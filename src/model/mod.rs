@@ -118,8 +118,9 @@ pub struct ModelConfig {
     pub depth: usize,
     /// Base width: channels of the first encoder level.
     pub width: usize,
-    /// Input features, in channel order (see `data::features`).
-    pub features: String,
+    /// Input features, in channel order (see `data::features`), parsed once when the config
+    /// is read (serialised as the comma-separated names).
+    pub features: FeatureList,
     pub transform: Transform,
     #[serde(default, skip_serializing_if = "Head::is_direct")]
     pub head: Head,
@@ -141,7 +142,7 @@ impl Default for ModelConfig {
         ModelConfig {
             depth: 1,
             width: 16,
-            features: "rgb,albedo,roughness,normal".into(),
+            features: FeatureList::default_list(),
             transform: Transform::Log1p,
             head: Head::Direct,
             kernel_size: d_kernel_size(),
@@ -158,32 +159,29 @@ impl ModelConfig {
             Head::Kernel => self.kernel_size * self.kernel_size,
         }
     }
-    pub fn feature_list(&self) -> std::result::Result<FeatureList, crate::data::DataError> {
-        self.features.parse()
+    pub fn feature_list(&self) -> FeatureList {
+        self.features.clone()
     }
     pub fn in_channels(&self) -> usize {
-        self.feature_list().map(|f| f.channels()).unwrap_or(0)
+        self.features.channels()
     }
     /// Indices of the input channels that carry radiance (the `rgb` feature), which the
     /// transform applies to.
     pub fn radiance_channels(&self) -> Vec<usize> {
         let mut out = vec![];
         let mut c = 0;
-        if let Ok(list) = self.feature_list() {
-            for f in list.0 {
-                if f == crate::data::Feature::Rgb {
-                    out.extend(c..c + 3);
-                }
-                c += f.channels();
+        for &f in &self.features.0 {
+            if f == crate::data::Feature::Rgb {
+                out.extend(c..c + 3);
             }
+            c += f.channels();
         }
         out
     }
     /// First channel of the `albedo` feature (3 channels, R, G, B), if the list has it.
     pub fn albedo_channel(&self) -> Option<usize> {
-        let list = self.feature_list().ok()?;
         let mut c = 0;
-        for f in list.0 {
+        for &f in &self.features.0 {
             if f == crate::data::Feature::Albedo {
                 return Some(c);
             }
@@ -201,7 +199,6 @@ impl ModelConfig {
         if !(1..=1024).contains(&self.width) {
             return Err(format!("width must be 1..=1024, got {}", self.width));
         }
-        self.feature_list().map_err(|e| e.to_string())?;
         self.check_transform()?;
         self.check_head()
     }
@@ -351,9 +348,6 @@ pub fn max_pool2x2(x: &Tensor) -> Result<Tensor> {
 
 impl UNet {
     pub fn new(config: &ModelConfig, vb: VarBuilder) -> Result<Self> {
-        if config.in_channels() == 0 {
-            candle_core::bail!("model config has no valid features: '{}'", config.features);
-        }
         config.check_head().map_err(candle_core::Error::Msg)?;
         let arch = arch::layers(config);
         let mut blocks = vec![];

@@ -487,7 +487,7 @@ pub fn build(model: &FoldedUNet, meta: &Metadata) -> Result<pb::ModelProto> {
     let mut props = vec![
         kv(KEY_CONFIG, serde_json::to_string(cfg)?),
         kv(KEY_PRECISION, p.name().into()),
-        kv("lightspeed.features", cfg.features.clone()),
+        kv("lightspeed.features", cfg.features.to_string()),
         kv(
             "lightspeed.transform",
             serde_json::to_value(cfg.transform)?

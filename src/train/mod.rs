@@ -25,8 +25,7 @@ use crate::checkpoint::{
     check_finite, save_json, save_tensors, CHECKPOINT, CONFIG, LOG, REPORT, STATE, TRAIN_CONFIG,
     WEIGHTS,
 };
-use crate::data::dataset::load_view;
-use crate::data::{Dataset, FeatureList, Split};
+use crate::data::{Dataset, Split};
 use crate::error::UsageError;
 use crate::metrics::psnr_srgb;
 use crate::model::{self, transform_out, ModelConfig, UNet};
@@ -106,48 +105,23 @@ pub fn load_split(
     max: usize,
     dev: &Device,
 ) -> Result<Loaded> {
-    let features: FeatureList = config.feature_list()?;
-    let views = crate::data::spread_evenly(&ds.split(Some(split))?, max);
-    let pb = crate::progress_bar(views.len() as u64, &format!("loading {split}"));
-    let radiance = config.radiance_channels();
-    let (mut inputs, mut targets, mut refs, mut noisy) = (vec![], vec![], vec![], vec![]);
-    let (mut raw_inputs, mut raw_targets) = (vec![], vec![]);
-    let mut size = None;
-    for v in &views {
-        let s = load_view(v, &features, true, size)?;
-        let (w, h) = (s.width, s.height);
-        if w % config.multiple() != 0 || h % config.multiple() != 0 {
-            return Err(UsageError(format!(
-                "{}: {w}x{h} is not a multiple of {} (2^depth)",
-                v.noisy.display(),
-                config.multiple()
-            ))
-            .into());
-        }
-        size = Some((w, h));
-        let n = w * h;
-        let mut x = s.input;
-        let rgb_lin: Vec<f32> = radiance
-            .iter()
-            .flat_map(|&c| x[c * n..(c + 1) * n].to_vec())
-            .collect();
-        let t = s.target.expect("loaded with target");
+    let f = crate::data::load_frames(ds, Some(split), &config.features, max, config.multiple())?;
+    let (w, h, len) = (f.w, f.h, f.len());
+    let n = w * h;
+    let c = config.in_channels();
+    let raw_inputs = f.inputs;
+    let mut raw_targets = Vec::with_capacity(len * 3 * n);
+    let mut targets = Vec::with_capacity(len * 3 * n);
+    for (i, t) in f.refs.iter().enumerate() {
         // the target is transformed like the input's rgb (demodulated by the input's albedo)
         let mut tt = t.clone();
-        augment::transform_target(config, &mut tt, &x, n);
+        augment::transform_target(config, &mut tt, &raw_inputs[i * c * n..(i + 1) * c * n], n);
         targets.extend(tt);
-        raw_inputs.extend_from_slice(&x);
-        raw_targets.extend_from_slice(&t);
-        crate::runtime::transform_input(config, &mut x, 1, n);
-        inputs.extend(x);
-        refs.push(t);
-        noisy.push(rgb_lin);
-        pb.inc(1);
+        raw_targets.extend_from_slice(t);
     }
-    pb.finish_and_clear();
-    let (w, h) = size.expect("split is not empty");
-    let len = views.len();
-    let c = features.channels();
+    let mut inputs = raw_inputs.clone();
+    crate::runtime::transform_input(config, &mut inputs, len, n);
+    let (refs, noisy) = (f.refs, f.noisy);
     Ok(Loaded {
         inputs: Tensor::from_vec(inputs, (len, c, h, w), dev)?,
         targets: Tensor::from_vec(targets, (len, 3, h, w), dev)?,
@@ -340,7 +314,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, resume: bool, stop: Arc<AtomicBool>)
         let pb = crate::progress_bar(train.len as u64, "");
         let t0 = Instant::now();
         let (mut loss_sum, mut loss_n) = (0.0, 0usize);
-        let features = cfg.model.feature_list()?;
+        let features = cfg.model.feature_list();
         for (bi, chunk) in order.chunks(cfg.batch).enumerate() {
             if chunk.len() < 2 {
                 continue; // batch norm needs at least two samples
@@ -435,9 +409,9 @@ pub fn train(cfg: &TrainConfig, out: &Path, resume: bool, stop: Arc<AtomicBool>)
     views.insert("train_used".into(), train.len);
     let (tn, tm) = match load_split(&ds, Split::Test, &cfg.model, 0, &dev) {
         Ok(test) => {
-            // without the rgb feature there is no noisy frame to score
-            let has_rgb = test.noisy_rgb.first().is_some_and(|v| !v.is_empty());
-            let noisy = has_rgb.then(|| mean_psnr(&test.noisy_rgb, &test.refs));
+            // the noisy frame is the render's own 1 spp, also for a model without the rgb
+            // feature (the frame loader reads it from the file then)
+            let noisy = Some(mean_psnr(&test.noisy_rgb, &test.refs));
             let m = mean_psnr(&predict(&model, &test, 64)?, &test.refs);
             (noisy, Some(m))
         }
