@@ -129,6 +129,50 @@ pub fn layers(config: &ModelConfig) -> Vec<Layer> {
     v
 }
 
+/// One step of [`walk`].
+pub enum Step<'a, T> {
+    /// Run layer `k` of the table on `input` (and, for a decoder conv, the `skip` it
+    /// concatenates after it).
+    Layer {
+        k: usize,
+        layer: &'a Layer,
+        input: T,
+        skip: Option<T>,
+    },
+    /// 2×2 max-pool the output of `layer`, an encoder level's last conv (its skip is kept).
+    Pool { layer: &'a Layer, input: T },
+}
+
+/// Walk `layers` in evaluation order from `x`, keeping each encoder level's skip until its
+/// decoder conv reads it and pooling after the level: the one place the UNet's wiring is
+/// followed. `f` makes each step's output — a tensor for the UNet and its folded form, a
+/// graph value's name for the ONNX builder.
+pub fn walk<T: Clone, E>(
+    layers: &[Layer],
+    x: T,
+    mut f: impl FnMut(Step<'_, T>) -> Result<T, E>,
+) -> Result<T, E> {
+    let levels = layers.iter().filter_map(|l| l.skip_then_pool).count();
+    let mut skips: Vec<Option<T>> = vec![None; levels];
+    let mut h = x;
+    for (k, layer) in layers.iter().enumerate() {
+        let skip = layer
+            .cat_skip
+            .map(|i| skips[i].take().expect("a skip is made before it is read"));
+        h = f(Step::Layer {
+            k,
+            layer,
+            input: h,
+            skip,
+        })?;
+        if let Some(i) = layer.skip_then_pool {
+            skips[i] = Some(h.clone());
+            h = f(Step::Pool { layer, input: h })?;
+        }
+    }
+    Ok(h)
+}
+
 /// Multiply-accumulates per pixel ×2 = FLOPs per output pixel of a forward pass: the
 /// convolutions of [`layers`], plus the kernel head's weighted sum of k² shifted copies of 3
 /// channels (its softmax, exp and log not counted).

@@ -137,54 +137,39 @@ impl FoldedUNet {
     /// [`arch::layers`].
     fn forward_head(&self, x: &Tensor, obs: &mut Observer) -> Result<Tensor> {
         let fast = x.dtype() == DType::F32;
-        let mut skips: Vec<Option<Tensor>> = vec![None; self.config.depth];
-        let mut h = x.clone();
-        for l in arch::layers(&self.config) {
-            let name = l.name.as_str();
-            h = match l.kind {
-                LayerKind::Conv3x3Relu => {
-                    let y = match l.cat_skip {
-                        Some(i) => {
-                            let skip = skips[i].take().expect("the skip comes first");
-                            self.conv3x3_relu(name, &[&h, &skip], obs)?
-                        }
-                        None => self.conv3x3_relu(name, &[&h], obs)?,
-                    };
-                    match l.skip_then_pool {
-                        Some(i) => {
-                            let pooled = max_pool2x2(&y)?;
-                            skips[i] = Some(y);
-                            pooled
-                        }
-                        None => y,
-                    }
-                }
-                LayerKind::Up2x2 => {
+        let table = arch::layers(&self.config);
+        arch::walk(&table, x.clone(), |step| {
+            let (layer, h, skip) = match step {
+                arch::Step::Pool { input, .. } => return max_pool2x2(&input),
+                arch::Step::Layer {
+                    layer, input, skip, ..
+                } => (layer, input, skip),
+            };
+            let name = layer.name.as_str();
+            match (layer.kind, skip) {
+                (LayerKind::Conv3x3Relu, Some(skip)) => self.conv3x3_relu(name, &[&h, &skip], obs),
+                (LayerKind::Conv3x3Relu, None) => self.conv3x3_relu(name, &[&h], obs),
+                (LayerKind::Up2x2, _) => {
                     let (w, b) = self.layer(name)?;
                     if fast {
-                        crate::kernels::conv_transpose2x2(&h, w, Some(b))?
+                        crate::kernels::conv_transpose2x2(&h, w, Some(b))
                     } else {
                         let co = w.dim(1)?;
                         h.conv_transpose2d(w, 0, 0, 2, 1)?
-                            .broadcast_add(&b.reshape((1, co, 1, 1))?)?
+                            .broadcast_add(&b.reshape((1, co, 1, 1))?)
                     }
                 }
-                LayerKind::Head => {
+                (LayerKind::Head, _) => {
                     obs(name, &[&h])?;
                     let (w, b) = self.layer(name)?;
                     if fast {
-                        crate::kernels::conv1x1(&h, w, Some(b))?
+                        crate::kernels::conv1x1(&h, w, Some(b))
                     } else {
-                        h.conv2d(w, 0, 1, 1, 1)?.broadcast_add(&b.reshape((
-                            1,
-                            w.dim(0)?,
-                            1,
-                            1,
-                        ))?)?
+                        h.conv2d(w, 0, 1, 1, 1)?
+                            .broadcast_add(&b.reshape((1, w.dim(0)?, 1, 1))?)
                     }
                 }
-            };
-        }
-        Ok(h)
+            }
+        })
     }
 }

@@ -438,38 +438,25 @@ impl UNet {
     /// The network up to its last 1×1 convolution: N×[`ModelConfig::head_channels`]×H×W.
     fn forward_head(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         let k = self.kernels;
-        let mut skips: Vec<Option<Tensor>> = vec![None; self.config.depth];
-        let mut h = x.clone();
-        for (l, b) in self.arch.iter().zip(&self.blocks) {
-            h = match b {
-                Block::Conv(cb) => {
-                    let y = match l.cat_skip {
-                        Some(i) => {
-                            let skip = skips[i].as_ref().expect("the skip comes first");
-                            cb.forward_cat_t(&h, skip, train, k)?
-                        }
-                        None => cb.forward_t(&h, train, k)?,
-                    };
-                    match l.skip_then_pool {
-                        Some(i) => {
-                            let pooled = max_pool2x2(&y)?;
-                            skips[i] = Some(y);
-                            pooled
-                        }
-                        None => y,
+        arch::walk(&self.arch, x.clone(), |step| match step {
+            arch::Step::Pool { input, .. } => max_pool2x2(&input),
+            arch::Step::Layer {
+                k: i, input, skip, ..
+            } => match (&self.blocks[i], skip) {
+                (Block::Conv(cb), Some(skip)) => cb.forward_cat_t(&input, &skip, train, k),
+                (Block::Conv(cb), None) => cb.forward_t(&input, train, k),
+                (Block::Up(u), _) => match k {
+                    Kernels::Fast => {
+                        crate::kernels::conv_transpose2x2(&input, u.weight(), u.bias())
                     }
-                }
-                Block::Up(u) => match k {
-                    Kernels::Fast => crate::kernels::conv_transpose2x2(&h, u.weight(), u.bias())?,
-                    Kernels::Candle => u.forward(&h)?,
+                    Kernels::Candle => u.forward(&input),
                 },
-                Block::Head(hd) => match k {
-                    Kernels::Fast => crate::kernels::conv1x1(&h, hd.weight(), hd.bias())?,
-                    Kernels::Candle => hd.forward(&h)?,
+                (Block::Head(hd), _) => match k {
+                    Kernels::Fast => crate::kernels::conv1x1(&input, hd.weight(), hd.bias()),
+                    Kernels::Candle => hd.forward(&input),
                 },
-            };
-        }
-        Ok(h)
+            },
+        })
     }
 }
 

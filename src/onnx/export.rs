@@ -1,6 +1,5 @@
 //! ONNX export: the graph of a folded UNet, walked from the model's layer table.
 
-use std::collections::BTreeMap;
 use std::path::Path;
 
 use anyhow::{Context, Result};
@@ -363,14 +362,27 @@ pub fn build(model: &FoldedUNet, meta: &Metadata) -> Result<pb::ModelProto> {
         nodes.push(n);
         cur = "input_f16".into();
     }
-    let mut skips: BTreeMap<usize, String> = BTreeMap::new();
     let table = crate::model::arch::layers(cfg);
     let calib = match (p, &meta.calibration) {
         (Precision::Int8, Some(c)) => Some(c),
         (Precision::Int8, None) => anyhow::bail!("an int8 export needs a calibration"),
         _ => None,
     };
-    for layer in &table {
+    crate::model::arch::walk(&table, cur, |step| -> Result<String> {
+        let (layer, cur, skip) = match step {
+            crate::model::arch::Step::Pool { layer, input } => {
+                let i = layer.skip_then_pool.expect("pooled after an encoder level");
+                let pool = format!("enc{i}.pool");
+                let mut n = node("MaxPool", &pool, &[&input], &pool);
+                n.attribute.push(attr_ints("kernel_shape", &[2, 2]));
+                n.attribute.push(attr_ints("strides", &[2, 2]));
+                nodes.push(n);
+                return Ok(pool);
+            }
+            crate::model::arch::Step::Layer {
+                layer, input, skip, ..
+            } => (layer, input, skip),
+        };
         let (name, kind) = (layer.name.clone(), layer.kind);
         let (w, b) = &model.params[&name];
         let (wn, bn) = (format!("{name}.weight"), format!("{name}.bias"));
@@ -408,10 +420,10 @@ pub fn build(model: &FoldedUNet, meta: &Metadata) -> Result<pb::ModelProto> {
         };
         match kind {
             LayerKind::Conv3x3Relu => {
-                let input = if let Some(i) = layer.cat_skip {
+                let input = if let (Some(i), Some(skip)) = (layer.cat_skip, &skip) {
                     // the decoder conv reads [up, skip] concatenated along channels
                     let cat = format!("dec{i}.cat");
-                    let mut n = node("Concat", &cat, &[&cur, &skips[&i]], &cat);
+                    let mut n = node("Concat", &cat, &[&cur, skip], &cat);
                     n.attribute.push(attr_int("axis", 1));
                     nodes.push(n);
                     cat
@@ -425,7 +437,7 @@ pub fn build(model: &FoldedUNet, meta: &Metadata) -> Result<pb::ModelProto> {
                 nodes.push(n);
                 let relu = format!("{name}.relu");
                 nodes.push(node("Relu", &relu, &[&name], &relu));
-                cur = relu;
+                let mut cur = relu;
                 // int8: the ReLU's output quantized too, so that each Conv is DQ → Conv →
                 // Relu → Q, the unit ONNX Runtime fuses into one QLinearConv
                 if let Some(c) = calib {
@@ -436,22 +448,14 @@ pub fn build(model: &FoldedUNet, meta: &Metadata) -> Result<pb::ModelProto> {
                         .with_context(|| format!("the calibration has no range for {key}"))?;
                     cur = qdq_nodes(&key, &cur, lo, hi, &mut inits, &mut nodes);
                 }
-                if let Some(i) = layer.skip_then_pool {
-                    skips.insert(i, cur.clone());
-                    let pool = format!("enc{i}.pool");
-                    let mut n = node("MaxPool", &pool, &[&cur], &pool);
-                    n.attribute.push(attr_ints("kernel_shape", &[2, 2]));
-                    n.attribute.push(attr_ints("strides", &[2, 2]));
-                    nodes.push(n);
-                    cur = pool;
-                }
+                Ok(cur)
             }
             LayerKind::Up2x2 => {
                 let mut n = node("ConvTranspose", &name, &[&cur, &wn, &bn], &name);
                 n.attribute.push(attr_ints("kernel_shape", &[2, 2]));
                 n.attribute.push(attr_ints("strides", &[2, 2]));
                 nodes.push(n);
-                cur = name.clone();
+                Ok(name.clone())
             }
             LayerKind::Head => {
                 // the direct head's conv makes the output; the kernel head's its logits
@@ -477,9 +481,10 @@ pub fn build(model: &FoldedUNet, meta: &Metadata) -> Result<pb::ModelProto> {
                 if cfg.head == Head::Kernel {
                     kernel_head_nodes(cfg, f32_out, &mut nodes);
                 }
+                Ok(f32_out.to_string())
             }
         }
-    }
+    })?;
     let kv = |k: &str, v: String| pb::StringStringEntryProto {
         key: k.into(),
         value: v,
