@@ -1,6 +1,8 @@
 //! `lightspeed train` and `lightspeed study`.
 
 use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 
 use anyhow::Result;
 use clap::Args;
@@ -130,15 +132,7 @@ pub fn train(a: &TrainArgs) -> Result<()> {
     cfg.model
         .check_head()
         .map_err(|e| UsageError(format!("--head/--kernel-size/--kernel-dilation: {e}")))?;
-    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-    let flag = stop.clone();
-    // A second Ctrl-C while stopping exits at once.
-    let _ = ctrlc::set_handler(move || {
-        if flag.swap(true, std::sync::atomic::Ordering::SeqCst) {
-            std::process::exit(130);
-        }
-        eprintln!("\ntrain: stopping after this batch (Ctrl-C again to quit now)");
-    });
+    let stop = stop_on_ctrl_c("train: stopping after this batch (Ctrl-C again to quit now)");
     let r = lightspeed::train::train(&cfg, &a.out, a.resume, stop)?;
     let fmt = |v: Option<f64>| {
         v.map(|x| format!("{x:.2} dB"))
@@ -179,17 +173,26 @@ pub struct StudyArgs {
     pub out: PathBuf,
 }
 
+/// A flag that the first Ctrl-C sets (the long job stops after its batch, its checkpoint
+/// intact, saying `msg`); a second Ctrl-C while it stops exits at once with code 130.
+fn stop_on_ctrl_c(msg: &'static str) -> Arc<AtomicBool> {
+    let stop = Arc::new(AtomicBool::new(false));
+    let flag = stop.clone();
+    let _ = ctrlc::set_handler(move || {
+        if flag.swap(true, Ordering::SeqCst) {
+            std::process::exit(130);
+        }
+        eprintln!("\n{msg}");
+    });
+    stop
+}
+
 pub fn study(a: &StudyArgs) -> Result<()> {
     let plan = lightspeed::study::Plan::read(&a.plan)?;
     super::check_out_folder(&a.out)?;
-    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-    let flag = stop.clone();
-    let _ = ctrlc::set_handler(move || {
-        if flag.swap(true, std::sync::atomic::Ordering::SeqCst) {
-            std::process::exit(130);
-        }
-        eprintln!("\nstudy: stopping after this batch (Ctrl-C again to quit now); rerun to resume");
-    });
+    let stop = stop_on_ctrl_c(
+        "study: stopping after this batch (Ctrl-C again to quit now); rerun to resume",
+    );
     let rows = lightspeed::study::study(&plan, &a.out, stop)?;
     print!("{}", lightspeed::study::table(&plan, &rows));
     eprintln!(
