@@ -7,11 +7,11 @@
 use std::path::Path;
 use std::time::Instant;
 
-use lightspeed::runtime::Denoiser;
 use lightspeed::runtime::{
     self, candle::CandleDenoiser, openvino::OpenvinoDenoiser, ort::OrtDenoiser,
     tract::TractDenoiser, ComputePrecision,
 };
+use lightspeed::runtime::{Denoiser, Prepared};
 
 fn main() -> anyhow::Result<()> {
     let threads: usize = std::env::args()
@@ -58,8 +58,8 @@ fn main() -> anyhow::Result<()> {
             b.chunk = chunk;
             println!(
                 "chunk {chunk:>3}: openvino fp32 {:.3}  openvino bf16 {:.3}",
-                time(&o)?,
-                time(&b)?
+                time(&Prepared(o))?,
+                time(&Prepared(b))?
             );
         }
         return Ok(());
@@ -79,11 +79,11 @@ fn main() -> anyhow::Result<()> {
         cs.frame_parallel = false;
         println!(
             "chunk {chunk:>3}: tract frame-parallel {:.3}  tract multithread-mm {:.3}  ort {:.3}  candle frame-parallel {:.3}  candle serial {:.3}",
-            time(&t)?,
-            time(&tm)?,
-            time(&o)?,
-            time(&c)?,
-            time(&cs)?
+            time(&Prepared(t))?,
+            time(&Prepared(tm))?,
+            time(&Prepared(o))?,
+            time(&Prepared(c))?,
+            time(&Prepared(cs))?
         );
     }
     Ok(())

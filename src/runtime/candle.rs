@@ -8,7 +8,6 @@
 use anyhow::Result;
 use candle_core::{Device, Tensor};
 
-use super::Denoiser;
 use crate::model::folded::FoldedUNet;
 use crate::model::ModelConfig;
 use crate::onnx::OnnxModel;
@@ -43,14 +42,13 @@ impl CandleDenoiser {
     }
 }
 
-impl Denoiser for CandleDenoiser {
+impl super::Network for CandleDenoiser {
     fn config(&self) -> &ModelConfig {
         &self.model.config
     }
 
-    fn run(&self, input: &[f32], n: usize, h: usize, w: usize) -> Result<Vec<f32>> {
+    fn forward(&self, x: &[f32], n: usize, h: usize, w: usize) -> Result<Vec<f32>> {
         let cfg = &self.model.config;
-        let x = super::prepare_input(cfg, input, n, h, w)?;
         let c = cfg.in_channels();
         let dtype = self.model.dtype();
         let chunk = self.chunk.max(1);
@@ -78,8 +76,7 @@ impl Denoiser for CandleDenoiser {
             self.pool
                 .install(|| starts.iter().map(|&s| forward(s)).collect::<Result<_>>())?
         };
-        let mut out: Vec<f32> = parts.into_iter().flatten().collect();
-        super::transform_output(cfg, &mut out, input, h * w);
+        let out: Vec<f32> = parts.into_iter().flatten().collect();
         Ok(out)
     }
 }

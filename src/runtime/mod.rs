@@ -24,6 +24,32 @@ pub trait Denoiser {
     fn run(&self, input: &[f32], n: usize, h: usize, w: usize) -> Result<Vec<f32>>;
 }
 
+/// What each runtime provides: the network itself, on inputs already transformed.
+pub trait Network {
+    fn config(&self) -> &ModelConfig;
+    /// `x`: N×C×H×W features *after* the model's input transform, H and W multiples of
+    /// 2^depth; returns N×3×H×W in the transformed space.
+    fn forward(&self, x: &[f32], n: usize, h: usize, w: usize) -> Result<Vec<f32>>;
+}
+
+/// The one wrapper every runtime runs in: checks the batch's size, applies the input
+/// transform ([`prepare_input`]), runs the network, and turns its output into linear RGB
+/// ([`transform_output`]) — so no runtime can apply the transforms differently.
+pub struct Prepared<N>(pub N);
+
+impl<N: Network> Denoiser for Prepared<N> {
+    fn config(&self) -> &ModelConfig {
+        self.0.config()
+    }
+    fn run(&self, input: &[f32], n: usize, h: usize, w: usize) -> Result<Vec<f32>> {
+        let cfg = self.0.config();
+        let x = prepare_input(cfg, input, n, h, w)?;
+        let mut out = self.0.forward(&x, n, h, w)?;
+        transform_output(cfg, &mut out, input, h * w);
+        Ok(out)
+    }
+}
+
 /// Which runtime runs the model.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, clap::ValueEnum, serde::Serialize)]
 #[serde(rename_all = "lowercase")]
@@ -197,12 +223,12 @@ pub fn open_as(
         model.meta.precision.name()
     );
     Ok(match runtime {
-        RuntimeKind::Tract => Box::new(tract::TractDenoiser::new(model, threads)?),
-        RuntimeKind::Ort => Box::new(ort::OrtDenoiser::new(model, threads)?),
-        RuntimeKind::Candle => Box::new(candle::CandleDenoiser::new(model, threads)?),
-        RuntimeKind::Openvino => {
-            Box::new(openvino::OpenvinoDenoiser::new(model, threads, compute)?)
-        }
+        RuntimeKind::Tract => Box::new(Prepared(tract::TractDenoiser::new(model, threads)?)),
+        RuntimeKind::Ort => Box::new(Prepared(ort::OrtDenoiser::new(model, threads)?)),
+        RuntimeKind::Candle => Box::new(Prepared(candle::CandleDenoiser::new(model, threads)?)),
+        RuntimeKind::Openvino => Box::new(Prepared(openvino::OpenvinoDenoiser::new(
+            model, threads, compute,
+        )?)),
     })
 }
 

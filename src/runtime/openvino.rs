@@ -31,7 +31,7 @@ use openvino::{
     RwPropertyKey, Shape, Tensor,
 };
 
-use super::{ComputePrecision, Denoiser};
+use super::ComputePrecision;
 use crate::error::UsageError;
 use crate::model::ModelConfig;
 use crate::onnx::OnnxModel;
@@ -206,13 +206,12 @@ impl OpenvinoDenoiser {
 /// Longest wait for one inference request, ms (a 64×64 frame takes about a millisecond).
 const WAIT_MS: i64 = 600_000;
 
-impl Denoiser for OpenvinoDenoiser {
+impl super::Network for OpenvinoDenoiser {
     fn config(&self) -> &ModelConfig {
         &self.config
     }
 
-    fn run(&self, input: &[f32], n: usize, h: usize, w: usize) -> Result<Vec<f32>> {
-        let x = super::prepare_input(&self.config, input, n, h, w)?;
+    fn forward(&self, x: &[f32], n: usize, h: usize, w: usize) -> Result<Vec<f32>> {
         let c = self.config.in_channels();
         let (fin, fout) = (c * h * w, 3 * h * w);
         let chunk = self.chunk.max(1);
@@ -285,7 +284,6 @@ impl Denoiser for OpenvinoDenoiser {
             i += group.len();
         }
         drop(guard);
-        super::transform_output(&self.config, &mut out, input, h * w);
         Ok(out)
     }
 }

@@ -13,7 +13,6 @@ use anyhow::Result;
 use ort::session::Session;
 use ort::value::TensorRef;
 
-use super::Denoiser;
 use crate::error::UsageError;
 use crate::model::ModelConfig;
 use crate::onnx::OnnxModel;
@@ -79,13 +78,12 @@ impl OrtDenoiser {
     }
 }
 
-impl Denoiser for OrtDenoiser {
+impl super::Network for OrtDenoiser {
     fn config(&self) -> &ModelConfig {
         &self.config
     }
 
-    fn run(&self, input: &[f32], n: usize, h: usize, w: usize) -> Result<Vec<f32>> {
-        let x = super::prepare_input(&self.config, input, n, h, w)?;
+    fn forward(&self, x: &[f32], n: usize, h: usize, w: usize) -> Result<Vec<f32>> {
         let c = self.config.in_channels();
         let mut out = Vec::with_capacity(n * 3 * h * w);
         let mut session = self.session.lock().expect("ort session lock");
@@ -103,7 +101,6 @@ impl Denoiser for OrtDenoiser {
             out.extend_from_slice(y);
         }
         drop(session);
-        super::transform_output(&self.config, &mut out, input, h * w);
         Ok(out)
     }
 }

@@ -18,7 +18,6 @@ use anyhow::{Context, Result};
 use tract_linalg::multithread::{multithread_tract_scope, Executor};
 use tract_onnx::prelude::*;
 
-use super::Denoiser;
 use crate::model::ModelConfig;
 use crate::onnx::{OnnxModel, Precision};
 
@@ -78,13 +77,12 @@ impl TractDenoiser {
     }
 }
 
-impl Denoiser for TractDenoiser {
+impl super::Network for TractDenoiser {
     fn config(&self) -> &ModelConfig {
         &self.config
     }
 
-    fn run(&self, input: &[f32], n: usize, h: usize, w: usize) -> Result<Vec<f32>> {
-        let x = super::prepare_input(&self.config, input, n, h, w)?;
+    fn forward(&self, x: &[f32], n: usize, h: usize, w: usize) -> Result<Vec<f32>> {
         let c = self.config.in_channels();
         let (per_in, per_out) = (c * h * w, 3 * h * w);
         let mut out = vec![0.0f32; n * per_out];
@@ -137,7 +135,6 @@ impl Denoiser for TractDenoiser {
                 Ok(())
             })?;
         }
-        super::transform_output(&self.config, &mut out, input, h * w);
         Ok(out)
     }
 }
