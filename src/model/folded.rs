@@ -26,17 +26,6 @@ pub fn layers(config: &ModelConfig) -> Vec<(String, LayerKind)> {
         .collect()
 }
 
-/// Expected weight shape of each layer ([`arch::Layer::weight_shape`]).
-pub fn weight_shapes(config: &ModelConfig) -> BTreeMap<String, [usize; 4]> {
-    arch::layers(config)
-        .into_iter()
-        .map(|l| {
-            let s = l.weight_shape();
-            (l.name, s)
-        })
-        .collect()
-}
-
 /// Sees a convolution's inputs (layer name, the tensors concatenated along channels).
 pub type Observer<'a> = dyn FnMut(&str, &[&Tensor]) -> Result<()> + 'a;
 
