@@ -231,6 +231,8 @@ impl RunSpec {
                 permute: self.aug_permute,
                 exposure: self.aug_exposure,
             },
+            lr_decay: Default::default(),
+            init: None,
         }
     }
 }

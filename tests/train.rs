@@ -806,3 +806,156 @@ fn cli_train_kernel_head_end_to_end() {
         }
     }
 }
+
+/// `train --init`: a run started from a trained folder (or its `.safetensors`) begins at its
+/// weights, not the seeded initialisation; the config records where it started; a mismatched
+/// architecture, an ONNX file and a missing path are one line each, exit 2.
+#[test]
+fn cli_train_init_starts_from_a_trained_model() {
+    let d = tempfile::tempdir().unwrap();
+    let (base, tuned, fresh) = (
+        d.path().join("base"),
+        d.path().join("tuned"),
+        d.path().join("fresh"),
+    );
+    let (rc, _, err) = train_cli(&base, &["--epochs1", "2", "--epochs2", "0"]);
+    assert_eq!(rc, 0, "{err}");
+    let weights = |dir: &std::path::Path| {
+        let t =
+            candle_core::safetensors::load(dir.join("model.safetensors"), &Device::Cpu).unwrap();
+        let mut v: Vec<(String, Vec<f32>)> = t
+            .into_iter()
+            .filter(|(k, _)| !k.contains("running"))
+            .map(|(k, t)| (k, t.flatten_all().unwrap().to_vec1::<f32>().unwrap()))
+            .collect();
+        v.sort_by(|a, b| a.0.cmp(&b.0));
+        v
+    };
+    let max_diff = |a: &[(String, Vec<f32>)], b: &[(String, Vec<f32>)]| {
+        assert_eq!(a.len(), b.len());
+        a.iter()
+            .zip(b)
+            .flat_map(|((ka, va), (kb, vb))| {
+                assert_eq!(ka, kb);
+                va.iter().zip(vb).map(|(x, y)| (x - y).abs())
+            })
+            .fold(0f32, f32::max)
+    };
+    // a nearly zero learning rate: the tuned weights stay where --init put them
+    for (out, init) in [
+        (tuned.clone(), base.clone()),
+        (d.path().join("tuned-file"), base.join("model.safetensors")),
+    ] {
+        let (rc, out_s, err) = train_cli(
+            &out,
+            &[
+                "--epochs1",
+                "1",
+                "--epochs2",
+                "0",
+                "--lr",
+                "1e-9",
+                "--init",
+                init.to_str().unwrap(),
+            ],
+        );
+        assert_eq!(rc, 0, "{err}");
+        assert!(out_s.contains("test PSNR"), "{out_s}");
+        let diff = max_diff(&weights(&base), &weights(&out));
+        assert!(
+            diff < 1e-5,
+            "--init {}: weights moved by {diff}",
+            init.display()
+        );
+        let cfg = std::fs::read_to_string(out.join("train_config.json")).unwrap();
+        assert!(cfg.contains("\"init\""), "{cfg}");
+    }
+    // without --init the same flags start from the seeded initialisation, far from base
+    let (rc, _, err) = train_cli(
+        &fresh,
+        &["--epochs1", "1", "--epochs2", "0", "--lr", "1e-9"],
+    );
+    assert_eq!(rc, 0, "{err}");
+    assert!(max_diff(&weights(&base), &weights(&fresh)) > 1e-3);
+    let cfg = std::fs::read_to_string(fresh.join("train_config.json")).unwrap();
+    assert!(!cfg.contains("\"init\""), "{cfg}");
+
+    let onnx = d.path().join("base.onnx");
+    std::fs::write(&onnx, b"not read").unwrap();
+    let nope = d.path().join("nope");
+    let cases: [(&[&str], &str); 3] = [
+        (
+            &["--width", "8", "--init", base.to_str().unwrap()],
+            "--width 4",
+        ),
+        (&["--init", onnx.to_str().unwrap()], "not a training folder"),
+        (
+            &["--init", nope.to_str().unwrap()],
+            "no such file or folder",
+        ),
+    ];
+    for (i, (extra, want)) in cases.iter().enumerate() {
+        let out = d.path().join(format!("bad{i}"));
+        let (rc, _, err) = train_cli(&out, extra);
+        assert_eq!(rc, 2, "{extra:?}: {err}");
+        assert!(
+            err.contains(want) && err.lines().count() == 1,
+            "{extra:?}: {err}"
+        );
+        assert!(!out.join("checkpoint.safetensors").exists());
+    }
+}
+
+/// `--lr-decay cosine`: `--lr` through phase 1, then down a half cosine to 1 % over phase 2
+/// (over phase 1 without a phase 2); recorded in the config, and a resume with another
+/// schedule is refused.
+#[test]
+fn lr_decay_cosine_follows_its_schedule() {
+    use lightspeed::train::{LrDecay, TrainConfig, COSINE_FLOOR};
+    let mut cfg = TrainConfig {
+        data: "x".into(),
+        model: tiny(),
+        alpha: 1.0,
+        epochs_phase1: 3,
+        epochs_phase2: 5,
+        lr: 0.002,
+        batch: 8,
+        seed: 0,
+        max_train_views: 0,
+        augment: Default::default(),
+        lr_decay: LrDecay::Constant,
+        init: None,
+    };
+    assert!((0..8).all(|e| cfg.lr_at(e) == 0.002));
+    cfg.lr_decay = LrDecay::Cosine;
+    let lr: Vec<f64> = (0..8).map(|e| cfg.lr_at(e)).collect();
+    assert!(lr[..3].iter().all(|&l| l == 0.002), "{lr:?}");
+    assert!(
+        (lr[3] - 0.002).abs() < 1e-15,
+        "phase 2 starts at --lr: {lr:?}"
+    );
+    assert!(lr[3..].windows(2).all(|w| w[1] < w[0]), "{lr:?}");
+    let last = 0.002
+        * (COSINE_FLOOR + (1.0 - COSINE_FLOOR) * 0.5 * (1.0 + (0.8 * std::f64::consts::PI).cos()));
+    assert!(
+        (lr[7] - last).abs() < 1e-12 && lr[7] > 0.002 * COSINE_FLOOR,
+        "{lr:?}"
+    );
+    cfg.epochs_phase2 = 0;
+    assert!(cfg.lr_at(0) == 0.002 && cfg.lr_at(2) < cfg.lr_at(1) && cfg.lr_at(1) < 0.002);
+
+    let d = tempfile::tempdir().unwrap();
+    let out = d.path().join("cos");
+    let (rc, _, err) = train_cli(
+        &out,
+        &["--epochs1", "1", "--epochs2", "1", "--lr-decay", "cosine"],
+    );
+    assert_eq!(rc, 0, "{err}");
+    let text = std::fs::read_to_string(out.join("train_config.json")).unwrap();
+    assert!(text.contains("\"lr_decay\": \"cosine\""), "{text}");
+    let (rc, _, err) = train_cli(&out, &["--epochs1", "1", "--epochs2", "2", "--resume"]);
+    assert_eq!(rc, 2, "{err}");
+    assert!(err.contains("do not match"), "{err}");
+    let (rc, _, err) = train_cli(&out, &["--lr-decay", "linear"]);
+    assert_eq!(rc, 2, "{err}");
+}

@@ -62,6 +62,10 @@ pub struct TrainArgs {
     /// Adam learning rate (betas 0.9, 0.999; no weight decay).
     #[arg(long, default_value_t = 0.001)]
     pub lr: f64,
+    /// Learning-rate schedule: `constant` (the published one) or `cosine` (a half cosine
+    /// over phase 2 down to 1 % of --lr; over phase 1 when --epochs2 is 0).
+    #[arg(long, value_enum, default_value_t = lightspeed::train::LrDecay::Constant)]
+    pub lr_decay: lightspeed::train::LrDecay,
     /// Images per batch.
     #[arg(long, default_value_t = 32)]
     pub batch: usize,
@@ -74,6 +78,12 @@ pub struct TrainArgs {
     /// Continue the checkpoint in --out (the flags must match it).
     #[arg(long)]
     pub resume: bool,
+    /// Start from a trained model instead of the seeded initialisation: a training folder
+    /// (e.g. models/random-k9-w32, to fine-tune the default model on renders of your own
+    /// scene) or a .safetensors file in one. Its architecture must match the flags (the error
+    /// names the flags to pass); the optimizer and the schedule start afresh.
+    #[arg(long, value_name = "DIR|FILE")]
+    pub init: Option<PathBuf>,
 }
 
 pub fn train(a: &TrainArgs) -> Result<()> {
@@ -127,6 +137,8 @@ pub fn train(a: &TrainArgs) -> Result<()> {
             permute: a.aug_permute,
             exposure: a.aug_exposure,
         },
+        lr_decay: a.lr_decay,
+        init: a.init.clone(),
     };
     cfg.model.check_transform().map_err(UsageError)?;
     cfg.model

@@ -152,6 +152,24 @@ impl Default for ModelConfig {
 }
 
 impl ModelConfig {
+    /// The `lightspeed train` flags that build this architecture, e.g. `--depth 1 --width 32
+    /// --features rgb,albedo --transform log1p --head kernel --kernel-size 9
+    /// --kernel-dilation 1` (said by `train --init` when the flags do not match).
+    pub fn train_flags(&self) -> String {
+        let name = |v: serde_json::Value| v.as_str().unwrap_or_default().to_string();
+        format!(
+            "--depth {} --width {} --features {} --transform {} --head {} --kernel-size {} \
+             --kernel-dilation {}",
+            self.depth,
+            self.width,
+            self.features,
+            name(serde_json::json!(self.transform)),
+            name(serde_json::json!(self.head)),
+            self.kernel_size,
+            self.kernel_dilation
+        )
+    }
+
     /// Channels of the last 1×1 convolution: 3 (direct) or `kernel_size²` (kernel).
     pub fn head_channels(&self) -> usize {
         match self.head {

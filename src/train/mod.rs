@@ -46,9 +46,66 @@ pub struct TrainConfig {
     /// Training-time augmentation (absent in older configs: none).
     #[serde(default)]
     pub augment: augment::Augment,
+    /// Learning-rate schedule (absent in older configs: constant, the published one).
+    #[serde(default, skip_serializing_if = "LrDecay::is_constant")]
+    pub lr_decay: LrDecay,
+    /// Weights the run started from (`train --init`: a training folder or a `.safetensors`
+    /// file in one) instead of the seeded initialisation; absent when it did not.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub init: Option<PathBuf>,
 }
 
+/// How the learning rate moves over a run.
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    Default,
+    PartialEq,
+    Eq,
+    serde::Serialize,
+    serde::Deserialize,
+    clap::ValueEnum,
+)]
+#[serde(rename_all = "lowercase")]
+pub enum LrDecay {
+    /// `--lr` throughout (the published schedule).
+    #[default]
+    Constant,
+    /// `--lr` through phase 1, then a half cosine over phase 2's epochs down to 1 % of it
+    /// (over phase 1 when there is no phase 2), so the last epochs take small steps.
+    Cosine,
+}
+
+impl LrDecay {
+    fn is_constant(&self) -> bool {
+        *self == LrDecay::Constant
+    }
+}
+
+/// The floor of [`LrDecay::Cosine`], as a fraction of `--lr`.
+pub const COSINE_FLOOR: f64 = 0.01;
+
 impl TrainConfig {
+    /// The learning rate of `epoch` (0-based); fixed per epoch, so `--resume` repeats it.
+    pub fn lr_at(&self, epoch: usize) -> f64 {
+        match self.lr_decay {
+            LrDecay::Constant => self.lr,
+            LrDecay::Cosine => {
+                let (start, len) = if self.epochs_phase2 > 0 {
+                    (self.epochs_phase1, self.epochs_phase2)
+                } else {
+                    (0, self.epochs_phase1)
+                };
+                if epoch < start || len == 0 {
+                    return self.lr;
+                }
+                let t = ((epoch - start) as f64 / len as f64).min(1.0);
+                let c = 0.5 * (1.0 + (std::f64::consts::PI * t).cos());
+                self.lr * (COSINE_FLOOR + (1.0 - COSINE_FLOOR) * c)
+            }
+        }
+    }
     pub fn epochs(&self) -> usize {
         self.epochs_phase1 + self.epochs_phase2
     }
@@ -210,10 +267,57 @@ fn var_tensors(varmap: &candle_nn::VarMap) -> HashMap<String, Tensor> {
         .collect()
 }
 
+/// `train --init`: the run starts from a trained model's weights (batch-norm statistics
+/// included) instead of the seeded initialisation. `init` is a training folder (its `model.safetensors`) or a `.safetensors` file in
+/// one (`model.safetensors` or `checkpoint.safetensors`, whose optimizer state is not used);
+/// the folder's `config.json` must describe the architecture being trained.
+/// Checked before any data is read; returns the weights file.
+pub fn resolve_init(init: &Path, config: &ModelConfig) -> Result<PathBuf> {
+    let (dir, file) = if init.is_dir() {
+        (init.to_path_buf(), init.join(WEIGHTS))
+    } else if init.extension().is_some_and(|e| e == "safetensors") {
+        let dir = match init.parent() {
+            Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+            _ => PathBuf::from("."),
+        };
+        (dir, init.to_path_buf())
+    } else if init.exists() {
+        return Err(UsageError(format!(
+            "--init {}: not a training folder or a .safetensors file (an ONNX file holds \
+             folded weights that cannot be trained further: pass the training folder it was \
+             exported from)",
+            init.display()
+        ))
+        .into());
+    } else {
+        return Err(
+            UsageError(format!("--init {}: no such file or folder", init.display())).into(),
+        );
+    };
+    let theirs = crate::checkpoint::read_config(&dir)
+        .map_err(|e| UsageError(format!("--init {}: {}", init.display(), e.0)))?;
+    if &theirs != config {
+        return Err(UsageError(format!(
+            "--init {}: its architecture is not the one the flags ask for; pass {}",
+            init.display(),
+            theirs.train_flags()
+        ))
+        .into());
+    }
+    if !file.is_file() {
+        return Err(UsageError(format!("--init {}: no such file", file.display())).into());
+    }
+    Ok(file)
+}
+
 /// Train (or resume) into `out`. `stop` is set by Ctrl-C: the run stops after the current
 /// batch, leaving the last epoch's checkpoint in place.
 pub fn train(cfg: &TrainConfig, out: &Path, resume: bool, stop: Arc<AtomicBool>) -> Result<Report> {
     let dev = Device::Cpu;
+    let init = match (&cfg.init, resume) {
+        (Some(init), false) => Some(resolve_init(init, &cfg.model)?),
+        _ => None, // a resumed run continues its own checkpoint
+    };
     if out.exists() && !out.is_dir() {
         return Err(UsageError(format!("{}: exists and is not a folder", out.display())).into());
     }
@@ -228,6 +332,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, resume: bool, stop: Arc<AtomicBool>)
         if old.model != cfg.model
             || old.alpha != cfg.alpha
             || old.lr != cfg.lr
+            || old.lr_decay != cfg.lr_decay
             || old.batch != cfg.batch
             || old.seed != cfg.seed
             || old.augment != cfg.augment
@@ -261,6 +366,12 @@ pub fn train(cfg: &TrainConfig, out: &Path, resume: bool, stop: Arc<AtomicBool>)
     );
 
     let (model, mut varmap) = model::build(&cfg.model, cfg.seed, DType::F32, &dev)?;
+    if let Some(file) = &init {
+        varmap
+            .load(file)
+            .map_err(|e| UsageError(format!("--init {}: {e}", file.display())))?;
+        check_finite(&varmap, file)?;
+    }
     let mut opt = adam::Adam::new(adam::trainable_vars(&varmap), cfg.lr)?;
     let mut state = TrainState::default();
     if resume {
@@ -307,6 +418,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, resume: bool, stop: Arc<AtomicBool>)
     let first_epoch = state.epochs_done;
     for epoch in state.epochs_done..total_epochs {
         let phase = cfg.phase(epoch);
+        opt.lr = cfg.lr_at(epoch);
         let mut order: Vec<u32> = (0..train.len as u32).collect();
         order.shuffle(&mut rand::rngs::StdRng::seed_from_u64(
             cfg.seed.wrapping_mul(1_000_003).wrapping_add(epoch as u64),
