@@ -156,15 +156,18 @@ impl ModelConfig {
     /// --features rgb,albedo --transform log1p --head kernel --kernel-size 9
     /// --kernel-dilation 1` (said by `train --init` when the flags do not match).
     pub fn train_flags(&self) -> String {
-        let name = |v: serde_json::Value| v.as_str().unwrap_or_default().to_string();
+        use clap::ValueEnum;
+        let name = |v: Option<clap::builder::PossibleValue>| {
+            v.map(|v| v.get_name().to_string()).unwrap_or_default()
+        };
         format!(
             "--depth {} --width {} --features {} --transform {} --head {} --kernel-size {} \
              --kernel-dilation {}",
             self.depth,
             self.width,
             self.features,
-            name(serde_json::json!(self.transform)),
-            name(serde_json::json!(self.head)),
+            name(self.transform.to_possible_value()),
+            name(self.head.to_possible_value()),
             self.kernel_size,
             self.kernel_dilation
         )

@@ -268,10 +268,11 @@ fn var_tensors(varmap: &candle_nn::VarMap) -> HashMap<String, Tensor> {
 }
 
 /// `train --init`: the run starts from a trained model's weights (batch-norm statistics
-/// included) instead of the seeded initialisation. `init` is a training folder (its `model.safetensors`) or a `.safetensors` file in
-/// one (`model.safetensors` or `checkpoint.safetensors`, whose optimizer state is not used);
-/// the folder's `config.json` must describe the architecture being trained.
-/// Checked before any data is read; returns the weights file.
+/// included) instead of the seeded initialisation. `init` is a training folder (its
+/// `model.safetensors`) or a `.safetensors` file in one (`model.safetensors`, or
+/// `checkpoint.safetensors`, whose optimizer state is not used); the folder's `config.json`
+/// must describe the architecture being trained. Checked before any data is read; returns
+/// the weights file.
 pub fn resolve_init(init: &Path, config: &ModelConfig) -> Result<PathBuf> {
     let (dir, file) = if init.is_dir() {
         (init.to_path_buf(), init.join(WEIGHTS))
