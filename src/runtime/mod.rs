@@ -30,6 +30,20 @@ pub trait Network {
     /// `x`: N×C×H×W features *after* the model's input transform, H and W multiples of
     /// 2^depth; returns N×3×H×W in the transformed space.
     fn forward(&self, x: &[f32], n: usize, h: usize, w: usize) -> Result<Vec<f32>>;
+    /// The whole run on the *untransformed* batch (already checked by [`check_input`]), for
+    /// a runtime that copies every frame into buffers of its own anyway: it applies
+    /// [`transform_input_frame`] and [`transform_output_frame`] in those copies instead of in
+    /// two extra passes over the batch. `None` (the default): [`Prepared`] transforms, then
+    /// calls [`Network::forward`].
+    fn run_fused(
+        &self,
+        _input: &[f32],
+        _n: usize,
+        _h: usize,
+        _w: usize,
+    ) -> Option<Result<Vec<f32>>> {
+        None
+    }
 }
 
 /// The one wrapper every runtime runs in: checks the batch's size, applies the input
@@ -43,6 +57,10 @@ impl<N: Network> Denoiser for Prepared<N> {
     }
     fn run(&self, input: &[f32], n: usize, h: usize, w: usize) -> Result<Vec<f32>> {
         let cfg = self.0.config();
+        check_input(cfg, input, n, h, w)?;
+        if let Some(out) = self.0.run_fused(input, n, h, w) {
+            return out;
+        }
         let x = prepare_input(cfg, input, n, h, w)?;
         let mut out = self.0.forward(&x, n, h, w)?;
         transform_output(cfg, &mut out, input, h * w);
@@ -391,31 +409,39 @@ pub(crate) fn find_wheel_library(lib: &WheelLibrary) -> Result<PathBuf, crate::e
 pub fn transform_input(config: &ModelConfig, x: &mut [f32], n: usize, hw: usize) {
     use rayon::prelude::*;
     let c = config.in_channels();
+    if config.transform == crate::model::Transform::None || n == 0 {
+        return;
+    }
+    x[..n * c * hw]
+        .par_chunks_mut(c * hw)
+        .for_each(|frame| transform_input_frame(config, frame, hw));
+}
+
+/// [`transform_input`] on one C×H×W frame, in place, on the calling thread.
+pub fn transform_input_frame(config: &ModelConfig, frame: &mut [f32], hw: usize) {
     let rad = config.radiance_channels();
     let t = config.transform;
-    if t == crate::model::Transform::None || n == 0 {
+    if t == crate::model::Transform::None {
         return;
     }
     // demodulation reads the albedo channel of the same colour (rgb channel k ↔ albedo k)
     let alb = config.albedo_channel();
-    x[..n * c * hw].par_chunks_mut(c * hw).for_each(|frame| {
-        for (k, &ch) in rad.iter().enumerate() {
-            match (t, alb) {
-                (crate::model::Transform::Demod, Some(a)) => {
-                    // a copy of one channel (16 KB at 64×64) keeps the borrows simple
-                    let al = frame[(a + k) * hw..(a + k + 1) * hw].to_vec();
-                    for (v, &al) in frame[ch * hw..(ch + 1) * hw].iter_mut().zip(&al) {
-                        *v = crate::model::transform_in(t, *v, al);
-                    }
+    for (k, &ch) in rad.iter().enumerate() {
+        match (t, alb) {
+            (crate::model::Transform::Demod, Some(a)) => {
+                // a copy of one channel (16 KB at 64×64) keeps the borrows simple
+                let al = frame[(a + k) * hw..(a + k + 1) * hw].to_vec();
+                for (v, &al) in frame[ch * hw..(ch + 1) * hw].iter_mut().zip(&al) {
+                    *v = crate::model::transform_in(t, *v, al);
                 }
-                _ => {
-                    for v in &mut frame[ch * hw..(ch + 1) * hw] {
-                        *v = crate::model::transform_in(t, *v, 0.0);
-                    }
+            }
+            _ => {
+                for v in &mut frame[ch * hw..(ch + 1) * hw] {
+                    *v = crate::model::transform_in(t, *v, 0.0);
                 }
             }
         }
-    });
+    }
 }
 
 /// Network output (transformed radiance, N×3×H×W) → linear radiance, in place (clamped at 0).
@@ -423,38 +449,46 @@ pub fn transform_input(config: &ModelConfig, x: &mut [f32], n: usize, hw: usize)
 /// the albedo channels are the same), read by the demodulating transform.
 pub fn transform_output(config: &ModelConfig, y: &mut [f32], input: &[f32], hw: usize) {
     use rayon::prelude::*;
-    let t = config.transform;
-    if let (crate::model::Transform::Demod, Some(a)) = (t, config.albedo_channel()) {
+    if config.transform == crate::model::Transform::Demod {
         let c = config.in_channels();
         y.par_chunks_mut(3 * hw)
             .zip(input.par_chunks(c * hw))
-            .for_each(|(out, inp)| {
-                for (k, ch) in out.chunks_mut(hw).enumerate() {
-                    let al = &inp[(a + k) * hw..(a + k + 1) * hw];
-                    for (v, &al) in ch.iter_mut().zip(al) {
-                        *v = crate::model::transform_out_value(t, *v, al);
-                    }
-                }
-            });
+            .for_each(|(out, inp)| transform_output_frame(config, out, inp, hw));
         return;
     }
     // 64 Ki values (~5 frames) per task: one frame is done inline, without waking the pool
-    y.par_chunks_mut(1 << 16).for_each(|chunk| {
-        for v in chunk {
-            *v = crate::model::transform_out_value(t, *v, 0.0);
-        }
-    });
+    y.par_chunks_mut(1 << 16)
+        .for_each(|chunk| transform_output_frame(config, chunk, &[], hw));
 }
 
-/// Check a batch's size against the model and return it with the input transform applied:
-/// what every runtime feeds its engine.
-pub(crate) fn prepare_input(
+/// [`transform_output`] on the calling thread: `out` is one 3×H×W frame and `input` its
+/// C×H×W network input (read for the albedo under `demod`; any other transform reads
+/// nothing, and `out` may then be any run of values).
+pub fn transform_output_frame(config: &ModelConfig, out: &mut [f32], input: &[f32], hw: usize) {
+    let t = config.transform;
+    if let (crate::model::Transform::Demod, Some(a)) = (t, config.albedo_channel()) {
+        for (k, ch) in out.chunks_mut(hw).enumerate() {
+            let al = &input[(a + k) * hw..(a + k + 1) * hw];
+            for (v, &al) in ch.iter_mut().zip(al) {
+                *v = crate::model::transform_out_value(t, *v, al);
+            }
+        }
+        return;
+    }
+    for v in out {
+        *v = crate::model::transform_out_value(t, *v, 0.0);
+    }
+}
+
+/// Check a batch's size (N×C×H×W values, H and W multiples of 2^depth) and the model's
+/// transform against the model.
+pub fn check_input(
     config: &ModelConfig,
     input: &[f32],
     n: usize,
     h: usize,
     w: usize,
-) -> Result<Vec<f32>> {
+) -> Result<()> {
     let c = config.in_channels();
     config.check_transform().map_err(anyhow::Error::msg)?;
     anyhow::ensure!(
@@ -467,6 +501,19 @@ pub(crate) fn prepare_input(
         h.is_multiple_of(m) && w.is_multiple_of(m),
         "{h}x{w} is not a multiple of {m} (pad first)"
     );
+    Ok(())
+}
+
+/// Check a batch ([`check_input`]) and return it with the input transform applied: what
+/// every runtime feeds its engine.
+pub fn prepare_input(
+    config: &ModelConfig,
+    input: &[f32],
+    n: usize,
+    h: usize,
+    w: usize,
+) -> Result<Vec<f32>> {
+    check_input(config, input, n, h, w)?;
     let mut x = input.to_vec();
     transform_input(config, &mut x, n, h * w);
     Ok(x)

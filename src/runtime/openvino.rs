@@ -212,7 +212,22 @@ impl super::Network for OpenvinoDenoiser {
     }
 
     fn forward(&self, x: &[f32], n: usize, h: usize, w: usize) -> Result<Vec<f32>> {
+        self.infer(x, n, h, w, false)
+    }
+
+    fn run_fused(&self, input: &[f32], n: usize, h: usize, w: usize) -> Option<Result<Vec<f32>>> {
+        Some(self.infer(input, n, h, w, true))
+    }
+}
+
+impl OpenvinoDenoiser {
+    /// Run `n` frames of `x`; with `fused`, `x` is untransformed and the model's transforms
+    /// are applied frame by frame in the copies into and out of OpenVINO's tensors (the
+    /// copies happen anyway; `examples/ov_overhead.rs` measures what this saves).
+    fn infer(&self, x: &[f32], n: usize, h: usize, w: usize, fused: bool) -> Result<Vec<f32>> {
         let c = self.config.in_channels();
+        let cfg = &self.config;
+        let hw = h * w;
         let (fin, fout) = (c * h * w, 3 * h * w);
         let chunk = self.chunk.max(1);
         let mut out = vec![0f32; n * fout];
@@ -250,10 +265,13 @@ impl super::Network for OpenvinoDenoiser {
                 .collect();
             let slots = plan.requests.len();
             let submit = |(req, tensor): &mut (InferRequest, Tensor), start: usize| -> Result<()> {
-                tensor
-                    .get_data_mut::<f32>()
-                    .map_err(ov("input buffer"))?
-                    .copy_from_slice(&x[start * fin..(start + b) * fin]);
+                let dst = tensor.get_data_mut::<f32>().map_err(ov("input buffer"))?;
+                dst.copy_from_slice(&x[start * fin..(start + b) * fin]);
+                if fused {
+                    for frame in dst.chunks_mut(fin) {
+                        super::transform_input_frame(cfg, frame, hw);
+                    }
+                }
                 req.set_input_tensor(tensor)
                     .map_err(ov("setting the input"))?;
                 req.infer_async().map_err(ov("starting inference"))
@@ -275,7 +293,14 @@ impl super::Network for OpenvinoDenoiser {
                         "openvino: output has {} values, expected {b}x3x{h}x{w}",
                         y.len()
                     );
-                    out[start * fout..(start + b) * fout].copy_from_slice(y);
+                    let dst = &mut out[start * fout..(start + b) * fout];
+                    dst.copy_from_slice(y);
+                    if fused {
+                        let inp = &x[start * fin..(start + b) * fin];
+                        for (o, i) in dst.chunks_mut(fout).zip(inp.chunks(fin)) {
+                            super::transform_output_frame(cfg, o, i, hw);
+                        }
+                    }
                 }
                 if let Some(&next) = group.get(k + slots) {
                     submit(slot, next)?;

@@ -1,0 +1,93 @@
+//! Where the OpenVINO runtime's time goes around OpenVINO itself (issue 15): ms per 64×64
+//! frame at one batch of the committed sample, median of repeated runs, split into the input
+//! transform (`prepare_input`), the engine call (`Network::forward`: copies into and out of
+//! OpenVINO's tensors and the inference) and the output transform, against the whole
+//! `Denoiser::run` (which applies the transforms in OpenVINO's copies: `Network::run_fused`). `cargo run --release --example ov_overhead [MODEL] [BATCH] [PRECISION]
+//! [CHUNK]` (defaults: the plaza model, 32, bf16, the runtime's own chunk).
+
+use std::path::Path;
+use std::time::Instant;
+
+use lightspeed::runtime::{self, openvino::OpenvinoDenoiser, ComputePrecision, Network};
+use lightspeed::runtime::{Denoiser, Prepared};
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+fn main() -> anyhow::Result<()> {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let arg = |i: usize| std::env::args().nth(i);
+    let model_path = arg(1).map_or(root.join("models/plaza-w16.onnx"), Into::into);
+    let n: usize = arg(2).and_then(|s| s.parse().ok()).unwrap_or(32);
+    let prec = match arg(3).as_deref() {
+        Some("fp32") => ComputePrecision::Fp32,
+        _ => ComputePrecision::Bf16,
+    };
+    let model = runtime::load_model(&model_path, None)?;
+    let cfg = model.meta.config.clone();
+    let f = lightspeed::bench::load_frames(&root.join("samples/plaza48"), None, &cfg, 0)?;
+    let per = cfg.in_channels() * f.w * f.h;
+    let x: Vec<f32> = (0..n)
+        .flat_map(|i| f.inputs[(i % f.len()) * per..(i % f.len() + 1) * per].to_vec())
+        .collect();
+    let threads = runtime::thread_count(0);
+    // the transforms alone, before OpenVINO's threads exist
+    let (mut prep0, mut post0) = (vec![], vec![]);
+    let y0 = vec![0.5f32; n * 3 * f.h * f.w];
+    for _ in 0..60 {
+        let t = Instant::now();
+        let xi = runtime::prepare_input(&cfg, &x, n, f.h, f.w)?;
+        prep0.push(t.elapsed().as_secs_f64() * 1e3 / n as f64);
+        std::hint::black_box(&xi);
+        let mut y = y0.clone();
+        let t = Instant::now();
+        runtime::transform_output(&cfg, &mut y, &x, f.h * f.w);
+        post0.push(t.elapsed().as_secs_f64() * 1e3 / n as f64);
+        std::hint::black_box(&y);
+    }
+    let mut ov = OpenvinoDenoiser::new(&model, threads, prec)?;
+    if let Some(c) = arg(4).and_then(|s| s.parse().ok()) {
+        ov.chunk = c;
+    }
+    let chunk = ov.chunk;
+    let d = Prepared(ov);
+    let (h, w) = (f.h, f.w);
+    let reps = 60;
+    let ms = |t: Instant| t.elapsed().as_secs_f64() * 1e3 / n as f64;
+    d.run(&x, n, h, w)?; // plans
+    let (mut full, mut prep, mut fwd, mut post) = (vec![], vec![], vec![], vec![]);
+    for _ in 0..reps {
+        let t = Instant::now();
+        d.run(&x, n, h, w)?;
+        full.push(ms(t));
+        let t = Instant::now();
+        let xi = runtime::prepare_input(&cfg, &x, n, h, w)?;
+        prep.push(ms(t));
+        let t = Instant::now();
+        let mut y = d.0.forward(&xi, n, h, w)?;
+        fwd.push(ms(t));
+        let t = Instant::now();
+        runtime::transform_output(&cfg, &mut y, &x, h * w);
+        post.push(ms(t));
+    }
+    println!(
+        "{} {} batch {n} chunk {chunk}, threads {threads}: ms per frame (median of {reps})",
+        model_path.display(),
+        prec.name()
+    );
+    let (full, prep, fwd, post) = (median(full), median(prep), median(fwd), median(post));
+    println!(
+        "run (fused) {full:.4} ({:.0} frames/s); unfused {:.4} ({:.0} frames/s) = prepare_input {prep:.4} + forward {fwd:.4} + transform_output {post:.4}",
+        1e3 / full,
+        prep + fwd + post,
+        1e3 / (prep + fwd + post)
+    );
+    println!(
+        "alone, before OpenVINO runs: prepare_input {:.4} transform_output {:.4}",
+        median(prep0),
+        median(post0)
+    );
+    Ok(())
+}
