@@ -14,7 +14,8 @@
 //!
 //! A run's fields default to `lightspeed train`'s defaults (depth 1, width 16, the four default
 //! features, log1p, alpha 1, `"head": "direct"`; `"head": "kernel"` takes `kernel_size` (5)
-//! and `kernel_dilation` (1)). Unknown keys are errors. Each run trains into `OUT/runs/NAME`
+//! and `kernel_dilation` (1); `"phase2": false` trains the phase-2 epochs in phase 1). The
+//! schedule's `lr_decay` is `train --lr-decay`'s. Unknown keys are errors. Each run trains into `OUT/runs/NAME`
 //! (resumed from its checkpoint when it was interrupted, skipped when finished), then is scored:
 //! PSNR, SSIM and ꟻLIP on the dataset's val and test splits (which a scene-split dataset holds out
 //! by scene) and on the test split of every `held_out` folder, FLOPs per frame, frames/s of the
@@ -35,7 +36,7 @@ use crate::data::{Dataset, FeatureList, Split};
 use crate::error::UsageError;
 use crate::metrics::{flip_srgb, psnr_srgb, ssim_srgb};
 use crate::model::{Head, ModelConfig, Transform};
-use crate::train::{self, augment::Augment, TrainConfig};
+use crate::train::{self, augment::Augment, LrDecay, TrainConfig};
 
 fn d_depth() -> usize {
     1
@@ -80,6 +81,18 @@ pub struct RunSpec {
     pub kernel_size: usize,
     #[serde(default = "d_kernel_dilation")]
     pub kernel_dilation: usize,
+    /// `false`: no phase 2 (L2); the run spends the schedule's phase-2 epochs in phase 1
+    /// instead, so that it trains as many epochs as the others (the published "phase 2
+    /// off" ablation).
+    #[serde(default = "d_true", skip_serializing_if = "is_true")]
+    pub phase2: bool,
+}
+
+fn d_true() -> bool {
+    true
+}
+fn is_true(b: &bool) -> bool {
+    *b
 }
 
 fn d_kernel_size() -> usize {
@@ -118,6 +131,9 @@ pub struct Schedule {
     pub seed: u64,
     #[serde(default)]
     pub max_train_views: usize,
+    /// `"constant"` (the published schedule) or `"cosine"` (`train --lr-decay`).
+    #[serde(default)]
+    pub lr_decay: LrDecay,
 }
 
 #[derive(Debug, Clone, serde::Deserialize, serde::Serialize)]
@@ -220,8 +236,12 @@ impl RunSpec {
             data: plan.data.clone(),
             model: self.model(),
             alpha: self.alpha,
-            epochs_phase1: s.epochs1,
-            epochs_phase2: s.epochs2,
+            epochs_phase1: if self.phase2 {
+                s.epochs1
+            } else {
+                s.epochs1 + s.epochs2
+            },
+            epochs_phase2: if self.phase2 { s.epochs2 } else { 0 },
             lr: s.lr,
             batch: s.batch,
             seed: s.seed,
@@ -231,7 +251,7 @@ impl RunSpec {
                 permute: self.aug_permute,
                 exposure: self.aug_exposure,
             },
-            lr_decay: Default::default(),
+            lr_decay: s.lr_decay,
             init: None,
         }
     }

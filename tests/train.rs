@@ -639,10 +639,12 @@ fn study_tables_two_runs_and_resumes() {
         serde_json::json!({
             "data": sample_dir(),
             "held_out": [held],
-            "schedule": {"epochs1": 1, "epochs2": 1, "batch": 8, "max_train_views": 16},
+            "schedule": {"epochs1": 1, "epochs2": 1, "batch": 8, "max_train_views": 16,
+                         "lr_decay": "cosine"},
             "runs": [
                 {"name": "log", "width": 4},
-                {"name": "dem", "width": 4, "transform": "demod", "aug_flips": true}
+                {"name": "dem", "width": 4, "transform": "demod", "aug_flips": true,
+                 "phase2": false}
             ]
         })
         .to_string(),
@@ -671,6 +673,17 @@ fn study_tables_two_runs_and_resumes() {
         serde_json::from_str(&std::fs::read_to_string(out.join("study.json")).unwrap()).unwrap();
     assert_eq!(json["rows"].as_array().unwrap().len(), 2);
     assert!(json["rows"][1]["scores"][1]["psnr_db"].as_f64().unwrap() > 0.0);
+    // the schedule's decay reaches every run; "phase2": false trains both epochs in phase 1
+    let tc = |run: &str| -> serde_json::Value {
+        let p = out.join(format!("runs/{run}/train_config.json"));
+        serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
+    };
+    for (run, e1, e2) in [("log", 1, 1), ("dem", 2, 0)] {
+        let c = tc(run);
+        assert_eq!(c["epochs_phase1"], e1, "{run}: {c}");
+        assert_eq!(c["epochs_phase2"], e2, "{run}: {c}");
+        assert_eq!(c["lr_decay"], "cosine", "{run}: {c}");
+    }
     // an interrupted second run (no report yet): resumed, the first not retrained
     let weights = std::fs::read(out.join("runs/log/model.safetensors")).unwrap();
     std::fs::remove_file(out.join("runs/dem/study_row.json")).unwrap();
@@ -701,6 +714,10 @@ fn study_tables_two_runs_and_resumes() {
         ),
         (
             r#"{"data": ".", "schedule": {}, "runs": [{"name": "a", "transform": "sqrt"}]}"#,
+            "unknown variant",
+        ),
+        (
+            r#"{"data": ".", "schedule": {"lr_decay": "linear"}, "runs": [{"name": "a"}]}"#,
             "unknown variant",
         ),
     ] {

@@ -174,10 +174,11 @@ fn parse_depth(s: &str) -> std::result::Result<usize, String> {
 #[derive(Args, Debug)]
 pub struct StudyArgs {
     /// The plan: {"data": DIR, "held_out": [DIR...], "schedule": {"epochs1", "epochs2",
-    /// "batch", "lr", "seed", "max_train_views"}, "runs": [{"name", "depth", "width",
-    /// "features", "transform", "alpha", "aug_flips", "aug_permute", "aug_exposure", "head",
-    /// "kernel_size", "kernel_dilation"}...]};
-    /// omitted run fields take train's defaults (see src/study.rs).
+    /// "batch", "lr", "seed", "max_train_views", "lr_decay"}, "runs": [{"name", "depth",
+    /// "width", "features", "transform", "alpha", "aug_flips", "aug_permute", "aug_exposure",
+    /// "head", "kernel_size", "kernel_dilation", "phase2"}...]};
+    /// omitted run fields take train's defaults (see src/study.rs); "phase2": false spends
+    /// the phase-2 epochs in phase 1.
     #[arg(long)]
     pub plan: PathBuf,
     /// Study folder: runs/NAME (one training folder per run), study.md, study.json, study.png.
