@@ -33,6 +33,49 @@ fn main() -> anyhow::Result<()> {
         .flat_map(|i| f.inputs[(i % f.len()) * per..(i % f.len() + 1) * per].to_vec())
         .collect();
     let threads = runtime::thread_count(0);
+    // one frame's transforms on this thread: the runtime's (AVX-512 where the CPU has it)
+    // against the same loops compiled for the x86-64 baseline here
+    {
+        use lightspeed::model::{transform_in, transform_out_value};
+        let hw = f.h * f.w;
+        let frame0 = x[..per].to_vec();
+        let mut buf = frame0.clone();
+        let reps = 4000;
+        let t_in = |fun: &mut dyn FnMut(&mut [f32])| {
+            let mut buf2 = frame0.clone();
+            let t = Instant::now();
+            for _ in 0..reps {
+                buf2.copy_from_slice(&frame0);
+                fun(&mut buf2);
+            }
+            std::hint::black_box(&buf2);
+            t.elapsed().as_secs_f64() * 1e3 / reps as f64
+        };
+        let rad = cfg.radiance_channels();
+        let tr = cfg.transform;
+        let base_in = t_in(&mut |b: &mut [f32]| {
+            for &ch in &rad {
+                for v in &mut b[ch * hw..(ch + 1) * hw] {
+                    *v = transform_in(tr, *v, 0.0);
+                }
+            }
+        });
+        let rt_in = t_in(&mut |b: &mut [f32]| runtime::transform_input_frame(&cfg, b, hw));
+        let y1 = vec![0.5f32; 3 * hw];
+        let base_out = t_in(&mut |_| {
+            buf[..3 * hw].copy_from_slice(&y1);
+            for v in &mut buf[..3 * hw] {
+                *v = transform_out_value(tr, *v, 0.0);
+            }
+        });
+        let rt_out = t_in(&mut |_| {
+            buf[..3 * hw].copy_from_slice(&y1);
+            runtime::transform_output_frame(&cfg, &mut buf[..3 * hw], &frame0, hw);
+        });
+        println!(
+            "one frame on one thread (copy included, ms): input transform baseline {base_in:.4} runtime {rt_in:.4}; output transform baseline {base_out:.4} runtime {rt_out:.4}"
+        );
+    }
     // the transforms alone, before OpenVINO's threads exist
     let (mut prep0, mut post0) = (vec![], vec![]);
     let y0 = vec![0.5f32; n * 3 * f.h * f.w];

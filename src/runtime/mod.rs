@@ -417,25 +417,48 @@ pub fn transform_input(config: &ModelConfig, x: &mut [f32], n: usize, hw: usize)
         .for_each(|frame| transform_input_frame(config, frame, hw));
 }
 
-/// [`transform_input`] on one C×H×W frame, in place, on the calling thread.
+/// [`transform_input`] on one C×H×W frame, in place, on the calling thread. Compiled twice
+/// and picked at run time: with AVX-512 the polynomial of `fast_ln_1p` runs 16 lanes wide
+/// instead of the x86-64 baseline's 4 (SSE2). Measured on one thread, one 64×64 frame of
+/// the plaza model with its copy (`cargo run --release --example ov_overhead`, a training
+/// run beside it): 0.013–0.015 ms against the baseline's 0.022–0.026; the output transform
+/// 0.027–0.031 against 0.073.
 pub fn transform_input_frame(config: &ModelConfig, frame: &mut [f32], hw: usize) {
-    let rad = config.radiance_channels();
-    let t = config.transform;
-    if t == crate::model::Transform::None {
-        return;
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx512f") {
+        // SAFETY: the CPU has AVX-512F, checked on the line above
+        return unsafe { transform_input_frame_avx512(config, frame, hw) };
     }
+    transform_input_frame_any(config, frame, hw)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn transform_input_frame_avx512(config: &ModelConfig, frame: &mut [f32], hw: usize) {
+    transform_input_frame_any(config, frame, hw)
+}
+
+#[inline(always)]
+fn transform_input_frame_any(config: &ModelConfig, frame: &mut [f32], hw: usize) {
+    use crate::model::Transform;
+    let t = config.transform;
     // demodulation reads the albedo channel of the same colour (rgb channel k ↔ albedo k)
     let alb = config.albedo_channel();
-    for (k, &ch) in rad.iter().enumerate() {
+    for (k, &ch) in config.radiance_channels().iter().enumerate() {
         match (t, alb) {
-            (crate::model::Transform::Demod, Some(a)) => {
-                // a copy of one channel (16 KB at 64×64) keeps the borrows simple
-                let al = frame[(a + k) * hw..(a + k + 1) * hw].to_vec();
-                for (v, &al) in frame[ch * hw..(ch + 1) * hw].iter_mut().zip(&al) {
-                    *v = crate::model::transform_in(t, *v, al);
+            (Transform::None, _) => {}
+            (Transform::Demod, Some(a)) => {
+                let (lo, hi) = frame.split_at_mut(ch.max(a + k) * hw);
+                let (v, al) = if ch < a + k {
+                    (&mut lo[ch * hw..(ch + 1) * hw], &hi[..hw])
+                } else {
+                    (&mut hi[..hw], &lo[(a + k) * hw..(a + k + 1) * hw])
+                };
+                for (v, &al) in v.iter_mut().zip(al) {
+                    *v = crate::model::transform_in(Transform::Demod, *v, al);
                 }
             }
-            _ => {
+            (t, _) => {
                 for v in &mut frame[ch * hw..(ch + 1) * hw] {
                     *v = crate::model::transform_in(t, *v, 0.0);
                 }
@@ -463,20 +486,50 @@ pub fn transform_output(config: &ModelConfig, y: &mut [f32], input: &[f32], hw: 
 
 /// [`transform_output`] on the calling thread: `out` is one 3×H×W frame and `input` its
 /// C×H×W network input (read for the albedo under `demod`; any other transform reads
-/// nothing, and `out` may then be any run of values).
+/// nothing, and `out` may then be any run of values). Compiled for AVX-512 too, as
+/// [`transform_input_frame`].
 pub fn transform_output_frame(config: &ModelConfig, out: &mut [f32], input: &[f32], hw: usize) {
-    let t = config.transform;
-    if let (crate::model::Transform::Demod, Some(a)) = (t, config.albedo_channel()) {
-        for (k, ch) in out.chunks_mut(hw).enumerate() {
-            let al = &input[(a + k) * hw..(a + k + 1) * hw];
-            for (v, &al) in ch.iter_mut().zip(al) {
-                *v = crate::model::transform_out_value(t, *v, al);
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx512f") {
+        // SAFETY: the CPU has AVX-512F, checked on the line above
+        return unsafe { transform_output_frame_avx512(config, out, input, hw) };
+    }
+    transform_output_frame_any(config, out, input, hw)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn transform_output_frame_avx512(
+    config: &ModelConfig,
+    out: &mut [f32],
+    input: &[f32],
+    hw: usize,
+) {
+    transform_output_frame_any(config, out, input, hw)
+}
+
+#[inline(always)]
+fn transform_output_frame_any(config: &ModelConfig, out: &mut [f32], input: &[f32], hw: usize) {
+    use crate::model::Transform;
+    match (config.transform, config.albedo_channel()) {
+        (Transform::Demod, Some(a)) => {
+            for (k, ch) in out.chunks_mut(hw).enumerate() {
+                let al = &input[(a + k) * hw..(a + k + 1) * hw];
+                for (v, &al) in ch.iter_mut().zip(al) {
+                    *v = crate::model::transform_out_value(Transform::Demod, *v, al);
+                }
             }
         }
-        return;
-    }
-    for v in out {
-        *v = crate::model::transform_out_value(t, *v, 0.0);
+        (Transform::Log1p, _) => {
+            for v in out {
+                *v = crate::model::transform_out_value(Transform::Log1p, *v, 0.0);
+            }
+        }
+        (t, _) => {
+            for v in out {
+                *v = crate::model::transform_out_value(t, *v, 0.0);
+            }
+        }
     }
 }
 
