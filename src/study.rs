@@ -411,12 +411,17 @@ pub fn table(plan: &Plan, rows: &[Row]) -> String {
         .map(|r| r.scores.iter().map(|s| s.set.clone()).collect())
         .unwrap_or_default();
     let mut s = format!(
-        "Schedule: {} + {} epochs, batch {}, lr {}, seed {}{} on {}; PSNR (dB) / SSIM on clamped \
-         sRGB, peak 1.\n\n| run | transform | head | aug | depth | width | features |",
+        "Schedule: {} + {} epochs, batch {}, lr {}{}, seed {}{} on {}; PSNR (dB) / SSIM on \
+         clamped sRGB, peak 1.\n\n| run | transform | head | aug | loss | depth | width | \
+         features |",
         plan.schedule.epochs1,
         plan.schedule.epochs2,
         plan.schedule.batch,
         plan.schedule.lr,
+        match plan.schedule.lr_decay {
+            LrDecay::Constant => "",
+            LrDecay::Cosine => " (cosine decay)",
+        },
         plan.schedule.seed,
         if plan.schedule.max_train_views > 0 {
             format!(", at most {} train views", plan.schedule.max_train_views)
@@ -428,7 +433,7 @@ pub fn table(plan: &Plan, rows: &[Row]) -> String {
     for set in &sets {
         s += &format!(" {set} PSNR | {set} SSIM | {set} ꟻLIP |");
     }
-    s += " MFLOP/frame | frames/s | train s |\n|---|---|---|---|---:|---:|---|";
+    s += " MFLOP/frame | frames/s | train s |\n|---|---|---|---|---|---:|---:|---|";
     s += &"---:|".repeat(3 * sets.len() + 3);
     s += "\n";
     for r in rows {
@@ -450,8 +455,16 @@ pub fn table(plan: &Plan, rows: &[Row]) -> String {
             Head::Kernel if r.run.kernel_dilation == 1 => format!("kernel {}", r.run.kernel_size),
             Head::Kernel => format!("kernel {} dil {}", r.run.kernel_size, r.run.kernel_dilation),
         };
+        // phase 1's loss, then phase 2's (L2) when the run has one
+        let p1 = if r.run.alpha == 1.0 {
+            "L1".to_string()
+        } else {
+            format!("{}·L1 + {}·HFEN", r.run.alpha, 1.0 - r.run.alpha)
+        };
+        let phase2 = r.run.phase2 && plan.schedule.epochs2 > 0;
+        let loss = if phase2 { format!("{p1} → L2") } else { p1 };
         s += &format!(
-            "| {} | {} | {} | {} | {} | {} | {} |",
+            "| {} | {} | {} | {} | {loss} | {} | {} | {} |",
             r.run.name,
             serde_json::to_value(r.run.transform)
                 .ok()

@@ -20,6 +20,15 @@
 //! for random-k9-w32 (bf16 1.15–1.45), so a batch runs as chunks of 4 frames on
 //! `threads` streams, and a batch of at most 4 frames (a single frame's latency) as one
 //! request on every thread.
+//!
+//! Re-measured once the transforms moved into the copies (`run_fused`), at batch 32, bf16,
+//! quiet (`cargo run --release --example ov_overhead MODEL 32 bf16 CHUNK`): plaza-w16 (direct
+//! head) ran 0.255 / 0.203 / 0.193 ms per frame at chunks of 4 / 8 / 32 — one request of the
+//! whole batch, 5,192 frames/s, where OpenVINO's own Python API fed a fixed tensor reached
+//! 5,335 in the same minute — and random-k9-w32 (kernel head) 0.954 / 1.086 / 1.251,
+//! random-k13-w32 1.746 / 2.340 at 4 / 8 (a likely cause, not measured: the head's k²
+//! shifted copies of a chunk stay in cache only when the chunk is small). So the chunk is 32
+//! frames for a direct head and 4 for a kernel head.
 
 use std::collections::HashMap;
 use std::path::PathBuf;
@@ -33,7 +42,7 @@ use openvino::{
 
 use super::ComputePrecision;
 use crate::error::UsageError;
-use crate::model::ModelConfig;
+use crate::model::{Head, ModelConfig};
 use crate::onnx::OnnxModel;
 
 /// The one pip command that installs the library this runtime loads.
@@ -153,7 +162,10 @@ impl OpenvinoDenoiser {
                 core,
                 plans: HashMap::new(),
             }),
-            chunk: 4,
+            chunk: match model.meta.config.head {
+                Head::Direct => 32,
+                Head::Kernel => 4,
+            },
         })
     }
 
