@@ -63,12 +63,13 @@ pub enum Command {
     Study(StudyArgs),
 }
 
-/// The default model: the shipped ONNX export of models/random-k9-w32 (trained on 48 scenes of
-/// the random family, kernel head; models/README.md), also built into the binary. models/plaza-w16.onnx, trained on the
-/// plaza alone, stays for that scene, where it is still the better model.
-pub const DEFAULT_MODEL: &str = "models/random-k9-w32.onnx";
+/// The default model: the shipped ONNX export of models/random-k13-w32 (trained on 48 scenes of
+/// the random family, 13×13 kernel head; models/README.md), also built into the binary.
+/// models/random-k9-w32.onnx (9×9 head) is the faster choice at some cost in quality;
+/// models/plaza-w16.onnx, trained on the plaza alone, stays for that scene.
+pub const DEFAULT_MODEL: &str = "models/random-k13-w32.onnx";
 /// The same model exported in fp16.
-pub const DEFAULT_MODEL_FP16: &str = "models/random-k9-w32.fp16.onnx";
+pub const DEFAULT_MODEL_FP16: &str = "models/random-k13-w32.fp16.onnx";
 
 /// Which model to run, and how: shared by every command that runs a model.
 #[derive(Args, Debug, Clone)]
