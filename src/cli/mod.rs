@@ -75,9 +75,10 @@ pub const DEFAULT_MODEL_FP16: &str = "models/random-k13-w32.fp16.onnx";
 #[derive(Args, Debug, Clone)]
 pub struct ModelArgs {
     /// Model: an ONNX file from `export-onnx`, or a training folder (config.json +
-    /// model.safetensors). Default: models/random-k9-w32.onnx (models/random-k9-w32.fp16.onnx
-    /// with --precision fp16), trained on many scenes; models/plaza-w16.onnx is better on the
-    /// plaza scene it was trained on.
+    /// model.safetensors). Default: models/random-k13-w32.onnx (models/random-k13-w32.fp16.onnx
+    /// with --precision fp16), trained on many scenes; models/random-k9-w32.onnx is about twice
+    /// as fast at ~0.5 dB less; models/plaza-w16.onnx is better on the plaza scene it was
+    /// trained on.
     #[arg(long)]
     pub model: Option<PathBuf>,
     /// Inference runtime: tract (pure Rust), ort (ONNX Runtime, loaded from the PyPI
@@ -141,7 +142,7 @@ impl ModelArgs {
 /// The model and the runtimes × precisions to compare (`bench`, `eval`).
 #[derive(Args, Debug)]
 pub struct CompareArgs {
-    /// Model (ONNX file or training folder); default models/random-k9-w32.onnx. Each precision
+    /// Model (ONNX file or training folder); default models/random-k13-w32.onnx. Each precision
     /// is exported from it in memory.
     #[arg(long)]
     pub model: Option<PathBuf>,
