@@ -46,9 +46,10 @@ pub trait Network {
     }
 }
 
-/// The one wrapper every runtime runs in: checks the batch's size, applies the input
-/// transform ([`prepare_input`]), runs the network, and turns its output into linear RGB
-/// ([`transform_output`]) — so no runtime can apply the transforms differently.
+/// The one wrapper every runtime runs in: checks the batch's size ([`check_input`]), applies
+/// the input transform, runs the network and turns its output into linear RGB
+/// ([`transform_output`]), or hands the checked batch to [`Network::run_fused`], which applies
+/// the same per-frame transforms — so no runtime can apply the transforms differently.
 pub struct Prepared<N>(pub N);
 
 impl<N: Network> Denoiser for Prepared<N> {
@@ -61,7 +62,9 @@ impl<N: Network> Denoiser for Prepared<N> {
         if let Some(out) = self.0.run_fused(input, n, h, w) {
             return out;
         }
-        let x = prepare_input(cfg, input, n, h, w)?;
+        // checked above; prepare_input would check again
+        let mut x = input.to_vec();
+        transform_input(cfg, &mut x, n, h * w);
         let mut out = self.0.forward(&x, n, h, w)?;
         transform_output(cfg, &mut out, input, h * w);
         Ok(out)
