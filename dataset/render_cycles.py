@@ -38,6 +38,7 @@ import json
 import math
 import os
 import random
+import re
 import sys
 import time
 
@@ -87,6 +88,10 @@ def parse_args(argv):
     p.add_argument("--scene-ids", default="",
                    help="random family: render exactly these scene ids (comma-separated) instead of "
                         "--scene-start/--scenes, e.g. a few held-out scenes for a sample")
+    p.add_argument("--view-ids", default="",
+                   help="plaza or --scene: render exactly these view ids of the sweep (comma-separated, "
+                        "or @FILE: one id per line, or a manifest.csv / eval JSON naming view_NNNNN files), "
+                        "e.g. only the test split of an earlier run")
     p.add_argument("--split-by", choices=["point", "scene"], default=None,
                    help="put whole key points ('point', the plaza's default) or whole scenes "
                         "('scene', the random family's default) in one split")
@@ -148,6 +153,9 @@ def parse_args(argv):
         die(f"--scene-ids must be comma-separated scene ids >= 0, got {args.scene_ids!r}")
     if args.scene_id_list and args.family != "random":
         die("--scene-ids needs --family random")
+    args.view_id_list = parse_view_ids(args.view_ids) if args.view_ids else None
+    if args.view_id_list is not None and args.family == "random":
+        die("--view-ids is for the plaza or a --scene .blend; the random family takes --scene-ids")
     if args.spp_ref_train < 0:
         die(f"--spp-ref-train must be >= 0, got {args.spp_ref_train}")
     for name in ("points", "heights", "angles", "spp_noisy", "spp_ref", "resolution", "scenes"):
@@ -170,6 +178,32 @@ def parse_args(argv):
     if args.scene and not os.path.isfile(args.scene):
         die(f"{args.scene}: scene file not found")
     return args
+
+
+def parse_view_ids(spec):
+    """--view-ids: '1,2,3' or '@FILE'; a file holds one id per line, or names view_NNNNN files
+    (a manifest.csv, an eval JSON), whose numbers are taken."""
+    if spec.startswith("@"):
+        path = spec[1:]
+        try:
+            with open(path) as f:
+                text = f.read()
+        except OSError as e:
+            die(f"{path}: {e.strerror}")
+        found = re.findall(r"view_(\d+)\.", text)
+        if not found:
+            found = [t for t in re.split(r"[\s,]+", text) if t]
+        what = path
+    else:
+        found = [t for t in spec.split(",") if t.strip()]
+        what = "--view-ids"
+    try:
+        ids = sorted({int(v) for v in found})
+    except ValueError:
+        die(f"{what}: view ids must be integers >= 0, got {found[:3]!r}...")
+    if not ids or ids[0] < 0:
+        die(f"{what}: no view ids >= 0 found")
+    return ids
 
 
 # ----------------------------------------------------------------------------------------------
@@ -970,6 +1004,15 @@ def main(argv):
     family = "plaza" if args.builtin else "blend"
     for v in views:
         v.update(scene=0, family=family)
+    if args.view_id_list is not None:
+        in_sweep = {v["view"] for v in views}
+        missing = [i for i in args.view_id_list if i not in in_sweep]
+        if missing:
+            die(f"--view-ids: {len(missing)} ids are not in this sweep of {len(views)} views "
+                f"(first: {missing[:5]}); the sweep flags must match the run that named them")
+        wanted = set(args.view_id_list)
+        print(f"render_cycles: --view-ids names {len(wanted)} of the sweep's {len(views)} views", flush=True)
+        views = [v for v in views if v["view"] in wanted]
     mine = [v for v in views if v["view"] % args.shard_n == args.shard_k - 1]
     if args.order == "random":  # one fixed permutation per seed, so reruns continue the same order
         random.Random(args.seed * 31 + 5).shuffle(mine)

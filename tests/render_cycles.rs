@@ -77,6 +77,78 @@ fn tiny_sweep_renders_resumes_and_reads_back() {
     );
 }
 
+#[test]
+fn view_ids_render_exactly_the_named_views_of_the_sweep() {
+    // the whole tiny sweep once, then views 0 and 3 alone (as listed in a file naming
+    // view_NNNNN files, the way an eval JSON or a manifest does): same rows, same pixels
+    let dir = tempfile::tempdir().unwrap();
+    let (all, some) = (dir.path().join("all"), dir.path().join("some"));
+    render(&all, &[]);
+    let list = dir.path().join("ids.json");
+    std::fs::write(
+        &list,
+        r#"{"files": ["view_00000.noisy.exr", "view_00003.noisy.exr"]}"#,
+    )
+    .unwrap();
+    let arg = format!("@{}", list.display());
+    let log = render(&some, &["--view-ids", &arg]);
+    assert!(log.contains("names 2 of the sweep's 4 views"), "{log}");
+    assert!(log.contains("manifest.csv has 2 views"), "{log}");
+    let full = manifest_without_timings(&all);
+    let part = manifest_without_timings(&some);
+    assert_eq!(
+        part,
+        vec![full[0].clone(), full[1].clone(), full[4].clone()]
+    );
+    assert_eq!(pass_means(&some).len(), pass_means(&all).len());
+    for v in ["view_00000", "view_00003"] {
+        for kind in ["noisy", "ref"] {
+            let bits = |d: &Path| {
+                let img =
+                    lightspeed::data::read_passes(&d.join(format!("{v}.{kind}.exr"))).unwrap();
+                img.passes
+                    .into_iter()
+                    .map(|(name, p)| {
+                        let ch: Vec<(String, Vec<u32>)> = p
+                            .channels
+                            .into_iter()
+                            .map(|(c, px)| (c, px.iter().map(|x| x.to_bits()).collect()))
+                            .collect();
+                        (name, ch)
+                    })
+                    .collect::<Vec<_>>()
+            };
+            assert!(
+                bits(&all) == bits(&some),
+                "{v}.{kind} differs from the full run's"
+            );
+        }
+    }
+    // an id outside the sweep: one line, exit 2, nothing rendered
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("dataset/render_cycles.py");
+    let bad = dir.path().join("bad");
+    let o = Command::new(python())
+        .arg(&script)
+        .args([
+            "--out",
+            bad.to_str().unwrap(),
+            "--points",
+            "2",
+            "--heights",
+            "1",
+        ])
+        .args(["--angles", "2", "--view-ids", "0,9"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("1 ids are not in this sweep of 4 views"),
+        "{err}"
+    );
+    assert!(!bad.join("manifest.csv").exists());
+}
+
 /// `render_cycles.py --family random` with the CI's tiny sweep: `n` scenes from `start`,
 /// 1 point x 1 height x 2 angles at 4 spp.
 fn render_random(out: &Path, start: u32, n: u32, extra: &[&str]) -> String {
@@ -313,6 +385,14 @@ fn random_family_bad_flags_are_one_line_and_exit_2() {
         (
             &["--split-by", "scene"][..],
             "--split-by scene needs --family random",
+        ),
+        (
+            &["--view-ids", "1,x"][..],
+            "--view-ids: view ids must be integers",
+        ),
+        (
+            &["--family", "random", "--view-ids", "1"][..],
+            "the random family takes --scene-ids",
         ),
     ] {
         let o = Command::new(python())
