@@ -88,6 +88,9 @@ def parse_args(argv):
     p.add_argument("--scene-ids", default="",
                    help="random family: render exactly these scene ids (comma-separated) instead of "
                         "--scene-start/--scenes, e.g. a few held-out scenes for a sample")
+    p.add_argument("--splits", default="train,val,test",
+                   help="random family: render only the scenes whose split is in this comma-separated "
+                        "list, e.g. 'train' for extra training scenes with --spp-ref-train")
     p.add_argument("--view-ids", default="",
                    help="plaza or --scene: render exactly these view ids of the sweep (comma-separated, "
                         "or @FILE: one id per line, or a manifest.csv / eval JSON naming view_NNNNN files), "
@@ -156,6 +159,11 @@ def parse_args(argv):
     args.view_id_list = parse_view_ids(args.view_ids) if args.view_ids else None
     if args.view_id_list is not None and args.family == "random":
         die("--view-ids is for the plaza or a --scene .blend; the random family takes --scene-ids")
+    args.split_list = [v.strip() for v in args.splits.split(",") if v.strip()]
+    if not args.split_list or any(v not in ("train", "val", "test") for v in args.split_list):
+        die(f"--splits must be a comma-separated list of train, val, test; got {args.splits!r}")
+    if set(args.split_list) != {"train", "val", "test"} and args.family != "random":
+        die("--splits needs --family random (the plaza is split by key point)")
     if args.spp_ref_train < 0:
         die(f"--spp-ref-train must be >= 0, got {args.spp_ref_train}")
     for name in ("points", "heights", "angles", "spp_noisy", "spp_ref", "resolution", "scenes"):
@@ -910,7 +918,8 @@ def main_random(args):
     rend = Renderer(args, scene)
     per_scene = args.points * args.heights * args.angles
     wanted = args.scene_id_list or range(args.scene_start, args.scene_start + args.scenes)
-    ids = [s for s in wanted if s % args.shard_n == args.shard_k - 1]
+    ids = [s for s in wanted if s % args.shard_n == args.shard_k - 1
+           and scene_split(s, args.split_parts, args.seed) in args.split_list]
     todo = [s for s in ids if not all(rend.finished(s * per_scene + i) for i in range(per_scene))]
     todo_views = len(todo) * per_scene
     if args.max_views:

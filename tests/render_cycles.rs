@@ -164,6 +164,33 @@ fn render_random(out: &Path, start: u32, n: u32, extra: &[&str]) -> String {
     )
 }
 
+#[test]
+fn splits_renders_only_the_scenes_of_the_named_splits() {
+    // scene ids 0..9 are one block: 6 train, 2 val, 2 test scenes; `--splits val` builds and
+    // renders the 2 val scenes only, with the same split every full run gives them
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("val-only");
+    let log = render_random(&out, 0, 10, &["--splits", "val", "--angles", "1"]);
+    assert!(log.contains("10 scenes x 1 views"), "{log}");
+    assert!(
+        log.contains("2 scenes in shard 1/1, 0 done, 2 to render"),
+        "{log}"
+    );
+    let rows = manifest_without_timings(&out);
+    let header: Vec<&str> = rows[0].split(',').collect();
+    let col = |name: &str| header.iter().position(|h| *h == name).unwrap();
+    let (split, scene) = (col("split"), col("scene"));
+    let mut scenes: Vec<String> = Vec::new();
+    for r in &rows[1..] {
+        let f: Vec<&str> = r.split(',').collect();
+        assert_eq!(f[split], "val", "{r}");
+        if !scenes.iter().any(|s| s == f[scene]) {
+            scenes.push(f[scene].to_string());
+        }
+    }
+    assert_eq!((rows.len() - 1, scenes.len()), (2, 2), "{rows:?}");
+}
+
 /// The manifest without its render-time columns (which differ from run to run).
 fn manifest_without_timings(dir: &Path) -> Vec<String> {
     let text = std::fs::read_to_string(dir.join("manifest.csv")).unwrap();
@@ -385,6 +412,10 @@ fn random_family_bad_flags_are_one_line_and_exit_2() {
         (
             &["--split-by", "scene"][..],
             "--split-by scene needs --family random",
+        ),
+        (
+            &["--family", "random", "--splits", "train,dev"][..],
+            "--splits must be a comma-separated list of train, val, test",
         ),
         (
             &["--view-ids", "1,x"][..],
