@@ -77,7 +77,7 @@ pub struct ModelArgs {
     /// Model: an ONNX file from `export-onnx`, or a training folder (config.json +
     /// model.safetensors). Default: models/random-k13-w32.onnx (models/random-k13-w32.fp16.onnx
     /// with --precision fp16), trained on many scenes; models/random-k9-w32.onnx is about twice
-    /// as fast at ~0.5 dB less; models/plaza-w16.onnx is better on the plaza scene it was
+    /// as fast at ~0.2 dB less; models/plaza-w16.onnx is better on the plaza scene it was
     /// trained on.
     #[arg(long)]
     pub model: Option<PathBuf>,
