@@ -832,6 +832,26 @@ class Renderer:
     def finished(self, view):
         return all(os.path.exists(p) for p in self.paths(view))
 
+    def warm_up(self, v):
+        """One throw-away 8x8 render at the reference's sample count before the first view.
+        Measured on the plaza (2026-12-16): the first noisy frame a process rendered differed
+        in its sampled passes from the same view rendered after a 512-spp reference (every
+        later view was bit-identical), so a resumed or --view-ids run did not reproduce an
+        uninterrupted one; after this render (0.4 s) view 1857 rendered first is bit-identical
+        to the original mid-run render. (Cycles sizes its sampling-pattern state by the
+        sample count, which persistent data keeps between renders.)"""
+        scratch = os.path.join(self.meta_dir, f"warmup.{os.getpid()}.exr")
+        place(self.cam, v)
+        res = self.scene.render.resolution_x
+        self.scene.render.resolution_x = self.scene.render.resolution_y = 8
+        set_passes(self.vl, False)
+        try:
+            render_to(self.scene, scratch, max(self.args.spp_ref, self.args.spp_ref_train), 1)
+        finally:
+            self.scene.render.resolution_x = self.scene.render.resolution_y = res
+            if os.path.exists(scratch):
+                os.remove(scratch)
+
     def render(self, v, total):
         args = self.args
         noisy_p, ref_p, meta_p = self.paths(v["view"])
@@ -1031,6 +1051,8 @@ def main(argv):
         todo = todo[: args.max_views]
     print(f"render_cycles: {len(views)} views in the sweep, {len(mine)} in shard {args.shard}, "
           f"{n_done} done, {len(todo)} to render -> {args.out}", flush=True)
+    if todo:
+        rend.warm_up(todo[0])
     for v in todo:
         rend.render(v, len(todo))
     n = write_manifest(args.out, rend.meta_dir)
