@@ -838,8 +838,8 @@ class Renderer:
         in its sampled passes from the same view rendered after a 512-spp reference (every
         later view was bit-identical), so a resumed or --view-ids run did not reproduce an
         uninterrupted one; after this render (0.4 s) view 1857 rendered first is bit-identical
-        to the original mid-run render. (Cycles sizes its sampling-pattern state by the
-        sample count, which persistent data keeps between renders.)"""
+        to the original mid-run render. (Presumably Cycles keeps sampling-pattern state sized
+        by the largest sample count between renders, with persistent data on; not verified.)"""
         scratch = os.path.join(self.meta_dir, f"warmup.{os.getpid()}.exr")
         place(self.cam, v)
         res = self.scene.render.resolution_x

@@ -11,9 +11,10 @@ fn python() -> String {
     std::env::var("LIGHTSPEED_PYTHON").unwrap_or_else(|_| "python3".into())
 }
 
-fn render(out: &Path, extra: &[&str]) -> String {
+/// Runs the script on the tiny sweep (2 points x 1 height x 2 angles at 4 spp) plus `extra`.
+fn run_script(out: &Path, extra: &[&str]) -> std::process::Output {
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("dataset/render_cycles.py");
-    let o = Command::new(python())
+    Command::new(python())
         .arg(&script)
         .args([
             "--out",
@@ -28,7 +29,11 @@ fn render(out: &Path, extra: &[&str]) -> String {
         .args(["--spp-noisy", "4", "--spp-ref", "4", "--threads", "2"])
         .args(extra)
         .output()
-        .expect("run python3");
+        .expect("run python3")
+}
+
+fn render(out: &Path, extra: &[&str]) -> String {
+    let o = run_script(out, extra);
     let stdout = String::from_utf8_lossy(&o.stdout).into_owned();
     let stderr = String::from_utf8_lossy(&o.stderr);
     assert!(
@@ -125,21 +130,8 @@ fn view_ids_render_exactly_the_named_views_of_the_sweep() {
         }
     }
     // an id outside the sweep: one line, exit 2, nothing rendered
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("dataset/render_cycles.py");
     let bad = dir.path().join("bad");
-    let o = Command::new(python())
-        .arg(&script)
-        .args([
-            "--out",
-            bad.to_str().unwrap(),
-            "--points",
-            "2",
-            "--heights",
-            "1",
-        ])
-        .args(["--angles", "2", "--view-ids", "0,9"])
-        .output()
-        .unwrap();
+    let o = run_script(&bad, &["--view-ids", "0,9"]);
     let err = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(2), "{err}");
     assert!(
