@@ -13,8 +13,9 @@
 //! ```
 //!
 //! A run's fields default to `lightspeed train`'s defaults (depth 1, width 16, the four default
-//! features, log1p, alpha 1, `"head": "direct"`; `"head": "kernel"` takes `kernel_size` (5)
-//! and `kernel_dilation` (1); `"phase2": false` trains the phase-2 epochs in phase 1). The
+//! features, log1p, alpha 1, `"head": "direct"`; `"head": "kernel"` takes `kernel_size` (5),
+//! `kernel_dilation` (1) and `kernel_scales` (1); `"phase2": false` trains the phase-2 epochs
+//! in phase 1). The
 //! schedule's `lr_decay` is `train --lr-decay`'s. Unknown keys are errors. Each run trains into `OUT/runs/NAME`
 //! (resumed from its checkpoint when it was interrupted, skipped when finished), then is scored:
 //! PSNR, SSIM and ꟻLIP on the dataset's val and test splits (which a scene-split dataset holds out
@@ -81,6 +82,8 @@ pub struct RunSpec {
     pub kernel_size: usize,
     #[serde(default = "d_kernel_dilation")]
     pub kernel_dilation: usize,
+    #[serde(default = "d_kernel_scales")]
+    pub kernel_scales: usize,
     /// `false`: no phase 2 (L2); the run spends the schedule's phase-2 epochs in phase 1
     /// instead, so that it trains as many epochs as the others (the published "phase 2
     /// off" ablation).
@@ -100,6 +103,9 @@ fn d_kernel_size() -> usize {
 }
 fn d_kernel_dilation() -> usize {
     ModelConfig::default().kernel_dilation
+}
+fn d_kernel_scales() -> usize {
+    ModelConfig::default().kernel_scales
 }
 
 fn d_e1() -> usize {
@@ -228,6 +234,7 @@ impl RunSpec {
             head: self.head,
             kernel_size: self.kernel_size,
             kernel_dilation: self.kernel_dilation,
+            kernel_scales: self.kernel_scales,
         }
     }
     fn train_config(&self, plan: &Plan) -> TrainConfig {
@@ -452,8 +459,16 @@ pub fn table(plan: &Plan, rows: &[Row]) -> String {
         .join(", ");
         let head = match r.run.head {
             Head::Direct => "direct".to_string(),
-            Head::Kernel if r.run.kernel_dilation == 1 => format!("kernel {}", r.run.kernel_size),
-            Head::Kernel => format!("kernel {} dil {}", r.run.kernel_size, r.run.kernel_dilation),
+            Head::Kernel => {
+                let mut h = format!("kernel {}", r.run.kernel_size);
+                if r.run.kernel_dilation != 1 {
+                    h += &format!(" dil {}", r.run.kernel_dilation);
+                }
+                if r.run.kernel_scales != 1 {
+                    h += &format!(" ×{} scales", r.run.kernel_scales);
+                }
+                h
+            }
         };
         // phase 1's loss, then phase 2's (L2) when the run has one
         let p1 = if r.run.alpha == 1.0 {

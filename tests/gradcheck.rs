@@ -529,7 +529,7 @@ fn weight_gradients_are_bitwise_reproducible() {
 
 use lightspeed::model::{kernel_head, Head};
 
-fn kernel_cfg(transform: Transform, k: usize, dilation: usize) -> ModelConfig {
+fn kernel_cfg(transform: Transform, k: usize, dilation: usize, scales: usize) -> ModelConfig {
     ModelConfig {
         depth: 1,
         width: 4,
@@ -538,23 +538,30 @@ fn kernel_cfg(transform: Transform, k: usize, dilation: usize) -> ModelConfig {
         head: Head::Kernel,
         kernel_size: k,
         kernel_dilation: dilation,
+        kernel_scales: scales,
     }
 }
 
 /// The reference head (candle ops) by finite differences in f64, for each transform and a
-/// dilated kernel whose reach (4 px) exceeds the 5×6 frame, so the edge padding is exercised.
+/// dilated kernel whose reach (4 px) exceeds the 5×6 frame, so the edge padding is exercised;
+/// and two scales (the coarse taps reach 2 and 4 px).
 #[test]
 fn kernel_head_reference_gradcheck() {
-    for (transform, k, dil) in [
-        (Transform::Log1p, 3, 1),
-        (Transform::Demod, 5, 2),
-        (Transform::None, 3, 2),
+    for (transform, k, dil, sc) in [
+        (Transform::Log1p, 3, 1, 1),
+        (Transform::Demod, 5, 2, 1),
+        (Transform::None, 3, 2, 1),
+        (Transform::Log1p, 3, 1, 2),
+        (Transform::Demod, 3, 2, 2),
     ] {
-        let cfg = kernel_cfg(transform, k, dil);
+        let cfg = kernel_cfg(transform, k, dil, sc);
         let x = rand_tensor(&[2, 12, 5, 6], 70, 0.0, 1.5);
-        let l = Var::from_tensor(&rand_tensor(&[2, k * k, 5, 6], 71, -2.0, 2.0)).unwrap();
+        let l = Var::from_tensor(&rand_tensor(&[2, sc * k * k, 5, 6], 71, -2.0, 2.0)).unwrap();
         let err = check(&l, &|l| wsum(&kernel_head::reference(&cfg, l, &x)?, 72));
-        assert!(err < TOL, "{transform:?} k {k} dilation {dil}: {err}");
+        assert!(
+            err < TOL,
+            "{transform:?} k {k} dilation {dil} scales {sc}: {err}"
+        );
     }
 }
 
@@ -562,12 +569,17 @@ fn kernel_head_reference_gradcheck() {
 /// against the reference's autograd, at a training size.
 #[test]
 fn kernel_head_fast_matches_reference() {
-    for (transform, k, dil) in [(Transform::Demod, 5, 1), (Transform::Log1p, 3, 3)] {
-        let cfg = kernel_cfg(transform, k, dil);
+    for (transform, k, dil, sc) in [
+        (Transform::Demod, 5, 1, 1),
+        (Transform::Log1p, 3, 3, 1),
+        (Transform::Log1p, 5, 1, 2),
+        (Transform::Demod, 3, 2, 2),
+    ] {
+        let cfg = kernel_cfg(transform, k, dil, sc);
         let (n, h, w) = (3, 16, 12);
         let x = rand_f32(&[n, 12, h, w], 73).affine(2.0, 0.0).unwrap();
         let l = Var::from_tensor(
-            &rand_tensor(&[n, k * k, h, w], 74, -3.0, 3.0)
+            &rand_tensor(&[n, sc * k * k, h, w], 74, -3.0, 3.0)
                 .to_dtype(DType::F32)
                 .unwrap(),
         )
@@ -590,8 +602,12 @@ fn kernel_head_fast_matches_reference() {
         let f = kernel_head::forward(&lv, &lin, &g);
         let rv = r.flatten_all().unwrap().to_vec1::<f32>().unwrap();
         let dl = kernel_head::backward(&rv, &lin, &f, &g);
-        let dl = Tensor::from_vec(dl, (n, k * k, h, w), &Device::Cpu).unwrap();
-        assert!(max_rel(&dl, want_dl) < 1e-5, "{}", max_rel(&dl, want_dl));
+        let dl = Tensor::from_vec(dl, (n, sc * k * k, h, w), &Device::Cpu).unwrap();
+        assert!(
+            max_rel(&dl, want_dl) < 1e-5,
+            "scales {sc}: {}",
+            max_rel(&dl, want_dl)
+        );
     }
 }
 
@@ -599,7 +615,7 @@ fn kernel_head_fast_matches_reference() {
 /// unchanged whatever the logits, and one-hot logits on the centre tap return the frame.
 #[test]
 fn kernel_head_averages_the_frame() {
-    let cfg = kernel_cfg(Transform::Log1p, 5, 1);
+    let cfg = kernel_cfg(Transform::Log1p, 5, 1, 1);
     let (n, h, w) = (1, 8, 8);
     let mut x = rand_f32(&[n, 12, h, w], 76);
     let rgb = Tensor::full(0.7f32, (n, 3, h, w), &Device::Cpu).unwrap();
@@ -629,8 +645,56 @@ fn kernel_head_averages_the_frame() {
 #[test]
 fn tape_backward_matches_autograd_with_a_kernel_head() {
     let objective = lightspeed::train::loss::Objective::Phase1 { alpha: 0.7 };
-    let cfg = kernel_cfg(Transform::Demod, 5, 1);
+    let cfg = kernel_cfg(Transform::Demod, 5, 1, 1);
     check_tape_against_autograd(&cfg, 8, objective, (1e-5, 1e-4));
+    let cfg = kernel_cfg(Transform::Log1p, 3, 1, 2);
+    check_tape_against_autograd(&cfg, 8, objective, (1e-5, 1e-4));
+}
+
+/// Two scales: a constant frame still comes back unchanged; one-hot logits on the coarse
+/// scale's centre tap return the frame blurred by the 1-2-1 tent (checked at an interior
+/// pixel and a corner, where the edge pixels repeat).
+#[test]
+fn kernel_head_coarse_scale_reads_the_tent_blurred_frame() {
+    let cfg = kernel_cfg(Transform::None, 3, 1, 2);
+    let (n, h, w) = (1, 6, 7);
+    let rest = rand_f32(&[n, 9, h, w], 79);
+    let rgb = Tensor::full(0.4f32, (n, 3, h, w), &Device::Cpu).unwrap();
+    let x = Tensor::cat(&[&rgb, &rest], 1).unwrap();
+    let l = rand_f32(&[n, 18, h, w], 80).affine(10.0, -5.0).unwrap();
+    let y = kernel_head::apply(&cfg, &l, &x).unwrap();
+    assert!(max_rel(&y, &rgb) < 1e-5, "constant: {}", max_rel(&y, &rgb));
+    let x = Tensor::cat(&[&rand_f32(&[n, 3, h, w], 81), &rest], 1).unwrap();
+    let mut onehot = vec![-30.0f32; 18 * h * w];
+    onehot[13 * h * w..14 * h * w].fill(30.0); // tap 9 + 4: the coarse scale's centre
+    let l = Tensor::from_vec(onehot, (n, 18, h, w), &Device::Cpu).unwrap();
+    for y in [
+        kernel_head::apply(&cfg, &l, &x).unwrap(),
+        kernel_head::reference(&cfg, &l, &x).unwrap(),
+    ] {
+        let f = x.narrow(1, 0, 1).unwrap().flatten_all().unwrap();
+        let f = f.to_vec1::<f32>().unwrap();
+        let at = |r: usize, c: usize| f[r * w + c];
+        let got = y.narrow(1, 0, 1).unwrap().flatten_all().unwrap();
+        let got = got.to_vec1::<f32>().unwrap();
+        // interior pixel (2, 3): Σ t_a t_b f(2 + a, 3 + b), t = (1/4, 1/2, 1/4)
+        let t = [0.25f32, 0.5, 0.25];
+        let mut want = 0.0;
+        for a in 0..3 {
+            for b in 0..3 {
+                want += t[a] * t[b] * at(1 + a, 2 + b);
+            }
+        }
+        assert!(
+            (got[2 * w + 3] - want).abs() < 1e-5,
+            "{} vs {want}",
+            got[2 * w + 3]
+        );
+        // corner (0, 0): row −1 and column −1 repeat row 0 and column 0
+        let rows = |r: usize| 0.75 * at(r, 0) + 0.25 * at(r, 1);
+        let want = 0.75 * rows(0) + 0.25 * rows(1);
+        assert!((got[0] - want).abs() < 1e-5, "corner {} vs {want}", got[0]);
+    }
 }
 
 /// FLOPs per pixel counted from the ONNX graph alone: every Conv and ConvTranspose node's

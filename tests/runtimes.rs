@@ -79,7 +79,7 @@ fn random_bn_model_of(cfg: &ModelConfig, seed: u64) -> model::UNet {
 }
 
 /// A kernel-head config: depth 2, width 8, the default features.
-fn kernel_cfg(transform: Transform, k: usize, dilation: usize) -> ModelConfig {
+fn kernel_cfg(transform: Transform, k: usize, dilation: usize, scales: usize) -> ModelConfig {
     ModelConfig {
         depth: 2,
         width: 8,
@@ -87,6 +87,7 @@ fn kernel_cfg(transform: Transform, k: usize, dilation: usize) -> ModelConfig {
         head: Head::Kernel,
         kernel_size: k,
         kernel_dilation: dilation,
+        kernel_scales: scales,
         ..Default::default()
     }
 }
@@ -140,7 +141,7 @@ fn folding_batch_norm_matches_eval_mode() {
     for depth in [1, 2, 0] {
         // depth 0 stands for a kernel-head model (depth 2, demodulation, 5×5 dilated)
         let mut unet = match depth {
-            0 => random_bn_model_of(&kernel_cfg(Transform::Demod, 5, 2), 3),
+            0 => random_bn_model_of(&kernel_cfg(Transform::Demod, 5, 2, 1), 3),
             d => random_bn_model(d, 8, 3),
         };
         let cfg = unet.config.clone();
@@ -180,7 +181,7 @@ fn exported_files_pass_the_onnx_checker() {
     let d = tempfile::tempdir().unwrap();
     let unet = random_bn_model(2, 8, 5);
     let folded = unet.fold().unwrap();
-    let kernel = random_bn_model_of(&kernel_cfg(Transform::Demod, 5, 2), 5)
+    let kernel = random_bn_model_of(&kernel_cfg(Transform::Demod, 5, 2, 1), 5)
         .fold()
         .unwrap();
     let mut files = vec![];
@@ -277,12 +278,20 @@ fn every_runtime_matches_python_onnxruntime() {
         assert_eq!(m.meta.config.transform, Transform::Demod);
         cases.push((format!("random depth 2 demod {}", p.name()), m, 2, 32, 32));
         // kernel heads: the softmax-weighted mean of the shifted noisy rgb, in the graph
-        for (t, k, dil) in [(Transform::Demod, 5, 1), (Transform::Log1p, 3, 2)] {
-            let km = random_bn_model_of(&kernel_cfg(t, k, dil), 9)
+        // (two scales: the tent-blurred copy as a depthwise Conv, its taps twice as far apart)
+        for (t, k, dil, sc) in [
+            (Transform::Demod, 5, 1, 1),
+            (Transform::Log1p, 3, 2, 1),
+            (Transform::Log1p, 5, 1, 2),
+        ] {
+            let km = random_bn_model_of(&kernel_cfg(t, k, dil, sc), 9)
                 .fold()
                 .unwrap();
             let m = onnx::export(&km, &meta(&km.config, p)).unwrap();
-            let name = format!("kernel {k}x{k} dilation {dil} {t:?} {}", p.name());
+            let name = format!(
+                "kernel {k}x{k} dilation {dil} scales {sc} {t:?} {}",
+                p.name()
+            );
             cases.push((name, m, 2, 32, 24));
         }
     }
@@ -502,7 +511,7 @@ fn sample_psnr_agrees_across_runtimes() {
 fn onnx_metadata_with_a_bad_head_is_refused() {
     use prost::Message;
     let d = tempfile::tempdir().unwrap();
-    let km = random_bn_model_of(&kernel_cfg(Transform::Log1p, 3, 1), 4)
+    let km = random_bn_model_of(&kernel_cfg(Transform::Log1p, 3, 1, 1), 4)
         .fold()
         .unwrap();
     let good = onnx::export(&km, &meta(&km.config, Precision::Fp32)).unwrap();
@@ -527,6 +536,11 @@ fn onnx_metadata_with_a_bad_head_is_refused() {
             "\"kernel_size\":3",
             "\"kernel_size\":3,\"kernel_dilation\":0",
             "kernel dilation",
+        ),
+        (
+            "\"kernel_size\":3",
+            "\"kernel_size\":3,\"kernel_scales\":3",
+            "kernel scales must be 1..=2, got 3",
         ),
     ] {
         let mut proto = tract_onnx::pb::ModelProto::decode(good.bytes.as_slice()).unwrap();

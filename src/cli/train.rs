@@ -40,6 +40,10 @@ pub struct TrainArgs {
     /// Kernel head: pixels between taps, 1 to 4 (a 5-tap kernel at dilation 2 spans 9 px).
     #[arg(long, default_value_t = 1, value_name = "D")]
     pub kernel_dilation: usize,
+    /// Kernel head: 1, or 2 to add a coarse set of K×K taps, 2·D px apart, on a tent-blurred
+    /// (1-2-1) copy of the frame; one softmax weighs both sets (twice the logits).
+    #[arg(long, default_value_t = 1, value_name = "S")]
+    pub kernel_scales: usize,
     /// Augment: one of the 8 rotations / mirror images of each training frame per step (the
     /// camera-space `relnormal` turned to match).
     #[arg(long)]
@@ -124,6 +128,7 @@ pub fn train(a: &TrainArgs) -> Result<()> {
             head: a.head,
             kernel_size: a.kernel_size,
             kernel_dilation: a.kernel_dilation,
+            kernel_scales: a.kernel_scales,
         },
         alpha: a.alpha,
         epochs_phase1: a.epochs1,
@@ -176,7 +181,7 @@ pub struct StudyArgs {
     /// The plan: {"data": DIR, "held_out": [DIR...], "schedule": {"epochs1", "epochs2",
     /// "batch", "lr", "seed", "max_train_views", "lr_decay"}, "runs": [{"name", "depth",
     /// "width", "features", "transform", "alpha", "aug_flips", "aug_permute", "aug_exposure",
-    /// "head", "kernel_size", "kernel_dilation", "phase2"}...]};
+    /// "head", "kernel_size", "kernel_dilation", "kernel_scales", "phase2"}...]};
     /// omitted run fields take train's defaults (see src/study.rs); "phase2": false spends
     /// the phase-2 epochs in phase 1.
     #[arg(long)]

@@ -19,6 +19,17 @@
 //! and autograd gradients in `tests/gradcheck.rs`, the reference by finite differences. The
 //! ONNX form (a Slice per tap of the edge-padded rgb, the softmax written out, Mul, Sum)
 //! is in `onnx::build`.
+//!
+//! **Two scales** (`kernel_scales = 2`): a second set of k² taps, twice as far apart, reads a
+//! copy of the linear frame blurred by the separable 1-2-1 tent (edge pixels repeated), which
+//! stands in for a frame downsampled by 2 and filtered there; the last convolution emits 2k²
+//! logits and one softmax over all of them weighs both sets, so the output is still a convex
+//! combination of the frame's own (blurred) samples and the network chooses per pixel how much
+//! of each scale to use. A 9×9 kernel at two scales reaches 17×17 pixels with 162 logits,
+//! fewer than one 13×13 kernel's 169. Multi-scale kernel prediction follows Vogels et al.
+//! 2018 ("Denoising with Kernel Prediction and Asymmetric Loss Functions"), which combines
+//! scales with a learned per-pixel blend after separate filtering; the single softmax here is
+//! our simplification of it.
 
 use candle_core::{DType, Result, Tensor};
 use rayon::prelude::*;
@@ -30,6 +41,8 @@ use super::{fast_exp, fast_ln_1p, ModelConfig, Transform};
 pub const MAX_KERNEL_SIZE: usize = 15;
 /// Largest spacing between taps.
 pub const MAX_KERNEL_DILATION: usize = 4;
+/// Most scales: the frame itself and one tent-blurred copy read at twice the spacing.
+pub const MAX_KERNEL_SCALES: usize = 2;
 
 /// The offsets (dy, dx) of the taps, row-major: tap `j` is row `j / k`, column `j % k`.
 pub fn taps(k: usize, dilation: usize) -> Vec<(isize, isize)> {
@@ -40,9 +53,48 @@ pub fn taps(k: usize, dilation: usize) -> Vec<(isize, isize)> {
         .collect()
 }
 
-/// Padding on each side that the kernel needs: `(k / 2) · dilation`.
+/// Every tap of every scale, in logit order: `(scale, dy, dx)`, scale `s` spaced
+/// `dilation · 2^s` apart on source `s` (0 = the frame, 1 = its tent-blurred copy).
+pub fn all_taps(k: usize, dilation: usize, scales: usize) -> Vec<(usize, isize, isize)> {
+    (0..scales)
+        .flat_map(|s| {
+            taps(k, dilation << s)
+                .into_iter()
+                .map(move |(dy, dx)| (s, dy, dx))
+        })
+        .collect()
+}
+
+/// Padding on each side that scale `scale` of the kernel needs: `(k / 2) · dilation · 2^scale`.
+pub fn reach_of(cfg: &ModelConfig, scale: usize) -> usize {
+    cfg.kernel_size / 2 * (cfg.kernel_dilation << scale)
+}
+
+/// Padding on each side that the whole kernel needs (its coarsest scale's).
 pub fn reach(cfg: &ModelConfig) -> usize {
-    cfg.kernel_size / 2 * cfg.kernel_dilation
+    reach_of(cfg, cfg.kernel_scales - 1)
+}
+
+/// The separable 1-2-1 tent of one `h × w` plane, edge pixels repeated: the coarse scale's
+/// source.
+pub fn tent(src: &[f32], h: usize, w: usize) -> Vec<f32> {
+    let mut rows = vec![0.0f32; h * w];
+    for y in 0..h {
+        let r = &src[y * w..(y + 1) * w];
+        for x in 0..w {
+            let (l, rr) = (r[x.saturating_sub(1)], r[(x + 1).min(w - 1)]);
+            rows[y * w + x] = 0.25 * l + 0.5 * r[x] + 0.25 * rr;
+        }
+    }
+    let mut out = vec![0.0f32; h * w];
+    for y in 0..h {
+        let (u, d) = (y.saturating_sub(1), (y + 1).min(h - 1));
+        for x in 0..w {
+            out[y * w + x] =
+                0.25 * rows[u * w + x] + 0.5 * rows[y * w + x] + 0.25 * rows[d * w + x];
+        }
+    }
+    out
 }
 
 /// Whether the rgb input is log-transformed (and the average is taken after `exp − 1`).
@@ -58,6 +110,8 @@ pub struct Geom {
     pub w: usize,
     pub k: usize,
     pub dilation: usize,
+    /// Sets of taps (see [`all_taps`]); the sources hold one rgb image per scale.
+    pub scales: usize,
     pub log: bool,
 }
 
@@ -69,30 +123,45 @@ impl Geom {
             w,
             k: cfg.kernel_size,
             dilation: cfg.kernel_dilation,
+            scales: cfg.kernel_scales,
             log: log_space(cfg.transform),
         }
     }
+    /// Logits per pixel: `scales · k²`.
     fn kk(&self) -> usize {
-        self.k * self.k
+        self.scales * self.k * self.k
+    }
+    /// Values of one image's sources: `scales · 3 · h · w`.
+    fn src_len(&self) -> usize {
+        self.scales * 3 * self.hw()
     }
     fn hw(&self) -> usize {
         self.h * self.w
     }
 }
 
-/// The noisy frame in linear radiance, `[n, 3, h, w]`: the 3 rgb channels (from `rgb0`) of
-/// the network input `x` (`[n, c, h, w]`), with the log undone when `log`.
+/// The head's sources, `[n, 3 · scales, h, w]`: the noisy frame in linear radiance (the 3 rgb
+/// channels, from `rgb0`, of the network input `x`, `[n, c, h, w]`, with the log undone when
+/// `log`), then for two scales its [`tent`]-blurred copy.
 pub fn linear_rgb(x: &[f32], c: usize, rgb0: usize, g: &Geom) -> Vec<f32> {
     let hw = g.hw();
     assert_eq!(x.len(), g.n * c * hw, "kernel head: input length");
     assert!(rgb0 + 3 <= c, "kernel head: rgb channels");
-    let mut lin = Vec::with_capacity(g.n * 3 * hw);
+    let mut lin = Vec::with_capacity(g.n * g.src_len());
     for i in 0..g.n {
         let src = &x[(i * c + rgb0) * hw..(i * c + rgb0 + 3) * hw];
+        let start = lin.len();
         if g.log {
             lin.extend(src.iter().map(|&r| fast_exp(r) - 1.0));
         } else {
             lin.extend_from_slice(src);
+        }
+        for s in 1..g.scales {
+            for ch in 0..3 {
+                let prev = start + ((s - 1) * 3 + ch) * hw;
+                let blurred = tent(&lin[prev..prev + hw], g.h, g.w);
+                lin.extend(blurred);
+            }
         }
     }
     lin
@@ -164,8 +233,8 @@ fn softmax_planes(logits: &[f32], wts: &mut [f32], kk: usize, hw: usize) {
 pub fn forward(logits: &[f32], lin: &[f32], g: &Geom) -> Fwd {
     let (kk, hw, w) = (g.kk(), g.hw(), g.w);
     assert_eq!(logits.len(), g.n * kk * hw, "kernel head: logits length");
-    assert_eq!(lin.len(), g.n * 3 * hw, "kernel head: rgb length");
-    let taps = taps(g.k, g.dilation);
+    assert_eq!(lin.len(), g.n * g.src_len(), "kernel head: rgb length");
+    let taps = all_taps(g.k, g.dilation, g.scales);
     let mut weights = vec![0.0f32; g.n * kk * hw];
     let mut sums = vec![0.0f32; g.n * 3 * hw];
     weights
@@ -174,13 +243,14 @@ pub fn forward(logits: &[f32], lin: &[f32], g: &Geom) -> Fwd {
         .enumerate()
         .for_each(|(i, (wts, s))| {
             softmax_planes(&logits[i * kk * hw..(i + 1) * kk * hw], wts, kk, hw);
-            let img = &lin[i * 3 * hw..(i + 1) * 3 * hw];
-            for (j, &(dy, dx)) in taps.iter().enumerate() {
+            let img = &lin[i * g.src_len()..(i + 1) * g.src_len()];
+            for (j, &(sc, dy, dx)) in taps.iter().enumerate() {
                 for y in 0..g.h {
                     let sy = (y as isize + dy).clamp(0, g.h as isize - 1) as usize;
                     let wrow = &wts[j * hw + y * w..j * hw + (y + 1) * w];
                     for c in 0..3 {
-                        let src = &img[c * hw + sy * w..c * hw + (sy + 1) * w];
+                        let p = (sc * 3 + c) * hw;
+                        let src = &img[p + sy * w..p + (sy + 1) * w];
                         shifted_fma(&mut s[c * hw + y * w..c * hw + (y + 1) * w], wrow, src, dx);
                     }
                 }
@@ -203,13 +273,13 @@ pub fn backward(dout: &[f32], lin: &[f32], fwd: &Fwd, g: &Geom) -> Vec<f32> {
         g.n * 3 * hw,
         "kernel head: output gradient length"
     );
-    assert_eq!(lin.len(), g.n * 3 * hw, "kernel head: rgb length");
+    assert_eq!(lin.len(), g.n * g.src_len(), "kernel head: rgb length");
     assert_eq!(
         fwd.weights.len(),
         g.n * kk * hw,
         "kernel head: weights length"
     );
-    let taps = taps(g.k, g.dilation);
+    let taps = all_taps(g.k, g.dilation, g.scales);
     let mut dlogits = vec![0.0f32; g.n * kk * hw];
     dlogits
         .par_chunks_mut(kk * hw)
@@ -226,14 +296,15 @@ pub fn backward(dout: &[f32], lin: &[f32], fwd: &Fwd, g: &Geom) -> Vec<f32> {
             } else {
                 dout[r3.clone()].to_vec()
             };
-            let img = &lin[r3];
-            // d loss / d w_j = Σ_c ds_c · lin_c(shifted by tap j), into dl
-            for (j, &(dy, dx)) in taps.iter().enumerate() {
+            let img = &lin[i * g.src_len()..(i + 1) * g.src_len()];
+            // d loss / d w_j = Σ_c ds_c · src_c(shifted by tap j), into dl
+            for (j, &(sc, dy, dx)) in taps.iter().enumerate() {
                 for y in 0..g.h {
                     let sy = (y as isize + dy).clamp(0, g.h as isize - 1) as usize;
                     let row = &mut dl[j * hw + y * w..j * hw + (y + 1) * w];
                     for c in 0..3 {
-                        let src = &img[c * hw + sy * w..c * hw + (sy + 1) * w];
+                        let p = (sc * 3 + c) * hw;
+                        let src = &img[p + sy * w..p + (sy + 1) * w];
                         shifted_fma(row, &ds[c * hw + y * w..c * hw + (y + 1) * w], src, dx);
                     }
                 }
@@ -270,7 +341,7 @@ fn rgb0(cfg: &ModelConfig) -> Result<usize> {
         .ok_or_else(|| candle_core::Error::Msg(cfg.check_head().unwrap_err()))
 }
 
-/// The head on tensors: `logits` `[n, k², h, w]`, `x` the network's (transformed) input →
+/// The head on tensors: `logits` `[n, scales · k², h, w]`, `x` the network's (transformed) input →
 /// `[n, 3, h, w]` transformed radiance. f32 on the CPU runs [`forward`]; anything else the
 /// [`reference`] (f16 in f32: the exp of demodulated radiance nears float16's range).
 pub fn apply(cfg: &ModelConfig, logits: &Tensor, x: &Tensor) -> Result<Tensor> {
@@ -294,26 +365,44 @@ pub fn apply(cfg: &ModelConfig, logits: &Tensor, x: &Tensor) -> Result<Tensor> {
     Tensor::from_vec(f.out, (n, 3, h, w), x.device())
 }
 
-/// The head with candle's ops (differentiable): pad the linear rgb by repeating its edges,
-/// then sum the k² shifted copies weighted by the softmax of the logits.
+/// The tent of [`tent`] with candle's ops, on `[n, c, h, w]`.
+fn tent_reference(t: &Tensor) -> Result<Tensor> {
+    let (_, _, h, w) = t.dims4()?;
+    let p = t.pad_with_same(3, 1, 1)?;
+    let rows = ((p.narrow(3, 0, w)? * 0.25)? + (p.narrow(3, 1, w)? * 0.5)?)?;
+    let rows = (rows + (p.narrow(3, 2, w)? * 0.25)?)?;
+    let p = rows.pad_with_same(2, 1, 1)?;
+    let out = ((p.narrow(2, 0, h)? * 0.25)? + (p.narrow(2, 1, h)? * 0.5)?)?;
+    out + (p.narrow(2, 2, h)? * 0.25)?
+}
+
+/// The head with candle's ops (differentiable): pad the linear rgb (and for two scales its
+/// tent-blurred copy) by repeating its edges, then sum the shifted copies weighted by the
+/// softmax of the logits.
 pub fn reference(cfg: &ModelConfig, logits: &Tensor, x: &Tensor) -> Result<Tensor> {
     let (_, _, h, w) = x.dims4()?;
     let r = x.narrow(1, rgb0(cfg)?, 3)?;
     let log = log_space(cfg.transform);
     let lin = if log { r.exp()?.affine(1.0, -1.0)? } else { r };
     let p = reach(cfg);
-    let padded = lin.pad_with_same(2, p, p)?.pad_with_same(3, p, p)?;
+    let mut sources = vec![lin];
+    for s in 1..cfg.kernel_scales {
+        let blurred = tent_reference(&sources[s - 1])?;
+        sources.push(blurred);
+    }
+    let padded = sources
+        .iter()
+        .map(|t| t.pad_with_same(2, p, p)?.pad_with_same(3, p, p))
+        .collect::<Result<Vec<_>>>()?;
     let wts = candle_nn::ops::softmax(logits, 1)?;
     let mut s: Option<Tensor> = None;
-    for (j, (dy, dx)) in taps(cfg.kernel_size, cfg.kernel_dilation)
+    for (j, (sc, dy, dx)) in all_taps(cfg.kernel_size, cfg.kernel_dilation, cfg.kernel_scales)
         .into_iter()
         .enumerate()
     {
-        let shifted = padded.narrow(2, (p as isize + dy) as usize, h)?.narrow(
-            3,
-            (p as isize + dx) as usize,
-            w,
-        )?;
+        let shifted = padded[sc]
+            .narrow(2, (p as isize + dy) as usize, h)?
+            .narrow(3, (p as isize + dx) as usize, w)?;
         let term = shifted.broadcast_mul(&wts.narrow(1, j, 1)?)?;
         s = Some(match s {
             None => term,

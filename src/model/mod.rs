@@ -103,6 +103,12 @@ fn d_kernel_dilation() -> usize {
 fn is_d_kernel_dilation(d: &usize) -> bool {
     *d == d_kernel_dilation()
 }
+fn d_kernel_scales() -> usize {
+    1
+}
+fn is_d_kernel_scales(s: &usize) -> bool {
+    *s == d_kernel_scales()
+}
 
 /// The deepest UNet accepted (a 64×64 frame is 4×4 at its bottleneck).
 pub const MAX_DEPTH: usize = 4;
@@ -134,6 +140,13 @@ pub struct ModelConfig {
         skip_serializing_if = "is_d_kernel_dilation"
     )]
     pub kernel_dilation: usize,
+    /// Kernel head: 1, or 2 for a second, coarse set of k² taps (twice the spacing) on a
+    /// tent-blurred copy of the frame, one softmax over both (see [`kernel_head`]).
+    #[serde(
+        default = "d_kernel_scales",
+        skip_serializing_if = "is_d_kernel_scales"
+    )]
+    pub kernel_scales: usize,
 }
 
 impl Default for ModelConfig {
@@ -147,6 +160,7 @@ impl Default for ModelConfig {
             head: Head::Direct,
             kernel_size: d_kernel_size(),
             kernel_dilation: d_kernel_dilation(),
+            kernel_scales: d_kernel_scales(),
         }
     }
 }
@@ -154,7 +168,8 @@ impl Default for ModelConfig {
 impl ModelConfig {
     /// The `lightspeed train` flags that build this architecture, e.g. `--depth 1 --width 32
     /// --features rgb,albedo --transform log1p --head kernel --kernel-size 9
-    /// --kernel-dilation 1` (said by `train --init` when the flags do not match).
+    /// --kernel-dilation 1 --kernel-scales 1` (said by `train --init` when the flags do not
+    /// match).
     pub fn train_flags(&self) -> String {
         use clap::ValueEnum;
         let name = |v: Option<clap::builder::PossibleValue>| {
@@ -162,22 +177,24 @@ impl ModelConfig {
         };
         format!(
             "--depth {} --width {} --features {} --transform {} --head {} --kernel-size {} \
-             --kernel-dilation {}",
+             --kernel-dilation {} --kernel-scales {}",
             self.depth,
             self.width,
             self.features,
             name(self.transform.to_possible_value()),
             name(self.head.to_possible_value()),
             self.kernel_size,
-            self.kernel_dilation
+            self.kernel_dilation,
+            self.kernel_scales
         )
     }
 
-    /// Channels of the last 1×1 convolution: 3 (direct) or `kernel_size²` (kernel).
+    /// Channels of the last 1×1 convolution: 3 (direct) or `kernel_scales · kernel_size²`
+    /// (kernel).
     pub fn head_channels(&self) -> usize {
         match self.head {
             Head::Direct => 3,
-            Head::Kernel => self.kernel_size * self.kernel_size,
+            Head::Kernel => self.kernel_scales * self.kernel_size * self.kernel_size,
         }
     }
     pub fn feature_list(&self) -> FeatureList {
@@ -224,8 +241,9 @@ impl ModelConfig {
         self.check_head()
     }
     /// A kernel size that is even, under 3 or over [`kernel_head::MAX_KERNEL_SIZE`], a
-    /// dilation outside 1..=[`kernel_head::MAX_KERNEL_DILATION`], or a kernel head without
-    /// the `rgb` feature it averages.
+    /// dilation outside 1..=[`kernel_head::MAX_KERNEL_DILATION`], scales outside
+    /// 1..=[`kernel_head::MAX_KERNEL_SCALES`], or a kernel head without the `rgb` feature it
+    /// averages.
     pub fn check_head(&self) -> std::result::Result<(), String> {
         let k = self.kernel_size;
         if k.is_multiple_of(2) || !(3..=kernel_head::MAX_KERNEL_SIZE).contains(&k) {
@@ -239,6 +257,13 @@ impl ModelConfig {
                 "kernel dilation must be 1..={}, got {}",
                 kernel_head::MAX_KERNEL_DILATION,
                 self.kernel_dilation
+            ));
+        }
+        if !(1..=kernel_head::MAX_KERNEL_SCALES).contains(&self.kernel_scales) {
+            return Err(format!(
+                "kernel scales must be 1..={}, got {}",
+                kernel_head::MAX_KERNEL_SCALES,
+                self.kernel_scales
             ));
         }
         if self.head == Head::Kernel && self.radiance_channels().len() != 3 {

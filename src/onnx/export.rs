@@ -223,7 +223,9 @@ fn const_f32(name: &str, v: &[f32], dims: &[i64]) -> pb::NodeProto {
 /// `output`: the rgb channels of `input`, back to linear (`Exp`, `Sub 1`), edge-padded by the
 /// kernel's reach; the softmax of the logits over the taps written out (`ReduceMax`, `Sub`,
 /// `Exp`, `ReduceSum`, `Div`); per tap one `Slice` of the padded rgb (the shifted copy) times
-/// that tap's weight plane, the products added by one `Sum`; then `Log(1 + s)`.
+/// that tap's weight plane, the products added by one `Sum`; then `Log(1 + s)`. Two scales
+/// add the tent-blurred copy (`Pad` edge by 1, a depthwise 3×3 `Conv` with the 1-2-1 tent),
+/// padded by its own reach, whose slices take the weight planes after the first k².
 ///
 /// Why this form: one-off timings of hand-edited variants of one width-16, kernel-5 graph at
 /// 64×64, batch 1, on a loaded machine (a build and the corpus render running). The network
@@ -235,7 +237,6 @@ fn const_f32(name: &str, v: &[f32], dims: &[i64]) -> pb::NodeProto {
 /// constants are `Constant` nodes, so the graph check compares their values too.
 fn kernel_head_nodes(cfg: &ModelConfig, logits: &str, nodes: &mut Vec<pb::NodeProto>) {
     let rgb0 = cfg.radiance_channels()[0] as i64;
-    let r = kernel_head::reach(cfg) as i64;
     let log = kernel_head::log_space(cfg.transform);
     nodes.push(const_i64("kernel.rgb_start", &[rgb0]));
     nodes.push(const_i64("kernel.rgb_end", &[rgb0 + 3]));
@@ -260,20 +261,56 @@ fn kernel_head_nodes(cfg: &ModelConfig, logits: &str, nodes: &mut Vec<pb::NodePr
     } else {
         "kernel.rgb"
     };
-    nodes.push(const_i64("kernel.pads", &[0, 0, r, r, 0, 0, r, r]));
-    let mut n = node(
-        "Pad",
-        "kernel.padded",
-        &[lin, "kernel.pads"],
-        "kernel.padded",
-    );
-    n.attribute.push(pb::AttributeProto {
-        name: "mode".into(),
-        r#type: pb::attribute_proto::AttributeType::String as i32,
-        s: b"edge".to_vec(),
-        ..Default::default()
-    });
-    nodes.push(n);
+    // (one scale: the node names of the files exported before two scales existed, so that
+    // those files still pass the graph check)
+    let edge_pad = |name: &str, input: &str, r: i64, nodes: &mut Vec<pb::NodeProto>| {
+        let pads = if name == "kernel.padded" {
+            "kernel.pads".to_string()
+        } else {
+            format!("{name}.pads")
+        };
+        nodes.push(const_i64(&pads, &[0, 0, r, r, 0, 0, r, r]));
+        let mut n = node("Pad", name, &[input, &pads], name);
+        n.attribute.push(pb::AttributeProto {
+            name: "mode".into(),
+            r#type: pb::attribute_proto::AttributeType::String as i32,
+            s: b"edge".to_vec(),
+            ..Default::default()
+        });
+        nodes.push(n);
+    };
+    // one edge-padded source per scale: the frame, then its tent-blurred copy
+    let mut padded = vec![];
+    let mut src = lin.to_string();
+    for sc in 0..cfg.kernel_scales {
+        if sc > 0 {
+            let name = format!("kernel.tent{sc}");
+            edge_pad(&format!("{name}.in"), &src, 1, nodes);
+            let t = [0.25f32, 0.5, 0.25];
+            let w: Vec<f32> = (0..3)
+                .flat_map(|_| (0..9).map(move |i| t[i / 3] * t[i % 3]))
+                .collect();
+            nodes.push(const_f32(&format!("{name}.w"), &w, &[3, 1, 3, 3]));
+            let mut n = node(
+                "Conv",
+                &name,
+                &[&format!("{name}.in"), &format!("{name}.w")],
+                &name,
+            );
+            n.attribute.push(attr_int("group", 3));
+            n.attribute.push(attr_ints("kernel_shape", &[3, 3]));
+            nodes.push(n);
+            src = name;
+        }
+        let rs = kernel_head::reach_of(cfg, sc) as i64;
+        let name = if sc == 0 {
+            "kernel.padded".to_string()
+        } else {
+            format!("kernel.padded{sc}")
+        };
+        edge_pad(&name, &src, rs, nodes);
+        padded.push((name, rs));
+    }
     // softmax over the taps (axis 1)
     let mut n = node("ReduceMax", "kernel.max", &[logits], "kernel.max");
     n.attribute.push(attr_ints("axes", &[1]));
@@ -302,11 +339,10 @@ fn kernel_head_nodes(cfg: &ModelConfig, logits: &str, nodes: &mut Vec<pb::NodePr
     ));
     nodes.push(const_i64("kernel.axes23", &[2, 3]));
     let mut prods = vec![];
-    for (j, (dy, dx)) in kernel_head::taps(cfg.kernel_size, cfg.kernel_dilation)
-        .into_iter()
-        .enumerate()
-    {
+    let taps = kernel_head::all_taps(cfg.kernel_size, cfg.kernel_dilation, cfg.kernel_scales);
+    for (j, (sc, dy, dx)) in taps.into_iter().enumerate() {
         // rows (dy + r) .. (dy + r) + H of the padded frame; the end counts from its far edge
+        let (src, r) = (&padded[sc].0, padded[sc].1);
         let (oy, ox) = (dy as i64 + r, dx as i64 + r);
         let end = |o: i64| if o == 2 * r { i64::MAX } else { o - 2 * r };
         let t = format!("kernel.t{j}");
@@ -317,7 +353,7 @@ fn kernel_head_nodes(cfg: &ModelConfig, logits: &str, nodes: &mut Vec<pb::NodePr
         nodes.push(node(
             "Slice",
             &shift,
-            &["kernel.padded", &st, &en, "kernel.axes23"],
+            &[src, &st, &en, "kernel.axes23"],
             &shift,
         ));
         let (ws, we) = (format!("{t}.w_start"), format!("{t}.w_end"));
@@ -508,8 +544,15 @@ pub fn build(model: &FoldedUNet, meta: &Metadata) -> Result<pb::ModelProto> {
         props.push(kv(
             "lightspeed.head",
             format!(
-                "kernel {}x{} dilation {}",
-                cfg.kernel_size, cfg.kernel_size, cfg.kernel_dilation
+                "kernel {}x{} dilation {}{}",
+                cfg.kernel_size,
+                cfg.kernel_size,
+                cfg.kernel_dilation,
+                if cfg.kernel_scales > 1 {
+                    format!(", {} scales", cfg.kernel_scales)
+                } else {
+                    String::new()
+                }
             ),
         ));
     }
