@@ -39,7 +39,10 @@ fn train_step(c: &mut Criterion) {
                 BenchmarkId::new(format!("{k:?}"), format!("width{width}")),
                 |b| {
                     b.iter(|| {
-                        let l1 = loss::Objective::Phase1 { alpha: 1.0 };
+                        let l1 = loss::Objective::Phase1 {
+                            alpha: 1.0,
+                            ssim: 0.0,
+                        };
                         lightspeed::train::train_step(&net, &mut opt, &x, &t, l1).unwrap()
                     })
                 },

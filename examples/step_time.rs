@@ -29,7 +29,10 @@ fn main() -> anyhow::Result<()> {
     let dev = Device::Cpu;
     let x = Tensor::rand(0f32, 1f32, (batch, 12, 64, 64), &dev)?;
     let t = Tensor::rand(0f32, 1f32, (batch, 3, 64, 64), &dev)?;
-    let l1 = loss::Objective::Phase1 { alpha: 1.0 };
+    let l1 = loss::Objective::Phase1 {
+        alpha: 1.0,
+        ssim: 0.0,
+    };
     let kernels = match which {
         "fast" => vec![Kernels::Fast],
         "candle" => vec![Kernels::Candle],

@@ -70,6 +70,9 @@ pub struct RunSpec {
     pub transform: Transform,
     #[serde(default = "d_alpha")]
     pub alpha: f64,
+    /// `train --ssim-weight`.
+    #[serde(default)]
+    pub ssim_weight: f64,
     #[serde(default)]
     pub aug_flips: bool,
     #[serde(default)]
@@ -205,9 +208,13 @@ impl Plan {
             let cfg = r.model();
             cfg.validate()
                 .map_err(|e| bad(format!("run '{}': {e}", r.name)))?;
-            if !(0.0..=1.0).contains(&r.alpha) || !(0.0..=16.0).contains(&r.aug_exposure) {
+            if !(0.0..=1.0).contains(&r.alpha)
+                || !(0.0..=16.0).contains(&r.aug_exposure)
+                || !(0.0..=10.0).contains(&r.ssim_weight)
+            {
                 return Err(bad(format!(
-                    "run '{}': alpha must be in [0, 1] and aug_exposure in [0, 16]",
+                    "run '{}': alpha must be in [0, 1], aug_exposure in [0, 16] and \
+                     ssim_weight in [0, 10]",
                     r.name
                 ))
                 .into());
@@ -243,6 +250,7 @@ impl RunSpec {
             data: plan.data.clone(),
             model: self.model(),
             alpha: self.alpha,
+            ssim_weight: self.ssim_weight,
             epochs_phase1: if self.phase2 {
                 s.epochs1
             } else {
@@ -471,11 +479,14 @@ pub fn table(plan: &Plan, rows: &[Row]) -> String {
             }
         };
         // phase 1's loss, then phase 2's (L2) when the run has one
-        let p1 = if r.run.alpha == 1.0 {
+        let mut p1 = if r.run.alpha == 1.0 {
             "L1".to_string()
         } else {
             format!("{}·L1 + {}·HFEN", r.run.alpha, 1.0 - r.run.alpha)
         };
+        if r.run.ssim_weight > 0.0 {
+            p1 += &format!(" + {}·(1 − SSIM)", r.run.ssim_weight);
+        }
         let phase2 = r.run.phase2 && plan.schedule.epochs2 > 0;
         let loss = if phase2 { format!("{p1} → L2") } else { p1 };
         s += &format!(

@@ -174,7 +174,20 @@ fn losses_l1_l2_hfen_and_output_transform() {
     assert!(check(&o, &|o| loss::l1(o, &t)) < TOL);
     assert!(check(&o, &|o| loss::l2(o, &t)) < TOL);
     assert!(check(&o, &|o| loss::hfen(o, &t)) < TOL);
-    assert!(check(&o, &|o| loss::phase1(o, &t, 0.3)) < TOL);
+    assert!(check(&o, &|o| loss::phase1(o, &t, 0.3, 0.0)) < TOL);
+    // 1 − SSIM needs 11×11 pixels: 0 for identical images, larger for a noisier copy, and
+    // its gradient (alone and in the phase-1 sum) by finite differences
+    let ts = rand_tensor(&[2, 3, 13, 12], 25, 0.0, 1.0);
+    assert!(loss::scalar(&loss::dssim(&ts, &ts).unwrap()).unwrap().abs() < 1e-12);
+    let noise = rand_tensor(&[2, 3, 13, 12], 26, -0.1, 0.1);
+    let d1 = loss::scalar(&loss::dssim(&(&ts + &noise).unwrap(), &ts).unwrap()).unwrap();
+    let d2 = loss::scalar(&loss::dssim(&(&ts + (&noise * 3.0).unwrap()).unwrap(), &ts).unwrap())
+        .unwrap();
+    assert!(0.0 < d1 && d1 < d2, "{d1} {d2}");
+    let outs = (ts.clone() + rand_tensor(&[2, 3, 13, 12], 27, 0.1, 0.5)).unwrap();
+    let os = Var::from_tensor(&outs).unwrap();
+    assert!(check(&os, &|o| loss::dssim(o, &ts)) < TOL);
+    assert!(check(&os, &|o| loss::phase1(o, &ts, 0.6, 0.8)) < TOL);
     // the inverse transforms, log1p and albedo demodulation (whose albedo comes from the
     // input batch x: features rgb, albedo)
     let x = rand_tensor(&[2, 6, 10, 10], 24, 0.0, 1.0);
@@ -449,16 +462,42 @@ fn check_tape_against_autograd(
 
 /// The hand-written backward of `model::tape` against candle's autograd over the same fast
 /// kernels: the same output, loss and gradient for every trainable parameter, at depths 1 to
-/// 4, for each training objective (HFEN's part runs through candle's autograd in both).
+/// 4, for each training objective (HFEN's and SSIM's parts run through candle's autograd in
+/// both).
 #[test]
 fn tape_backward_matches_autograd() {
     use lightspeed::train::loss::Objective;
     for (depth, objective) in [
-        (1, Objective::Phase1 { alpha: 1.0 }),
+        (
+            1,
+            Objective::Phase1 {
+                alpha: 1.0,
+                ssim: 0.0,
+            },
+        ),
+        (
+            1,
+            Objective::Phase1 {
+                alpha: 1.0,
+                ssim: 0.5,
+            },
+        ),
         (2, Objective::L2),
-        (2, Objective::Phase1 { alpha: 0.4 }),
+        (
+            2,
+            Objective::Phase1 {
+                alpha: 0.4,
+                ssim: 0.0,
+            },
+        ),
         (3, Objective::L2),
-        (4, Objective::Phase1 { alpha: 0.7 }),
+        (
+            4,
+            Objective::Phase1 {
+                alpha: 0.7,
+                ssim: 0.0,
+            },
+        ),
     ] {
         check_tape_against_autograd(&unet_config(depth), 6, objective, (1e-6, 1e-5));
     }
@@ -644,7 +683,10 @@ fn kernel_head_averages_the_frame() {
 /// the autograd gradients of the reference head, for demodulation.
 #[test]
 fn tape_backward_matches_autograd_with_a_kernel_head() {
-    let objective = lightspeed::train::loss::Objective::Phase1 { alpha: 0.7 };
+    let objective = lightspeed::train::loss::Objective::Phase1 {
+        alpha: 0.7,
+        ssim: 0.0,
+    };
     let cfg = kernel_cfg(Transform::Demod, 5, 1, 1);
     check_tape_against_autograd(&cfg, 8, objective, (1e-5, 1e-4));
     let cfg = kernel_cfg(Transform::Log1p, 3, 1, 2);

@@ -48,7 +48,7 @@ fn optimizer_steps_reduce_the_loss_on_a_fixed_batch() {
     let (x, t) = batch(0);
     let first = loss::scalar(&loss::l2(&net.forward_t(&x, true).unwrap(), &t).unwrap()).unwrap();
     for _ in 0..30 {
-        let l = loss::phase1(&net.forward_t(&x, true).unwrap(), &t, 0.5).unwrap();
+        let l = loss::phase1(&net.forward_t(&x, true).unwrap(), &t, 0.5, 0.0).unwrap();
         opt.backward_step(&l).unwrap();
     }
     let last = loss::scalar(&loss::l2(&net.forward_t(&x, true).unwrap(), &t).unwrap()).unwrap();
@@ -933,6 +933,7 @@ fn lr_decay_cosine_follows_its_schedule() {
         data: "x".into(),
         model: tiny(),
         alpha: 1.0,
+        ssim_weight: 0.0,
         epochs_phase1: 3,
         epochs_phase2: 5,
         lr: 0.002,

@@ -57,6 +57,10 @@ pub struct TrainArgs {
     /// Phase 1 loss weight: alpha·L1 + (1−alpha)·HFEN.
     #[arg(long, default_value_t = 1.0)]
     pub alpha: f64,
+    /// Phase 1: add W·(1 − SSIM) to the loss (SSIM of the transformed output and target,
+    /// the eval's 11×11 Gaussian window); 0 = off.
+    #[arg(long, default_value_t = 0.0, value_name = "W")]
+    pub ssim_weight: f64,
     /// Epochs of phase 1 (L1/HFEN).
     #[arg(long, default_value_t = 30)]
     pub epochs1: usize,
@@ -102,6 +106,13 @@ pub fn train(a: &TrainArgs) -> Result<()> {
         ))
         .into());
     }
+    if !(0.0..=10.0).contains(&a.ssim_weight) {
+        return Err(UsageError(format!(
+            "--ssim-weight must be in [0, 10], got {}",
+            a.ssim_weight
+        ))
+        .into());
+    }
     if !(0.0..=1.0).contains(&a.alpha) {
         return Err(UsageError(format!("--alpha must be in [0, 1], got {}", a.alpha)).into());
     }
@@ -131,6 +142,7 @@ pub fn train(a: &TrainArgs) -> Result<()> {
             kernel_scales: a.kernel_scales,
         },
         alpha: a.alpha,
+        ssim_weight: a.ssim_weight,
         epochs_phase1: a.epochs1,
         epochs_phase2: a.epochs2,
         lr: a.lr,
@@ -146,9 +158,11 @@ pub fn train(a: &TrainArgs) -> Result<()> {
         init: a.init.clone(),
     };
     cfg.model.check_transform().map_err(UsageError)?;
-    cfg.model
-        .check_head()
-        .map_err(|e| UsageError(format!("--head/--kernel-size/--kernel-dilation: {e}")))?;
+    cfg.model.check_head().map_err(|e| {
+        UsageError(format!(
+            "--head/--kernel-size/--kernel-dilation/--kernel-scales: {e}"
+        ))
+    })?;
     let stop = stop_on_ctrl_c("train: stopping after this batch (Ctrl-C again to quit now)");
     let r = lightspeed::train::train(&cfg, &a.out, a.resume, stop)?;
     let fmt = |v: Option<f64>| {
@@ -180,7 +194,7 @@ fn parse_depth(s: &str) -> std::result::Result<usize, String> {
 pub struct StudyArgs {
     /// The plan: {"data": DIR, "held_out": [DIR...], "schedule": {"epochs1", "epochs2",
     /// "batch", "lr", "seed", "max_train_views", "lr_decay"}, "runs": [{"name", "depth",
-    /// "width", "features", "transform", "alpha", "aug_flips", "aug_permute", "aug_exposure",
+    /// "width", "features", "transform", "alpha", "ssim_weight", "aug_flips", "aug_permute", "aug_exposure",
     /// "head", "kernel_size", "kernel_dilation", "kernel_scales", "phase2"}...]};
     /// omitted run fields take train's defaults (see src/study.rs); "phase2": false spends
     /// the phase-2 epochs in phase 1.

@@ -1,4 +1,4 @@
-//! Losses: L1, HFEN (high-frequency error norm) and L2.
+//! Losses: L1, HFEN (high-frequency error norm), L2 and 1 − SSIM.
 
 use candle_core::{DType, Result, Tensor};
 
@@ -44,13 +44,58 @@ pub fn hfen(out: &Tensor, target: &Tensor) -> Result<Tensor> {
     num.div(&den)
 }
 
-/// Phase 1 loss: α·L1 + (1−α)·HFEN (HFEN is skipped when α = 1).
-pub fn phase1(out: &Tensor, target: &Tensor, alpha: f64) -> Result<Tensor> {
-    let a = l1(out, target)?.affine(alpha, 0.0)?;
-    if alpha >= 1.0 {
-        return Ok(a);
+/// The 11-tap Gaussian (σ = 1.5) of `metrics::ssim_srgb`, normalised to sum 1.
+fn gaussian11() -> [f64; 11] {
+    let g: Vec<f64> = (0..11)
+        .map(|i| (-((i as f64 - 5.0).powi(2)) / (2.0 * 1.5 * 1.5)).exp())
+        .collect();
+    let s: f64 = g.iter().sum();
+    std::array::from_fn(|i| g[i] / s)
+}
+
+/// Separable 'valid' Gaussian filtering of `[n, c, h, w]` → `[n, c, h − 10, w − 10]`, as
+/// shifted copies (no convolution: 22 scaled narrows, cheap for candle's autograd).
+fn blur_valid(x: &Tensor) -> Result<Tensor> {
+    let g = gaussian11();
+    let (_, _, h, w) = x.dims4()?;
+    let mut r = (x.narrow(3, 0, w - 10)? * g[0])?;
+    for (k, &gk) in g.iter().enumerate().skip(1) {
+        r = (r + (x.narrow(3, k, w - 10)? * gk)?)?;
     }
-    a + hfen(out, target)?.affine(1.0 - alpha, 0.0)?
+    let mut o = (r.narrow(2, 0, h - 10)? * g[0])?;
+    for (k, &gk) in g.iter().enumerate().skip(1) {
+        o = (o + (r.narrow(2, k, h - 10)? * gk)?)?;
+    }
+    Ok(o)
+}
+
+/// 1 − SSIM of the batch, with the window and constants of `metrics::ssim_srgb` (11×11
+/// Gaussian σ = 1.5, K1 = 0.01, K2 = 0.03, 'valid' region, mean over pixels and channels),
+/// taken on the values the loss sees (the transformed radiance: for `log1p`, ln(1 + x),
+/// which like sRGB compresses highlights), not on clamped sRGB: no clamp to stop gradients.
+pub fn dssim(out: &Tensor, target: &Tensor) -> Result<Tensor> {
+    let (c1, c2) = (0.01f64.powi(2), 0.03f64.powi(2));
+    let (mx, my) = (blur_valid(out)?, blur_valid(target)?);
+    let (mxx, myy, mxy) = (mx.sqr()?, my.sqr()?, (&mx * &my)?);
+    let vx = (blur_valid(&out.sqr()?)? - &mxx)?;
+    let vy = (blur_valid(&target.sqr()?)? - &myy)?;
+    let cov = (blur_valid(&(out * target)?)? - &mxy)?;
+    let num = ((mxy.affine(2.0, c1))? * cov.affine(2.0, c2)?)?;
+    let den = (((mxx + myy)? + c1)? * ((vx + vy)? + c2)?)?;
+    (num / den)?.mean_all()?.affine(-1.0, 1.0)
+}
+
+/// Phase 1 loss: α·L1 + (1−α)·HFEN + s·(1 − SSIM) (HFEN is skipped when α = 1, SSIM when
+/// s = 0).
+pub fn phase1(out: &Tensor, target: &Tensor, alpha: f64, ssim: f64) -> Result<Tensor> {
+    let mut a = l1(out, target)?.affine(alpha, 0.0)?;
+    if alpha < 1.0 {
+        a = (a + hfen(out, target)?.affine(1.0 - alpha, 0.0)?)?;
+    }
+    if ssim > 0.0 {
+        a = (a + dssim(out, target)?.affine(ssim, 0.0)?)?;
+    }
+    Ok(a)
 }
 
 /// A scalar tensor as f64.
@@ -61,8 +106,8 @@ pub fn scalar(t: &Tensor) -> Result<f64> {
 /// The loss of a training phase.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Objective {
-    /// α·L1 + (1−α)·HFEN ([`phase1`]).
-    Phase1 { alpha: f64 },
+    /// α·L1 + (1−α)·HFEN + ssim·(1 − SSIM) ([`phase1`]).
+    Phase1 { alpha: f64, ssim: f64 },
     /// L2 ([`l2`]).
     L2,
 }
@@ -71,7 +116,7 @@ impl Objective {
     /// The loss as a candle graph (for candle's autograd).
     pub fn loss(&self, out: &Tensor, target: &Tensor) -> Result<Tensor> {
         match *self {
-            Objective::Phase1 { alpha } => phase1(out, target, alpha),
+            Objective::Phase1 { alpha, ssim } => phase1(out, target, alpha, ssim),
             Objective::L2 => l2(out, target),
         }
     }
@@ -94,7 +139,7 @@ impl Objective {
         }
         let n = o.len() as f64;
         let (w1, w2) = match *self {
-            Objective::Phase1 { alpha } => (alpha, 0.0),
+            Objective::Phase1 { alpha, .. } => (alpha, 0.0),
             Objective::L2 => (0.0, 1.0),
         };
         let (g1, g2) = ((w1 / n) as f32, (2.0 * w2 / n) as f32);
@@ -108,7 +153,7 @@ impl Objective {
         }
         let mut value = (w1 * s1 + w2 * s2) / n;
         let mut grad = Tensor::from_vec(grad, out.shape(), out.device())?;
-        if let Objective::Phase1 { alpha } = *self {
+        if let Objective::Phase1 { alpha, ssim } = *self {
             if alpha < 1.0 {
                 let v = candle_core::Var::from_tensor(out)?;
                 let h = hfen(v.as_tensor(), target)?;
@@ -116,6 +161,14 @@ impl Objective {
                 let gh = gh.get(v.as_tensor()).expect("HFEN depends on the output");
                 grad = (grad + (gh * (1.0 - alpha))?)?;
                 value += (1.0 - alpha) * scalar(&h)?;
+            }
+            if ssim > 0.0 {
+                let v = candle_core::Var::from_tensor(out)?;
+                let d = dssim(v.as_tensor(), target)?;
+                let gd = d.backward()?;
+                let gd = gd.get(v.as_tensor()).expect("SSIM depends on the output");
+                grad = (grad + (gd * ssim)?)?;
+                value += ssim * scalar(&d)?;
             }
         }
         Ok((value, grad))

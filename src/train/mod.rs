@@ -36,6 +36,9 @@ pub struct TrainConfig {
     pub data: PathBuf,
     pub model: ModelConfig,
     pub alpha: f64,
+    /// Weight of 1 − SSIM in the phase-1 loss (absent in older configs: 0, none).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub ssim_weight: f64,
     pub epochs_phase1: usize,
     pub epochs_phase2: usize,
     pub lr: f64,
@@ -53,6 +56,10 @@ pub struct TrainConfig {
     /// file in one) instead of the seeded initialisation; absent when it did not.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub init: Option<PathBuf>,
+}
+
+fn is_zero(v: &f64) -> bool {
+    *v == 0.0
 }
 
 /// How the learning rate moves over a run.
@@ -332,6 +339,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, resume: bool, stop: Arc<AtomicBool>)
             serde_json::from_str(&text).map_err(|e| UsageError(format!("{}: {e}", p.display())))?;
         if old.model != cfg.model
             || old.alpha != cfg.alpha
+            || old.ssim_weight != cfg.ssim_weight
             || old.lr != cfg.lr
             || old.lr_decay != cfg.lr_decay
             || old.batch != cfg.batch
@@ -461,7 +469,10 @@ pub fn train(cfg: &TrainConfig, out: &Path, resume: bool, stop: Arc<AtomicBool>)
                 )
             };
             let objective = if phase == 1 {
-                loss::Objective::Phase1 { alpha: cfg.alpha }
+                loss::Objective::Phase1 {
+                    alpha: cfg.alpha,
+                    ssim: cfg.ssim_weight,
+                }
             } else {
                 loss::Objective::L2
             };
