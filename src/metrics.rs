@@ -75,8 +75,12 @@ pub fn psnr_srgb(a: &[f32], b: &[f32]) -> f64 {
     }
 }
 
-/// The 11-tap Gaussian window (σ = 1.5) of SSIM, normalised to sum 1.
-fn gaussian_window() -> [f64; 11] {
+/// SSIM's constants C1 = (K1·L)², C2 = (K2·L)² for K1 = 0.01, K2 = 0.03, peak L = 1.
+pub const SSIM_C1_C2: (f64, f64) = (0.01 * 0.01, 0.03 * 0.03);
+
+/// The 11-tap Gaussian window (σ = 1.5) of SSIM, normalised to sum 1 (also the SSIM loss's,
+/// `train::loss::dssim`).
+pub fn gaussian_window() -> [f64; 11] {
     let mut g = [0.0; 11];
     for (i, v) in g.iter_mut().enumerate() {
         let x = i as f64 - 5.0;
@@ -119,7 +123,7 @@ pub fn ssim_srgb(a: &[f32], b: &[f32], c: usize, h: usize, w: usize) -> f64 {
     assert_eq!(b.len(), c * h * w, "ssim: image b is not {c}x{h}x{w}");
     assert!(h >= 11 && w >= 11, "ssim needs at least 11x11 pixels");
     let g = gaussian_window();
-    let (c1, c2) = (0.01f64.powi(2), 0.03f64.powi(2));
+    let (c1, c2) = SSIM_C1_C2;
     let mut total = 0.0;
     let mut count = 0usize;
     for ch in 0..c {

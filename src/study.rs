@@ -15,8 +15,7 @@
 //! A run's fields default to `lightspeed train`'s defaults (depth 1, width 16, the four default
 //! features, log1p, alpha 1, `"head": "direct"`; `"head": "kernel"` takes `kernel_size` (5),
 //! `kernel_dilation` (1) and `kernel_scales` (1); `"phase2": false` trains the phase-2 epochs
-//! in phase 1). The
-//! schedule's `lr_decay` is `train --lr-decay`'s. Unknown keys are errors. Each run trains into `OUT/runs/NAME`
+//! in phase 1). The schedule's `lr_decay` is `train --lr-decay`'s. Unknown keys are errors. Each run trains into `OUT/runs/NAME`
 //! (resumed from its checkpoint when it was interrupted, skipped when finished), then is scored:
 //! PSNR, SSIM and ꟻLIP on the dataset's val and test splits (which a scene-split dataset holds out
 //! by scene) and on the test split of every `held_out` folder, FLOPs per frame, frames/s of the

@@ -194,8 +194,8 @@ fn parse_depth(s: &str) -> std::result::Result<usize, String> {
 pub struct StudyArgs {
     /// The plan: {"data": DIR, "held_out": [DIR...], "schedule": {"epochs1", "epochs2",
     /// "batch", "lr", "seed", "max_train_views", "lr_decay"}, "runs": [{"name", "depth",
-    /// "width", "features", "transform", "alpha", "ssim_weight", "aug_flips", "aug_permute", "aug_exposure",
-    /// "head", "kernel_size", "kernel_dilation", "kernel_scales", "phase2"}...]};
+    /// "width", "features", "transform", "alpha", "ssim_weight", "aug_flips", "aug_permute",
+    /// "aug_exposure", "head", "kernel_size", "kernel_dilation", "kernel_scales", "phase2"}...]};
     /// omitted run fields take train's defaults (see src/study.rs); "phase2": false spends
     /// the phase-2 epochs in phase 1.
     #[arg(long)]

@@ -261,16 +261,10 @@ fn kernel_head_nodes(cfg: &ModelConfig, logits: &str, nodes: &mut Vec<pb::NodePr
     } else {
         "kernel.rgb"
     };
-    // (one scale: the node names of the files exported before two scales existed, so that
-    // those files still pass the graph check)
-    let edge_pad = |name: &str, input: &str, r: i64, nodes: &mut Vec<pb::NodeProto>| {
-        let pads = if name == "kernel.padded" {
-            "kernel.pads".to_string()
-        } else {
-            format!("{name}.pads")
-        };
-        nodes.push(const_i64(&pads, &[0, 0, r, r, 0, 0, r, r]));
-        let mut n = node("Pad", name, &[input, &pads], name);
+    // `input` edge-padded by `r` on both spatial axes, as `name` (its pads constant `pads`)
+    let edge_pad = |name: &str, pads: &str, input: &str, r: i64, nodes: &mut Vec<pb::NodeProto>| {
+        nodes.push(const_i64(pads, &[0, 0, r, r, 0, 0, r, r]));
+        let mut n = node("Pad", name, &[input, pads], name);
         n.attribute.push(pb::AttributeProto {
             name: "mode".into(),
             r#type: pb::attribute_proto::AttributeType::String as i32,
@@ -285,7 +279,8 @@ fn kernel_head_nodes(cfg: &ModelConfig, logits: &str, nodes: &mut Vec<pb::NodePr
     for sc in 0..cfg.kernel_scales {
         if sc > 0 {
             let name = format!("kernel.tent{sc}");
-            edge_pad(&format!("{name}.in"), &src, 1, nodes);
+            let inp = format!("{name}.in");
+            edge_pad(&inp, &format!("{inp}.pads"), &src, 1, nodes);
             let t = [0.25f32, 0.5, 0.25];
             let w: Vec<f32> = (0..3)
                 .flat_map(|_| (0..9).map(move |i| t[i / 3] * t[i % 3]))
@@ -303,12 +298,17 @@ fn kernel_head_nodes(cfg: &ModelConfig, logits: &str, nodes: &mut Vec<pb::NodePr
             src = name;
         }
         let rs = kernel_head::reach_of(cfg, sc) as i64;
-        let name = if sc == 0 {
-            "kernel.padded".to_string()
+        // (scale 0 keeps the names of the files exported before two scales existed, so that
+        // those files still pass the graph check)
+        let (name, pads) = if sc == 0 {
+            ("kernel.padded".to_string(), "kernel.pads".to_string())
         } else {
-            format!("kernel.padded{sc}")
+            (
+                format!("kernel.padded{sc}"),
+                format!("kernel.padded{sc}.pads"),
+            )
         };
-        edge_pad(&name, &src, rs, nodes);
+        edge_pad(&name, &pads, &src, rs, nodes);
         padded.push((name, rs));
     }
     // softmax over the taps (axis 1)

@@ -44,19 +44,10 @@ pub fn hfen(out: &Tensor, target: &Tensor) -> Result<Tensor> {
     num.div(&den)
 }
 
-/// The 11-tap Gaussian (σ = 1.5) of `metrics::ssim_srgb`, normalised to sum 1.
-fn gaussian11() -> [f64; 11] {
-    let g: Vec<f64> = (0..11)
-        .map(|i| (-((i as f64 - 5.0).powi(2)) / (2.0 * 1.5 * 1.5)).exp())
-        .collect();
-    let s: f64 = g.iter().sum();
-    std::array::from_fn(|i| g[i] / s)
-}
-
 /// Separable 'valid' Gaussian filtering of `[n, c, h, w]` → `[n, c, h − 10, w − 10]`, as
 /// shifted copies (no convolution: 22 scaled narrows, cheap for candle's autograd).
 fn blur_valid(x: &Tensor) -> Result<Tensor> {
-    let g = gaussian11();
+    let g = crate::metrics::gaussian_window();
     let (_, _, h, w) = x.dims4()?;
     let mut r = (x.narrow(3, 0, w - 10)? * g[0])?;
     for (k, &gk) in g.iter().enumerate().skip(1) {
@@ -74,7 +65,7 @@ fn blur_valid(x: &Tensor) -> Result<Tensor> {
 /// taken on the values the loss sees (the transformed radiance: for `log1p`, ln(1 + x),
 /// which like sRGB compresses highlights), not on clamped sRGB: no clamp to stop gradients.
 pub fn dssim(out: &Tensor, target: &Tensor) -> Result<Tensor> {
-    let (c1, c2) = (0.01f64.powi(2), 0.03f64.powi(2));
+    let (c1, c2) = crate::metrics::SSIM_C1_C2;
     let (mx, my) = (blur_valid(out)?, blur_valid(target)?);
     let (mxx, myy, mxy) = (mx.sqr()?, my.sqr()?, (&mx * &my)?);
     let vx = (blur_valid(&out.sqr()?)? - &mxx)?;
