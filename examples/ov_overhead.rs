@@ -3,7 +3,9 @@
 //! transform (`prepare_input`), the engine call (`Network::forward`: copies into and out of
 //! OpenVINO's tensors and the inference) and the output transform, against the whole
 //! `Denoiser::run` (which applies the transforms in OpenVINO's copies: `Network::run_fused`). `cargo run --release --example ov_overhead [MODEL] [BATCH] [PRECISION]
-//! [CHUNK]` (defaults: the plaza model, 32, bf16, the runtime's own chunk).
+//! [CHUNK] [layouts]` (defaults: the plaza model, 32, bf16, the runtime's own chunk; a fifth
+//! argument `layouts` also times the file's own graph against the one OpenVINO is given by
+//! default, with the decoder Concat split away, see `onnx::Layout`).
 
 use std::path::Path;
 use std::time::Instant;
@@ -132,5 +134,46 @@ fn main() -> anyhow::Result<()> {
         median(prep0),
         median(post0)
     );
+    // the graph OpenVINO reads: the file's own against the default (decoder Concat split
+    // away, see `onnx::Layout`), whole `run`s of the batch in interleaved rounds so that
+    // drift cancels
+    if arg(5).as_deref() == Some("layouts") {
+        let canon = Prepared({
+            let mut o = OpenvinoDenoiser::with_layout(
+                &model,
+                threads,
+                prec,
+                lightspeed::onnx::Layout::Canonical,
+            )?;
+            o.chunk = chunk;
+            o
+        });
+        canon.run(&x, n, h, w)?;
+        let (mut a, mut b, mut ratio) = (vec![], vec![], vec![]);
+        for _ in 0..30 {
+            let time = |den: &dyn Denoiser| -> anyhow::Result<f64> {
+                let mut v = vec![];
+                for _ in 0..7 {
+                    let t = Instant::now();
+                    den.run(&x, n, h, w)?;
+                    v.push(ms(t));
+                }
+                Ok(median(v))
+            };
+            let (tc, ts) = (time(&canon)?, time(&d)?);
+            a.push(tc);
+            b.push(ts);
+            ratio.push(tc / ts);
+        }
+        let (a, b) = (median(a), median(b));
+        println!(
+            "graph OpenVINO reads, 30 interleaved rounds of 7 runs: the file's {a:.4} ms/frame \
+             ({:.0} frames/s), decoder Concat split (the default) {b:.4} ({:.0} frames/s); \
+             speed-up, median per round {:.3}",
+            1e3 / a,
+            1e3 / b,
+            median(ratio)
+        );
+    }
     Ok(())
 }

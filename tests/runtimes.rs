@@ -191,6 +191,45 @@ fn exported_files_pass_the_onnx_checker() {
         std::fs::write(&f, &m.bytes).unwrap();
         files.push(f);
     }
+    // the graph OpenVINO is given (built in memory, never written by export-onnx): no
+    // Concat, one Add of two Convs per decoder level; its numbers are checked against
+    // onnxruntime on the canonical file in `every_runtime_matches_python_onnxruntime`
+    for p in [Precision::Fp32, Precision::Fp16] {
+        let g = onnx::build_with(
+            &folded,
+            &meta(&unet.config, p),
+            onnx::Layout::SplitSkipConcat,
+        )
+        .unwrap();
+        let ops = |op: &str| {
+            g.graph
+                .as_ref()
+                .unwrap()
+                .node
+                .iter()
+                .filter(|n| n.op_type == op)
+                .count()
+        };
+        assert_eq!(
+            (ops("Concat"), ops("Add")),
+            (0, 2),
+            "depth 2: two decoder levels"
+        );
+        let canonical = onnx::build(&folded, &meta(&unet.config, p)).unwrap();
+        let conv = |m: &tract_onnx::pb::ModelProto| {
+            m.graph
+                .as_ref()
+                .unwrap()
+                .node
+                .iter()
+                .filter(|n| n.op_type == "Conv")
+                .count()
+        };
+        assert_eq!(conv(&g), conv(&canonical) + 2);
+        let f = d.path().join(format!("random-split-{}.onnx", p.name()));
+        std::fs::write(&f, prost::Message::encode_to_vec(&g)).unwrap();
+        files.push(f);
+    }
     for p in [Precision::Fp32, Precision::Fp16] {
         let m = onnx::export(&kernel, &meta(&kernel.config, p)).unwrap();
         assert_eq!(

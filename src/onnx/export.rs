@@ -386,6 +386,28 @@ fn kernel_head_nodes(cfg: &ModelConfig, logits: &str, nodes: &mut Vec<pb::NodePr
 
 /// The ONNX model of `model` in `meta.precision`.
 pub fn build(model: &FoldedUNet, meta: &Metadata) -> Result<pb::ModelProto> {
+    build_with(model, meta, Layout::Canonical)
+}
+
+/// How [`build_with`] lays a decoder conv out.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Layout {
+    /// The graph `export-onnx` writes and the graph check expects: `Conv(Concat(up, skip))`.
+    Canonical,
+    /// The same sum without the Concat: `Conv_up(up) + Conv_skip(skip)`, the decoder conv's
+    /// weights split along their input channels (bias on the first). Built only in memory,
+    /// for OpenVINO, whose CPU plugin runs that Concat in its reference kernel (`ref_bf16`:
+    /// 9–11 % of plaza-w16's bf16 time in its per-layer counters,
+    /// `python_check/openvino_layers.py models/plaza-w16.onnx`). Measured through
+    /// lightspeed's whole OpenVINO path, quiet, interleaved rounds
+    /// (`cargo run --release --example ov_overhead MODEL 32 PRECISION CHUNK layouts`):
+    /// plaza-w16 bf16 1.030–1.070× (five runs), fp32 1.055×; random-k9s2-w32 bf16 1.028×.
+    /// Never written to a file: the graph check keeps one canonical graph per config.
+    SplitSkipConcat,
+}
+
+/// [`build`] with a choice of decoder layout (see [`Layout`]).
+pub fn build_with(model: &FoldedUNet, meta: &Metadata, layout: Layout) -> Result<pb::ModelProto> {
     let cfg = &model.config;
     let p = meta.precision;
     let mut nodes = vec![];
@@ -422,9 +444,16 @@ pub fn build(model: &FoldedUNet, meta: &Metadata) -> Result<pb::ModelProto> {
         let (name, kind) = (layer.name.clone(), layer.kind);
         let (w, b) = &model.params[&name];
         let (wn, bn) = (format!("{name}.weight"), format!("{name}.bias"));
+        // the split layout's decoder convs get their weights in two parts, below (float
+        // files only: an int8 file keeps the canonical graph)
+        let split = layout == Layout::SplitSkipConcat
+            && kind == LayerKind::Conv3x3Relu
+            && layer.cat_skip.is_some()
+            && calib.is_none();
         // int8: the weights of every Conv quantized per output channel (their DequantizeLinear
         // feeds the Conv); the transposed convolutions stay float
         let wn = match calib {
+            _ if split => wn,
             Some(_) if kind != LayerKind::Up2x2 => {
                 let dq = format!("{name}.weight_dq");
                 int8_weight(&name, w, &mut inits, &mut nodes)?;
@@ -455,6 +484,39 @@ pub fn build(model: &FoldedUNet, meta: &Metadata) -> Result<pb::ModelProto> {
             Ok(qdq_nodes(&name, &input, lo, hi, inits, nodes))
         };
         match kind {
+            LayerKind::Conv3x3Relu if split => {
+                let skip = skip.as_deref().context("a decoder conv without its skip")?;
+                let i = layer.cat_skip.expect("split only where there is a skip");
+                let c_skip = table
+                    .iter()
+                    .find(|l| l.skip_then_pool == Some(i))
+                    .map(|l| l.cout)
+                    .context("no encoder level for a skip")?;
+                let c_up = layer.cin - c_skip;
+                let mut parts = vec![];
+                for (part, src, from, n) in
+                    [("up", cur.as_str(), 0, c_up), ("skip", skip, c_up, c_skip)]
+                {
+                    let pw = format!("{name}.weight_{part}");
+                    let t = w.narrow(1, from, n)?.contiguous()?;
+                    inits.push(initializer(&pw, &t, p)?);
+                    let out = format!("{name}.{part}");
+                    let ins: Vec<&str> = if part == "up" {
+                        vec![src, &pw, &bn]
+                    } else {
+                        vec![src, &pw]
+                    };
+                    let mut n = node("Conv", &out, &ins, &out);
+                    n.attribute.push(attr_ints("kernel_shape", &[3, 3]));
+                    n.attribute.push(attr_ints("pads", &[1, 1, 1, 1]));
+                    nodes.push(n);
+                    parts.push(out);
+                }
+                nodes.push(node("Add", &name, &[&parts[0], &parts[1]], &name));
+                let relu = format!("{name}.relu");
+                nodes.push(node("Relu", &relu, &[&name], &relu));
+                Ok(relu)
+            }
             LayerKind::Conv3x3Relu => {
                 let input = if let (Some(i), Some(skip)) = (layer.cat_skip, &skip) {
                     // the decoder conv reads [up, skip] concatenated along channels

@@ -43,7 +43,7 @@ use openvino::{
 use super::ComputePrecision;
 use crate::error::UsageError;
 use crate::model::{Head, ModelConfig};
-use crate::onnx::OnnxModel;
+use crate::onnx::{Layout, OnnxModel};
 
 /// The one pip command that installs the library this runtime loads.
 pub const INSTALL_HINT: &str = "python3 -m pip install openvino==2026.5.0";
@@ -141,6 +141,17 @@ pub struct OpenvinoDenoiser {
 
 impl OpenvinoDenoiser {
     pub fn new(model: &OnnxModel, threads: usize, compute: ComputePrecision) -> Result<Self> {
+        Self::with_layout(model, threads, compute, Layout::SplitSkipConcat)
+    }
+
+    /// [`Self::new`] with the graph OpenVINO reads chosen: `Canonical` is the file's own graph
+    /// (what `examples/ov_overhead.rs` compares the default against).
+    pub fn with_layout(
+        model: &OnnxModel,
+        threads: usize,
+        compute: ComputePrecision,
+        layout: Layout,
+    ) -> Result<Self> {
         init()?;
         let core = Core::new().map_err(ov("creating the core"))?;
         let caps = capabilities(&core)?;
@@ -155,7 +166,7 @@ impl OpenvinoDenoiser {
         }
         Ok(OpenvinoDenoiser {
             config: model.meta.config.clone(),
-            bytes: model.bytes.clone(),
+            bytes: openvino_graph(model, layout)?,
             compute,
             threads: threads.max(1),
             state: Mutex::new(State {
@@ -213,6 +224,19 @@ impl OpenvinoDenoiser {
             requests,
         })
     }
+}
+
+/// The ONNX bytes OpenVINO reads: for [`Layout::SplitSkipConcat`] (the default) the file's
+/// graph rebuilt from its weights with the decoder Concat split away (the same sums, which
+/// OpenVINO runs faster); the file's own bytes for `Canonical` and for an int8 file (its QDQ
+/// graph is kept as written).
+fn openvino_graph(model: &OnnxModel, layout: Layout) -> Result<Vec<u8>> {
+    use prost::Message;
+    if layout == Layout::Canonical || model.meta.calibration.is_some() {
+        return Ok(model.bytes.clone());
+    }
+    let g = crate::onnx::build_with(&model.folded, &model.meta, layout)?;
+    Ok(g.encode_to_vec())
 }
 
 /// Longest wait for one inference request, ms (a 64×64 frame takes about a millisecond).

@@ -1,0 +1,209 @@
+"""Where OpenVINO spends its time on a lightspeed ONNX file, and what equivalent graphs or
+tensor formats would save (issue 15: what is left of the 12x-OIDN-fast target is inside
+OpenVINO).
+
+Usage: python openvino_layers.py MODEL.onnx [--batch 32] [--precision bf16] [--rounds 20]
+
+1. Per-layer profile: OpenVINO's own counters (PERF_COUNT) over 50 inferences of one
+   static [B, C, 64, 64] request on 2 threads (LATENCY hint), the layers sorted by time, with
+   the kernel OpenVINO picked for each ("ref_*" is its slow reference implementation).
+2. Equivalent graphs, compiled side by side and timed in interleaved rounds (the median of
+   15 requests per round; the speed-up is the median over rounds of baseline time / variant
+   time, so a shared machine's drift cancels): the file as it is; every decoder Concat + Conv
+   split into two Convs on the two inputs and an Add (no Concat); every ConvTranspose 2x2 /
+   stride 2 as a 1x1 Conv to 4x the channels + DepthToSpace. All give the same output to
+   bf16 rounding.
+3. Tensor formats (PrePostProcessor; the same compiled network otherwise): the input as
+   f32 NCHW (what lightspeed hands over), f32 NHWC, bf16 NCHW, bf16 NHWC, and bf16 NHWC in
+   with a bf16 output, timed the same way. The data is fed as ready-made tensors: the cost
+   of producing that format on the caller's side is not included.
+"""
+import argparse
+import collections
+import os
+import tempfile
+import time
+
+import numpy as np
+import onnx
+import openvino as ov
+from onnx import helper
+from onnx import numpy_helper as nh
+
+
+def inits(m):
+    return {i.name: nh.to_array(i) for i in m.graph.initializer}
+
+
+def add_init(m, name, arr):
+    m.graph.initializer.append(nh.from_array(np.ascontiguousarray(arr, dtype=np.float32), name))
+
+
+def out_channels(m, tensor):
+    """Channels of a tensor made by a Conv/ConvTranspose (possibly through a Relu)."""
+    by_out = {n.output[0]: n for n in m.graph.node}
+    w = inits(m)
+    n = by_out[tensor]
+    while n.op_type in ("Relu", "DepthToSpace"):
+        scale = 4 if n.op_type == "DepthToSpace" else 1
+        n = by_out[n.input[0]]
+        if scale == 4:
+            return w[n.input[1]].shape[0] // 4
+    if n.op_type == "ConvTranspose":
+        return w[n.input[1]].shape[1]
+    return w[n.input[1]].shape[0]
+
+
+def split_concat(m):
+    """Conv(Concat(a, b)) -> Conv_a(a) + Conv_b(b): the same sum, no Concat."""
+    w = inits(m)
+    cats = {n.output[0]: n for n in m.graph.node if n.op_type == "Concat"}
+    nodes = []
+    for n in m.graph.node:
+        if n.op_type == "Concat" and n.output[0] in cats:
+            continue
+        if n.op_type == "Conv" and n.input[0] in cats:
+            cat, weight = cats[n.input[0]], w[n.input[1]]
+            attrs = {a.name: helper.get_attribute_value(a) for a in n.attribute}
+            parts, off = [], 0
+            for k, src in enumerate(cat.input):
+                c = out_channels(m, src)
+                add_init(m, f"{n.name}.w{k}", weight[:, off:off + c])
+                off += c
+                ins = [src, f"{n.name}.w{k}"] + ([n.input[2]] if k == 0 else [])
+                parts.append(f"{n.name}.part{k}")
+                nodes.append(helper.make_node("Conv", ins, [parts[-1]], name=parts[-1], **attrs))
+            assert off == weight.shape[1], "concat channels"
+            nodes.append(helper.make_node("Add", parts, [n.output[0]], name=n.name + ".add"))
+        else:
+            nodes.append(n)
+    del m.graph.node[:]
+    m.graph.node.extend(nodes)
+    return m
+
+
+def convt_as_depth_to_space(m):
+    """ConvTranspose 2x2/2 -> 1x1 Conv (4x channels, CRD order) + DepthToSpace."""
+    w = inits(m)
+    nodes = []
+    for n in m.graph.node:
+        if n.op_type != "ConvTranspose":
+            nodes.append(n)
+            continue
+        weight, bias = w[n.input[1]], w[n.input[2]]
+        ci, co = weight.shape[:2]
+        add_init(m, n.name + ".w1", weight.transpose(1, 2, 3, 0).reshape(co * 4, ci, 1, 1))
+        add_init(m, n.name + ".b1", np.repeat(bias, 4))
+        nodes.append(helper.make_node("Conv", [n.input[0], n.name + ".w1", n.name + ".b1"],
+                                      [n.name + ".c"], name=n.name + ".c", kernel_shape=[1, 1]))
+        nodes.append(helper.make_node("DepthToSpace", [n.name + ".c"], [n.output[0]],
+                                      name=n.name + ".d2s", blocksize=2, mode="CRD"))
+    del m.graph.node[:]
+    m.graph.node.extend(nodes)
+    return m
+
+
+def channels(m):
+    return m.graph.input[0].type.tensor_type.shape.dim[1].dim_value
+
+
+def compile_(core, model, batch, c, prec, perf=False, tensor=None):
+    """tensor: None, or (input element type, input layout, output element type or None)."""
+    model.reshape({model.inputs[0].get_any_name(): [batch, c, 64, 64]})
+    shape, etype = [batch, c, 64, 64], ov.Type.f32
+    if tensor is not None:
+        in_t, in_l, out_t = tensor
+        p = ov.preprocess.PrePostProcessor(model)
+        p.input().tensor().set_element_type(in_t).set_layout(ov.Layout(in_l))
+        p.input().model().set_layout(ov.Layout("NCHW"))
+        if out_t is not None:
+            p.output().tensor().set_element_type(out_t)
+        model = p.build()
+        shape = [batch, 64, 64, c] if in_l == "NHWC" else shape
+        etype = in_t
+    cfg = {"INFERENCE_PRECISION_HINT": prec, "INFERENCE_NUM_THREADS": "2", "PERFORMANCE_HINT": "LATENCY"}
+    if perf:
+        cfg["PERF_COUNT"] = "YES"
+    compiled = core.compile_model(model, "CPU", cfg)
+    req = compiled.create_infer_request()
+    x = ov.Tensor(etype, shape)
+    if etype == ov.Type.f32:
+        x.data[:] = np.random.default_rng(0).random(shape, dtype=np.float32)
+    for _ in range(10):
+        req.infer({0: x})
+    return compiled, req, x
+
+
+def profile(core, path, batch, prec):
+    m = core.read_model(path)
+    c = m.inputs[0].get_partial_shape()[1].get_length()
+    _, req, x = compile_(core, m, batch, c, prec, perf=True)
+    agg, kind, times = collections.defaultdict(float), {}, []
+    n = 50
+    for _ in range(n):
+        t = time.perf_counter()
+        req.infer({0: x})
+        times.append(time.perf_counter() - t)
+        for p in req.profiling_info:
+            agg[p.node_name] += p.real_time.total_seconds() * 1e6 / n / batch
+            kind[p.node_name] = (p.node_type, p.exec_type)
+    total = sum(agg.values())
+    print(f"## per-layer profile, {prec}, batch {batch}: {np.median(times) * 1e3 / batch:.4f} ms per frame "
+          f"(median request / B, counters on), layers sum to {total / 1e3:.4f}")
+    for name, us in sorted(agg.items(), key=lambda kv: -kv[1]):
+        if us > 0:
+            print(f"{us:8.2f} us/frame {100 * us / total:5.1f} %  {kind[name][0]:24s} {kind[name][1]:30s} {name}")
+
+
+def interleaved(built, rounds, batch):
+    res = {name: [] for name, _ in built}
+    for _ in range(rounds):
+        for name, (_, req, x) in built:
+            ts = []
+            for _ in range(15):
+                t = time.perf_counter()
+                req.infer({0: x})
+                ts.append(time.perf_counter() - t)
+            res[name].append(np.median(ts) * 1e3 / batch)
+    base = np.array(res[built[0][0]])
+    for name, v in res.items():
+        v = np.array(v)
+        print(f"{name:34s} {np.median(v):.4f} ms/frame ({1e3 / np.median(v):6.0f} frames/s), "
+              f"speed-up {np.median(base / v):.3f}", flush=True)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("model")
+    ap.add_argument("--batch", type=int, default=32)
+    ap.add_argument("--precision", default="bf16", help="OpenVINO's INFERENCE_PRECISION_HINT")
+    ap.add_argument("--rounds", type=int, default=20)
+    a = ap.parse_args()
+    core = ov.Core()
+    profile(core, a.model, a.batch, a.precision)
+
+    print(f"\n## equivalent graphs, {a.precision}, batch {a.batch}, {a.rounds} interleaved rounds")
+    src = onnx.load(a.model)
+    c = channels(src)
+    variants = [("as exported", lambda m: m), ("decoder Concat split into two Convs", split_concat),
+                ("ConvTranspose as Conv + DepthToSpace", convt_as_depth_to_space)]
+    built = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, f in variants:
+            path = os.path.join(tmp, "v.onnx")
+            onnx.save(f(onnx.load(a.model)), path)
+            built.append((name, compile_(core, core.read_model(path), a.batch, c, a.precision)))
+    interleaved(built, a.rounds, a.batch)
+
+    print(f"\n## tensor formats, {a.precision}, batch {a.batch}, {a.rounds} interleaved rounds")
+    bf, f32 = ov.Type.bf16, ov.Type.f32
+    formats = [("f32 NCHW in (lightspeed's)", (f32, "NCHW", None)), ("f32 NHWC in", (f32, "NHWC", None)),
+               ("bf16 NCHW in", (bf, "NCHW", None)), ("bf16 NHWC in", (bf, "NHWC", None)),
+               ("bf16 NHWC in, bf16 out", (bf, "NHWC", bf))]
+    built = [(name, compile_(core, core.read_model(a.model), a.batch, c, a.precision, tensor=t))
+             for name, t in formats]
+    interleaved(built, a.rounds, a.batch)
+
+
+if __name__ == "__main__":
+    main()
