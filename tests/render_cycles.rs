@@ -333,6 +333,80 @@ fn shards_render_disjoint_scenes_and_merge_into_one_dataset() {
     assert!(err.contains("view 0 is also in"), "{err}");
     assert_eq!(err.trim().lines().count(), 1, "{err}");
     assert!(!dup.exists(), "a refused merge created its output folder");
+    // with --view-offsets the same folder merges twice: the second copy's views get ids + 1000
+    // and files named after them (links to the same renders)
+    let renum = dir.path().join("renum");
+    let (rc, out, err) = common::run_cli(&[
+        "dataset",
+        "merge",
+        k1.to_str().unwrap(),
+        k1.to_str().unwrap(),
+        "--view-offsets",
+        "0,1000",
+        "--out",
+        renum.to_str().unwrap(),
+    ]);
+    assert_eq!(rc, 0, "{err}");
+    assert!(out.contains("merged 4 views"), "{out}");
+    let rows = |d: &Path| -> Vec<Vec<String>> {
+        std::fs::read_to_string(d.join("manifest.csv"))
+            .unwrap()
+            .lines()
+            .skip(1)
+            .map(|l| l.split(',').map(String::from).collect())
+            .collect()
+    };
+    let (orig, merged_rows) = (rows(&k1), rows(&renum));
+    assert_eq!(merged_rows.len(), 2 * orig.len());
+    let header: Vec<String> = std::fs::read_to_string(k1.join("manifest.csv"))
+        .unwrap()
+        .lines()
+        .next()
+        .unwrap()
+        .split(',')
+        .map(String::from)
+        .collect();
+    let col = |name: &str| header.iter().position(|h| h == name).unwrap();
+    for o in &orig {
+        let id: u32 = o[0].parse().unwrap();
+        let kept = merged_rows.iter().find(|r| r[0] == o[0]).unwrap();
+        assert_eq!(kept, o, "offset 0 keeps the row as written");
+        let moved = merged_rows
+            .iter()
+            .find(|r| r[0] == (id + 1000).to_string())
+            .unwrap();
+        let noisy = format!("view_{:05}.noisy.exr", id + 1000);
+        assert_eq!(moved[col("noisy_file")], noisy);
+        assert_eq!(
+            moved[col("ref_file")],
+            format!("view_{:05}.ref.exr", id + 1000)
+        );
+        // every other column as written
+        for (i, (a, b)) in moved.iter().zip(o).enumerate() {
+            if ![col("view"), col("noisy_file"), col("ref_file")].contains(&i) {
+                assert_eq!(a, b, "column {}", header[i]);
+            }
+        }
+        assert_eq!(
+            std::fs::read(renum.join(&noisy)).unwrap(),
+            std::fs::read(k1.join(&o[col("noisy_file")])).unwrap()
+        );
+    }
+    // one offset for two folders is refused, and writes nothing
+    let (rc, _, err) = common::run_cli(&[
+        "dataset",
+        "merge",
+        k1.to_str().unwrap(),
+        k2.to_str().unwrap(),
+        "--view-offsets",
+        "5",
+        "--out",
+        dup.to_str().unwrap(),
+    ]);
+    assert_eq!(rc, 2, "{err}");
+    assert!(err.contains("1 view offsets for 2 input folders"), "{err}");
+    assert_eq!(err.trim().lines().count(), 1, "{err}");
+    assert!(!dup.exists());
     // a scene in two splits across shards is refused
     let text = std::fs::read_to_string(k2.join("manifest.csv")).unwrap();
     let other = k2.with_extension("moved");

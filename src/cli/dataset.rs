@@ -19,8 +19,9 @@ pub enum DatasetCommand {
     /// Write a contact sheet PNG: one strip per view, noisy | reference | albedo | normal.
     Preview(PreviewArgs),
     /// Merge the folders of one sweep's shards (render_cycles.py --shard K/N on several
-    /// machines) into one new dataset folder; refuses a view id in two inputs, or a scene or key
-    /// point in two splits, before writing anything.
+    /// machines), or of different sweeps with --view-offsets, into one new dataset folder;
+    /// refuses a view id in two inputs, or a scene or key point in two splits, before writing
+    /// anything.
     Merge(MergeArgs),
 }
 
@@ -33,6 +34,12 @@ pub struct MergeArgs {
     /// allows, else copied.
     #[arg(long)]
     pub out: PathBuf,
+    /// One number per input folder, comma-separated, added to that folder's view ids: for
+    /// folders of different sweeps whose ids overlap, e.g. random scenes and a plaza sweep
+    /// (`--view-offsets 0,100000`). A moved view gets files named after its new id (hard
+    /// links); its render record is not carried. Default: every view keeps its id.
+    #[arg(long, value_delimiter = ',')]
+    pub view_offsets: Vec<u32>,
 }
 
 #[derive(Args, Debug)]
@@ -217,7 +224,7 @@ pub fn preview(a: &PreviewArgs) -> Result<()> {
 }
 
 pub fn merge(a: &MergeArgs) -> Result<()> {
-    let r = lightspeed::data::merge::merge(&a.dirs, &a.out)?;
+    let r = lightspeed::data::merge::merge(&a.dirs, &a.out, &a.view_offsets)?;
     println!(
         "merged {} views of {} scenes from {} folders into {}",
         r.views,

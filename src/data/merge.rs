@@ -23,12 +23,27 @@ pub struct MergeReport {
 }
 
 /// Merge the dataset folders `inputs` into the new folder `out` (which must not exist, or be
-/// an empty folder). Nothing is written unless every check passes.
-pub fn merge(inputs: &[PathBuf], out: &Path) -> Result<MergeReport, DataError> {
+/// an empty folder). `offsets` is empty (every view keeps its id: the shards of one sweep) or
+/// holds one number per input, added to that input's view ids, for folders of different sweeps
+/// whose ids overlap (a plaza sweep and random scenes): a moved view's row gets its new id and
+/// files named `view_NNNNN.noisy.exr` / `.ref.exr` after it (hard links to the originals), and
+/// its render record is not carried (the merged folder is not a sweep the render script can
+/// resume). Nothing is written unless every check passes.
+pub fn merge(inputs: &[PathBuf], out: &Path, offsets: &[u32]) -> Result<MergeReport, DataError> {
     let bad = |path: &Path, msg: String| DataError::Manifest {
         path: path.to_path_buf(),
         msg,
     };
+    if !offsets.is_empty() && offsets.len() != inputs.len() {
+        return Err(bad(
+            out,
+            format!(
+                "{} view offsets for {} input folders (give one per input, or none)",
+                offsets.len(),
+                inputs.len()
+            ),
+        ));
+    }
     if out.exists() {
         let empty = std::fs::read_dir(out)
             .map(|mut d| d.next().is_none())
@@ -40,11 +55,14 @@ pub fn merge(inputs: &[PathBuf], out: &Path) -> Result<MergeReport, DataError> {
             ));
         }
     }
-    // view id -> (record, its row as written, folder it came from); rows are copied as text,
-    // so the merge changes no digit of what the render script wrote
-    let mut views: BTreeMap<u32, (Record, csv::StringRecord, PathBuf)> = BTreeMap::new();
+    // view id -> (record, its row as written, folder it came from, its files there); rows are
+    // copied as text, so the merge changes no digit of what the render script wrote (but the
+    // id and file names of a view moved by an offset)
+    let mut views: BTreeMap<u32, (Record, csv::StringRecord, PathBuf, [String; 2])> =
+        BTreeMap::new();
     let mut header: Option<csv::StringRecord> = None;
-    for dir in inputs {
+    for (k, dir) in inputs.iter().enumerate() {
+        let offset = offsets.get(k).copied().unwrap_or(0);
         if same_dir(dir, out) {
             return Err(bad(out, "is also an input folder".into()));
         }
@@ -73,7 +91,9 @@ pub fn merge(inputs: &[PathBuf], out: &Path) -> Result<MergeReport, DataError> {
             .records()
             .collect::<Result<_, _>>()
             .map_err(|e| bad(&mpath, e.to_string()))?;
-        for ((rec, _), row) in manifest::read(&mpath)?.into_iter().zip(raw) {
+        let head = header.clone().expect("set above");
+        let col = |name: &str| head.iter().position(|h| h == name);
+        for ((mut rec, _), mut row) in manifest::read(&mpath)?.into_iter().zip(raw) {
             for f in [&rec.noisy_file, &rec.ref_file] {
                 if !dir.join(f).is_file() {
                     return Err(bad(
@@ -82,18 +102,44 @@ pub fn merge(inputs: &[PathBuf], out: &Path) -> Result<MergeReport, DataError> {
                     ));
                 }
             }
-            if let Some((_, _, other)) = views.get(&rec.view) {
+            let files = [rec.noisy_file.clone(), rec.ref_file.clone()];
+            if offset != 0 {
+                let id = rec.view.checked_add(offset).ok_or_else(|| {
+                    bad(
+                        &mpath,
+                        format!("view {} + offset {offset} overflows a view id", rec.view),
+                    )
+                })?;
+                rec.view = id;
+                rec.noisy_file = format!("view_{id:05}.noisy.exr");
+                rec.ref_file = format!("view_{id:05}.ref.exr");
+                let mut fields: Vec<String> = row.iter().map(String::from).collect();
+                for (name, v) in [
+                    ("view", id.to_string()),
+                    ("noisy_file", rec.noisy_file.clone()),
+                    ("ref_file", rec.ref_file.clone()),
+                ] {
+                    let i = col(name).ok_or_else(|| bad(&mpath, format!("no '{name}' column")))?;
+                    fields[i] = v;
+                }
+                row = csv::StringRecord::from(fields);
+            }
+            if let Some((_, _, other, _)) = views.get(&rec.view) {
                 return Err(bad(
                     &mpath,
-                    format!("view {} is also in {}", rec.view, other.display()),
+                    format!(
+                        "view {} is also in {} (folders of different sweeps: see --view-offsets)",
+                        rec.view,
+                        other.display()
+                    ),
                 ));
             }
-            views.insert(rec.view, (rec, row, dir.clone()));
+            views.insert(rec.view, (rec, row, dir.clone(), files));
         }
     }
     // The union must pass the same integrity rules as one manifest.
     let mpath = out.join("manifest.csv");
-    let rows: Vec<Record> = views.values().map(|(r, _, _)| r.clone()).collect();
+    let rows: Vec<Record> = views.values().map(|(r, _, _, _)| r.clone()).collect();
     if let Err(DataError::Manifest { msg, .. }) = manifest::check(&mpath, rows) {
         return Err(bad(
             &mpath,
@@ -104,7 +150,7 @@ pub fn merge(inputs: &[PathBuf], out: &Path) -> Result<MergeReport, DataError> {
     if let Some(h) = &header {
         w.write_record(h).map_err(|e| bad(out, e.to_string()))?;
     }
-    for (_, row, _) in views.values() {
+    for (_, row, _, _) in views.values() {
         w.write_record(row).map_err(|e| bad(out, e.to_string()))?;
     }
     let text = w.into_inner().map_err(|e| bad(out, e.to_string()))?;
@@ -115,13 +161,14 @@ pub fn merge(inputs: &[PathBuf], out: &Path) -> Result<MergeReport, DataError> {
     };
     std::fs::create_dir_all(out.join(".meta")).map_err(io(out))?;
     let mut scenes: Vec<(String, u32)> = Vec::new();
-    for (rec, _, dir) in views.values() {
-        for f in [&rec.noisy_file, &rec.ref_file] {
-            link_or_copy(&dir.join(f), &out.join(f))?;
+    for (rec, _, dir, files) in views.values() {
+        for (src, dst) in files.iter().zip([&rec.noisy_file, &rec.ref_file]) {
+            link_or_copy(&dir.join(src), &out.join(dst))?;
         }
+        let moved = files[0] != rec.noisy_file || files[1] != rec.ref_file;
         let stem = format!("view_{:05}.json", rec.view);
         let meta = dir.join(".meta").join(&stem);
-        if meta.is_file() {
+        if meta.is_file() && !moved {
             link_or_copy(&meta, &out.join(".meta").join(&stem))?;
         }
         if rec.family == "random" {
