@@ -496,7 +496,7 @@ fn an_installed_binary_uses_its_built_in_default_model() {
         String::from_utf8_lossy(&o.stderr)
     );
     assert!(
-        stdout.contains("<built-in>/models/random-k9s2-w32.onnx"),
+        stdout.contains("<built-in>/models/mixed-k9s2-w32.onnx"),
         "{stdout}"
     );
 }

@@ -250,6 +250,8 @@ fn exported_files_pass_the_onnx_checker() {
         ("fp16", "random-k13-w32", "random-k13-w32.fp16.onnx"),
         ("fp32", "random-k9s2-w32", "random-k9s2-w32.onnx"),
         ("fp16", "random-k9s2-w32", "random-k9s2-w32.fp16.onnx"),
+        ("fp32", "mixed-k9s2-w32", "mixed-k9s2-w32.onnx"),
+        ("fp16", "mixed-k9s2-w32", "mixed-k9s2-w32.fp16.onnx"),
     ] {
         let f = d.path().join(name);
         let (rc, out, err) = run_cli(&[
@@ -308,7 +310,7 @@ fn every_runtime_matches_python_onnxruntime() {
         let shipped = runtime::load_model(&repo().join("models/plaza-w16.onnx"), Some(p)).unwrap();
         cases.push((format!("shipped {}", p.name()), shipped, 2, 64, 64));
         let default =
-            runtime::load_model(&repo().join("models/random-k9s2-w32.onnx"), Some(p)).unwrap();
+            runtime::load_model(&repo().join("models/mixed-k9s2-w32.onnx"), Some(p)).unwrap();
         cases.push((format!("default {}", p.name()), default, 2, 64, 64));
         let m = onnx::export(&random, &meta(&random.config, p)).unwrap();
         cases.push((format!("random depth 2 {}", p.name()), m, 3, 32, 40));
@@ -340,12 +342,12 @@ fn every_runtime_matches_python_onnxruntime() {
     // and one frame alone (a direct head's chunk is 32: one request); last, so that the cases
     // above keep their inputs' seeds
     for p in [Precision::Fp32, Precision::Fp16] {
-        let m = runtime::load_model(&repo().join("models/random-k9s2-w32.onnx"), Some(p)).unwrap();
+        let m = runtime::load_model(&repo().join("models/mixed-k9s2-w32.onnx"), Some(p)).unwrap();
         cases.push((format!("default {} batch 9", p.name()), m, 9, 32, 32));
     }
     // int8 QDQ of the default model, calibrated on random features
     {
-        let f = runtime::load_model(&repo().join("models/random-k9s2-w32.onnx"), None).unwrap();
+        let f = runtime::load_model(&repo().join("models/mixed-k9s2-w32.onnx"), None).unwrap();
         let cfg = &f.meta.config;
         let mut x = raw_input(cfg, 8, 32, 32, 77);
         runtime::transform_input(cfg, &mut x, 8, 32 * 32);

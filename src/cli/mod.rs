@@ -63,23 +63,23 @@ pub enum Command {
     Study(StudyArgs),
 }
 
-/// The default model: the shipped ONNX export of models/random-k9s2-w32 (trained on 48 scenes of
-/// the random family, 9×9 kernel head at two scales, L1 + 0.25·(1 − SSIM); models/README.md),
-/// also built into the binary. models/random-k13-w32 is the previous default;
+/// The default model: the shipped ONNX export of models/mixed-k9s2-w32 (trained on 146 scenes of
+/// the random family and 360 training views of the plaza, 9×9 kernel head at two scales,
+/// L1 + 0.25·(1 − SSIM); models/README.md), also built into the binary.
+/// models/random-k9s2-w32 (the same recipe on 48 random scenes) is the previous default;
 /// models/random-k9-w32.onnx (one-scale 9×9 head) is the faster choice at some cost in
-/// quality; models/plaza-w16.onnx, trained on the plaza alone, stays for that scene.
-pub const DEFAULT_MODEL: &str = "models/random-k9s2-w32.onnx";
+/// quality; models/plaza-w16.onnx was trained on the plaza alone.
+pub const DEFAULT_MODEL: &str = "models/mixed-k9s2-w32.onnx";
 /// The same model exported in fp16.
-pub const DEFAULT_MODEL_FP16: &str = "models/random-k9s2-w32.fp16.onnx";
+pub const DEFAULT_MODEL_FP16: &str = "models/mixed-k9s2-w32.fp16.onnx";
 
 /// Which model to run, and how: shared by every command that runs a model.
 #[derive(Args, Debug, Clone)]
 pub struct ModelArgs {
     /// Model: an ONNX file from `export-onnx`, or a training folder (config.json +
-    /// model.safetensors). Default: models/random-k9s2-w32.onnx (models/random-k9s2-w32.fp16.onnx
-    /// with --precision fp16), trained on many scenes; models/random-k9-w32.onnx is about 1.4×
-    /// as fast (OpenVINO bf16) at ~0.3 dB less; models/plaza-w16.onnx is better on the plaza
-    /// scene it was trained on.
+    /// model.safetensors). Default: models/mixed-k9s2-w32.onnx (models/mixed-k9s2-w32.fp16.onnx
+    /// with --precision fp16), trained on many random scenes and the plaza; models/random-k9-w32.onnx
+    /// is about 1.4× as fast (OpenVINO bf16) at ~0.4 dB less on held-out scenes.
     #[arg(long)]
     pub model: Option<PathBuf>,
     /// Inference runtime: tract (pure Rust), ort (ONNX Runtime, loaded from the PyPI
@@ -143,7 +143,7 @@ impl ModelArgs {
 /// The model and the runtimes × precisions to compare (`bench`, `eval`).
 #[derive(Args, Debug)]
 pub struct CompareArgs {
-    /// Model (ONNX file or training folder); default models/random-k9s2-w32.onnx. Each precision
+    /// Model (ONNX file or training folder); default models/mixed-k9s2-w32.onnx. Each precision
     /// is exported from it in memory.
     #[arg(long)]
     pub model: Option<PathBuf>,

@@ -328,12 +328,12 @@ fn pythons() -> Vec<PathBuf> {
 pub const BUILTIN: &str = "<built-in>";
 const BUILTIN_MODELS: [(&str, &[u8]); 2] = [
     (
-        "models/random-k9s2-w32.onnx",
-        include_bytes!("../../models/random-k9s2-w32.onnx"),
+        "models/mixed-k9s2-w32.onnx",
+        include_bytes!("../../models/mixed-k9s2-w32.onnx"),
     ),
     (
-        "models/random-k9s2-w32.fp16.onnx",
-        include_bytes!("../../models/random-k9s2-w32.fp16.onnx"),
+        "models/mixed-k9s2-w32.fp16.onnx",
+        include_bytes!("../../models/mixed-k9s2-w32.fp16.onnx"),
     ),
 ];
 
