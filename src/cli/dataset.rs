@@ -27,7 +27,8 @@ pub enum DatasetCommand {
 
 #[derive(Args, Debug)]
 pub struct MergeArgs {
-    /// Shard folders, each with its manifest.csv.
+    /// Dataset folders, each with its manifest.csv: the shards of one sweep, or different
+    /// sweeps with --view-offsets.
     #[arg(required = true, num_args = 1..)]
     pub dirs: Vec<PathBuf>,
     /// The merged folder: new, or an empty folder. Files are hard-linked where the file system
