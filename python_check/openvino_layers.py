@@ -6,7 +6,8 @@ Usage: python openvino_layers.py MODEL.onnx [--batch 32] [--precision bf16] [--r
 
 1. Per-layer profile: OpenVINO's own counters (PERF_COUNT) over 50 inferences of one
    static [B, C, 64, 64] request on 2 threads (LATENCY hint), the layers sorted by time, with
-   the kernel OpenVINO picked for each ("ref_*" is its slow reference implementation).
+   the kernel OpenVINO picked for each ("ref_*" is its slow reference implementation), then
+   the totals per layer type (and how many layers of each).
 2. Equivalent graphs, compiled side by side and timed in interleaved rounds (the median of
    15 requests per round; the speed-up is the median over rounds of baseline time / variant
    time, so a shared machine's drift cancels): the file as it is; every decoder Concat + Conv
@@ -153,6 +154,12 @@ def profile(core, path, batch, prec):
     for name, us in sorted(agg.items(), key=lambda kv: -kv[1]):
         if us > 0:
             print(f"{us:8.2f} us/frame {100 * us / total:5.1f} %  {kind[name][0]:24s} {kind[name][1]:30s} {name}")
+    by_type, count = collections.defaultdict(float), collections.Counter()
+    for name, us in agg.items():
+        by_type[kind[name][0]] += us
+        count[kind[name][0]] += 1
+    print("by layer type: " + ", ".join(f"{t} {100 * us / total:.1f} % ({count[t]})"
+                                        for t, us in sorted(by_type.items(), key=lambda kv: -kv[1]) if us > 0))
 
 
 def interleaved(built, rounds, batch):

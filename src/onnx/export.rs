@@ -53,6 +53,14 @@ fn dim(d: Result<i64, &str>) -> pb::tensor_shape_proto::Dimension {
     }
 }
 
+/// A 3×3 Conv padded by 1 (output named as the node), as every UNet conv is exported.
+fn conv3x3(name: &str, inputs: &[&str]) -> pb::NodeProto {
+    let mut n = node("Conv", name, inputs, name);
+    n.attribute.push(attr_ints("kernel_shape", &[3, 3]));
+    n.attribute.push(attr_ints("pads", &[1, 1, 1, 1]));
+    n
+}
+
 fn value_info(name: &str, channels: usize) -> pb::ValueInfoProto {
     pb::ValueInfoProto {
         name: name.into(),
@@ -401,7 +409,7 @@ pub enum Layout {
     /// `python_check/openvino_layers.py models/plaza-w16.onnx`). Measured through
     /// lightspeed's whole OpenVINO path, quiet, interleaved rounds
     /// (`cargo run --release --example ov_overhead MODEL 32 PRECISION CHUNK layouts`):
-    /// plaza-w16 bf16 1.030–1.070× (five runs), fp32 1.055×; random-k9s2-w32 bf16 1.028×.
+    /// plaza-w16 bf16 1.030–1.070× (eight runs), fp32 1.055×; random-k9s2-w32 bf16 1.028×.
     /// Never written to a file: the graph check keeps one canonical graph per config.
     SplitSkipConcat,
 }
@@ -506,10 +514,7 @@ pub fn build_with(model: &FoldedUNet, meta: &Metadata, layout: Layout) -> Result
                     } else {
                         vec![src, &pw]
                     };
-                    let mut n = node("Conv", &out, &ins, &out);
-                    n.attribute.push(attr_ints("kernel_shape", &[3, 3]));
-                    n.attribute.push(attr_ints("pads", &[1, 1, 1, 1]));
-                    nodes.push(n);
+                    nodes.push(conv3x3(&out, &ins));
                     parts.push(out);
                 }
                 nodes.push(node("Add", &name, &[&parts[0], &parts[1]], &name));
@@ -529,10 +534,7 @@ pub fn build_with(model: &FoldedUNet, meta: &Metadata, layout: Layout) -> Result
                     cur.clone()
                 };
                 let input = qdq(input, &mut inits, &mut nodes)?;
-                let mut n = node("Conv", &name, &[&input, &wn, &bn], &name);
-                n.attribute.push(attr_ints("kernel_shape", &[3, 3]));
-                n.attribute.push(attr_ints("pads", &[1, 1, 1, 1]));
-                nodes.push(n);
+                nodes.push(conv3x3(&name, &[&input, &wn, &bn]));
                 let relu = format!("{name}.relu");
                 nodes.push(node("Relu", &relu, &[&name], &relu));
                 let mut cur = relu;
