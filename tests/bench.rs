@@ -284,7 +284,11 @@ fn eval_with_oidn_rows_plots_and_json() {
     assert!(p(tract, "flip") < p(noisy, "flip"), "{tract}");
     assert!(p(oidn_fast, "flip") < p(noisy, "flip"), "{oidn_fast}");
     // the blur baseline: better than the noise it smooths, worse than the model on its scene
-    let blur = by("Gaussian blur σ=3 px");
+    // its σ chosen on the sample's 10 val views, named in the row and the JSON
+    let sigma = v["blur_sigma"].as_f64().unwrap();
+    assert_eq!(v["blur_val_frames"], 10, "{v}");
+    assert!((1.0..=6.0).contains(&sigma), "{v}");
+    let blur = by(&format!("Gaussian blur σ={sigma} px (chosen on val)"));
     assert_eq!(blur["frames"], 10);
     assert!(p(blur, "psnr_db") > p(noisy, "psnr_db") + 3.0, "{blur}");
     assert!(p(blur, "psnr_db") < p(tract, "psnr_db"), "{blur}");

@@ -82,6 +82,12 @@ pub struct EvalReport {
     pub model: String,
     pub frames: usize,
     pub files: Vec<String>,
+    /// σ of the blur baseline's row, px, and how many val views it was chosen on (0: none,
+    /// the default σ).
+    #[serde(default)]
+    pub blur_sigma: f32,
+    #[serde(default)]
+    pub blur_val_frames: usize,
     pub rows: Vec<EvalRow>,
 }
 
@@ -144,8 +150,11 @@ pub fn denoise_frames(
     let c = model.meta.config.in_channels();
     let per = c * w * h;
     let den = runtime::open_as(model, rt, threads, compute)?;
+    den.run(&frames.inputs[..per], 1, h, w)?; // warm-up: compiles the runtime's plan
+                                              // the probe that sizes the budget is a second call: the first one's plan compilation
+                                              // (seconds on a loaded machine) cut a 564-view split to 501 frames under a 1,000 s budget
     let t0 = Instant::now();
-    den.run(&frames.inputs[..per], 1, h, w)?; // warm-up
+    den.run(&frames.inputs[..per], 1, h, w)?;
     let probe = t0.elapsed().as_secs_f64();
     let n = frames
         .len()
@@ -164,9 +173,76 @@ pub fn denoise_frames(
 /// The frames one row produced, 3×H×W each.
 pub type Denoised = Vec<Vec<f32>>;
 
-/// σ of the blur baseline, in pixels: the blur the generalisation issue measured on four
-/// scenes outside the plaza (17.8 / 24.9 / 19.4 / 17.4 dB there); no other σ was tried.
+/// σ of the blur baseline, in pixels, where the dataset has no validation views to choose it
+/// on: the blur the generalisation issue measured on four scenes outside the plaza (17.8 /
+/// 24.9 / 19.4 / 17.4 dB there).
 pub const BLUR_SIGMA: f32 = 3.0;
+
+/// The σ grid the blur baseline's σ is chosen from on the validation split (px).
+pub const BLUR_SIGMAS: [f32; 9] = [1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.0, 5.0, 6.0];
+
+/// Which σ the blur baseline uses and where it came from.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BlurChoice {
+    pub sigma: f32,
+    /// Mean PSNR of each σ of [`BLUR_SIGMAS`] on the validation frames it was chosen on;
+    /// empty when there were none ([`BLUR_SIGMA`] is used).
+    pub val_psnr: Vec<(f32, f64)>,
+    /// How many validation frames it was chosen on.
+    pub val_frames: usize,
+}
+
+impl BlurChoice {
+    /// The row's name: the σ and how it was chosen.
+    pub fn label(&self) -> String {
+        if self.val_frames > 0 {
+            format!("Gaussian blur σ={} px (chosen on val)", self.sigma)
+        } else {
+            format!("Gaussian blur σ={} px (no val views)", self.sigma)
+        }
+    }
+}
+
+/// Choose the blur baseline's σ on validation frames: the σ of [`BLUR_SIGMAS`] with the best
+/// mean PSNR (the eval's metric), ties to the smaller σ; [`BLUR_SIGMA`] when `val` is empty.
+pub fn choose_blur_sigma(val: &Frames) -> BlurChoice {
+    use rayon::prelude::*;
+    if val.is_empty() {
+        return BlurChoice {
+            sigma: BLUR_SIGMA,
+            val_psnr: vec![],
+            val_frames: 0,
+        };
+    }
+    let val_psnr: Vec<(f32, f64)> = BLUR_SIGMAS
+        .iter()
+        .map(|&s| {
+            let sum: f64 = (0..val.len())
+                .into_par_iter()
+                .map(|i| {
+                    let b = gaussian_blur(&val.noisy[i], val.h, val.w, s);
+                    psnr_srgb(&b, &val.refs[i]).min(100.0)
+                })
+                .sum();
+            (s, sum / val.len() as f64)
+        })
+        .collect();
+    let best = val_psnr
+        .iter()
+        .copied()
+        .fold((BLUR_SIGMA, f64::NEG_INFINITY), |a, b| {
+            if b.1 > a.1 {
+                b
+            } else {
+                a
+            }
+        });
+    BlurChoice {
+        sigma: best.0,
+        val_psnr,
+        val_frames: val.len(),
+    }
+}
 
 /// A Gaussian blur of one 3×H×W frame (separable, kernel radius ⌈3σ⌉, borders mirrored):
 /// the feature-free baseline that a learned denoiser must beat on scenes it never saw.
@@ -226,6 +302,7 @@ pub fn eval(
     precisions: &[ComputePrecision],
     threads: usize,
     frames: &Frames,
+    blur: &BlurChoice,
     budget: Duration,
 ) -> Result<(Vec<EvalRow>, Vec<Denoised>)> {
     let mut rows = vec![score("noisy (1 spp)", "-", "-", frames, &frames.noisy, 0.0)];
@@ -233,16 +310,9 @@ pub fn eval(
     let blurred: Vec<Vec<f32>> = frames
         .noisy
         .iter()
-        .map(|f| gaussian_blur(f, frames.h, frames.w, BLUR_SIGMA))
+        .map(|f| gaussian_blur(f, frames.h, frames.w, blur.sigma))
         .collect();
-    rows.push(score(
-        &format!("Gaussian blur σ={BLUR_SIGMA} px"),
-        "-",
-        "-",
-        frames,
-        &blurred,
-        0.0,
-    ));
+    rows.push(score(&blur.label(), "-", "-", frames, &blurred, 0.0));
     outputs.push(blurred);
     let threads = runtime::thread_count(threads);
     for &p in precisions {
@@ -291,6 +361,39 @@ pub fn eval_table(rows: &[EvalRow]) -> String {
 #[cfg(test)]
 mod picks {
     use super::*;
+
+    /// Frames whose references are their noisy frames blurred by σ = 2: the choice on them
+    /// is 2 of the grid, and no val frames fall back to the default σ.
+    #[test]
+    fn blur_sigma_is_the_one_that_fits_the_val_frames_best() {
+        let (h, w) = (16, 16);
+        let mut f = Frames {
+            w,
+            h,
+            ..Frames::default()
+        };
+        for i in 0..3u32 {
+            // a deterministic rough pattern, different per frame
+            let noisy: Vec<f32> = (0..(3 * h * w) as u32)
+                .map(|k| ((k.wrapping_mul(2654435761).wrapping_add(i * 97)) >> 24) as f32 / 255.0)
+                .collect();
+            f.refs.push(gaussian_blur(&noisy, h, w, 2.0));
+            f.noisy.push(noisy);
+            f.names.push(format!("v{i}"));
+        }
+        let c = choose_blur_sigma(&f);
+        assert_eq!(c.sigma, 2.0, "{c:?}");
+        assert_eq!(c.val_frames, 3);
+        assert_eq!(c.val_psnr.len(), BLUR_SIGMAS.len());
+        assert!(
+            c.label().contains("σ=2 px (chosen on val)"),
+            "{}",
+            c.label()
+        );
+        let none = choose_blur_sigma(&Frames::default());
+        assert_eq!((none.sigma, none.val_frames), (BLUR_SIGMA, 0));
+        assert!(none.label().contains("no val views"));
+    }
 
     #[test]
     fn contact_sheet_picks_the_worst_first_then_the_best() {

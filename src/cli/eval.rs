@@ -71,12 +71,52 @@ pub fn eval(a: &EvalArgs) -> Result<()> {
             .into());
         }
     }
+    // the blur baseline's σ, chosen on the dataset's validation views (the evaluated frames
+    // when they are the val split)
+    let blur = {
+        use lightspeed::bench::eval::choose_blur_sigma;
+        use lightspeed::data::{Dataset, Split};
+        if split == Some(Split::Val) {
+            choose_blur_sigma(&frames)
+        } else {
+            let has_val = Dataset::open(&a.dir)?
+                .split_counts()
+                .get(&Split::Val)
+                .is_some_and(|c| c.views > 0);
+            let val = if has_val {
+                lightspeed::bench::load_frames(&a.dir, Some(Split::Val), &m.meta.config, 0)?
+            } else {
+                lightspeed::data::frames::Frames::default()
+            };
+            choose_blur_sigma(&val)
+        }
+    };
+    if blur.val_frames > 0 {
+        let grid: Vec<String> = blur
+            .val_psnr
+            .iter()
+            .map(|(s, p)| format!("{s}: {p:.3}"))
+            .collect();
+        eprintln!(
+            "eval: blur σ chosen on {} val views (mean PSNR dB per σ px: {}): σ = {}",
+            blur.val_frames,
+            grid.join(", "),
+            blur.sigma
+        );
+    } else {
+        eprintln!(
+            "eval: {} has no val views to choose the blur's σ on: σ = {}",
+            a.dir.display(),
+            blur.sigma
+        );
+    }
     let (mut rows, outputs) = lightspeed::bench::eval::eval(
         &model,
         &runtimes,
         &precisions,
         a.cmp.threads,
         &frames,
+        &blur,
         std::time::Duration::from_secs_f64(a.budget),
     )?;
     if let Some(o) = &oidn {
@@ -148,6 +188,8 @@ pub fn eval(a: &EvalArgs) -> Result<()> {
                 model: model.display().to_string(),
                 frames: frames.len(),
                 files: frames.names.clone(),
+                blur_sigma: blur.sigma,
+                blur_val_frames: blur.val_frames,
                 rows,
             },
         )?;

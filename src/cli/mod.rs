@@ -55,8 +55,9 @@ pub enum Command {
     /// % of this CPU's fp32 peak, peak memory and PSNR on the sample, as a markdown table,
     /// JSON and a plot.
     Bench(BenchArgs),
-    /// Quality of each runtime × precision on a dataset split: PSNR, SSIM and R against the
-    /// 512-spp references, with the noisy input (and OIDN, --with-oidn) as baselines.
+    /// Quality of each runtime × precision on a dataset split: PSNR, SSIM, FLIP and R against
+    /// the 512-spp references, with the noisy input, its Gaussian blur (σ chosen on the
+    /// dataset's val views, 1 to 6 px) and OIDN (--with-oidn) as baselines.
     Eval(EvalArgs),
     /// Train several configurations (a JSON plan) with one schedule and score each on held-out
     /// scenes: one table (OUT/study.md, study.json) and one plot (study.png); a rerun resumes.
