@@ -64,7 +64,7 @@ pub enum Command {
     Study(StudyArgs),
 }
 
-/// The default model: the shipped ONNX export of models/mixed-k9s2-w32 (trained on 146 scenes of
+/// The default model: the shipped ONNX export of models/mixed-k9s2-w32 (trained on 271 scenes of
 /// the random family and 360 training views of the plaza, 9×9 kernel head at two scales,
 /// L1 + 0.25·(1 − SSIM); models/README.md), also built into the binary.
 /// models/random-k9s2-w32 (the same recipe on 48 random scenes) is the previous default;
