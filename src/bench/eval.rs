@@ -150,9 +150,10 @@ pub fn denoise_frames(
     let c = model.meta.config.in_channels();
     let per = c * w * h;
     let den = runtime::open_as(model, rt, threads, compute)?;
-    den.run(&frames.inputs[..per], 1, h, w)?; // warm-up: compiles the runtime's plan
-                                              // the probe that sizes the budget is a second call: the first one's plan compilation
-                                              // (seconds on a loaded machine) cut a 564-view split to 501 frames under a 1,000 s budget
+    // warm-up: compiles the runtime's plan. The probe that sizes the budget is a second
+    // call: the first one's plan compilation (seconds on a loaded machine) had cut a 564-view
+    // split to 501 frames under a 1,000 s budget.
+    den.run(&frames.inputs[..per], 1, h, w)?;
     let t0 = Instant::now();
     den.run(&frames.inputs[..per], 1, h, w)?;
     let probe = t0.elapsed().as_secs_f64();
