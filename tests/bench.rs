@@ -60,7 +60,8 @@ fn bench_writes_table_json_and_plot() {
 
 /// `bench --with-oidn`: OIDN's own benchmark timed in the same run (one frame per call and
 /// 256 frames tiled into one image, fast and high), OpenVINO's bf16 rows beside fp32, and a
-/// runtime without bf16 skipped with a note, not failed.
+/// runtime without bf16 skipped with a note, not failed. On a CPU without bf16 units (an AVX2
+/// EPYC, say) OpenVINO's bf16 is skipped with that note too and no bf16 peak is printed.
 #[test]
 fn bench_times_oidn_and_openvino_bf16_in_one_run() {
     let d = tempfile::tempdir().unwrap();
@@ -89,7 +90,20 @@ fn bench_times_oidn_and_openvino_bf16_in_one_run() {
         "{err}"
     );
     assert!(out.contains("fastest / OIDN fast"), "{out}");
-    assert!(out.contains("bf16 GFLOP/s"), "{out}");
+    let ov_bf16 = lightspeed::runtime::unsupported(
+        lightspeed::runtime::RuntimeKind::Openvino,
+        lightspeed::runtime::ComputePrecision::Bf16,
+    )
+    .unwrap()
+    .is_none();
+    if ov_bf16 {
+        assert!(out.contains("bf16 GFLOP/s"), "{out}");
+    } else {
+        assert!(
+            err.contains("openvino bf16: skipped (this CPU has no bf16 units)"),
+            "{err}"
+        );
+    }
     let v: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     let rows = v["rows"].as_array().unwrap();
@@ -102,26 +116,27 @@ fn bench_times_oidn_and_openvino_bf16_in_one_run() {
         )
     };
     let keys: Vec<String> = rows.iter().map(key).collect();
-    assert_eq!(
-        keys,
-        [
-            "ort fp32 1",
-            "ort fp32 8",
-            "openvino fp32 1",
-            "openvino fp32 8",
-            "openvino bf16 1",
-            "openvino bf16 8"
-        ]
-    );
+    let mut want = vec![
+        "ort fp32 1",
+        "ort fp32 8",
+        "openvino fp32 1",
+        "openvino fp32 8",
+    ];
+    if ov_bf16 {
+        want.extend(["openvino bf16 1", "openvino bf16 8"]);
+    }
+    assert_eq!(keys, want);
     // every row denoises (how many frames are scored depends on the time budget, so the
     // bf16-vs-fp32 PSNR comparison is made on all frames in tests/runtimes.rs instead)
     for r in rows {
         assert!(r["psnr_db"].as_f64().unwrap() > 15.0, "{r}");
     }
-    assert!(rows[4]["note"]
-        .as_str()
-        .unwrap()
-        .contains("of the bf16 peak"));
+    if ov_bf16 {
+        assert!(rows[4]["note"]
+            .as_str()
+            .unwrap()
+            .contains("of the bf16 peak"));
+    }
     let oidn = v["oidn_benchmark"].as_array().unwrap();
     let shape: Vec<(String, u64)> = oidn
         .iter()

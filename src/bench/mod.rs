@@ -61,6 +61,11 @@ fn low_precision_ops_per_cycle(flags: &str, fma_units: usize) -> (LowUnit, LowUn
         Some((2048.0, "AMX-INT8"))
     } else if has("avx512_vnni") {
         Some((128.0 * fma_units as f64, "AVX512-VNNI"))
+    } else if has("avx2") {
+        // no dot-product instruction: VPMADDUBSW multiplies 32 u8×s8 pairs and adds them in
+        // pairs (64 OP) per 256-bit vector; an upper bound, since widening the 16-bit sums to
+        // 32 bits (VPMADDWD, VPADDD) takes issue slots of the same pipes
+        Some((64.0 * fma_units as f64, "AVX2 VPMADDUBSW, no VNNI"))
     } else {
         None
     };
@@ -96,17 +101,61 @@ unsafe fn fma512_gflops(secs: f64) -> f64 {
     (rounds * iters * 16 * 16 * 2) as f64 / el / 1e9
 }
 
-/// All cores running [`fma512_gflops`] at once (None without AVX-512).
+/// GFLOP/s of one core running independent 256-bit FMAs for about `secs` seconds (AVX2 CPUs
+/// such as AMD's Zen 3, whose two FMA pipes are 256 bits wide).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn fma256_gflops(secs: f64) -> f64 {
+    use std::arch::x86_64::*;
+    // 12 independent chains (AVX2 has 16 vector registers: 16 chains and the two constants
+    // would spill; FMA latency 4 cycles × 2 pipes needs 8)
+    let a = _mm256_set1_ps(0.999_999);
+    let b = _mm256_set1_ps(1e-7);
+    let mut acc = [_mm256_set1_ps(1.0); 12];
+    let iters = 1_000_000usize;
+    let t = Instant::now();
+    let mut rounds = 0usize;
+    while t.elapsed().as_secs_f64() < secs {
+        for _ in 0..iters {
+            for v in acc.iter_mut() {
+                *v = _mm256_fmadd_ps(*v, a, b);
+            }
+        }
+        rounds += 1;
+    }
+    let el = t.elapsed().as_secs_f64();
+    let mut lanes = [0.0f32; 8];
+    let mut sink = 0.0f32;
+    for v in acc {
+        _mm256_storeu_ps(lanes.as_mut_ptr(), v);
+        sink += lanes.iter().sum::<f32>();
+    }
+    std::hint::black_box(sink);
+    (rounds * iters * 12 * 8 * 2) as f64 / el / 1e9
+}
+
+/// All cores running [`fma512_gflops`] (or [`fma256_gflops`] on an AVX2 CPU without AVX-512)
+/// at once; None without either.
 pub fn measure_fma_peak(cores: usize) -> Option<f64> {
     #[cfg(target_arch = "x86_64")]
     {
-        if !std::is_x86_feature_detected!("avx512f") {
+        let wide = std::is_x86_feature_detected!("avx512f");
+        let avx2 = std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma");
+        if !(wide || avx2) {
             return None;
         }
         let per: Vec<f64> = std::thread::scope(|s| {
             let hs: Vec<_> = (0..cores)
-                // SAFETY: AVX-512F presence checked above.
-                .map(|_| s.spawn(|| unsafe { fma512_gflops(0.3) }))
+                // SAFETY: AVX-512F, or AVX2 and FMA, presence checked above.
+                .map(|_| {
+                    s.spawn(move || unsafe {
+                        if wide {
+                            fma512_gflops(0.3)
+                        } else {
+                            fma256_gflops(0.3)
+                        }
+                    })
+                })
                 .collect();
             hs.into_iter().map(|h| h.join().unwrap_or(0.0)).collect()
         });
@@ -184,7 +233,8 @@ pub fn cpu_peak(ghz: Option<f64>, override_gflops: Option<f64>) -> CpuPeak {
         } else {
             format!(
                 "max({cores} cores × {ghz:.2} GHz × {lanes} f32 lanes × 2 (FMA) × {fma_units} FMA units = {formula_gflops:.0}, \
-                 a 512-bit FMA loop on all cores = {:.0}) = {gflops:.0} GFLOP/s",
+                 a {}-bit FMA loop on all cores = {:.0}) = {gflops:.0} GFLOP/s",
+                lanes * 32,
                 measured.unwrap_or(0.0)
             )
         },
@@ -374,10 +424,19 @@ pub fn bench(plan: &BenchPlan, frames: &Frames) -> Result<BenchReport> {
                 if mb < batch {
                     note = format!("budget: measured at batch {mb}");
                 }
-                if let (ComputePrecision::Bf16, Some(peak)) = (p, plan.cpu.bf16_gflops) {
+                // a bf16 or int8 row's share of that precision's peak too (an int8 file's
+                // convolutions run in int8 except the float ConvTranspose: the share counts
+                // all of its operations against the int8 peak, as the fp32 column counts them
+                // against the fp32 one)
+                let low = match p {
+                    ComputePrecision::Bf16 => plan.cpu.bf16_gflops.map(|v| (v, "bf16")),
+                    ComputePrecision::Int8 => plan.cpu.int8_gops.map(|v| (v, "int8")),
+                    _ => None,
+                };
+                if let Some((peak, what)) = low {
                     note = [
                         note,
-                        format!("{:.1} % of the bf16 peak", 100.0 * gflops / peak),
+                        format!("{:.1} % of the {what} peak", 100.0 * gflops / peak),
                     ]
                     .into_iter()
                     .filter(|s| !s.is_empty())
@@ -496,4 +555,27 @@ pub fn bench_table(r: &BenchReport, oidn: Option<&eval::OidnDoc>) -> String {
         }
     }
     s
+}
+
+#[cfg(test)]
+mod peaks {
+    use super::low_precision_ops_per_cycle;
+
+    /// The unit picked for each CPU's flags: AMX where present, then AVX-512, then AVX2 (an
+    /// AMD EPYC of the Zen 3 kind has no bf16 unit and no VNNI).
+    #[test]
+    fn low_precision_units_follow_the_cpu_flags() {
+        let spr = "fpu avx2 avx512f avx512_vnni avx512_bf16 amx_bf16 amx_tile amx_int8";
+        let (b, i) = low_precision_ops_per_cycle(spr, 2);
+        assert_eq!(b, Some((1024.0, "AMX-BF16")));
+        assert_eq!(i, Some((2048.0, "AMX-INT8")));
+        let (b, i) = low_precision_ops_per_cycle("avx2 avx512f avx512_vnni avx512_bf16", 2);
+        assert_eq!(b, Some((128.0, "AVX512-BF16")));
+        assert_eq!(i, Some((256.0, "AVX512-VNNI")));
+        let zen3 = "fpu sse4_2 avx f16c fma avx2 bmi2 vaes vpclmulqdq";
+        let (b, i) = low_precision_ops_per_cycle(zen3, 2);
+        assert_eq!(b, None);
+        assert_eq!(i, Some((128.0, "AVX2 VPMADDUBSW, no VNNI")));
+        assert_eq!(low_precision_ops_per_cycle("fpu sse2", 2), (None, None));
+    }
 }
