@@ -352,7 +352,13 @@ fn every_runtime_matches_python_onnxruntime() {
         let mut x = raw_input(cfg, 8, 32, 32, 77);
         runtime::transform_input(cfg, &mut x, 8, 32 * 32);
         let x = Tensor::from_vec(x, (8, cfg.in_channels(), 32, 32), &Device::Cpu).unwrap();
-        let calib = onnx::quant::calibrate(&f.folded, &x, "random features").unwrap();
+        let calib = onnx::quant::calibrate(
+            &f.folded,
+            &x,
+            "random features",
+            onnx::quant::DEFAULT_WEIGHT_BITS,
+        )
+        .unwrap();
         let meta = Metadata {
             precision: Precision::Int8,
             calibration: Some(calib),
@@ -413,8 +419,16 @@ fn every_runtime_matches_python_onnxruntime() {
             RuntimeKind::Candle,
             RuntimeKind::Openvino,
         ] {
-            if !rt.supports(runtime::ComputePrecision::of_file(m.meta.precision)) {
+            let compute = runtime::ComputePrecision::of_file(m.meta.precision);
+            if !rt.supports(compute) {
                 continue; // candle has no int8
+            }
+            if runtime::unsupported(rt, compute).unwrap().is_some() {
+                // OpenVINO's f16 compute on a CPU without AVX512-FP16: refused in one line
+                let err = runtime::open(m, rt, 2).err().expect(name).to_string();
+                let want = format!("this CPU has no {} compute", compute.name());
+                assert!(err.contains(&want), "{name} on {}: {err}", rt.name());
+                continue;
             }
             let den = runtime::open(m, rt, 2).unwrap();
             let got = den.run(&x, *n, *h, *w).unwrap();
@@ -500,7 +514,9 @@ fn denoise_psnr(input: &Path, runtime: &str, precision: &str) -> f64 {
 /// The shipped model on the committed sample: PSNR of any two fp32 runtimes within 0.01 dB,
 /// fp16 and bf16 (OpenVINO's bfloat16 compute) within 0.1 dB of each other and of fp32. tract's
 /// fp16 path is slow on x86 (a scalar kernel), so it runs on the first 6 frames and is
-/// compared with ort fp16 on the same frames.
+/// compared with ort fp16 on the same frames. OpenVINO's fp16 and bf16 need the CPU's units
+/// (AVX512-FP16; AMX or AVX512-BF16): on a CPU without them (an AVX2 EPYC, say) `denoise`
+/// refuses them with one line and exit code 2, and that is what is checked there instead.
 #[test]
 fn sample_psnr_agrees_across_runtimes() {
     let sample = sample_dir();
@@ -508,11 +524,29 @@ fn sample_psnr_agrees_across_runtimes() {
         .iter()
         .map(|r| (*r, denoise_psnr(&sample, r, "fp32")))
         .collect();
-    let mut fp16: Vec<(&str, f64)> = ["ort", "candle", "openvino"]
+    let mut fp16: Vec<(&str, f64)> = ["ort", "candle"]
         .iter()
         .map(|r| (*r, denoise_psnr(&sample, r, "fp16")))
         .collect();
-    fp16.push(("openvino bf16", denoise_psnr(&sample, "openvino", "bf16")));
+    for (p, label) in [
+        (runtime::ComputePrecision::Fp16, "openvino fp16"),
+        (runtime::ComputePrecision::Bf16, "openvino bf16"),
+    ] {
+        if runtime::unsupported(RuntimeKind::Openvino, p)
+            .unwrap()
+            .is_none()
+        {
+            fp16.push((label, denoise_psnr(&sample, "openvino", p.name())));
+        } else {
+            let (rc, _, err) = denoise_cli(&sample, None, "openvino", p.name());
+            assert_eq!(rc, 2, "{label}: {err}");
+            let want = format!("this CPU has no {} compute", p.name());
+            assert!(
+                err.contains(&want) && err.trim().lines().count() == 1,
+                "{label}: {err}"
+            );
+        }
+    }
     for (set, tol) in [(&fp32, 0.01), (&fp16, 0.1)] {
         for a in set.iter() {
             for b in set.iter() {
@@ -657,6 +691,8 @@ fn int8_export_is_calibrated_checked_and_close_to_fp32() {
         .as_ref()
         .expect("calibration in the metadata");
     assert_eq!(c.frames, 16);
+    assert_eq!(c.weight_bits, onnx::quant::DEFAULT_WEIGHT_BITS);
+    assert!(c.method.contains("7-bit weights"), "{}", c.method);
     // every 3×3 conv's input and output, and the head's input, has a range holding 0
     let layers = lightspeed::model::folded::layers(&m.meta.config);
     for (name, kind) in &layers {
@@ -674,7 +710,8 @@ fn int8_export_is_calibrated_checked_and_close_to_fp32() {
         &w8.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
         &w32.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
     );
-    assert!(d8 <= range / 2.0 / 127.0 + 1e-6, "{d8} of {range}");
+    let levels = onnx::quant::weight_levels(c.weight_bits);
+    assert!(d8 <= range / 2.0 / levels + 1e-6, "{d8} of {range}");
     // the sample's PSNR on each int8 runtime against fp32 on ort
     let psnr = |rt: &str, model: &Path, p: &str| -> (i32, f64, String) {
         let (rc, v, err) = denoise_cli(&sample, Some(model), rt, p);
@@ -686,6 +723,37 @@ fn int8_export_is_calibrated_checked_and_close_to_fp32() {
         assert_eq!(rc, 0, "{rt}: {err}");
         assert!((v - base).abs() < 0.1, "{rt} int8 {v} against fp32 {base}");
     }
+    // 8-bit weights: recorded, and run on ort with a warning exactly where the CPU has no
+    // int8 dot product (VPMADDUBSW's int16 sums can saturate there)
+    let f8 = d.path().join("plaza-w16.int8-8bit.onnx");
+    let (rc, _, err) = run_cli(&[
+        "export-onnx",
+        "--checkpoint",
+        ckpt.to_str().unwrap(),
+        "--out",
+        f8.to_str().unwrap(),
+        "--precision",
+        "int8",
+        "--calibrate",
+        sample.to_str().unwrap(),
+        "--calib-frames",
+        "16",
+        "--weight-bits",
+        "8",
+    ]);
+    assert_eq!(rc, 0, "{err}");
+    let c8 = onnx::load(&f8).unwrap().meta.calibration.unwrap();
+    assert_eq!(c8.weight_bits, 8);
+    let (rc, v8, err) = psnr("ort", &f8, "int8");
+    assert_eq!(rc, 0, "{err}");
+    assert!(v8 > 15.0, "{v8}");
+    assert_eq!(
+        err.contains("8-bit weights and this CPU no VNNI"),
+        !runtime::x86_int8_dot_product(),
+        "{err}"
+    );
+    let (_, _, err7) = psnr("ort", &f, "int8");
+    assert!(!err7.contains("warning"), "{err7}");
     // fp32 from the int8 file (its dequantized weights) runs anywhere
     let (rc, v, err) = psnr("candle", &f, "fp32");
     assert_eq!(rc, 0, "{err}");
@@ -722,6 +790,14 @@ fn int8_export_is_calibrated_checked_and_close_to_fp32() {
             "0",
         ],
         vec!["--precision", "int8", "--calibrate", e],
+        vec![
+            "--precision",
+            "int8",
+            "--calibrate",
+            s,
+            "--weight-bits",
+            "9",
+        ],
     ] {
         let mut all = vec!["export-onnx", "--checkpoint", c, "--out", b];
         all.extend(args.iter());

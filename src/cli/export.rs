@@ -30,6 +30,14 @@ pub struct ExportArgs {
     /// int8: how many frames of --calibrate to run, spread evenly over the folder.
     #[arg(long, default_value_t = 64)]
     pub calib_frames: usize,
+    /// int8: bits of the symmetric per-channel weights, 7 or 8. 7 (the default) runs right on
+    /// every x86 CPU; 8 is half a step finer, but ONNX Runtime's and OpenVINO's int8
+    /// convolutions can saturate with it on CPUs without VNNI or AMX (AVX2 only, e.g. AMD
+    /// Zen 3): use 8 only for files that run where `grep -o 'avx512_vnni\|avx_vnni\|amx_int8'
+    /// /proc/cpuinfo` finds one.
+    #[arg(long, default_value_t = lightspeed::onnx::quant::DEFAULT_WEIGHT_BITS,
+          value_parser = clap::value_parser!(u8).range(7..=8))]
+    pub weight_bits: u8,
 }
 
 pub fn export_onnx(a: &ExportArgs) -> Result<()> {
@@ -98,8 +106,12 @@ pub fn export_onnx(a: &ExportArgs) -> Result<()> {
                 "export-onnx: calibrating on {n} frames of {}",
                 data.display()
             );
-            let calib =
-                lightspeed::onnx::quant::calibrate(&f32m.folded, &x, &data.display().to_string())?;
+            let calib = lightspeed::onnx::quant::calibrate(
+                &f32m.folded,
+                &x,
+                &data.display().to_string(),
+                a.weight_bits,
+            )?;
             let meta = lightspeed::onnx::Metadata {
                 precision: lightspeed::onnx::Precision::Int8,
                 calibration: Some(calib),

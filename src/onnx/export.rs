@@ -150,13 +150,14 @@ fn scalar_init(name: &str, data_type: pb::tensor_proto::DataType, raw: Vec<u8>) 
 fn int8_weight(
     name: &str,
     w: &Tensor,
+    bits: u8,
     inits: &mut Vec<pb::TensorProto>,
     nodes: &mut Vec<pb::NodeProto>,
 ) -> Result<()> {
     use pb::tensor_proto::DataType;
     let co = w.dim(0)?;
     let values: Vec<f32> = w.flatten_all()?.to_dtype(DType::F32)?.to_vec1()?;
-    let (q, scales) = quant::quantize_weights(&values, co);
+    let (q, scales) = quant::quantize_weights(&values, co, bits);
     let (wn, sn, zn) = (
         format!("{name}.weight"),
         format!("{name}.weight_scale"),
@@ -462,9 +463,9 @@ pub fn build_with(model: &FoldedUNet, meta: &Metadata, layout: Layout) -> Result
         // feeds the Conv); the transposed convolutions stay float
         let wn = match calib {
             _ if split => wn,
-            Some(_) if kind != LayerKind::Up2x2 => {
+            Some(c) if kind != LayerKind::Up2x2 => {
                 let dq = format!("{name}.weight_dq");
-                int8_weight(&name, w, &mut inits, &mut nodes)?;
+                int8_weight(&name, w, c.weight_bits, &mut inits, &mut nodes)?;
                 dq
             }
             _ => {

@@ -2,8 +2,17 @@
 //! DequantizeLinear on its int8 weights), the form ONNX Runtime and OpenVINO fuse into int8
 //! convolutions.
 //!
-//! - Weights: per output channel, symmetric int8 (zero point 0, scale = max |w| / 127), for the
-//!   3×3 convolutions and the 1×1 head. The 2×2 transposed convolutions stay float32: ONNX
+//! - Weights: per output channel, symmetric int8 (zero point 0, scale = max |w| / 63 by
+//!   default, 7 bits; / 127 with `--weight-bits 8`), for the 3×3 convolutions and the 1×1 head.
+//!   Why 7 bits by default: on an x86 CPU without VNNI (AVX2 only, AMD's Zen 3 for one) ONNX
+//!   Runtime's and OpenVINO's int8 convolutions multiply with VPMADDUBSW, which adds two
+//!   u8 × s8 products into a saturating int16: 2 × 255 × 127 = 64,770 overflows it, and
+//!   2 × 255 × 63 = 32,130 does not (ONNX Runtime's quantizer calls this `reduce_range`).
+//!   Measured on such a CPU (`cargo test --test runtimes every_runtime_matches_python_onnxruntime`,
+//!   the default model's int8 file on random features): with 8-bit weights both runtimes were
+//!   19 % of the output range off the fp32 model where tract (which runs QDQ in float) was
+//!   5.6 %; with 7-bit weights all three 5.4–5.5 %. The PSNR cost of the lost bit is in the
+//!   README (Export); CPUs with VNNI or AMX sum in int32 and can take 8 bits. The 2×2 transposed convolutions stay float32: ONNX
 //!   Runtime's CPU provider has no int8 ConvTranspose (QDQ around it runs in float anyway), and
 //!   it is 1 of the model's ~10 layers by FLOPs.
 //! - Activations: per tensor, asymmetric uint8 over a calibrated range [lo, hi] (lo ≤ 0 ≤ hi),
@@ -45,6 +54,22 @@ pub struct Calibration {
     pub source: String,
     /// Layer name → [lo, hi] of that convolution's input.
     pub ranges: BTreeMap<String, (f32, f32)>,
+    /// Bits of the symmetric weights: 7 (levels ±63, safe from int16 saturation on CPUs
+    /// without VNNI) or 8 (±127). Files written before this field had 8.
+    #[serde(default = "eight_bits")]
+    pub weight_bits: u8,
+}
+
+fn eight_bits() -> u8 {
+    8
+}
+
+/// The weight bits an export uses unless told otherwise (see the module comment).
+pub const DEFAULT_WEIGHT_BITS: u8 = 7;
+
+/// The largest weight level of `bits`-bit symmetric weights (63 for 7, 127 for 8).
+pub fn weight_levels(bits: u8) -> f32 {
+    ((1u32 << (bits.clamp(2, 8) - 1)) - 1) as f32
 }
 
 /// uint8 scale and zero point of the range [lo, hi] (widened to hold 0).
@@ -55,16 +80,18 @@ pub fn act_qparams(lo: f32, hi: f32) -> (f32, u8) {
     (scale, zp)
 }
 
-/// Symmetric per-channel int8 weights along axis 0: (values, one scale per channel).
-pub fn quantize_weights(w: &[f32], channels: usize) -> (Vec<i8>, Vec<f32>) {
+/// Symmetric per-channel `bits`-bit weights (stored as int8) along axis 0: (values, one scale
+/// per channel).
+pub fn quantize_weights(w: &[f32], channels: usize, bits: u8) -> (Vec<i8>, Vec<f32>) {
     let per = w.len() / channels.max(1);
+    let top = weight_levels(bits);
     let mut q = Vec::with_capacity(w.len());
     let mut scales = Vec::with_capacity(channels);
     for c in w.chunks(per.max(1)) {
         let m = c.iter().fold(0f32, |m, v| m.max(v.abs()));
-        let s = if m > 0.0 { m / 127.0 } else { 1.0 };
+        let s = if m > 0.0 { m / top } else { 1.0 };
         scales.push(s);
-        q.extend(c.iter().map(|v| (v / s).round().clamp(-127.0, 127.0) as i8));
+        q.extend(c.iter().map(|v| (v / s).round().clamp(-top, top) as i8));
     }
     (q, scales)
 }
@@ -89,10 +116,20 @@ fn percentile(v: &mut [f32], p: f64) -> f32 {
 }
 
 /// Ranges of every convolution's input over `x` (N×C×H×W features after the model's input
-/// transform), run through `model` in batches of 8 frames.
-pub fn calibrate(model: &FoldedUNet, x: &Tensor, source: &str) -> Result<Calibration> {
+/// transform), run through `model` in batches of 8 frames; the weights are to be quantized to
+/// `weight_bits` (7 or 8) bits.
+pub fn calibrate(
+    model: &FoldedUNet,
+    x: &Tensor,
+    source: &str,
+    weight_bits: u8,
+) -> Result<Calibration> {
     let n = x.dim(0)?;
     anyhow::ensure!(n > 0, "no calibration frames");
+    anyhow::ensure!(
+        (7..=8).contains(&weight_bits),
+        "weight bits must be 7 or 8, got {weight_bits}"
+    );
     let mut values: BTreeMap<String, Vec<f32>> = BTreeMap::new();
     for start in (0..n).step_by(8) {
         let b = 8.min(n - start);
@@ -116,12 +153,15 @@ pub fn calibrate(model: &FoldedUNet, x: &Tensor, source: &str) -> Result<Calibra
     Ok(Calibration {
         method: format!(
             "per-tensor uint8 over the {:.2}th-{PERCENTILE}th percentile of each convolution \
-             input; per-channel symmetric int8 weights; ConvTranspose in float",
-            100.0 - PERCENTILE
+             input; per-channel symmetric {weight_bits}-bit weights (levels ±{}) stored as int8; \
+             ConvTranspose in float",
+            100.0 - PERCENTILE,
+            weight_levels(weight_bits)
         ),
         frames: n,
         source: source.into(),
         ranges,
+        weight_bits,
     })
 }
 
@@ -134,14 +174,17 @@ mod tests {
         let w: Vec<f32> = (0..36)
             .map(|i| ((i * 37 % 17) as f32 - 8.0) * 0.013)
             .collect();
-        let (q, s) = quantize_weights(&w, 4);
-        assert_eq!(s.len(), 4);
-        let back = dequantize_weights(&q, &s);
-        for (k, (a, b)) in w.iter().zip(&back).enumerate() {
-            assert!((a - b).abs() <= 0.5 * s[k / 9] + 1e-7, "{a} {b}");
+        for (bits, top) in [(8, 127), (7, 63)] {
+            let (q, s) = quantize_weights(&w, 4, bits);
+            assert_eq!(s.len(), 4);
+            let back = dequantize_weights(&q, &s);
+            for (k, (a, b)) in w.iter().zip(&back).enumerate() {
+                assert!((a - b).abs() <= 0.5 * s[k / 9] + 1e-7, "{a} {b}");
+            }
+            // the largest magnitude of each channel maps to ±top, nothing beyond it
+            assert!(q.chunks(9).all(|c| c.iter().any(|v| v.abs() == top)));
+            assert!(q.iter().all(|v| v.abs() <= top));
         }
-        // the largest magnitude of each channel maps to ±127
-        assert!(q.chunks(9).all(|c| c.iter().any(|v| v.abs() == 127)));
     }
 
     #[test]

@@ -243,6 +243,9 @@ pub fn open_as(
         compute.file_precision().name(),
         model.meta.precision.name()
     );
+    if let Some(w) = int8_saturation_warning(model, runtime, compute, x86_int8_dot_product()) {
+        eprintln!("{w}");
+    }
     Ok(match runtime {
         RuntimeKind::Tract => Box::new(Prepared(tract::TractDenoiser::new(model, threads)?)),
         RuntimeKind::Ort => Box::new(Prepared(ort::OrtDenoiser::new(model, threads)?)),
@@ -250,6 +253,47 @@ pub fn open_as(
         RuntimeKind::Openvino => Box::new(Prepared(openvino::OpenvinoDenoiser::new(
             model, threads, compute,
         )?)),
+    })
+}
+
+/// Whether this x86 CPU has an int8 dot-product unit that sums in int32 (AVX512-VNNI,
+/// AVX-VNNI or AMX-INT8, from /proc/cpuinfo's flags); true off x86, where none of this applies.
+pub fn x86_int8_dot_product() -> bool {
+    if !cfg!(target_arch = "x86_64") {
+        return true;
+    }
+    let cpuinfo = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+    let Some(flags) = cpuinfo.lines().find(|l| l.starts_with("flags")) else {
+        return true; // unknown: do not warn
+    };
+    flags
+        .split_whitespace()
+        .any(|f| matches!(f, "avx512_vnni" | "avx_vnni" | "amx_int8"))
+}
+
+/// The warning for an int8 file with 8-bit weights run by ONNX Runtime or OpenVINO on an x86
+/// CPU without an int8 dot product (`has_dot`): their VPMADDUBSW path adds two u8 × s8
+/// products into a saturating int16, which 8-bit weights can overflow (measured: 19 % of the
+/// output range off on the default model's file with random features; see
+/// `onnx::quant`). None when nothing is at risk.
+pub fn int8_saturation_warning(
+    model: &OnnxModel,
+    runtime: RuntimeKind,
+    compute: ComputePrecision,
+    has_dot: bool,
+) -> Option<String> {
+    let bits = model.meta.calibration.as_ref()?.weight_bits;
+    let at_risk = compute == ComputePrecision::Int8
+        && matches!(runtime, RuntimeKind::Ort | RuntimeKind::Openvino)
+        && bits > 7
+        && !has_dot;
+    at_risk.then(|| {
+        format!(
+            "lightspeed: warning: this int8 model has {bits}-bit weights and this CPU no VNNI or \
+             AMX, where {}'s int8 convolutions can saturate; re-export it with `export-onnx \
+             --precision int8 --weight-bits 7` (the default) or use --runtime tract",
+            runtime.name()
+        )
     })
 }
 
