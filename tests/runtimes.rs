@@ -660,19 +660,25 @@ fn int8_export_is_calibrated_checked_and_close_to_fp32() {
     let f = d.path().join("plaza-w16.int8.onnx");
     let ckpt = repo().join("models/plaza-w16");
     let sample = sample_dir();
-    let (rc, out, err) = run_cli(&[
-        "export-onnx",
-        "--checkpoint",
-        ckpt.to_str().unwrap(),
-        "--out",
-        f.to_str().unwrap(),
-        "--precision",
-        "int8",
-        "--calibrate",
-        sample.to_str().unwrap(),
-        "--calib-frames",
-        "16",
-    ]);
+    // the int8 export of plaza-w16 calibrated on 16 sample frames, with `extra` flags
+    let export_int8 = |out: &Path, extra: &[&str]| {
+        let mut args = vec![
+            "export-onnx",
+            "--checkpoint",
+            ckpt.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--precision",
+            "int8",
+            "--calibrate",
+            sample.to_str().unwrap(),
+            "--calib-frames",
+            "16",
+        ];
+        args.extend(extra);
+        run_cli(&args)
+    };
+    let (rc, out, err) = export_int8(&f, &[]);
     assert_eq!(rc, 0, "{err}");
     assert!(out.contains("int8"), "{out}");
     let printed = python(&[
@@ -722,25 +728,15 @@ fn int8_export_is_calibrated_checked_and_close_to_fp32() {
         let (rc, v, err) = psnr(rt, &f, "int8");
         assert_eq!(rc, 0, "{rt}: {err}");
         assert!((v - base).abs() < 0.1, "{rt} int8 {v} against fp32 {base}");
+        // 7-bit weights (the default) never warn
+        if rt == "ort" {
+            assert!(!err.contains("warning"), "{err}");
+        }
     }
     // 8-bit weights: recorded, and run on ort with a warning exactly where the CPU has no
     // int8 dot product (VPMADDUBSW's int16 sums can saturate there)
     let f8 = d.path().join("plaza-w16.int8-8bit.onnx");
-    let (rc, _, err) = run_cli(&[
-        "export-onnx",
-        "--checkpoint",
-        ckpt.to_str().unwrap(),
-        "--out",
-        f8.to_str().unwrap(),
-        "--precision",
-        "int8",
-        "--calibrate",
-        sample.to_str().unwrap(),
-        "--calib-frames",
-        "16",
-        "--weight-bits",
-        "8",
-    ]);
+    let (rc, _, err) = export_int8(&f8, &["--weight-bits", "8"]);
     assert_eq!(rc, 0, "{err}");
     let c8 = onnx::load(&f8).unwrap().meta.calibration.unwrap();
     assert_eq!(c8.weight_bits, 8);
@@ -752,8 +748,6 @@ fn int8_export_is_calibrated_checked_and_close_to_fp32() {
         !runtime::x86_int8_dot_product(),
         "{err}"
     );
-    let (_, _, err7) = psnr("ort", &f, "int8");
-    assert!(!err7.contains("warning"), "{err7}");
     // fp32 from the int8 file (its dequantized weights) runs anywhere
     let (rc, v, err) = psnr("candle", &f, "fp32");
     assert_eq!(rc, 0, "{err}");
