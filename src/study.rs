@@ -12,10 +12,10 @@
 //!               "aug_permute": true, "aug_exposure": 1.0 } ] }
 //! ```
 //!
-//! A run's fields default to `lightspeed train`'s defaults (depth 1, width 16, the four default
-//! features, log1p, alpha 1, `"head": "direct"`; `"head": "kernel"` takes `kernel_size` (5),
-//! `kernel_dilation` (1) and `kernel_scales` (1); `"phase2": false` trains the phase-2 epochs
-//! in phase 1). The schedule's `lr_decay` is `train --lr-decay`'s. Unknown keys are errors. Each run trains into `OUT/runs/NAME`
+//! A run's fields are those of [`ModelConfig`] and [`Recipe`], the schedule's those of
+//! [`Schedule`]; each one left out takes that struct's `Default`, which `lightspeed train`'s
+//! flags take too. `"phase2": false` trains the phase-2 epochs in phase 1. Unknown keys are
+//! errors. Each run trains into `OUT/runs/NAME`
 //! (resumed from its checkpoint when it was interrupted, skipped when finished), then is scored:
 //! PSNR, SSIM and ꟻLIP on the dataset's val and test splits (which a scene-split dataset holds out
 //! by scene) and on the test split of every `held_out` folder, FLOPs per frame, frames/s of the
@@ -26,71 +26,35 @@
 use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
-use std::time::Instant;
 
 use anyhow::Result;
 use candle_core::Device;
 
 use crate::checkpoint;
-use crate::data::{Dataset, FeatureList, Split};
+use crate::data::{Dataset, Split};
 use crate::error::UsageError;
-use crate::metrics::{flip_srgb, psnr_srgb, ssim_srgb};
-use crate::model::{Head, ModelConfig, Transform};
-use crate::train::{self, augment::Augment, LrDecay, TrainConfig};
+use crate::metrics::score_views;
+use crate::model::{Head, ModelConfig};
+use crate::train::{self, LrDecay, Recipe, Schedule, TrainConfig};
 
-fn d_depth() -> usize {
-    1
-}
-fn d_width() -> usize {
-    16
-}
-fn d_features() -> FeatureList {
-    FeatureList::default_list()
-}
-fn d_transform() -> Transform {
-    Transform::Log1p
-}
-fn d_alpha() -> f64 {
-    1.0
-}
-
-/// One configuration of a plan.
+/// One configuration of a plan: a name, the architecture ([`ModelConfig`]) and the loss and
+/// augmentation ([`Recipe`]), each field defaulting to theirs.
 #[derive(Debug, Clone, PartialEq, serde::Deserialize, serde::Serialize)]
-#[serde(deny_unknown_fields)]
 pub struct RunSpec {
     pub name: String,
-    #[serde(default = "d_depth")]
-    pub depth: usize,
-    #[serde(default = "d_width")]
-    pub width: usize,
-    #[serde(default = "d_features")]
-    pub features: FeatureList,
-    #[serde(default = "d_transform")]
-    pub transform: Transform,
-    #[serde(default = "d_alpha")]
-    pub alpha: f64,
-    /// `train --ssim-weight`.
-    #[serde(default)]
-    pub ssim_weight: f64,
-    #[serde(default)]
-    pub aug_flips: bool,
-    #[serde(default)]
-    pub aug_permute: bool,
-    #[serde(default)]
-    pub aug_exposure: f64,
-    #[serde(default)]
-    pub head: Head,
-    #[serde(default = "d_kernel_size")]
-    pub kernel_size: usize,
-    #[serde(default = "d_kernel_dilation")]
-    pub kernel_dilation: usize,
-    #[serde(default = "d_kernel_scales")]
-    pub kernel_scales: usize,
+    #[serde(flatten)]
+    pub model: ModelConfig,
+    #[serde(flatten)]
+    pub recipe: Recipe,
     /// `false`: no phase 2 (L2); the run spends the schedule's phase-2 epochs in phase 1
     /// instead, so that it trains as many epochs as the others (the published "phase 2
     /// off" ablation).
     #[serde(default = "d_true", skip_serializing_if = "is_true")]
     pub phase2: bool,
+    /// Keys that none of the above has (serde cannot deny unknown fields through
+    /// `flatten`): [`Plan::read`] refuses a run that has any.
+    #[serde(flatten, skip_serializing)]
+    pub unknown: std::collections::BTreeMap<String, serde_json::Value>,
 }
 
 fn d_true() -> bool {
@@ -100,56 +64,13 @@ fn is_true(b: &bool) -> bool {
     *b
 }
 
-fn d_kernel_size() -> usize {
-    ModelConfig::default().kernel_size
-}
-fn d_kernel_dilation() -> usize {
-    ModelConfig::default().kernel_dilation
-}
-fn d_kernel_scales() -> usize {
-    ModelConfig::default().kernel_scales
-}
-
-fn d_e1() -> usize {
-    30
-}
-fn d_e2() -> usize {
-    20
-}
-fn d_batch() -> usize {
-    32
-}
-fn d_lr() -> f64 {
-    1e-3
-}
-
-/// The one schedule every run of a plan shares (defaults: the published one).
-#[derive(Debug, Clone, PartialEq, serde::Deserialize, serde::Serialize)]
-#[serde(deny_unknown_fields)]
-pub struct Schedule {
-    #[serde(default = "d_e1")]
-    pub epochs1: usize,
-    #[serde(default = "d_e2")]
-    pub epochs2: usize,
-    #[serde(default = "d_batch")]
-    pub batch: usize,
-    #[serde(default = "d_lr")]
-    pub lr: f64,
-    #[serde(default)]
-    pub seed: u64,
-    #[serde(default)]
-    pub max_train_views: usize,
-    /// `"constant"` (the published schedule) or `"cosine"` (`train --lr-decay`).
-    #[serde(default)]
-    pub lr_decay: LrDecay,
-}
-
 #[derive(Debug, Clone, serde::Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct Plan {
     pub data: PathBuf,
     #[serde(default)]
     pub held_out: Vec<PathBuf>,
+    #[serde(default)]
     pub schedule: Schedule,
     pub runs: Vec<RunSpec>,
 }
@@ -204,70 +125,37 @@ impl Plan {
             if !names.insert(&r.name) {
                 return Err(bad(format!("run '{}' is listed twice", r.name)).into());
             }
-            let cfg = r.model();
-            cfg.validate()
-                .map_err(|e| bad(format!("run '{}': {e}", r.name)))?;
-            if !(0.0..=1.0).contains(&r.alpha)
-                || !(0.0..=16.0).contains(&r.aug_exposure)
-                || !(0.0..=10.0).contains(&r.ssim_weight)
-            {
-                return Err(bad(format!(
-                    "run '{}': alpha must be in [0, 1], aug_exposure in [0, 16] and \
-                     ssim_weight in [0, 10]",
-                    r.name
-                ))
-                .into());
+            if let Some(k) = r.unknown.keys().next() {
+                return Err(bad(format!("run '{}': unknown field `{k}`", r.name)).into());
             }
+            r.model
+                .validate()
+                .map_err(|e| bad(format!("run '{}': {e}", r.name)))?;
+            r.recipe
+                .validate()
+                .map_err(|e| bad(format!("run '{}': {e}", r.name)))?;
         }
-        let s = &plan.schedule;
-        if s.batch < 2 || s.epochs1 + s.epochs2 == 0 || !(s.lr.is_finite() && s.lr > 0.0) {
-            return Err(bad(
-                "schedule: batch >= 2, epochs1 + epochs2 >= 1 and a positive lr are needed".into(),
-            )
-            .into());
-        }
+        plan.schedule
+            .validate()
+            .map_err(|e| bad(format!("schedule: {e}")))?;
         Ok(plan)
     }
 }
 
 impl RunSpec {
-    pub fn model(&self) -> ModelConfig {
-        ModelConfig {
-            depth: self.depth,
-            width: self.width,
-            features: self.features.clone(),
-            transform: self.transform,
-            head: self.head,
-            kernel_size: self.kernel_size,
-            kernel_dilation: self.kernel_dilation,
-            kernel_scales: self.kernel_scales,
-        }
-    }
     fn train_config(&self, plan: &Plan) -> TrainConfig {
-        let s = &plan.schedule;
-        TrainConfig {
-            data: plan.data.clone(),
-            model: self.model(),
-            alpha: self.alpha,
-            ssim_weight: self.ssim_weight,
-            epochs_phase1: if self.phase2 {
-                s.epochs1
-            } else {
-                s.epochs1 + s.epochs2
-            },
-            epochs_phase2: if self.phase2 { s.epochs2 } else { 0 },
-            lr: s.lr,
-            batch: s.batch,
-            seed: s.seed,
-            max_train_views: s.max_train_views,
-            augment: Augment {
-                flips: self.aug_flips,
-                permute: self.aug_permute,
-                exposure: self.aug_exposure,
-            },
-            lr_decay: s.lr_decay,
-            init: None,
+        let mut schedule = plan.schedule.clone();
+        if !self.phase2 {
+            schedule.epochs1 += schedule.epochs2;
+            schedule.epochs2 = 0;
         }
+        TrainConfig::new(
+            plan.data.clone(),
+            self.model.clone(),
+            &self.recipe,
+            &schedule,
+            None,
+        )
     }
 }
 
@@ -276,36 +164,18 @@ fn score(model: &crate::model::UNet, ds: &Dataset, split: Split, set: String) ->
     let data = train::load_split(ds, split, &model.config, 0, &Device::Cpu)?;
     let pred = train::predict(model, &data, 64)?;
     let (h, w) = data.size;
-    let n = data.len.max(1) as f64;
-    let psnr = pred
-        .iter()
-        .zip(&data.refs)
-        .map(|(p, r)| psnr_srgb(p, r).min(100.0))
-        .sum::<f64>()
-        / n;
-    let ssim = pred
-        .iter()
-        .zip(&data.refs)
-        .map(|(p, r)| ssim_srgb(p, r, 3, h, w))
-        .sum::<f64>()
-        / n;
-    let flip = pred
-        .iter()
-        .zip(&data.refs)
-        .map(|(p, r)| flip_srgb(p, r, h, w))
-        .sum::<f64>()
-        / n;
+    let q = score_views(&pred, &data.refs, h, w);
     Ok(Score {
         set,
         views: data.len,
-        psnr_db: psnr,
-        ssim,
-        flip: Some(flip),
+        psnr_db: q.psnr_db,
+        ssim: q.ssim,
+        flip: Some(q.flip),
     })
 }
 
 /// Frames/s of the faster of tract and ONNX Runtime (where its library loads) at batch 32,
-/// 64×64, over about a second each.
+/// 64×64: the median call of about a second of calls each.
 fn speed(dir: &Path, cfg: &ModelConfig) -> Result<(f64, String)> {
     use crate::runtime::{self, RuntimeKind};
     let m = crate::onnx::export_training_dir(dir, crate::onnx::Precision::Fp32)?;
@@ -318,13 +188,8 @@ fn speed(dir: &Path, cfg: &ModelConfig) -> Result<(f64, String)> {
         let Ok(den) = runtime::open(&m, rt, 0) else {
             continue;
         };
-        den.run(&x, n, 64, 64)?; // warm-up
-        let (t0, mut frames) = (Instant::now(), 0usize);
-        while t0.elapsed().as_secs_f64() < 1.0 {
-            den.run(&x, n, 64, 64)?;
-            frames += n;
-        }
-        let fps = frames as f64 / t0.elapsed().as_secs_f64();
+        let times = crate::bench::timing::repeat(1, 1.0, 2.0, || den.run(&x, n, 64, 64).map(drop))?;
+        let fps = n as f64 / crate::bench::timing::percentile(&times, 50.0);
         if fps > best.0 {
             best = (fps, rt.name().to_string());
         }
@@ -452,11 +317,11 @@ pub fn table(plan: &Plan, rows: &[Row]) -> String {
     s += "\n";
     for r in rows {
         let aug = [
-            (r.run.aug_flips, "flips".to_string()),
-            (r.run.aug_permute, "permute".to_string()),
+            (r.run.recipe.aug_flips, "flips".to_string()),
+            (r.run.recipe.aug_permute, "permute".to_string()),
             (
-                r.run.aug_exposure > 0.0,
-                format!("exposure {}", r.run.aug_exposure),
+                r.run.recipe.aug_exposure > 0.0,
+                format!("exposure {}", r.run.recipe.aug_exposure),
             ),
         ]
         .into_iter()
@@ -464,42 +329,46 @@ pub fn table(plan: &Plan, rows: &[Row]) -> String {
         .map(|(_, n)| n)
         .collect::<Vec<_>>()
         .join(", ");
-        let head = match r.run.head {
+        let head = match r.run.model.head {
             Head::Direct => "direct".to_string(),
             Head::Kernel => {
-                let mut h = format!("kernel {}", r.run.kernel_size);
-                if r.run.kernel_dilation != 1 {
-                    h += &format!(" dil {}", r.run.kernel_dilation);
+                let mut h = format!("kernel {}", r.run.model.kernel_size);
+                if r.run.model.kernel_dilation != 1 {
+                    h += &format!(" dil {}", r.run.model.kernel_dilation);
                 }
-                if r.run.kernel_scales != 1 {
-                    h += &format!(" ×{} scales", r.run.kernel_scales);
+                if r.run.model.kernel_scales != 1 {
+                    h += &format!(" ×{} scales", r.run.model.kernel_scales);
                 }
                 h
             }
         };
         // phase 1's loss, then phase 2's (L2) when the run has one
-        let mut p1 = if r.run.alpha == 1.0 {
+        let mut p1 = if r.run.recipe.alpha == 1.0 {
             "L1".to_string()
         } else {
-            format!("{}·L1 + {}·HFEN", r.run.alpha, 1.0 - r.run.alpha)
+            format!(
+                "{}·L1 + {}·HFEN",
+                r.run.recipe.alpha,
+                1.0 - r.run.recipe.alpha
+            )
         };
-        if r.run.ssim_weight > 0.0 {
-            p1 += &format!(" + {}·(1 − SSIM)", r.run.ssim_weight);
+        if r.run.recipe.ssim_weight > 0.0 {
+            p1 += &format!(" + {}·(1 − SSIM)", r.run.recipe.ssim_weight);
         }
         let phase2 = r.run.phase2 && plan.schedule.epochs2 > 0;
         let loss = if phase2 { format!("{p1} → L2") } else { p1 };
         s += &format!(
             "| {} | {} | {} | {} | {loss} | {} | {} | {} |",
             r.run.name,
-            serde_json::to_value(r.run.transform)
+            serde_json::to_value(r.run.model.transform)
                 .ok()
                 .and_then(|v| v.as_str().map(String::from))
                 .unwrap_or_default(),
             head,
             if aug.is_empty() { "-".into() } else { aug },
-            r.run.depth,
-            r.run.width,
-            r.run.features
+            r.run.model.depth,
+            r.run.model.width,
+            r.run.model.features
         );
         for sc in &r.scores {
             let flip = sc.flip.map_or("-".into(), |f| format!("{f:.4}"));

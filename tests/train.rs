@@ -977,3 +977,98 @@ fn lr_decay_cosine_follows_its_schedule() {
     let (rc, _, err) = train_cli(&out, &["--lr-decay", "linear"]);
     assert_eq!(rc, 2, "{err}");
 }
+
+/// The defaults have one source: a plan's run that leaves every field out is
+/// `ModelConfig::default()` + `Recipe::default()`, its schedule `Schedule::default()`, and
+/// `train --help` shows the same values. Every committed plan reads, and written back and read
+/// again it is byte-identical; a key no struct has is refused by name.
+#[test]
+fn defaults_have_one_source_and_plans_round_trip() {
+    use lightspeed::model::ModelConfig;
+    use lightspeed::study::Plan;
+    use lightspeed::train::{Recipe, Schedule};
+    let d = tempfile::tempdir().unwrap();
+    let p = d.path().join("plan.json");
+    std::fs::write(&p, r#"{"data": "x", "runs": [{"name": "a"}]}"#).unwrap();
+    let plan = Plan::read(&p).unwrap();
+    assert_eq!(plan.schedule, Schedule::default());
+    assert_eq!(plan.runs[0].model, ModelConfig::default());
+    assert_eq!(plan.runs[0].recipe, Recipe::default());
+    assert!(plan.runs[0].phase2);
+    let (rc, help, _) = run_cli(&["train", "--help"]);
+    assert_eq!(rc, 0);
+    let (m, s, r) = (
+        ModelConfig::default(),
+        Schedule::default(),
+        Recipe::default(),
+    );
+    for (flag, v) in [
+        ("--depth", m.depth.to_string()),
+        ("--width", m.width.to_string()),
+        ("--features", m.features.to_string()),
+        ("--kernel-size", m.kernel_size.to_string()),
+        ("--epochs1", s.epochs1.to_string()),
+        ("--epochs2", s.epochs2.to_string()),
+        ("--lr", s.lr.to_string()),
+        ("--batch", s.batch.to_string()),
+        ("--alpha", r.alpha.to_string()),
+    ] {
+        let block = help.split(&format!("{flag} ")).nth(1).unwrap_or_default();
+        let block = block.split("\n  -").next().unwrap_or_default();
+        assert!(
+            block.contains(&format!("[default: {v}]")),
+            "{flag}: want default {v}: {block}"
+        );
+    }
+    // the committed plans
+    let studies = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("studies");
+    let mut n = 0;
+    for e in std::fs::read_dir(&studies).unwrap() {
+        let f = e.unwrap().path();
+        if f.extension().is_none_or(|x| x != "json") {
+            continue;
+        }
+        let plan = Plan::read(&f).unwrap_or_else(|e| panic!("{}: {e}", f.display()));
+        let once = serde_json::to_string_pretty(&plan).unwrap();
+        std::fs::write(&p, &once).unwrap();
+        let again = Plan::read(&p).unwrap();
+        assert_eq!(serde_json::to_string_pretty(&again).unwrap(), once);
+        assert_eq!(again.runs, plan.runs, "{}", f.display());
+        n += 1;
+    }
+    assert!(n >= 3, "{n} plans in studies/");
+    // a key none of the structs has, in a run and in the schedule
+    for (text, want) in [
+        (
+            r#"{"data": "x", "runs": [{"name": "a", "kernel_sise": 7}]}"#,
+            "run 'a': unknown field `kernel_sise`",
+        ),
+        (
+            r#"{"data": "x", "schedule": {"epochs": 3}, "runs": [{"name": "a"}]}"#,
+            "unknown field `epochs`",
+        ),
+        (
+            r#"{"data": "x", "runs": [{"name": "a", "alpha": 2}]}"#,
+            "run 'a': alpha must be in [0, 1], got 2",
+        ),
+        (
+            r#"{"data": "x", "schedule": {"batch": 1}, "runs": [{"name": "a"}]}"#,
+            "schedule: batch must be at least 2",
+        ),
+    ] {
+        std::fs::write(&p, text).unwrap();
+        let err = Plan::read(&p).unwrap_err().to_string();
+        assert!(err.contains(want), "{text}: {err}");
+    }
+    // train's flags word the same checks as flags
+    let out = d.path().join("t");
+    for (flags, want) in [
+        (["--alpha", "2"], "--alpha must be in [0, 1], got 2"),
+        (["--lr", "0"], "--lr must be positive, got 0"),
+        (["--ssim-weight", "11"], "--ssim-weight must be in [0, 10]"),
+    ] {
+        let (rc, _, err) = train_cli(&out, &flags);
+        assert_eq!(rc, 2, "{flags:?}: {err}");
+        assert!(err.contains(want), "{flags:?}: {err}");
+    }
+}

@@ -9,6 +9,8 @@ use clap::Args;
 
 use lightspeed::data::FeatureList;
 use lightspeed::error::UsageError;
+use lightspeed::model::ModelConfig;
+use lightspeed::train::{Recipe, Schedule};
 
 #[derive(Args, Debug)]
 pub struct TrainArgs {
@@ -19,30 +21,30 @@ pub struct TrainArgs {
     #[arg(long)]
     pub out: PathBuf,
     /// Encoder levels of the UNet: 1 to 4 (height and width must be multiples of 2^depth).
-    #[arg(long, default_value_t = 1, value_parser = parse_depth)]
+    #[arg(long, default_value_t = ModelConfig::default().depth, value_parser = parse_depth)]
     pub depth: usize,
     /// Base width (channels of the first level; the bottleneck has twice the deepest width).
-    #[arg(long, default_value_t = 16)]
+    #[arg(long, default_value_t = ModelConfig::default().width)]
     pub width: usize,
     /// Input features, comma-separated, in channel order.
-    #[arg(long, default_value = "rgb,albedo,roughness,normal")]
+    #[arg(long, default_value_t = ModelConfig::default().features.to_string())]
     pub features: String,
     /// HDR transform of radiance in and out of the network.
-    #[arg(long, value_enum, default_value_t = lightspeed::model::Transform::Log1p)]
+    #[arg(long, value_enum, default_value_t = ModelConfig::default().transform)]
     pub transform: lightspeed::model::Transform,
     /// Output head: `direct` paints the 3 output channels; `kernel` predicts a k×k filter
     /// per pixel that averages the frame's own noisy radiance (see --kernel-size).
-    #[arg(long, value_enum, default_value_t = lightspeed::model::Head::Direct)]
+    #[arg(long, value_enum, default_value_t = ModelConfig::default().head)]
     pub head: lightspeed::model::Head,
     /// Kernel head: taps per side, odd, 3 to 15 (the head emits its square per pixel).
-    #[arg(long, default_value_t = 5, value_name = "K")]
+    #[arg(long, default_value_t = ModelConfig::default().kernel_size, value_name = "K")]
     pub kernel_size: usize,
     /// Kernel head: pixels between taps, 1 to 4 (a 5-tap kernel at dilation 2 spans 9 px).
-    #[arg(long, default_value_t = 1, value_name = "D")]
+    #[arg(long, default_value_t = ModelConfig::default().kernel_dilation, value_name = "D")]
     pub kernel_dilation: usize,
     /// Kernel head: 1, or 2 to add a coarse set of K×K taps, 2·D px apart, on a tent-blurred
     /// (1-2-1) copy of the frame; one softmax weighs both sets (twice the logits).
-    #[arg(long, default_value_t = 1, value_name = "S")]
+    #[arg(long, default_value_t = ModelConfig::default().kernel_scales, value_name = "S")]
     pub kernel_scales: usize,
     /// Augment: one of the 8 rotations / mirror images of each training frame per step (the
     /// camera-space `relnormal` turned to match).
@@ -52,36 +54,36 @@ pub struct TrainArgs {
     #[arg(long)]
     pub aug_permute: bool,
     /// Augment: scale radiance (rgb and the target) by 2^U(-A, A); 0 = off.
-    #[arg(long, default_value_t = 0.0, value_name = "A")]
+    #[arg(long, default_value_t = Recipe::default().aug_exposure, value_name = "A")]
     pub aug_exposure: f64,
     /// Phase 1 loss weight: alpha·L1 + (1−alpha)·HFEN.
-    #[arg(long, default_value_t = 1.0)]
+    #[arg(long, default_value_t = Recipe::default().alpha)]
     pub alpha: f64,
     /// Phase 1: add W·(1 − SSIM) to the loss (SSIM of the transformed output and target,
     /// the eval's 11×11 Gaussian window); 0 = off.
-    #[arg(long, default_value_t = 0.0, value_name = "W")]
+    #[arg(long, default_value_t = Recipe::default().ssim_weight, value_name = "W")]
     pub ssim_weight: f64,
     /// Epochs of phase 1 (L1/HFEN).
-    #[arg(long, default_value_t = 30)]
+    #[arg(long, default_value_t = Schedule::default().epochs1)]
     pub epochs1: usize,
     /// Epochs of phase 2 (L2).
-    #[arg(long, default_value_t = 20)]
+    #[arg(long, default_value_t = Schedule::default().epochs2)]
     pub epochs2: usize,
     /// Adam learning rate (betas 0.9, 0.999; no weight decay).
-    #[arg(long, default_value_t = 0.001)]
+    #[arg(long, default_value_t = Schedule::default().lr)]
     pub lr: f64,
     /// Learning-rate schedule: `constant` (the published one) or `cosine` (a half cosine
     /// over phase 2 down to 1 % of --lr; over phase 1 when --epochs2 is 0).
-    #[arg(long, value_enum, default_value_t = lightspeed::train::LrDecay::Constant)]
+    #[arg(long, value_enum, default_value_t = Schedule::default().lr_decay)]
     pub lr_decay: lightspeed::train::LrDecay,
     /// Images per batch.
-    #[arg(long, default_value_t = 32)]
+    #[arg(long, default_value_t = Schedule::default().batch)]
     pub batch: usize,
     /// Seed of the initialisation and of the batch order.
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = Schedule::default().seed)]
     pub seed: u64,
     /// Use at most this many training views, spread evenly over the split (0 = all).
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = Schedule::default().max_train_views)]
     pub max_train_views: usize,
     /// Continue the checkpoint in --out (the flags must match it).
     #[arg(long)]
@@ -99,64 +101,41 @@ pub fn train(a: &TrainArgs) -> Result<()> {
     if a.width == 0 || a.width > 1024 {
         return Err(UsageError(format!("--width must be 1..=1024, got {}", a.width)).into());
     }
-    if a.batch < 2 {
-        return Err(UsageError(format!(
-            "--batch must be at least 2 (batch norm), got {}",
-            a.batch
-        ))
-        .into());
-    }
-    if !(0.0..=10.0).contains(&a.ssim_weight) {
-        return Err(UsageError(format!(
-            "--ssim-weight must be in [0, 10], got {}",
-            a.ssim_weight
-        ))
-        .into());
-    }
-    if !(0.0..=1.0).contains(&a.alpha) {
-        return Err(UsageError(format!("--alpha must be in [0, 1], got {}", a.alpha)).into());
-    }
-    if !a.lr.is_finite() || a.lr <= 0.0 {
-        return Err(UsageError(format!("--lr must be positive, got {}", a.lr)).into());
-    }
-    if !(0.0..=16.0).contains(&a.aug_exposure) {
-        return Err(UsageError(format!(
-            "--aug-exposure must be in [0, 16] stops, got {}",
-            a.aug_exposure
-        ))
-        .into());
-    }
-    if a.epochs1 + a.epochs2 == 0 {
-        return Err(UsageError("--epochs1 + --epochs2 must be at least 1".into()).into());
-    }
-    let cfg = lightspeed::train::TrainConfig {
-        data: a.data.clone(),
-        model: lightspeed::model::ModelConfig {
-            depth: a.depth,
-            width: a.width,
-            features,
-            transform: a.transform,
-            head: a.head,
-            kernel_size: a.kernel_size,
-            kernel_dilation: a.kernel_dilation,
-            kernel_scales: a.kernel_scales,
-        },
+    let recipe = Recipe {
         alpha: a.alpha,
         ssim_weight: a.ssim_weight,
-        epochs_phase1: a.epochs1,
-        epochs_phase2: a.epochs2,
-        lr: a.lr,
+        aug_flips: a.aug_flips,
+        aug_permute: a.aug_permute,
+        aug_exposure: a.aug_exposure,
+    };
+    let schedule = Schedule {
+        epochs1: a.epochs1,
+        epochs2: a.epochs2,
         batch: a.batch,
+        lr: a.lr,
         seed: a.seed,
         max_train_views: a.max_train_views,
-        augment: lightspeed::train::augment::Augment {
-            flips: a.aug_flips,
-            permute: a.aug_permute,
-            exposure: a.aug_exposure,
-        },
         lr_decay: a.lr_decay,
-        init: a.init.clone(),
     };
+    recipe.validate().map_err(|e| UsageError(e.flag()))?;
+    schedule.validate().map_err(|e| UsageError(e.flag()))?;
+    let model = ModelConfig {
+        depth: a.depth,
+        width: a.width,
+        features,
+        transform: a.transform,
+        head: a.head,
+        kernel_size: a.kernel_size,
+        kernel_dilation: a.kernel_dilation,
+        kernel_scales: a.kernel_scales,
+    };
+    let cfg = lightspeed::train::TrainConfig::new(
+        a.data.clone(),
+        model,
+        &recipe,
+        &schedule,
+        a.init.clone(),
+    );
     cfg.model.check_transform().map_err(UsageError)?;
     cfg.model.check_head().map_err(|e| {
         UsageError(format!(

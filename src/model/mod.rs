@@ -28,7 +28,8 @@ pub mod tape;
 pub mod transform;
 
 pub use transform::{
-    fast_exp, fast_exp_m1_relu, fast_ln_1p, transform_in, transform_out, transform_out_value,
+    fast_exp, fast_exp_m1_relu, fast_ln_1p, transform_in, transform_input, transform_out,
+    transform_out_value,
 };
 
 /// Which convolution kernels the model runs on.
@@ -91,23 +92,16 @@ impl Head {
     }
 }
 
-fn d_kernel_size() -> usize {
-    5
+/// `skip_serializing_if` of the head fields: a field at its [`ModelConfig::default`] value is
+/// not written, so a direct-head config serialises exactly as before the head fields existed.
+fn is_default_kernel_size(k: &usize) -> bool {
+    *k == ModelConfig::default().kernel_size
 }
-fn is_d_kernel_size(k: &usize) -> bool {
-    *k == d_kernel_size()
+fn is_default_kernel_dilation(d: &usize) -> bool {
+    *d == ModelConfig::default().kernel_dilation
 }
-fn d_kernel_dilation() -> usize {
-    1
-}
-fn is_d_kernel_dilation(d: &usize) -> bool {
-    *d == d_kernel_dilation()
-}
-fn d_kernel_scales() -> usize {
-    1
-}
-fn is_d_kernel_scales(s: &usize) -> bool {
-    *s == d_kernel_scales()
+fn is_default_kernel_scales(s: &usize) -> bool {
+    *s == ModelConfig::default().kernel_scales
 }
 
 /// The deepest UNet accepted (a 64×64 frame is 4×4 at its bottleneck).
@@ -116,9 +110,13 @@ pub const MAX_DEPTH: usize = 4;
 /// Everything needed to rebuild a model and feed it: saved as `config.json` next to the
 /// weights, copied into the ONNX metadata by export, read back by every later stage.
 ///
-/// The head fields are written only when they differ from their defaults, so a direct-head
-/// config serialises exactly as before they existed (and older files read as direct).
+/// [`ModelConfig::default`] is the one source of the architecture's defaults: `train`'s flags,
+/// a study plan's runs (which embed this struct) and a file that leaves a field out all take
+/// them from there. The head fields are written only when they differ from their defaults, so a
+/// direct-head config serialises exactly as before they existed (and older files read as
+/// direct).
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default)]
 pub struct ModelConfig {
     /// Encoder levels (1..=[`MAX_DEPTH`]).
     pub depth: usize,
@@ -128,24 +126,18 @@ pub struct ModelConfig {
     /// is read (serialised as the comma-separated names).
     pub features: FeatureList,
     pub transform: Transform,
-    #[serde(default, skip_serializing_if = "Head::is_direct")]
+    #[serde(skip_serializing_if = "Head::is_direct")]
     pub head: Head,
     /// Kernel head: taps per side (odd, 3..=[`kernel_head::MAX_KERNEL_SIZE`]).
-    #[serde(default = "d_kernel_size", skip_serializing_if = "is_d_kernel_size")]
+    #[serde(skip_serializing_if = "is_default_kernel_size")]
     pub kernel_size: usize,
     /// Kernel head: pixels between taps (1..=[`kernel_head::MAX_KERNEL_DILATION`]); the
     /// kernel spans `(size − 1) · dilation + 1` pixels.
-    #[serde(
-        default = "d_kernel_dilation",
-        skip_serializing_if = "is_d_kernel_dilation"
-    )]
+    #[serde(skip_serializing_if = "is_default_kernel_dilation")]
     pub kernel_dilation: usize,
     /// Kernel head: 1, or 2 for a second, coarse set of k² taps (twice the spacing) on a
     /// tent-blurred copy of the frame, one softmax over both (see [`kernel_head`]).
-    #[serde(
-        default = "d_kernel_scales",
-        skip_serializing_if = "is_d_kernel_scales"
-    )]
+    #[serde(skip_serializing_if = "is_default_kernel_scales")]
     pub kernel_scales: usize,
 }
 
@@ -158,9 +150,9 @@ impl Default for ModelConfig {
             features: FeatureList::default_list(),
             transform: Transform::Log1p,
             head: Head::Direct,
-            kernel_size: d_kernel_size(),
-            kernel_dilation: d_kernel_dilation(),
-            kernel_scales: d_kernel_scales(),
+            kernel_size: 5,
+            kernel_dilation: 1,
+            kernel_scales: 1,
         }
     }
 }

@@ -27,7 +27,7 @@ use crate::checkpoint::{
 };
 use crate::data::{Dataset, Split};
 use crate::error::UsageError;
-use crate::metrics::psnr_srgb;
+use crate::metrics::mean_psnr;
 use crate::model::{self, transform_out, ModelConfig, UNet};
 
 /// Everything that defines a training run; saved as `train_config.json`.
@@ -60,6 +60,178 @@ pub struct TrainConfig {
 
 fn is_zero(v: &f64) -> bool {
     *v == 0.0
+}
+
+/// A [`Schedule`] or [`Recipe`] field out of range: `field` as a plan names it, `why` the rest
+/// of the sentence. [`Invalid::flag`] words it as `train`'s flag.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Invalid {
+    pub field: &'static str,
+    pub why: String,
+}
+
+impl Invalid {
+    fn new(field: &'static str, why: String) -> Self {
+        Invalid { field, why }
+    }
+    /// `--ssim-weight must be in [0, 10], got 11`.
+    pub fn flag(&self) -> String {
+        let flag = self.field.replace('_', "-");
+        let why = self.why.replace("+ epochs2", "+ --epochs2");
+        format!("--{flag} {why}")
+    }
+}
+
+/// `ssim_weight must be in [0, 10], got 11`.
+impl std::fmt::Display for Invalid {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{} {}", self.field, self.why)
+    }
+}
+
+/// The schedule of a training run: the one source of its defaults (the published schedule),
+/// which `train`'s flags and a study plan's `"schedule"` both take.
+#[derive(Debug, Clone, PartialEq, serde::Deserialize, serde::Serialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Schedule {
+    /// Epochs of phase 1 (α·L1 + (1−α)·HFEN).
+    pub epochs1: usize,
+    /// Epochs of phase 2 (L2).
+    pub epochs2: usize,
+    /// Images per batch (at least 2: batch norm).
+    pub batch: usize,
+    /// Adam's learning rate.
+    pub lr: f64,
+    /// Seed of the initialisation and of the batch order.
+    pub seed: u64,
+    /// At most this many training views, spread evenly over the split (0 = all).
+    pub max_train_views: usize,
+    pub lr_decay: LrDecay,
+}
+
+impl Default for Schedule {
+    fn default() -> Self {
+        Schedule {
+            epochs1: 30,
+            epochs2: 20,
+            batch: 32,
+            lr: 1e-3,
+            seed: 0,
+            max_train_views: 0,
+            lr_decay: LrDecay::Constant,
+        }
+    }
+}
+
+impl Schedule {
+    /// A schedule that cannot train.
+    pub fn validate(&self) -> std::result::Result<(), Invalid> {
+        if self.batch < 2 {
+            return Err(Invalid::new(
+                "batch",
+                format!("must be at least 2 (batch norm), got {}", self.batch),
+            ));
+        }
+        if !self.lr.is_finite() || self.lr <= 0.0 {
+            return Err(Invalid::new(
+                "lr",
+                format!("must be positive, got {}", self.lr),
+            ));
+        }
+        if self.epochs1 + self.epochs2 == 0 {
+            return Err(Invalid::new(
+                "epochs1",
+                "+ epochs2 must be at least 1".into(),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// The loss and augmentation of a training run: the one source of their defaults, which
+/// `train`'s flags and a study plan's runs (which embed this struct) both take.
+#[derive(Debug, Clone, PartialEq, serde::Deserialize, serde::Serialize)]
+#[serde(default)]
+pub struct Recipe {
+    /// Phase-1 loss α·L1 + (1−α)·HFEN.
+    pub alpha: f64,
+    /// Weight of 1 − SSIM in the phase-1 loss; 0 = off.
+    pub ssim_weight: f64,
+    pub aug_flips: bool,
+    pub aug_permute: bool,
+    /// a in 2^U(−a, a); 0 = off.
+    pub aug_exposure: f64,
+}
+
+impl Default for Recipe {
+    fn default() -> Self {
+        Recipe {
+            alpha: 1.0,
+            ssim_weight: 0.0,
+            aug_flips: false,
+            aug_permute: false,
+            aug_exposure: 0.0,
+        }
+    }
+}
+
+impl Recipe {
+    /// A weight out of its range.
+    pub fn validate(&self) -> std::result::Result<(), Invalid> {
+        if !(0.0..=1.0).contains(&self.alpha) {
+            return Err(Invalid::new(
+                "alpha",
+                format!("must be in [0, 1], got {}", self.alpha),
+            ));
+        }
+        if !(0.0..=10.0).contains(&self.ssim_weight) {
+            return Err(Invalid::new(
+                "ssim_weight",
+                format!("must be in [0, 10], got {}", self.ssim_weight),
+            ));
+        }
+        if !(0.0..=16.0).contains(&self.aug_exposure) {
+            return Err(Invalid::new(
+                "aug_exposure",
+                format!("must be in [0, 16] stops, got {}", self.aug_exposure),
+            ));
+        }
+        Ok(())
+    }
+    pub fn augment(&self) -> augment::Augment {
+        augment::Augment {
+            flips: self.aug_flips,
+            permute: self.aug_permute,
+            exposure: self.aug_exposure,
+        }
+    }
+}
+
+impl TrainConfig {
+    /// The run that `model`, `recipe` and `schedule` describe, on the dataset `data`.
+    pub fn new(
+        data: PathBuf,
+        model: ModelConfig,
+        recipe: &Recipe,
+        schedule: &Schedule,
+        init: Option<PathBuf>,
+    ) -> Self {
+        TrainConfig {
+            data,
+            model,
+            alpha: recipe.alpha,
+            ssim_weight: recipe.ssim_weight,
+            epochs_phase1: schedule.epochs1,
+            epochs_phase2: schedule.epochs2,
+            lr: schedule.lr,
+            batch: schedule.batch,
+            seed: schedule.seed,
+            max_train_views: schedule.max_train_views,
+            augment: recipe.augment(),
+            lr_decay: schedule.lr_decay,
+            init,
+        }
+    }
 }
 
 /// How the learning rate moves over a run.
@@ -184,7 +356,7 @@ pub fn load_split(
         raw_targets.extend_from_slice(t);
     }
     let mut inputs = raw_inputs.clone();
-    crate::runtime::transform_input(config, &mut inputs, len, n);
+    crate::model::transform_input(config, &mut inputs, len, n);
     let (refs, noisy) = (f.refs, f.noisy);
     Ok(Loaded {
         inputs: Tensor::from_vec(inputs, (len, c, h, w), dev)?,
@@ -256,15 +428,6 @@ fn keep_freed_memory() {
             libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
         });
     }
-}
-
-/// Mean per-view PSNR (clamped sRGB, peak 1).
-pub fn mean_psnr(pred: &[Vec<f32>], refs: &[Vec<f32>]) -> f64 {
-    pred.iter()
-        .zip(refs)
-        .map(|(p, r)| psnr_srgb(p, r).min(100.0))
-        .sum::<f64>()
-        / pred.len().max(1) as f64
 }
 
 fn var_tensors(varmap: &candle_nn::VarMap) -> HashMap<String, Tensor> {
