@@ -9,7 +9,7 @@ use anyhow::Result;
 
 use crate::data::{features, manifest, read_passes, DataError};
 use crate::error::UsageError;
-use crate::metrics::{linear_to_srgb, psnr_srgb};
+use crate::metrics::{linear_to_srgb, view_psnr};
 use crate::runtime::Denoiser;
 
 /// Expand folders into their `*.exr` files (without `*.ref.exr` references), sorted.
@@ -325,8 +325,8 @@ pub fn denoise(model: &dyn Denoiser, files: &[PathBuf], out: &Outputs) -> Result
                 }
             }
             if let (Some(noisy), Some(r)) = (&inputs[i].noisy, &inputs[i].reference) {
-                pn += psnr_srgb(noisy, r).min(100.0);
-                pd += psnr_srgb(&img, r).min(100.0);
+                pn += view_psnr(noisy, r);
+                pd += view_psnr(&img, r);
                 nref += 1;
             }
             pb.inc(1);

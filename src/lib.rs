@@ -1,10 +1,25 @@
 //! lightspeed: real-time denoising of low-resolution path-traced images with a tiny UNet.
 //!
-//! Stages, one module each (see README "Architecture"): [`data`] reads Blender's multilayer EXR
-//! passes and assembles features; [`metrics`] holds PSNR; [`io`] the write-then-rename rule.
+//! The library's modules, from the ground floor up (each imports only those below it;
+//! `tests/architecture.rs` checks it):
+//!
+//! - [`error`], [`io`] (write to a temporary file, then rename), [`cpu`] (what this CPU can
+//!   compute), [`kernels`] (the trainer's hand-written CPU kernels), [`metrics`] (PSNR, SSIM,
+//!   ꟻLIP on clamped sRGB, and the one function that scores a set of views);
+//! - [`data`]: Blender's multilayer EXR passes → features, datasets, splits, manifests;
+//! - [`model`]: [`model::ModelConfig`] (the architecture's defaults), the layer table, the
+//!   training tape, the HDR transforms;
+//! - [`checkpoint`] (a training folder) and [`onnx`] (export, import, int8 calibration);
+//! - [`runtime`]: tract, ONNX Runtime, candle and OpenVINO behind one trait;
+//! - [`train`] (the schedule and recipe defaults, the training loop), [`denoise`] (files in,
+//!   files out), [`fuzz`], [`bench`] (speed, quality, OIDN rows, the timing helper) and
+//!   [`study`] (several trainings in one table).
+//!
+//! The command-line interface (`src/cli/`) belongs to the binary, not to this library.
 
 pub mod bench;
 pub mod checkpoint;
+pub mod cpu;
 pub mod data;
 pub mod denoise;
 pub mod error;

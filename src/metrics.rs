@@ -157,6 +157,69 @@ pub fn ssim_srgb(a: &[f32], b: &[f32], c: usize, h: usize, w: usize) -> f64 {
     total / count as f64
 }
 
+/// The highest PSNR a view counts with in a mean: identical images (+inf) would swamp it.
+pub const PSNR_CAP_DB: f64 = 100.0;
+
+/// One view's PSNR as every mean over views counts it: [`psnr_srgb`] capped at
+/// [`PSNR_CAP_DB`].
+pub fn view_psnr(a: &[f32], b: &[f32]) -> f64 {
+    psnr_srgb(a, b).min(PSNR_CAP_DB)
+}
+
+/// Mean [`view_psnr`] of `outputs` against `refs` (pairs in order; 0 views: 0).
+pub fn mean_psnr<A: AsRef<[f32]>, B: AsRef<[f32]>>(outputs: &[A], refs: &[B]) -> f64 {
+    outputs
+        .iter()
+        .zip(refs)
+        .map(|(p, r)| view_psnr(p.as_ref(), r.as_ref()))
+        .sum::<f64>()
+        / outputs.len().max(1) as f64
+}
+
+/// The quality of a set of views (clamped sRGB, peak 1): what `eval`, `study` and the
+/// trainer's report print.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SetScore {
+    /// [`view_psnr`] of each view, in order.
+    pub per_view_psnr: Vec<f64>,
+    /// Their mean.
+    pub psnr_db: f64,
+    /// Mean [`ssim_srgb`].
+    pub ssim: f64,
+    /// Mean [`flip_srgb`].
+    pub flip: f64,
+}
+
+/// PSNR, SSIM and ꟻLIP of each 3×`h`×`w` output against its reference, and their means: the
+/// one scoring function of the project. The views are scored in parallel and summed in order,
+/// so the means do not depend on the thread count.
+pub fn score_views<A, B>(outputs: &[A], refs: &[B], h: usize, w: usize) -> SetScore
+where
+    A: AsRef<[f32]> + Sync,
+    B: AsRef<[f32]> + Sync,
+{
+    use rayon::prelude::*;
+    let n = outputs.len().min(refs.len());
+    let per: Vec<(f64, f64, f64)> = (0..n)
+        .into_par_iter()
+        .map(|i| {
+            let (p, r) = (outputs[i].as_ref(), refs[i].as_ref());
+            (
+                view_psnr(p, r),
+                ssim_srgb(p, r, 3, h, w),
+                flip_srgb(p, r, h, w),
+            )
+        })
+        .collect();
+    let mean = |f: fn(&(f64, f64, f64)) -> f64| per.iter().map(f).sum::<f64>() / n.max(1) as f64;
+    SetScore {
+        psnr_db: mean(|v| v.0),
+        ssim: mean(|v| v.1),
+        flip: mean(|v| v.2),
+        per_view_psnr: per.iter().map(|v| v.0).collect(),
+    }
+}
+
 /// Pearson correlation coefficient R of two equally long series (e.g. the clamped sRGB pixel
 /// values of denoised and reference images). NaN when either is constant.
 pub fn pearson_r(a: &[f64], b: &[f64]) -> f64 {

@@ -90,17 +90,12 @@ fn bench_times_oidn_and_openvino_bf16_in_one_run() {
         "{err}"
     );
     assert!(out.contains("fastest / OIDN fast"), "{out}");
-    let ov_bf16 = lightspeed::runtime::unsupported(
-        lightspeed::runtime::RuntimeKind::Openvino,
-        lightspeed::runtime::ComputePrecision::Bf16,
-    )
-    .unwrap()
-    .is_none();
+    let ov_bf16 = cpu_has_openvino_units("bf16");
     if ov_bf16 {
         assert!(out.contains("bf16 GFLOP/s"), "{out}");
     } else {
         assert!(
-            err.contains("openvino bf16: skipped (this CPU has no bf16 units)"),
+            err.contains("openvino bf16: skipped (this CPU has no bf16 compute (OpenVINO reports:"),
             "{err}"
         );
     }

@@ -423,7 +423,15 @@ fn every_runtime_matches_python_onnxruntime() {
             if !rt.supports(compute) {
                 continue; // candle has no int8
             }
-            if runtime::unsupported(rt, compute).unwrap().is_some() {
+            let refused = runtime::unsupported(rt, compute).unwrap();
+            let has_units = rt != RuntimeKind::Openvino || cpu_has_openvino_units(compute.name());
+            assert_eq!(
+                refused.is_none(),
+                has_units,
+                "{name} on {}: {refused:?}",
+                rt.name()
+            );
+            if !has_units {
                 // OpenVINO's f16 compute on a CPU without AVX512-FP16: refused in one line
                 let err = runtime::open(m, rt, 2).err().expect(name).to_string();
                 let want = format!("this CPU has no {} compute", compute.name());
@@ -532,10 +540,15 @@ fn sample_psnr_agrees_across_runtimes() {
         (runtime::ComputePrecision::Fp16, "openvino fp16"),
         (runtime::ComputePrecision::Bf16, "openvino bf16"),
     ] {
-        if runtime::unsupported(RuntimeKind::Openvino, p)
-            .unwrap()
-            .is_none()
-        {
+        let has_units = cpu_has_openvino_units(p.name());
+        assert_eq!(
+            runtime::unsupported(RuntimeKind::Openvino, p)
+                .unwrap()
+                .is_none(),
+            has_units,
+            "{label}"
+        );
+        if has_units {
             fp16.push((label, denoise_psnr(&sample, "openvino", p.name())));
         } else {
             let (rc, _, err) = denoise_cli(&sample, None, "openvino", p.name());
@@ -745,7 +758,8 @@ fn int8_export_is_calibrated_checked_and_close_to_fp32() {
     assert!(v8 > 15.0, "{v8}");
     assert_eq!(
         err.contains("8-bit weights and this CPU no VNNI"),
-        !runtime::x86_int8_dot_product(),
+        cfg!(target_arch = "x86_64")
+            && cpuinfo_has_any(&["avx512_vnni", "avx_vnni", "amx_int8"]) == Some(false),
         "{err}"
     );
     // fp32 from the int8 file (its dequantized weights) runs anywhere
@@ -800,4 +814,39 @@ fn int8_export_is_calibrated_checked_and_close_to_fp32() {
         assert_eq!(err.trim().lines().count(), 1, "{args:?}: {err}");
         assert!(!bad.exists(), "{args:?}");
     }
+}
+
+/// The one capability check (`lightspeed::cpu`) agrees with /proc/cpuinfo read here, and
+/// OpenVINO's own report agrees with both: a wrong "no" cannot pass as a refusal.
+#[test]
+fn cpu_capabilities_agree_with_proc_cpuinfo_and_openvino() {
+    use runtime::ComputePrecision;
+    let caps = lightspeed::cpu::Capabilities::detect();
+    assert_eq!(
+        caps.bf16_units(),
+        cpu_has_openvino_units("bf16"),
+        "{caps:?}"
+    );
+    assert_eq!(
+        caps.fp16_units(),
+        cpu_has_openvino_units("fp16"),
+        "{caps:?}"
+    );
+    if let (true, Some(dot)) = (
+        cfg!(target_arch = "x86_64"),
+        cpuinfo_has_any(&["avx512_vnni", "avx_vnni", "amx_int8"]),
+    ) {
+        assert_eq!(caps.int8_dot_product(), dot, "{caps:?}");
+    }
+    for (p, has) in [
+        (ComputePrecision::Bf16, caps.bf16_units()),
+        (ComputePrecision::Fp16, caps.fp16_units()),
+        (ComputePrecision::Fp32, true),
+        (ComputePrecision::Int8, true),
+    ] {
+        let why = runtime::unsupported(RuntimeKind::Openvino, p).unwrap();
+        assert_eq!(why.is_none(), has, "openvino {}: {why:?}", p.name());
+    }
+    let why = runtime::unsupported(RuntimeKind::Ort, ComputePrecision::Bf16).unwrap();
+    assert_eq!(why.as_deref(), Some("ort has no bf16 compute"));
 }

@@ -2,12 +2,12 @@
 //! ꟻLIP (clamped sRGB, peak 1), R of denoised against reference pixel values — with the noisy input
 //! and, from python_check/oidn_baseline.py, OIDN as baseline rows.
 
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use anyhow::Result;
 
 use super::Frames;
-use crate::metrics::{flip_srgb, linear_to_srgb, pearson_r, psnr_srgb, ssim_srgb};
+use crate::metrics::{linear_to_srgb, pearson_r, score_views, view_psnr};
 use crate::runtime::ComputePrecision;
 use crate::runtime::{self, RuntimeKind};
 
@@ -102,17 +102,7 @@ pub fn score(
 ) -> EvalRow {
     let (w, h) = (frames.w, frames.h);
     let n = y.len();
-    let per_frame_psnr: Vec<f64> = (0..n)
-        .map(|i| psnr_srgb(&y[i], &frames.refs[i]).min(100.0))
-        .collect();
-    let ssim = (0..n)
-        .map(|i| ssim_srgb(&y[i], &frames.refs[i], 3, h, w))
-        .sum::<f64>()
-        / n as f64;
-    let flip = (0..n)
-        .map(|i| flip_srgb(&y[i], &frames.refs[i], h, w))
-        .sum::<f64>()
-        / n as f64;
+    let q = score_views(y, &frames.refs[..n], h, w);
     let (xs, ys): (Vec<f64>, Vec<f64>) = (0..n)
         .flat_map(|i| {
             y[i].iter()
@@ -126,13 +116,13 @@ pub fn score(
         runtime: rt.into(),
         precision: precision.into(),
         frames: n,
-        psnr_db: per_frame_psnr.iter().sum::<f64>() / n as f64,
-        ssim,
+        psnr_db: q.psnr_db,
+        ssim: q.ssim,
         r: pearson_r(&xs, &ys),
-        flip: Some(flip),
+        flip: Some(q.flip),
         ms_per_frame: ms,
         frames_per_s: if ms > 0.0 { 1000.0 / ms } else { 0.0 },
-        per_frame_psnr,
+        per_frame_psnr: q.per_view_psnr,
     }
 }
 
@@ -150,25 +140,23 @@ pub fn denoise_frames(
     let c = model.meta.config.in_channels();
     let per = c * w * h;
     let den = runtime::open_as(model, rt, threads, compute)?;
-    // warm-up: compiles the runtime's plan. The probe that sizes the budget is a second
-    // call: the first one's plan compilation (seconds on a loaded machine) had cut a 564-view
-    // split to 501 frames under a 1,000 s budget.
-    den.run(&frames.inputs[..per], 1, h, w)?;
-    let t0 = Instant::now();
-    den.run(&frames.inputs[..per], 1, h, w)?;
-    let probe = t0.elapsed().as_secs_f64();
+    // the probe that sizes the budget is timed after a warm-up call: the first one's plan
+    // compilation (seconds on a loaded machine) had cut a 564-view split to 501 frames under a
+    // 1,000 s budget
+    let probe = super::timing::probe(|| den.run(&frames.inputs[..per], 1, h, w).map(drop))?;
     let n = frames
         .len()
         .min(((budget.as_secs_f64() / probe.max(1e-6)).floor() as usize).max(1));
     let batch = 64;
-    let mut out = Vec::with_capacity(n);
-    let t = Instant::now();
-    for s in (0..n).step_by(batch) {
-        let b = batch.min(n - s);
-        let y = den.run(&frames.inputs[s * per..(s + b) * per], b, h, w)?;
-        out.extend(y.chunks(3 * w * h).map(|v| v.to_vec()));
-    }
-    Ok((out, t.elapsed().as_secs_f64()))
+    super::timing::timed(|| {
+        let mut out = Vec::with_capacity(n);
+        for s in (0..n).step_by(batch) {
+            let b = batch.min(n - s);
+            let y = den.run(&frames.inputs[s * per..(s + b) * per], b, h, w)?;
+            out.extend(y.chunks(3 * w * h).map(|v| v.to_vec()));
+        }
+        Ok(out)
+    })
 }
 
 /// The frames one row produced, 3×H×W each.
@@ -222,7 +210,7 @@ pub fn choose_blur_sigma(val: &Frames) -> BlurChoice {
                 .into_par_iter()
                 .map(|i| {
                     let b = gaussian_blur(&val.noisy[i], val.h, val.w, s);
-                    psnr_srgb(&b, &val.refs[i]).min(100.0)
+                    view_psnr(&b, &val.refs[i])
                 })
                 .sum();
             (s, sum / val.len() as f64)

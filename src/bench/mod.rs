@@ -5,12 +5,14 @@
 pub mod eval;
 pub mod oidn;
 pub mod plot;
+pub mod timing;
 
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use anyhow::Result;
 
+use crate::cpu::Capabilities;
 use crate::data::{Dataset, Split};
 use crate::error::UsageError;
 use crate::model::ModelConfig;
@@ -48,8 +50,8 @@ type LowUnit = Option<(f64, &'static str)>;
 /// = 1,024 FLOP/cycle, TDPBSSD 16×64 by 64×16 int8 = 2,048 OP/cycle (Intel's optimisation
 /// manual, AMX chapter); without AMX, AVX512-BF16's VDPBF16PS does 16 lanes × 2 pairs × 2 per
 /// FMA unit (64 FLOP/cycle each) and VNNI's VPDPBUSD 16 lanes × 4 × 2 (128 OP/cycle each).
-fn low_precision_ops_per_cycle(flags: &str, fma_units: usize) -> (LowUnit, LowUnit) {
-    let has = |f: &str| flags.split_whitespace().any(|x| x == f);
+fn low_precision_ops_per_cycle(cpu: &Capabilities, fma_units: usize) -> (LowUnit, LowUnit) {
+    let has = |f: &str| cpu.has(f);
     let bf16 = if has("amx_bf16") {
         Some((1024.0, "AMX-BF16"))
     } else if has("avx512_bf16") {
@@ -173,18 +175,9 @@ pub fn measure_fma_peak(cores: usize) -> Option<f64> {
 /// pass --peak-gflops for another CPU). The peak is the larger of that formula and a measured
 /// loop of independent FMAs on every core (which runs at the turbo clock).
 pub fn cpu_peak(ghz: Option<f64>, override_gflops: Option<f64>) -> CpuPeak {
-    let cpuinfo = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
-    let field = |k: &str| {
-        cpuinfo
-            .lines()
-            .find(|l| l.starts_with(k))
-            .and_then(|l| l.split(':').nth(1))
-            .map(|v| v.trim().to_string())
-    };
-    let model = field("model name").unwrap_or_else(|| "unknown CPU".into());
-    let mhz: f64 = field("cpu MHz")
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(2000.0);
+    let cpu = Capabilities::detect();
+    let model = cpu.model.clone();
+    let mhz = cpu.mhz.unwrap_or(2000.0);
     let ghz = ghz.unwrap_or(mhz / 1000.0);
     let cores = runtime::thread_count(0);
     #[cfg(target_arch = "x86_64")]
@@ -207,7 +200,7 @@ pub fn cpu_peak(ghz: Option<f64>, override_gflops: Option<f64>) -> CpuPeak {
     // the larger of the formula (nominal clock) and the measured FMA loop (turbo clock):
     // a percentage of the lower one would flatter
     let gflops = override_gflops.unwrap_or(formula_gflops.max(measured.unwrap_or(0.0)));
-    let (bf16, int8) = low_precision_ops_per_cycle(&field("flags").unwrap_or_default(), fma_units);
+    let (bf16, int8) = low_precision_ops_per_cycle(cpu, fma_units);
     let mut low = vec![];
     for (what, unit) in [("bf16 GFLOP/s", bf16), ("int8 GOP/s", int8)] {
         if let Some((per, name)) = unit {
@@ -322,14 +315,6 @@ pub struct BenchReport {
     pub oidn_benchmark: Vec<oidn::OidnSpeedRow>,
 }
 
-fn percentile(sorted: &[f64], p: f64) -> f64 {
-    if sorted.is_empty() {
-        return f64::NAN;
-    }
-    let i = (p / 100.0 * (sorted.len() - 1) as f64).round() as usize;
-    sorted[i.min(sorted.len() - 1)]
-}
-
 /// Frames from `frames` tiled to `n` (the input of one benchmark call).
 fn tiled(frames: &Frames, c: usize, n: usize) -> Vec<f32> {
     let per = c * frames.w * frames.h;
@@ -379,45 +364,26 @@ pub fn bench(plan: &BenchPlan, frames: &Frames) -> Result<BenchReport> {
             let den = runtime::open_as(&model, rt, threads, Some(p))?;
             // probe: one frame, twice (the first builds plans), for the per-frame cost
             let x1 = tiled(frames, c, 1);
-            den.run(&x1, 1, h, w)?;
-            let t0 = Instant::now();
-            den.run(&x1, 1, h, w)?;
-            let per_frame = t0.elapsed().as_secs_f64();
+            let per_frame = timing::probe(|| den.run(&x1, 1, h, w).map(drop))?;
             // quality on the frames the budget allows
             let qn = frames
                 .len()
                 .min(((budget / 2.0) / per_frame).floor().max(1.0) as usize);
             let y = den.run(&frames.inputs[..qn * c * w * h], qn, h, w)?;
-            let psnr = (0..qn)
-                .map(|i| {
-                    crate::metrics::psnr_srgb(
-                        &y[i * 3 * w * h..(i + 1) * 3 * w * h],
-                        &frames.refs[i],
-                    )
-                    .min(100.0)
-                })
-                .sum::<f64>()
-                / qn as f64;
+            let views: Vec<&[f32]> = y.chunks(3 * w * h).collect();
+            let psnr = crate::metrics::mean_psnr(&views, &frames.refs[..qn]);
             for &batch in &plan.batches {
                 // a warm-up and one run of the measured batch must fit the budget
                 let fit = ((budget / 2.0) / per_frame).floor() as usize;
                 let mb = batch.min(fit.max(1));
                 let x = tiled(frames, c, mb);
-                let start = Instant::now();
-                den.run(&x, mb, h, w)?; // warm-up (plans for this batch)
-                let mut times = vec![];
-                while times.len() < plan.min_runs.max(1)
-                    || start.elapsed().as_secs_f64() < budget * 0.25
-                {
-                    let t = Instant::now();
-                    den.run(&x, mb, h, w)?;
-                    times.push(t.elapsed().as_secs_f64() * 1000.0);
-                    if start.elapsed().as_secs_f64() > budget {
-                        break;
-                    }
-                }
-                times.sort_by(f64::total_cmp);
-                let med = percentile(&times, 50.0);
+                let times: Vec<f64> = timing::repeat(plan.min_runs, budget * 0.25, budget, || {
+                    den.run(&x, mb, h, w).map(drop)
+                })?
+                .into_iter()
+                .map(|s| s * 1000.0)
+                .collect();
+                let med = timing::percentile(&times, 50.0);
                 let fps = 1000.0 / med * mb as f64;
                 let gflops = flops_frame * fps / 1e9;
                 let mut note = String::new();
@@ -443,8 +409,8 @@ pub fn bench(plan: &BenchPlan, frames: &Frames) -> Result<BenchReport> {
                     .collect::<Vec<_>>()
                     .join("; ");
                 }
-                if rt == RuntimeKind::Tract && p == ComputePrecision::Fp16 {
-                    note = [note.as_str(), "tract f16 conv is a scalar kernel on x86"]
+                if let Some(c) = runtime::caveat(rt, p) {
+                    note = [note.as_str(), c]
                         .iter()
                         .filter(|s| !s.is_empty())
                         .copied()
@@ -458,8 +424,8 @@ pub fn bench(plan: &BenchPlan, frames: &Frames) -> Result<BenchReport> {
                     measured_batch: mb,
                     runs: times.len(),
                     latency_ms_median: med,
-                    latency_ms_p5: percentile(&times, 5.0),
-                    latency_ms_p95: percentile(&times, 95.0),
+                    latency_ms_p5: timing::percentile(&times, 5.0),
+                    latency_ms_p95: timing::percentile(&times, 95.0),
                     frames_per_s: fps,
                     ms_per_frame: med / mb as f64,
                     model_bytes: model.bytes.len(),
@@ -560,22 +526,29 @@ pub fn bench_table(r: &BenchReport, oidn: Option<&eval::OidnDoc>) -> String {
 #[cfg(test)]
 mod peaks {
     use super::low_precision_ops_per_cycle;
+    use crate::cpu::Capabilities;
+    fn caps(flags: &str) -> Capabilities {
+        Capabilities::from_cpuinfo(&format!("flags\t: {flags}\n"))
+    }
 
     /// The unit picked for each CPU's flags: AMX where present, then AVX-512, then AVX2 (an
     /// AMD EPYC of the Zen 3 kind has no bf16 unit and no VNNI).
     #[test]
     fn low_precision_units_follow_the_cpu_flags() {
         let spr = "fpu avx2 avx512f avx512_vnni avx512_bf16 amx_bf16 amx_tile amx_int8";
-        let (b, i) = low_precision_ops_per_cycle(spr, 2);
+        let (b, i) = low_precision_ops_per_cycle(&caps(spr), 2);
         assert_eq!(b, Some((1024.0, "AMX-BF16")));
         assert_eq!(i, Some((2048.0, "AMX-INT8")));
-        let (b, i) = low_precision_ops_per_cycle("avx2 avx512f avx512_vnni avx512_bf16", 2);
+        let (b, i) = low_precision_ops_per_cycle(&caps("avx2 avx512f avx512_vnni avx512_bf16"), 2);
         assert_eq!(b, Some((128.0, "AVX512-BF16")));
         assert_eq!(i, Some((256.0, "AVX512-VNNI")));
         let zen3 = "fpu sse4_2 avx f16c fma avx2 bmi2 vaes vpclmulqdq";
-        let (b, i) = low_precision_ops_per_cycle(zen3, 2);
+        let (b, i) = low_precision_ops_per_cycle(&caps(zen3), 2);
         assert_eq!(b, None);
         assert_eq!(i, Some((128.0, "AVX2 VPMADDUBSW, no VNNI")));
-        assert_eq!(low_precision_ops_per_cycle("fpu sse2", 2), (None, None));
+        assert_eq!(
+            low_precision_ops_per_cycle(&caps("fpu sse2"), 2),
+            (None, None)
+        );
     }
 }

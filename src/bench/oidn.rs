@@ -34,7 +34,7 @@ pub struct OidnSpeedRow {
 
 /// Find `oidnBenchmark`: `LIGHTSPEED_OIDN_BENCHMARK`, else in Python's `pyoidn/oidn/bin`.
 pub fn find_benchmark() -> Result<PathBuf, UsageError> {
-    crate::runtime::find_wheel_library(&crate::runtime::WheelLibrary {
+    crate::runtime::wheel::find_wheel_library(&crate::runtime::wheel::WheelLibrary {
         runtime: "oidn",
         what: "OIDN's benchmark program (oidnBenchmark)",
         env_var: "LIGHTSPEED_OIDN_BENCHMARK",

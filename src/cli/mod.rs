@@ -64,15 +64,7 @@ pub enum Command {
     Study(StudyArgs),
 }
 
-/// The default model: the shipped ONNX export of models/mixed-k9s2-w32 (trained on 271 scenes of
-/// the random family and 360 training views of the plaza, 9×9 kernel head at two scales,
-/// L1 + 0.25·(1 − SSIM); models/README.md), also built into the binary.
-/// models/random-k9s2-w32 (the same recipe on 48 random scenes) is the previous default;
-/// models/random-k9-w32.onnx (one-scale 9×9 head) is the faster choice at some cost in
-/// quality; models/plaza-w16.onnx was trained on the plaza alone.
-pub const DEFAULT_MODEL: &str = "models/mixed-k9s2-w32.onnx";
-/// The same model exported in fp16.
-pub const DEFAULT_MODEL_FP16: &str = "models/mixed-k9s2-w32.fp16.onnx";
+use lightspeed::runtime::{DEFAULT_MODEL, DEFAULT_MODEL_FP16};
 
 /// Which model to run, and how: shared by every command that runs a model.
 #[derive(Args, Debug, Clone)]

@@ -100,6 +100,134 @@ pub fn transform_out(cfg: &ModelConfig, y: &Tensor, x: &Tensor) -> Result<Tensor
     }
 }
 
+/// Apply the model's input transform to the radiance channels of an N×C×H×W batch in place
+/// (frames in parallel: at ~0.7 ms per frame in ONNX Runtime, a serial log1p pass would cost
+/// a tenth of the time).
+pub fn transform_input(config: &ModelConfig, x: &mut [f32], n: usize, hw: usize) {
+    use rayon::prelude::*;
+    let c = config.in_channels();
+    if config.transform == Transform::None || n == 0 {
+        return;
+    }
+    x[..n * c * hw]
+        .par_chunks_mut(c * hw)
+        .for_each(|frame| transform_input_frame(config, frame, hw));
+}
+
+/// [`transform_input`] on one C×H×W frame, in place, on the calling thread. Compiled twice
+/// and picked at run time: with AVX-512 the polynomial of `fast_ln_1p` runs 16 lanes wide
+/// instead of the x86-64 baseline's 4 (SSE2). Measured on one thread, one 64×64 frame of
+/// the plaza model with its copy (`cargo run --release --example ov_overhead`, a training
+/// run beside it): 0.013–0.015 ms against the baseline's 0.022–0.026; the output transform
+/// 0.027–0.031 against 0.073.
+pub fn transform_input_frame(config: &ModelConfig, frame: &mut [f32], hw: usize) {
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx512f") {
+        // SAFETY: the CPU has AVX-512F, checked on the line above
+        return unsafe { transform_input_frame_avx512(config, frame, hw) };
+    }
+    transform_input_frame_any(config, frame, hw)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn transform_input_frame_avx512(config: &ModelConfig, frame: &mut [f32], hw: usize) {
+    transform_input_frame_any(config, frame, hw)
+}
+
+#[inline(always)]
+fn transform_input_frame_any(config: &ModelConfig, frame: &mut [f32], hw: usize) {
+    let t = config.transform;
+    // demodulation reads the albedo channel of the same colour (rgb channel k ↔ albedo k)
+    let alb = config.albedo_channel();
+    for (k, &ch) in config.radiance_channels().iter().enumerate() {
+        match (t, alb) {
+            (Transform::None, _) => {}
+            (Transform::Demod, Some(a)) => {
+                let (lo, hi) = frame.split_at_mut(ch.max(a + k) * hw);
+                let (v, al) = if ch < a + k {
+                    (&mut lo[ch * hw..(ch + 1) * hw], &hi[..hw])
+                } else {
+                    (&mut hi[..hw], &lo[(a + k) * hw..(a + k + 1) * hw])
+                };
+                for (v, &al) in v.iter_mut().zip(al) {
+                    *v = transform_in(Transform::Demod, *v, al);
+                }
+            }
+            (t, _) => {
+                for v in &mut frame[ch * hw..(ch + 1) * hw] {
+                    *v = transform_in(t, *v, 0.0);
+                }
+            }
+        }
+    }
+}
+
+/// Network output (transformed radiance, N×3×H×W) → linear radiance, in place (clamped at 0).
+/// `input` is the batch the network was given (N×C×H×W, before or after [`transform_input`]:
+/// the albedo channels are the same), read by the demodulating transform.
+pub fn transform_output(config: &ModelConfig, y: &mut [f32], input: &[f32], hw: usize) {
+    use rayon::prelude::*;
+    if config.transform == Transform::Demod {
+        let c = config.in_channels();
+        y.par_chunks_mut(3 * hw)
+            .zip(input.par_chunks(c * hw))
+            .for_each(|(out, inp)| transform_output_frame(config, out, inp, hw));
+        return;
+    }
+    // 64 Ki values (~5 frames) per task: one frame is done inline, without waking the pool
+    y.par_chunks_mut(1 << 16)
+        .for_each(|chunk| transform_output_frame(config, chunk, &[], hw));
+}
+
+/// [`transform_output`] on the calling thread: `out` is one 3×H×W frame and `input` its
+/// C×H×W network input (read for the albedo under `demod`; any other transform reads
+/// nothing, and `out` may then be any run of values). Compiled for AVX-512 too, as
+/// [`transform_input_frame`].
+pub fn transform_output_frame(config: &ModelConfig, out: &mut [f32], input: &[f32], hw: usize) {
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx512f") {
+        // SAFETY: the CPU has AVX-512F, checked on the line above
+        return unsafe { transform_output_frame_avx512(config, out, input, hw) };
+    }
+    transform_output_frame_any(config, out, input, hw)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn transform_output_frame_avx512(
+    config: &ModelConfig,
+    out: &mut [f32],
+    input: &[f32],
+    hw: usize,
+) {
+    transform_output_frame_any(config, out, input, hw)
+}
+
+#[inline(always)]
+fn transform_output_frame_any(config: &ModelConfig, out: &mut [f32], input: &[f32], hw: usize) {
+    match (config.transform, config.albedo_channel()) {
+        (Transform::Demod, Some(a)) => {
+            for (k, ch) in out.chunks_mut(hw).enumerate() {
+                let al = &input[(a + k) * hw..(a + k + 1) * hw];
+                for (v, &al) in ch.iter_mut().zip(al) {
+                    *v = transform_out_value(Transform::Demod, *v, al);
+                }
+            }
+        }
+        (Transform::Log1p, _) => {
+            for v in out {
+                *v = transform_out_value(Transform::Log1p, *v, 0.0);
+            }
+        }
+        (t, _) => {
+            for v in out {
+                *v = transform_out_value(t, *v, 0.0);
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -51,9 +51,7 @@ impl super::Network for CandleDenoiser {
         let cfg = &self.model.config;
         let c = cfg.in_channels();
         let dtype = self.model.dtype();
-        let chunk = self.chunk.max(1);
-        let forward = |start: usize| -> Result<Vec<f32>> {
-            let b = chunk.min(n - start);
+        let forward = |(start, b): (usize, usize)| -> Result<Vec<f32>> {
             let xs = Tensor::from_slice(
                 &x[start * c * h * w..(start + b) * c * h * w],
                 (b, c, h, w),
@@ -63,7 +61,7 @@ impl super::Network for CandleDenoiser {
             let y = self.model.forward(&xs)?.to_dtype(candle_core::DType::F32)?;
             Ok(y.flatten_all()?.to_vec1::<f32>()?)
         };
-        let starts: Vec<usize> = (0..n).step_by(chunk).collect();
+        let starts: Vec<(usize, usize)> = super::chunks(n, self.chunk).collect();
         let parts: Vec<Vec<f32>> = if self.frame_parallel {
             use rayon::prelude::*;
             self.pool.install(|| {

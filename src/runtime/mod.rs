@@ -7,12 +7,18 @@ pub mod candle;
 pub mod openvino;
 pub mod ort;
 pub mod tract;
+pub mod wheel;
 
 use std::path::{Path, PathBuf};
 
 use anyhow::Result;
 
 use crate::model::ModelConfig;
+pub use wheel::find_shipped;
+// the batch transforms every runtime applies, defined beside the model whose config they read
+pub use crate::model::transform::{
+    transform_input, transform_input_frame, transform_output, transform_output_frame,
+};
 use crate::onnx::{OnnxModel, Precision};
 
 /// A model that denoises batches of frames.
@@ -69,6 +75,14 @@ impl<N: Network> Denoiser for Prepared<N> {
         transform_output(cfg, &mut out, input, h * w);
         Ok(out)
     }
+}
+
+/// `(first frame, frames)` of each chunk of at most `chunk` frames (0 counts as 1) of a batch
+/// of `n`, in order: the one chunking arithmetic of every runtime (each chooses its own chunk
+/// size, by measurement, and how its chunks run).
+pub fn chunks(n: usize, chunk: usize) -> impl Iterator<Item = (usize, usize)> {
+    let c = chunk.max(1);
+    (0..n).step_by(c).map(move |s| (s, c.min(n - s)))
 }
 
 /// Which runtime runs the model.
@@ -229,10 +243,9 @@ pub fn open_as(
     let compute = compute.unwrap_or(ComputePrecision::of_file(model.meta.precision));
     if !runtime.supports(compute) {
         return Err(crate::error::UsageError(format!(
-            "runtime {}: no {} compute (bf16 runs on --runtime openvino, int8 on ort, openvino \
-             and tract)",
+            "runtime {}: {} (bf16 runs on --runtime openvino, int8 on ort, openvino and tract)",
             runtime.name(),
-            compute.name()
+            runtime_lacks(runtime, compute)
         ))
         .into());
     }
@@ -243,8 +256,12 @@ pub fn open_as(
         compute.file_precision().name(),
         model.meta.precision.name()
     );
-    if let Some(w) = int8_saturation_warning(model, runtime, compute, x86_int8_dot_product()) {
+    let has_dot = crate::cpu::Capabilities::detect().int8_dot_product();
+    if let Some(w) = int8_saturation_warning(model, runtime, compute, has_dot) {
         eprintln!("{w}");
+    }
+    if let Some(c) = caveat(runtime, compute) {
+        eprintln!("lightspeed: warning: {c}; use --precision fp32 or --runtime ort for speed");
     }
     Ok(match runtime {
         RuntimeKind::Tract => Box::new(Prepared(tract::TractDenoiser::new(model, threads)?)),
@@ -254,21 +271,6 @@ pub fn open_as(
             model, threads, compute,
         )?)),
     })
-}
-
-/// Whether this x86 CPU has an int8 dot-product unit that sums in int32 (AVX512-VNNI,
-/// AVX-VNNI or AMX-INT8, from /proc/cpuinfo's flags); true off x86, where none of this applies.
-pub fn x86_int8_dot_product() -> bool {
-    if !cfg!(target_arch = "x86_64") {
-        return true;
-    }
-    let cpuinfo = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
-    let Some(flags) = cpuinfo.lines().find(|l| l.starts_with("flags")) else {
-        return true; // unknown: do not warn
-    };
-    flags
-        .split_whitespace()
-        .any(|f| matches!(f, "avx512_vnni" | "avx_vnni" | "amx_int8"))
 }
 
 /// The warning for an int8 file with 8-bit weights run by ONNX Runtime or OpenVINO on an x86
@@ -297,20 +299,32 @@ pub fn int8_saturation_warning(
     })
 }
 
-/// Why `runtime` cannot compute in `p` on this machine (None: it can). For `bench` and `eval`,
-/// which skip such a pair of their lists with a note instead of failing.
+/// Why `runtime` cannot compute in `p` on this machine (None: it can): the one check that
+/// `open`, `bench`, `eval` and the tests share, in one wording. A runtime without that
+/// precision at all ([`RuntimeKind::supports`]): "ort has no bf16 compute"; OpenVINO on a CPU
+/// without the units, as OpenVINO itself reports them: "this CPU has no bf16 compute
+/// (OpenVINO reports: FP32 INT8 ...)" (which [`crate::cpu::Capabilities`] predicts from
+/// /proc/cpuinfo; the tests check the two agree).
 pub fn unsupported(runtime: RuntimeKind, p: ComputePrecision) -> Result<Option<String>> {
     if !runtime.supports(p) {
-        return Ok(Some(format!(
-            "{} has no {} compute",
-            runtime.name(),
-            p.name()
-        )));
+        return Ok(Some(runtime_lacks(runtime, p)));
     }
-    if runtime == RuntimeKind::Openvino && !openvino::cpu_supports(p)? {
-        return Ok(Some(format!("this CPU has no {} units", p.name())));
+    if runtime == RuntimeKind::Openvino {
+        return openvino::cpu_refusal(p);
     }
     Ok(None)
+}
+
+fn runtime_lacks(runtime: RuntimeKind, p: ComputePrecision) -> String {
+    format!("{} has no {} compute", runtime.name(), p.name())
+}
+
+/// What a runtime × precision that works costs on this CPU beyond the usual, said once when it
+/// opens and in `bench`'s note column: tract's float16 convolution falls back to a scalar
+/// generic kernel on x86 (about 5 s per 64×64 frame, measured in `runtime::tract`).
+pub fn caveat(runtime: RuntimeKind, p: ComputePrecision) -> Option<&'static str> {
+    (runtime == RuntimeKind::Tract && p == ComputePrecision::Fp16 && cfg!(target_arch = "x86_64"))
+        .then_some("tract runs fp16 convolutions with a scalar kernel on x86")
 }
 
 /// Load a model from `path` and open it as `opts` say.
@@ -319,65 +333,31 @@ pub fn open_path(path: &Path, opts: &RunOptions) -> Result<Box<dyn Denoiser>> {
     open_as(&m, opts.runtime, opts.threads, opts.precision)
 }
 
-/// Where a runtime's native library comes from: a PyPI wheel's package folder.
-pub(crate) struct WheelLibrary {
-    /// The runtime's name, for messages.
-    pub runtime: &'static str,
-    /// What the library is, for messages.
-    pub what: &'static str,
-    /// An environment variable that names the library file (checked first).
-    pub env_var: &'static str,
-    /// The Python package that ships it, and the folder inside the package.
-    pub package: &'static str,
-    pub subdir: &'static str,
-    /// The start of the library's file name (`libonnxruntime.so`).
-    pub prefix: &'static str,
-    /// The one pip command that installs it.
-    pub install_hint: &'static str,
+/// The default model's name: the one place it is written (files, built-in copy and the CLI's
+/// default all follow it).
+macro_rules! default_model {
+    () => {
+        "mixed-k9s2-w32"
+    };
 }
 
-/// A file of the repository (`rel`, e.g. `samples/plaza48`) found from where lightspeed runs:
-/// the working directory, then the executable's folder and its parents (a binary in
-/// `target/release/` or `target/debug/deps/` finds the checkout it was built in, wherever it
-/// is run from; nothing of the build machine's path is baked into the binary).
-pub fn find_shipped(rel: &str) -> Option<PathBuf> {
-    let here = PathBuf::from(".").join(rel);
-    if here.exists() {
-        return Some(here);
-    }
-    let exe = std::env::current_exe().ok()?;
-    exe.ancestors()
-        .skip(1)
-        .take(5)
-        .map(|d| d.join(rel))
-        .find(|p| p.exists())
-}
-
-/// Python interpreters asked where a package lives, in order: `LIGHTSPEED_PYTHON`, `python3`,
-/// and the checks' virtual environment (python_check/.venv, see [`find_shipped`]).
-fn pythons() -> Vec<PathBuf> {
-    let mut v = vec![];
-    if let Ok(p) = std::env::var("LIGHTSPEED_PYTHON") {
-        v.push(PathBuf::from(p));
-    }
-    v.push("python3".into());
-    if let Some(p) = find_shipped("python_check/.venv/bin/python") {
-        v.push(p);
-    }
-    v
-}
+/// The default model: the shipped ONNX export of `models/mixed-k9s2-w32` (models/README.md
+/// has its card), also built into the binary.
+pub const DEFAULT_MODEL: &str = concat!("models/", default_model!(), ".onnx");
+/// The same model exported in fp16.
+pub const DEFAULT_MODEL_FP16: &str = concat!("models/", default_model!(), ".fp16.onnx");
 
 /// The shipped default model, built into the binary (an installed `lightspeed` has no
 /// `models/` folder beside it): its name, as `BUILTIN/models/...`, and bytes.
 pub const BUILTIN: &str = "<built-in>";
 const BUILTIN_MODELS: [(&str, &[u8]); 2] = [
     (
-        "models/mixed-k9s2-w32.onnx",
-        include_bytes!("../../models/mixed-k9s2-w32.onnx"),
+        DEFAULT_MODEL,
+        include_bytes!(concat!("../../models/", default_model!(), ".onnx")),
     ),
     (
-        "models/mixed-k9s2-w32.fp16.onnx",
-        include_bytes!("../../models/mixed-k9s2-w32.fp16.onnx"),
+        DEFAULT_MODEL_FP16,
+        include_bytes!(concat!("../../models/", default_model!(), ".fp16.onnx")),
     ),
 ];
 
@@ -396,188 +376,6 @@ fn builtin_bytes(path: &Path) -> Option<&'static [u8]> {
         .iter()
         .find(|(n, _)| Path::new(n) == rel)
         .map(|(_, b)| *b)
-}
-
-/// Find a wheel's native library: the environment variable, else the newest file named
-/// `prefix*` in the package's folder, asking each of [`pythons`] where the package is.
-pub(crate) fn find_wheel_library(lib: &WheelLibrary) -> Result<PathBuf, crate::error::UsageError> {
-    use crate::error::UsageError;
-    if let Ok(p) = std::env::var(lib.env_var) {
-        let p = PathBuf::from(p);
-        if p.is_file() {
-            return Ok(p);
-        }
-        return Err(UsageError(format!(
-            "{}={}: no such file (install the library with `{}`)",
-            lib.env_var,
-            p.display(),
-            lib.install_hint
-        )));
-    }
-    let script = format!(
-        "import {0}, os; print(os.path.join(os.path.dirname({0}.__file__), '{1}'))",
-        lib.package, lib.subdir
-    );
-    for py in pythons() {
-        let Ok(out) = std::process::Command::new(&py)
-            .args(["-c", &script])
-            .output()
-        else {
-            continue;
-        };
-        if !out.status.success() {
-            continue;
-        }
-        let dir = PathBuf::from(String::from_utf8_lossy(&out.stdout).trim());
-        if let Ok(rd) = std::fs::read_dir(&dir) {
-            let mut libs: Vec<PathBuf> = rd
-                .filter_map(|e| e.ok().map(|e| e.path()))
-                .filter(|p| {
-                    p.file_name()
-                        .and_then(|n| n.to_str())
-                        .is_some_and(|n| n.starts_with(lib.prefix))
-                })
-                .collect();
-            libs.sort();
-            if let Some(l) = libs.pop() {
-                return Ok(l);
-            }
-        }
-    }
-    Err(UsageError(format!(
-        "runtime {}: {} not found (set {} to a {}, or install it with `{}`)",
-        lib.runtime, lib.what, lib.env_var, lib.prefix, lib.install_hint
-    )))
-}
-
-/// Apply the model's input transform to the radiance channels of an N×C×H×W batch in place
-/// (frames in parallel: at ~0.7 ms per frame in ONNX Runtime, a serial log1p pass would cost
-/// a tenth of the time).
-pub fn transform_input(config: &ModelConfig, x: &mut [f32], n: usize, hw: usize) {
-    use rayon::prelude::*;
-    let c = config.in_channels();
-    if config.transform == crate::model::Transform::None || n == 0 {
-        return;
-    }
-    x[..n * c * hw]
-        .par_chunks_mut(c * hw)
-        .for_each(|frame| transform_input_frame(config, frame, hw));
-}
-
-/// [`transform_input`] on one C×H×W frame, in place, on the calling thread. Compiled twice
-/// and picked at run time: with AVX-512 the polynomial of `fast_ln_1p` runs 16 lanes wide
-/// instead of the x86-64 baseline's 4 (SSE2). Measured on one thread, one 64×64 frame of
-/// the plaza model with its copy (`cargo run --release --example ov_overhead`, a training
-/// run beside it): 0.013–0.015 ms against the baseline's 0.022–0.026; the output transform
-/// 0.027–0.031 against 0.073.
-pub fn transform_input_frame(config: &ModelConfig, frame: &mut [f32], hw: usize) {
-    #[cfg(target_arch = "x86_64")]
-    if std::is_x86_feature_detected!("avx512f") {
-        // SAFETY: the CPU has AVX-512F, checked on the line above
-        return unsafe { transform_input_frame_avx512(config, frame, hw) };
-    }
-    transform_input_frame_any(config, frame, hw)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn transform_input_frame_avx512(config: &ModelConfig, frame: &mut [f32], hw: usize) {
-    transform_input_frame_any(config, frame, hw)
-}
-
-#[inline(always)]
-fn transform_input_frame_any(config: &ModelConfig, frame: &mut [f32], hw: usize) {
-    use crate::model::Transform;
-    let t = config.transform;
-    // demodulation reads the albedo channel of the same colour (rgb channel k ↔ albedo k)
-    let alb = config.albedo_channel();
-    for (k, &ch) in config.radiance_channels().iter().enumerate() {
-        match (t, alb) {
-            (Transform::None, _) => {}
-            (Transform::Demod, Some(a)) => {
-                let (lo, hi) = frame.split_at_mut(ch.max(a + k) * hw);
-                let (v, al) = if ch < a + k {
-                    (&mut lo[ch * hw..(ch + 1) * hw], &hi[..hw])
-                } else {
-                    (&mut hi[..hw], &lo[(a + k) * hw..(a + k + 1) * hw])
-                };
-                for (v, &al) in v.iter_mut().zip(al) {
-                    *v = crate::model::transform_in(Transform::Demod, *v, al);
-                }
-            }
-            (t, _) => {
-                for v in &mut frame[ch * hw..(ch + 1) * hw] {
-                    *v = crate::model::transform_in(t, *v, 0.0);
-                }
-            }
-        }
-    }
-}
-
-/// Network output (transformed radiance, N×3×H×W) → linear radiance, in place (clamped at 0).
-/// `input` is the batch the network was given (N×C×H×W, before or after [`transform_input`]:
-/// the albedo channels are the same), read by the demodulating transform.
-pub fn transform_output(config: &ModelConfig, y: &mut [f32], input: &[f32], hw: usize) {
-    use rayon::prelude::*;
-    if config.transform == crate::model::Transform::Demod {
-        let c = config.in_channels();
-        y.par_chunks_mut(3 * hw)
-            .zip(input.par_chunks(c * hw))
-            .for_each(|(out, inp)| transform_output_frame(config, out, inp, hw));
-        return;
-    }
-    // 64 Ki values (~5 frames) per task: one frame is done inline, without waking the pool
-    y.par_chunks_mut(1 << 16)
-        .for_each(|chunk| transform_output_frame(config, chunk, &[], hw));
-}
-
-/// [`transform_output`] on the calling thread: `out` is one 3×H×W frame and `input` its
-/// C×H×W network input (read for the albedo under `demod`; any other transform reads
-/// nothing, and `out` may then be any run of values). Compiled for AVX-512 too, as
-/// [`transform_input_frame`].
-pub fn transform_output_frame(config: &ModelConfig, out: &mut [f32], input: &[f32], hw: usize) {
-    #[cfg(target_arch = "x86_64")]
-    if std::is_x86_feature_detected!("avx512f") {
-        // SAFETY: the CPU has AVX-512F, checked on the line above
-        return unsafe { transform_output_frame_avx512(config, out, input, hw) };
-    }
-    transform_output_frame_any(config, out, input, hw)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn transform_output_frame_avx512(
-    config: &ModelConfig,
-    out: &mut [f32],
-    input: &[f32],
-    hw: usize,
-) {
-    transform_output_frame_any(config, out, input, hw)
-}
-
-#[inline(always)]
-fn transform_output_frame_any(config: &ModelConfig, out: &mut [f32], input: &[f32], hw: usize) {
-    use crate::model::Transform;
-    match (config.transform, config.albedo_channel()) {
-        (Transform::Demod, Some(a)) => {
-            for (k, ch) in out.chunks_mut(hw).enumerate() {
-                let al = &input[(a + k) * hw..(a + k + 1) * hw];
-                for (v, &al) in ch.iter_mut().zip(al) {
-                    *v = crate::model::transform_out_value(Transform::Demod, *v, al);
-                }
-            }
-        }
-        (Transform::Log1p, _) => {
-            for v in out {
-                *v = crate::model::transform_out_value(Transform::Log1p, *v, 0.0);
-            }
-        }
-        (t, _) => {
-            for v in out {
-                *v = crate::model::transform_out_value(t, *v, 0.0);
-            }
-        }
-    }
 }
 
 /// Check a batch's size (N×C×H×W values, H and W multiples of 2^depth) and the model's
@@ -617,4 +415,19 @@ pub fn prepare_input(
     let mut x = input.to_vec();
     transform_input(config, &mut x, n, h * w);
     Ok(x)
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn chunks_cover_the_batch_in_order_and_a_zero_chunk_counts_as_one() {
+        let c: Vec<_> = super::chunks(10, 4).collect();
+        assert_eq!(c, [(0, 4), (4, 4), (8, 2)]);
+        assert_eq!(
+            super::chunks(3, 0).collect::<Vec<_>>(),
+            [(0, 1), (1, 1), (2, 1)]
+        );
+        assert_eq!(super::chunks(0, 8).count(), 0);
+        assert_eq!(super::chunks(5, 32).collect::<Vec<_>>(), [(0, 5)]);
+    }
 }

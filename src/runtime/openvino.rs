@@ -48,33 +48,31 @@ use crate::onnx::{Layout, OnnxModel};
 /// The one pip command that installs the library this runtime loads.
 pub const INSTALL_HINT: &str = "python3 -m pip install openvino==2026.5.0";
 
-/// Find `libopenvino_c.so.*`: `LIGHTSPEED_OPENVINO_LIB`, else in Python's `openvino/libs`.
+/// Where `libopenvino_c.so.*` is: `LIGHTSPEED_OPENVINO_LIB`, else in Python's `openvino/libs`.
+const LIBRARY: super::wheel::WheelLibrary = super::wheel::WheelLibrary {
+    runtime: "openvino",
+    what: "OpenVINO C library",
+    env_var: "LIGHTSPEED_OPENVINO_LIB",
+    package: "openvino",
+    subdir: "libs",
+    prefix: "libopenvino_c.so",
+    install_hint: INSTALL_HINT,
+};
+
+/// Find `libopenvino_c.so.*` (see [`LIBRARY`]).
 pub fn find_library() -> Result<PathBuf, UsageError> {
-    super::find_wheel_library(&super::WheelLibrary {
-        runtime: "openvino",
-        what: "OpenVINO C library",
-        env_var: "LIGHTSPEED_OPENVINO_LIB",
-        package: "openvino",
-        subdir: "libs",
-        prefix: "libopenvino_c.so",
-        install_hint: INSTALL_HINT,
-    })
+    super::wheel::find_wheel_library(&LIBRARY)
 }
 
 static LIB: OnceLock<Result<PathBuf, String>> = OnceLock::new();
 
 /// Load the OpenVINO C library once per process; its path.
 pub fn init() -> Result<PathBuf> {
-    let r = LIB.get_or_init(|| {
-        let path = find_library().map_err(|e| e.0)?;
-        openvino_sys::library::load_from(path.clone())
-            .map_err(|e| format!("runtime openvino: {e} (reinstall with `{INSTALL_HINT}`)"))?;
-        Ok(path)
-    });
-    match r {
-        Ok(p) => Ok(p.clone()),
-        Err(e) => Err(UsageError(e.clone()).into()),
-    }
+    super::wheel::load_once(&LIB, &LIBRARY, |path| {
+        openvino_sys::library::load_from(path.to_path_buf()).map_err(|e| e.to_string())?;
+        Ok(path.to_path_buf())
+    })
+    .cloned()
 }
 
 /// OpenVINO's name for a compute precision (the inference precision hint) and the CPU
@@ -95,12 +93,23 @@ fn capabilities(core: &Core) -> Result<String> {
         .map_err(ov("reading the CPU's capabilities"))
 }
 
-/// Whether OpenVINO's CPU plugin computes in `p` on this machine.
-pub fn cpu_supports(p: ComputePrecision) -> Result<bool> {
+/// Why OpenVINO's CPU plugin cannot compute in `p` on this machine, in its own report's
+/// words (None: it can); see [`super::unsupported`].
+pub fn cpu_refusal(p: ComputePrecision) -> Result<Option<String>> {
     init()?;
     let core = Core::new().map_err(ov("creating the core"))?;
-    let caps = capabilities(&core)?;
-    Ok(caps.split_whitespace().any(|c| c == hint(p).1))
+    refusal(&core, p)
+}
+
+fn refusal(core: &Core, p: ComputePrecision) -> Result<Option<String>> {
+    let caps = capabilities(core)?;
+    let ok = caps.split_whitespace().any(|c| c == hint(p).1);
+    Ok((!ok).then(|| {
+        format!(
+            "this CPU has no {} compute (OpenVINO reports: {caps})",
+            p.name()
+        )
+    }))
 }
 
 fn ov<E: std::fmt::Display>(what: &str) -> impl Fn(E) -> anyhow::Error + '_ {
@@ -154,15 +163,10 @@ impl OpenvinoDenoiser {
     ) -> Result<Self> {
         init()?;
         let core = Core::new().map_err(ov("creating the core"))?;
-        let caps = capabilities(&core)?;
-        let (_, cap) = hint(compute);
-        if !caps.split_whitespace().any(|c| c == cap) {
-            return Err(UsageError(format!(
-                "runtime openvino: this CPU has no {} compute (OpenVINO reports: {caps}); \
-                 use --precision fp32",
-                compute.name()
-            ))
-            .into());
+        if let Some(why) = refusal(&core, compute)? {
+            return Err(
+                UsageError(format!("runtime openvino: {why}; use --precision fp32")).into(),
+            );
         }
         Ok(OpenvinoDenoiser {
             config: model.meta.config.clone(),
@@ -271,13 +275,16 @@ impl OpenvinoDenoiser {
         let state = &mut *guard;
         // (first frame, frames) of each request; full chunks in throughput mode when there
         // are several, the rest (or a batch that fits one chunk) in latency mode
-        let full = if n > chunk { n / chunk } else { 0 };
-        let mut jobs: Vec<(Mode, usize, usize)> = (0..full)
-            .map(|i| (Mode::Throughput, i * chunk, chunk))
+        let jobs: Vec<(Mode, usize, usize)> = super::chunks(n, chunk)
+            .map(|(s, b)| {
+                let mode = if n > chunk && b == chunk {
+                    Mode::Throughput
+                } else {
+                    Mode::Latency
+                };
+                (mode, s, b)
+            })
             .collect();
-        if n > full * chunk {
-            jobs.push((Mode::Latency, full * chunk, n - full * chunk));
-        }
         for &(mode, _, b) in &jobs {
             if !state.plans.contains_key(&(mode, b, h, w)) {
                 let plan = self

@@ -20,36 +20,37 @@ use crate::onnx::OnnxModel;
 /// The one pip command that installs the library this runtime loads.
 pub const INSTALL_HINT: &str = "python3 -m pip install onnxruntime==1.31.1";
 
-/// Find `libonnxruntime.so.*`: `ORT_DYLIB_PATH`, else next to Python's `onnxruntime` package.
+/// Where `libonnxruntime.so.*` is: `ORT_DYLIB_PATH`, else next to Python's `onnxruntime`
+/// package.
+const LIBRARY: super::wheel::WheelLibrary = super::wheel::WheelLibrary {
+    runtime: "ort",
+    what: "ONNX Runtime library",
+    env_var: "ORT_DYLIB_PATH",
+    package: "onnxruntime",
+    subdir: "capi",
+    prefix: "libonnxruntime.so",
+    install_hint: INSTALL_HINT,
+};
+
+/// Find `libonnxruntime.so.*` (see [`LIBRARY`]).
 pub fn find_library() -> Result<PathBuf, UsageError> {
-    super::find_wheel_library(&super::WheelLibrary {
-        runtime: "ort",
-        what: "ONNX Runtime library",
-        env_var: "ORT_DYLIB_PATH",
-        package: "onnxruntime",
-        subdir: "capi",
-        prefix: "libonnxruntime.so",
-        install_hint: INSTALL_HINT,
-    })
+    super::wheel::find_wheel_library(&LIBRARY)
 }
 
-static ENV: OnceLock<Result<(ort::environment::Environment, PathBuf), String>> = OnceLock::new();
+type Env = (ort::environment::Environment, PathBuf);
+static ENV: OnceLock<Result<Env, String>> = OnceLock::new();
 
 /// Load ONNX Runtime once per process; the environment and the library's path.
 pub fn init() -> Result<(&'static ort::environment::Environment, PathBuf)> {
-    let r = ENV.get_or_init(|| {
-        let path = find_library().map_err(|e| e.0)?;
-        let env = ort::init_from(&path)
-            .map_err(|e| format!("runtime ort: {e} (reinstall with `{INSTALL_HINT}`)"))?
+    let (env, path) = super::wheel::load_once(&ENV, &LIBRARY, |path| {
+        let env = ort::init_from(path)
+            .map_err(|e| e.to_string())?
             .with_name("lightspeed")
             .build()
-            .map_err(|e| format!("runtime ort: {e}"))?;
-        Ok((env, path))
-    });
-    match r {
-        Ok((env, p)) => Ok((env, p.clone())),
-        Err(e) => Err(UsageError(e.clone()).into()),
-    }
+            .map_err(|e| e.to_string())?;
+        Ok((env, path.to_path_buf()))
+    })?;
+    Ok((env, path.clone()))
 }
 
 pub struct OrtDenoiser {
@@ -87,8 +88,7 @@ impl super::Network for OrtDenoiser {
         let c = self.config.in_channels();
         let mut out = Vec::with_capacity(n * 3 * h * w);
         let mut session = self.session.lock().expect("ort session lock");
-        for start in (0..n).step_by(self.chunk.max(1)) {
-            let b = self.chunk.min(n - start);
+        for (start, b) in super::chunks(n, self.chunk) {
             let xs = &x[start * c * h * w..(start + b) * c * h * w];
             let t = TensorRef::from_array_view(([b, c, h, w], xs))?;
             let outputs = session.run(ort::inputs!["input" => t])?;

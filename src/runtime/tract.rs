@@ -19,7 +19,7 @@ use tract_linalg::multithread::{multithread_tract_scope, Executor};
 use tract_onnx::prelude::*;
 
 use crate::model::ModelConfig;
-use crate::onnx::{OnnxModel, Precision};
+use crate::onnx::OnnxModel;
 
 type Plan = Arc<TypedRunnableModel>;
 
@@ -38,12 +38,6 @@ pub struct TractDenoiser {
 
 impl TractDenoiser {
     pub fn new(model: &OnnxModel, threads: usize) -> Result<Self> {
-        if model.meta.precision == Precision::Fp16 {
-            eprintln!(
-                "lightspeed: warning: tract runs fp16 convolutions with a scalar kernel on x86 \
-                 (about 5 s per 64x64 frame here); use --precision fp32 or --runtime ort for speed"
-            );
-        }
         Ok(TractDenoiser {
             config: model.meta.config.clone(),
             bytes: model.bytes.clone(),
@@ -86,11 +80,10 @@ impl super::Network for TractDenoiser {
         let c = self.config.in_channels();
         let (per_in, per_out) = (c * h * w, 3 * h * w);
         let mut out = vec![0.0f32; n * per_out];
-        let chunk = self.chunk.max(1);
         // frames [s, e) of the batch into their slot of `out`
         let run_range = |s: usize, e: usize, dst: &mut [f32], exec: Executor| -> Result<()> {
-            for start in (s..e).step_by(chunk) {
-                let b = chunk.min(e - start);
+            for (off, b) in super::chunks(e - s, self.chunk) {
+                let start = s + off;
                 let plan = self.plan(b, h, w)?;
                 let t =
                     Tensor::from_shape(&[b, c, h, w], &x[start * per_in..(start + b) * per_in])?;

@@ -206,7 +206,7 @@ pub fn batch(
         );
     }
     transform_target(config, &mut t, &x, hw);
-    crate::runtime::transform_input(config, &mut x, idx.len(), hw);
+    crate::model::transform_input(config, &mut x, idx.len(), hw);
     (x, t)
 }
 

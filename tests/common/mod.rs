@@ -148,3 +148,25 @@ pub fn check_python() -> PathBuf {
     );
     p
 }
+
+/// Whether /proc/cpuinfo's flags name any of `flags`, read here rather than through
+/// `lightspeed::cpu`, so that a test does not trust the capability function it checks. `None`
+/// where there is no cpuinfo to read.
+#[allow(dead_code)]
+pub fn cpuinfo_has_any(flags: &[&str]) -> Option<bool> {
+    let text = std::fs::read_to_string("/proc/cpuinfo").ok()?;
+    let line = text.lines().find(|l| l.starts_with("flags"))?;
+    Some(line.split_whitespace().any(|f| flags.contains(&f)))
+}
+
+/// OpenVINO computes in bf16 / f16 only on CPUs with these units (its CPU plugin's hardware
+/// check: AVX512-BF16 or AMX-BF16; AVX512-FP16 or AMX-FP16; AVX-NE-CONVERT for both).
+#[allow(dead_code)]
+pub fn cpu_has_openvino_units(precision: &str) -> bool {
+    let flags: &[&str] = match precision {
+        "bf16" => &["avx512_bf16", "amx_bf16", "avx_ne_convert"],
+        "fp16" => &["avx512_fp16", "amx_fp16", "avx_ne_convert"],
+        _ => return true,
+    };
+    cpuinfo_has_any(flags).unwrap_or(true)
+}
