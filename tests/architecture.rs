@@ -39,6 +39,52 @@ fn module_of(src: &Path, file: &Path) -> String {
     first.trim_end_matches(".rs").to_string()
 }
 
+/// The first path segments named after `prefix` in `text`: `crate::model::X` → `model`, and
+/// every member of a group, `crate::{data::Split, model}` → `data`, `model`.
+fn named_after(text: &str, prefix: &str) -> Vec<String> {
+    let ident = |s: &str| -> String {
+        s.trim_start()
+            .chars()
+            .take_while(|c| c.is_alphanumeric() || *c == '_')
+            .collect()
+    };
+    let mut out = vec![];
+    for (i, _) in text.match_indices(prefix) {
+        // `lightspeed::` inside `other_lightspeed::` or `crate::` inside `my_crate::` is not it
+        if text[..i]
+            .chars()
+            .next_back()
+            .is_some_and(|c| c.is_alphanumeric() || c == '_')
+        {
+            continue;
+        }
+        let rest = &text[i + prefix.len()..];
+        if let Some(group) = rest.strip_prefix('{') {
+            // the group's top-level members, up to its closing brace
+            let (mut depth, mut start) = (0usize, 0usize);
+            for (j, c) in group.char_indices() {
+                match c {
+                    '{' => depth += 1,
+                    '}' if depth == 0 => {
+                        out.push(ident(&group[start..j]));
+                        break;
+                    }
+                    '}' => depth -= 1,
+                    ',' if depth == 0 => {
+                        out.push(ident(&group[start..j]));
+                        start = j + 1;
+                    }
+                    _ => {}
+                }
+            }
+        } else {
+            out.push(ident(rest));
+        }
+    }
+    out.retain(|n| !n.is_empty());
+    out
+}
+
 /// Which top-level module names which: `crate::X` in the library, `lightspeed::X` in the
 /// binary (main.rs and cli/).
 fn module_graph() -> BTreeMap<String, BTreeSet<String>> {
@@ -51,12 +97,7 @@ fn module_graph() -> BTreeMap<String, BTreeSet<String>> {
         let m = module_of(&src, f);
         let text = code(&std::fs::read_to_string(f).unwrap());
         for prefix in ["crate::", "lightspeed::"] {
-            for (i, _) in text.match_indices(prefix) {
-                let rest = &text[i + prefix.len()..];
-                let name: String = rest
-                    .chars()
-                    .take_while(|c| c.is_alphanumeric() || *c == '_')
-                    .collect();
+            for name in named_after(&text, prefix) {
                 if name != m && modules.contains(&name) {
                     g.entry(m.clone()).or_default().insert(name);
                 }
@@ -65,6 +106,42 @@ fn module_graph() -> BTreeMap<String, BTreeSet<String>> {
         g.entry(m).or_default();
     }
     g
+}
+
+/// For each folder module under src/ (`data`, `model`, …), which of its files names which
+/// sibling (`super::X` or `crate::M::X`); `mod.rs`, which declares and re-exports them all,
+/// is left out.
+fn file_graphs() -> BTreeMap<String, BTreeMap<String, BTreeSet<String>>> {
+    let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("src");
+    let mut out = BTreeMap::new();
+    for e in std::fs::read_dir(&src).unwrap() {
+        let dir = e.unwrap().path();
+        if !dir.is_dir() {
+            continue;
+        }
+        let m = dir.file_name().unwrap().to_string_lossy().into_owned();
+        let stems: BTreeMap<String, PathBuf> = std::fs::read_dir(&dir)
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .filter(|p| p.extension().is_some_and(|x| x == "rs"))
+            .map(|p| (p.file_stem().unwrap().to_string_lossy().into_owned(), p))
+            .filter(|(s, _)| s != "mod")
+            .collect();
+        let mut g: BTreeMap<String, BTreeSet<String>> = BTreeMap::new();
+        for (stem, path) in &stems {
+            let text = code(&std::fs::read_to_string(path).unwrap());
+            let mut names = named_after(&text, "super::");
+            names.extend(named_after(&text, &format!("crate::{m}::")));
+            for n in names {
+                if &n != stem && stems.contains_key(&n) {
+                    g.entry(stem.clone()).or_default().insert(n);
+                }
+            }
+            g.entry(stem.clone()).or_default();
+        }
+        out.insert(m, g);
+    }
+    out
 }
 
 /// A dependency loop among the top-level modules, if any (depth-first search).
@@ -128,7 +205,31 @@ fn top_level_modules_depend_on_each_other_without_a_loop() {
     ] {
         assert!(!g[m].contains("train"), "{m} imports train: {:?}", g[m]);
     }
+    // training does not reach up into inference (the transforms both use live in model)
+    assert!(
+        !g["train"].contains("runtime"),
+        "train imports runtime: {:?}",
+        g["train"]
+    );
+    // the ground floor: the CPU's capabilities, errors and kernels import nothing of ours
+    assert!(g["cpu"].is_empty(), "{g:?}");
     assert!(g["error"].is_empty() && g["kernels"].is_empty(), "{g:?}");
+}
+
+#[test]
+fn grouped_imports_are_read_and_no_files_of_a_module_import_each_other_in_a_loop() {
+    let names = named_after(
+        "use crate::{data::{Split, View}, model};\nuse crate::io; let x = my_crate::bench;",
+        "crate::",
+    );
+    assert_eq!(names, ["data", "model", "io"]);
+    for (m, g) in file_graphs() {
+        assert_eq!(find_loop(&g), None, "src/{m}/: {g:#?}");
+    }
+    // the checker sees a loop between two files
+    let mut g = file_graphs()["data"].clone();
+    g.get_mut("manifest").unwrap().insert("dataset".into());
+    assert!(find_loop(&g).is_some(), "{g:#?}");
 }
 
 #[test]

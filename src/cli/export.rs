@@ -82,42 +82,14 @@ pub fn export_onnx(a: &ExportArgs) -> Result<()> {
     }
     let m = match &a.calibrate {
         Some(data) => {
-            let f32m =
-                lightspeed::onnx::export_training_dir(dir, lightspeed::onnx::Precision::Fp32)?;
-            let cfg = &f32m.meta.config;
-            // the train split where the folder has one (calibration must not see test frames)
-            let ds = lightspeed::data::Dataset::open(data)?;
-            let split = ds
-                .split_counts()
-                .get(&lightspeed::data::Split::Train)
-                .is_some_and(|c| c.views > 0)
-                .then_some(lightspeed::data::Split::Train);
-            let frames = lightspeed::bench::load_frames(data, split, cfg, a.calib_frames)?;
-            if frames.is_empty() {
-                return Err(
-                    UsageError(format!("{}: no frames to calibrate with", data.display())).into(),
+            let m = lightspeed::onnx::export_calibrated(dir, data, a.calib_frames, a.weight_bits)?;
+            if let Some(c) = &m.meta.calibration {
+                eprintln!(
+                    "export-onnx: calibrated on {} frames of {}",
+                    c.frames, c.source
                 );
             }
-            let (n, c, h, w) = (frames.len(), cfg.in_channels(), frames.h, frames.w);
-            let mut x = frames.inputs.clone();
-            lightspeed::runtime::transform_input(cfg, &mut x, n, h * w);
-            let x = candle_core::Tensor::from_vec(x, (n, c, h, w), &candle_core::Device::Cpu)?;
-            eprintln!(
-                "export-onnx: calibrating on {n} frames of {}",
-                data.display()
-            );
-            let calib = lightspeed::onnx::quant::calibrate(
-                &f32m.folded,
-                &x,
-                &data.display().to_string(),
-                a.weight_bits,
-            )?;
-            let meta = lightspeed::onnx::Metadata {
-                precision: lightspeed::onnx::Precision::Int8,
-                calibration: Some(calib),
-                ..f32m.meta.clone()
-            };
-            lightspeed::onnx::export(&f32m.folded, &meta)?
+            m
         }
         None => lightspeed::onnx::export_training_dir(dir, a.precision)?,
     };

@@ -1,52 +1,13 @@
 //! A dataset folder: its views (noisy render, reference, camera), splits and loading.
 
 use std::collections::BTreeMap;
-use std::fmt;
 use std::path::{Path, PathBuf};
-use std::str::FromStr;
 
 use super::exr::{read_passes, PassImage};
 use super::features::{self, FeatureList, Mat4, SanitizeStats};
 use super::manifest;
+pub use super::manifest::Split;
 use super::DataError;
-
-/// The three splits; assigned by key point in the manifest.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, serde::Serialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Split {
-    Train,
-    Val,
-    Test,
-}
-
-impl Split {
-    pub const ALL: [Split; 3] = [Split::Train, Split::Val, Split::Test];
-    pub fn name(self) -> &'static str {
-        match self {
-            Split::Train => "train",
-            Split::Val => "val",
-            Split::Test => "test",
-        }
-    }
-}
-
-impl fmt::Display for Split {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(self.name())
-    }
-}
-
-impl FromStr for Split {
-    type Err = DataError;
-    fn from_str(s: &str) -> Result<Self, DataError> {
-        match s {
-            "train" => Ok(Split::Train),
-            "val" | "validation" => Ok(Split::Val),
-            "test" => Ok(Split::Test),
-            other => Err(DataError::UnknownSplit(other.to_string())),
-        }
-    }
-}
 
 /// How much of a dataset one split holds.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]

@@ -1,11 +1,50 @@
 //! `manifest.csv`: one row per rendered view, written by `dataset/render_cycles.py`.
 
 use std::collections::{BTreeMap, HashSet};
+use std::fmt;
 use std::path::Path;
+use std::str::FromStr;
 
-use super::dataset::Split;
 use super::features::Mat4;
 use super::DataError;
+
+/// The three splits; assigned by key point in the manifest.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Split {
+    Train,
+    Val,
+    Test,
+}
+
+impl Split {
+    pub const ALL: [Split; 3] = [Split::Train, Split::Val, Split::Test];
+    pub fn name(self) -> &'static str {
+        match self {
+            Split::Train => "train",
+            Split::Val => "val",
+            Split::Test => "test",
+        }
+    }
+}
+
+impl fmt::Display for Split {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for Split {
+    type Err = DataError;
+    fn from_str(s: &str) -> Result<Self, DataError> {
+        match s {
+            "train" => Ok(Split::Train),
+            "val" | "validation" => Ok(Split::Val),
+            "test" => Ok(Split::Test),
+            other => Err(DataError::UnknownSplit(other.to_string())),
+        }
+    }
+}
 
 /// One manifest row. Column names are those of the render script's `MANIFEST_COLUMNS`.
 #[derive(Debug, Clone, serde::Deserialize, serde::Serialize)]

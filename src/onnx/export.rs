@@ -1,5 +1,6 @@
 //! ONNX export: the graph of a folded UNet, walked from the model's layer table.
 
+use std::collections::HashSet;
 use std::path::Path;
 
 use anyhow::{Context, Result};
@@ -415,177 +416,234 @@ pub enum Layout {
     SplitSkipConcat,
 }
 
+/// The graph being built, one layer at a time: each [`LayerKind`] is one method, and the
+/// precision enters in two places only — how a weight is stored ([`Graph::weight`]) and where
+/// an int8 file quantizes an activation ([`Graph::quantize`]).
+struct Graph<'a> {
+    cfg: &'a ModelConfig,
+    precision: Precision,
+    calib: Option<&'a quant::Calibration>,
+    table: &'a [crate::model::arch::Layer],
+    nodes: Vec<pb::NodeProto>,
+    inits: Vec<pb::TensorProto>,
+    /// Tensors that are already the output of a QuantizeLinear → DequantizeLinear pair.
+    quantized: HashSet<String>,
+}
+
+impl Graph<'_> {
+    /// 2×2 max-pool after encoder level `i`.
+    fn pool(&mut self, layer: &crate::model::arch::Layer, input: &str) -> String {
+        let i = layer.skip_then_pool.expect("pooled after an encoder level");
+        let pool = format!("enc{i}.pool");
+        let mut n = node("MaxPool", &pool, &[input], &pool);
+        n.attribute.push(attr_ints("kernel_shape", &[2, 2]));
+        n.attribute.push(attr_ints("strides", &[2, 2]));
+        self.nodes.push(n);
+        pool
+    }
+
+    /// A layer's weight as the precision stores it; the name the layer's node reads. int8:
+    /// every Conv's weights quantized per output channel (a DequantizeLinear feeds the Conv);
+    /// the transposed convolutions stay float.
+    fn weight(&mut self, layer: &crate::model::arch::Layer, w: &Tensor) -> Result<String> {
+        let name = &layer.name;
+        match self.calib {
+            Some(c) if layer.kind != LayerKind::Up2x2 => {
+                int8_weight(name, w, c.weight_bits, &mut self.inits, &mut self.nodes)?;
+                Ok(format!("{name}.weight_dq"))
+            }
+            _ => {
+                let wn = format!("{name}.weight");
+                self.inits.push(initializer(&wn, w, self.precision)?);
+                Ok(wn)
+            }
+        }
+    }
+
+    /// int8: `input` through QuantizeLinear → DequantizeLinear with the calibrated range of
+    /// `key` (once: a tensor quantized where it was made is returned as it is). Float files:
+    /// `input` itself.
+    fn quantize(&mut self, key: &str, input: String) -> Result<String> {
+        let Some(c) = self.calib else {
+            return Ok(input);
+        };
+        if self.quantized.contains(&input) {
+            return Ok(input);
+        }
+        let &(lo, hi) = c
+            .ranges
+            .get(key)
+            .with_context(|| format!("the calibration has no range for {key}"))?;
+        let dq = qdq_nodes(key, &input, lo, hi, &mut self.inits, &mut self.nodes);
+        self.quantized.insert(dq.clone());
+        Ok(dq)
+    }
+
+    /// Conv 3×3 → ReLU, on the concatenation [up, skip] in a decoder; int8: the ReLU's output
+    /// quantized too, so that each Conv is DQ → Conv → Relu → Q, the unit ONNX Runtime fuses
+    /// into one QLinearConv.
+    fn conv3x3(
+        &mut self,
+        layer: &crate::model::arch::Layer,
+        wn: &str,
+        bn: &str,
+        cur: String,
+        skip: Option<String>,
+    ) -> Result<String> {
+        let name = &layer.name;
+        let input = if let (Some(i), Some(skip)) = (layer.cat_skip, &skip) {
+            let cat = format!("dec{i}.cat");
+            let mut n = node("Concat", &cat, &[&cur, skip], &cat);
+            n.attribute.push(attr_int("axis", 1));
+            self.nodes.push(n);
+            cat
+        } else {
+            cur
+        };
+        let input = self.quantize(name, input)?;
+        self.nodes.push(conv3x3(name, &[&input, wn, bn]));
+        let relu = format!("{name}.relu");
+        self.nodes.push(node("Relu", &relu, &[name], &relu));
+        self.quantize(&format!("{name}.out"), relu)
+    }
+
+    /// A decoder's Conv 3×3 → ReLU as two Convs (on `up` and on `skip`, the weights split
+    /// along input channels) and an Add, instead of a Concat: the same sums (float files, for
+    /// OpenVINO; see [`Layout`]).
+    fn conv3x3_split(
+        &mut self,
+        layer: &crate::model::arch::Layer,
+        w: &Tensor,
+        bn: &str,
+        cur: &str,
+        skip: Option<String>,
+    ) -> Result<String> {
+        let name = &layer.name;
+        let skip = skip.as_deref().context("a decoder conv without its skip")?;
+        let i = layer.cat_skip.expect("split only where there is a skip");
+        let c_skip = self
+            .table
+            .iter()
+            .find(|l| l.skip_then_pool == Some(i))
+            .map(|l| l.cout)
+            .context("no encoder level for a skip")?;
+        let c_up = layer.cin - c_skip;
+        let mut parts = vec![];
+        for (part, src, from, n) in [("up", cur, 0, c_up), ("skip", skip, c_up, c_skip)] {
+            let pw = format!("{name}.weight_{part}");
+            let t = w.narrow(1, from, n)?.contiguous()?;
+            self.inits.push(initializer(&pw, &t, self.precision)?);
+            let out = format!("{name}.{part}");
+            let ins: Vec<&str> = if part == "up" {
+                vec![src, &pw, bn]
+            } else {
+                vec![src, &pw]
+            };
+            self.nodes.push(conv3x3(&out, &ins));
+            parts.push(out);
+        }
+        self.nodes
+            .push(node("Add", name, &[&parts[0], &parts[1]], name));
+        let relu = format!("{name}.relu");
+        self.nodes.push(node("Relu", &relu, &[name], &relu));
+        Ok(relu)
+    }
+
+    /// ConvTranspose 2×2, stride 2.
+    fn up2x2(&mut self, name: &str, wn: &str, bn: &str, cur: &str) -> String {
+        let mut n = node("ConvTranspose", name, &[cur, wn, bn], name);
+        n.attribute.push(attr_ints("kernel_shape", &[2, 2]));
+        n.attribute.push(attr_ints("strides", &[2, 2]));
+        self.nodes.push(n);
+        name.to_string()
+    }
+
+    /// The 1×1 head: the output (direct head) or the kernel head's logits and its filter;
+    /// fp16 files cast back to float32 here.
+    fn head(&mut self, name: &str, wn: &str, bn: &str, cur: String) -> Result<String> {
+        let (cfg, p) = (self.cfg, self.precision);
+        let f32_out = match cfg.head {
+            Head::Direct => "output",
+            Head::Kernel => "head.logits",
+        };
+        let out = match (cfg.head, p) {
+            (_, Precision::Fp32 | Precision::Int8) => f32_out,
+            (Head::Direct, Precision::Fp16) => "output_f16",
+            (Head::Kernel, Precision::Fp16) => "head.logits_f16",
+        };
+        let input = self.quantize(name, cur)?;
+        let mut n = node("Conv", "head", &[&input, wn, bn], out);
+        n.attribute.push(attr_ints("kernel_shape", &[1, 1]));
+        self.nodes.push(n);
+        if p == Precision::Fp16 {
+            let mut n = node("Cast", "cast_out", &[out], f32_out);
+            n.attribute
+                .push(attr_int("to", pb::tensor_proto::DataType::Float as i64));
+            self.nodes.push(n);
+        }
+        if cfg.head == Head::Kernel {
+            kernel_head_nodes(cfg, f32_out, &mut self.nodes);
+        }
+        Ok(f32_out.to_string())
+    }
+}
+
 /// [`build`] with a choice of decoder layout (see [`Layout`]).
 pub fn build_with(model: &FoldedUNet, meta: &Metadata, layout: Layout) -> Result<pb::ModelProto> {
     let cfg = &model.config;
     let p = meta.precision;
-    let mut nodes = vec![];
-    let mut inits = vec![];
-    let mut cur = "input".to_string();
-    if p == Precision::Fp16 {
-        let mut n = node("Cast", "cast_in", &["input"], "input_f16");
-        n.attribute
-            .push(attr_int("to", pb::tensor_proto::DataType::Float16 as i64));
-        nodes.push(n);
-        cur = "input_f16".into();
-    }
-    let table = crate::model::arch::layers(cfg);
     let calib = match (p, &meta.calibration) {
         (Precision::Int8, Some(c)) => Some(c),
         (Precision::Int8, None) => anyhow::bail!("an int8 export needs a calibration"),
         _ => None,
     };
+    let table = crate::model::arch::layers(cfg);
+    let mut g = Graph {
+        cfg,
+        precision: p,
+        calib,
+        table: &table,
+        nodes: vec![],
+        inits: vec![],
+        quantized: HashSet::new(),
+    };
+    let mut cur = "input".to_string();
+    if p == Precision::Fp16 {
+        let mut n = node("Cast", "cast_in", &["input"], "input_f16");
+        n.attribute
+            .push(attr_int("to", pb::tensor_proto::DataType::Float16 as i64));
+        g.nodes.push(n);
+        cur = "input_f16".into();
+    }
     crate::model::arch::walk(&table, cur, |step| -> Result<String> {
         let (layer, cur, skip) = match step {
-            crate::model::arch::Step::Pool { layer, input } => {
-                let i = layer.skip_then_pool.expect("pooled after an encoder level");
-                let pool = format!("enc{i}.pool");
-                let mut n = node("MaxPool", &pool, &[&input], &pool);
-                n.attribute.push(attr_ints("kernel_shape", &[2, 2]));
-                n.attribute.push(attr_ints("strides", &[2, 2]));
-                nodes.push(n);
-                return Ok(pool);
-            }
+            crate::model::arch::Step::Pool { layer, input } => return Ok(g.pool(layer, &input)),
             crate::model::arch::Step::Layer {
                 layer, input, skip, ..
             } => (layer, input, skip),
         };
-        let (name, kind) = (layer.name.clone(), layer.kind);
-        let (w, b) = &model.params[&name];
-        let (wn, bn) = (format!("{name}.weight"), format!("{name}.bias"));
-        // the split layout's decoder convs get their weights in two parts, below (float
-        // files only: an int8 file keeps the canonical graph)
+        let (w, b) = &model.params[&layer.name];
+        // the split layout's decoder convs get their weights in two parts (float files only:
+        // an int8 file keeps the canonical graph)
         let split = layout == Layout::SplitSkipConcat
-            && kind == LayerKind::Conv3x3Relu
+            && layer.kind == LayerKind::Conv3x3Relu
             && layer.cat_skip.is_some()
             && calib.is_none();
-        // int8: the weights of every Conv quantized per output channel (their DequantizeLinear
-        // feeds the Conv); the transposed convolutions stay float
-        let wn = match calib {
-            _ if split => wn,
-            Some(c) if kind != LayerKind::Up2x2 => {
-                let dq = format!("{name}.weight_dq");
-                int8_weight(&name, w, c.weight_bits, &mut inits, &mut nodes)?;
-                dq
-            }
-            _ => {
-                inits.push(initializer(&wn, w, p)?);
-                wn
-            }
+        let wn = if split {
+            String::new()
+        } else {
+            g.weight(layer, w)?
         };
-        inits.push(initializer(&bn, b, p)?);
-        // int8: QuantizeLinear → DequantizeLinear on a Conv's input
-        let qdq = |input: String,
-                   inits: &mut Vec<pb::TensorProto>,
-                   nodes: &mut Vec<pb::NodeProto>|
-         -> Result<String> {
-            let Some(c) = calib else {
-                return Ok(input);
-            };
-            // already quantized where it was made (a ReLU's output): once is enough
-            if input.ends_with(".x_dq") {
-                return Ok(input);
-            }
-            let &(lo, hi) = c
-                .ranges
-                .get(&name)
-                .with_context(|| format!("the calibration has no range for {name}"))?;
-            Ok(qdq_nodes(&name, &input, lo, hi, inits, nodes))
-        };
-        match kind {
-            LayerKind::Conv3x3Relu if split => {
-                let skip = skip.as_deref().context("a decoder conv without its skip")?;
-                let i = layer.cat_skip.expect("split only where there is a skip");
-                let c_skip = table
-                    .iter()
-                    .find(|l| l.skip_then_pool == Some(i))
-                    .map(|l| l.cout)
-                    .context("no encoder level for a skip")?;
-                let c_up = layer.cin - c_skip;
-                let mut parts = vec![];
-                for (part, src, from, n) in
-                    [("up", cur.as_str(), 0, c_up), ("skip", skip, c_up, c_skip)]
-                {
-                    let pw = format!("{name}.weight_{part}");
-                    let t = w.narrow(1, from, n)?.contiguous()?;
-                    inits.push(initializer(&pw, &t, p)?);
-                    let out = format!("{name}.{part}");
-                    let ins: Vec<&str> = if part == "up" {
-                        vec![src, &pw, &bn]
-                    } else {
-                        vec![src, &pw]
-                    };
-                    nodes.push(conv3x3(&out, &ins));
-                    parts.push(out);
-                }
-                nodes.push(node("Add", &name, &[&parts[0], &parts[1]], &name));
-                let relu = format!("{name}.relu");
-                nodes.push(node("Relu", &relu, &[&name], &relu));
-                Ok(relu)
-            }
-            LayerKind::Conv3x3Relu => {
-                let input = if let (Some(i), Some(skip)) = (layer.cat_skip, &skip) {
-                    // the decoder conv reads [up, skip] concatenated along channels
-                    let cat = format!("dec{i}.cat");
-                    let mut n = node("Concat", &cat, &[&cur, skip], &cat);
-                    n.attribute.push(attr_int("axis", 1));
-                    nodes.push(n);
-                    cat
-                } else {
-                    cur.clone()
-                };
-                let input = qdq(input, &mut inits, &mut nodes)?;
-                nodes.push(conv3x3(&name, &[&input, &wn, &bn]));
-                let relu = format!("{name}.relu");
-                nodes.push(node("Relu", &relu, &[&name], &relu));
-                let mut cur = relu;
-                // int8: the ReLU's output quantized too, so that each Conv is DQ → Conv →
-                // Relu → Q, the unit ONNX Runtime fuses into one QLinearConv
-                if let Some(c) = calib {
-                    let key = format!("{name}.out");
-                    let &(lo, hi) = c
-                        .ranges
-                        .get(&key)
-                        .with_context(|| format!("the calibration has no range for {key}"))?;
-                    cur = qdq_nodes(&key, &cur, lo, hi, &mut inits, &mut nodes);
-                }
-                Ok(cur)
-            }
-            LayerKind::Up2x2 => {
-                let mut n = node("ConvTranspose", &name, &[&cur, &wn, &bn], &name);
-                n.attribute.push(attr_ints("kernel_shape", &[2, 2]));
-                n.attribute.push(attr_ints("strides", &[2, 2]));
-                nodes.push(n);
-                Ok(name.clone())
-            }
-            LayerKind::Head => {
-                // the direct head's conv makes the output; the kernel head's its logits
-                let f32_out = match cfg.head {
-                    Head::Direct => "output",
-                    Head::Kernel => "head.logits",
-                };
-                let out = match (cfg.head, p) {
-                    (_, Precision::Fp32 | Precision::Int8) => f32_out,
-                    (Head::Direct, Precision::Fp16) => "output_f16",
-                    (Head::Kernel, Precision::Fp16) => "head.logits_f16",
-                };
-                let input = qdq(cur.clone(), &mut inits, &mut nodes)?;
-                let mut n = node("Conv", "head", &[&input, &wn, &bn], out);
-                n.attribute.push(attr_ints("kernel_shape", &[1, 1]));
-                nodes.push(n);
-                if p == Precision::Fp16 {
-                    let mut n = node("Cast", "cast_out", &[out], f32_out);
-                    n.attribute
-                        .push(attr_int("to", pb::tensor_proto::DataType::Float as i64));
-                    nodes.push(n);
-                }
-                if cfg.head == Head::Kernel {
-                    kernel_head_nodes(cfg, f32_out, &mut nodes);
-                }
-                Ok(f32_out.to_string())
-            }
+        let bn = format!("{}.bias", layer.name);
+        g.inits.push(initializer(&bn, b, p)?);
+        match layer.kind {
+            LayerKind::Conv3x3Relu if split => g.conv3x3_split(layer, w, &bn, &cur, skip),
+            LayerKind::Conv3x3Relu => g.conv3x3(layer, &wn, &bn, cur, skip),
+            LayerKind::Up2x2 => Ok(g.up2x2(&layer.name, &wn, &bn, &cur)),
+            LayerKind::Head => g.head(&layer.name, &wn, &bn, cur),
         }
     })?;
+    let Graph { nodes, inits, .. } = g;
     let kv = |k: &str, v: String| pb::StringStringEntryProto {
         key: k.into(),
         value: v,
@@ -704,4 +762,44 @@ pub fn export_training_dir(dir: &Path, precision: Precision) -> Result<OnnxModel
     let unet = crate::checkpoint::load_model(dir, &Device::Cpu)?;
     let folded = unet.fold().context("folding batch norm")?;
     export(&folded, &meta)
+}
+
+/// The int8 export of the training folder `dir`, its activations calibrated on up to
+/// `frames` views (spread evenly) of the dataset `data` — its train split where it has one, so
+/// that calibration never sees a test frame — and its weights quantized to `weight_bits`.
+pub fn export_calibrated(
+    dir: &std::path::Path,
+    data: &std::path::Path,
+    frames: usize,
+    weight_bits: u8,
+) -> Result<OnnxModel> {
+    use crate::data::{Dataset, Split};
+    let f32m = export_training_dir(dir, Precision::Fp32)?;
+    let cfg = &f32m.meta.config;
+    let ds = Dataset::open(data)?;
+    let split = ds
+        .split_counts()
+        .get(&Split::Train)
+        .is_some_and(|c| c.views > 0)
+        .then_some(Split::Train);
+    let f = crate::data::load_frames(&ds, split, &cfg.features, frames, 1)?;
+    if f.is_empty() {
+        return Err(crate::error::UsageError(format!(
+            "{}: no frames to calibrate with",
+            data.display()
+        ))
+        .into());
+    }
+    let (n, c, h, w) = (f.len(), cfg.in_channels(), f.h, f.w);
+    let mut x = f.inputs;
+    crate::model::transform_input(cfg, &mut x, n, h * w);
+    let x = candle_core::Tensor::from_vec(x, (n, c, h, w), &candle_core::Device::Cpu)?;
+    let calib =
+        super::quant::calibrate(&f32m.folded, &x, &data.display().to_string(), weight_bits)?;
+    let meta = super::Metadata {
+        precision: Precision::Int8,
+        calibration: Some(calib),
+        ..f32m.meta.clone()
+    };
+    export(&f32m.folded, &meta)
 }

@@ -34,7 +34,9 @@ mod export;
 mod import;
 pub mod quant;
 
-pub use export::{build, build_with, export, export_training_dir, training_metadata, Layout};
+pub use export::{
+    build, build_with, export, export_calibrated, export_training_dir, training_metadata, Layout,
+};
 pub use import::{load, parse};
 
 pub const OPSET: i64 = 17;
