@@ -115,11 +115,8 @@ pub fn transform_input(config: &ModelConfig, x: &mut [f32], n: usize, hw: usize)
 }
 
 /// [`transform_input`] on one C×H×W frame, in place, on the calling thread. Compiled twice
-/// and picked at run time: with AVX-512 the polynomial of `fast_ln_1p` runs 16 lanes wide
-/// instead of the x86-64 baseline's 4 (SSE2). Measured on one thread, one 64×64 frame of
-/// the plaza model with its copy (`cargo run --release --example ov_overhead`, a training
-/// run beside it): 0.013–0.015 ms against the baseline's 0.022–0.026; the output transform
-/// 0.027–0.031 against 0.073.
+/// and picked at run time, so that with AVX-512 the polynomial of `fast_ln_1p` runs 16 lanes
+/// wide (measured in docs/runtimes.md, "The input and output transforms").
 pub fn transform_input_frame(config: &ModelConfig, frame: &mut [f32], hw: usize) {
     #[cfg(target_arch = "x86_64")]
     if std::is_x86_feature_detected!("avx512f") {

@@ -1,9 +1,8 @@
 //! The candle runtime: the folded UNet run natively. fp32 uses the trainer's matmul kernels
 //! (`kernels`); fp16 runs candle's own f16 conv ops (the kernels have no fp16 path).
 //!
-//! Fed in chunks of 4 frames, one after another, each chunk's matmuls split over the pool:
-//! the fastest of `cargo run --release --example feed` (3.2 ms per frame at 2 threads, against
-//! 3.6 at chunk 1 and 7.8 at chunk 256; running chunks concurrently was no faster).
+//! Fed in chunks of 4 frames, one after another, each chunk's matmuls split over the pool
+//! (measured in docs/runtimes.md, "candle").
 
 use anyhow::Result;
 use candle_core::{Device, Tensor};

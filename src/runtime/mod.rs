@@ -4,16 +4,18 @@
 //! a training folder (exported in memory).
 
 pub mod candle;
+pub mod load;
 pub mod openvino;
 pub mod ort;
 pub mod tract;
 pub mod wheel;
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use anyhow::Result;
 
 use crate::model::ModelConfig;
+pub use load::{builtin_path, load_model, BUILTIN, DEFAULT_MODEL, DEFAULT_MODEL_FP16};
 pub use wheel::find_shipped;
 // the batch transforms every runtime applies, defined beside the model whose config they read
 pub use crate::model::transform::{
@@ -186,45 +188,6 @@ pub fn thread_count(requested: usize) -> usize {
     }
 }
 
-/// Read a model: an ONNX file from `export-onnx`, or a training folder (config.json +
-/// model.safetensors), exported in memory. With a `precision` other than the file's, the
-/// weights are re-exported in memory at that precision (from fp16 weights, fp32 is exact
-/// widening of the float16 values).
-pub fn load_model(path: &Path, precision: Option<Precision>) -> Result<OnnxModel> {
-    if path.is_dir() {
-        crate::checkpoint::check_training_dir(path)?;
-        if precision == Some(Precision::Int8) {
-            return Err(int8_needs_a_file(path).into());
-        }
-        return crate::onnx::export_training_dir(path, precision.unwrap_or(Precision::Fp32));
-    }
-    let m = match builtin_bytes(path) {
-        Some(b) => crate::onnx::parse(b.to_vec(), path)?,
-        None => crate::onnx::load(path)?,
-    };
-    match precision {
-        Some(Precision::Int8) if m.meta.precision != Precision::Int8 => {
-            Err(int8_needs_a_file(path).into())
-        }
-        Some(p) if p != m.meta.precision => {
-            let meta = crate::onnx::Metadata {
-                precision: p,
-                ..m.meta.clone()
-            };
-            crate::onnx::export(&m.folded, &meta)
-        }
-        _ => Ok(m),
-    }
-}
-
-fn int8_needs_a_file(path: &Path) -> crate::error::UsageError {
-    crate::error::UsageError(format!(
-        "{}: int8 runs a calibrated int8 file; make one with `lightspeed export-onnx \
-         --checkpoint DIR --precision int8 --calibrate DATA --out FILE` and pass it as --model",
-        path.display()
-    ))
-}
-
 /// Open `model` on a runtime, computing in the model's own precision.
 pub fn open(model: &OnnxModel, runtime: RuntimeKind, threads: usize) -> Result<Box<dyn Denoiser>> {
     open_as(model, runtime, threads, None)
@@ -331,51 +294,6 @@ pub fn caveat(runtime: RuntimeKind, p: ComputePrecision) -> Option<&'static str>
 pub fn open_path(path: &Path, opts: &RunOptions) -> Result<Box<dyn Denoiser>> {
     let m = load_model(path, opts.precision.map(ComputePrecision::file_precision))?;
     open_as(&m, opts.runtime, opts.threads, opts.precision)
-}
-
-/// The default model's name: the one place it is written (files, built-in copy and the CLI's
-/// default all follow it).
-macro_rules! default_model {
-    () => {
-        "mixed-k9s2-w32"
-    };
-}
-
-/// The default model: the shipped ONNX export of `models/mixed-k9s2-w32` (models/README.md
-/// has its card), also built into the binary.
-pub const DEFAULT_MODEL: &str = concat!("models/", default_model!(), ".onnx");
-/// The same model exported in fp16.
-pub const DEFAULT_MODEL_FP16: &str = concat!("models/", default_model!(), ".fp16.onnx");
-
-/// The shipped default model, built into the binary (an installed `lightspeed` has no
-/// `models/` folder beside it): its name, as `BUILTIN/models/...`, and bytes.
-pub const BUILTIN: &str = "<built-in>";
-const BUILTIN_MODELS: [(&str, &[u8]); 2] = [
-    (
-        DEFAULT_MODEL,
-        include_bytes!(concat!("../../models/", default_model!(), ".onnx")),
-    ),
-    (
-        DEFAULT_MODEL_FP16,
-        include_bytes!(concat!("../../models/", default_model!(), ".fp16.onnx")),
-    ),
-];
-
-/// The built-in copy of `rel` (one of the default model's files), as a path that
-/// [`load_model`] reads from the binary.
-pub fn builtin_path(rel: &str) -> Option<PathBuf> {
-    BUILTIN_MODELS
-        .iter()
-        .any(|(n, _)| *n == rel)
-        .then(|| Path::new(BUILTIN).join(rel))
-}
-
-fn builtin_bytes(path: &Path) -> Option<&'static [u8]> {
-    let rel = path.strip_prefix(BUILTIN).ok()?;
-    BUILTIN_MODELS
-        .iter()
-        .find(|(n, _)| Path::new(n) == rel)
-        .map(|(_, b)| *b)
 }
 
 /// Check a batch's size (N×C×H×W values, H and W multiples of 2^depth) and the model's

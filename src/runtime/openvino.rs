@@ -4,31 +4,11 @@
 //! found through Python, as the ort runtime finds ONNX Runtime.
 //!
 //! It reads our ONNX files directly (from memory) and compiles them for the CPU once per
-//! (batch, height, width), with static shapes. Compute precision is OpenVINO's inference
-//! precision hint: `f32`, `bf16` (AMX or AVX512-BF16 units; the only runtime of ours that
-//! uses them) or `f16` (AVX512-FP16). The CPU plugin reports which it has in
-//! `OPTIMIZATION_CAPABILITIES`; a precision the CPU lacks is refused rather than silently run
-//! in f32.
-//!
-//! How it is fed was chosen by `cargo run --release --example feed 2 MODEL openvino` (ms per
-//! frame at batch 256, best of 3, render paused; this machine was noisy, ±15 %). One request
-//! at a time on both threads (OpenVINO's LATENCY hint) ran plaza-w16 at 0.80–1.0 ms per frame
-//! in f32 and 0.42–0.62 in bf16, whatever the chunk; one stream per thread with a request in
-//! flight on each (THROUGHPUT, the same frame-parallel idea as tract's workers) ran it at
-//! 0.65 / 0.32–0.38 with chunks of 4 frames, and random-k9-w32 at 1.9–2.2 / 0.90–1.1 (against
-//! 3.5–4.4 / 1.6–2.4 one at a time). Chunks of 16–64 were no better for plaza-w16 and worse
-//! for random-k9-w32 (bf16 1.15–1.45), so a batch runs as chunks of 4 frames on
-//! `threads` streams, and a batch of at most 4 frames (a single frame's latency) as one
-//! request on every thread.
-//!
-//! Re-measured once the transforms moved into the copies (`run_fused`), at batch 32, bf16,
-//! quiet (`cargo run --release --example ov_overhead MODEL 32 bf16 CHUNK`): plaza-w16 (direct
-//! head) ran 0.255 / 0.203 / 0.193 ms per frame at chunks of 4 / 8 / 32 — one request of the
-//! whole batch, 5,192 frames/s, where OpenVINO's own Python API fed a fixed tensor reached
-//! 5,335 in the same minute — and random-k9-w32 (kernel head) 0.954 / 1.086 / 1.251,
-//! random-k13-w32 1.746 / 2.340 at 4 / 8 (a likely cause, not measured: the head's k²
-//! shifted copies of a chunk stay in cache only when the chunk is small). So the chunk is 32
-//! frames for a direct head and 4 for a kernel head.
+//! (mode, batch, height, width), with static shapes. Compute precision is OpenVINO's inference
+//! precision hint (`f32`, `bf16`, `f16`); a precision the CPU lacks is refused
+//! ([`super::unsupported`]), never silently run in f32. A batch runs as chunks on `threads`
+//! streams, one that fits a chunk as one request on every thread; the chunk is 32 frames for a
+//! direct head and 4 for a kernel head — measured in docs/runtimes.md ("OpenVINO").
 
 use std::collections::HashMap;
 use std::path::PathBuf;

@@ -2,9 +2,8 @@
 //! time; the `libonnxruntime.so.*` that the PyPI `onnxruntime` wheel ships in
 //! `onnxruntime/capi/` is loaded at run time, from `ORT_DYLIB_PATH` or found through Python.
 //!
-//! Fed in chunks of [`OrtDenoiser::chunk`] = 8 frames: the symbolic N, H and W of our files
-//! cost it nothing, and `cargo run --release --example feed` measured 0.85–0.90 ms per frame
-//! for chunks of 1–8 against 0.99 for 256 (large batches outgrow the caches).
+//! Fed in chunks of [`OrtDenoiser::chunk`] = 8 frames (measured in docs/runtimes.md, "ONNX
+//! Runtime").
 
 use std::path::PathBuf;
 use std::sync::{Mutex, OnceLock};

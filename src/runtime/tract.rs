@@ -1,15 +1,9 @@
 //! The tract runtime (`tract-onnx`, pure Rust): the default, because it needs nothing but cargo.
 //!
-//! tract optimises a model for concrete shapes: a plan is built per (batch, height, width) and
-//! cached, since a symbolic batch dimension cost it 2× (measured in the export/runtime issue). How it is fed was chosen by
-//! measurement (`cargo run --release --example feed`, README "Runtimes"): one frame per call
-//! is fastest — it builds the whole im2col buffer of a batch, and larger chunks page-fault —
-//! and a batch's frames are split over `threads` single-threaded workers, which beat tract's
-//! own multithreaded matrix products (tract-linalg's `multithread-mm`, kept for
-//! `frame_parallel = false`).
-//!
-//! fp16: tract's float16 convolution falls back to a scalar generic kernel on x86 (≈ 5 s per
-//! 64×64 frame of the shipped model, `lightspeed bench`); results are correct, and `new` warns.
+//! A plan per (batch, height, width), cached; one frame per call, a batch's frames split over
+//! `threads` single-threaded workers (tract's own multithreaded matrix products are kept for
+//! `frame_parallel = false`). fp16 runs, slowly, on a scalar kernel on x86
+//! ([`super::caveat`]). Chosen by measurement: docs/runtimes.md ("tract").
 
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
