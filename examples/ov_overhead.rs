@@ -1,4 +1,4 @@
-//! Where the OpenVINO runtime's time goes around OpenVINO itself (issue 15): ms per 64×64
+//! Where the OpenVINO runtime's time goes around OpenVINO itself (the 12×-OIDN-fast speed target): ms per 64×64
 //! frame at one batch of the committed sample, median of repeated runs, split into the input
 //! transform (`prepare_input`), the engine call (`Network::forward`: copies into and out of
 //! OpenVINO's tensors and the inference) and the output transform, against the whole

@@ -1,5 +1,5 @@
 """Where OpenVINO spends its time on a lightspeed ONNX file, and what equivalent graphs or
-tensor formats would save (issue 15: what is left of the 12x-OIDN-fast target is inside
+tensor formats would save (what is left of the 12x-OIDN-fast target is inside
 OpenVINO).
 
 Usage: python openvino_layers.py MODEL.onnx [--batch 32] [--precision bf16] [--rounds 20]

@@ -1,5 +1,5 @@
 """OpenVINO's own Python API on a lightspeed ONNX file: the speed OpenVINO reaches without
-lightspeed's input preparation, copies and output transform around it (issue 15's yardstick
+lightspeed's input preparation, copies and output transform around it (the speed target's yardstick
 for `--runtime openvino`).
 
 Usage: python openvino_probe.py MODEL.onnx [--precisions bf16,f32] [--batches 1,4,32] [--secs 2]

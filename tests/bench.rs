@@ -189,15 +189,15 @@ fn bench_and_eval_reject_bad_flags() {
         vec!["eval", s, "--runtimes", "gpu"],
         vec!["eval", s, "--with-oidn", missing.to_str().unwrap()],
         vec!["eval", d.path().to_str().unwrap()],
-        // budgets that would overflow a Duration (issue 17, item 6)
+        // budgets that would overflow a Duration
         vec!["eval", s, "--budget", "inf"],
         vec!["eval", s, "--budget", "1e300"],
         vec!["bench", "--budget", "inf"],
-        // output places checked before the work (issue 17): a folder as --json, a bad peak
+        // output places checked before the work: a folder as --json, a bad peak
         vec!["eval", s, "--json", d.path().to_str().unwrap()],
         vec!["bench", "--json", d.path().to_str().unwrap()],
         vec!["bench", "--peak-gflops=-1"],
-        // clap's own errors are one line too (issue 16: the lists are typed clap values)
+        // clap's own errors are one line too (the lists are typed clap values)
         vec!["bench", "--runtimes="],
         vec!["eval", s, "--split", "holdout"],
         vec!["train", "--data", s],
@@ -207,7 +207,7 @@ fn bench_and_eval_reject_bad_flags() {
         assert_eq!(rc, 2, "{args:?}: {err}");
         assert_eq!(err.trim().lines().count(), 1, "{args:?}: {err}");
     }
-    // thousands of threads are refused before any is spawned (issue 17, item 8)
+    // thousands of threads are refused before any is spawned
     let (rc, _, err) = run_cli(&["eval", s, "--threads", "100000"]);
     assert_eq!(rc, 2, "{err}");
     assert!(err.contains("at most 8 x the"), "{err}");

@@ -110,7 +110,7 @@ fn bad_input_exits_2_with_one_line() {
     assert_eq!(rc, 2);
     one_line_error(&err, "lists no views");
 
-    // a contact sheet of gigabytes (issue 17, item 5: it aborted)
+    // a contact sheet of gigabytes (it aborted)
     let (rc, _, err) = run_cli(&[
         "dataset",
         "preview",

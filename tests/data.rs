@@ -333,7 +333,7 @@ fn differing_resolution_is_an_error_naming_the_file() {
 }
 
 /// A small file whose headers declare a huge data window is refused from its headers, before
-/// any pixel buffer is allocated (issue 17, item 5: it aborted asking for 20 GB); the CLI
+/// any pixel buffer is allocated (it aborted asking for 20 GB); the CLI
 /// gives one line and exit 2 for it.
 #[test]
 fn huge_declared_data_window_is_an_error_not_an_abort() {

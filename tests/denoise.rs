@@ -315,7 +315,7 @@ fn reflect_pad_mirrors_without_repeating_the_edge() {
 
 /// Outputs never clobber: an output that is an input, two inputs with one output name, non-UTF-8
 /// names, and an export over the training folder's own weights are refused before anything is
-/// written (issue 17, items 1-4).
+/// written.
 #[test]
 fn outputs_never_replace_inputs_or_each_other() {
     let d = tempfile::tempdir().unwrap();

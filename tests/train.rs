@@ -481,7 +481,7 @@ fn cli_train_with_demodulation_and_augmentation_resumes_exactly() {
     assert!(dmax <= 2, "tract and candle differ by {dmax} (8-bit sRGB)");
 }
 
-/// Hostile configs and checkpoints (issue 17, items 6 and 7): one line, exit 2, no panic.
+/// Hostile configs and checkpoints: one line, exit 2, no panic.
 #[test]
 fn train_and_export_refuse_broken_configs_and_checkpoints() {
     let d = tempfile::tempdir().unwrap();
