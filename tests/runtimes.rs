@@ -244,12 +244,6 @@ fn exported_files_pass_the_onnx_checker() {
     for (p, dir, name) in [
         ("fp32", "plaza-w16", "plaza-w16.onnx"),
         ("fp16", "plaza-w16", "plaza-w16.fp16.onnx"),
-        ("fp32", "random-k9-w32", "random-k9-w32.onnx"),
-        ("fp16", "random-k9-w32", "random-k9-w32.fp16.onnx"),
-        ("fp32", "random-k13-w32", "random-k13-w32.onnx"),
-        ("fp16", "random-k13-w32", "random-k13-w32.fp16.onnx"),
-        ("fp32", "random-k9s2-w32", "random-k9s2-w32.onnx"),
-        ("fp16", "random-k9s2-w32", "random-k9s2-w32.fp16.onnx"),
         ("fp32", "mixed-k9s2-w32", "mixed-k9s2-w32.onnx"),
         ("fp16", "mixed-k9s2-w32", "mixed-k9s2-w32.fp16.onnx"),
     ] {

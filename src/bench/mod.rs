@@ -5,6 +5,7 @@
 pub mod eval;
 pub mod oidn;
 pub mod plot;
+pub mod report;
 pub mod timing;
 
 use std::path::{Path, PathBuf};

@@ -38,6 +38,11 @@ pub struct EvalArgs {
     /// contact_sheet.png (the worst and best frames).
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// Folder for a self-contained report.html (the results table, per-scene bars against
+    /// OIDN and the blur, the worst and best frames; images inline, no network) and
+    /// report.json; a new or empty folder, or one holding only an earlier report.
+    #[arg(long, value_name = "DIR")]
+    pub report: Option<PathBuf>,
 }
 
 pub fn eval(a: &EvalArgs) -> Result<()> {
@@ -49,6 +54,9 @@ pub fn eval(a: &EvalArgs) -> Result<()> {
     }
     if let Some(o) = &a.out {
         check_out_folder(o)?;
+    }
+    if let Some(r) = &a.report {
+        lightspeed::bench::report::check_dir(r)?;
     }
     let oidn = a
         .with_oidn
@@ -133,66 +141,117 @@ pub fn eval(a: &EvalArgs) -> Result<()> {
     if let Some(dir) = &a.out {
         std::fs::create_dir_all(dir)
             .map_err(|e| UsageError(format!("{}: cannot create the folder: {e}", dir.display())))?;
-        // the best of lightspeed's rows for the plots (OIDN's rows, appended, have no
-        // outputs here)
-        let best = lightspeed::bench::eval::best_model_row(&rows[..outputs.len()], frames.len());
-        lightspeed::bench::plot::scatter(
-            &dir.join("scatter.png"),
-            &frames.refs,
-            (&rows[0], &outputs[0]),
-            (&rows[best], &outputs[best]),
-        )?;
-        let (pick, k) = lightspeed::bench::eval::worst_and_best(&rows[best].per_frame_psnr, 4);
-        let sheet: Vec<(String, [&[f32]; 3])> = pick
-            .iter()
-            .enumerate()
-            .map(|(r, &i)| {
-                (
-                    format!(
-                        "{} {}: noisy {:.2} dB | {} {:.2} dB | reference",
-                        if r < k { "worst" } else { "best" },
-                        frames.names[i],
-                        rows[0].per_frame_psnr[i],
-                        rows[best].method,
-                        rows[best].per_frame_psnr[i]
-                    ),
-                    [
-                        frames.noisy[i].as_slice(),
-                        outputs[best][i].as_slice(),
-                        frames.refs[i].as_slice(),
-                    ],
-                )
-            })
-            .collect();
-        lightspeed::bench::plot::contact_sheet(
-            &dir.join("contact_sheet.png"),
-            frames.w,
-            frames.h,
-            3,
-            &sheet,
-        )?;
+        let best = write_plots(dir, &frames, &rows, &outputs)?;
         println!(
-            "\nwrote {}/scatter.png and {}/contact_sheet.png ({})",
+            "\nwrote {}/scatter.png and {}/contact_sheet.png ({best})",
             dir.display(),
             dir.display(),
-            rows[best].method
         );
     }
-    if let Some(p) = &a.json {
-        write_json(
-            p,
-            &lightspeed::bench::eval::EvalReport {
-                schema: "lightspeed-eval-1".into(),
-                dataset: a.dir.display().to_string(),
-                split: a.split.name().into(),
-                model: model.display().to_string(),
-                frames: frames.len(),
-                files: frames.names.clone(),
-                blur_sigma: blur.sigma,
-                blur_val_frames: blur.val_frames,
-                rows,
+    let report = lightspeed::bench::eval::EvalReport {
+        schema: "lightspeed-eval-1".into(),
+        dataset: a.dir.display().to_string(),
+        split: a.split.name().into(),
+        model: model.display().to_string(),
+        frames: frames.len(),
+        files: frames.names.clone(),
+        blur_sigma: blur.sigma,
+        blur_val_frames: blur.val_frames,
+        rows,
+    };
+    if let Some(dir) = &a.report {
+        // the figures are drawn into a scratch folder and inlined
+        let scratch =
+            std::env::temp_dir().join(format!("lightspeed-report-{}", std::process::id()));
+        std::fs::create_dir_all(&scratch)?;
+        let best = write_plots(&scratch, &frames, &report.rows, &outputs)?;
+        let read = |n: &str| std::fs::read(scratch.join(n));
+        let figures = vec![
+            lightspeed::bench::report::Figure {
+                title: "Worst and best frames".into(),
+                png: read("contact_sheet.png")?,
+                caption: format!(
+                    "The four views {best} scores lowest and the four it scores highest; columns \
+                     noisy | {best} | reference, each with its PSNR."
+                ),
             },
-        )?;
+            lightspeed::bench::report::Figure {
+                title: "Denoised against reference".into(),
+                png: read("scatter.png")?,
+                caption:
+                    "Clamped sRGB pixel values of the noisy input and of the best row against \
+                          the reference's."
+                        .into(),
+            },
+        ];
+        let _ = std::fs::remove_dir_all(&scratch);
+        let scene_of: std::collections::HashMap<String, u32> =
+            lightspeed::data::Dataset::open(&a.dir)?
+                .views
+                .iter()
+                .filter_map(|v| {
+                    let name = v.noisy.file_name()?.to_string_lossy().into_owned();
+                    Some((name, v.record.as_ref().map_or(0, |r| r.scene)))
+                })
+                .collect();
+        let scenes: Vec<u32> = frames
+            .names
+            .iter()
+            .map(|n| scene_of.get(n).copied().unwrap_or(0))
+            .collect();
+        lightspeed::bench::report::write(dir, &report, &scenes, &figures)?;
+        println!("\nwrote {}/report.html and report.json", dir.display());
+    }
+    if let Some(p) = &a.json {
+        write_json(p, &report)?;
     }
     Ok(())
+}
+
+/// scatter.png and contact_sheet.png of the best of lightspeed's rows into `dir`; that row's
+/// method.
+fn write_plots(
+    dir: &std::path::Path,
+    frames: &lightspeed::bench::Frames,
+    rows: &[lightspeed::bench::eval::EvalRow],
+    outputs: &[lightspeed::bench::eval::Denoised],
+) -> Result<String> {
+    // the best of lightspeed's rows for the plots (OIDN's rows, appended, have no outputs here)
+    let best = lightspeed::bench::eval::best_model_row(&rows[..outputs.len()], frames.len());
+    lightspeed::bench::plot::scatter(
+        &dir.join("scatter.png"),
+        &frames.refs,
+        (&rows[0], &outputs[0]),
+        (&rows[best], &outputs[best]),
+    )?;
+    let (pick, k) = lightspeed::bench::eval::worst_and_best(&rows[best].per_frame_psnr, 4);
+    let sheet: Vec<(String, [&[f32]; 3])> = pick
+        .iter()
+        .enumerate()
+        .map(|(r, &i)| {
+            (
+                format!(
+                    "{} {}: noisy {:.2} dB | {} {:.2} dB | reference",
+                    if r < k { "worst" } else { "best" },
+                    frames.names[i],
+                    rows[0].per_frame_psnr[i],
+                    rows[best].method,
+                    rows[best].per_frame_psnr[i]
+                ),
+                [
+                    frames.noisy[i].as_slice(),
+                    outputs[best][i].as_slice(),
+                    frames.refs[i].as_slice(),
+                ],
+            )
+        })
+        .collect();
+    lightspeed::bench::plot::contact_sheet(
+        &dir.join("contact_sheet.png"),
+        frames.w,
+        frames.h,
+        3,
+        &sheet,
+    )?;
+    Ok(rows[best].method.clone())
 }

@@ -71,8 +71,8 @@ use lightspeed::runtime::{DEFAULT_MODEL, DEFAULT_MODEL_FP16};
 pub struct ModelArgs {
     /// Model: an ONNX file from `export-onnx`, or a training folder (config.json +
     /// model.safetensors). Default: models/mixed-k9s2-w32.onnx (models/mixed-k9s2-w32.fp16.onnx
-    /// with --precision fp16), trained on many random scenes and the plaza; models/random-k9-w32.onnx
-    /// is about 1.4× as fast (OpenVINO bf16) at ~0.4 dB less on held-out scenes.
+    /// with --precision fp16), trained on many random scenes and the plaza; models/plaza-w16.onnx
+    /// is 7–9× as fast on an AVX2 EPYC but a model of the plaza scene alone (models/README.md).
     #[arg(long)]
     pub model: Option<PathBuf>,
     /// Inference runtime: tract (pure Rust), ort (ONNX Runtime, loaded from the PyPI
