@@ -237,14 +237,11 @@ fn const_f32(name: &str, v: &[f32], dims: &[i64]) -> pb::NodeProto {
 /// add the tent-blurred copy (`Pad` edge by 1, a depthwise 3×3 `Conv` with the 1-2-1 tent),
 /// padded by its own reach, whose slices take the weight planes after the first k².
 ///
-/// Why this form: one-off timings of hand-edited variants of one width-16, kernel-5 graph at
-/// 64×64, batch 1, on a loaded machine (a build and the corpus render running). The network
-/// without the head: Python onnxruntime 1.8–2.0 ms, tract 3.0–3.2 ms. The first export (ONNX
-/// `Softmax` over the channel axis, one Conv per colour with k² one-hot filters): onnxruntime
-/// 4.3–6.0 ms, tract 40.6 ms. Softmax written out: onnxruntime 3.0–3.8 ms, tract 6.1 ms. Both
-/// changes (this form): onnxruntime 2.4–2.6 ms, tract 4.3–4.4 ms. Always float32 (fp16 files cast the logits back
-/// first): the exp of demodulated radiance reaches 2.6e4, near float16's limit. The
-/// constants are `Constant` nodes, so the graph check compares their values too.
+/// Why this form: the written-out softmax and the slices ran the head at about half the cost
+/// of ONNX `Softmax` with one-hot filter Convs in onnxruntime and a tenth in tract (measured
+/// in docs/runtimes.md, "Export"). Always float32 (fp16 files cast the logits back first):
+/// the exp of demodulated radiance reaches 2.6e4, near float16's limit. The constants are
+/// `Constant` nodes, so the graph check compares their values too.
 fn kernel_head_nodes(cfg: &ModelConfig, logits: &str, nodes: &mut Vec<pb::NodeProto>) {
     let rgb0 = cfg.radiance_channels()[0] as i64;
     let log = kernel_head::log_space(cfg.transform);
@@ -406,13 +403,9 @@ pub enum Layout {
     Canonical,
     /// The same sum without the Concat: `Conv_up(up) + Conv_skip(skip)`, the decoder conv's
     /// weights split along their input channels (bias on the first). Built only in memory,
-    /// for OpenVINO, whose CPU plugin runs that Concat in its reference kernel (`ref_bf16`:
-    /// 9–11 % of plaza-w16's bf16 time in its per-layer counters,
-    /// `python_check/openvino_layers.py models/plaza-w16.onnx`). Measured through
-    /// lightspeed's whole OpenVINO path, quiet, interleaved rounds
-    /// (`cargo run --release --example ov_overhead MODEL 32 PRECISION CHUNK layouts`):
-    /// plaza-w16 bf16 1.030–1.070× (eight runs), fp32 1.055×; random-k9s2-w32 bf16 1.028×.
-    /// Never written to a file: the graph check keeps one canonical graph per config.
+    /// for OpenVINO, whose CPU plugin runs that Concat in its slow reference kernel; 3–7 %
+    /// faster through lightspeed's whole OpenVINO path (measured in docs/runtimes.md,
+    /// "Export"). Never written to a file: the graph check keeps one canonical graph per config.
     SplitSkipConcat,
 }
 

@@ -25,10 +25,8 @@
 //!   convolution's ReLU output (quantized where it is made, so that each convolution is the
 //!   DQ → Conv → Relu → Q unit that ONNX Runtime fuses into one QLinearConv), and the inputs of
 //!   convolutions that are not such an output (after a MaxPool, the decoder's concatenation).
-//!   Measured on plaza-w16 (`lightspeed bench --precisions int8,fp32`, render paused, noisy
-//!   machine, two runs each): with Q/DQ on the convolutions' inputs only, ONNX Runtime int8 ran
-//!   at 1.02–1.03× its fp32 (its Conv units had no Q after them, so they ran in float); with
-//!   the ReLU outputs quantized too, 1.25–1.85× at batch 1; OpenVINO 2.1–2.5× either way.
+//!   Quantizing the ReLU outputs too is what makes ONNX Runtime's int8 faster than its fp32
+//!   (measured in docs/runtimes.md, "Export").
 //!
 //! The calibration (method, frames, source and each range) is recorded in the file's
 //! `metadata_props` (`lightspeed.calibration`), which is also how a file's scales are rebuilt
