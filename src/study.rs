@@ -466,3 +466,74 @@ fn plot(path: &Path, rows: &[Row]) -> Result<()> {
         Ok(())
     })
 }
+
+/// `study --report DIR`: the study's table (each number with its place in report.json, which
+/// is study.json) and its quality-against-cost plot, in one self-contained report.html.
+pub fn write_report(plan: &Plan, rows: &[Row], out: &Path, dir: &Path) -> Result<()> {
+    use crate::bench::report::{esc, finish, num, page_start, Figure};
+    use std::fmt::Write as _;
+    let mut h = page_start(&format!(
+        "lightspeed study: {} runs on {}",
+        rows.len(),
+        plan.data.display()
+    ));
+    let schedule = table(plan, rows);
+    let _ = writeln!(
+        h,
+        "<p>{}</p>",
+        esc(schedule.lines().next().unwrap_or_default())
+    );
+    let sets: Vec<String> = rows
+        .first()
+        .map(|r| r.scores.iter().map(|s| s.set.clone()).collect())
+        .unwrap_or_default();
+    h += "<h2>Runs</h2>\n<table id=\"runs\">\n<thead><tr><th>run</th><th>MFLOP/frame</th>\
+          <th>frames/s</th><th>runtime</th><th>train s</th>";
+    for set in &sets {
+        let _ = write!(
+            h,
+            "<th>{0} PSNR dB</th><th>{0} SSIM</th><th>{0} ꟻLIP</th>",
+            esc(set)
+        );
+    }
+    h += "</tr></thead>\n<tbody>\n";
+    for (i, r) in rows.iter().enumerate() {
+        let _ = write!(
+            h,
+            "<tr><td>{}</td>{}{}<td>{}</td>{}",
+            esc(&r.run.name),
+            num(
+                &format!("/rows/{i}/mflop_per_frame"),
+                Some(r.mflop_per_frame),
+                1
+            ),
+            num(&format!("/rows/{i}/frames_per_s"), Some(r.frames_per_s), 0),
+            esc(&r.runtime),
+            num(
+                &format!("/rows/{i}/train_seconds"),
+                Some(r.train_seconds),
+                0
+            ),
+        );
+        for (j, sc) in r.scores.iter().enumerate() {
+            let p = format!("/rows/{i}/scores/{j}");
+            h += &num(&format!("{p}/psnr_db"), Some(sc.psnr_db), 2);
+            h += &num(&format!("{p}/ssim"), Some(sc.ssim), 4);
+            h += &num(&format!("{p}/flip"), sc.flip, 4);
+        }
+        h += "</tr>\n";
+    }
+    h += "</tbody>\n</table>\n";
+    let mut figures = vec![];
+    if let Ok(png) = std::fs::read(out.join("study.png")) {
+        figures.push(Figure {
+            title: "Quality against cost".into(),
+            png,
+            caption: "Test PSNR (filled) and val PSNR (hollow) of each run against its MFLOP per \
+                      64×64 frame."
+                .into(),
+        });
+    }
+    let json = serde_json::to_string_pretty(&serde_json::json!({ "plan": plan, "rows": rows }))?;
+    finish(dir, h, &figures, &json)
+}

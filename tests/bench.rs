@@ -375,7 +375,6 @@ fn rust_and_python_metrics_agree() {
 /// folder of other files is refused in one line with nothing written.
 #[test]
 fn eval_report_is_self_contained_and_matches_its_json() {
-    use base64::Engine as _;
     let d = tempfile::tempdir().unwrap();
     let (rep, json) = (d.path().join("rep"), d.path().join("e.json"));
     let args = [
@@ -396,80 +395,15 @@ fn eval_report_is_self_contained_and_matches_its_json() {
     ];
     let (rc, _, err) = run_cli(&args);
     assert_eq!(rc, 0, "{err}");
-    let html = std::fs::read_to_string(rep.join("report.html")).unwrap();
     let report: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(rep.join("report.json")).unwrap()).unwrap();
     let from_json: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     assert_eq!(report, from_json, "report.json is not --json's output");
-    // well formed: every element opened is closed, in order (void elements excepted)
-    assert!(html.starts_with("<!DOCTYPE html>"));
-    let mut stack: Vec<String> = vec![];
-    let mut rest = html.as_str();
-    while let Some(i) = rest.find('<') {
-        let j = rest[i..].find('>').expect("an unclosed tag") + i;
-        let tag = &rest[i + 1..j];
-        rest = &rest[j + 1..];
-        if tag.starts_with('!') {
-            continue;
-        }
-        let name: String = tag
-            .trim_start_matches('/')
-            .chars()
-            .take_while(|c| c.is_ascii_alphanumeric())
-            .collect();
-        if ["meta", "img", "br", "link"].contains(&name.as_str()) {
-            continue;
-        }
-        if tag.starts_with('/') {
-            assert_eq!(stack.pop().as_deref(), Some(name.as_str()), "</{name}>");
-        } else {
-            stack.push(name);
-        }
-    }
-    assert!(stack.is_empty(), "unclosed: {stack:?}");
-    assert!(!html.contains("http://") && !html.contains("https://") && !html.contains("<script"));
-    // every image is an inline PNG that decodes
-    let imgs: Vec<&str> = html.split("src=\"data:image/png;base64,").skip(1).collect();
-    assert_eq!(imgs.len(), 2, "contact sheet and scatter plot");
-    for b in imgs {
-        let bytes = base64::engine::general_purpose::STANDARD
-            .decode(&b[..b.find('"').unwrap()])
-            .unwrap();
-        let img = image::load_from_memory(&bytes).unwrap();
-        assert!(img.width() > 100 && img.height() > 100);
-    }
-    // every number of the results table is the JSON's, shown rounded
-    let rows = report["rows"].as_array().unwrap();
-    assert!(rows.len() >= 3, "{report}");
-    let mut cells = 0;
-    for cell in html.split("<td class=\"num\" data-row=\"").skip(1) {
-        let field = |k: &str| -> &str {
-            let s = &cell[cell
-                .find(&format!("{k}=\""))
-                .map(|i| i + k.len() + 2)
-                .unwrap_or(0)..];
-            &s[..s.find('"').unwrap()]
-        };
-        let row: usize = cell[..cell.find('"').unwrap()].parse().unwrap();
-        let (key, value) = (field("data-key"), field("data-value"));
-        let shown: f64 = cell[cell.find('>').unwrap() + 1..cell.find("</td>").unwrap()]
-            .parse()
-            .unwrap();
-        let want = rows[row][key].as_f64().unwrap();
-        // exact up to serde_json's parser, which may land one ULP off without float_roundtrip
-        let exact: f64 = value.parse().unwrap();
-        assert!(
-            (exact - want).abs() <= 4.0 * f64::EPSILON * want.abs().max(1.0),
-            "row {row} {key}: {exact} vs {want}"
-        );
-        assert!(
-            (shown - want).abs() <= 5e-4 + 1e-9,
-            "row {row} {key}: {shown} vs {want}"
-        );
-        cells += 1;
-    }
+    assert!(report["rows"].as_array().unwrap().len() >= 3, "{report}");
+    let cells = check_report(&rep, 2, &report);
     assert!(cells >= 3 * 4, "{cells} numeric cells");
+    let html = std::fs::read_to_string(rep.join("report.html")).unwrap();
     assert!(html.contains("<table id=\"scenes\">"), "per-scene bars");
     // a rerun replaces the report; other files are never overwritten
     let (rc, _, err) = run_cli(&args);

@@ -698,6 +698,23 @@ fn study_tables_two_runs_and_resumes() {
         std::fs::read(out.join("runs/log/model.safetensors")).unwrap(),
         weights
     );
+    // the report of the finished study: its table's numbers are study.json's, the plot inline
+    let rep = d.path().join("report");
+    let mut with_report = args.to_vec();
+    with_report.extend(["--report", rep.to_str().unwrap()]);
+    let (rc, _, err) = run_cli(&with_report);
+    assert_eq!(rc, 0, "{err}");
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(rep.join("report.json")).unwrap()).unwrap();
+    let study: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("study.json")).unwrap()).unwrap();
+    assert_eq!(report, study);
+    // per run: MFLOP, frames/s, train s and PSNR / SSIM / FLIP of val, test and random-test60
+    assert_eq!(check_report(&rep, 1, &report), 2 * (3 + 3 * 3));
+    std::fs::write(rep.join("mine.txt"), "x").unwrap();
+    let (rc, _, err) = run_cli(&with_report);
+    assert_eq!(rc, 2, "{err}");
+    assert!(err.contains("holds mine.txt"), "{err}");
     // bad plans
     for (text, want) in [
         (

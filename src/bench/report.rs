@@ -1,7 +1,9 @@
 //! `eval --report DIR`: one self-contained `report.html` (images inline, no network) — the
 //! results table, per-scene bars against OIDN and the blur, and the worst and best frames —
-//! beside `report.json`, the same rows as `eval --json` writes. Every number of the table
-//! carries its exact JSON value in a `data-value` attribute, so a test can hold the two equal.
+//! beside `report.json`, the same rows as `eval --json` writes; `study --report DIR` the same
+//! for a study (its table and its quality-against-cost plot). Every number of a table carries
+//! its exact JSON value and its place in report.json (`data-value`, `data-pointer`), so a test
+//! can hold the two equal.
 
 use std::fmt::Write as _;
 use std::path::Path;
@@ -46,46 +48,74 @@ pub struct Figure {
     pub caption: String,
 }
 
-fn esc(s: &str) -> String {
+pub fn esc(s: &str) -> String {
     s.replace('&', "&amp;")
         .replace('<', "&lt;")
         .replace('>', "&gt;")
         .replace('"', "&quot;")
 }
 
-/// A table cell showing `v` with `decimals`, its exact value in `data-value` (JSON's
-/// shortest round-trip form) and which row and field of report.json it is.
-fn num(row: usize, key: &str, v: Option<f64>, decimals: usize) -> String {
+/// A table cell showing `v` with `decimals`, its exact value in `data-value` (JSON's shortest
+/// round-trip form) and where report.json holds it in `data-pointer` (a JSON pointer, e.g.
+/// `/rows/2/psnr_db`).
+pub fn num(pointer: &str, v: Option<f64>, decimals: usize) -> String {
     match v {
         Some(v) if v.is_finite() => format!(
-            "<td class=\"num\" data-row=\"{row}\" data-key=\"{key}\" data-value=\"{}\">{v:.decimals$}</td>",
+            "<td class=\"num\" data-pointer=\"{pointer}\" data-value=\"{}\">{v:.decimals$}</td>",
             serde_json::to_string(&v).unwrap_or_default()
         ),
         _ => "<td class=\"num\">-</td>".into(),
     }
 }
 
-/// Write `dir/report.html` and `dir/report.json`. `scenes` is the scene id of each frame (in
-/// the report's frame order), for the per-scene bars; `figures` go in as inline PNGs.
-pub fn write(dir: &Path, report: &EvalReport, scenes: &[u32], figures: &[Figure]) -> Result<()> {
-    use base64::Engine as _;
-    std::fs::create_dir_all(dir)
-        .map_err(|e| UsageError(format!("{}: cannot create the folder: {e}", dir.display())))?;
-    let mut h = String::new();
-    let title = format!(
-        "lightspeed eval: {} on {} ({} split, {} views)",
-        report.model, report.dataset, report.split, report.frames
-    );
-    let _ = write!(
-        h,
+/// The start of a report page: its title, styles and heading.
+pub fn page_start(title: &str) -> String {
+    format!(
         "<!DOCTYPE html>\n<html lang=\"en\">\n<head>\n<meta charset=\"utf-8\">\n<title>{}</title>\n\
          <style>body{{font-family:sans-serif;margin:2em}}table{{border-collapse:collapse}}\
          td,th{{border:1px solid #ccc;padding:.25em .6em;white-space:nowrap}}td.num{{text-align:right}}\
          .bar{{display:inline-block;height:.8em;background:#4a7;margin-right:.4em}}\
          .oidn{{background:#c84}}.blur{{background:#999}}</style>\n</head>\n<body>\n<h1>{}</h1>\n",
-        esc(&title),
-        esc(&title)
+        esc(title),
+        esc(title)
+    )
+}
+
+/// The figures as inline PNGs and the end of the page appended to `h`, then `report.html` and
+/// `report.json` written (each to a temporary file, then renamed).
+pub fn finish(dir: &Path, mut h: String, figures: &[Figure], json: &str) -> Result<()> {
+    use base64::Engine as _;
+    std::fs::create_dir_all(dir)
+        .map_err(|e| UsageError(format!("{}: cannot create the folder: {e}", dir.display())))?;
+    let b64 = base64::engine::general_purpose::STANDARD;
+    for f in figures {
+        let _ = write!(
+            h,
+            "<h2>{}</h2>\n<p><img alt=\"{}\" src=\"data:image/png;base64,{}\"></p>\n<p>{}</p>\n",
+            esc(&f.title),
+            esc(&f.title),
+            b64.encode(&f.png),
+            esc(&f.caption)
+        );
+    }
+    h += "</body>\n</html>\n";
+    crate::io::write_atomic(&dir.join("report.json"), |tmp| {
+        std::fs::write(tmp, json.as_bytes())
+    })?;
+    crate::io::write_atomic(&dir.join("report.html"), |tmp| {
+        std::fs::write(tmp, h.as_bytes())
+    })?;
+    Ok(())
+}
+
+/// Write `dir/report.html` and `dir/report.json`. `scenes` is the scene id of each frame (in
+/// the report's frame order), for the per-scene bars; `figures` go in as inline PNGs.
+pub fn write(dir: &Path, report: &EvalReport, scenes: &[u32], figures: &[Figure]) -> Result<()> {
+    let title = format!(
+        "lightspeed eval: {} on {} ({} split, {} views)",
+        report.model, report.dataset, report.split, report.frames
     );
+    let mut h = page_start(&title);
     let _ = writeln!(
         h,
         "<p>PSNR (dB), SSIM and ꟻLIP on clamped sRGB values, peak 1; R: the correlation of \
@@ -109,11 +139,15 @@ pub fn write(dir: &Path, report: &EvalReport, scenes: &[u32], figures: &[Figure]
             esc(&r.runtime),
             esc(&r.precision),
             r.frames,
-            num(i, "psnr_db", Some(r.psnr_db), 3),
-            num(i, "ssim", Some(r.ssim), 4),
-            num(i, "flip", r.flip, 4),
-            num(i, "r", Some(r.r), 4),
-            num(i, "ms_per_frame", timed.then_some(r.ms_per_frame), 3),
+            num(&format!("/rows/{i}/psnr_db"), Some(r.psnr_db), 3),
+            num(&format!("/rows/{i}/ssim"), Some(r.ssim), 4),
+            num(&format!("/rows/{i}/flip"), r.flip, 4),
+            num(&format!("/rows/{i}/r"), Some(r.r), 4),
+            num(
+                &format!("/rows/{i}/ms_per_frame"),
+                timed.then_some(r.ms_per_frame),
+                3
+            ),
         );
     }
     h += "</tbody>\n</table>\n";
@@ -180,24 +214,6 @@ pub fn write(dir: &Path, report: &EvalReport, scenes: &[u32], figures: &[Figure]
         }
         h += "</tbody>\n</table>\n";
     }
-    let b64 = base64::engine::general_purpose::STANDARD;
-    for f in figures {
-        let _ = write!(
-            h,
-            "<h2>{}</h2>\n<p><img alt=\"{}\" src=\"data:image/png;base64,{}\"></p>\n<p>{}</p>\n",
-            esc(&f.title),
-            esc(&f.title),
-            b64.encode(&f.png),
-            esc(&f.caption)
-        );
-    }
-    h += "</body>\n</html>\n";
     let json = serde_json::to_string_pretty(report)?;
-    crate::io::write_atomic(&dir.join("report.json"), |tmp| {
-        std::fs::write(tmp, json.as_bytes())
-    })?;
-    crate::io::write_atomic(&dir.join("report.html"), |tmp| {
-        std::fs::write(tmp, h.as_bytes())
-    })?;
-    Ok(())
+    finish(dir, h, figures, &json)
 }

@@ -182,6 +182,11 @@ pub struct StudyArgs {
     /// Study folder: runs/NAME (one training folder per run), study.md, study.json, study.png.
     #[arg(long)]
     pub out: PathBuf,
+    /// Also write a self-contained report.html (the table and the quality-against-cost plot,
+    /// inline; no network) and report.json into this folder: a new or empty folder, or one
+    /// holding only an earlier report.
+    #[arg(long, value_name = "DIR")]
+    pub report: Option<PathBuf>,
 }
 
 /// A flag that the first Ctrl-C sets (the long job stops after its batch, its checkpoint
@@ -201,6 +206,9 @@ fn stop_on_ctrl_c(msg: &'static str) -> Arc<AtomicBool> {
 pub fn study(a: &StudyArgs) -> Result<()> {
     let plan = lightspeed::study::Plan::read(&a.plan)?;
     super::check_out_folder(&a.out)?;
+    if let Some(r) = &a.report {
+        lightspeed::bench::report::check_dir(r)?;
+    }
     let stop = stop_on_ctrl_c(
         "study: stopping after this batch (Ctrl-C again to quit now); rerun to resume",
     );
@@ -211,5 +219,9 @@ pub fn study(a: &StudyArgs) -> Result<()> {
         rows.len(),
         a.out.display()
     );
+    if let Some(dir) = &a.report {
+        lightspeed::study::write_report(&plan, &rows, &a.out, dir)?;
+        eprintln!("study: wrote {}/report.html and report.json", dir.display());
+    }
     Ok(())
 }

@@ -170,3 +170,78 @@ pub fn cpu_has_openvino_units(precision: &str) -> bool {
     };
     cpuinfo_has_any(flags).unwrap_or(true)
 }
+
+/// A report folder (`eval --report`, `study --report`) checked as a person would open it:
+/// report.html is one well-formed page that loads nothing from the network, holds `images`
+/// inline PNGs that decode, and each number of its tables equals the value of report.json
+/// (`report`) that its `data-pointer` names, shown rounded. Returns how many numbers it checked.
+#[allow(dead_code)]
+pub fn check_report(dir: &Path, images: usize, report: &serde_json::Value) -> usize {
+    use base64::Engine as _;
+    let html = std::fs::read_to_string(dir.join("report.html")).unwrap();
+    // well formed: every element opened is closed, in order (void elements excepted)
+    assert!(html.starts_with("<!DOCTYPE html>"));
+    let mut stack: Vec<String> = vec![];
+    let mut rest = html.as_str();
+    while let Some(i) = rest.find('<') {
+        let j = rest[i..].find('>').expect("an unclosed tag") + i;
+        let tag = &rest[i + 1..j];
+        rest = &rest[j + 1..];
+        if tag.starts_with('!') {
+            continue;
+        }
+        let name: String = tag
+            .trim_start_matches('/')
+            .chars()
+            .take_while(|c| c.is_ascii_alphanumeric())
+            .collect();
+        if ["meta", "img", "br", "link"].contains(&name.as_str()) {
+            continue;
+        }
+        if tag.starts_with('/') {
+            assert_eq!(stack.pop().as_deref(), Some(name.as_str()), "</{name}>");
+        } else {
+            stack.push(name);
+        }
+    }
+    assert!(stack.is_empty(), "unclosed: {stack:?}");
+    assert!(!html.contains("http://") && !html.contains("https://") && !html.contains("<script"));
+    // every image is an inline PNG that decodes
+    let imgs: Vec<&str> = html.split("src=\"data:image/png;base64,").skip(1).collect();
+    assert_eq!(imgs.len(), images, "inline images");
+    for b in imgs {
+        let bytes = base64::engine::general_purpose::STANDARD
+            .decode(&b[..b.find('"').unwrap()])
+            .unwrap();
+        let img = image::load_from_memory(&bytes).unwrap();
+        assert!(img.width() > 100 && img.height() > 100);
+    }
+    // every number of the tables is the JSON's, shown rounded
+    let mut cells = 0;
+    for cell in html.split("<td class=\"num\" data-pointer=\"").skip(1) {
+        let pointer = &cell[..cell.find('"').unwrap()];
+        let value = {
+            let s = &cell[cell.find("data-value=\"").unwrap() + 12..];
+            &s[..s.find('"').unwrap()]
+        };
+        let text = &cell[cell.find('>').unwrap() + 1..cell.find("</td>").unwrap()];
+        let shown: f64 = text.parse().unwrap();
+        let decimals = text.split('.').nth(1).map_or(0, str::len) as i32;
+        let want = report
+            .pointer(pointer)
+            .and_then(|v| v.as_f64())
+            .unwrap_or_else(|| panic!("{pointer} is not a number of report.json"));
+        // exact up to serde_json's parser, which may land one ULP off without float_roundtrip
+        let exact: f64 = value.parse().unwrap();
+        assert!(
+            (exact - want).abs() <= 4.0 * f64::EPSILON * want.abs().max(1.0),
+            "{pointer}: {exact} vs {want}"
+        );
+        assert!(
+            (shown - want).abs() <= 0.5 * 10f64.powi(-decimals) + 1e-9,
+            "{pointer}: {shown} vs {want}"
+        );
+        cells += 1;
+    }
+    cells
+}
