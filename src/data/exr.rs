@@ -65,7 +65,57 @@ pub struct PassImage {
     pub passes: BTreeMap<String, Pass>,
 }
 
+/// One pass of a frame held in memory: its name (Blender's), channel letters, and pixels
+/// interleaved H×W×C (row-major, top row first, as numpy and most engines hold them).
+pub struct InterleavedPass<'a> {
+    pub name: &'a str,
+    pub letters: &'a [&'a str],
+    pub data: &'a [f32],
+}
+
 impl PassImage {
+    /// A frame from buffers in memory instead of a file (`label` stands for the path in error
+    /// messages), so that feature assembly is the same code for both: each pass's data must
+    /// hold `width × height × letters.len()` values.
+    pub fn from_interleaved(
+        label: &str,
+        width: usize,
+        height: usize,
+        passes: &[InterleavedPass],
+    ) -> Result<PassImage, String> {
+        let n = width * height;
+        let mut out = BTreeMap::new();
+        for p in passes {
+            let c = p.letters.len();
+            if p.data.len() != n * c {
+                return Err(format!(
+                    "{label}: pass '{}' has {} values, expected {height}x{width}x{c}",
+                    p.name,
+                    p.data.len()
+                ));
+            }
+            let channels = p
+                .letters
+                .iter()
+                .enumerate()
+                .map(|(k, l)| {
+                    (
+                        l.to_string(),
+                        p.data.iter().skip(k).step_by(c).copied().collect(),
+                    )
+                })
+                .collect();
+            out.insert(p.name.to_string(), Pass { channels });
+        }
+        Ok(PassImage {
+            path: PathBuf::from(label),
+            width,
+            height,
+            view_layer: "memory".into(),
+            passes: out,
+        })
+    }
+
     /// Names of the passes found, sorted.
     pub fn pass_names(&self) -> Vec<String> {
         self.passes.keys().cloned().collect()

@@ -24,7 +24,7 @@ pub use crate::model::transform::{
 use crate::onnx::{OnnxModel, Precision};
 
 /// A model that denoises batches of frames.
-pub trait Denoiser {
+pub trait Denoiser: Send + Sync {
     /// The model's config: which features it wants, in which order, and its transform.
     fn config(&self) -> &ModelConfig;
     /// `input`: N×C×H×W features *before* the model's input transform (as
@@ -33,7 +33,7 @@ pub trait Denoiser {
 }
 
 /// What each runtime provides: the network itself, on inputs already transformed.
-pub trait Network {
+pub trait Network: Send + Sync {
     fn config(&self) -> &ModelConfig;
     /// `x`: N×C×H×W features *after* the model's input transform, H and W multiples of
     /// 2^depth; returns N×3×H×W in the transformed space.

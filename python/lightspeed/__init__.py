@@ -1,0 +1,17 @@
+"""lightspeed: real-time denoising of low-resolution path-traced frames, in process.
+
+    import lightspeed
+    d = lightspeed.Denoiser()                      # the built-in default model, on tract
+    passes = lightspeed.read_exr("view.noisy.exr") # or your renderer's own buffers
+    y = d.denoise(passes["Combined"][..., :3],
+                  albedo=passes["Diffuse Color"] + passes["Glossy Color"],
+                  roughness=passes["Glossy Direct"] + passes["Glossy Indirect"],
+                  normal=passes["Normal"])
+
+Arrays are float32 numpy arrays H×W×C or N×H×W×C, linear radiance in and out. The network
+runs with the GIL released; one Denoiser may be shared by several threads.
+"""
+
+from ._lightspeed import DEFAULT_MODEL, Denoiser, read_exr
+
+__all__ = ["DEFAULT_MODEL", "Denoiser", "read_exr"]

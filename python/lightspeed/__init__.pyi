@@ -1,0 +1,31 @@
+from os import PathLike
+from typing import Dict, List, Optional, Union
+
+import numpy as np
+import numpy.typing as npt
+
+DEFAULT_MODEL: str
+
+class Denoiser:
+    """A denoising model opened on one runtime (see help(lightspeed.Denoiser.__init__))."""
+
+    def __init__(
+        self,
+        model: Optional[Union[str, PathLike]] = None,
+        runtime: str = "tract",
+        precision: Optional[str] = None,
+        threads: int = 0,
+    ) -> None: ...
+    @property
+    def features(self) -> List[str]: ...
+    def denoise(
+        self,
+        color: npt.NDArray[np.float32],
+        albedo: Optional[npt.NDArray[np.float32]] = None,
+        normal: Optional[npt.NDArray[np.float32]] = None,
+        roughness: Optional[npt.NDArray[np.float32]] = None,
+        depth: Optional[npt.NDArray[np.float32]] = None,
+        out: Optional[npt.NDArray[np.float32]] = None,
+    ) -> npt.NDArray[np.float32]: ...
+
+def read_exr(path: Union[str, PathLike]) -> Dict[str, npt.NDArray[np.float32]]: ...

@@ -1,0 +1,443 @@
+//! The native module of the `lightspeed` Python package: a thin layer over the `lightspeed`
+//! crate. Frames arrive as numpy float32 arrays H×W×C (or a batch N×H×W×C), are assembled into
+//! the model's features by the same code that reads EXR files (`PassImage` + `assemble`), run
+//! with the GIL released, and come back as a new array (or into `out=`).
+
+use std::borrow::Cow;
+use std::path::PathBuf;
+
+use numpy::ndarray::{ArrayD, IxDyn};
+use numpy::{IntoPyArray, PyArrayDyn, PyArrayMethods, PyReadonlyArrayDyn, PyUntypedArrayMethods};
+use pyo3::exceptions::{PyRuntimeError, PyTypeError, PyValueError};
+use pyo3::prelude::*;
+use pyo3::types::PyDict;
+
+use lightspeed::data::exr::InterleavedPass;
+use lightspeed::data::{features, Feature, FeatureList, PassImage};
+use lightspeed::runtime::{self, ComputePrecision, RunOptions, RuntimeKind};
+
+/// A user error (bad input) as ValueError with the CLI's message, anything else as
+/// RuntimeError.
+fn py_err(e: anyhow::Error) -> PyErr {
+    if lightspeed::is_user_error(&e) {
+        PyValueError::new_err(format!("{e:#}"))
+    } else {
+        PyRuntimeError::new_err(format!("{e:#}"))
+    }
+}
+
+fn value_err(msg: impl Into<String>) -> PyErr {
+    PyValueError::new_err(msg.into())
+}
+
+/// A denoising model opened on one runtime. Thread-safe: one Denoiser may be called from
+/// several Python threads; the GIL is released while the network runs, and each runtime
+/// serialises inside its engine where it must (ONNX Runtime's session and OpenVINO's requests
+/// behind a lock; tract and candle run concurrent calls side by side).
+#[pyclass(frozen, module = "lightspeed")]
+struct Denoiser {
+    inner: Box<dyn runtime::Denoiser>,
+    features: FeatureList,
+    model: String,
+    runtime: RuntimeKind,
+}
+
+/// `obj` as a float32 numpy array, or a TypeError naming the argument and what it is.
+fn f32_array<'py>(name: &str, obj: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyArrayDyn<f32>>> {
+    if let Ok(a) = obj.downcast::<PyArrayDyn<f32>>() {
+        return Ok(a.clone());
+    }
+    let what = match obj.getattr("dtype") {
+        Ok(d) => format!(
+            "a {} array",
+            d.str().map(|s| s.to_string()).unwrap_or_default()
+        ),
+        Err(_) => obj
+            .get_type()
+            .name()
+            .map(|n| n.to_string())
+            .unwrap_or_default(),
+    };
+    Err(PyTypeError::new_err(format!(
+        "{name}: expected a float32 numpy array, got {what} (convert with .astype(np.float32))"
+    )))
+}
+
+/// An optional buffer of a call: its name, array, allowed channel counts, and whether the
+/// model needs it.
+type Buffer<'a, 'py> = (
+    &'static str,
+    &'a Option<PyReadonlyArrayDyn<'py, f32>>,
+    &'static [usize],
+    bool,
+);
+
+/// The arrays of one call, checked: frames, height, width, and whether a batch axis was given.
+struct Shape {
+    n: usize,
+    h: usize,
+    w: usize,
+    batched: bool,
+}
+
+fn shape_of(name: &str, a: &PyReadonlyArrayDyn<f32>, channels: &[usize]) -> PyResult<Shape> {
+    let s = a.shape();
+    let (n, h, w, c, batched) = match *s {
+        [h, w] if channels.contains(&1) => (1, h, w, 1, false),
+        [h, w, c] => (1, h, w, c, false),
+        [n, h, w, c] => (n, h, w, c, true),
+        _ => {
+            return Err(value_err(format!(
+                "{name}: expected an H×W×C or N×H×W×C float32 array, got shape {s:?}"
+            )))
+        }
+    };
+    if !channels.contains(&c) {
+        return Err(value_err(format!(
+            "{name}: {c} channels, expected {}",
+            channels
+                .iter()
+                .map(|c| c.to_string())
+                .collect::<Vec<_>>()
+                .join(" or ")
+        )));
+    }
+    if n == 0 || h == 0 || w == 0 {
+        return Err(value_err(format!("{name}: an empty array, shape {s:?}")));
+    }
+    Ok(Shape { n, h, w, batched })
+}
+
+/// The array's values in C order: borrowed when it is C-contiguous, else copied once.
+fn values<'a>(a: &'a PyReadonlyArrayDyn<f32>) -> Cow<'a, [f32]> {
+    match a.as_slice() {
+        Ok(s) => Cow::Borrowed(s),
+        Err(_) => Cow::Owned(a.as_array().iter().copied().collect()),
+    }
+}
+
+#[pymethods]
+impl Denoiser {
+    /// Denoiser(model=None, runtime="tract", precision=None, threads=0)
+    ///
+    /// model: an ONNX file from `lightspeed export-onnx` or a training folder; None: the
+    ///     built-in default model. The features it needs come from its metadata.
+    /// runtime: "tract" (pure Rust), "ort" (ONNX Runtime from the onnxruntime wheel),
+    ///     "candle" or "openvino" (from the openvino wheel).
+    /// precision: "fp32", "fp16", "bf16" (OpenVINO on CPUs with bf16 units) or "int8" (an
+    ///     int8 file); None: the file's own.
+    /// threads: 0 = every core.
+    #[new]
+    #[pyo3(signature = (model=None, runtime="tract", precision=None, threads=0))]
+    fn new(
+        model: Option<PathBuf>,
+        runtime: &str,
+        precision: Option<&str>,
+        threads: usize,
+    ) -> PyResult<Self> {
+        use clap::ValueEnum;
+        let rt = RuntimeKind::from_str(runtime, true).map_err(|_| {
+            value_err(format!(
+                "runtime '{runtime}': expected tract, ort, candle or openvino"
+            ))
+        })?;
+        let precision = precision
+            .map(|p| {
+                ComputePrecision::from_str(p, true).map_err(|_| {
+                    value_err(format!(
+                        "precision '{p}': expected fp32, fp16, bf16 or int8"
+                    ))
+                })
+            })
+            .transpose()?;
+        let path = match model {
+            Some(p) => p,
+            None => runtime::builtin_path(runtime::DEFAULT_MODEL).expect("built in"),
+        };
+        let opts = RunOptions {
+            runtime: rt,
+            precision,
+            threads,
+        };
+        let inner = runtime::open_path(&path, &opts).map_err(py_err)?;
+        let features = inner.config().features.clone();
+        if features.needs_camera() {
+            return Err(value_err(format!(
+                "{}: this model needs camera-space normals (relnormal), which need the camera; \
+                 denoise its frames with the CLI",
+                path.display()
+            )));
+        }
+        Ok(Denoiser {
+            inner,
+            features,
+            model: path.display().to_string(),
+            runtime: rt,
+        })
+    }
+
+    /// The model's input features, in channel order (e.g. ["rgb", "albedo", "roughness",
+    /// "normal"]): which keyword arguments `denoise` needs.
+    #[getter]
+    fn features(&self) -> Vec<String> {
+        self.features
+            .0
+            .iter()
+            .map(|f| f.name().to_string())
+            .collect()
+    }
+
+    fn __repr__(&self) -> String {
+        format!(
+            "lightspeed.Denoiser(model='{}', runtime='{}', features={})",
+            self.model,
+            self.runtime.name(),
+            self.features
+        )
+    }
+
+    /// denoise(color, albedo=None, normal=None, roughness=None, depth=None, out=None)
+    ///
+    /// Every array is float32, H×W×C or a batch N×H×W×C, C-contiguous (any other layout is
+    /// copied once), linear as Cycles renders it:
+    /// color: H×W×3 radiance (1 spp); albedo: H×W×3 (Diffuse Color + Glossy Color); normal:
+    /// H×W×3 world-space; roughness: H×W×3, the glossy radiance (Glossy Direct + Glossy
+    /// Indirect) that the `roughness` feature is made of, or H×W×1 a Roughness AOV for
+    /// `roughness_aov` models; depth: H×W or H×W×1 distance. Pass those the model's
+    /// `features` name. NaN, Inf and negative values are treated as in EXR files.
+    /// Returns a new float32 array of color's shape (linear RGB), or writes it into `out`
+    /// (float32, color's shape, C-contiguous, writable) and returns `out`; `out` is written
+    /// only once the whole batch has run.
+    #[pyo3(signature = (color, albedo=None, normal=None, roughness=None, depth=None, out=None))]
+    #[allow(clippy::too_many_arguments)]
+    fn denoise<'py>(
+        &self,
+        py: Python<'py>,
+        color: &Bound<'py, PyAny>,
+        albedo: Option<&Bound<'py, PyAny>>,
+        normal: Option<&Bound<'py, PyAny>>,
+        roughness: Option<&Bound<'py, PyAny>>,
+        depth: Option<&Bound<'py, PyAny>>,
+        out: Option<&Bound<'py, PyAny>>,
+    ) -> PyResult<Bound<'py, PyArrayDyn<f32>>> {
+        let color = f32_array("color", color)?.readonly();
+        let opt = |name,
+                   a: Option<&Bound<'py, PyAny>>|
+         -> PyResult<Option<PyReadonlyArrayDyn<'py, f32>>> {
+            a.map(|a| f32_array(name, a).map(|a| a.readonly()))
+                .transpose()
+        };
+        let (albedo, normal, roughness, depth) = (
+            opt("albedo", albedo)?,
+            opt("normal", normal)?,
+            opt("roughness", roughness)?,
+            opt("depth", depth)?,
+        );
+        let out = out.map(|o| f32_array("out", o)).transpose()?;
+        let s = shape_of("color", &color, &[3])?;
+        let need = |f: Feature| self.features.0.contains(&f);
+        let aov = need(Feature::RoughnessAov);
+        let given: [Buffer; 4] = [
+            ("albedo", &albedo, &[3], need(Feature::Albedo)),
+            ("normal", &normal, &[3], need(Feature::Normal)),
+            (
+                "roughness",
+                &roughness,
+                if aov { &[1] } else { &[3] },
+                need(Feature::Roughness) || aov,
+            ),
+            ("depth", &depth, &[1], need(Feature::Depth)),
+        ];
+        for (name, a, ch, needed) in &given {
+            match a {
+                None if *needed => {
+                    return Err(value_err(format!(
+                        "the model needs the '{name}' buffer (its features: {}); pass {name}=",
+                        self.features
+                    )))
+                }
+                Some(a) => {
+                    let t = shape_of(name, a, ch)?;
+                    if (t.n, t.h, t.w, t.batched) != (s.n, s.h, s.w, s.batched) {
+                        return Err(value_err(format!(
+                            "{name}: shape {:?} does not match color's {:?}",
+                            a.shape(),
+                            color.shape()
+                        )));
+                    }
+                }
+                None => {}
+            }
+        }
+        let frame = s.h * s.w;
+        let bytes = s.n as u128 * frame as u128 * 4 * (self.features.channels() as u128 + 6);
+        if bytes > 1 << 40 {
+            return Err(value_err(format!(
+                "a batch of {}x{}x{} frames needs about {} GB; denoise it in parts",
+                s.n,
+                s.h,
+                s.w,
+                bytes >> 30
+            )));
+        }
+        let color_v = values(&color);
+        let vals: Vec<Option<Cow<[f32]>>> = given
+            .iter()
+            .map(|(_, a, _, _)| a.as_ref().map(values))
+            .collect();
+        let zeros = vec![0f32; 3 * frame];
+        // the model's features of each frame, by the EXR path's own assembly
+        let cfg = self.inner.config();
+        let m = cfg.multiple();
+        let (ph, pw) = (s.h.div_ceil(m) * m, s.w.div_ceil(m) * m);
+        let c = cfg.in_channels();
+        let mut flat = Vec::with_capacity(s.n * c * ph * pw);
+        for i in 0..s.n {
+            fn frame_of(v: &[f32], i: usize, frame: usize, ch: usize) -> &[f32] {
+                &v[i * frame * ch..(i + 1) * frame * ch]
+            }
+            let mut passes = vec![InterleavedPass {
+                name: "Combined",
+                letters: &["R", "G", "B"],
+                data: frame_of(&color_v, i, frame, 3),
+            }];
+            if let Some(a) = &vals[0] {
+                passes.push(InterleavedPass {
+                    name: "Diffuse Color",
+                    letters: &["R", "G", "B"],
+                    data: frame_of(a, i, frame, 3),
+                });
+                passes.push(InterleavedPass {
+                    name: "Glossy Color",
+                    letters: &["R", "G", "B"],
+                    data: &zeros,
+                });
+            }
+            if let Some(a) = &vals[1] {
+                passes.push(InterleavedPass {
+                    name: "Normal",
+                    letters: &["X", "Y", "Z"],
+                    data: frame_of(a, i, frame, 3),
+                });
+            }
+            if let Some(a) = &vals[2] {
+                if aov {
+                    passes.push(InterleavedPass {
+                        name: "Roughness",
+                        letters: &["X"],
+                        data: frame_of(a, i, frame, 1),
+                    });
+                } else {
+                    passes.push(InterleavedPass {
+                        name: "Glossy Direct",
+                        letters: &["R", "G", "B"],
+                        data: frame_of(a, i, frame, 3),
+                    });
+                    passes.push(InterleavedPass {
+                        name: "Glossy Indirect",
+                        letters: &["R", "G", "B"],
+                        data: &zeros,
+                    });
+                }
+            }
+            if let Some(a) = &vals[3] {
+                passes.push(InterleavedPass {
+                    name: "Depth",
+                    letters: &["Z"],
+                    data: frame_of(a, i, frame, 1),
+                });
+            }
+            let img = PassImage::from_interleaved(&format!("frame {i}"), s.w, s.h, &passes)
+                .map_err(value_err)?;
+            let (x, _) = features::assemble(&img, &self.features, None)
+                .map_err(|e| value_err(e.to_string()))?;
+            flat.extend(lightspeed::denoise::reflect_pad(&x, c, s.h, s.w, ph, pw));
+        }
+        drop(vals);
+        let inner = &self.inner;
+        let y = py
+            .detach(|| inner.run(&flat, s.n, ph, pw))
+            .map_err(py_err)?;
+        // N×3×PH×PW → N×H×W×3
+        let mut hwc = vec![0f32; s.n * frame * 3];
+        for i in 0..s.n {
+            let img = lightspeed::denoise::crop(
+                &y[i * 3 * ph * pw..(i + 1) * 3 * ph * pw],
+                3,
+                ph,
+                pw,
+                s.h,
+                s.w,
+            );
+            let dst = &mut hwc[i * frame * 3..(i + 1) * frame * 3];
+            for p in 0..frame {
+                for k in 0..3 {
+                    dst[p * 3 + k] = img[k * frame + p];
+                }
+            }
+        }
+        let shape = color.shape().to_vec();
+        match out {
+            Some(o) => {
+                if o.shape() != shape.as_slice() {
+                    return Err(value_err(format!(
+                        "out: shape {:?}, expected color's {:?}",
+                        o.shape(),
+                        shape
+                    )));
+                }
+                {
+                    let mut w = o
+                        .try_readwrite()
+                        .map_err(|e| value_err(format!("out: {e}")))?;
+                    let dst = w
+                        .as_slice_mut()
+                        .map_err(|_| value_err("out: not a C-contiguous array"))?;
+                    dst.copy_from_slice(&hwc);
+                }
+                Ok(o)
+            }
+            None => {
+                let a = ArrayD::from_shape_vec(IxDyn(&shape), hwc)
+                    .map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
+                Ok(a.into_pyarray(py))
+            }
+        }
+    }
+}
+
+/// read_exr(path) -> dict
+///
+/// The passes of a Blender multilayer EXR file (Blender 4 or 5 names; lightspeed's own reader),
+/// each as a float32 array H×W×C with channels in R, G, B (or X, Y, Z) order, e.g.
+/// {"Combined": H×W×4, "Diffuse Color": H×W×3, "Depth": H×W×1, ...}.
+#[pyfunction]
+fn read_exr<'py>(py: Python<'py>, path: PathBuf) -> PyResult<Bound<'py, PyDict>> {
+    let img = lightspeed::data::read_passes(&path).map_err(|e| value_err(e.to_string()))?;
+    let d = PyDict::new(py);
+    const ORDER: [&str; 9] = ["R", "G", "B", "X", "Y", "Z", "W", "A", "V"];
+    for (name, pass) in &img.passes {
+        let mut letters: Vec<&String> = pass.channels.keys().collect();
+        letters.sort_by_key(|l| ORDER.iter().position(|o| o == l).unwrap_or(ORDER.len()));
+        let n = img.width * img.height;
+        let c = letters.len();
+        let mut v = vec![0f32; n * c];
+        for (k, l) in letters.iter().enumerate() {
+            for (p, x) in pass.channels[*l].iter().enumerate() {
+                v[p * c + k] = *x;
+            }
+        }
+        let a = ArrayD::from_shape_vec(IxDyn(&[img.height, img.width, c]), v)
+            .map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
+        d.set_item(name, a.into_pyarray(py))?;
+    }
+    Ok(d)
+}
+
+#[pymodule]
+fn _lightspeed(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_class::<Denoiser>()?;
+    m.add_function(wrap_pyfunction!(read_exr, m)?)?;
+    m.add("DEFAULT_MODEL", runtime::DEFAULT_MODEL)?;
+    Ok(())
+}

@@ -1,0 +1,126 @@
+"""The Python package as a user calls it, against the CLI on the committed sample.
+
+Run from the checkout: `python_check/.venv/bin/python -m pytest python/tests` (tests/python.rs
+does, with LIGHTSPEED_BIN set to the CLI it compares against).
+"""
+import os
+import subprocess
+import tempfile
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import lightspeed
+
+ROOT = Path(__file__).resolve().parents[2]
+SAMPLE = ROOT / "samples" / "plaza48"
+VIEWS = ["view_00263", "view_00585"]
+
+
+def buffers(view):
+    p = lightspeed.read_exr(SAMPLE / f"{view}.noisy.exr")
+    return dict(
+        color=np.ascontiguousarray(p["Combined"][..., :3]),
+        albedo=p["Diffuse Color"] + p["Glossy Color"],
+        roughness=p["Glossy Direct"] + p["Glossy Indirect"],
+        normal=p["Normal"],
+    )
+
+
+def read_rgb_exr(path):
+    """The CLI's output: a plain RGB EXR (not Blender's layout), read with OpenEXR."""
+    import OpenEXR
+
+    with OpenEXR.File(str(path), separate_channels=True) as f:
+        ch = f.parts[0].channels
+        return np.stack([np.asarray(ch[c].pixels, np.float32) for c in "RGB"], axis=-1)
+
+
+@pytest.fixture(scope="module")
+def den():
+    return lightspeed.Denoiser(runtime="tract")
+
+
+def test_read_exr_gives_passes_as_hwc_float32():
+    p = lightspeed.read_exr(SAMPLE / "view_00263.noisy.exr")
+    assert p["Combined"].shape == (64, 64, 4) and p["Combined"].dtype == np.float32
+    assert p["Normal"].shape == (64, 64, 3) and p["Depth"].shape == (64, 64, 1)
+    with pytest.raises(ValueError, match="not a readable EXR"):
+        lightspeed.read_exr(ROOT / "README.md")
+
+
+def test_equals_the_cli_and_a_batch_equals_its_frames(den):
+    assert den.features == ["rgb", "albedo", "roughness", "normal"]
+    cli = os.environ.get("LIGHTSPEED_BIN", str(ROOT / "target" / "debug" / "lightspeed"))
+    with tempfile.TemporaryDirectory() as out:
+        files = [str(SAMPLE / f"{v}.noisy.exr") for v in VIEWS]
+        subprocess.run([cli, "denoise", *files, "--out", out], check=True, capture_output=True)
+        ref = [read_rgb_exr(Path(out) / f"{v}.noisy.exr") for v in VIEWS]
+    single = [den.denoise(**buffers(v)) for v in VIEWS]
+    for y, r in zip(single, ref):
+        assert y.shape == (64, 64, 3) and y.dtype == np.float32
+        assert np.max(np.abs(y - r)) <= 1e-6 * max(1.0, float(np.max(np.abs(r))))
+    b = [buffers(v) for v in VIEWS]
+    batch = den.denoise(**{k: np.stack([x[k] for x in b]) for k in b[0]})
+    assert batch.shape == (2, 64, 64, 3)
+    for i in range(2):
+        np.testing.assert_allclose(batch[i], single[i], rtol=1e-6, atol=1e-7)
+
+
+def test_out_non_contiguous_and_threads(den):
+    b = buffers(VIEWS[0])
+    want = den.denoise(**b)
+    out = np.full((64, 64, 3), -1, np.float32)
+    got = den.denoise(**b, out=out)
+    assert got is out and np.array_equal(out, want)
+    # a non-contiguous view is copied once and gives the same result
+    wide = np.zeros((64, 128, 3), np.float32)
+    wide[:, ::2] = b["color"]
+    assert not wide[:, ::2].flags["C_CONTIGUOUS"]
+    assert np.array_equal(den.denoise(**{**b, "color": wide[:, ::2]}), want)
+    # one Denoiser, two threads
+    res = [None, None]
+
+    def run(i):
+        res[i] = den.denoise(**b)
+
+    ts = [threading.Thread(target=run, args=(i,)) for i in range(2)]
+    [t.start() for t in ts]
+    [t.join() for t in ts]
+    assert all(np.array_equal(r, want) for r in res)
+
+
+def test_bad_input_is_a_clear_exception_and_out_is_untouched(den):
+    b = buffers(VIEWS[0])
+    cases = [
+        (TypeError, "color: expected a float32 numpy array, got a float64", {"color": b["color"].astype(np.float64)}),
+        (TypeError, "albedo: expected a float32 numpy array, got a uint8", {"albedo": b["albedo"].astype(np.uint8)}),
+        (ValueError, "color: 4 channels, expected 3", {"color": np.zeros((64, 64, 4), np.float32)}),
+        (ValueError, "normal: shape \\[32, 64, 3\\] does not match", {"normal": b["normal"][:32]}),
+        (ValueError, "color: an empty array", {"color": np.zeros((0, 64, 3), np.float32)}),
+        (ValueError, "needs the 'albedo' buffer", {"albedo": None}),
+    ]
+    for exc, msg, change in cases:
+        args = {**b, **change}
+        with pytest.raises(exc, match=msg):
+            den.denoise(**args)
+    out = np.full((64, 64, 3), 7, np.float32)
+    with pytest.raises(ValueError, match="needs the 'normal' buffer"):
+        den.denoise(**{**b, "normal": None}, out=out)
+    assert np.all(out == 7), "out= must not be written when the call fails"
+    with pytest.raises(ValueError, match="out: shape"):
+        den.denoise(**b, out=np.zeros((64, 64, 4), np.float32))
+    with pytest.raises(ValueError, match="runtime 'cuda'"):
+        lightspeed.Denoiser(runtime="cuda")
+    with pytest.raises(ValueError, match="precision 'fp8'"):
+        lightspeed.Denoiser(precision="fp8")
+    with pytest.raises(ValueError, match="README.md"):
+        lightspeed.Denoiser(model=ROOT / "README.md")
+    with pytest.raises(ValueError, match="no bf16 compute"):
+        lightspeed.Denoiser(runtime="tract", precision="bf16")
+    # NaN and Inf are treated as in EXR files: no NaN comes out
+    bad = b["color"].copy()
+    bad[0, 0] = [np.nan, np.inf, -1]
+    assert np.all(np.isfinite(den.denoise(**{**b, "color": bad})))
