@@ -342,6 +342,166 @@ pub fn denoise(model: &dyn Denoiser, files: &[PathBuf], out: &Outputs) -> Result
     })
 }
 
+/// Frames held in memory: `n` frames of `h`×`w` pixels, each buffer interleaved N×H×W×C
+/// (row-major, top row first), linear as Cycles renders them. `color` is the radiance (C = 3);
+/// `albedo` (3) is Diffuse + Glossy Color; `normal` (3) world-space; `roughness` the glossy
+/// radiance (Glossy Direct + Indirect, 3) that the `roughness` feature is made of, or a
+/// Roughness AOV (1) for `roughness_aov`; `depth` (1) the distance.
+pub struct FrameBuffers<'a> {
+    pub n: usize,
+    pub h: usize,
+    pub w: usize,
+    pub color: &'a [f32],
+    pub albedo: Option<&'a [f32]>,
+    pub normal: Option<&'a [f32]>,
+    pub roughness: Option<&'a [f32]>,
+    pub depth: Option<&'a [f32]>,
+}
+
+/// Denoise frames held in memory: each frame's buffers become the passes of a `PassImage`, so
+/// the model's features are assembled (and NaN, Inf and negative values treated) by the same
+/// code as for EXR files; padded and cropped as `denoise` does. Returns N×H×W×3 linear RGB. A
+/// buffer the model needs and did not get, or one of the wrong length, is a usage error.
+pub fn denoise_buffers(model: &dyn Denoiser, b: &FrameBuffers) -> Result<Vec<f32>> {
+    use crate::data::exr::InterleavedPass;
+    use crate::data::{Feature, PassImage};
+    let cfg = model.config();
+    let feats = &cfg.features;
+    let need = |f: Feature| feats.0.contains(&f);
+    if feats.needs_camera() {
+        return Err(UsageError(
+            "this model needs camera-space normals (relnormal), which need the camera: \
+             denoise its frames from EXR files with a manifest"
+                .into(),
+        )
+        .into());
+    }
+    let aov = need(Feature::RoughnessAov);
+    let frame = b.h * b.w;
+    let given = [
+        ("color", Some(b.color), 3, true),
+        ("albedo", b.albedo, 3, need(Feature::Albedo)),
+        ("normal", b.normal, 3, need(Feature::Normal)),
+        (
+            "roughness",
+            b.roughness,
+            if aov { 1 } else { 3 },
+            need(Feature::Roughness) || aov,
+        ),
+        ("depth", b.depth, 1, need(Feature::Depth)),
+    ];
+    for (name, buf, c, needed) in given {
+        match buf {
+            None if needed => {
+                return Err(UsageError(format!(
+                    "the model needs the '{name}' buffer (its features: {feats})"
+                ))
+                .into())
+            }
+            Some(v) if v.len() != b.n * frame * c => {
+                return Err(UsageError(format!(
+                    "{name}: {} values, expected {}x{}x{}x{c}",
+                    v.len(),
+                    b.n,
+                    b.h,
+                    b.w
+                ))
+                .into())
+            }
+            _ => {}
+        }
+    }
+    if b.n == 0 || frame == 0 {
+        return Err(UsageError(format!("no pixels: {}x{}x{} frames", b.n, b.h, b.w)).into());
+    }
+    let zeros = vec![0f32; 3 * frame];
+    let m = cfg.multiple();
+    let (ph, pw) = (b.h.div_ceil(m) * m, b.w.div_ceil(m) * m);
+    let c = cfg.in_channels();
+    let mut flat = Vec::with_capacity(b.n * c * ph * pw);
+    for i in 0..b.n {
+        let mut passes = vec![InterleavedPass {
+            name: "Combined",
+            letters: &["R", "G", "B"],
+            data: frame_of(b.color, i, frame, 3),
+        }];
+        if let Some(a) = b.albedo {
+            passes.push(InterleavedPass {
+                name: "Diffuse Color",
+                letters: &["R", "G", "B"],
+                data: frame_of(a, i, frame, 3),
+            });
+            passes.push(InterleavedPass {
+                name: "Glossy Color",
+                letters: &["R", "G", "B"],
+                data: &zeros,
+            });
+        }
+        if let Some(a) = b.normal {
+            passes.push(InterleavedPass {
+                name: "Normal",
+                letters: &["X", "Y", "Z"],
+                data: frame_of(a, i, frame, 3),
+            });
+        }
+        match (b.roughness, aov) {
+            (Some(a), true) => passes.push(InterleavedPass {
+                name: "Roughness",
+                letters: &["X"],
+                data: frame_of(a, i, frame, 1),
+            }),
+            (Some(a), false) => {
+                passes.push(InterleavedPass {
+                    name: "Glossy Direct",
+                    letters: &["R", "G", "B"],
+                    data: frame_of(a, i, frame, 3),
+                });
+                passes.push(InterleavedPass {
+                    name: "Glossy Indirect",
+                    letters: &["R", "G", "B"],
+                    data: &zeros,
+                });
+            }
+            (None, _) => {}
+        }
+        if let Some(a) = b.depth {
+            passes.push(InterleavedPass {
+                name: "Depth",
+                letters: &["Z"],
+                data: frame_of(a, i, frame, 1),
+            });
+        }
+        let img = PassImage::from_interleaved(&format!("frame {i}"), b.w, b.h, &passes)
+            .map_err(UsageError)?;
+        let (x, _) = features::assemble(&img, feats, None)?;
+        flat.extend(reflect_pad(&x, c, b.h, b.w, ph, pw));
+    }
+    let y = model.run(&flat, b.n, ph, pw)?;
+    let mut hwc = vec![0f32; b.n * frame * 3];
+    for i in 0..b.n {
+        let img = crop(
+            &y[i * 3 * ph * pw..(i + 1) * 3 * ph * pw],
+            3,
+            ph,
+            pw,
+            b.h,
+            b.w,
+        );
+        let dst = &mut hwc[i * frame * 3..(i + 1) * frame * 3];
+        for p in 0..frame {
+            for k in 0..3 {
+                dst[p * 3 + k] = img[k * frame + p];
+            }
+        }
+    }
+    Ok(hwc)
+}
+
+/// Frame `i` of an interleaved N×H×W×`ch` buffer.
+fn frame_of(v: &[f32], i: usize, frame: usize, ch: usize) -> &[f32] {
+    &v[i * frame * ch..(i + 1) * frame * ch]
+}
+
 /// Linear RGB, channels R, G, B (f32).
 pub fn write_exr(path: &Path, img: &[f32], w: usize, h: usize) -> Result<()> {
     let n = w * h;

@@ -500,3 +500,86 @@ fn an_installed_binary_uses_its_built_in_default_model() {
         "{stdout}"
     );
 }
+
+/// Frames held in memory (H×W×C buffers, a batch of two) denoise to exactly what the file path
+/// gives for the same frames, and a buffer the model needs but did not get, or of the wrong
+/// length, is a usage error naming it.
+#[test]
+fn in_memory_buffers_denoise_as_the_files_do() {
+    use lightspeed::data::{features, read_passes};
+    use lightspeed::denoise::{denoise_buffers, FrameBuffers};
+    use lightspeed::runtime::{self, RunOptions, RuntimeKind};
+    let opts = RunOptions {
+        runtime: RuntimeKind::Tract,
+        precision: None,
+        threads: 1,
+    };
+    let model = runtime::open_path(
+        &runtime::builtin_path(runtime::DEFAULT_MODEL).unwrap(),
+        &opts,
+    )
+    .unwrap();
+    let views = ["view_00263", "view_00585"];
+    let (mut bufs, mut want) = (vec![vec![]; 4], vec![]);
+    for v in views {
+        let img = read_passes(&sample_dir().join(format!("{v}.noisy.exr"))).unwrap();
+        let (x, _) = features::assemble(&img, &model.config().features, None).unwrap();
+        let y = model.run(&x, 1, img.height, img.width).unwrap();
+        let n = img.width * img.height;
+        // N×3×H×W → H×W×3, the in-memory layout
+        want.extend(
+            (0..n)
+                .flat_map(|p| (0..3).map(move |k| (k, p)))
+                .map(|(k, p)| y[k * n + p]),
+        );
+        let hwc = |planes: [&[f32]; 3], add: Option<[&[f32]; 3]>| -> Vec<f32> {
+            (0..n)
+                .flat_map(|p| (0..3).map(move |k| planes[k][p] + add.map_or(0.0, |a| a[k][p])))
+                .collect()
+        };
+        bufs[0].extend(hwc(img.color3("Combined").unwrap(), None));
+        bufs[1].extend(hwc(
+            img.color3("Diffuse Color").unwrap(),
+            Some(img.color3("Glossy Color").unwrap()),
+        ));
+        bufs[2].extend(hwc(img.color3("Normal").unwrap(), None));
+        bufs[3].extend(hwc(
+            img.color3("Glossy Direct").unwrap(),
+            Some(img.color3("Glossy Indirect").unwrap()),
+        ));
+    }
+    let b = FrameBuffers {
+        n: 2,
+        h: 64,
+        w: 64,
+        color: &bufs[0],
+        albedo: Some(&bufs[1]),
+        normal: Some(&bufs[2]),
+        roughness: Some(&bufs[3]),
+        depth: None,
+    };
+    let got = denoise_buffers(model.as_ref(), &b).unwrap();
+    assert_eq!(got.len(), want.len());
+    let dmax = got
+        .iter()
+        .zip(&want)
+        .map(|(a, b)| (a - b).abs() / b.abs().max(1.0))
+        .fold(0f32, f32::max);
+    assert!(dmax <= 1e-6, "max relative difference {dmax}");
+    let no_albedo = FrameBuffers { albedo: None, ..b };
+    let e = denoise_buffers(model.as_ref(), &no_albedo).unwrap_err();
+    assert!(
+        lightspeed::is_user_error(&e) && e.to_string().contains("'albedo' buffer"),
+        "{e}"
+    );
+    let short = FrameBuffers {
+        normal: Some(&bufs[2][..100]),
+        ..b
+    };
+    let e = denoise_buffers(model.as_ref(), &short).unwrap_err();
+    assert!(
+        e.to_string()
+            .contains("normal: 100 values, expected 2x64x64x3"),
+        "{e}"
+    );
+}

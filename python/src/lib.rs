@@ -12,8 +12,7 @@ use pyo3::exceptions::{PyRuntimeError, PyTypeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
-use lightspeed::data::exr::InterleavedPass;
-use lightspeed::data::{features, Feature, FeatureList, PassImage};
+use lightspeed::data::{Feature, FeatureList};
 use lightspeed::runtime::{self, ComputePrecision, RunOptions, RuntimeKind};
 
 /// A user error (bad input) as ValueError with the CLI's message, anything else as
@@ -161,13 +160,6 @@ impl Denoiser {
         };
         let inner = runtime::open_path(&path, &opts).map_err(py_err)?;
         let features = inner.config().features.clone();
-        if features.needs_camera() {
-            return Err(value_err(format!(
-                "{}: this model needs camera-space normals (relnormal), which need the camera; \
-                 denoise its frames with the CLI",
-                path.display()
-            )));
-        }
         Ok(Denoiser {
             inner,
             features,
@@ -285,97 +277,21 @@ impl Denoiser {
             .iter()
             .map(|(_, a, _, _)| a.as_ref().map(values))
             .collect();
-        let zeros = vec![0f32; 3 * frame];
-        // the model's features of each frame, by the EXR path's own assembly
-        let cfg = self.inner.config();
-        let m = cfg.multiple();
-        let (ph, pw) = (s.h.div_ceil(m) * m, s.w.div_ceil(m) * m);
-        let c = cfg.in_channels();
-        let mut flat = Vec::with_capacity(s.n * c * ph * pw);
-        for i in 0..s.n {
-            fn frame_of(v: &[f32], i: usize, frame: usize, ch: usize) -> &[f32] {
-                &v[i * frame * ch..(i + 1) * frame * ch]
-            }
-            let mut passes = vec![InterleavedPass {
-                name: "Combined",
-                letters: &["R", "G", "B"],
-                data: frame_of(&color_v, i, frame, 3),
-            }];
-            if let Some(a) = &vals[0] {
-                passes.push(InterleavedPass {
-                    name: "Diffuse Color",
-                    letters: &["R", "G", "B"],
-                    data: frame_of(a, i, frame, 3),
-                });
-                passes.push(InterleavedPass {
-                    name: "Glossy Color",
-                    letters: &["R", "G", "B"],
-                    data: &zeros,
-                });
-            }
-            if let Some(a) = &vals[1] {
-                passes.push(InterleavedPass {
-                    name: "Normal",
-                    letters: &["X", "Y", "Z"],
-                    data: frame_of(a, i, frame, 3),
-                });
-            }
-            if let Some(a) = &vals[2] {
-                if aov {
-                    passes.push(InterleavedPass {
-                        name: "Roughness",
-                        letters: &["X"],
-                        data: frame_of(a, i, frame, 1),
-                    });
-                } else {
-                    passes.push(InterleavedPass {
-                        name: "Glossy Direct",
-                        letters: &["R", "G", "B"],
-                        data: frame_of(a, i, frame, 3),
-                    });
-                    passes.push(InterleavedPass {
-                        name: "Glossy Indirect",
-                        letters: &["R", "G", "B"],
-                        data: &zeros,
-                    });
-                }
-            }
-            if let Some(a) = &vals[3] {
-                passes.push(InterleavedPass {
-                    name: "Depth",
-                    letters: &["Z"],
-                    data: frame_of(a, i, frame, 1),
-                });
-            }
-            let img = PassImage::from_interleaved(&format!("frame {i}"), s.w, s.h, &passes)
-                .map_err(value_err)?;
-            let (x, _) = features::assemble(&img, &self.features, None)
-                .map_err(|e| value_err(e.to_string()))?;
-            flat.extend(lightspeed::denoise::reflect_pad(&x, c, s.h, s.w, ph, pw));
-        }
-        drop(vals);
+        let buffers = lightspeed::denoise::FrameBuffers {
+            n: s.n,
+            h: s.h,
+            w: s.w,
+            color: &color_v,
+            albedo: vals[0].as_deref(),
+            normal: vals[1].as_deref(),
+            roughness: vals[2].as_deref(),
+            depth: vals[3].as_deref(),
+        };
         let inner = &self.inner;
-        let y = py
-            .detach(|| inner.run(&flat, s.n, ph, pw))
+        // feature assembly and the network both run with the GIL released
+        let hwc = py
+            .detach(|| lightspeed::denoise::denoise_buffers(inner.as_ref(), &buffers))
             .map_err(py_err)?;
-        // N×3×PH×PW → N×H×W×3
-        let mut hwc = vec![0f32; s.n * frame * 3];
-        for i in 0..s.n {
-            let img = lightspeed::denoise::crop(
-                &y[i * 3 * ph * pw..(i + 1) * 3 * ph * pw],
-                3,
-                ph,
-                pw,
-                s.h,
-                s.w,
-            );
-            let dst = &mut hwc[i * frame * 3..(i + 1) * frame * 3];
-            for p in 0..frame {
-                for k in 0..3 {
-                    dst[p * 3 + k] = img[k * frame + p];
-                }
-            }
-        }
         let shape = color.shape().to_vec();
         match out {
             Some(o) => {
