@@ -378,19 +378,58 @@ pub fn denoise_buffers(model: &dyn Denoiser, b: &FrameBuffers) -> Result<Vec<f32
     }
     let aov = need(Feature::RoughnessAov);
     let frame = b.h * b.w;
-    let given = [
-        ("color", Some(b.color), 3, true),
-        ("albedo", b.albedo, 3, need(Feature::Albedo)),
-        ("normal", b.normal, 3, need(Feature::Normal)),
+    const RGB: &[&str] = &["R", "G", "B"];
+    // each buffer: its name, channels, whether the model needs it, and the passes it becomes
+    // (the first holds it; the others, which the EXR path adds to it, are zeros)
+    let (rough_passes, rough_letters, rough_c): (&[&str], &[&str], usize) = if aov {
+        (&["Roughness"], &["X"], 1)
+    } else {
+        (&["Glossy Direct", "Glossy Indirect"], RGB, 3)
+    };
+    type Row<'b> = (
+        &'static str,
+        Option<&'b [f32]>,
+        usize,
+        bool,
+        &'b [&'b str],
+        &'b [&'b str],
+    );
+    let given: [Row; 5] = [
+        ("color", Some(b.color), 3, true, &["Combined"], RGB),
+        (
+            "albedo",
+            b.albedo,
+            3,
+            need(Feature::Albedo),
+            &["Diffuse Color", "Glossy Color"],
+            RGB,
+        ),
+        (
+            "normal",
+            b.normal,
+            3,
+            need(Feature::Normal),
+            &["Normal"],
+            &["X", "Y", "Z"],
+        ),
         (
             "roughness",
             b.roughness,
-            if aov { 1 } else { 3 },
+            rough_c,
             need(Feature::Roughness) || aov,
+            rough_passes,
+            rough_letters,
         ),
-        ("depth", b.depth, 1, need(Feature::Depth)),
+        (
+            "depth",
+            b.depth,
+            1,
+            need(Feature::Depth),
+            &["Depth"],
+            &["Z"],
+        ),
     ];
-    for (name, buf, c, needed) in given {
+    for &(name, buf, c, needed, _, _) in &given {
         match buf {
             None if needed => {
                 return Err(UsageError(format!(
@@ -420,56 +459,21 @@ pub fn denoise_buffers(model: &dyn Denoiser, b: &FrameBuffers) -> Result<Vec<f32
     let c = cfg.in_channels();
     let mut flat = Vec::with_capacity(b.n * c * ph * pw);
     for i in 0..b.n {
-        let mut passes = vec![InterleavedPass {
-            name: "Combined",
-            letters: &["R", "G", "B"],
-            data: frame_of(b.color, i, frame, 3),
-        }];
-        if let Some(a) = b.albedo {
-            passes.push(InterleavedPass {
-                name: "Diffuse Color",
-                letters: &["R", "G", "B"],
-                data: frame_of(a, i, frame, 3),
-            });
-            passes.push(InterleavedPass {
-                name: "Glossy Color",
-                letters: &["R", "G", "B"],
-                data: &zeros,
-            });
-        }
-        if let Some(a) = b.normal {
-            passes.push(InterleavedPass {
-                name: "Normal",
-                letters: &["X", "Y", "Z"],
-                data: frame_of(a, i, frame, 3),
-            });
-        }
-        match (b.roughness, aov) {
-            (Some(a), true) => passes.push(InterleavedPass {
-                name: "Roughness",
-                letters: &["X"],
-                data: frame_of(a, i, frame, 1),
-            }),
-            (Some(a), false) => {
+        let mut passes = vec![];
+        for &(_, buf, c, _, names, letters) in &given {
+            let Some(a) = buf else { continue };
+            for (k, name) in names.iter().enumerate() {
+                let data = if k == 0 {
+                    frame_of(a, i, frame, c)
+                } else {
+                    &zeros[..frame * c]
+                };
                 passes.push(InterleavedPass {
-                    name: "Glossy Direct",
-                    letters: &["R", "G", "B"],
-                    data: frame_of(a, i, frame, 3),
-                });
-                passes.push(InterleavedPass {
-                    name: "Glossy Indirect",
-                    letters: &["R", "G", "B"],
-                    data: &zeros,
+                    name,
+                    letters,
+                    data,
                 });
             }
-            (None, _) => {}
-        }
-        if let Some(a) = b.depth {
-            passes.push(InterleavedPass {
-                name: "Depth",
-                letters: &["Z"],
-                data: frame_of(a, i, frame, 1),
-            });
         }
         let img = PassImage::from_interleaved(&format!("frame {i}"), b.w, b.h, &passes)
             .map_err(UsageError)?;

@@ -104,9 +104,9 @@ fn comments(code: &str, marker: &str) -> String {
         .join("\n")
 }
 
-/// The phrases about how the project was made, one per finding: "session" in Markdown prose,
-/// "this/that/next/... session" in code comments (which may still name ONNX Runtime's session
-/// object), and "issue N" or "turn N" anywhere.
+/// The phrases about how the project was made, one per finding: "session" in Markdown prose;
+/// in code comments, which may still name ONNX Runtime's session object, only after "this",
+/// "that", "next" and the like; and "issue N" or "turn N" anywhere.
 fn history_words(text: &str, kind: Kind) -> Vec<String> {
     let mut found = vec![];
     let markdown = kind == Kind::Markdown;
@@ -176,16 +176,35 @@ fn text_files(dir: &Path, out: &mut Vec<PathBuf>) {
 #[test]
 fn no_text_file_speaks_of_how_the_project_was_made() {
     // the checker itself finds what it looks for, and leaves API names alone
+    // the fixtures are put together from parts, so that this file does not hold the phrases
+    let (s, i, t) = (
+        ["ses", "sion"].concat(),
+        ["is", "sue"].concat(),
+        ["tu", "rn"].concat(),
+    );
     let caught = history_words(
-        "Since the seventeenth session and issue 15, turn 3.\nA raw `Session` here.",
+        &format!(
+            "Since the seventeenth {s} and {i} 15, {t} 3.\nA raw `S{}` here.",
+            &s[1..]
+        ),
         Kind::Markdown,
     );
-    assert_eq!(caught, ["issue 15", "turn 3", "seventeenth session"]);
+    assert_eq!(
+        caught,
+        [
+            format!("{i} 15"),
+            format!("{t} 3"),
+            format!("seventeenth {s}")
+        ]
+    );
     let code = "let session = Mutex::new(session); // the ort session of this model";
     assert!(history_words(code, Kind::Code("//")).is_empty());
     assert_eq!(
-        history_words("x = 1  # measured in the previous session", Kind::Code("#")),
-        ["previous session"]
+        history_words(
+            &format!("x = 1  # measured in the previous {s}"),
+            Kind::Code("#")
+        ),
+        [format!("previous {s}")]
     );
     let mut files = vec![];
     text_files(&repo(), &mut files);
@@ -195,10 +214,6 @@ fn no_text_file_speaks_of_how_the_project_was_made() {
         let Ok(text) = std::fs::read_to_string(&f) else {
             continue;
         };
-        // this file's own fixtures above are what it looks for
-        if f.ends_with("tests/docs.rs") {
-            continue;
-        }
         let kind = match f.extension().and_then(|x| x.to_str()) {
             Some("md") => Kind::Markdown,
             Some("rs") => Kind::Code("//"),
