@@ -367,7 +367,11 @@ pub fn table(plan: &Plan, rows: &[Row]) -> String {
             head,
             if aug.is_empty() { "-".into() } else { aug },
             r.run.model.depth,
-            r.run.model.width,
+            if r.run.model.widths.is_empty() {
+                r.run.model.width.to_string()
+            } else {
+                r.run.model.widths_label()
+            },
             r.run.model.features
         );
         for sc in &r.scores {

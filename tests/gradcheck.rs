@@ -578,6 +578,7 @@ fn kernel_cfg(transform: Transform, k: usize, dilation: usize, scales: usize) ->
         kernel_size: k,
         kernel_dilation: dilation,
         kernel_scales: scales,
+        ..Default::default()
     }
 }
 
@@ -592,6 +593,8 @@ fn kernel_head_reference_gradcheck() {
         (Transform::None, 3, 2, 1),
         (Transform::Log1p, 3, 1, 2),
         (Transform::Demod, 3, 2, 2),
+        (Transform::Log1p, 3, 1, 3),
+        (Transform::None, 3, 1, 4),
     ] {
         let cfg = kernel_cfg(transform, k, dil, sc);
         let x = rand_tensor(&[2, 12, 5, 6], 70, 0.0, 1.5);
@@ -613,6 +616,8 @@ fn kernel_head_fast_matches_reference() {
         (Transform::Log1p, 3, 3, 1),
         (Transform::Log1p, 5, 1, 2),
         (Transform::Demod, 3, 2, 2),
+        (Transform::Log1p, 5, 1, 3),
+        (Transform::Demod, 3, 1, 4),
     ] {
         let cfg = kernel_cfg(transform, k, dil, sc);
         let (n, h, w) = (3, 16, 12);
@@ -691,6 +696,63 @@ fn tape_backward_matches_autograd_with_a_kernel_head() {
     check_tape_against_autograd(&cfg, 8, objective, (1e-5, 1e-4));
     let cfg = kernel_cfg(Transform::Log1p, 3, 1, 2);
     check_tape_against_autograd(&cfg, 8, objective, (1e-5, 1e-4));
+    // a width table (thin at full resolution, wider below, a narrow bottleneck) and the
+    // four-scale pyramid
+    let cfg = ModelConfig {
+        depth: 2,
+        width: 3,
+        widths: vec![3, 7, 5],
+        ..kernel_cfg(Transform::Log1p, 3, 1, 4)
+    };
+    cfg.validate().unwrap();
+    check_tape_against_autograd(&cfg, 8, objective, (1e-5, 1e-4));
+}
+
+/// The pyramid's third level: one-hot logits on scale 2's centre tap return the frame blurred
+/// by the step-1 tent and then by the step-2 tent (taps 2 px apart, edge pixels repeated),
+/// checked against that blur written out, at every pixel, on both implementations.
+#[test]
+fn kernel_head_pyramid_levels_are_a_trous_tents() {
+    let cfg = kernel_cfg(Transform::None, 3, 1, 3);
+    let (n, h, w) = (1, 7, 9);
+    let x = rand_f32(&[n, 12, h, w], 82);
+    let mut onehot = vec![-30.0f32; 27 * h * w];
+    onehot[22 * h * w..23 * h * w].fill(30.0); // tap 18 + 4: scale 2's centre
+    let l = Tensor::from_vec(onehot, (n, 27, h, w), &Device::Cpu).unwrap();
+    let f = x.narrow(1, 0, 1).unwrap().flatten_all().unwrap();
+    let f = f.to_vec1::<f32>().unwrap();
+    let blur = |src: &[f32], step: isize| -> Vec<f32> {
+        let at = |r: isize, c: isize| {
+            src[(r.clamp(0, h as isize - 1) * w as isize + c.clamp(0, w as isize - 1)) as usize]
+        };
+        let t = [0.25f32, 0.5, 0.25];
+        let mut out = vec![0.0; h * w];
+        for r in 0..h as isize {
+            for c in 0..w as isize {
+                let mut v = 0.0;
+                for a in 0..3isize {
+                    for b in 0..3isize {
+                        v += t[a as usize]
+                            * t[b as usize]
+                            * at(r + (a - 1) * step, c + (b - 1) * step);
+                    }
+                }
+                out[(r * w as isize + c) as usize] = v;
+            }
+        }
+        out
+    };
+    let want = blur(&blur(&f, 1), 2);
+    for y in [
+        kernel_head::apply(&cfg, &l, &x).unwrap(),
+        kernel_head::reference(&cfg, &l, &x).unwrap(),
+    ] {
+        let got = y.narrow(1, 0, 1).unwrap().flatten_all().unwrap();
+        let got = got.to_vec1::<f32>().unwrap();
+        for (i, (g, e)) in got.iter().zip(&want).enumerate() {
+            assert!((g - e).abs() < 1e-5, "pixel {i}: {g} vs {e}");
+        }
+    }
 }
 
 /// Two scales: a constant frame still comes back unchanged; one-hot logits on the coarse
@@ -758,6 +820,8 @@ fn onnx_flops_per_pixel(bytes: &[u8]) -> f64 {
     for n in &g.node {
         match n.op_type.as_str() {
             "MaxPool" => level += 1,
+            // the kernel head's pyramid tents: fixed depthwise blurs, not network layers
+            "Conv" if n.name.starts_with("kernel.tent") => {}
             "Conv" | "ConvTranspose" => {
                 if n.op_type == "ConvTranspose" {
                     level -= 1;
@@ -779,19 +843,29 @@ fn onnx_flops_per_pixel(bytes: &[u8]) -> f64 {
 
 /// The layer table is the one description of the architecture: for depth 1, 2, 3 and 4 the
 /// trainable UNet, its folded form, the exported ONNX graph run by tract, the training tape
-/// and the FLOP count all agree.
+/// and the FLOP count all agree — with the doubling widths and a direct or kernel head, and
+/// with a width table that is not the doubling one and a kernel head of `depth` scales.
 #[test]
 fn every_form_of_the_unet_agrees_at_depths_1_to_4() {
     use lightspeed::model::Head;
     use lightspeed::onnx::{Metadata, Precision};
     let (h, w) = (32, 32);
     for depth in 1..=4 {
-        for head in [Head::Direct, Head::Kernel] {
-            let cfg = ModelConfig {
-                head,
-                kernel_size: 3,
-                ..unet_config(depth)
-            };
+        let table = ModelConfig {
+            head: Head::Kernel,
+            kernel_size: 3,
+            kernel_scales: depth,
+            width: 3,
+            widths: (0..=depth).map(|i| [3, 6, 4, 9, 5][i]).collect(),
+            ..unet_config(depth)
+        };
+        let plain = [Head::Direct, Head::Kernel].map(|head| ModelConfig {
+            head,
+            kernel_size: 3,
+            ..unet_config(depth)
+        });
+        for cfg in plain.into_iter().chain([table]) {
+            let head = cfg.head;
             cfg.validate().unwrap();
             let x = rand_f32(&[2, 12, h, w], 50 + depth as u64);
             let (net, _vm) = model::build(&cfg, 8, DType::F32, &Device::Cpu).unwrap();
@@ -838,8 +912,9 @@ fn every_form_of_the_unet_agrees_at_depths_1_to_4() {
             assert!(err < 1e-3, "depth {depth} {head:?} ONNX on tract: {err}");
             // FLOPs: the table's count against the graph's own
             let table = model::flops_per_pixel(&cfg);
+            // the graph has no Conv for the head's weighted sum (3 channels × its taps)
             let extra = if head == Head::Kernel {
-                2.0 * 3.0 * 9.0
+                2.0 * 3.0 * cfg.head_channels() as f64
             } else {
                 0.0
             };

@@ -361,6 +361,29 @@ fn every_runtime_matches_python_onnxruntime() {
         let m = onnx::export(&f.folded, &meta).unwrap();
         cases.push(("default int8".into(), m, 2, 32, 32));
     }
+    // a width table (not the doubling) and the four-level à-trous pyramid (its tents as
+    // depthwise Convs with dilations 1, 2, 4; the last scale's taps 8 px apart); last, so that
+    // the cases above keep their inputs' seeds
+    for p in [Precision::Fp32, Precision::Fp16] {
+        let table = ModelConfig {
+            widths: vec![8, 12, 6],
+            ..kernel_cfg(Transform::Log1p, 3, 1, 4)
+        };
+        let km = random_bn_model_of(&table, 10).fold().unwrap();
+        let m = onnx::export(&km, &meta(&km.config, p)).unwrap();
+        assert_eq!(
+            m.meta.config.widths,
+            [8, 12, 6],
+            "the table survives the metadata"
+        );
+        cases.push((
+            format!("widths 8,12,6 kernel scales 4 {}", p.name()),
+            m,
+            2,
+            32,
+            24,
+        ));
+    }
     for (i, (name, m, n, h, w)) in cases.iter().enumerate() {
         let cfg = &m.meta.config;
         let x = raw_input(cfg, *n, *h, *w, i as u64);
@@ -623,8 +646,8 @@ fn onnx_metadata_with_a_bad_head_is_refused() {
         ),
         (
             "\"kernel_size\":3",
-            "\"kernel_size\":3,\"kernel_scales\":3",
-            "kernel scales must be 1..=2, got 3",
+            "\"kernel_size\":3,\"kernel_scales\":5",
+            "kernel scales must be 1..=4, got 5",
         ),
     ] {
         let mut proto = tract_onnx::pb::ModelProto::decode(good.bytes.as_slice()).unwrap();

@@ -450,6 +450,12 @@ fn cli_train_with_demodulation_and_augmentation_resumes_exactly() {
         &["--transform", "demod", "--features", "rgb,normal"][..],
         &["--aug-exposure=-1"][..],
         &["--aug-exposure", "NaN"][..],
+        // a width table that does not fit the depth, or a zero width in it
+        &["--depth", "2", "--widths", "4,8"][..],
+        &["--widths", "4,0"][..],
+        &["--widths", "4,x"][..],
+        &["--width", "8", "--widths", "8,16"][..],
+        &["--head", "kernel", "--kernel-scales", "5"][..],
     ] {
         let (rc, _, err) = train_cli(&d.path().join("bad"), bad);
         assert_eq!(rc, 2, "{bad:?}: {err}");
@@ -736,6 +742,14 @@ fn study_tables_two_runs_and_resumes() {
         (
             r#"{"data": ".", "schedule": {"lr_decay": "linear"}, "runs": [{"name": "a"}]}"#,
             "unknown variant",
+        ),
+        (
+            r#"{"data": ".", "schedule": {}, "runs": [{"name": "a", "depth": 3, "width": 8, "widths": [8, 16]}]}"#,
+            "run 'a': widths [8, 16] has 2 entries; depth 3 needs 4",
+        ),
+        (
+            r#"{"data": ".", "schedule": {}, "runs": [{"name": "b", "width": 8, "widths": [4, 16]}]}"#,
+            "run 'b': widths [4, 16] starts at 4 but width is 8",
         ),
     ] {
         std::fs::write(&plan, text).unwrap();

@@ -23,9 +23,15 @@ pub struct TrainArgs {
     /// Encoder levels of the UNet: 1 to 4 (height and width must be multiples of 2^depth).
     #[arg(long, default_value_t = ModelConfig::default().depth, value_parser = parse_depth)]
     pub depth: usize,
-    /// Base width (channels of the first level; the bottleneck has twice the deepest width).
+    /// Base width (channels of the first level; each level doubles it, the bottleneck has
+    /// twice the deepest level's).
     #[arg(long, default_value_t = ModelConfig::default().width)]
     pub width: usize,
+    /// Per-level widths instead of the doubling, comma-separated, levels 0..=depth (the last
+    /// is the bottleneck's): e.g. `--depth 3 --widths 8,16,32,64` is thin at full resolution
+    /// and wide where pixels are few.
+    #[arg(long, value_name = "W0,W1,..", conflicts_with = "width", value_parser = parse_widths)]
+    pub widths: Option<Vec<usize>>,
     /// Input features, comma-separated, in channel order.
     #[arg(long, default_value_t = ModelConfig::default().features.to_string())]
     pub features: String,
@@ -42,8 +48,9 @@ pub struct TrainArgs {
     /// Kernel head: pixels between taps, 1 to 4 (a 5-tap kernel at dilation 2 spans 9 px).
     #[arg(long, default_value_t = ModelConfig::default().kernel_dilation, value_name = "D")]
     pub kernel_dilation: usize,
-    /// Kernel head: 1, or 2 to add a coarse set of K×K taps, 2·D px apart, on a tent-blurred
-    /// (1-2-1) copy of the frame; one softmax weighs both sets (twice the logits).
+    /// Kernel head: scales 1 to 4. Scale s adds a set of K×K taps 2^s·D px apart on level s of
+    /// an à-trous pyramid of the frame (1-2-1 tents, taps 2^(s−1) px apart); one softmax
+    /// weighs every set (S·K² logits). A 5×5 kernel at 4 scales reaches 33×33 px.
     #[arg(long, default_value_t = ModelConfig::default().kernel_scales, value_name = "S")]
     pub kernel_scales: usize,
     /// Augment: one of the 8 rotations / mirror images of each training frame per step (the
@@ -98,8 +105,9 @@ pub struct TrainArgs {
 
 pub fn train(a: &TrainArgs) -> Result<()> {
     let features: FeatureList = a.features.parse()?;
-    if a.width == 0 || a.width > 1024 {
-        return Err(UsageError(format!("--width must be 1..=1024, got {}", a.width)).into());
+    let max = lightspeed::model::MAX_WIDTH;
+    if a.width == 0 || a.width > max {
+        return Err(UsageError(format!("--width must be 1..={max}, got {}", a.width)).into());
     }
     let recipe = Recipe {
         alpha: a.alpha,
@@ -119,9 +127,11 @@ pub fn train(a: &TrainArgs) -> Result<()> {
     };
     recipe.validate().map_err(|e| UsageError(e.flag()))?;
     schedule.validate().map_err(|e| UsageError(e.flag()))?;
+    let widths = a.widths.clone().unwrap_or_default();
     let model = ModelConfig {
         depth: a.depth,
-        width: a.width,
+        width: widths.first().copied().unwrap_or(a.width),
+        widths,
         features,
         transform: a.transform,
         head: a.head,
@@ -136,6 +146,9 @@ pub fn train(a: &TrainArgs) -> Result<()> {
         &schedule,
         a.init.clone(),
     );
+    cfg.model
+        .check_widths()
+        .map_err(|e| UsageError(format!("--widths: {e}")))?;
     cfg.model.check_transform().map_err(UsageError)?;
     cfg.model.check_head().map_err(|e| {
         UsageError(format!(
@@ -161,6 +174,16 @@ pub fn train(a: &TrainArgs) -> Result<()> {
     Ok(())
 }
 
+fn parse_widths(s: &str) -> std::result::Result<Vec<usize>, String> {
+    s.split(',')
+        .map(|w| {
+            w.trim()
+                .parse::<usize>()
+                .map_err(|_| format!("widths are comma-separated counts, e.g. 8,16,32; got '{s}'"))
+        })
+        .collect()
+}
+
 fn parse_depth(s: &str) -> std::result::Result<usize, String> {
     let max = lightspeed::model::MAX_DEPTH;
     match s.parse::<usize>() {
@@ -173,7 +196,7 @@ fn parse_depth(s: &str) -> std::result::Result<usize, String> {
 pub struct StudyArgs {
     /// The plan: {"data": DIR, "held_out": [DIR...], "schedule": {"epochs1", "epochs2",
     /// "batch", "lr", "seed", "max_train_views", "lr_decay"}, "runs": [{"name", "depth",
-    /// "width", "features", "transform", "alpha", "ssim_weight", "aug_flips", "aug_permute",
+    /// "width", "widths" (a list, levels 0..=depth), "features", "transform", "alpha", "ssim_weight", "aug_flips", "aug_permute",
     /// "aug_exposure", "head", "kernel_size", "kernel_dilation", "kernel_scales", "phase2"}...]};
     /// omitted run fields take train's defaults (see src/study.rs); "phase2": false spends
     /// the phase-2 epochs in phase 1.

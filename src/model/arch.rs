@@ -7,11 +7,12 @@
 //! builder, the training tape ([`super::tape`]), the weight shapes and the FLOP count all walk
 //! this table; a new depth or block type is a change here.
 //!
-//! For depth `d` and base width `w` (level `i` has width `w·2^i`):
+//! For depth `d` and level widths `w(i)` ([`ModelConfig::level_width`]: `w·2^i`, or the
+//! config's `widths` table):
 //! `enc{i}.conv1`, `enc{i}.conv2` for `i` in `0..d` (3×3 + batch norm + ReLU; `conv2`'s output
 //! is level `i`'s skip, then 2×2 max-pooled), `mid.conv1`, `mid.conv2` at level `d` and width
-//! `w·2^d`, then for `i` from `d − 1` down to 0: `dec{i}.up` (2×2 stride-2 transposed conv to
-//! width `w·2^i`) and `dec{i}.conv` (3×3 + batch norm + ReLU of `[up, skip i]`), and the 1×1
+//! `w(d)`, then for `i` from `d − 1` down to 0: `dec{i}.up` (2×2 stride-2 transposed conv to
+//! width `w(i)`) and `dec{i}.conv` (3×3 + batch norm + ReLU of `[up, skip i]`), and the 1×1
 //! `head` ([`super::ModelConfig::head_channels`] outputs).
 
 use super::{Head, ModelConfig};
@@ -94,7 +95,7 @@ impl Layer {
 /// The table for `config`, in evaluation order.
 pub fn layers(config: &ModelConfig) -> Vec<Layer> {
     use LayerKind::*;
-    let w = |i: usize| config.width << i;
+    let w = |i: usize| config.level_width(i);
     let d = config.depth;
     let mut v = vec![];
     let mut prev = config.in_channels();

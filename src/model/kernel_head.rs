@@ -20,16 +20,20 @@
 //! ONNX form (a Slice per tap of the edge-padded rgb, the softmax written out, Mul, Sum)
 //! is in `onnx::build`.
 //!
-//! **Two scales** (`kernel_scales = 2`): a second set of k² taps, twice as far apart, reads a
-//! copy of the linear frame blurred by the separable 1-2-1 tent (edge pixels repeated), which
-//! stands in for a frame downsampled by 2 and filtered there; the last convolution emits 2k²
-//! logits and one softmax over all of them weighs both sets, so the output is still a convex
-//! combination of the frame's own (blurred) samples and the network chooses per pixel how much
-//! of each scale to use. A 9×9 kernel at two scales reaches 17×17 pixels with 162 logits,
-//! fewer than one 13×13 kernel's 169. Multi-scale kernel prediction follows Vogels et al.
-//! 2018 ("Denoising with Kernel Prediction and Asymmetric Loss Functions"), which combines
-//! scales with a learned per-pixel blend after separate filtering; the single softmax here is
-//! our simplification of it.
+//! **More scales** (`kernel_scales` = S up to [`MAX_KERNEL_SCALES`]): scale `s` is a set of k²
+//! taps `dilation · 2^s` apart on source `s`, an à-trous pyramid of the linear frame (source 0;
+//! source `s` is source `s − 1` blurred by the separable 1-2-1 tent with its taps `2^(s−1)`
+//! px apart, edge pixels repeated), which stands in for a frame downsampled by `2^s` and
+//! filtered there, at full resolution and without an upsampling step. The last convolution
+//! emits S·k² logits and one softmax over all of them weighs every set, so the output is still
+//! a convex combination of the frame's own (blurred) samples and the network chooses per pixel
+//! how far to reach: a 9×9 kernel at two scales reaches 17×17 pixels with 162 logits (fewer
+//! than one 13×13 kernel's 169); a 5×5 kernel at four scales reaches 33×33 with 100. Two scales
+//! are the earlier two-scale head unchanged (its tent has step 1). Multi-scale kernel
+//! prediction follows Vogels et al. 2018 ("Denoising with Kernel Prediction and Asymmetric
+//! Loss Functions"), which combines scales with a learned per-pixel blend after separate
+//! filtering at reduced resolution; the single softmax over an à-trous pyramid is our
+//! simplification of it (the pyramid of Dammertz et al. 2010's à-trous wavelet filter).
 
 use candle_core::{DType, Result, Tensor};
 use rayon::prelude::*;
@@ -41,8 +45,9 @@ use super::{fast_exp, fast_ln_1p, ModelConfig, Transform};
 pub const MAX_KERNEL_SIZE: usize = 15;
 /// Largest spacing between taps.
 pub const MAX_KERNEL_DILATION: usize = 4;
-/// Most scales: the frame itself and one tent-blurred copy read at twice the spacing.
-pub const MAX_KERNEL_SCALES: usize = 2;
+/// Most scales: the frame itself and three levels of its à-trous pyramid (taps 8·dilation
+/// apart at the last).
+pub const MAX_KERNEL_SCALES: usize = 4;
 
 /// The offsets (dy, dx) of the taps, row-major: tap `j` is row `j / k`, column `j % k`.
 pub fn taps(k: usize, dilation: usize) -> Vec<(isize, isize)> {
@@ -54,7 +59,7 @@ pub fn taps(k: usize, dilation: usize) -> Vec<(isize, isize)> {
 }
 
 /// Every tap of every scale, in logit order: `(scale, dy, dx)`, scale `s` spaced
-/// `dilation · 2^s` apart on source `s` (0 = the frame, 1 = its tent-blurred copy).
+/// `dilation · 2^s` apart on source `s` (0 = the frame, `s` = its pyramid level `s`).
 pub fn all_taps(k: usize, dilation: usize, scales: usize) -> Vec<(usize, isize, isize)> {
     (0..scales)
         .flat_map(|s| {
@@ -75,20 +80,25 @@ pub fn reach(cfg: &ModelConfig) -> usize {
     reach_of(cfg, cfg.kernel_scales - 1)
 }
 
-/// The separable 1-2-1 tent of one `h × w` plane, edge pixels repeated: the coarse scale's
-/// source.
-pub fn tent(src: &[f32], h: usize, w: usize) -> Vec<f32> {
+/// Pixels between the tent's taps that make source `scale` from source `scale − 1`.
+pub fn tent_step(scale: usize) -> usize {
+    1 << (scale - 1)
+}
+
+/// The separable 1-2-1 tent of one `h × w` plane with its taps `step` px apart, edge pixels
+/// repeated: one level of the coarse scales' à-trous pyramid.
+pub fn tent(src: &[f32], h: usize, w: usize, step: usize) -> Vec<f32> {
     let mut rows = vec![0.0f32; h * w];
     for y in 0..h {
         let r = &src[y * w..(y + 1) * w];
         for x in 0..w {
-            let (l, rr) = (r[x.saturating_sub(1)], r[(x + 1).min(w - 1)]);
+            let (l, rr) = (r[x.saturating_sub(step)], r[(x + step).min(w - 1)]);
             rows[y * w + x] = 0.25 * l + 0.5 * r[x] + 0.25 * rr;
         }
     }
     let mut out = vec![0.0f32; h * w];
     for y in 0..h {
-        let (u, d) = (y.saturating_sub(1), (y + 1).min(h - 1));
+        let (u, d) = (y.saturating_sub(step), (y + step).min(h - 1));
         for x in 0..w {
             out[y * w + x] =
                 0.25 * rows[u * w + x] + 0.5 * rows[y * w + x] + 0.25 * rows[d * w + x];
@@ -142,7 +152,7 @@ impl Geom {
 
 /// The head's sources, `[n, 3 · scales, h, w]`: the noisy frame in linear radiance (the 3 rgb
 /// channels, from `rgb0`, of the network input `x`, `[n, c, h, w]`, with the log undone when
-/// `log`), then for two scales its [`tent`]-blurred copy.
+/// `log`), then for each further scale the next level of its [`tent`] pyramid.
 pub fn linear_rgb(x: &[f32], c: usize, rgb0: usize, g: &Geom) -> Vec<f32> {
     let hw = g.hw();
     assert_eq!(x.len(), g.n * c * hw, "kernel head: input length");
@@ -159,7 +169,7 @@ pub fn linear_rgb(x: &[f32], c: usize, rgb0: usize, g: &Geom) -> Vec<f32> {
         for s in 1..g.scales {
             for ch in 0..3 {
                 let prev = start + ((s - 1) * 3 + ch) * hw;
-                let blurred = tent(&lin[prev..prev + hw], g.h, g.w);
+                let blurred = tent(&lin[prev..prev + hw], g.h, g.w, tent_step(s));
                 lin.extend(blurred);
             }
         }
@@ -365,19 +375,19 @@ pub fn apply(cfg: &ModelConfig, logits: &Tensor, x: &Tensor) -> Result<Tensor> {
     Tensor::from_vec(f.out, (n, 3, h, w), x.device())
 }
 
-/// The tent of [`tent`] with candle's ops, on `[n, c, h, w]`.
-fn tent_reference(t: &Tensor) -> Result<Tensor> {
+/// The tent of [`tent`] with candle's ops, on `[n, c, h, w]`, taps `step` px apart.
+fn tent_reference(t: &Tensor, step: usize) -> Result<Tensor> {
     let (_, _, h, w) = t.dims4()?;
-    let p = t.pad_with_same(3, 1, 1)?;
-    let rows = ((p.narrow(3, 0, w)? * 0.25)? + (p.narrow(3, 1, w)? * 0.5)?)?;
-    let rows = (rows + (p.narrow(3, 2, w)? * 0.25)?)?;
-    let p = rows.pad_with_same(2, 1, 1)?;
-    let out = ((p.narrow(2, 0, h)? * 0.25)? + (p.narrow(2, 1, h)? * 0.5)?)?;
-    out + (p.narrow(2, 2, h)? * 0.25)?
+    let p = t.pad_with_same(3, step, step)?;
+    let rows = ((p.narrow(3, 0, w)? * 0.25)? + (p.narrow(3, step, w)? * 0.5)?)?;
+    let rows = (rows + (p.narrow(3, 2 * step, w)? * 0.25)?)?;
+    let p = rows.pad_with_same(2, step, step)?;
+    let out = ((p.narrow(2, 0, h)? * 0.25)? + (p.narrow(2, step, h)? * 0.5)?)?;
+    out + (p.narrow(2, 2 * step, h)? * 0.25)?
 }
 
-/// The head with candle's ops (differentiable): pad the linear rgb (and for two scales its
-/// tent-blurred copy) by repeating its edges, then sum the shifted copies weighted by the
+/// The head with candle's ops (differentiable): pad the linear rgb (and for more scales its
+/// tent pyramid) by repeating its edges, then sum the shifted copies weighted by the
 /// softmax of the logits.
 pub fn reference(cfg: &ModelConfig, logits: &Tensor, x: &Tensor) -> Result<Tensor> {
     let (_, _, h, w) = x.dims4()?;
@@ -387,7 +397,7 @@ pub fn reference(cfg: &ModelConfig, logits: &Tensor, x: &Tensor) -> Result<Tenso
     let p = reach(cfg);
     let mut sources = vec![lin];
     for s in 1..cfg.kernel_scales {
-        let blurred = tent_reference(&sources[s - 1])?;
+        let blurred = tent_reference(&sources[s - 1], tent_step(s))?;
         sources.push(blurred);
     }
     let padded = sources

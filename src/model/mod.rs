@@ -1,8 +1,9 @@
 //! The UNet and its configuration.
 //!
-//! Encoder level `i` (width `w·2^i`): 2 × (conv 3×3 → batch norm → ReLU), then 2×2 max-pool.
-//! Bottleneck: the same block without pooling at twice the deepest width (`w·2^depth`).
-//! Decoder level `i`: ConvTranspose 2×2 stride 2 to width `w·2^i`, concatenate the encoder
+//! Encoder level `i` (width `w_i`, by default `w·2^i`, or the config's `widths` table): 2 ×
+//! (conv 3×3 → batch norm → ReLU), then 2×2 max-pool.
+//! Bottleneck: the same block without pooling at width `w_depth` (by default twice the deepest).
+//! Decoder level `i`: ConvTranspose 2×2 stride 2 to width `w_i`, concatenate the encoder
 //! output of level `i` (skip connection), then conv 3×3 → batch norm → ReLU. A final 1×1 conv
 //! maps to 3 channels (direct head) or to k² per-pixel filter weights that average the noisy
 //! frame ([`Head::Kernel`], see [`kernel_head`]). Convolutions followed by batch norm have no
@@ -104,6 +105,9 @@ fn is_default_kernel_scales(s: &usize) -> bool {
     *s == ModelConfig::default().kernel_scales
 }
 
+/// Most channels of one level.
+pub const MAX_WIDTH: usize = 1024;
+
 /// The deepest UNet accepted (a 64×64 frame is 4×4 at its bottleneck).
 pub const MAX_DEPTH: usize = 4;
 
@@ -120,8 +124,15 @@ pub const MAX_DEPTH: usize = 4;
 pub struct ModelConfig {
     /// Encoder levels (1..=[`MAX_DEPTH`]).
     pub depth: usize,
-    /// Base width: channels of the first encoder level.
+    /// Base width: channels of the first encoder level (level `i` has `width · 2^i` unless
+    /// `widths` says otherwise).
     pub width: usize,
+    /// Per-level widths, levels 0..=depth (the last is the bottleneck's), e.g. `[8, 16, 32,
+    /// 64]` for depth 3: thin at full resolution, wide where pixels are few. Empty = the
+    /// doubling table. When given, its first entry is `width` (checked), and it is written
+    /// to the config only then, so older configs read and write as before.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub widths: Vec<usize>,
     /// Input features, in channel order (see `data::features`), parsed once when the config
     /// is read (serialised as the comma-separated names).
     pub features: FeatureList,
@@ -147,6 +158,7 @@ impl Default for ModelConfig {
         ModelConfig {
             depth: 1,
             width: 16,
+            widths: vec![],
             features: FeatureList::default_list(),
             transform: Transform::Log1p,
             head: Head::Direct,
@@ -167,11 +179,15 @@ impl ModelConfig {
         let name = |v: Option<clap::builder::PossibleValue>| {
             v.map(|v| v.get_name().to_string()).unwrap_or_default()
         };
+        let width = if self.widths.is_empty() {
+            format!("--width {}", self.width)
+        } else {
+            format!("--widths {}", self.widths_label())
+        };
         format!(
-            "--depth {} --width {} --features {} --transform {} --head {} --kernel-size {} \
+            "--depth {} {width} --features {} --transform {} --head {} --kernel-size {} \
              --kernel-dilation {} --kernel-scales {}",
             self.depth,
-            self.width,
             self.features,
             name(self.transform.to_possible_value()),
             name(self.head.to_possible_value()),
@@ -188,6 +204,18 @@ impl ModelConfig {
             Head::Direct => 3,
             Head::Kernel => self.kernel_scales * self.kernel_size * self.kernel_size,
         }
+    }
+    /// Channels of level `i` (0 = full resolution, `depth` = the bottleneck).
+    pub fn level_width(&self, i: usize) -> usize {
+        self.widths.get(i).copied().unwrap_or(self.width << i)
+    }
+    /// The width table as `train --widths` takes it: `8,16,32,64` (the doubling table
+    /// written out when `widths` is empty).
+    pub fn widths_label(&self) -> String {
+        (0..=self.depth)
+            .map(|i| self.level_width(i).to_string())
+            .collect::<Vec<_>>()
+            .join(",")
     }
     pub fn feature_list(&self) -> FeatureList {
         self.features.clone()
@@ -226,11 +254,44 @@ impl ModelConfig {
         if !(1..=MAX_DEPTH).contains(&self.depth) {
             return Err(format!("depth must be 1..={MAX_DEPTH}, got {}", self.depth));
         }
-        if !(1..=1024).contains(&self.width) {
-            return Err(format!("width must be 1..=1024, got {}", self.width));
+        if !(1..=MAX_WIDTH).contains(&self.width) {
+            return Err(format!("width must be 1..={MAX_WIDTH}, got {}", self.width));
         }
+        self.check_widths()?;
         self.check_transform()?;
         self.check_head()
+    }
+    /// A width table that does not fit the depth (it needs `depth + 1` entries, the last the
+    /// bottleneck's), an entry outside 1..=[`MAX_WIDTH`], or a first entry that is not
+    /// `width`.
+    pub fn check_widths(&self) -> std::result::Result<(), String> {
+        if self.widths.is_empty() {
+            return Ok(());
+        }
+        if self.widths.len() != self.depth + 1 {
+            return Err(format!(
+                "widths {:?} has {} entries; depth {} needs {} (levels 0..={}, the last is the \
+                 bottleneck)",
+                self.widths,
+                self.widths.len(),
+                self.depth,
+                self.depth + 1,
+                self.depth
+            ));
+        }
+        if let Some(w) = self.widths.iter().find(|w| !(1..=MAX_WIDTH).contains(*w)) {
+            return Err(format!(
+                "widths {:?}: every entry must be 1..={MAX_WIDTH}, got {w}",
+                self.widths
+            ));
+        }
+        if self.widths[0] != self.width {
+            return Err(format!(
+                "widths {:?} starts at {} but width is {} (give one or make them agree)",
+                self.widths, self.widths[0], self.width
+            ));
+        }
+        Ok(())
     }
     /// A kernel size that is even, under 3 or over [`kernel_head::MAX_KERNEL_SIZE`], a
     /// dilation outside 1..=[`kernel_head::MAX_KERNEL_DILATION`], scales outside

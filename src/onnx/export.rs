@@ -280,14 +280,16 @@ fn kernel_head_nodes(cfg: &ModelConfig, logits: &str, nodes: &mut Vec<pb::NodePr
         });
         nodes.push(n);
     };
-    // one edge-padded source per scale: the frame, then its tent-blurred copy
+    // one edge-padded source per scale: the frame, then the levels of its tent pyramid (a
+    // depthwise 3×3 Conv whose taps are `step` px apart, on the source edge-padded by `step`)
     let mut padded = vec![];
     let mut src = lin.to_string();
     for sc in 0..cfg.kernel_scales {
         if sc > 0 {
             let name = format!("kernel.tent{sc}");
             let inp = format!("{name}.in");
-            edge_pad(&inp, &format!("{inp}.pads"), &src, 1, nodes);
+            let step = kernel_head::tent_step(sc) as i64;
+            edge_pad(&inp, &format!("{inp}.pads"), &src, step, nodes);
             let t = [0.25f32, 0.5, 0.25];
             let w: Vec<f32> = (0..3)
                 .flat_map(|_| (0..9).map(move |i| t[i / 3] * t[i % 3]))
@@ -301,6 +303,9 @@ fn kernel_head_nodes(cfg: &ModelConfig, logits: &str, nodes: &mut Vec<pb::NodePr
             );
             n.attribute.push(attr_int("group", 3));
             n.attribute.push(attr_ints("kernel_shape", &[3, 3]));
+            if step > 1 {
+                n.attribute.push(attr_ints("dilations", &[step, step]));
+            }
             nodes.push(n);
             src = name;
         }
@@ -656,6 +661,9 @@ pub fn build_with(model: &FoldedUNet, meta: &Metadata, layout: Layout) -> Result
         kv("lightspeed.width", cfg.width.to_string()),
         kv(KEY_TRAINING, meta.training_data.clone()),
     ];
+    if !cfg.widths.is_empty() {
+        props.push(kv("lightspeed.widths", cfg.widths_label()));
+    }
     if cfg.head == Head::Kernel {
         props.push(kv(
             "lightspeed.head",
@@ -687,10 +695,14 @@ pub fn build_with(model: &FoldedUNet, meta: &Metadata, layout: Layout) -> Result
         producer_name: "lightspeed".into(),
         producer_version: env!("CARGO_PKG_VERSION").into(),
         doc_string: format!(
-            "lightspeed UNet denoiser (depth {}, width {}, {}); input: features after the '{}' \
+            "lightspeed UNet denoiser (depth {}, {}, {}); input: features after the '{}' \
              transform; output: transformed radiance",
             cfg.depth,
-            cfg.width,
+            if cfg.widths.is_empty() {
+                format!("width {}", cfg.width)
+            } else {
+                format!("widths {}", cfg.widths_label())
+            },
             p.name(),
             serde_json::to_value(cfg.transform)?
                 .as_str()

@@ -528,13 +528,13 @@ pub fn train(cfg: &TrainConfig, out: &Path, resume: bool, stop: Arc<AtomicBool>)
     let train = load_split(&ds, Split::Train, &cfg.model, cfg.max_train_views, &dev)?;
     let val = load_split(&ds, Split::Val, &cfg.model, 0, &dev)?;
     eprintln!(
-        "train: {} train / {} val views, features {} ({} ch), depth {}, width {}",
+        "train: {} train / {} val views, features {} ({} ch), depth {}, widths {}",
         train.len,
         val.len,
         cfg.model.features,
         cfg.model.in_channels(),
         cfg.model.depth,
-        cfg.model.width
+        cfg.model.widths_label()
     );
 
     let (model, mut varmap) = model::build(&cfg.model, cfg.seed, DType::F32, &dev)?;
