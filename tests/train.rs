@@ -109,7 +109,7 @@ fn train_cli(out: &std::path::Path, extra: &[&str]) -> (i32, String, String) {
         "--max-train-views",
         "16",
     ];
-    if !extra.contains(&"--width") {
+    if !extra.contains(&"--width") && !extra.contains(&"--widths") {
         args.extend_from_slice(&["--width", "4"]);
     }
     args.extend_from_slice(extra);
@@ -1102,4 +1102,57 @@ fn defaults_have_one_source_and_plans_round_trip() {
         assert_eq!(rc, 2, "{flags:?}: {err}");
         assert!(err.contains(want), "{flags:?}: {err}");
     }
+}
+
+/// The multi-scale model as a user trains it: `--depth 2 --widths 4,6,8` with a three-scale
+/// kernel pyramid trains, resumes to the same weights, writes the table into its config,
+/// exports, and denoises a frame on tract and from its folder on candle to the same image;
+/// a resume with another table is refused.
+#[test]
+fn cli_train_multi_scale_end_to_end() {
+    let d = tempfile::tempdir().unwrap();
+    let flags = [
+        "--depth",
+        "2",
+        "--widths",
+        "4,6,8",
+        "--head",
+        "kernel",
+        "--kernel-size",
+        "3",
+        "--kernel-scales",
+        "3",
+    ];
+    let (straight, split, _) = train_and_resume(d.path(), &flags);
+    let cfg: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(straight.join("config.json")).unwrap())
+            .unwrap();
+    assert_eq!(cfg["widths"], serde_json::json!([4, 6, 8]), "{cfg}");
+    assert_eq!(cfg["width"], 4, "{cfg}");
+    let (rc, _, err) = train_cli(
+        &split,
+        &[
+            &flags[..2],
+            &["--widths", "4,8,8"],
+            &flags[4..],
+            &["--resume"],
+        ]
+        .concat(),
+    );
+    assert_eq!(rc, 2, "{err}");
+    assert!(err.contains("do not match"), "{err}");
+    let onnx = d.path().join("ms.onnx");
+    let (rc, out, err) = run_cli(&[
+        "export-onnx",
+        "--checkpoint",
+        straight.to_str().unwrap(),
+        "--out",
+        onnx.to_str().unwrap(),
+    ]);
+    assert_eq!(rc, 0, "{err}");
+    assert!(out.contains("widths 4,6,8"), "{out}");
+    let a = denoise_sample_png(&onnx, "tract", &d.path().join("t"));
+    let b = denoise_sample_png(&straight, "candle", &d.path().join("c"));
+    let diff = a.iter().zip(&b).map(|(x, y)| x.abs_diff(*y)).max().unwrap();
+    assert!(diff <= 1, "tract and candle differ by {diff} levels");
 }

@@ -31,7 +31,7 @@ pub struct TrainArgs {
     /// is the bottleneck's): e.g. `--depth 3 --widths 8,16,32,64` is thin at full resolution
     /// and wide where pixels are few.
     #[arg(long, value_name = "W0,W1,..", conflicts_with = "width", value_parser = parse_widths)]
-    pub widths: Option<Vec<usize>>,
+    pub widths: Option<Widths>,
     /// Input features, comma-separated, in channel order.
     #[arg(long, default_value_t = ModelConfig::default().features.to_string())]
     pub features: String,
@@ -127,7 +127,7 @@ pub fn train(a: &TrainArgs) -> Result<()> {
     };
     recipe.validate().map_err(|e| UsageError(e.flag()))?;
     schedule.validate().map_err(|e| UsageError(e.flag()))?;
-    let widths = a.widths.clone().unwrap_or_default();
+    let widths = a.widths.clone().map(|w| w.0).unwrap_or_default();
     let model = ModelConfig {
         depth: a.depth,
         width: widths.first().copied().unwrap_or(a.width),
@@ -174,14 +174,20 @@ pub fn train(a: &TrainArgs) -> Result<()> {
     Ok(())
 }
 
-fn parse_widths(s: &str) -> std::result::Result<Vec<usize>, String> {
+/// `--widths`: one value holding the whole table (a bare `Vec` would make clap expect a list
+/// of values).
+#[derive(Debug, Clone)]
+pub struct Widths(pub Vec<usize>);
+
+fn parse_widths(s: &str) -> std::result::Result<Widths, String> {
     s.split(',')
         .map(|w| {
             w.trim()
                 .parse::<usize>()
                 .map_err(|_| format!("widths are comma-separated counts, e.g. 8,16,32; got '{s}'"))
         })
-        .collect()
+        .collect::<Result<Vec<_>, _>>()
+        .map(Widths)
 }
 
 fn parse_depth(s: &str) -> std::result::Result<usize, String> {
