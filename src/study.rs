@@ -19,7 +19,10 @@
 //! (resumed from its checkpoint when it was interrupted, skipped when finished), then is scored:
 //! PSNR, SSIM and ꟻLIP on the dataset's val and test splits (which a scene-split dataset holds out
 //! by scene) and on the test split of every `held_out` folder, FLOPs per frame, frames/s of the
-//! faster of tract and ONNX Runtime at batch 32, training wall time. Rows are cached in
+//! fastest of tract, ONNX Runtime and OpenVINO (fp32, batch 32), training wall time. With an
+//! `"oidn"` file (python_check/oidn_baseline.py's JSON for `data`'s test split) OIDN fast and
+//! high are rows too, timed by oidnBenchmark in the same run, and `OUT/pareto.png` plots test
+//! PSNR against frames/s with them. Rows are cached in
 //! `OUT/runs/NAME/study_row.json`; `OUT/study.md`, `study.json` and `study.png` (quality
 //! against cost) are rewritten from all rows after each run.
 
@@ -73,6 +76,73 @@ pub struct Plan {
     #[serde(default)]
     pub schedule: Schedule,
     pub runs: Vec<RunSpec>,
+    /// OIDN's quality on `data`'s test split (python_check/oidn_baseline.py's JSON): with it,
+    /// the study also times OIDN with oidnBenchmark in its own run and adds OIDN fast and high
+    /// to the table and to the quality-against-speed plot (`pareto.png`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub oidn: Option<PathBuf>,
+}
+
+/// OIDN at one quality, as a study row: its scores on the plan's test split (from the plan's
+/// `oidn` file) and its frames/s (oidnBenchmark, the faster of one frame per call and 16×16
+/// frames tiled into one image).
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct OidnPoint {
+    pub name: String,
+    pub psnr_db: f64,
+    pub ssim: f64,
+    pub flip: Option<f64>,
+    pub frames_per_s: f64,
+    pub timed_as: String,
+}
+
+/// A plan's `oidn` file, read and checked before any training: OIDN's rows for the test split
+/// of the plan's data (`test_views` views).
+fn read_oidn_doc(plan: &Plan, test_views: usize) -> Result<Option<crate::bench::eval::OidnDoc>> {
+    let Some(path) = &plan.oidn else {
+        return Ok(None);
+    };
+    let doc = crate::bench::read_oidn(path)?;
+    if doc.split != "test" || doc.frames != test_views {
+        return Err(UsageError(format!(
+            "{}: OIDN was scored on {} views of the {} split; the study's test split has {} \
+             (run python_check/oidn_baseline.py {} --split test)",
+            path.display(),
+            doc.frames,
+            doc.split,
+            test_views,
+            plan.data.display()
+        ))
+        .into());
+    }
+    Ok(Some(doc))
+}
+
+/// OIDN fast and high as study rows: `doc`'s scores, timed now.
+fn oidn_points(doc: &crate::bench::eval::OidnDoc) -> Result<Vec<OidnPoint>> {
+    eprintln!("study: timing OIDN with oidnBenchmark ...");
+    let speed = crate::bench::oidn::run(64, 64, 16, crate::runtime::thread_count(0))?;
+    let mut out = vec![];
+    for q in ["fast", "high"] {
+        let Some(row) = doc.rows.iter().find(|r| r.method == format!("oidn {q}")) else {
+            continue;
+        };
+        let best = speed
+            .iter()
+            .filter(|r| r.quality == q)
+            .max_by(|a, b| a.frames_per_s.total_cmp(&b.frames_per_s));
+        if let Some(b) = best {
+            out.push(OidnPoint {
+                name: format!("OIDN {q}"),
+                psnr_db: row.psnr_db,
+                ssim: row.ssim,
+                flip: row.flip,
+                frames_per_s: b.frames_per_s,
+                timed_as: format!("{} per call", b.image),
+            });
+        }
+    }
+    Ok(out)
 }
 
 /// PSNR, SSIM and ꟻLIP (clamped sRGB, peak 1) over one set of views.
@@ -174,7 +244,7 @@ fn score(model: &crate::model::UNet, ds: &Dataset, split: Split, set: String) ->
     })
 }
 
-/// Frames/s of the faster of tract and ONNX Runtime (where its library loads) at batch 32,
+/// Frames/s of the fastest of tract, ONNX Runtime and OpenVINO (where their libraries load) at batch 32,
 /// 64×64: the median call of about a second of calls each.
 fn speed(dir: &Path, cfg: &ModelConfig) -> Result<(f64, String)> {
     use crate::runtime::{self, RuntimeKind};
@@ -184,7 +254,7 @@ fn speed(dir: &Path, cfg: &ModelConfig) -> Result<(f64, String)> {
         .map(|i| (i % 97) as f32 / 97.0)
         .collect();
     let mut best = (0.0, String::from("-"));
-    for rt in [RuntimeKind::Tract, RuntimeKind::Ort] {
+    for rt in [RuntimeKind::Tract, RuntimeKind::Ort, RuntimeKind::Openvino] {
         let Ok(den) = runtime::open(&m, rt, 0) else {
             continue;
         };
@@ -211,6 +281,7 @@ pub fn study(plan: &Plan, out: &Path, stop: Arc<AtomicBool>) -> Result<Vec<Row>>
             .into());
         }
     }
+    let oidn_doc = read_oidn_doc(plan, counts[&Split::Test].views)?;
     let held: Vec<(String, Dataset)> = plan
         .held_out
         .iter()
@@ -280,7 +351,116 @@ pub fn study(plan: &Plan, out: &Path, stop: Arc<AtomicBool>) -> Result<Vec<Row>>
         write_outputs(plan, out, &rows)?;
     }
     write_outputs(plan, out, &rows)?;
+    if let Some(doc) = &oidn_doc {
+        let oidn = oidn_points(doc)?;
+        let json = serde_json::to_string_pretty(&oidn)?;
+        crate::io::write_atomic(&out.join("oidn.json"), |tmp| {
+            std::fs::write(tmp, json.as_bytes())
+        })?;
+        let md = format!("{}{}", table(plan, &rows), oidn_table(&oidn));
+        crate::io::write_atomic(&out.join("study.md"), |tmp| {
+            std::fs::write(tmp, md.as_bytes())
+        })?;
+        pareto_plot(&out.join("pareto.png"), &rows, &oidn)?;
+    }
     Ok(rows)
+}
+
+/// OIDN's rows under the study table: the test split's scores and its speed.
+pub fn oidn_table(points: &[OidnPoint]) -> String {
+    let mut s = String::from(
+        "\n| baseline | test PSNR | SSIM | ꟻLIP | frames/s (oidnBenchmark) |\n|---|---:|---:|---:|---:|\n",
+    );
+    for p in points {
+        s += &format!(
+            "| {} | {:.2} | {:.4} | {} | {} ({}) |\n",
+            p.name,
+            p.psnr_db,
+            p.ssim,
+            p.flip.map_or("-".into(), |f| format!("{f:.4}")),
+            crate::bench::fmt_fps(p.frames_per_s),
+            p.timed_as
+        );
+    }
+    s
+}
+
+/// PSNR on the test split against frames/s (log scale): one labelled point per run, OIDN
+/// fast and high as squares — the quality-against-speed front.
+pub fn pareto_plot(path: &Path, rows: &[Row], oidn: &[OidnPoint]) -> Result<()> {
+    use plotters::prelude::*;
+    crate::train::plot::ensure_font()?;
+    let runs: Vec<(f64, f64, String)> = rows
+        .iter()
+        .filter_map(|r| {
+            let s = r.scores.iter().find(|s| s.set == "test")?;
+            (r.frames_per_s > 0.0).then(|| (r.frames_per_s, s.psnr_db, r.run.name.clone()))
+        })
+        .collect();
+    let pts: Vec<(f64, f64)> = runs
+        .iter()
+        .map(|p| (p.0, p.1))
+        .chain(oidn.iter().map(|o| (o.frames_per_s, o.psnr_db)))
+        .collect();
+    if pts.is_empty() {
+        return Ok(());
+    }
+    let (x0, x1, y0, y1) = pts.iter().fold(
+        (f64::INFINITY, 0.0f64, f64::INFINITY, f64::NEG_INFINITY),
+        |(a, b, c, d), p| (a.min(p.0), b.max(p.0), c.min(p.1), d.max(p.1)),
+    );
+    let yp = ((y1 - y0) * 0.15).max(0.3);
+    crate::io::write_atomic(path, |tmp| -> Result<()> {
+        let root = BitMapBackend::new(tmp, (900, 560)).into_drawing_area();
+        root.fill(&WHITE)?;
+        let mut c = ChartBuilder::on(&root)
+            .caption(
+                "PSNR on held-out scenes against frames/s (64x64, this CPU)",
+                ("sans-serif", 22),
+            )
+            .margin(14)
+            .x_label_area_size(40)
+            .y_label_area_size(60)
+            .build_cartesian_2d(((x0 / 1.6)..(x1 * 1.6)).log_scale(), (y0 - yp)..(y1 + yp))?;
+        c.configure_mesh()
+            .x_desc("frames/s (log scale)")
+            .y_desc("PSNR (dB, clamped sRGB)")
+            .draw()?;
+        c.draw_series(
+            runs.iter()
+                .map(|(x, y, _)| Circle::new((*x, *y), 5, BLUE.filled())),
+        )?
+        .label("lightspeed (study runs)")
+        .legend(|(x, y)| Circle::new((x + 10, y), 5, BLUE.filled()));
+        c.draw_series(runs.iter().map(|(x, y, name)| {
+            Text::new(name.clone(), (*x, *y), ("sans-serif", 14).into_font())
+        }))?;
+        c.draw_series(oidn.iter().map(|o| {
+            Rectangle::new(
+                [
+                    (o.frames_per_s / 1.04, o.psnr_db - yp * 0.05),
+                    (o.frames_per_s * 1.04, o.psnr_db + yp * 0.05),
+                ],
+                RED.filled(),
+            )
+        }))?
+        .label("OIDN 2.5 (oidnBenchmark)")
+        .legend(|(x, y)| Rectangle::new([(x + 5, y - 5), (x + 15, y + 5)], RED.filled()));
+        c.draw_series(oidn.iter().map(|o| {
+            Text::new(
+                o.name.clone(),
+                (o.frames_per_s, o.psnr_db),
+                ("sans-serif", 14).into_font(),
+            )
+        }))?;
+        c.configure_series_labels()
+            .position(SeriesLabelPosition::LowerRight)
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .draw()?;
+        root.present()?;
+        Ok(())
+    })
 }
 
 /// The markdown table of a study.

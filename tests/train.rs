@@ -721,6 +721,60 @@ fn study_tables_two_runs_and_resumes() {
     let (rc, _, err) = run_cli(&with_report);
     assert_eq!(rc, 2, "{err}");
     assert!(err.contains("holds mine.txt"), "{err}");
+    // with OIDN's quality on the test split (oidn_baseline.py), the finished study times OIDN,
+    // adds its rows and plots test PSNR against frames/s; the runs are not retrained
+    let oidn = d.path().join("oidn_test.json");
+    let (rc, _, err) = common::run_check_python(
+        "python_check/oidn_baseline.py",
+        &[
+            sample_dir().to_str().unwrap(),
+            "--split",
+            "test",
+            "--out",
+            oidn.to_str().unwrap(),
+        ],
+    );
+    assert_eq!(rc, 0, "{err}");
+    let mut p: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&plan).unwrap()).unwrap();
+    p["oidn"] = serde_json::json!(oidn);
+    std::fs::write(&plan, p.to_string()).unwrap();
+    let (rc, table, err) = run_cli(&args);
+    assert_eq!(rc, 0, "{err}");
+    assert!(err.contains("run 2/2 dem: done"), "{err}");
+    let md = std::fs::read_to_string(out.join("study.md")).unwrap();
+    for q in ["| OIDN fast |", "| OIDN high |"] {
+        assert!(md.contains(q), "{md}");
+    }
+    assert!(table.contains("| log |"), "{table}");
+    assert!(out.join("pareto.png").is_file());
+    let points: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("oidn.json")).unwrap()).unwrap();
+    assert!(
+        points[0]["frames_per_s"].as_f64().unwrap() > 0.0,
+        "{points}"
+    );
+    // an OIDN file of another split is refused, naming it
+    let val = d.path().join("oidn_val.json");
+    let (rc, _, err) = common::run_check_python(
+        "python_check/oidn_baseline.py",
+        &[
+            sample_dir().to_str().unwrap(),
+            "--split",
+            "val",
+            "--out",
+            val.to_str().unwrap(),
+        ],
+    );
+    assert_eq!(rc, 0, "{err}");
+    p["oidn"] = serde_json::json!(val);
+    std::fs::write(&plan, p.to_string()).unwrap();
+    let (rc, _, err) = run_cli(&args);
+    assert_eq!(rc, 2, "{err}");
+    assert!(
+        err.contains("oidn_val.json") && err.contains("val split"),
+        "{err}"
+    );
     // bad plans
     for (text, want) in [
         (

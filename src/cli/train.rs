@@ -205,7 +205,9 @@ pub struct StudyArgs {
     /// "width", "widths" (a list, levels 0..=depth), "features", "transform", "alpha", "ssim_weight", "aug_flips", "aug_permute",
     /// "aug_exposure", "head", "kernel_size", "kernel_dilation", "kernel_scales", "phase2"}...]};
     /// omitted run fields take train's defaults (see src/study.rs); "phase2": false spends
-    /// the phase-2 epochs in phase 1.
+    /// the phase-2 epochs in phase 1. An optional "oidn": FILE (python_check/oidn_baseline.py's
+    /// JSON for the data's test split) adds OIDN fast and high, timed in the same run, and
+    /// OUT/pareto.png (test PSNR against frames/s).
     #[arg(long)]
     pub plan: PathBuf,
     /// Study folder: runs/NAME (one training folder per run), study.md, study.json, study.png.
