@@ -583,3 +583,57 @@ fn in_memory_buffers_denoise_as_the_files_do() {
         "{e}"
     );
 }
+
+/// `--quality`: `high` is the default model (the same output), `fast` is refused until a
+/// model meets its targets, and an unknown tier or a tier with --model is one line, exit 2 —
+/// for denoise, eval and bench alike.
+#[test]
+fn quality_tiers_resolve_or_refuse_in_one_line() {
+    let d = tempfile::tempdir().unwrap();
+    let frame = sample_dir().join("view_00263.noisy.exr");
+    let f = frame.to_str().unwrap();
+    let run = |extra: &[&str], out: &str| {
+        let o = d.path().join(out);
+        let mut args = vec!["denoise", f, "--out", o.to_str().unwrap()];
+        args.extend(extra);
+        let (rc, _, err) = run_cli(&args);
+        (rc, err, o.join("view_00263.noisy.exr"))
+    };
+    let (rc, err, plain) = run(&[], "plain");
+    assert_eq!(rc, 0, "{err}");
+    let (rc, err, high) = run(&["--quality", "high"], "high");
+    assert_eq!(rc, 0, "{err}");
+    assert_eq!(std::fs::read(plain).unwrap(), std::fs::read(high).unwrap());
+    let plaza = repo_file("models/plaza-w16.onnx");
+    for (extra, want) in [
+        (
+            &["--quality", "fast"][..],
+            "--quality fast: no model on the measured front",
+        ),
+        (&["--quality", "ultra"][..], "invalid value 'ultra'"),
+        (
+            &["--quality", "high", "--model", plaza.as_str()][..],
+            "cannot be used with",
+        ),
+    ] {
+        let (rc, err, _) = run(extra, "bad");
+        assert_eq!(rc, 2, "{extra:?}: {err}");
+        assert!(
+            err.contains(want) && err.trim().lines().count() == 1,
+            "{extra:?}: {err}"
+        );
+    }
+    let data = sample_dir().display().to_string();
+    for cmd in [&["eval", data.as_str()][..], &["bench"][..]] {
+        let (rc, _, err) = run_cli(&[cmd, &["--quality", "fast"]].concat());
+        assert_eq!(rc, 2, "{cmd:?}: {err}");
+        assert!(err.contains("--quality fast"), "{cmd:?}: {err}");
+    }
+}
+
+fn repo_file(rel: &str) -> String {
+    std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join(rel)
+        .display()
+        .to_string()
+}

@@ -15,6 +15,7 @@ class Denoiser:
         runtime: str = "tract",
         precision: Optional[str] = None,
         threads: int = 0,
+        quality: Optional[str] = None,
     ) -> None: ...
     @property
     def features(self) -> List[str]: ...

@@ -117,22 +117,24 @@ fn values<'a>(a: &'a PyReadonlyArrayDyn<f32>) -> Cow<'a, [f32]> {
 
 #[pymethods]
 impl Denoiser {
-    /// Denoiser(model=None, runtime="tract", precision=None, threads=0)
+    /// Denoiser(model=None, runtime="tract", precision=None, threads=0, quality=None)
     ///
     /// model: an ONNX file from `lightspeed export-onnx` or a training folder; None: the
     ///     built-in default model. The features it needs come from its metadata.
+    /// quality: "fast" or "high" instead of model: a shipped tier, as OIDN has them.
     /// runtime: "tract" (pure Rust), "ort" (ONNX Runtime from the onnxruntime wheel),
     ///     "candle" or "openvino" (from the openvino wheel).
     /// precision: "fp32", "fp16", "bf16" (OpenVINO on CPUs with bf16 units) or "int8" (an
     ///     int8 file); None: the file's own.
     /// threads: 0 = every core.
     #[new]
-    #[pyo3(signature = (model=None, runtime="tract", precision=None, threads=0))]
+    #[pyo3(signature = (model=None, runtime="tract", precision=None, threads=0, quality=None))]
     fn new(
         model: Option<PathBuf>,
         runtime: &str,
         precision: Option<&str>,
         threads: usize,
+        quality: Option<&str>,
     ) -> PyResult<Self> {
         use clap::ValueEnum;
         let rt = RuntimeKind::from_str(runtime, true).map_err(|_| {
@@ -149,9 +151,17 @@ impl Denoiser {
                 })
             })
             .transpose()?;
-        let path = match model {
-            Some(p) => p,
-            None => runtime::builtin_path(runtime::DEFAULT_MODEL).expect("built in"),
+        let path = match (model, quality) {
+            (Some(_), Some(_)) => {
+                return Err(value_err("pass model or quality, not both"));
+            }
+            (Some(p), None) => p,
+            (None, Some(q)) => {
+                let q = runtime::Quality::from_str(q, true)
+                    .map_err(|_| value_err(format!("quality '{q}': expected fast or high")))?;
+                runtime::tier_path(q).map_err(py_err)?
+            }
+            (None, None) => runtime::builtin_path(runtime::DEFAULT_MODEL).expect("built in"),
         };
         let opts = RunOptions {
             runtime: rt,

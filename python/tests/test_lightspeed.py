@@ -124,3 +124,15 @@ def test_bad_input_is_a_clear_exception_and_out_is_untouched(den):
     bad = b["color"].copy()
     bad[0, 0] = [np.nan, np.inf, -1]
     assert np.all(np.isfinite(den.denoise(**{**b, "color": bad})))
+
+
+def test_quality_tiers(den):
+    b = buffers(VIEWS[0])
+    high = lightspeed.Denoiser(quality="high", runtime="tract")
+    assert np.array_equal(high.denoise(**b), den.denoise(**b))
+    with pytest.raises(ValueError, match="--quality fast: no model on the measured front"):
+        lightspeed.Denoiser(quality="fast")
+    with pytest.raises(ValueError, match="quality 'ultra': expected fast or high"):
+        lightspeed.Denoiser(quality="ultra")
+    with pytest.raises(ValueError, match="model or quality, not both"):
+        lightspeed.Denoiser(model=ROOT / "models" / "plaza-w16.onnx", quality="high")

@@ -63,7 +63,7 @@ pub fn eval(a: &EvalArgs) -> Result<()> {
         .as_deref()
         .map(lightspeed::bench::read_oidn)
         .transpose()?;
-    let model = resolve_model(&a.cmp.model)?;
+    let model = resolve_model(&a.cmp.model, a.cmp.quality)?;
     let m = lightspeed::runtime::load_model(&model, None)?;
     let frames = lightspeed::bench::load_frames(&a.dir, split, &m.meta.config, a.limit)?;
     if let Some(o) = &oidn {

@@ -75,6 +75,11 @@ pub struct ModelArgs {
     /// is 7–9× as fast on an AVX2 EPYC but a model of the plaza scene alone (models/README.md).
     #[arg(long)]
     pub model: Option<PathBuf>,
+    /// Quality tier instead of --model, as OIDN has them: `high` is the best shipped model (the
+    /// default); `fast` is refused until a model meets its targets (8× OIDN fast's speed at OIDN
+    /// high's quality; docs/experiments.md). `bench` and `eval` take it too.
+    #[arg(long, value_enum, conflicts_with = "model")]
+    pub quality: Option<lightspeed::runtime::Quality>,
     /// Inference runtime: tract (pure Rust), ort (ONNX Runtime, loaded from the PyPI
     /// onnxruntime wheel or ORT_DYLIB_PATH), candle (lightspeed's kernels) or openvino
     /// (Intel's, loaded from the PyPI openvino wheel or LIGHTSPEED_OPENVINO_LIB).
@@ -96,6 +101,9 @@ impl ModelArgs {
     /// (the working directory's, or the checkout this binary sits in), else the copy built
     /// into the binary (`runtime::BUILTIN`), so an installed binary runs anywhere.
     pub fn model_path(&self) -> Result<PathBuf> {
+        if let Some(q) = self.quality {
+            return lightspeed::runtime::tier_path(q);
+        }
         if let Some(m) = &self.model {
             if !m.exists() {
                 return Err(
@@ -140,6 +148,10 @@ pub struct CompareArgs {
     /// is exported from it in memory.
     #[arg(long)]
     pub model: Option<PathBuf>,
+    /// Quality tier instead of --model: `high` (the default model) or `fast` (refused until a
+    /// model meets its targets; docs/experiments.md).
+    #[arg(long, value_enum, conflicts_with = "model")]
+    pub quality: Option<lightspeed::runtime::Quality>,
     /// Runtimes, comma-separated: tract, ort, candle, openvino.
     #[arg(
         long,
@@ -297,9 +309,13 @@ impl CompareArgs {
     }
 }
 
-pub fn resolve_model(model: &Option<PathBuf>) -> Result<PathBuf> {
+pub fn resolve_model(
+    model: &Option<PathBuf>,
+    quality: Option<lightspeed::runtime::Quality>,
+) -> Result<PathBuf> {
     ModelArgs {
         model: model.clone(),
+        quality,
         runtime: lightspeed::runtime::RuntimeKind::Tract,
         precision: None,
         threads: 0,

@@ -60,6 +60,60 @@ pub const DEFAULT_MODEL: &str = concat!("models/", default_model!(), ".onnx");
 /// The same model exported in fp16.
 pub const DEFAULT_MODEL_FP16: &str = concat!("models/", default_model!(), ".fp16.onnx");
 
+/// A quality tier, as OIDN users know them (`--quality fast|high`): each is a shipped model in
+/// `models/`, named by what it is; [`Quality::model`] is the one place a tier's file is named.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Quality {
+    /// The cheapest model on the measured quality-against-speed front that holds OIDN high's
+    /// quality on held-out scenes at 8× OIDN fast's frames/s; none does yet (refused, with the
+    /// reason).
+    Fast,
+    /// The best-quality shipped model: the default, mixed-k9s2-w32.
+    High,
+}
+
+/// Why `--quality fast` has no model yet (docs/experiments.md, "The multi-scale front").
+const NO_FAST_TIER: &str = "no model on the measured front holds OIDN high's quality at 8x OIDN \
+     fast's speed yet (docs/experiments.md, \"The multi-scale front\"); use --quality high or \
+     --model";
+
+impl Quality {
+    /// The tier's shipped ONNX file (relative to the checkout), or why there is none.
+    pub fn model(self) -> std::result::Result<&'static str, &'static str> {
+        match self {
+            Quality::Fast => Err(NO_FAST_TIER),
+            Quality::High => Ok(DEFAULT_MODEL),
+        }
+    }
+    pub fn name(self) -> &'static str {
+        match self {
+            Quality::Fast => "fast",
+            Quality::High => "high",
+        }
+    }
+}
+
+/// The file of `quality`: the checkout's (the working directory's, or the checkout this
+/// binary sits in), else the copy built into the binary; a tier without a model, or whose file
+/// is missing, is a usage error that says so.
+pub fn tier_path(quality: Quality) -> Result<PathBuf> {
+    let q = quality.name();
+    let name = quality
+        .model()
+        .map_err(|why| crate::error::UsageError(format!("--quality {q}: {why}")))?;
+    crate::runtime::find_shipped(name)
+        .filter(|p| p.is_file())
+        .or_else(|| builtin_path(name))
+        .ok_or_else(|| {
+            crate::error::UsageError(format!(
+                "--quality {q}: its model {name} is missing (a checkout without it, or a \
+                 binary built without it); pass --model"
+            ))
+            .into()
+        })
+}
+
 /// The shipped default model, built into the binary (an installed `lightspeed` has no
 /// `models/` folder beside it): its name, as `BUILTIN/models/...`, and bytes.
 pub const BUILTIN: &str = "<built-in>";

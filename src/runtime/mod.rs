@@ -15,7 +15,9 @@ use std::path::Path;
 use anyhow::Result;
 
 use crate::model::ModelConfig;
-pub use load::{builtin_path, load_model, BUILTIN, DEFAULT_MODEL, DEFAULT_MODEL_FP16};
+pub use load::{
+    builtin_path, load_model, tier_path, Quality, BUILTIN, DEFAULT_MODEL, DEFAULT_MODEL_FP16,
+};
 pub use wheel::find_shipped;
 // the batch transforms every runtime applies, defined beside the model whose config they read
 pub use crate::model::transform::{
