@@ -348,21 +348,13 @@ pub fn study(plan: &Plan, out: &Path, stop: Arc<AtomicBool>) -> Result<Vec<Row>>
         let text = serde_json::to_string_pretty(&row)?;
         crate::io::write_atomic(&row_path, |tmp| std::fs::write(tmp, text.as_bytes()))?;
         rows.push(row);
-        write_outputs(plan, out, &rows)?;
+        write_outputs(plan, out, &rows, &[])?;
     }
-    write_outputs(plan, out, &rows)?;
-    if let Some(doc) = &oidn_doc {
-        let oidn = oidn_points(doc)?;
-        let json = serde_json::to_string_pretty(&oidn)?;
-        crate::io::write_atomic(&out.join("oidn.json"), |tmp| {
-            std::fs::write(tmp, json.as_bytes())
-        })?;
-        let md = format!("{}{}", table(plan, &rows), oidn_table(&oidn));
-        crate::io::write_atomic(&out.join("study.md"), |tmp| {
-            std::fs::write(tmp, md.as_bytes())
-        })?;
-        pareto_plot(&out.join("pareto.png"), &rows, &oidn)?;
-    }
+    let oidn = match &oidn_doc {
+        Some(doc) => oidn_points(doc)?,
+        None => vec![],
+    };
+    write_outputs(plan, out, &rows, &oidn)?;
     Ok(rows)
 }
 
@@ -569,8 +561,19 @@ pub fn table(plan: &Plan, rows: &[Row]) -> String {
     s
 }
 
-fn write_outputs(plan: &Plan, out: &Path, rows: &[Row]) -> Result<()> {
-    let md = table(plan, rows);
+/// study.md, study.json and study.png from the rows so far; with OIDN's points (after the
+/// last run of a plan with an `oidn` file) also their rows in study.md, oidn.json and
+/// pareto.png.
+fn write_outputs(plan: &Plan, out: &Path, rows: &[Row], oidn: &[OidnPoint]) -> Result<()> {
+    let mut md = table(plan, rows);
+    if !oidn.is_empty() {
+        md += &oidn_table(oidn);
+        let json = serde_json::to_string_pretty(oidn)?;
+        crate::io::write_atomic(&out.join("oidn.json"), |tmp| {
+            std::fs::write(tmp, json.as_bytes())
+        })?;
+        pareto_plot(&out.join("pareto.png"), rows, oidn)?;
+    }
     crate::io::write_atomic(&out.join("study.md"), |tmp| {
         std::fs::write(tmp, md.as_bytes())
     })?;

@@ -723,18 +723,23 @@ fn study_tables_two_runs_and_resumes() {
     assert!(err.contains("holds mine.txt"), "{err}");
     // with OIDN's quality on the test split (oidn_baseline.py), the finished study times OIDN,
     // adds its rows and plots test PSNR against frames/s; the runs are not retrained
-    let oidn = d.path().join("oidn_test.json");
-    let (rc, _, err) = common::run_check_python(
-        "python_check/oidn_baseline.py",
-        &[
-            sample_dir().to_str().unwrap(),
-            "--split",
-            "test",
-            "--out",
-            oidn.to_str().unwrap(),
-        ],
-    );
-    assert_eq!(rc, 0, "{err}");
+    // OIDN's scores on one split of the sample, by oidn_baseline.py
+    let oidn_on = |split: &str| {
+        let f = d.path().join(format!("oidn_{split}.json"));
+        let (rc, _, err) = common::run_check_python(
+            "python_check/oidn_baseline.py",
+            &[
+                sample_dir().to_str().unwrap(),
+                "--split",
+                split,
+                "--out",
+                f.to_str().unwrap(),
+            ],
+        );
+        assert_eq!(rc, 0, "{err}");
+        f
+    };
+    let oidn = oidn_on("test");
     let mut p: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&plan).unwrap()).unwrap();
     p["oidn"] = serde_json::json!(oidn);
@@ -755,18 +760,7 @@ fn study_tables_two_runs_and_resumes() {
         "{points}"
     );
     // an OIDN file of another split is refused, naming it
-    let val = d.path().join("oidn_val.json");
-    let (rc, _, err) = common::run_check_python(
-        "python_check/oidn_baseline.py",
-        &[
-            sample_dir().to_str().unwrap(),
-            "--split",
-            "val",
-            "--out",
-            val.to_str().unwrap(),
-        ],
-    );
-    assert_eq!(rc, 0, "{err}");
+    let val = oidn_on("val");
     p["oidn"] = serde_json::json!(val);
     std::fs::write(&plan, p.to_string()).unwrap();
     let (rc, _, err) = run_cli(&args);
