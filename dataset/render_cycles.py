@@ -6,7 +6,9 @@ For every view of the sweep (key point x height x view angle) it writes two file
 * ``view_NNNNN.noisy.exr``: the low-spp render (default 1 spp) as one multilayer EXR (half float,
   ZIP) with the passes Combined, Depth, Normal, DiffCol, GlossCol, GlossDir, GlossInd,
   Denoising Albedo, Denoising Normal and, for the built-in scene, the Shader AOV ``Roughness``
-  (the true material roughness).
+  (the true material roughness); with ``--clean-aux N`` also a second view layer ``CleanAux``
+  holding the same aux passes at N spp (anti-aliased, nearly noise-free: a rasteriser's
+  G-buffer), rendered in the same Cycles call at its own sample count.
 * ``view_NNNNN.ref.exr``: the reference render (default 512 spp): Combined (plus the AOV, which
   Blender writes whenever the view layer defines it).
 
@@ -63,8 +65,12 @@ MANIFEST_COLUMNS = (
     ["view", "scene", "family", "point", "height_index", "angle_index", "height_m", "yaw_deg",
      "pitch_deg", "split"]
     + [f"m{r}{c}" for r in range(4) for c in range(4)]
-    + ["spp_noisy", "spp_ref", "seconds_noisy", "seconds_ref", "noisy_file", "ref_file"]
+    + ["spp_noisy", "spp_ref", "spp_aux", "seconds_noisy", "seconds_ref", "noisy_file", "ref_file"]
 )
+# The view layer of the noisy file that holds the clean auxiliary passes (--clean-aux N): the
+# same passes as the 1-spp layer, rendered at N samples per pixel. Its Combined (Blender
+# writes one for every layer) is not an input: the colour is the 1-spp layer's.
+CLEAN_AUX_LAYER = "CleanAux"
 
 
 def die(msg: str, code: int = 2) -> None:
@@ -104,6 +110,11 @@ def parse_args(argv):
     p.add_argument("--spp-ref-train", type=int, default=0,
                    help="samples per pixel of the reference for train-split views (0 = --spp-ref); "
                         "val and test always get --spp-ref")
+    p.add_argument("--clean-aux", type=int, default=0, metavar="N",
+                   help="also render the auxiliary passes (albedo, normal, depth, colour and glossy "
+                        f"passes) at N samples per pixel into the noisy file, as view layer "
+                        f"'{CLEAN_AUX_LAYER}' beside the 1-spp ones (0 = off); anti-aliased, "
+                        "noise-free aux as a rasterising engine's G-buffer gives them")
     p.add_argument("--scene", help="render this .blend instead of the built-in procedural plaza")
     p.add_argument("--points-file", help="CSV of key points x,y,z (ground position, metres); header optional")
     p.add_argument("--points", type=int, default=35, help="number of key points (ignored with --points-file); per scene, 2 unless given, with "
@@ -166,6 +177,8 @@ def parse_args(argv):
         die("--splits needs --family random (the plaza is split by key point)")
     if args.spp_ref_train < 0:
         die(f"--spp-ref-train must be >= 0, got {args.spp_ref_train}")
+    if args.clean_aux < 0:
+        die(f"--clean-aux must be >= 0 samples per pixel, got {args.clean_aux}")
     for name in ("points", "heights", "angles", "spp_noisy", "spp_ref", "resolution", "scenes"):
         if getattr(args, name) < 1:
             die(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
@@ -710,19 +723,35 @@ def setup_render(scene, args):
     im.exr_codec = "ZIP"
     scene.render.use_file_extension = False
     vl = scene.view_layers[0]
-    if "Roughness" not in [a.name for a in vl.aovs] and args.builtin:
-        a = vl.aovs.add()
-        a.name = "Roughness"
-        a.type = "VALUE"
-    return vl
+    layers = [vl]
+    if args.clean_aux:
+        # Cycles renders each view layer at its own sample count ("use layer samples"), so one
+        # render writes the 1-spp layer and the N-spp aux layer into one file.
+        aux = scene.view_layers.get(CLEAN_AUX_LAYER) or scene.view_layers.new(CLEAN_AUX_LAYER)
+        aux.samples = args.clean_aux
+        scene.cycles.use_layer_samples = "USE"
+        layers.append(aux)
+    for layer in layers:
+        if "Roughness" not in [a.name for a in layer.aovs] and args.builtin:
+            a = layer.aovs.add()
+            a.name = "Roughness"
+            a.type = "VALUE"
+    return layers
 
 
-def set_passes(vl, noisy: bool):
-    vl.use_pass_combined = True
-    for name in ("use_pass_z", "use_pass_normal", "use_pass_diffuse_color", "use_pass_glossy_color",
-                 "use_pass_glossy_direct", "use_pass_glossy_indirect"):
-        setattr(vl, name, noisy)
-    vl.cycles.denoising_store_passes = noisy
+def set_passes(layers, noisy: bool):
+    """The noisy render writes the aux passes (on every layer); the reference and the probes
+    write only Combined, of the 1-spp layer (the clean-aux layer is switched off)."""
+    for i, vl in enumerate(layers):
+        if i > 0:
+            vl.use = noisy
+            vl.use_pass_combined = False
+        else:
+            vl.use_pass_combined = True
+        for name in ("use_pass_z", "use_pass_normal", "use_pass_diffuse_color", "use_pass_glossy_color",
+                     "use_pass_glossy_direct", "use_pass_glossy_indirect"):
+            setattr(vl, name, noisy)
+        vl.cycles.denoising_store_passes = noisy
 
 
 def camera(scene, args):
@@ -772,6 +801,7 @@ def write_manifest(out_dir, meta_dir):
         for r in rows:
             r.setdefault("scene", 0)
             r.setdefault("family", "plaza")
+            r.setdefault("spp_aux", 0)
             w.writerow({k: r[k] for k in MANIFEST_COLUMNS})
     os.replace(tmp, os.path.join(out_dir, "manifest.csv"))
     return len(rows)
@@ -820,7 +850,7 @@ class Renderer:
         self.meta_dir = os.path.join(args.out, ".meta")
         os.makedirs(self.meta_dir, exist_ok=True)
         self.scene = scene
-        self.vl = setup_render(scene, args)
+        self.layers = setup_render(scene, args)
         self.cam = camera(scene, args)
         self.done = 0
         self.t_start = time.time()
@@ -844,7 +874,7 @@ class Renderer:
         place(self.cam, v)
         res = self.scene.render.resolution_x
         self.scene.render.resolution_x = self.scene.render.resolution_y = 8
-        set_passes(self.vl, False)
+        set_passes(self.layers, False)
         try:
             render_to(self.scene, scratch, max(self.args.spp_ref, self.args.spp_ref_train), 1)
         finally:
@@ -858,16 +888,16 @@ class Renderer:
         place(self.cam, v)
         mw = self.cam.matrix_world
         spp_ref = args.spp_ref_train if (args.spp_ref_train and v["split"] == "train") else args.spp_ref
-        set_passes(self.vl, True)
+        set_passes(self.layers, True)
         s_noisy = render_to(self.scene, noisy_p, args.spp_noisy, (args.seed * 100003 + v["view"] * 2) % 2**31)
-        set_passes(self.vl, False)
+        set_passes(self.layers, False)
         s_ref = render_to(self.scene, ref_p, spp_ref, (args.seed * 100003 + v["view"] * 2 + 1) % 2**31)
         row = {k: v[k] for k in ("view", "scene", "family", "point", "height_index", "angle_index", "split")}
         row.update(height_m=round(v["height_m"], 6), yaw_deg=round(v["yaw_deg"], 6), pitch_deg=v["pitch_deg"])
         for r_ in range(4):
             for c_ in range(4):
                 row[f"m{r_}{c_}"] = round(mw[r_][c_], 6)
-        row.update(spp_noisy=args.spp_noisy, spp_ref=spp_ref, seconds_noisy=round(s_noisy, 3),
+        row.update(spp_noisy=args.spp_noisy, spp_ref=spp_ref, spp_aux=args.clean_aux, seconds_noisy=round(s_noisy, 3),
                    seconds_ref=round(s_ref, 3), noisy_file=os.path.basename(noisy_p),
                    ref_file=os.path.basename(ref_p))
         with open(meta_p + ".tmp", "w") as f:
@@ -896,7 +926,7 @@ def auto_exposure(rend, views, target):
     res = scene.render.resolution_x
     scene.cycles.film_exposure = 1.0
     scene.render.resolution_x = scene.render.resolution_y = 32
-    set_passes(rend.vl, False)
+    set_passes(rend.layers, False)
     im.media_type = "IMAGE"
     im.file_format = "OPEN_EXR"
     im.color_depth = "32"

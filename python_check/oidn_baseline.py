@@ -2,11 +2,12 @@
 yardstick for `lightspeed eval` and `lightspeed bench` (`--with-oidn PATH`).
 
 Usage: python oidn_baseline.py DATASET_DIR --split test --out oidn.json [--qualities fast,high]
-       [--limit N]
+       [--limit N] [--aux noisy|clean]
 
 For each view of the split (manifest.csv) it reads the 1-spp render's Combined, Denoising
 Albedo and Denoising Normal passes (Cycles' denoising data, what Blender itself feeds OIDN) and
-the 512-spp reference's Combined pass, runs OIDN's RT filter (hdr=True, albedo + normal, CPU)
+the 512-spp reference's Combined pass (with `--aux clean`, the albedo and normal of the noisy
+file's clean-aux view layer `CleanAux` instead: render_cycles.py --clean-aux N), runs OIDN's RT filter (hdr=True, albedo + normal, CPU)
 at each quality, and records PSNR, SSIM, R, FLIP (python_check/metrics.py: the same
 definitions as lightspeed's; FLIP by NVIDIA's flip-evaluator) and the per-frame latency
 (median over frames of the `denoise` call, after one warm-up call). Radiance is sanitised as lightspeed does (NaN/inf → 0, clamped to [0, 256]).
@@ -35,6 +36,17 @@ def read_channels(path):
     return chans
 
 
+CLEAN_AUX_LAYER = "CleanAux"
+
+
+def split_layers(chans):
+    """(the 1-spp layer's channels, the clean-aux layer's): Blender names a channel
+    'LAYER.PASS.C'; the clean-aux layer's Combined is never the colour."""
+    clean = {k: v for k, v in chans.items() if k.startswith(CLEAN_AUX_LAYER + ".")}
+    main = {k: v for k, v in chans.items() if not k.startswith(CLEAN_AUX_LAYER + ".")}
+    return main, clean
+
+
 def pass_rgb(chans, path, names, suffixes=("R", "G", "B")):
     for pass_name in names:
         found = []
@@ -59,6 +71,9 @@ def main():
     ap.add_argument("--out", required=True, help="JSON file to write")
     ap.add_argument("--qualities", default="fast,high", help="OIDN qualities (fast,balanced,high)")
     ap.add_argument("--limit", type=int, default=0, help="use at most N views (0 = all)")
+    ap.add_argument("--aux", choices=("noisy", "clean"), default="noisy",
+                    help="albedo and normal from the 1-spp render (noisy, default) or from the "
+                         f"file's clean-aux view layer '{CLEAN_AUX_LAYER}' (clean)")
     a = ap.parse_args()
 
     manifest = os.path.join(a.dataset, "manifest.csv")
@@ -77,10 +92,18 @@ def main():
     for r in rows:
         n = os.path.join(a.dataset, r["noisy_file"])
         ref = os.path.join(a.dataset, r["ref_file"])
-        cn, cr = read_channels(n), read_channels(ref)
+        cn, clean = split_layers(read_channels(n))
+        cr, _ = split_layers(read_channels(ref))
+        aux, aux_name = cn, n
+        if a.aux == "clean":
+            if not clean:
+                print(f"{n}: no clean aux passes (view layer '{CLEAN_AUX_LAYER}'; render them with "
+                      "render_cycles.py --clean-aux N)", file=sys.stderr)
+                return 2
+            aux, aux_name = clean, f"{n} (view layer {CLEAN_AUX_LAYER})"
         color = sanitize_radiance(pass_rgb(cn, n, ["Combined"]))
-        albedo = np.clip(np.nan_to_num(pass_rgb(cn, n, ["Denoising Albedo", "DenoisingAlbedo"])), 0, 1)
-        normal = np.clip(np.nan_to_num(pass_rgb(cn, n, ["Denoising Normal", "DenoisingNormal"],
+        albedo = np.clip(np.nan_to_num(pass_rgb(aux, aux_name, ["Denoising Albedo", "DenoisingAlbedo"])), 0, 1)
+        normal = np.clip(np.nan_to_num(pass_rgb(aux, aux_name, ["Denoising Normal", "DenoisingNormal"],
                                                 ("X", "Y", "Z"))), -1, 1)
         reference = sanitize_radiance(pass_rgb(cr, ref, ["Combined"]))
         frames.append((r["noisy_file"], color, albedo, normal, reference))
@@ -124,6 +147,7 @@ def main():
         "schema": "lightspeed-eval-1",
         "dataset": os.path.abspath(a.dataset),
         "split": a.split,
+        "aux": a.aux,
         "frames": len(frames),
         "files": [f[0] for f in frames],
         "noisy_psnr_db": float(np.mean(noisy_psnr)),

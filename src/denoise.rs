@@ -171,6 +171,9 @@ pub struct Outputs {
     pub reference: Option<PathBuf>,
     /// Frames per call into the runtime.
     pub batch: usize,
+    /// Where to read the aux features from; None: where the model was trained to (its
+    /// feature list's `aux=`).
+    pub aux: Option<crate::data::AuxSource>,
 }
 
 /// Mirror index `i` into `0..n` (reflect without repeating the edge, as numpy's 'reflect').
@@ -243,6 +246,7 @@ struct Input {
 pub fn denoise(model: &dyn Denoiser, files: &[PathBuf], out: &Outputs) -> Result<Summary> {
     let cfg = model.config().clone();
     let list = cfg.feature_list();
+    let list = list.with_aux(out.aux.unwrap_or(list.1));
     let c = cfg.in_channels();
     let m = cfg.multiple();
     let mut cams = HashMap::new();
@@ -260,6 +264,7 @@ pub fn denoise(model: &dyn Denoiser, files: &[PathBuf], out: &Outputs) -> Result
             .unwrap_or_default()
             .to_string();
         let cam = cams[&dir].get(&name);
+        features::check_aux_nan(&img, &list)?;
         let (x, _) = features::assemble(&img, &list, cam)?;
         let noisy = features::assemble(&img, &"rgb".parse()?, None)
             .ok()
@@ -452,6 +457,20 @@ pub fn denoise_buffers(model: &dyn Denoiser, b: &FrameBuffers) -> Result<Vec<f32
     }
     if b.n == 0 || frame == 0 {
         return Err(UsageError(format!("no pixels: {}x{}x{} frames", b.n, b.h, b.w)).into());
+    }
+    // NaN in a G-buffer is refused, as in files (features::check_aux_nan); the colour, and the
+    // glossy light that `roughness` is without the AOV, are radiance and sanitised
+    for &(name, buf, _, needed, _, _) in &given {
+        let aux = matches!(name, "albedo" | "normal" | "depth") || (name == "roughness" && aov);
+        if let (true, true, Some(v)) = (aux, needed, buf) {
+            let count = v.iter().filter(|x| x.is_nan()).count();
+            if count > 0 {
+                return Err(UsageError(format!(
+                    "{name}: {count} NaN values: an aux buffer must be finite (NaN in the colour is set to 0)"
+                ))
+                .into());
+            }
+        }
     }
     let zeros = vec![0f32; 3 * frame];
     let m = cfg.multiple();

@@ -210,6 +210,116 @@ fn feature_values_on_a_hand_made_image() {
 }
 
 #[test]
+fn clean_aux_layer_is_read_beside_the_1spp_layer_and_never_as_the_colour() {
+    use lightspeed::data::features::assemble;
+    use lightspeed::data::AuxSource;
+    let dir = tempfile::tempdir().unwrap();
+    let main = blender4_passes(4, 0.5);
+    // the clean layer's Combined (Blender writes one for every layer) must never be the colour
+    let clean = blender4_passes(4, 9.0)
+        .into_iter()
+        .map(|(name, chans)| {
+            let v = if name == "Combined" { 9.0 } else { 0.125 };
+            let chans = chans
+                .into_iter()
+                .map(|(l, px)| (l, vec![if l == "A" { 1.0 } else { v }; px.len()]))
+                .collect();
+            (name, chans)
+        })
+        .collect::<Vec<_>>();
+    for layout in [Layout::MultiPart, Layout::SinglePart] {
+        let p = dir.path().join("two.exr");
+        // "CleanAux" sorts before "ViewLayer": the reader must not take it for the main layer
+        write_blender_exr_layers(
+            &p,
+            2,
+            2,
+            layout,
+            &[("CleanAux", &clean), ("ViewLayer", &main)],
+        );
+        let img = read_passes(&p).unwrap();
+        assert_eq!(img.view_layer, "ViewLayer");
+        assert!(img.clean_aux.is_some());
+        let noisy: FeatureList = "rgb,albedo".parse().unwrap();
+        let clean_list: FeatureList = "rgb,albedo,aux=clean".parse().unwrap();
+        assert_eq!(clean_list.1, AuxSource::Clean);
+        assert_eq!(clean_list.to_string(), "rgb,albedo,aux=clean");
+        assert_eq!(noisy.with_aux(AuxSource::Clean), clean_list);
+        let (a, _) = assemble(&img, &noisy, None).unwrap();
+        let (b, _) = assemble(&img, &clean_list, None).unwrap();
+        // rgb from the 1-spp layer in both; albedo = diffuse + glossy colour of the chosen layer
+        assert!(
+            a[..12].iter().chain(&b[..12]).all(|&v| v == 0.5),
+            "{a:?} {b:?}"
+        );
+        assert!(a[12..].iter().all(|&v| v == 0.75), "{a:?}");
+        assert!(b[12..].iter().all(|&v| v == 0.25), "{b:?}");
+    }
+    // a file without the layer: clean aux is one error naming the file and how to get it
+    let p = dir.path().join("one.exr");
+    write_blender_exr(&p, 2, 2, Layout::MultiPart, "ViewLayer", &main);
+    let img = read_passes(&p).unwrap();
+    assert!(img.clean_aux.is_none());
+    let err = assemble(&img, &"rgb,normal,aux=clean".parse().unwrap(), None).unwrap_err();
+    let msg = err.to_string();
+    assert!(matches!(err, DataError::NoCleanAux(_)));
+    assert!(
+        msg.contains("one.exr") && msg.contains("CleanAux") && msg.contains("--clean-aux"),
+        "{msg}"
+    );
+    // a clean layer at another size than the colour: one error naming both parts
+    {
+        use exr::prelude::*;
+        let part = |name: &str, w: usize| {
+            let ch = AnyChannel::new(
+                format!("{name}.R").as_str(),
+                FlatSamples::F32(vec![0.5; w * w]),
+            );
+            let mut list = SmallVec::new();
+            list.push(ch);
+            Layer::new(
+                Vec2(w, w),
+                LayerAttributes::named(name),
+                Encoding::default(),
+                AnyChannels::sort(list),
+            )
+        };
+        let p = dir.path().join("sizes.exr");
+        Image::from_layers(
+            ImageAttributes::new(IntegerBounds::from_dimensions(Vec2(4, 4))),
+            vec![part("ViewLayer.Combined", 2), part("CleanAux.Normal", 4)],
+        )
+        .write()
+        .to_file(&p)
+        .unwrap();
+        let msg = read_passes(&p).unwrap_err().to_string();
+        assert!(
+            msg.contains("sizes.exr")
+                && msg.contains("'CleanAux.Normal' is 4x4")
+                && msg.contains("'ViewLayer.Combined' 2x2"),
+            "{msg}"
+        );
+    }
+    // rgb alone reads no aux: fine without the layer
+    assert!(assemble(&img, &"rgb,aux=clean".parse().unwrap(), None).is_ok());
+    // the list's grammar
+    for (bad, want) in [
+        ("rgb,aux=bright", "unknown aux source 'bright'"),
+        ("rgb,aux=clean,aux=noisy", "listed twice"),
+    ] {
+        let e = bad.parse::<FeatureList>().unwrap_err().to_string();
+        assert!(e.contains(want), "{bad}: {e}");
+    }
+    assert_eq!(
+        "rgb,albedo,aux=noisy"
+            .parse::<FeatureList>()
+            .unwrap()
+            .to_string(),
+        "rgb,albedo"
+    );
+}
+
+#[test]
 fn missing_pass_names_file_pass_and_what_exists() {
     let dir = tempfile::tempdir().unwrap();
     let mut passes = blender4_passes(4, 1.0);
@@ -422,4 +532,46 @@ fn fuzzed_exr_and_onnx_inputs_are_errors_not_panics() {
         e.errors > 0 && o.errors > 0,
         "no mutation was refused: the fuzzer is not mutating"
     );
+}
+
+#[test]
+fn nan_in_an_aux_pass_is_refused_by_denoise_naming_file_and_pass() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut passes = blender4_passes(64 * 64, 0.5);
+    // one NaN normal and a NaN colour pixel: the colour is sanitised, the normal refused
+    for (name, chans) in passes.iter_mut() {
+        if *name == "Normal" || *name == "Combined" {
+            chans[0].1[17] = f32::NAN;
+        }
+    }
+    let p = dir.path().join("view_00001.noisy.exr");
+    write_blender_exr(&p, 64, 64, Layout::MultiPart, "ViewLayer", &passes);
+    let img = read_passes(&p).unwrap();
+    let check = |list: &str| {
+        lightspeed::data::features::check_aux_nan(&img, &list.parse().unwrap())
+            .map_err(|e| e.to_string())
+    };
+    assert!(
+        check("rgb,albedo,roughness").is_ok(),
+        "NaN colour is sanitised"
+    );
+    let msg = check("rgb,albedo,roughness,normal").unwrap_err();
+    assert!(
+        msg.contains("view_00001.noisy.exr") && msg.contains("pass 'Normal' holds 1 NaN"),
+        "{msg}"
+    );
+    // the CLI: one line, exit 2, nothing written
+    let out = dir.path().join("den");
+    let (rc, _, err) = run_cli(&[
+        "denoise",
+        p.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert_eq!(rc, 2, "{err}");
+    assert!(
+        err.contains("pass 'Normal' holds 1 NaN") && err.trim().lines().count() == 1,
+        "{err}"
+    );
+    assert!(!out.exists() || std::fs::read_dir(&out).unwrap().next().is_none());
 }

@@ -7,6 +7,8 @@ mod common;
 use std::path::Path;
 use std::process::Command;
 
+use common::run_cli;
+
 fn python() -> String {
     std::env::var("LIGHTSPEED_PYTHON").unwrap_or_else(|_| "python3".into())
 }
@@ -504,4 +506,126 @@ fn random_family_bad_flags_are_one_line_and_exit_2() {
         assert_eq!(err.trim().lines().count(), 1, "{args:?}: {err}");
     }
     assert!(!out.exists(), "a refused run created its output folder");
+}
+
+#[test]
+fn clean_aux_layer_renders_beside_the_1spp_passes_and_denoise_reads_either() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("clean");
+    // 16 spp aux beside the helper's 4-spp "noisy" frame (at 4 and 4 the layers would match)
+    let log = render_random(&out, 0, 1, &["--angles", "1", "--clean-aux", "16"]);
+    assert!(log.contains("manifest.csv has 1 views"), "{log}");
+    let rows = manifest_without_timings(&out);
+    let header: Vec<&str> = rows[0].split(',').collect();
+    let col = header.iter().position(|h| *h == "spp_aux").unwrap();
+    assert_eq!(rows[1].split(',').nth(col), Some("16"), "{rows:?}");
+    let (rc, info, err) = run_cli(&["dataset", "info", out.to_str().unwrap()]);
+    assert_eq!(rc, 0, "{err}");
+    assert!(info.contains("clean aux 16"), "{info}");
+    assert!(
+        info.contains("1 of 1 noisy files read have the clean aux layer"),
+        "{info}"
+    );
+    for pass in ["clean/Diffuse Color", "clean/Normal", "noisy/Diffuse Color"] {
+        assert!(info.contains(pass), "{pass}: {info}");
+    }
+    // denoise feeds the default (1-spp aux) model either kind; the clean layer's aux differ
+    let noisy = std::fs::read_dir(&out)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .find(|p| p.to_string_lossy().ends_with(".noisy.exr"))
+        .unwrap();
+    let mut outs = Vec::new();
+    for aux in ["noisy", "clean"] {
+        let o = dir.path().join(format!("den-{aux}"));
+        let (rc, _, err) = run_cli(&[
+            "denoise",
+            noisy.to_str().unwrap(),
+            "--out",
+            o.to_str().unwrap(),
+            "--format",
+            "exr",
+            "--aux",
+            aux,
+        ]);
+        assert_eq!(rc, 0, "{aux}: {err}");
+        let f = std::fs::read_dir(&o)
+            .unwrap()
+            .next()
+            .unwrap()
+            .unwrap()
+            .path();
+        outs.push(std::fs::read(f).unwrap());
+    }
+    assert!(
+        outs[0] != outs[1],
+        "clean and noisy aux gave the same output"
+    );
+    // a file without the layer: one line naming the file, exit 2
+    let plain = dir.path().join("plain");
+    render_random(&plain, 0, 1, &["--angles", "1"]);
+    let (rc, _, err) = run_cli(&[
+        "denoise",
+        plain.to_str().unwrap(),
+        "--out",
+        dir.path().join("den-plain").to_str().unwrap(),
+        "--aux",
+        "clean",
+    ]);
+    assert_eq!(rc, 2, "{err}");
+    assert!(
+        err.contains(".noisy.exr")
+            && err.contains("no clean aux passes")
+            && err.lines().count() == 1,
+        "{err}"
+    );
+    assert!(
+        !dir.path().join("den-plain").exists()
+            || std::fs::read_dir(dir.path().join("den-plain"))
+                .unwrap()
+                .next()
+                .is_none()
+    );
+    // merge_clean_aux.py gives the plain folder the clean layer of the other render of the
+    // same view, keeping its own 1-spp passes bit for bit
+    let merged = dir.path().join("merged");
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("dataset/merge_clean_aux.py");
+    let merge = |from: &Path, to: &Path| {
+        let o = Command::new(common::check_python())
+            .arg(&script)
+            .args([plain.as_os_str(), "--from".as_ref(), from.as_os_str()])
+            .args(["--out".as_ref(), to.as_os_str()])
+            .output()
+            .unwrap();
+        (
+            o.status.code(),
+            String::from_utf8_lossy(&o.stderr).into_owned(),
+        )
+    };
+    let (rc, err) = merge(&out, &merged);
+    assert_eq!(rc, Some(0), "{err}");
+    let name = noisy.file_name().unwrap();
+    let a = lightspeed::data::read_passes(&plain.join(name)).unwrap();
+    let b = lightspeed::data::read_passes(&merged.join(name)).unwrap();
+    let c = lightspeed::data::read_passes(&noisy).unwrap();
+    assert!(a.clean_aux.is_none());
+    assert_eq!(
+        b.passes.keys().collect::<Vec<_>>(),
+        a.passes.keys().collect::<Vec<_>>()
+    );
+    for (k, p) in &a.passes {
+        assert_eq!(p.channels, b.passes[k].channels, "{k} changed");
+    }
+    let (bc, cc) = (b.clean_aux.unwrap(), c.clean_aux.unwrap());
+    assert_eq!(bc.passes["Normal"].channels, cc.passes["Normal"].channels);
+    let (rc, _, info) = run_cli(&["dataset", "info", merged.to_str().unwrap()]);
+    assert_eq!(rc, 0, "{info}");
+    // another folder's views (no clean layer there): refused, nothing written
+    let (rc, err) = merge(&plain, &dir.path().join("merged2"));
+    assert_eq!(rc, Some(2), "{err}");
+    assert!(
+        err.contains("spp_aux 0") && err.lines().count() == 1,
+        "{err}"
+    );
+    assert!(!dir.path().join("merged2").exists());
 }

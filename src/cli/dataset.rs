@@ -126,6 +126,9 @@ fn format_info(r: &Summary, features: &FeatureList) -> String {
             list(&r.spp_noisy),
             list(&r.spp_ref)
         );
+        if r.spp_aux.iter().any(|&n| n > 0) {
+            let _ = writeln!(s, "             clean aux {} (0 = none)", list(&r.spp_aux));
+        }
         if let Some(t) = r.seconds_per_view {
             let _ = writeln!(
                 s,
@@ -179,6 +182,13 @@ fn format_info(r: &Summary, features: &FeatureList) -> String {
         s,
         "\nfeatures     available: {}",
         r.features_supported.join(", ")
+    );
+    let _ = writeln!(
+        s,
+        "clean aux    {} of {} noisy files read have the clean aux layer ({}; train --aux clean reads it)",
+        r.clean_aux_views,
+        r.views_read,
+        lightspeed::data::exr::CLEAN_AUX_LAYER
     );
     for (f, why) in &r.features_missing {
         let _ = writeln!(s, "             missing {f}: {why}");

@@ -32,6 +32,11 @@ pub struct DenoiseArgs {
     /// Frames per call into the runtime (each runtime also splits a call into its own chunks).
     #[arg(long, default_value_t = 64)]
     pub batch: usize,
+    /// Aux passes to feed the model: `noisy` (the file's own passes, as the 1-spp render or
+    /// your engine wrote them) or `clean` (the file's `CleanAux` view layer, from
+    /// `render_cycles.py --clean-aux N`). Default: what the model was trained on.
+    #[arg(long, value_enum)]
+    pub aux: Option<lightspeed::data::AuxSource>,
 }
 
 /// An output format of `denoise`.
@@ -77,6 +82,7 @@ pub fn denoise(a: &DenoiseArgs) -> Result<()> {
             png,
             reference: a.reference.clone(),
             batch: a.batch,
+            aux: a.aux,
         },
     )?;
     let secs = t0.elapsed().as_secs_f64();

@@ -24,6 +24,11 @@ pub struct EvalArgs {
     /// Use at most this many views, spread evenly over the split (0 = all).
     #[arg(long, default_value_t = 0)]
     pub limit: usize,
+    /// Aux passes to feed the model: `noisy` (each file's 1-spp passes) or `clean` (its
+    /// `CleanAux` view layer). Default: what the model was trained on; the other kind measures
+    /// what a user with the other kind of buffers gets.
+    #[arg(long, value_enum)]
+    pub aux: Option<lightspeed::data::AuxSource>,
     /// Seconds per runtime × precision: a slow path evaluates only the frames that fit
     /// (its row says how many).
     #[arg(long, default_value_t = 120.0)]
@@ -65,7 +70,11 @@ pub fn eval(a: &EvalArgs) -> Result<()> {
         .transpose()?;
     let model = resolve_model(&a.cmp.model, a.cmp.quality)?;
     let m = lightspeed::runtime::load_model(&model, None)?;
-    let frames = lightspeed::bench::load_frames(&a.dir, split, &m.meta.config, a.limit)?;
+    let mut cfg = m.meta.config.clone();
+    if let Some(aux) = a.aux {
+        cfg.features = cfg.features.with_aux(aux);
+    }
+    let frames = lightspeed::bench::load_frames(&a.dir, split, &cfg, a.limit)?;
     if let Some(o) = &oidn {
         if o.split != a.split.name() || (!o.files.is_empty() && o.files != frames.names) {
             return Err(UsageError(format!(
@@ -92,7 +101,7 @@ pub fn eval(a: &EvalArgs) -> Result<()> {
                 .get(&Split::Val)
                 .is_some_and(|c| c.views > 0);
             let val = if has_val {
-                lightspeed::bench::load_frames(&a.dir, Some(Split::Val), &m.meta.config, 0)?
+                lightspeed::bench::load_frames(&a.dir, Some(Split::Val), &cfg, 0)?
             } else {
                 lightspeed::data::frames::Frames::default()
             };

@@ -32,9 +32,15 @@ pub struct TrainArgs {
     /// and wide where pixels are few.
     #[arg(long, value_name = "W0,W1,..", conflicts_with = "width", value_parser = parse_widths)]
     pub widths: Option<Widths>,
-    /// Input features, comma-separated, in channel order.
+    /// Input features, comma-separated, in channel order (rgb, albedo, roughness,
+    /// roughness_aov, normal, relnormal, depth; docs/dataset.md defines each).
     #[arg(long, default_value_t = ModelConfig::default().features.to_string())]
     pub features: String,
+    /// Aux passes to train on: `noisy` (the 1-spp render's own) or `clean` (each file's
+    /// `CleanAux` view layer, `render_cycles.py --clean-aux N`: anti-aliased and noise-free, as
+    /// an engine's G-buffer). Recorded in the model (its features gain `aux=clean`).
+    #[arg(long, value_enum, default_value_t = lightspeed::data::AuxSource::Noisy)]
+    pub aux: lightspeed::data::AuxSource,
     /// HDR transform of radiance in and out of the network.
     #[arg(long, value_enum, default_value_t = ModelConfig::default().transform)]
     pub transform: lightspeed::model::Transform,
@@ -105,6 +111,11 @@ pub struct TrainArgs {
 
 pub fn train(a: &TrainArgs) -> Result<()> {
     let features: FeatureList = a.features.parse()?;
+    let features = if a.aux == lightspeed::data::AuxSource::Clean {
+        features.with_aux(a.aux)
+    } else {
+        features
+    };
     let max = lightspeed::model::MAX_WIDTH;
     if a.width == 0 || a.width > max {
         return Err(UsageError(format!("--width must be 1..={max}, got {}", a.width)).into());

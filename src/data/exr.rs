@@ -7,6 +7,10 @@
 //! (a bare channel name inside a named part is prefixed with the part name), then split into
 //! view layer, pass and channel letter.
 //!
+//! A file may hold a second view layer, [`CLEAN_AUX_LAYER`]: the same auxiliary passes rendered
+//! at many samples per pixel (`render_cycles.py --clean-aux N`), kept in
+//! [`PassImage::clean_aux`] beside the 1-spp layer's.
+//!
 //! Blender 5 also renamed several passes (`DiffCol` became `Diffuse Color`, and so on);
 //! [`canonical_pass`] maps the Blender 4 names onto the Blender 5 ones.
 
@@ -54,15 +58,23 @@ impl Pass {
     }
 }
 
+/// The view layer of a noisy render that holds its clean auxiliary passes (albedo, normal,
+/// depth, colour and glossy passes at N samples per pixel, `render_cycles.py --clean-aux N`).
+/// Blender writes a `Combined` pass for it too; that is never read as the colour.
+pub const CLEAN_AUX_LAYER: &str = "CleanAux";
+
 /// All passes of one view layer of one EXR file.
 #[derive(Debug, Clone)]
 pub struct PassImage {
     pub path: PathBuf,
     pub width: usize,
     pub height: usize,
-    /// The view layer the passes come from (the first one that has a `Combined` pass).
+    /// The view layer the passes come from (the first one, other than [`CLEAN_AUX_LAYER`],
+    /// that has a `Combined` pass).
     pub view_layer: String,
     pub passes: BTreeMap<String, Pass>,
+    /// The file's [`CLEAN_AUX_LAYER`], when it has one.
+    pub clean_aux: Option<Box<PassImage>>,
 }
 
 /// One pass of a frame held in memory: its name (Blender's), channel letters, and pixels
@@ -113,6 +125,7 @@ impl PassImage {
             height,
             view_layer: "memory".into(),
             passes: out,
+            clean_aux: None,
         })
     }
 
@@ -275,22 +288,22 @@ pub fn parse_passes(bytes: &[u8], path: &Path) -> Result<PassImage, DataError> {
     .map_err(|_| bad("the EXR decoder failed on this file".into()))?
     .map_err(|e| bad(e.to_string()))?;
 
-    let mut size: Option<(usize, usize)> = None;
+    let mut size: Option<(usize, usize, String)> = None;
     // view layer -> pass -> channel letter -> pixels
     let mut layers: BTreeMap<String, BTreeMap<String, Pass>> = BTreeMap::new();
     for layer in &image.layer_data {
         let (w, h) = (layer.size.x(), layer.size.y());
-        match size {
-            None => size = Some((w, h)),
-            Some(s) if s != (w, h) => {
+        let part_name = layer.attributes.layer_name.as_ref().map(|t| t.to_string());
+        let label = part_name.clone().unwrap_or_else(|| "unnamed".into());
+        match &size {
+            None => size = Some((w, h, label)),
+            Some((sw, sh, first)) if (*sw, *sh) != (w, h) => {
                 return Err(bad(format!(
-                    "parts of different sizes ({}x{} and {w}x{h})",
-                    s.0, s.1
+                    "part '{label}' is {w}x{h}, part '{first}' {sw}x{sh}: every pass must have the colour's size"
                 )))
             }
             _ => {}
         }
-        let part_name = layer.attributes.layer_name.as_ref().map(|t| t.to_string());
         for ch in &layer.channel_data.list {
             let name = ch.name.to_string();
             let full = match &part_name {
@@ -324,7 +337,18 @@ pub fn parse_passes(bytes: &[u8], path: &Path) -> Result<PassImage, DataError> {
                 .insert(letter.to_string(), pixels);
         }
     }
-    let (width, height) = size.ok_or_else(|| bad("no image parts".into()))?;
+    let (width, height, _) = size.ok_or_else(|| bad("no image parts".into()))?;
+    let clean_aux = layers.remove(CLEAN_AUX_LAYER).map(|passes| {
+        Box::new(PassImage {
+            // errors about its passes name the layer beside the file
+            path: PathBuf::from(format!("{} (view layer {CLEAN_AUX_LAYER})", path.display())),
+            width,
+            height,
+            view_layer: CLEAN_AUX_LAYER.to_string(),
+            passes,
+            clean_aux: None,
+        })
+    });
     let chosen = layers
         .iter()
         .find(|(_, passes)| passes.contains_key("Combined"))
@@ -340,6 +364,7 @@ pub fn parse_passes(bytes: &[u8], path: &Path) -> Result<PassImage, DataError> {
         height,
         view_layer: chosen,
         passes,
+        clean_aux,
     })
 }
 

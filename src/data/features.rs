@@ -23,6 +23,14 @@
 //! Blender gives the background a depth of 10¹⁰: the inverse keeps near detail, maps the sky to 0
 //! and needs no per-dataset constant.
 //!
+//! ## Noisy or clean auxiliary passes
+//! Every feature but `rgb` is an auxiliary pass. A list reads them from the 1-spp render's own
+//! passes ([`AuxSource::Noisy`], the default) or from the file's clean-aux view layer
+//! ([`AuxSource::Clean`]: the same passes at N samples per pixel, `render_cycles.py
+//! --clean-aux N`), written as a last item `aux=clean` (`rgb,albedo,normal,aux=clean`). The
+//! colour is always the 1-spp layer's. Frames held in memory have one set of buffers: their aux
+//! are read from those whichever the list says.
+//!
 //! ## Sanitising (applied to noisy inputs and references alike, and counted)
 //! Cycles now and then writes NaN or ±Inf, and at 1 spp extreme fireflies.
 //! - radiance (`Combined`, `Glossy Direct`, `Glossy Indirect`): NaN and -Inf → 0, negative → 0,
@@ -30,6 +38,9 @@
 //! - colours (`Diffuse Color`, `Glossy Color`, `Denoising Albedo`): non-finite or negative → 0;
 //! - normals: non-finite → 0; depth: non-finite or negative → background (feature value 0);
 //! - roughness AOV: non-finite → 0, then clamped to [0, 1].
+//!
+//! `denoise` (files and in-memory frames) refuses NaN in an aux pass instead
+//! ([`check_aux_nan`]): in a user's G-buffer it is a broken buffer, not a path-tracing sample.
 
 use std::fmt;
 use std::str::FromStr;
@@ -112,19 +123,71 @@ impl FromStr for Feature {
     }
 }
 
-/// An ordered feature list, e.g. `rgb,albedo,roughness,normal`.
+/// Where a feature list reads its auxiliary features (every feature but `rgb`) from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, clap::ValueEnum)]
+pub enum AuxSource {
+    /// The 1-spp render's own passes: aliased and noisy, as a path tracer's first sample
+    /// gives them.
+    #[default]
+    Noisy,
+    /// The file's [`CLEAN_AUX_LAYER`](super::exr::CLEAN_AUX_LAYER) view layer: the same passes at N samples per pixel,
+    /// anti-aliased and nearly noise-free, as a rasterising engine's G-buffer gives them.
+    Clean,
+}
+
+impl AuxSource {
+    pub fn name(self) -> &'static str {
+        match self {
+            AuxSource::Noisy => "noisy",
+            AuxSource::Clean => "clean",
+        }
+    }
+}
+
+impl fmt::Display for AuxSource {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for AuxSource {
+    type Err = DataError;
+    fn from_str(s: &str) -> Result<Self, DataError> {
+        match s.trim() {
+            "noisy" => Ok(AuxSource::Noisy),
+            "clean" => Ok(AuxSource::Clean),
+            other => Err(DataError::UnknownAux(other.to_string())),
+        }
+    }
+}
+
+/// An ordered feature list, e.g. `rgb,albedo,roughness,normal`, and where its aux features
+/// come from (`rgb,albedo,roughness,normal,aux=clean`).
 #[derive(Debug, Clone, PartialEq, Eq)]
-pub struct FeatureList(pub Vec<Feature>);
+pub struct FeatureList(pub Vec<Feature>, pub AuxSource);
 
 impl FeatureList {
-    /// The published final choice: 12 channels.
+    /// The published final choice: 12 channels, 1-spp aux.
     pub fn default_list() -> Self {
-        FeatureList(vec![
-            Feature::Rgb,
-            Feature::Albedo,
-            Feature::Roughness,
-            Feature::Normal,
-        ])
+        FeatureList(
+            vec![
+                Feature::Rgb,
+                Feature::Albedo,
+                Feature::Roughness,
+                Feature::Normal,
+            ],
+            AuxSource::Noisy,
+        )
+    }
+
+    /// The same features, their aux read from `aux`.
+    pub fn with_aux(&self, aux: AuxSource) -> Self {
+        FeatureList(self.0.clone(), aux)
+    }
+
+    /// The feature names alone, without the `aux=` item.
+    pub fn names(&self) -> Vec<&'static str> {
+        self.0.iter().map(|f| f.name()).collect()
     }
 
     pub fn channels(&self) -> usize {
@@ -142,21 +205,30 @@ impl Default for FeatureList {
     }
 }
 
+/// Comma-separated names; `,aux=clean` last for a clean-aux list (a noisy-aux list is written
+/// as it always was).
 impl fmt::Display for FeatureList {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        let names: Vec<&str> = self.0.iter().map(|x| x.name()).collect();
-        f.write_str(&names.join(","))
+        f.write_str(&self.names().join(","))?;
+        if self.1 != AuxSource::Noisy {
+            write!(f, ",aux={}", self.1)?;
+        }
+        Ok(())
     }
 }
 
 impl FromStr for FeatureList {
     type Err = DataError;
     fn from_str(s: &str) -> Result<Self, DataError> {
-        let list = s
-            .split(',')
-            .filter(|p| !p.trim().is_empty())
-            .map(Feature::from_str)
-            .collect::<Result<Vec<_>, _>>()?;
+        let mut aux = None;
+        let mut list = Vec::new();
+        for item in s.split(',').filter(|p| !p.trim().is_empty()) {
+            match item.trim().strip_prefix("aux=") {
+                Some(_) if aux.is_some() => return Err(DataError::DuplicateFeature("aux=".into())),
+                Some(v) => aux = Some(v.parse()?),
+                None => list.push(Feature::from_str(item)?),
+            }
+        }
         if list.is_empty() {
             return Err(DataError::UnknownFeature(String::new()));
         }
@@ -165,7 +237,7 @@ impl FromStr for FeatureList {
                 return Err(DataError::DuplicateFeature(f.name().to_string()));
             }
         }
-        Ok(FeatureList(list))
+        Ok(FeatureList(list, aux.unwrap_or_default()))
     }
 }
 
@@ -274,10 +346,16 @@ pub fn assemble(
     let n = img.width * img.height;
     let mut out = Vec::with_capacity(features.channels() * n);
     let mut st = SanitizeStats::default();
+    let colour = img;
+    let img = if features.0.iter().any(|&f| f != Feature::Rgb) {
+        aux_layer(img, features.1)?
+    } else {
+        img
+    };
     for &f in &features.0 {
         match f {
             Feature::Rgb => {
-                for c in img.color3("Combined")? {
+                for c in colour.color3("Combined")? {
                     out.extend(c.iter().map(|&v| sanitize(v, Rule::Radiance, &mut st)));
                 }
             }
@@ -342,6 +420,58 @@ pub fn assemble(
         }
     }
     Ok((out, st))
+}
+
+/// Refuses NaN in the aux passes `features` read (albedo's colour passes, the normal, depth,
+/// the roughness AOV; the glossy light that `roughness` reads is radiance, sanitised like the
+/// colour): [`DataError::NanInAux`] naming the file and the first such pass. `denoise` calls
+/// it on a user's frames, where NaN in a G-buffer is a broken buffer to report, not a sample to
+/// zero; the training reader sanitises and counts instead (one bad pixel in a corpus of
+/// thousands of renders is no reason to stop a run). ±Inf keeps the sanitising rules (Blender
+/// writes the background's depth as +Inf in half float).
+pub fn check_aux_nan(img: &PassImage, features: &FeatureList) -> Result<(), DataError> {
+    if features.0.iter().all(|&f| f == Feature::Rgb) {
+        return Ok(());
+    }
+    let img = aux_layer(img, features.1)?;
+    for &f in &features.0 {
+        let passes: &[&str] = match f {
+            Feature::Rgb | Feature::Roughness => &[],
+            Feature::Albedo => &["Diffuse Color", "Glossy Color"],
+            Feature::RoughnessAov => &["Roughness"],
+            Feature::Normal | Feature::RelNormal => &["Normal"],
+            Feature::Depth => &["Depth"],
+        };
+        for &name in passes {
+            let Some(pass) = img.passes.get(name) else {
+                continue; // assemble names the missing pass
+            };
+            let count: usize = pass
+                .channels
+                .values()
+                .map(|px| px.iter().filter(|v| v.is_nan()).count())
+                .sum();
+            if count > 0 {
+                return Err(DataError::NanInAux {
+                    path: img.path.clone(),
+                    pass: name.to_string(),
+                    count,
+                });
+            }
+        }
+    }
+    Ok(())
+}
+
+/// The passes the aux features of a frame are read from: its own, or its clean-aux layer (an
+/// error naming the file when it has none; frames in memory are their own buffers).
+fn aux_layer(img: &PassImage, aux: AuxSource) -> Result<&PassImage, DataError> {
+    match (aux, img.clean_aux.as_deref()) {
+        (AuxSource::Noisy, _) => Ok(img),
+        (AuxSource::Clean, Some(clean)) => Ok(clean),
+        (AuxSource::Clean, None) if img.view_layer == "memory" => Ok(img),
+        (AuxSource::Clean, None) => Err(DataError::NoCleanAux(img.path.clone())),
+    }
 }
 
 /// The camera's axes (right, up, backward) in world space, normalised: the rows of Rᵀ.

@@ -81,7 +81,7 @@ pub fn load_frames(
         let noisy = match rgb0 {
             Some(c) => s.input[c * hw..(c + 3) * hw].to_vec(),
             None => {
-                let rgb = FeatureList(vec![features::Feature::Rgb]);
+                let rgb = FeatureList(vec![features::Feature::Rgb], Default::default());
                 features::assemble(&read_passes(&v.noisy)?, &rgb, None)?.0
             }
         };

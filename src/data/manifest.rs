@@ -83,6 +83,10 @@ pub struct Record {
     pub m33: f32,
     pub spp_noisy: u32,
     pub spp_ref: u32,
+    /// Samples per pixel of the clean aux layer in the noisy file (`--clean-aux N`; 0 or
+    /// absent in older manifests: none).
+    #[serde(default)]
+    pub spp_aux: u32,
     pub seconds_noisy: f64,
     pub seconds_ref: f64,
     pub noisy_file: String,

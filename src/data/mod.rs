@@ -22,6 +22,7 @@ use std::path::PathBuf;
 
 pub use dataset::{Dataset, Sample, Split, SplitCount, View};
 pub use exr::{read_passes, PassImage};
+pub use features::AuxSource;
 pub use features::{Feature, FeatureList, SanitizeStats};
 pub use frames::{load_frames, Frames};
 
@@ -85,6 +86,16 @@ pub enum DataError {
     NoReference { path: PathBuf, expected: PathBuf },
     #[error("{}: feature 'relnormal' needs the camera matrix from manifest.csv, and this view has none", .0.display())]
     NoCamera(PathBuf),
+    #[error("{}: no clean aux passes (view layer '{}'; render them with render_cycles.py --clean-aux N, or read this file's own 1-spp aux with --aux noisy)", .0.display(), exr::CLEAN_AUX_LAYER)]
+    NoCleanAux(PathBuf),
+    #[error("{}: pass '{pass}' holds {count} NaN values: an aux buffer must be finite (the renderer or engine wrote a broken pass; NaN in the colour is set to 0)", .path.display())]
+    NanInAux {
+        path: PathBuf,
+        pass: String,
+        count: usize,
+    },
+    #[error("unknown aux source '{0}' (known: noisy, clean)")]
+    UnknownAux(String),
     #[error("unknown feature '{0}' (known: rgb, albedo, roughness, roughness_aov, normal, relnormal, depth)")]
     UnknownFeature(String),
     #[error("feature '{0}' is listed twice")]

@@ -20,6 +20,10 @@ pub struct Summary {
     pub splits: BTreeMap<String, SplitCount>,
     pub spp_noisy: Vec<u32>,
     pub spp_ref: Vec<u32>,
+    /// Samples per pixel of the clean aux layer, from the manifest (0: none).
+    pub spp_aux: Vec<u32>,
+    /// Noisy files read that hold a clean aux layer (`CleanAux`), of `views_read`.
+    pub clean_aux_views: usize,
     pub seconds_per_view: Option<f64>,
     pub passes: BTreeMap<String, PassSummary>,
     pub features_supported: Vec<String>,
@@ -37,6 +41,7 @@ pub fn summarize(ds: &Dataset, limit: usize) -> Result<Summary, DataError> {
     let mut passes: BTreeMap<String, PassSummary> = BTreeMap::new();
     let mut res: Option<(usize, usize, PathBuf)> = None;
     let mut missing: BTreeMap<String, String> = BTreeMap::new();
+    let mut clean_aux_views = 0;
     for &i in &chosen {
         let v = &ds.views[i];
         let mut files = vec![("noisy", v.noisy.clone())];
@@ -60,11 +65,15 @@ pub fn summarize(ds: &Dataset, limit: usize) -> Result<Summary, DataError> {
                 _ => {}
             }
             if kind == "noisy" {
+                if let Some(clean) = &img.clean_aux {
+                    summarize_file(clean, "clean", &mut passes);
+                    clean_aux_views += 1;
+                }
                 for f in Feature::ALL {
                     if missing.contains_key(f.name()) {
                         continue;
                     }
-                    let list = FeatureList(vec![f]);
+                    let list = FeatureList(vec![f], Default::default());
                     if let Err(e) = features::assemble(&img, &list, v.camera.as_ref()) {
                         missing.insert(f.name().to_string(), e.to_string());
                     }
@@ -85,7 +94,12 @@ pub fn summarize(ds: &Dataset, limit: usize) -> Result<Summary, DataError> {
         .iter()
         .filter_map(|v| v.record.as_ref().map(|r| r.spp_ref))
         .collect();
-    for v in [&mut spp_noisy, &mut spp_ref] {
+    let mut spp_aux: Vec<u32> = ds
+        .views
+        .iter()
+        .filter_map(|v| v.record.as_ref().map(|r| r.spp_aux))
+        .collect();
+    for v in [&mut spp_noisy, &mut spp_ref, &mut spp_aux] {
         v.sort_unstable();
         v.dedup();
     }
@@ -111,6 +125,8 @@ pub fn summarize(ds: &Dataset, limit: usize) -> Result<Summary, DataError> {
             .collect(),
         spp_noisy,
         spp_ref,
+        spp_aux,
+        clean_aux_views,
         seconds_per_view: (!secs.is_empty()).then(|| secs.iter().sum::<f64>() / secs.len() as f64),
         features_supported: Feature::ALL
             .iter()

@@ -31,41 +31,49 @@ pub fn write_blender_exr(
     view_layer: &str,
     passes: &[PassData],
 ) {
+    write_blender_exr_layers(path, w, h, layout, &[(view_layer, passes)]);
+}
+
+/// Several view layers in one file (as Blender writes a scene with more than one), each with
+/// its passes.
+pub fn write_blender_exr_layers(
+    path: &Path,
+    w: usize,
+    h: usize,
+    layout: Layout,
+    view_layers: &[(&str, &[PassData])],
+) {
     let size = Vec2(w, h);
     let encoding = Encoding {
         compression: Compression::ZIP16,
         ..Encoding::default()
     };
     let mut layers: Vec<Layer<AnyChannels<FlatSamples>>> = Vec::new();
-    match layout {
-        Layout::SinglePart => {
-            let mut list = SmallVec::new();
-            for (pass, chans) in passes {
-                for (l, px) in chans {
-                    list.push(channel(format!("{view_layer}.{pass}.{l}"), px));
-                }
-            }
-            layers.push(Layer::new(
-                size,
-                LayerAttributes::default(),
-                encoding,
-                AnyChannels::sort(list),
-            ));
-        }
-        Layout::MultiPart => {
-            for (pass, chans) in passes {
-                let list = chans
-                    .iter()
-                    .map(|(l, px)| channel(format!("{view_layer}.{pass}.{l}"), px))
-                    .collect();
-                layers.push(Layer::new(
+    // Blender 4: every view layer's channels in the one part
+    let mut single = SmallVec::new();
+    for &(view_layer, passes) in view_layers {
+        for (pass, chans) in passes {
+            let list = chans
+                .iter()
+                .map(|(l, px)| channel(format!("{view_layer}.{pass}.{l}"), px));
+            match layout {
+                Layout::SinglePart => single.extend(list),
+                Layout::MultiPart => layers.push(Layer::new(
                     size,
                     LayerAttributes::named(format!("{view_layer}.{pass}").as_str()),
                     encoding,
-                    AnyChannels::sort(list),
-                ));
+                    AnyChannels::sort(list.collect()),
+                )),
             }
         }
+    }
+    if layout == Layout::SinglePart {
+        layers.push(Layer::new(
+            size,
+            LayerAttributes::default(),
+            encoding,
+            AnyChannels::sort(single),
+        ));
     }
     let image = Image::from_layers(
         ImageAttributes::new(IntegerBounds::from_dimensions(size)),
