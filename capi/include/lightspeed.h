@@ -56,7 +56,8 @@ LsDenoiser *ls_denoiser_new(const char *model, const char *runtime, const char *
                             unsigned threads);
 
 /* The model's input features, comma-separated in channel order (e.g.
-   "rgb,albedo,roughness,normal"), written NUL-terminated into buf (at most len bytes).
+   "rgb,albedo,roughness,normal"; names only, whether the model was trained on noisy or clean
+   aux buffers), written NUL-terminated into buf (at most len bytes).
    Returns the length the full string needs, without the NUL. */
 size_t ls_denoiser_features(const LsDenoiser *denoiser, char *buf, size_t len);
 

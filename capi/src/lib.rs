@@ -162,7 +162,7 @@ pub unsafe extern "C" fn ls_denoiser_features(
         let d = denoiser
             .as_ref()
             .ok_or_else(|| invalid("ls_denoiser_features: the denoiser is NULL"))?;
-        let s = d.inner.config().features.to_string();
+        let s = d.inner.config().features.names().join(",");
         if !buf.is_null() && len > 0 {
             let n = s.len().min(len - 1);
             std::ptr::copy_nonoverlapping(s.as_ptr(), buf as *mut u8, n);

@@ -189,6 +189,15 @@ impl Denoiser {
             .collect()
     }
 
+    /// The kind of aux buffers the model was trained on: "noisy" (a path tracer's 1-spp
+    /// albedo / normal / ...) or "clean" (anti-aliased, noise-free ones, as a rasterising
+    /// engine's G-buffer gives them). Either kind can be passed; the model card says what the
+    /// other kind costs.
+    #[getter]
+    fn aux(&self) -> &'static str {
+        self.features.1.name()
+    }
+
     fn __repr__(&self) -> String {
         format!(
             "lightspeed.Denoiser(model='{}', runtime='{}', features={})",
@@ -336,28 +345,45 @@ impl Denoiser {
 ///
 /// The passes of a Blender multilayer EXR file (Blender 4 or 5 names; lightspeed's own reader),
 /// each as a float32 array H×W×C with channels in R, G, B (or X, Y, Z) order, e.g.
-/// {"Combined": H×W×4, "Diffuse Color": H×W×3, "Depth": H×W×1, ...}.
+/// {"Combined": H×W×4, "Diffuse Color": H×W×3, "Depth": H×W×1, ...}. A file rendered with
+/// clean aux (`render_cycles.py --clean-aux N`) also has its clean passes, prefixed with their
+/// view layer: {"CleanAux.Denoising Albedo": H×W×3, ...}.
 #[pyfunction]
 fn read_exr<'py>(py: Python<'py>, path: PathBuf) -> PyResult<Bound<'py, PyDict>> {
     let img = lightspeed::data::read_passes(&path).map_err(|e| value_err(e.to_string()))?;
     let d = PyDict::new(py);
-    const ORDER: [&str; 9] = ["R", "G", "B", "X", "Y", "Z", "W", "A", "V"];
-    for (name, pass) in &img.passes {
-        let mut letters: Vec<&String> = pass.channels.keys().collect();
-        letters.sort_by_key(|l| ORDER.iter().position(|o| o == l).unwrap_or(ORDER.len()));
-        let n = img.width * img.height;
-        let c = letters.len();
-        let mut v = vec![0f32; n * c];
-        for (k, l) in letters.iter().enumerate() {
-            for (p, x) in pass.channels[*l].iter().enumerate() {
-                v[p * c + k] = *x;
-            }
+    let clean = img
+        .clean_aux
+        .as_deref()
+        .map(|c| (format!("{}.", c.view_layer), c));
+    for (prefix, layer) in std::iter::once((String::new(), &img)).chain(clean) {
+        for (name, pass) in &layer.passes {
+            d.set_item(format!("{prefix}{name}"), pass_array(py, layer, pass)?)?;
         }
-        let a = ArrayD::from_shape_vec(IxDyn(&[img.height, img.width, c]), v)
-            .map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
-        d.set_item(name, a.into_pyarray(py))?;
     }
     Ok(d)
+}
+
+/// One pass as an `H×W×C` float32 array, its channels in the order R G B, X Y Z, W, A, V.
+fn pass_array<'py>(
+    py: Python<'py>,
+    img: &lightspeed::data::PassImage,
+    pass: &lightspeed::data::exr::Pass,
+) -> PyResult<Bound<'py, PyArrayDyn<f32>>> {
+    const ORDER: [&str; 9] = ["R", "G", "B", "X", "Y", "Z", "W", "A", "V"];
+    let mut letters: Vec<&String> = pass.channels.keys().collect();
+    letters.sort_by_key(|l| ORDER.iter().position(|o| o == l).unwrap_or(ORDER.len()));
+    let n = img.width * img.height;
+    let c = letters.len();
+    let mut v = vec![0f32; n * c];
+    for (k, l) in letters.iter().enumerate() {
+        for (p, x) in pass.channels[*l].iter().enumerate() {
+            v[p * c + k] = *x;
+        }
+    }
+    let a = ArrayD::from_shape_vec(IxDyn(&[img.height, img.width, c]), v)
+        .map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
+    Ok(a.into_pyarray(py))
 }
 
 #[pymodule]

@@ -53,6 +53,7 @@ def test_read_exr_gives_passes_as_hwc_float32():
 
 def test_equals_the_cli_and_a_batch_equals_its_frames(den):
     assert den.features == ["rgb", "albedo", "roughness", "normal"]
+    assert den.aux == "noisy"  # the default model was trained on 1-spp aux
     cli = os.environ.get("LIGHTSPEED_BIN", str(ROOT / "target" / "debug" / "lightspeed"))
     with tempfile.TemporaryDirectory() as out:
         files = [str(SAMPLE / f"{v}.noisy.exr") for v in VIEWS]
@@ -124,6 +125,11 @@ def test_bad_input_is_a_clear_exception_and_out_is_untouched(den):
     bad = b["color"].copy()
     bad[0, 0] = [np.nan, np.inf, -1]
     assert np.all(np.isfinite(den.denoise(**{**b, "color": bad})))
+    # NaN in an aux buffer is a broken G-buffer: refused, naming the buffer
+    bad = b["albedo"].copy()
+    bad[3, 5, 1] = np.nan
+    with pytest.raises(ValueError, match="albedo: 1 NaN values"):
+        den.denoise(**{**b, "albedo": bad})
 
 
 def test_quality_tiers(den):
