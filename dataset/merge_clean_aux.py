@@ -6,7 +6,8 @@ DATASET_DIR is a render_cycles.py folder rendered without clean aux (its 1-spp f
 ones to keep, e.g. a committed sample that models are scored on). RENDER_DIR holds the same
 views (the same view ids, the same cameras) rendered with ``render_cycles.py --clean-aux N``.
 OUT_DIR gets, for every view of DATASET_DIR's manifest, its noisy file with the ``CleanAux``
-view layer of RENDER_DIR's file added (the 1-spp passes kept bit for bit), its reference file
+view layer of RENDER_DIR's file added (the 1-spp passes kept bit for bit; the layer's
+Combined, which nothing reads, left out), its reference file
 copied, and its manifest with ``spp_aux`` filled in. The cameras of the two manifests must
 agree (1e-5), or nothing is written.
 
@@ -17,6 +18,7 @@ renamed at the end.
 """
 import argparse
 import csv
+import json
 import os
 import shutil
 import sys
@@ -51,7 +53,10 @@ def clean_parts(path):
         f = OpenEXR.File(path, separate_channels=True)
     except Exception as e:  # noqa: BLE001 (OpenEXR raises plain exceptions)
         fail(f"{path}: not a readable EXR ({e})")
-    parts = [p for p in f.parts if p.name().startswith(CLEAN_AUX_LAYER + ".")]
+    # its Combined (Blender writes one for every layer) is never read: left out, a quarter of
+    # the layer's bytes
+    parts = [p for p in f.parts if p.name().startswith(CLEAN_AUX_LAYER + ".")
+             and p.name() != CLEAN_AUX_LAYER + ".Combined"]
     if not parts:
         fail(f"{path}: no view layer '{CLEAN_AUX_LAYER}' (render it with render_cycles.py --clean-aux N)")
     return parts
@@ -103,6 +108,19 @@ def main():
         row["spp_aux"] = src[view]["spp_aux"]
         print(f"\r{i + 1}/{len(rows)} views", end="", file=sys.stderr)
     print(file=sys.stderr)
+    # render_cycles.py's per-view records (.meta/view_*.json), so that a rerun there rebuilds
+    # the same manifest
+    meta = os.path.join(a.dataset, ".meta")
+    if os.path.isdir(meta):
+        shutil.copytree(meta, os.path.join(tmp, ".meta"))
+        for row in rows.values():
+            p = os.path.join(tmp, ".meta", os.path.splitext(row["noisy_file"])[0].replace(".noisy", "") + ".json")
+            if os.path.isfile(p):
+                with open(p) as f:
+                    rec = json.load(f)
+                rec["spp_aux"] = int(row["spp_aux"])
+                with open(p, "w") as f:
+                    json.dump(rec, f)
     with open(os.path.join(tmp, "manifest.csv"), "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=cols)
         w.writeheader()
