@@ -1204,3 +1204,26 @@ fn cli_train_multi_scale_end_to_end() {
     let diff = a.iter().zip(&b).map(|(x, y)| x.abs_diff(*y)).max().unwrap();
     assert!(diff <= 1, "tract and candle differ by {diff} levels");
 }
+
+/// `--init` checks the architecture, and where the aux come from is not architecture: the
+/// default (trained on 1-spp aux) may be fine-tuned with `--aux clean`; another width may not.
+#[test]
+fn init_takes_the_same_architecture_with_the_other_aux_source() {
+    use lightspeed::data::AuxSource;
+    let base = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models/mixed-k9s2-w32");
+    let cfg = lightspeed::checkpoint::read_config(&base).unwrap();
+    assert_eq!(cfg.features.1, AuxSource::Noisy);
+    let clean = ModelConfig {
+        features: cfg.features.with_aux(AuxSource::Clean),
+        ..cfg.clone()
+    };
+    assert!(lightspeed::train::resolve_init(&base, &clean).is_ok());
+    let narrow = ModelConfig {
+        width: cfg.width / 2,
+        ..clean
+    };
+    let e = lightspeed::train::resolve_init(&base, &narrow)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("its architecture is not the one"), "{e}");
+}

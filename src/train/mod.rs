@@ -441,8 +441,9 @@ fn var_tensors(varmap: &candle_nn::VarMap) -> HashMap<String, Tensor> {
 /// included) instead of the seeded initialisation. `init` is a training folder (its
 /// `model.safetensors`) or a `.safetensors` file in one (`model.safetensors`, or
 /// `checkpoint.safetensors`, whose optimizer state is not used); the folder's `config.json`
-/// must describe the architecture being trained. Checked before any data is read; returns
-/// the weights file.
+/// must describe the architecture being trained (where its aux were read from may differ:
+/// `--aux clean` fine-tunes a model trained on 1-spp aux). Checked before any data is read;
+/// returns the weights file.
 pub fn resolve_init(init: &Path, config: &ModelConfig) -> Result<PathBuf> {
     let (dir, file) = if init.is_dir() {
         (init.to_path_buf(), init.join(WEIGHTS))
@@ -467,7 +468,14 @@ pub fn resolve_init(init: &Path, config: &ModelConfig) -> Result<PathBuf> {
     };
     let theirs = crate::checkpoint::read_config(&dir)
         .map_err(|e| UsageError(format!("--init {}: {}", init.display(), e.0)))?;
-    if &theirs != config {
+    // the aux source is not architecture: a model trained on 1-spp aux may be fine-tuned on
+    // clean aux (and back), the same channels in the same order
+    let same_arch = {
+        let mut t = theirs.clone();
+        t.features = t.features.with_aux(config.features.1);
+        &t == config
+    };
+    if !same_arch {
         return Err(UsageError(format!(
             "--init {}: its architecture is not the one the flags ask for; pass {}",
             init.display(),
