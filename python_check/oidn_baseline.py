@@ -7,7 +7,8 @@ Usage: python oidn_baseline.py DATASET_DIR --split test --out oidn.json [--quali
 For each view of the split (manifest.csv) it reads the 1-spp render's Combined, Denoising
 Albedo and Denoising Normal passes (Cycles' denoising data, what Blender itself feeds OIDN) and
 the 512-spp reference's Combined pass (with `--aux clean`, the albedo and normal of the noisy
-file's clean-aux view layer `CleanAux` instead: render_cycles.py --clean-aux N), runs OIDN's RT filter (hdr=True, albedo + normal, CPU)
+file's clean-aux view layer `CleanAux` instead: render_cycles.py --clean-aux N; OIDN then runs
+with cleanAux on, as its documentation asks for noise-free aux), runs OIDN's RT filter (hdr=True, albedo + normal, CPU)
 at each quality, and records PSNR, SSIM, R, FLIP (python_check/metrics.py: the same
 definitions as lightspeed's; FLIP by NVIDIA's flip-evaluator) and the per-frame latency
 (median over frames of the `denoise` call, after one warm-up call). Radiance is sanitised as lightspeed does (NaN/inf → 0, clamped to [0, 256]).
@@ -74,6 +75,8 @@ def main():
     ap.add_argument("--aux", choices=("noisy", "clean"), default="noisy",
                     help="albedo and normal from the 1-spp render (noisy, default) or from the "
                          f"file's clean-aux view layer '{CLEAN_AUX_LAYER}' (clean)")
+    ap.add_argument("--no-clean-aux-flag", action="store_true",
+                    help="with --aux clean, still run OIDN with cleanAux off (as for noisy aux)")
     a = ap.parse_args()
 
     manifest = os.path.join(a.dataset, "manifest.csv")
@@ -111,15 +114,18 @@ def main():
     def planar(img):
         return np.transpose(img, (2, 0, 1))
 
+    # OIDN's cleanAux: the aux are noise-free (a G-buffer, or prefiltered), so its filter
+    # trusts them; with 1-spp aux it is left off and OIDN's own model copes with their noise
+    clean = a.aux == "clean" and not a.no_clean_aux_flag
     out_rows = []
     noisy_psnr = [metrics.psnr_srgb(planar(c), planar(t)) for _, c, _, _, t in frames]
     for q in [s.strip() for s in a.qualities.split(",") if s.strip()]:
         name, c, al, nm, _ = frames[0]
-        pyoidn.denoise(c, al, nm, hdr=True, quality=q)  # warm-up (builds the filter)
+        pyoidn.denoise(c, al, nm, hdr=True, clean_aux=clean, quality=q)  # warm-up (builds the filter)
         psnr, ssim, flip, ms, xs, ys = [], [], [], [], [], []
         for name, c, al, nm, t in frames:
             t0 = time.perf_counter()
-            y = pyoidn.denoise(c, al, nm, hdr=True, quality=q)
+            y = pyoidn.denoise(c, al, nm, hdr=True, clean_aux=clean, quality=q)
             ms.append((time.perf_counter() - t0) * 1000.0)
             y, t = planar(y), planar(t)
             psnr.append(metrics.psnr_srgb(y, t))
