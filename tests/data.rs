@@ -267,6 +267,29 @@ fn clean_aux_layer_is_read_beside_the_1spp_layer_and_never_as_the_colour() {
         msg.contains("one.exr") && msg.contains("CleanAux") && msg.contains("--clean-aux"),
         "{msg}"
     );
+    // a clean layer without a pass the list needs: the error names the layer and the pass
+    let p = dir.path().join("partial.exr");
+    let no_normal: Vec<_> = clean
+        .iter()
+        .filter(|(name, _)| *name != "Normal")
+        .cloned()
+        .collect();
+    write_blender_exr_layers(
+        &p,
+        2,
+        2,
+        Layout::MultiPart,
+        &[("ViewLayer", &main), ("CleanAux", &no_normal)],
+    );
+    let img = read_passes(&p).unwrap();
+    let msg = assemble(&img, &"rgb,normal,aux=clean".parse().unwrap(), None)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        msg.contains("partial.exr (view layer CleanAux)") && msg.contains("Normal"),
+        "{msg}"
+    );
+    assert!(assemble(&img, &"rgb,normal".parse().unwrap(), None).is_ok());
     // a clean layer at another size than the colour: one error naming both parts
     {
         use exr::prelude::*;
