@@ -637,3 +637,49 @@ fn repo_file(rel: &str) -> String {
         .display()
         .to_string()
 }
+
+/// `--aux clean` without `--model` runs the shipped model trained on clean aux (the default
+/// is trained on 1-spp aux): the same output as naming that model, another than the default's.
+#[test]
+fn aux_clean_picks_the_shipped_clean_aux_model() {
+    let dir = tempfile::tempdir().unwrap();
+    let repo = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let frame = repo.join("samples/random-test60/view_00012.noisy.exr");
+    let run = |name: &str, extra: &[&str]| {
+        let out = dir.path().join(name);
+        let mut args = vec![
+            "denoise",
+            frame.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--format",
+            "exr",
+        ];
+        args.extend_from_slice(extra);
+        let (rc, _, err) = run_cli(&args);
+        assert_eq!(rc, 0, "{name}: {err}");
+        std::fs::read(out.join("view_00012.noisy.exr")).unwrap()
+    };
+    let picked = run("picked", &["--aux", "clean"]);
+    let clean_model = repo.join("models/mixed-k9s2-w32-demod-clean.onnx");
+    let named = run(
+        "named",
+        &["--aux", "clean", "--model", clean_model.to_str().unwrap()],
+    );
+    let default_on_clean = run(
+        "default",
+        &[
+            "--aux",
+            "clean",
+            "--model",
+            repo.join("models/mixed-k9s2-w32.onnx").to_str().unwrap(),
+        ],
+    );
+    assert!(
+        picked == named,
+        "--aux clean did not run the clean-aux model"
+    );
+    assert!(picked != default_on_clean);
+    // the model says what it was trained on, and fed that it needs no --aux
+    assert!(run("implied", &["--model", clean_model.to_str().unwrap()]) == picked);
+}

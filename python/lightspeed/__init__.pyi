@@ -16,6 +16,7 @@ class Denoiser:
         precision: Optional[str] = None,
         threads: int = 0,
         quality: Optional[str] = None,
+        aux: Optional[str] = None,
     ) -> None: ...
     @property
     def features(self) -> List[str]: ...

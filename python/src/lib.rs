@@ -117,24 +117,28 @@ fn values<'a>(a: &'a PyReadonlyArrayDyn<f32>) -> Cow<'a, [f32]> {
 
 #[pymethods]
 impl Denoiser {
-    /// Denoiser(model=None, runtime="tract", precision=None, threads=0, quality=None)
+    /// Denoiser(model=None, runtime="tract", precision=None, threads=0, quality=None, aux=None)
     ///
     /// model: an ONNX file from `lightspeed export-onnx` or a training folder; None: the
     ///     built-in default model. The features it needs come from its metadata.
     /// quality: "fast" or "high" instead of model: a shipped tier, as OIDN has them.
+    /// aux: the kind of aux buffers you will pass, when model is None: "noisy" (a path
+    ///     tracer's 1-spp albedo / normal; the default) or "clean" (a rasteriser's G-buffer,
+    ///     anti-aliased and noise-free): "clean" picks the shipped model trained on clean aux.
     /// runtime: "tract" (pure Rust), "ort" (ONNX Runtime from the onnxruntime wheel),
     ///     "candle" or "openvino" (from the openvino wheel).
     /// precision: "fp32", "fp16", "bf16" (OpenVINO on CPUs with bf16 units) or "int8" (an
     ///     int8 file); None: the file's own.
     /// threads: 0 = every core.
     #[new]
-    #[pyo3(signature = (model=None, runtime="tract", precision=None, threads=0, quality=None))]
+    #[pyo3(signature = (model=None, runtime="tract", precision=None, threads=0, quality=None, aux=None))]
     fn new(
         model: Option<PathBuf>,
         runtime: &str,
         precision: Option<&str>,
         threads: usize,
         quality: Option<&str>,
+        aux: Option<&str>,
     ) -> PyResult<Self> {
         use clap::ValueEnum;
         let rt = RuntimeKind::from_str(runtime, true).map_err(|_| {
@@ -151,17 +155,31 @@ impl Denoiser {
                 })
             })
             .transpose()?;
+        let aux_kind = match aux {
+            None => lightspeed::data::AuxSource::Noisy,
+            Some(a) => a
+                .parse::<lightspeed::data::AuxSource>()
+                .map_err(|_| value_err(format!("aux '{a}': expected noisy or clean")))?,
+        };
         let path = match (model, quality) {
             (Some(_), Some(_)) => {
                 return Err(value_err("pass model or quality, not both"));
+            }
+            (Some(_), None) if aux.is_some() => {
+                return Err(value_err(
+                    "pass model or aux, not both (aux picks a shipped model; a model file \
+                     records the aux it was trained on: Denoiser.aux)",
+                ));
             }
             (Some(p), None) => p,
             (None, Some(q)) => {
                 let q = runtime::Quality::from_str(q, true)
                     .map_err(|_| value_err(format!("quality '{q}': expected fast or high")))?;
-                runtime::tier_path(q).map_err(py_err)?
+                runtime::tier_path_for(q, aux_kind).map_err(py_err)?
             }
-            (None, None) => runtime::builtin_path(runtime::DEFAULT_MODEL).expect("built in"),
+            (None, None) => {
+                runtime::builtin_path(runtime::shipped_for(aux_kind, false)).expect("built in")
+            }
         };
         let opts = RunOptions {
             runtime: rt,

@@ -132,6 +132,18 @@ def test_bad_input_is_a_clear_exception_and_out_is_untouched(den):
         den.denoise(**{**b, "albedo": bad})
 
 
+def test_aux_picks_the_model_trained_on_that_kind(den):
+    b = buffers(VIEWS[0])
+    clean = lightspeed.Denoiser(aux="clean")
+    assert clean.aux == "clean" and clean.features == den.features
+    assert not np.array_equal(clean.denoise(**b), den.denoise(**b))
+    assert lightspeed.Denoiser(aux="noisy").aux == "noisy"
+    with pytest.raises(ValueError, match="aux 'bright': expected noisy or clean"):
+        lightspeed.Denoiser(aux="bright")
+    with pytest.raises(ValueError, match="pass model or aux"):
+        lightspeed.Denoiser(model=ROOT / "models" / "mixed-k9s2-w32.onnx", aux="clean")
+
+
 def test_quality_tiers(den):
     b = buffers(VIEWS[0])
     high = lightspeed.Denoiser(quality="high", runtime="tract")

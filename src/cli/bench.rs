@@ -65,7 +65,7 @@ pub fn bench(a: &BenchArgs) -> Result<()> {
     if a.with_oidn.is_some() {
         lightspeed::bench::oidn::find_benchmark()?;
     }
-    let model = resolve_model(&a.cmp.model, a.cmp.quality)?;
+    let model = resolve_model(&a.cmp.model, a.cmp.quality, None)?;
     let m = lightspeed::runtime::load_model(&model, None)?;
     let data = match &a.data {
         Some(d) => d.clone(),

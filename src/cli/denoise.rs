@@ -34,7 +34,9 @@ pub struct DenoiseArgs {
     pub batch: usize,
     /// Aux passes to feed the model: `noisy` (the file's own passes, as the 1-spp render or
     /// your engine wrote them) or `clean` (the file's `CleanAux` view layer, from
-    /// `render_cycles.py --clean-aux N`). Default: what the model was trained on.
+    /// `render_cycles.py --clean-aux N`). Default: what the model was trained on. Without
+    /// `--model`, `clean` runs the shipped model trained on clean aux
+    /// (models/mixed-k9s2-w32-demod-clean.onnx) instead of the default.
     #[arg(long, value_enum)]
     pub aux: Option<lightspeed::data::AuxSource>,
 }
@@ -71,7 +73,7 @@ pub fn denoise(a: &DenoiseArgs) -> Result<()> {
             .into());
         }
     }
-    let model = a.model.open()?;
+    let model = a.model.open_for(a.aux)?;
     let t0 = std::time::Instant::now();
     let s = lightspeed::denoise::denoise(
         model.as_ref(),

@@ -26,7 +26,8 @@ pub struct EvalArgs {
     pub limit: usize,
     /// Aux passes to feed the model: `noisy` (each file's 1-spp passes) or `clean` (its
     /// `CleanAux` view layer). Default: what the model was trained on; the other kind measures
-    /// what a user with the other kind of buffers gets.
+    /// what a user with the other kind of buffers gets. Without `--model`, `clean` scores the
+    /// shipped model trained on clean aux.
     #[arg(long, value_enum)]
     pub aux: Option<lightspeed::data::AuxSource>,
     /// Seconds per runtime × precision: a slow path evaluates only the frames that fit
@@ -68,7 +69,7 @@ pub fn eval(a: &EvalArgs) -> Result<()> {
         .as_deref()
         .map(lightspeed::bench::read_oidn)
         .transpose()?;
-    let model = resolve_model(&a.cmp.model, a.cmp.quality)?;
+    let model = resolve_model(&a.cmp.model, a.cmp.quality, a.aux)?;
     let m = lightspeed::runtime::load_model(&model, None)?;
     let mut cfg = m.meta.config.clone();
     if let Some(aux) = a.aux {

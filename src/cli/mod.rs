@@ -64,8 +64,6 @@ pub enum Command {
     Study(StudyArgs),
 }
 
-use lightspeed::runtime::{DEFAULT_MODEL, DEFAULT_MODEL_FP16};
-
 /// Which model to run, and how: shared by every command that runs a model.
 #[derive(Args, Debug, Clone)]
 pub struct ModelArgs {
@@ -100,9 +98,12 @@ impl ModelArgs {
     /// The model path: --model, or the shipped default for the precision: the checkout's file
     /// (the working directory's, or the checkout this binary sits in), else the copy built
     /// into the binary (`runtime::BUILTIN`), so an installed binary runs anywhere.
-    pub fn model_path(&self) -> Result<PathBuf> {
+    /// For the aux buffers the user has (`--aux`): without `--model`, `--aux clean` picks
+    /// the shipped model trained on clean aux.
+    pub fn model_path_for(&self, aux: Option<lightspeed::data::AuxSource>) -> Result<PathBuf> {
+        let aux = aux.unwrap_or_default();
         if let Some(q) = self.quality {
-            return lightspeed::runtime::tier_path(q);
+            return lightspeed::runtime::tier_path_for(q, aux);
         }
         if let Some(m) = &self.model {
             if !m.exists() {
@@ -112,10 +113,8 @@ impl ModelArgs {
             }
             return Ok(m.clone());
         }
-        let name = match self.precision {
-            Some(lightspeed::runtime::ComputePrecision::Fp16) => DEFAULT_MODEL_FP16,
-            _ => DEFAULT_MODEL,
-        };
+        let fp16 = self.precision == Some(lightspeed::runtime::ComputePrecision::Fp16);
+        let name = lightspeed::runtime::shipped_for(aux, fp16);
         // the checkout's file (the working directory's, or the one this binary was built in),
         // else the copy built into the binary
         lightspeed::runtime::find_shipped(name)
@@ -129,9 +128,13 @@ impl ModelArgs {
             })
     }
 
-    pub fn open(&self) -> Result<Box<dyn lightspeed::runtime::Denoiser>> {
+    /// The runtime opened on [`Self::model_path_for`] `aux`.
+    pub fn open_for(
+        &self,
+        aux: Option<lightspeed::data::AuxSource>,
+    ) -> Result<Box<dyn lightspeed::runtime::Denoiser>> {
         lightspeed::runtime::open_path(
-            &self.model_path()?,
+            &self.model_path_for(aux)?,
             &lightspeed::runtime::RunOptions {
                 runtime: self.runtime,
                 precision: self.precision,
@@ -312,6 +315,7 @@ impl CompareArgs {
 pub fn resolve_model(
     model: &Option<PathBuf>,
     quality: Option<lightspeed::runtime::Quality>,
+    aux: Option<lightspeed::data::AuxSource>,
 ) -> Result<PathBuf> {
     ModelArgs {
         model: model.clone(),
@@ -320,7 +324,7 @@ pub fn resolve_model(
         precision: None,
         threads: 0,
     }
-    .model_path()
+    .model_path_for(aux)
 }
 
 /// An output file's place (every command that writes one file: `--json`, `--plot`,

@@ -60,6 +60,25 @@ pub const DEFAULT_MODEL: &str = concat!("models/", default_model!(), ".onnx");
 /// The same model exported in fp16.
 pub const DEFAULT_MODEL_FP16: &str = concat!("models/", default_model!(), ".fp16.onnx");
 
+/// The model for clean aux buffers (a G-buffer's, or `render_cycles.py --clean-aux N`'s): the
+/// default fine-tuned on clean aux with the albedo in its filter's path (`demod`); what
+/// `--aux clean` runs when no `--model` is given (models/README.md has its card). Fed 1-spp
+/// aux it is 2 dB worse than the default, so it is never picked for them.
+pub const CLEAN_AUX_MODEL: &str = "models/mixed-k9s2-w32-demod-clean.onnx";
+/// The same model exported in fp16.
+pub const CLEAN_AUX_MODEL_FP16: &str = "models/mixed-k9s2-w32-demod-clean.fp16.onnx";
+
+/// The shipped model for `aux` buffers at `precision` (fp16 picks the fp16 file): the
+/// default for 1-spp aux, [`CLEAN_AUX_MODEL`] for clean ones.
+pub fn shipped_for(aux: crate::data::AuxSource, fp16: bool) -> &'static str {
+    match (aux, fp16) {
+        (crate::data::AuxSource::Noisy, false) => DEFAULT_MODEL,
+        (crate::data::AuxSource::Noisy, true) => DEFAULT_MODEL_FP16,
+        (crate::data::AuxSource::Clean, false) => CLEAN_AUX_MODEL,
+        (crate::data::AuxSource::Clean, true) => CLEAN_AUX_MODEL_FP16,
+    }
+}
+
 /// A quality tier, as OIDN users know them (`--quality fast|high`): each is a shipped model in
 /// `models/`, named by what it is; [`Quality::model`] is the one place a tier's file is named.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
@@ -79,11 +98,19 @@ const NO_FAST_TIER: &str = "no model on the measured front holds OIDN high's qua
      --model";
 
 impl Quality {
-    /// The tier's shipped ONNX file (relative to the checkout), or why there is none.
+    /// The tier's shipped ONNX file (relative to the checkout) for 1-spp aux, or why there is
+    /// none.
     pub fn model(self) -> std::result::Result<&'static str, &'static str> {
+        self.model_for(crate::data::AuxSource::Noisy)
+    }
+    /// The tier's shipped ONNX file for `aux` buffers, or why there is none.
+    pub fn model_for(
+        self,
+        aux: crate::data::AuxSource,
+    ) -> std::result::Result<&'static str, &'static str> {
         match self {
             Quality::Fast => Err(NO_FAST_TIER),
-            Quality::High => Ok(DEFAULT_MODEL),
+            Quality::High => Ok(shipped_for(aux, false)),
         }
     }
     pub fn name(self) -> &'static str {
@@ -98,9 +125,14 @@ impl Quality {
 /// binary sits in), else the copy built into the binary; a tier without a model, or whose file
 /// is missing, is a usage error that says so.
 pub fn tier_path(quality: Quality) -> Result<PathBuf> {
+    tier_path_for(quality, crate::data::AuxSource::Noisy)
+}
+
+/// [`tier_path`] for `aux` buffers: the tier's model trained on that kind.
+pub fn tier_path_for(quality: Quality, aux: crate::data::AuxSource) -> Result<PathBuf> {
     let q = quality.name();
     let name = quality
-        .model()
+        .model_for(aux)
         .map_err(|why| crate::error::UsageError(format!("--quality {q}: {why}")))?;
     crate::runtime::find_shipped(name)
         .filter(|p| p.is_file())
@@ -114,10 +146,10 @@ pub fn tier_path(quality: Quality) -> Result<PathBuf> {
         })
 }
 
-/// The shipped default model, built into the binary (an installed `lightspeed` has no
+/// The shipped default models (1-spp aux and clean aux), built into the binary (an installed `lightspeed` has no
 /// `models/` folder beside it): its name, as `BUILTIN/models/...`, and bytes.
 pub const BUILTIN: &str = "<built-in>";
-const BUILTIN_MODELS: [(&str, &[u8]); 2] = [
+const BUILTIN_MODELS: [(&str, &[u8]); 4] = [
     (
         DEFAULT_MODEL,
         include_bytes!(concat!("../../models/", default_model!(), ".onnx")),
@@ -125,6 +157,14 @@ const BUILTIN_MODELS: [(&str, &[u8]); 2] = [
     (
         DEFAULT_MODEL_FP16,
         include_bytes!(concat!("../../models/", default_model!(), ".fp16.onnx")),
+    ),
+    (
+        CLEAN_AUX_MODEL,
+        include_bytes!("../../models/mixed-k9s2-w32-demod-clean.onnx"),
+    ),
+    (
+        CLEAN_AUX_MODEL_FP16,
+        include_bytes!("../../models/mixed-k9s2-w32-demod-clean.fp16.onnx"),
     ),
 ];
 
