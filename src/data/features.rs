@@ -130,8 +130,9 @@ pub enum AuxSource {
     /// gives them.
     #[default]
     Noisy,
-    /// The file's [`CLEAN_AUX_LAYER`](super::exr::CLEAN_AUX_LAYER) view layer: the same passes at N samples per pixel,
-    /// anti-aliased and nearly noise-free, as a rasterising engine's G-buffer gives them.
+    /// The file's `CleanAux` view layer (`exr::CLEAN_AUX_LAYER`): the same passes at N
+    /// samples per pixel, anti-aliased and nearly noise-free, as a rasterising engine's
+    /// G-buffer gives them.
     Clean,
 }
 
