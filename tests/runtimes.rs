@@ -246,6 +246,16 @@ fn exported_files_pass_the_onnx_checker() {
         ("fp16", "plaza-w16", "plaza-w16.fp16.onnx"),
         ("fp32", "mixed-k9s2-w32", "mixed-k9s2-w32.onnx"),
         ("fp16", "mixed-k9s2-w32", "mixed-k9s2-w32.fp16.onnx"),
+        (
+            "fp32",
+            "mixed-k9s2-w32-demod-clean",
+            "mixed-k9s2-w32-demod-clean.onnx",
+        ),
+        (
+            "fp16",
+            "mixed-k9s2-w32-demod-clean",
+            "mixed-k9s2-w32-demod-clean.fp16.onnx",
+        ),
     ] {
         let f = d.path().join(name);
         let (rc, out, err) = run_cli(&[
