@@ -71,6 +71,18 @@ MANIFEST_COLUMNS = (
 # same passes as the 1-spp layer, rendered at N samples per pixel. Its Combined (Blender
 # writes one for every layer) is not an input: the colour is the 1-spp layer's.
 CLEAN_AUX_LAYER = "CleanAux"
+# families of many scenes, split by scene; the plaza and a user's .blend are one scene each
+SCENE_FAMILIES = ("random", "structured")
+# view ids of a family start here, so folders of both families merge without offsets
+FAMILY_VIEW_BASE = {"random": 0, "structured": 10_000_000}
+# highest camera by default: the random family up to 3.1 m, the structured one robot (0.3 m) to
+# eye height (1.7 m), as a robot or a person looks along a room or a street
+FAMILY_HEIGHT_MAX = {"random": 3.1, "structured": 1.7}
+
+
+def scene_record_name(family, scene_id):
+    """The render record of one scene in .meta/ (build time, layout, light, exposure)."""
+    return f"scene_{scene_id:05d}.json" if family == "random" else f"{family}_{scene_id:05d}.json"
 
 
 def die(msg: str, code: int = 2) -> None:
@@ -86,16 +98,18 @@ def parse_args(argv):
     p.add_argument("--out", required=True, help="output folder (created); rerunning resumes")
     p.add_argument("--family", default="plaza",
                    help="built-in scene family: 'plaza' (one procedural plaza, deterministic from "
-                        "--seed) or 'random' (a new randomized scene per scene id: rooms, corridors, "
-                        "courtyards, streets, terrain; see dataset/random_scenes.py)")
+                        "--seed), 'random' (a new randomized scene per scene id: rooms, corridors, "
+                        "courtyards, streets, terrain of random primitives; dataset/random_scenes.py) "
+                        "or 'structured' (a new arranged scene per scene id: furnished rooms, "
+                        "warehouses, shops, streets, parks, yards, forests; dataset/structured_scenes.py)")
     p.add_argument("--scenes", type=int, default=10,
-                   help="random family: number of scenes (ids --scene-start .. --scene-start+N-1)")
-    p.add_argument("--scene-start", type=int, default=0, help="random family: first scene id")
+                   help="scene families (random, structured): number of scenes (ids --scene-start .. --scene-start+N-1)")
+    p.add_argument("--scene-start", type=int, default=0, help="scene families (random, structured): first scene id")
     p.add_argument("--scene-ids", default="",
-                   help="random family: render exactly these scene ids (comma-separated) instead of "
+                   help="scene families (random, structured): render exactly these scene ids (comma-separated) instead of "
                         "--scene-start/--scenes, e.g. a few held-out scenes for a sample")
     p.add_argument("--splits", default="train,val,test",
-                   help="random family: render only the scenes whose split is in this comma-separated "
+                   help="scene families (random, structured): render only the scenes whose split is in this comma-separated "
                         "list, e.g. 'train' for extra training scenes with --spp-ref-train")
     p.add_argument("--view-ids", default="",
                    help="plaza or --scene: render exactly these view ids of the sweep (comma-separated, "
@@ -105,7 +119,7 @@ def parse_args(argv):
                    help="put whole key points ('point', the plaza's default) or whole scenes "
                         "('scene', the random family's default) in one split")
     p.add_argument("--pitch-jitter", type=float, default=None,
-                   help="random family: add U(-J, J) degrees to each view's pitch, and a random yaw "
+                   help="scene families (random, structured): add U(-J, J) degrees to each view's pitch, and a random yaw "
                         "offset per key point (default 10; 0 for the plaza)")
     p.add_argument("--spp-ref-train", type=int, default=0,
                    help="samples per pixel of the reference for train-split views (0 = --spp-ref); "
@@ -139,24 +153,27 @@ def parse_args(argv):
     p.add_argument("--save-blend", help="also save the built scene as this .blend (for inspection)")
     args = p.parse_args(argv)
 
-    if args.family not in ("plaza", "random"):
-        die(f"--family must be 'plaza' or 'random', got {args.family!r}")
-    if args.scene and args.family == "random":
-        die("--scene renders a user's .blend; it cannot be combined with --family random")
-    if args.family == "random":
+    if args.family not in ("plaza",) + SCENE_FAMILIES:
+        die(f"--family must be 'plaza', 'random' or 'structured', got {args.family!r}")
+    per_scene = args.family in SCENE_FAMILIES
+    if args.scene and per_scene:
+        die(f"--scene renders a user's .blend; it cannot be combined with --family {args.family}")
+    if per_scene and "--height-max" not in argv:
+        args.height_max = FAMILY_HEIGHT_MAX[args.family]
+    if per_scene:
         # a budget should buy many scenes, not many views of few scenes
         for name, default in (("points", 2), ("heights", 2), ("angles", 3)):
             if f"--{name}" not in argv:
                 setattr(args, name, default)
     if args.split_by is None:
-        args.split_by = "scene" if args.family == "random" else "point"
-    if args.split_by == "scene" and args.family != "random":
-        die("--split-by scene needs --family random (the plaza and a .blend are one scene each)")
-    if args.split_by == "point" and args.family == "random":
-        die("--family random is split by scene only: a held-out view of a training scene is not "
+        args.split_by = "scene" if per_scene else "point"
+    if args.split_by == "scene" and not per_scene:
+        die("--split-by scene needs --family random or structured (the plaza and a .blend are one scene each)")
+    if args.split_by == "point" and per_scene:
+        die(f"--family {args.family} is split by scene only: a held-out view of a training scene is not "
             "a held-out scene")
     if args.pitch_jitter is None:
-        args.pitch_jitter = 10.0 if args.family == "random" else 0.0
+        args.pitch_jitter = 10.0 if per_scene else 0.0
     if args.scene_start < 0:
         die(f"--scene-start must be >= 0, got {args.scene_start}")
     try:
@@ -165,16 +182,16 @@ def parse_args(argv):
             raise ValueError
     except ValueError:
         die(f"--scene-ids must be comma-separated scene ids >= 0, got {args.scene_ids!r}")
-    if args.scene_id_list and args.family != "random":
-        die("--scene-ids needs --family random")
+    if args.scene_id_list and not per_scene:
+        die("--scene-ids needs --family random or structured")
     args.view_id_list = parse_view_ids(args.view_ids) if args.view_ids else None
-    if args.view_id_list is not None and args.family == "random":
-        die("--view-ids is for the plaza or a --scene .blend; the random family takes --scene-ids")
+    if args.view_id_list is not None and per_scene:
+        die(f"--view-ids is for the plaza or a --scene .blend; the {args.family} family takes --scene-ids")
     args.split_list = [v.strip() for v in args.splits.split(",") if v.strip()]
     if not args.split_list or any(v not in ("train", "val", "test") for v in args.split_list):
         die(f"--splits must be a comma-separated list of train, val, test; got {args.splits!r}")
-    if set(args.split_list) != {"train", "val", "test"} and args.family != "random":
-        die("--splits needs --family random (the plaza is split by key point)")
+    if set(args.split_list) != {"train", "val", "test"} and not per_scene:
+        die("--splits needs --family random or structured (the plaza is split by key point)")
     if args.spp_ref_train < 0:
         die(f"--spp-ref-train must be >= 0, got {args.spp_ref_train}")
     if args.clean_aux < 0:
@@ -821,10 +838,14 @@ def scene_split(scene_id, parts, seed):
 
 
 def random_views(args, scene_id, points):
-    """The views of one random-family scene. Ids are scene_id * V + local index (V views per
-    scene), so they are fixed before the scene is built; key point ids are global
-    (scene_id * points + p). Each point gets a random yaw offset and each view a pitch jitter."""
-    rng = random.Random(f"views:{args.seed}:{scene_id}")
+    """The views of one scene of a scene family (random, structured). Ids are
+    FAMILY_VIEW_BASE + scene_id * V + local index (V views per scene), so they are fixed before
+    the scene is built, and the two families' ids never meet (their folders merge without
+    offsets); key point ids are global within the family (scene_id * points + p). Each point
+    gets a random yaw offset and each view a pitch jitter."""
+    key = "views" if args.family == "random" else f"views-{args.family}"
+    rng = random.Random(f"{key}:{args.seed}:{scene_id}")
+    base = FAMILY_VIEW_BASE[args.family]
     per_scene = args.points * args.heights * args.angles
     split = scene_split(scene_id, args.split_parts, args.seed)
     views = []
@@ -833,7 +854,7 @@ def random_views(args, scene_id, points):
         for hi, h in enumerate(hs):
             for ai in range(args.angles):
                 local = (p * args.heights + hi) * args.angles + ai
-                views.append(dict(view=scene_id * per_scene + local, scene=scene_id, family="random",
+                views.append(dict(view=base + scene_id * per_scene + local, scene=scene_id, family=args.family,
                                   point=scene_id * args.points + p, height_index=hi, angle_index=ai,
                                   height_m=h, yaw_deg=(yaw0 + ai * 360.0 / args.angles) % 360.0,
                                   pitch_deg=round(args.pitch + rng.uniform(-args.pitch_jitter, args.pitch_jitter), 4),
@@ -906,7 +927,7 @@ class Renderer:
         self.done += 1
         el = time.time() - self.t_start
         eta = el / self.done * (total - self.done)
-        scene = f"scene {v['scene']} " if v["family"] == "random" else ""
+        scene = f"scene {v['scene']} " if v["family"] in SCENE_FAMILIES else ""
         print(f"[{self.done}/{total}] {scene}view {v['view']} ({v['split']}) noisy {s_noisy:.2f}s "
               f"ref {s_ref:.2f}s | {el / self.done:.2f}s/view, ETA {fmt_time(eta)}", flush=True)
         if self.done % 25 == 0:
@@ -959,9 +980,17 @@ def auto_exposure(rend, views, target):
 
 
 def main_random(args):
-    """--family random: scene by scene, each built from scratch, its views rendered, then
-    cleared. Shards take whole scenes (scene_id % N == K-1), so no scene is built twice."""
+    """--family random or structured: scene by scene, each built from scratch, its views
+    rendered, then cleared. Shards take whole scenes (scene_id % N == K-1), so no scene is built
+    twice."""
     import random_scenes  # beside this script
+
+    if args.family == "structured":
+        import structured_scenes
+
+        builder = structured_scenes.StructuredScene
+    else:
+        builder = random_scenes.RandomScene
 
     scene = bpy.context.scene
     random_scenes.clear_scene(scene)
@@ -970,11 +999,12 @@ def main_random(args):
     wanted = args.scene_id_list or range(args.scene_start, args.scene_start + args.scenes)
     ids = [s for s in wanted if s % args.shard_n == args.shard_k - 1
            and scene_split(s, args.split_parts, args.seed) in args.split_list]
-    todo = [s for s in ids if not all(rend.finished(s * per_scene + i) for i in range(per_scene))]
+    base = FAMILY_VIEW_BASE[args.family]
+    todo = [s for s in ids if not all(rend.finished(base + s * per_scene + i) for i in range(per_scene))]
     todo_views = len(todo) * per_scene
     if args.max_views:
         todo_views = min(todo_views, args.max_views)
-    print(f"render_cycles: random family, {len(wanted)} scenes x {per_scene} views "
+    print(f"render_cycles: {args.family} family, {len(wanted)} scenes x {per_scene} views "
           f"({args.points} points x {args.heights} heights x {args.angles} angles), {len(ids)} scenes in "
           f"shard {args.shard}, {len(ids) - len(todo)} done, {len(todo)} to render -> {args.out}", flush=True)
     skipped = []
@@ -985,8 +1015,8 @@ def main_random(args):
         try:
             random_scenes.clear_scene(scene)
             rend.cam = camera(scene, args)
-            points, info = random_scenes.RandomScene(args.seed, sid).build(scene, args.points, args.heights,
-                                                                           args.height_min, args.height_max)
+            points, info = builder(args.seed, sid).build(scene, args.points, args.heights,
+                                                         args.height_min, args.height_max)
         except Exception as e:  # a scene that cannot be built is skipped, the run goes on
             print(f"render_cycles: scene {sid}: build failed ({type(e).__name__}: {e}); skipped", flush=True)
             skipped.append(sid)
@@ -1011,10 +1041,10 @@ def main_random(args):
               f"{t_build:.2f}s, {info['objects']} objects, {info['materials']} materials, exposure "
               f"{exposure:.3g} (probe {info['probe_seconds']:.2f}s)", flush=True)
         meta = dict(scene=sid, seed=args.seed, split=split, build_seconds=round(t_build, 3), **info)
-        with open(os.path.join(rend.meta_dir, f"scene_{sid:05d}.json.tmp"), "w") as f:
+        meta_p = os.path.join(rend.meta_dir, scene_record_name(args.family, sid))
+        with open(meta_p + ".tmp", "w") as f:
             json.dump(meta, f)
-        os.replace(os.path.join(rend.meta_dir, f"scene_{sid:05d}.json.tmp"),
-                   os.path.join(rend.meta_dir, f"scene_{sid:05d}.json"))
+        os.replace(meta_p + ".tmp", meta_p)
         for v in views:
             if args.max_views and rend.done >= args.max_views:
                 break
@@ -1034,7 +1064,7 @@ def main(argv):
         die("this script needs Blender's Python module: pip install bpy==5.0.1 (Python 3.11)")
     args.builtin = args.scene is None
     os.makedirs(args.out, exist_ok=True)
-    if args.family == "random":
+    if args.family in SCENE_FAMILIES:
         return main_random(args)
 
     if args.builtin:

@@ -275,7 +275,7 @@ pub fn study(plan: &Plan, out: &Path, stop: Arc<AtomicBool>) -> Result<Vec<Row>>
         if counts[&s].views == 0 {
             return Err(UsageError(format!(
                 "{}: no {s} views: a study scores on held-out scenes (render with \
-                 --family random, which splits by scene)",
+                 --family random or structured, which split by scene)",
                 plan.data.display()
             ))
             .into());

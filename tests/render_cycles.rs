@@ -78,10 +78,16 @@ fn tiny_sweep_renders_resumes_and_reads_back() {
         "{info}"
     );
     // 2 points split 60/20/20 -> one train and one test point, each with its 2 views
+    // (split, family, views, key points, scenes)
+    let row = |want: &[&str]| {
+        info.lines()
+            .any(|l| l.split_whitespace().collect::<Vec<_>>() == want)
+    };
     assert!(
-        info.contains("train       2           1") && info.contains("test        2           1"),
+        row(&["train", "all", "2", "1", "1"]) && row(&["test", "all", "2", "1", "1"]),
         "{info}"
     );
+    assert!(info.contains("family       plaza"), "{info}");
 }
 
 #[test]
@@ -262,7 +268,11 @@ fn random_family_is_deterministic_per_seed_and_differs_per_scene() {
     // the views of one scene share its split, and `dataset info` counts scenes per split
     let (rc, info, err) = common::run_cli(&["dataset", "info", a.to_str().unwrap()]);
     assert_eq!(rc, 0, "{err}");
-    assert!(info.contains("split   views  key points  scenes"), "{info}");
+    assert!(
+        info.contains("split   family      views  key points  scenes"),
+        "{info}"
+    );
+    assert!(info.contains("family       random"), "{info}");
     let rows: Vec<Vec<String>> = ma[1..]
         .iter()
         .map(|l| l.split(',').map(String::from).collect())
@@ -276,6 +286,164 @@ fn random_family_is_deterministic_per_seed_and_differs_per_scene() {
         );
         assert_eq!(r[2], "random");
     }
+}
+
+/// `render_cycles.py --family structured` with the CI's tiny sweep: `n` scenes from `start`,
+/// 1 point x 1 height x 2 angles at 4 spp.
+fn render_structured(out: &Path, start: u32, n: u32, extra: &[&str]) -> String {
+    let (s, n) = (start.to_string(), n.to_string());
+    render(
+        out,
+        &[
+            &[
+                "--family",
+                "structured",
+                "--scene-start",
+                &s,
+                "--scenes",
+                &n,
+            ][..],
+            &["--points", "1", "--heights", "1"][..],
+            extra,
+        ]
+        .concat(),
+    )
+}
+
+#[test]
+fn structured_family_is_deterministic_differs_per_scene_and_merges_with_random() {
+    let dir = tempfile::tempdir().unwrap();
+    let (a, b) = (dir.path().join("a"), dir.path().join("b"));
+    let log = render_structured(&a, 0, 2, &[]);
+    assert!(
+        log.contains("structured family, 2 scenes x 2 views (1 points x 1 heights x 2 angles)"),
+        "{log}"
+    );
+    assert!(log.contains("manifest.csv has 4 views"), "{log}");
+    render_structured(&b, 0, 2, &[]);
+    let (ma, mb) = (manifest_without_timings(&a), manifest_without_timings(&b));
+    assert_eq!(ma, mb, "the same seed wrote different manifests");
+    let means = pass_means(&a);
+    assert_eq!(
+        means,
+        pass_means(&b),
+        "the same seed rendered different images"
+    );
+    let header: Vec<&str> = ma[0].split(',').collect();
+    let col = |name: &str| header.iter().position(|h| *h == name).unwrap();
+    let rows: Vec<Vec<&str>> = ma[1..].iter().map(|l| l.split(',').collect()).collect();
+    for r in &rows {
+        assert_eq!(r[col("family")], "structured", "{r:?}");
+        // view ids of the family start at 10,000,000: no clash with the random family's
+        assert!(
+            r[col("view")].parse::<u32>().unwrap() >= 10_000_000,
+            "{r:?}"
+        );
+        // robot to eye height, not above
+        assert!(
+            r[col("height_m")].parse::<f64>().unwrap() <= 1.7 + 1e-9,
+            "{r:?}"
+        );
+        let same_scene = rows.iter().filter(|o| o[col("scene")] == r[col("scene")]);
+        assert!(
+            same_scene
+                .clone()
+                .all(|o| o[col("split")] == r[col("split")]),
+            "scene {} split apart",
+            r[col("scene")]
+        );
+    }
+    // the scene record names the kind of scene and its light
+    let rec = std::fs::read_to_string(a.join(".meta/structured_00000.json")).unwrap();
+    assert!(
+        rec.contains("\"layout\"") && rec.contains("\"lighting\""),
+        "{rec}"
+    );
+
+    // scenes 0 and 1 differ; so does scene 0 of another seed
+    let (s0, s1, c) = (
+        dir.path().join("s0"),
+        dir.path().join("s1"),
+        dir.path().join("c"),
+    );
+    render_structured(&s0, 0, 1, &[]);
+    render_structured(&s1, 1, 1, &[]);
+    render_structured(&c, 0, 1, &["--seed", "7"]);
+    let (p0, p1) = (pass_means(&s0), pass_means(&s1));
+    for pass in ["noisy/Denoising Albedo", "ref/Combined"] {
+        let m = |p: &Vec<(String, f64)>| p.iter().find(|(k, _)| k == pass).unwrap().1;
+        assert!(
+            (m(&p0) - m(&p1)).abs() > 1e-4,
+            "{pass}: scenes 0 and 1 have the same mean {}",
+            m(&p0)
+        );
+    }
+    assert_ne!(pass_means(&c), p0, "seed 7 rendered seed 0's scene 0");
+
+    // a random and a structured folder merge without offsets; `dataset info` counts each
+    // family's scenes and views per split
+    let r = dir.path().join("r");
+    render_random(&r, 0, 2, &[]);
+    let merged = dir.path().join("merged");
+    let (rc, out, err) = common::run_cli(&[
+        "dataset",
+        "merge",
+        r.to_str().unwrap(),
+        a.to_str().unwrap(),
+        "--out",
+        merged.to_str().unwrap(),
+    ]);
+    assert_eq!(rc, 0, "{err}");
+    assert!(
+        out.contains("merged 8 views of 4 scenes from 2 folders"),
+        "{out}"
+    );
+    assert!(merged.join(".meta/structured_00001.json").is_file());
+    assert!(merged.join(".meta/scene_00001.json").is_file());
+    let (rc, info, err) = common::run_cli(&["dataset", "info", merged.to_str().unwrap()]);
+    assert_eq!(rc, 0, "{err}");
+    let count_of = |family: &str| -> usize {
+        info.lines()
+            .filter(|l| l.split_whitespace().any(|w| w == family))
+            .map(|l| {
+                let w: Vec<&str> = l.split_whitespace().collect();
+                let i = w.iter().position(|x| *x == family).unwrap();
+                w[i + 1].parse::<usize>().unwrap()
+            })
+            .sum()
+    };
+    assert_eq!(
+        (count_of("random"), count_of("structured")),
+        (4, 4),
+        "{info}"
+    );
+
+    // a structured scene in two splits is refused by the manifest check, naming it
+    let text = std::fs::read_to_string(a.join("manifest.csv")).unwrap();
+    let mut lines: Vec<String> = text.lines().map(String::from).collect();
+    let split_col = col("split");
+    let first_scene = rows[0][col("scene")].to_string();
+    let other = if rows[0][split_col] == "train" {
+        "test"
+    } else {
+        "train"
+    };
+    let mut changed = false;
+    for l in lines.iter_mut().skip(1) {
+        let mut f: Vec<String> = l.split(',').map(String::from).collect();
+        if f[col("scene")] == first_scene && !changed {
+            f[split_col] = other.to_string();
+            changed = true;
+        }
+        *l = f.join(",");
+    }
+    std::fs::write(a.join("manifest.csv"), lines.join("\n") + "\n").unwrap();
+    let (rc, _, err) = common::run_cli(&["dataset", "info", a.to_str().unwrap()]);
+    assert_eq!(rc, 2, "{err}");
+    assert!(
+        err.contains(&format!("scene {first_scene} (structured) is in both")),
+        "{err}"
+    );
 }
 
 #[test]
@@ -467,7 +635,7 @@ fn random_family_bad_flags_are_one_line_and_exit_2() {
     for (args, want) in [
         (
             &["--family", "forest"][..],
-            "--family must be 'plaza' or 'random'",
+            "--family must be 'plaza', 'random' or 'structured'",
         ),
         (
             &["--family", "random", "--scenes", "0"][..],

@@ -135,13 +135,27 @@ fn format_info(r: &Summary, features: &FeatureList) -> String {
                 "render time  {t:.2} s/view (noisy + reference, from the manifest)"
             );
         }
-        let _ = writeln!(s, "\nsplit   views  key points  scenes");
+        let _ = writeln!(s, "\nsplit   family      views  key points  scenes");
         for (name, c) in &r.splits {
             let _ = writeln!(
                 s,
-                "{name:<6} {:>6}  {:>10}  {:>6}",
-                c.views, c.points, c.scenes
+                "{name:<6}  {:<10} {:>6}  {:>10}  {:>6}",
+                "all", c.views, c.points, c.scenes
             );
+            if r.families.len() > 1 {
+                for (family, counts) in &r.families {
+                    if let Some(c) = counts.get(name) {
+                        let _ = writeln!(
+                            s,
+                            "{:<6}  {family:<10} {:>6}  {:>10}  {:>6}",
+                            "", c.views, c.points, c.scenes
+                        );
+                    }
+                }
+            }
+        }
+        if r.families.len() == 1 {
+            let _ = writeln!(s, "family       {}", r.families.keys().next().expect("one"));
         }
     }
     let _ = writeln!(

@@ -160,9 +160,34 @@ impl Dataset {
 
     /// Views, key points and scenes per split.
     pub fn split_counts(&self) -> BTreeMap<Split, SplitCount> {
+        self.split_counts_of(None)
+    }
+
+    /// The scene families of the manifest (`family` column: plaza, blend, random,
+    /// structured), sorted.
+    pub fn families(&self) -> Vec<String> {
+        let mut f: Vec<String> = self
+            .views
+            .iter()
+            .filter_map(|v| v.record.as_ref().map(|r| r.family.clone()))
+            .collect();
+        f.sort_unstable();
+        f.dedup();
+        f
+    }
+
+    /// Views, key points and scenes per split of one family (None: all).
+    pub fn split_counts_of(&self, family: Option<&str>) -> BTreeMap<Split, SplitCount> {
         let mut out = BTreeMap::new();
         for s in Split::ALL {
-            let views: Vec<&View> = self.views.iter().filter(|v| v.split == Some(s)).collect();
+            let views: Vec<&View> = self
+                .views
+                .iter()
+                .filter(|v| v.split == Some(s))
+                .filter(|v| {
+                    family.is_none() || v.record.as_ref().map(|r| r.family.as_str()) == family
+                })
+                .collect();
             let distinct = |key: &dyn Fn(&manifest::Record) -> (String, u32)| {
                 let mut k: Vec<(String, u32)> = views
                     .iter()

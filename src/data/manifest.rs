@@ -93,6 +93,15 @@ pub struct Record {
     pub ref_file: String,
 }
 
+/// Whether a family of the manifest's `family` column is split by scene (a family of many
+/// scenes: `random`, `structured`) rather than by key point (`plaza`, a user's `blend`).
+pub fn split_by_scene(family: &str) -> bool {
+    SCENE_FAMILIES.contains(&family)
+}
+
+/// The families of many scenes that `render_cycles.py` renders, split by scene.
+pub const SCENE_FAMILIES: [&str; 2] = ["random", "structured"];
+
 fn default_family() -> String {
     "plaza".to_string()
 }
@@ -144,9 +153,9 @@ pub fn check(path: &Path, rows: Vec<Record>) -> Result<Vec<(Record, Split)>, Dat
         if !ids.insert(rec.view) {
             return Err(err(format!("row {line}: view {} listed twice", rec.view)));
         }
-        // the random family is split by scene; the plaza and a user's .blend are one scene
-        // each, split by key point
-        if rec.family == "random" {
+        // the random and structured families are split by scene; the plaza and a user's
+        // .blend are one scene each, split by key point
+        if split_by_scene(&rec.family) {
             if let Some(prev) = scene_split.insert((rec.family.clone(), rec.scene), split) {
                 if prev != split {
                     return Err(err(format!(

@@ -171,8 +171,13 @@ pub fn merge(inputs: &[PathBuf], out: &Path, offsets: &[u32]) -> Result<MergeRep
         if meta.is_file() && !moved {
             link_or_copy(&meta, &out.join(".meta").join(&stem))?;
         }
-        if rec.family == "random" {
-            let scene = format!("scene_{:05}.json", rec.scene);
+        if super::manifest::split_by_scene(&rec.family) {
+            // render_cycles.py's scene_record_name
+            let scene = if rec.family == "random" {
+                format!("scene_{:05}.json", rec.scene)
+            } else {
+                format!("{}_{:05}.json", rec.family, rec.scene)
+            };
             let src = dir.join(".meta").join(&scene);
             let dst = out.join(".meta").join(&scene);
             if src.is_file() && !dst.exists() {

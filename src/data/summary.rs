@@ -18,6 +18,8 @@ pub struct Summary {
     pub manifest: bool,
     pub resolution: (usize, usize),
     pub splits: BTreeMap<String, SplitCount>,
+    /// The same per scene family (manifest's `family` column), when the manifest has one.
+    pub families: BTreeMap<String, BTreeMap<String, SplitCount>>,
     pub spp_noisy: Vec<u32>,
     pub spp_ref: Vec<u32>,
     /// Samples per pixel of the clean aux layer, from the manifest (0: none).
@@ -122,6 +124,18 @@ pub fn summarize(ds: &Dataset, limit: usize) -> Result<Summary, DataError> {
             .split_counts()
             .into_iter()
             .map(|(s, c)| (s.name().to_string(), c))
+            .collect(),
+        families: ds
+            .families()
+            .into_iter()
+            .map(|f| {
+                let counts = ds
+                    .split_counts_of(Some(&f))
+                    .into_iter()
+                    .map(|(s, c)| (s.name().to_string(), c))
+                    .collect();
+                (f, counts)
+            })
             .collect(),
         spp_noisy,
         spp_ref,
