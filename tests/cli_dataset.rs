@@ -51,6 +51,68 @@ fn info_on_the_sample() {
     assert_eq!(total, 48);
 }
 
+/// The committed held-out sample of the structured family: 4 test scenes, 8 views each, with
+/// the clean aux layer; `dataset info` counts it per family, and the default model denoises it
+/// above the noisy input and the blur.
+#[test]
+fn structured_sample_reads_and_denoises() {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("samples/structured-test32");
+    let json = tempfile::tempdir().unwrap().keep().join("info.json");
+    let (rc, out, err) = run_cli(&[
+        "dataset",
+        "info",
+        dir.to_str().unwrap(),
+        "--json",
+        json.to_str().unwrap(),
+    ]);
+    assert_eq!(rc, 0, "{err}");
+    assert!(out.contains("family       structured"), "{out}");
+    assert!(
+        out.contains("clean aux    32 of 32 noisy files read have the clean aux layer"),
+        "{out}"
+    );
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let test = &v["families"]["structured"]["test"];
+    assert_eq!(
+        (test["views"].as_u64(), test["scenes"].as_u64()),
+        (Some(32), Some(4))
+    );
+    let e = tempfile::tempdir().unwrap();
+    let report = e.path().join("eval.json");
+    let (rc, _, err) = run_cli(&[
+        "eval",
+        dir.to_str().unwrap(),
+        "--split",
+        "test",
+        "--runtimes",
+        "tract",
+        "--precisions",
+        "fp32",
+        "--limit",
+        "8",
+        "--json",
+        report.to_str().unwrap(),
+    ]);
+    assert_eq!(rc, 0, "{err}");
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+    let psnr = |prefix: &str| {
+        r["rows"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|row| row["method"].as_str().unwrap().starts_with(prefix))
+            .unwrap()["psnr_db"]
+            .as_f64()
+            .unwrap()
+    };
+    assert!(
+        psnr("lightspeed") > psnr("Gaussian blur") && psnr("Gaussian blur") > psnr("noisy"),
+        "{r}"
+    );
+}
+
 #[test]
 fn preview_writes_a_contact_sheet() {
     let out = tempfile::tempdir().unwrap();

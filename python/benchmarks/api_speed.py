@@ -1,6 +1,6 @@
 """The Python package's speed and memory against `lightspeed bench`, in one run.
 
-    pip install ./python            # the optimised extension (the dev profile is ~10x slower)
+    pip install ./python            # the optimised extension (not the dev profile the tests use)
     python python/benchmarks/api_speed.py --lightspeed target/release/lightspeed --json F
 
 For each runtime x precision, in `--rounds` interleaved rounds: `lightspeed bench` at batches 1
