@@ -117,7 +117,7 @@ def parse_args(argv):
                         "e.g. only the test split of an earlier run")
     p.add_argument("--split-by", choices=["point", "scene"], default=None,
                    help="put whole key points ('point', the plaza's default) or whole scenes "
-                        "('scene', the random family's default) in one split")
+                        "('scene', the random and structured families' default) in one split")
     p.add_argument("--pitch-jitter", type=float, default=None,
                    help="scene families (random, structured): add U(-J, J) degrees to each view's pitch, and a random yaw "
                         "offset per key point (default 10; 0 for the plaza)")
@@ -132,11 +132,11 @@ def parse_args(argv):
     p.add_argument("--scene", help="render this .blend instead of the built-in procedural plaza")
     p.add_argument("--points-file", help="CSV of key points x,y,z (ground position, metres); header optional")
     p.add_argument("--points", type=int, default=35, help="number of key points (ignored with --points-file); per scene, 2 unless given, with "
-                        "--family random")
-    p.add_argument("--heights", type=int, default=15, help="camera heights per point (2 unless given with --family random)")
+                        "--family random or structured")
+    p.add_argument("--heights", type=int, default=15, help="camera heights per point (2 unless given with --family random or structured)")
     p.add_argument("--height-min", type=float, default=0.3, help="lowest camera height above ground (m)")
-    p.add_argument("--height-max", type=float, default=3.1, help="highest camera height above ground (m)")
-    p.add_argument("--angles", type=int, default=24, help="yaw angles per height, evenly over 360 deg (3 unless given with --family random)")
+    p.add_argument("--height-max", type=float, default=3.1, help="highest camera height above ground (m); --family structured: 1.7 (eye height) unless given")
+    p.add_argument("--angles", type=int, default=24, help="yaw angles per height, evenly over 360 deg (3 unless given with --family random or structured)")
     p.add_argument("--pitch", type=float, default=-5.0, help="camera pitch in degrees (negative = down)")
     p.add_argument("--fov", type=float, default=70.0, help="horizontal field of view in degrees")
     p.add_argument("--spp-noisy", type=int, default=1, help="samples per pixel of the noisy render")
