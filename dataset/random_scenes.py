@@ -56,6 +56,19 @@ def socket(sockets, identifier):
     raise KeyError(identifier)
 
 
+def set_roughness(nodes, links, bsdf, rough, rough_out=None):
+    """The BSDF's roughness — the socket ``rough_out`` (a texture's) or the constant ``rough`` —
+    also written to the ``Roughness`` AOV, the pass the dataset reads as true roughness."""
+    aov = nodes.new("ShaderNodeOutputAOV")
+    aov.aov_name = "Roughness"
+    if rough_out is not None:
+        links.new(rough_out, bsdf.inputs["Roughness"])
+        links.new(rough_out, aov.inputs["Value"])
+    else:
+        bsdf.inputs["Roughness"].default_value = rough
+        aov.inputs["Value"].default_value = rough
+
+
 def blackbody(kelvin):
     """Linear RGB of a black body, normalised to max 1 (Tanner Helland's fit, sRGB -> linear)."""
     t = kelvin / 100.0
@@ -242,14 +255,7 @@ class RandomScene:
                 links.new(bump.outputs["Normal"], bsdf.inputs["Normal"])
         else:
             bsdf.inputs["Base Color"].default_value = (*c1, 1)
-        aov = nodes.new("ShaderNodeOutputAOV")
-        aov.aov_name = "Roughness"
-        if rough_out is not None:
-            links.new(rough_out, bsdf.inputs["Roughness"])
-            links.new(rough_out, aov.inputs["Value"])
-        else:
-            bsdf.inputs["Roughness"].default_value = rough
-            aov.inputs["Value"].default_value = rough
+        set_roughness(nodes, links, bsdf, rough, rough_out)
         self.mats.append(m)
         return m
 

@@ -34,7 +34,7 @@ import random
 import bpy  # type: ignore
 from mathutils import Vector  # type: ignore
 
-from random_scenes import RandomScene, blackbody, socket
+from random_scenes import RandomScene, blackbody, set_roughness, socket
 
 INTERIORS = ["living", "kitchen", "office", "bedroom", "classroom", "warehouse", "shop", "hallway"]
 EXTERIORS = ["street", "park", "parking", "yard", "forest"]
@@ -105,7 +105,6 @@ class StructuredScene(RandomScene):
         bsdf = nodes.get("Principled BSDF")
         bsdf.inputs["Transmission Weight"].default_value = 1.0
         bsdf.inputs["IOR"].default_value = 1.5
-        bsdf.inputs["Roughness"].default_value = 0.0
         tr = nodes.new("ShaderNodeBsdfTransparent")
         lp = nodes.new("ShaderNodeLightPath")
         mx = nodes.new("ShaderNodeMath")
@@ -117,9 +116,7 @@ class StructuredScene(RandomScene):
         links.new(bsdf.outputs["BSDF"], mix.inputs[1])
         links.new(tr.outputs["BSDF"], mix.inputs[2])
         links.new(mix.outputs["Shader"], nodes.get("Material Output").inputs["Surface"])
-        aov = nodes.new("ShaderNodeOutputAOV")
-        aov.aov_name = "Roughness"
-        aov.inputs["Value"].default_value = 0.0
+        set_roughness(nodes, links, bsdf, 0.0)
         self.mats.append(m)
         return m
 
@@ -182,7 +179,7 @@ class StructuredScene(RandomScene):
         rough = 0.5
         rough_out = None
         base = None
-        c = color if color is not None else None
+        c = color
         if cls in ("wood", "planks"):
             c1 = jitter(r, c or r.choice(WOODS), 0.06)
             if cls == "planks":  # boards of one wood with thin dark joints
@@ -355,14 +352,7 @@ class StructuredScene(RandomScene):
             raise ValueError(f"unknown material class {cls!r}")
         if base is not None:
             links.new(base, bsdf.inputs["Base Color"])
-        aov = nodes.new("ShaderNodeOutputAOV")
-        aov.aov_name = "Roughness"
-        if rough_out is not None:
-            links.new(rough_out, bsdf.inputs["Roughness"])
-            links.new(rough_out, aov.inputs["Value"])
-        else:
-            bsdf.inputs["Roughness"].default_value = rough
-            aov.inputs["Value"].default_value = rough
+        set_roughness(nodes, links, bsdf, rough, rough_out)
         self.mats.append(m)
         return m
 
@@ -705,7 +695,6 @@ class StructuredScene(RandomScene):
         thick = 0.2
         self.box(self.mat(floor_cls), (0, 0, -0.05), (w + 0.4, d + 0.4, 0.1))
         wallc = r.choice([None] + PAINTS) if wall_cls in ("paint", "plaster") else None
-        self.windows = []
         sides = [(-w / 2, -d / 2, w / 2, -d / 2), (w / 2, -d / 2, w / 2, d / 2),
                  (w / 2, d / 2, -w / 2, d / 2), (-w / 2, d / 2, -w / 2, -d / 2)]
         n_win_walls = r.choice([1, 1, 2, 2, 3]) if windows else 0
@@ -739,7 +728,6 @@ class StructuredScene(RandomScene):
                 self.box(glass, (cx, cy, (z0 + z1) / 2), (b - a, 0.02, z1 - z0), rz)
                 self.box(frame, (cx, cy, (z0 + z1) / 2), (0.05, thick + 0.02, z1 - z0), rz)
                 self.box(frame, (cx, cy, z0 - 0.02), (b - a + 0.1, thick + 0.1, 0.04), rz)
-                self.windows.append((cx, cy, (z0 + z1) / 2, rz, b - a, z1 - z0))
         self.box(self.mat(r.choice(["plaster", "paint"]), color=(0.93, 0.93, 0.92)), (0, 0, h + 0.05),
                  (w + 0.4, d + 0.4, 0.1))
         self.ceiling = h
@@ -1007,7 +995,6 @@ class StructuredScene(RandomScene):
         d = Vector((math.cos(elev) * math.sin(rot), -math.cos(elev) * math.cos(rot), math.sin(elev)))
         o.rotation_euler = (-d).to_track_quat("-Z", "Y").to_euler()
         self.scene.collection.objects.link(o)
-        self.sun_dir = d
 
     def light(self, lighting):
         r = self.rng

@@ -149,19 +149,23 @@ fn view_ids_render_exactly_the_named_views_of_the_sweep() {
     assert!(!bad.join("manifest.csv").exists());
 }
 
-/// `render_cycles.py --family random` with the CI's tiny sweep: `n` scenes from `start`,
-/// 1 point x 1 height x 2 angles at 4 spp.
-fn render_random(out: &Path, start: u32, n: u32, extra: &[&str]) -> String {
+/// `render_cycles.py --family FAMILY` (random or structured) with the CI's tiny sweep: `n`
+/// scenes from `start`, 1 point x 1 height x 2 angles at 4 spp.
+fn render_family(family: &str, out: &Path, start: u32, n: u32, extra: &[&str]) -> String {
     let (s, n) = (start.to_string(), n.to_string());
     render(
         out,
         &[
-            &["--family", "random", "--scene-start", &s, "--scenes", &n][..],
+            &["--family", family, "--scene-start", &s, "--scenes", &n][..],
             &["--points", "1", "--heights", "1"][..],
             extra,
         ]
         .concat(),
     )
+}
+
+fn render_random(out: &Path, start: u32, n: u32, extra: &[&str]) -> String {
+    render_family("random", out, start, n, extra)
 }
 
 #[test]
@@ -288,26 +292,8 @@ fn random_family_is_deterministic_per_seed_and_differs_per_scene() {
     }
 }
 
-/// `render_cycles.py --family structured` with the CI's tiny sweep: `n` scenes from `start`,
-/// 1 point x 1 height x 2 angles at 4 spp.
 fn render_structured(out: &Path, start: u32, n: u32, extra: &[&str]) -> String {
-    let (s, n) = (start.to_string(), n.to_string());
-    render(
-        out,
-        &[
-            &[
-                "--family",
-                "structured",
-                "--scene-start",
-                &s,
-                "--scenes",
-                &n,
-            ][..],
-            &["--points", "1", "--heights", "1"][..],
-            extra,
-        ]
-        .concat(),
-    )
+    render_family("structured", out, start, n, extra)
 }
 
 #[test]
