@@ -44,16 +44,18 @@ fn main() -> anyhow::Result<()> {
         let vars = lightspeed::train::adam::trainable_vars(&vm);
         let mut opt = Adam::new(vars, 1e-3)?;
         let mut times = vec![];
+        let mut regions = 0;
         for _ in 0..steps + 1 {
-            let t0 = Instant::now();
+            let (t0, r0) = (Instant::now(), lightspeed::kernels::parallel_regions());
             lightspeed::train::train_step(&net, &mut opt, &x, &t, l1)?;
             times.push(t0.elapsed().as_secs_f64());
+            regions = lightspeed::kernels::parallel_regions() - r0;
         }
         times.remove(0);
         times.sort_by(|a, b| a.partial_cmp(b).unwrap());
         let med = times[times.len() / 2];
         let flops = 3.0 * model::flops_per_pixel(&cfg) * (64 * 64 * batch) as f64;
-        println!("{k:?}: width {width} batch {batch}: median step {med:.3} s, {:.1} img/s, {:.1} GFLOP/s (3x forward FLOPs)", batch as f64 / med, flops / med / 1e9);
+        println!("{k:?}: width {width} batch {batch}: median step {med:.3} s, {:.1} img/s, {:.1} GFLOP/s (3x forward FLOPs), {regions} parallel regions per step", batch as f64 / med, flops / med / 1e9);
     }
     Ok(())
 }

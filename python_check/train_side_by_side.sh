@@ -6,14 +6,26 @@
 #
 #   cargo build --release --example step_time
 #   TORCH_PYTHON=/tmp/torchvenv/bin/python ROUNDS=5 python_check/train_side_by_side.sh
+#   LOAD=1 TORCH_PYTHON=... python_check/train_side_by_side.sh   # the same, one core busy
+#
+# LOAD=1 runs every round beside a `nice -n 10` busy loop (one core's worth of work, as a
+# render or a build beside a training is), started before the first round and stopped on
+# exit: the loaded figure is as easy to reproduce as the quiet one. ST=PATH times another
+# build of step_time (e.g. a copy of an older one) in place of target/release/examples/.
 #
 # PyTorch is optional (a multi-GB wheel; see python_check/torch_train_bench.py): without
 # TORCH_PYTHON the PyTorch rows are skipped and said so.
 set -eu
 cd "$(dirname "$0")/.."
-st=target/release/examples/step_time
+st=${ST:-target/release/examples/step_time}
 [ -x "$st" ] || { echo "build it first: cargo build --release --example step_time" >&2; exit 2; }
 date
+if [ "${LOAD:-0}" = 1 ]; then
+  nice -n 10 sh -c 'while :; do :; done' &
+  busy=$!
+  trap 'kill "$busy" 2>/dev/null' EXIT INT TERM
+  echo "load: a nice -n 10 busy loop (pid $busy) beside every round"
+fi
 rounds=${ROUNDS:-3}
 round=0
 while [ "$round" -lt "$rounds" ]; do

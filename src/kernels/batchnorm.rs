@@ -54,6 +54,7 @@ fn channel_stats<T: Float>(x: &[T], n: usize, c: usize, hw: usize) -> (Vec<f64>,
     let plane = |i: usize, ch: usize| &x[(i * c + ch) * hw..(i * c + ch + 1) * hw];
     (0..c)
         .into_par_iter()
+        .with_max_len(super::grain(c))
         .map(|ch| {
             let k = plane(0, ch)[0];
             let (mut s, mut s2) = (0.0f64, 0.0f64);
@@ -104,15 +105,18 @@ pub(crate) fn bn_relu_fwd<T: Float>(
     );
     let (mean, var) = channel_stats(x, n, c, hw);
     let fill = |y: &mut [MaybeUninit<T>]| {
-        y.par_chunks_mut(hw).enumerate().for_each(|(nc, dst)| {
-            let ch = nc % c;
-            let (scale, shift) = bn_affine(g[ch].into(), b[ch].into(), mean[ch], var[ch], eps);
-            let zero = T::default();
-            for (d, &v) in dst.iter_mut().zip(&x[nc * hw..(nc + 1) * hw]) {
-                let t = v * scale + shift;
-                d.write(if t > zero { t } else { zero });
-            }
-        })
+        y.par_chunks_mut(hw)
+            .with_max_len(super::grain(n * c))
+            .enumerate()
+            .for_each(|(nc, dst)| {
+                let ch = nc % c;
+                let (scale, shift) = bn_affine(g[ch].into(), b[ch].into(), mean[ch], var[ch], eps);
+                let zero = T::default();
+                for (d, &v) in dst.iter_mut().zip(&x[nc * hw..(nc + 1) * hw]) {
+                    let t = v * scale + shift;
+                    d.write(if t > zero { t } else { zero });
+                }
+            })
     };
     // SAFETY: the planes of hw values cover y, and every value of a plane is written.
     let y = unsafe { written(x.len(), fill) };
@@ -249,6 +253,7 @@ pub(crate) fn bn_relu_bwd<T: Float>(
     let zero = T::default();
     let (dbeta, dgamma): (Vec<f64>, Vec<f64>) = (0..c)
         .into_par_iter()
+        .with_max_len(super::grain(c))
         .map(|ch| {
             let mt = T::from_f64(mean[ch]);
             let (scale, shift) = affine(ch);
@@ -267,20 +272,23 @@ pub(crate) fn bn_relu_bwd<T: Float>(
         .unzip();
     let fill = |out: &mut [MaybeUninit<T>]| {
         let (dx, rest) = out.split_at_mut(x.len());
-        dx.par_chunks_mut(hw).enumerate().for_each(|(nc, dst)| {
-            let ch = nc % c;
-            let (scale, shift) = affine(ch);
-            // dx = k·(m·g − dbeta − x̂·dgamma) = a·g + b·x + c0, with x̂ = (x − mean)·inv
-            let k = gamma[ch] * inv[ch] / m;
-            let a = T::from_f64(k * m);
-            let b = T::from_f64(-k * inv[ch] * dgamma[ch]);
-            let c0 = T::from_f64(k * (inv[ch] * dgamma[ch] * mean[ch] - dbeta[ch]));
-            let r = nc * hw..(nc + 1) * hw;
-            for ((o, &xv), &d) in dst.iter_mut().zip(&x[r.clone()]).zip(&dy[r]) {
-                let g = if xv * scale + shift > zero { d } else { zero };
-                o.write(a * g + b * xv + c0);
-            }
-        });
+        dx.par_chunks_mut(hw)
+            .with_max_len(super::grain(n * c))
+            .enumerate()
+            .for_each(|(nc, dst)| {
+                let ch = nc % c;
+                let (scale, shift) = affine(ch);
+                // dx = k·(m·g − dbeta − x̂·dgamma) = a·g + b·x + c0, with x̂ = (x − mean)·inv
+                let k = gamma[ch] * inv[ch] / m;
+                let a = T::from_f64(k * m);
+                let b = T::from_f64(-k * inv[ch] * dgamma[ch]);
+                let c0 = T::from_f64(k * (inv[ch] * dgamma[ch] * mean[ch] - dbeta[ch]));
+                let r = nc * hw..(nc + 1) * hw;
+                for ((o, &xv), &d) in dst.iter_mut().zip(&x[r.clone()]).zip(&dy[r]) {
+                    let g = if xv * scale + shift > zero { d } else { zero };
+                    o.write(a * g + b * xv + c0);
+                }
+            });
         for ch in 0..c {
             rest[ch].write(T::from_f64(dgamma[ch]));
             rest[c + ch].write(T::from_f64(dbeta[ch]));

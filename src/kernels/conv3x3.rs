@@ -147,31 +147,34 @@ pub(crate) fn conv3x3_fwd<T: Float>(
     let wk = weights_by_ky(wm, co, g.c);
     let mut out = Vec::with_capacity(g.n * co * hw);
     let dst = SendPtr(out.spare_capacity_mut().as_mut_ptr() as *mut T);
-    (0..g.n * tiles).into_par_iter().for_each_init(
-        || vec![T::default(); k * stride],
-        |buf, job| {
-            let (n, t) = (job / tiles, job % tiles);
-            let r0 = t * tr;
-            let rows = tr.min(g.h - r0);
-            let px = rows * g.w;
-            shifted_rows(parts, n, g, r0, rows, stride, buf);
-            let d = dst;
-            for ky in 0..3 {
-                // SAFETY: job (n, t) writes rows r0..r0+rows of image n, in every output
-                // channel: disjoint from every other job. Tap ky reads buffer columns
-                // ky·w .. ky·w + px < (rows + 2)·w ≤ stride of every buffer row.
-                unsafe {
-                    gemm_into(
-                        (co, px, k),
-                        (d.0.add(n * co * hw + r0 * g.w), hw, 1),
-                        ky > 0,
-                        (wk[ky * co * k..].as_ptr(), k, 1),
-                        (buf[ky * g.w..].as_ptr(), stride, 1),
-                    );
+    (0..g.n * tiles)
+        .into_par_iter()
+        .with_max_len(super::grain(g.n * tiles))
+        .for_each_init(
+            || vec![T::default(); k * stride],
+            |buf, job| {
+                let (n, t) = (job / tiles, job % tiles);
+                let r0 = t * tr;
+                let rows = tr.min(g.h - r0);
+                let px = rows * g.w;
+                shifted_rows(parts, n, g, r0, rows, stride, buf);
+                let d = dst;
+                for ky in 0..3 {
+                    // SAFETY: job (n, t) writes rows r0..r0+rows of image n, in every output
+                    // channel: disjoint from every other job. Tap ky reads buffer columns
+                    // ky·w .. ky·w + px < (rows + 2)·w ≤ stride of every buffer row.
+                    unsafe {
+                        gemm_into(
+                            (co, px, k),
+                            (d.0.add(n * co * hw + r0 * g.w), hw, 1),
+                            ky > 0,
+                            (wk[ky * co * k..].as_ptr(), k, 1),
+                            (buf[ky * g.w..].as_ptr(), stride, 1),
+                        );
+                    }
                 }
-            }
-        },
-    );
+            },
+        );
     // SAFETY: the jobs cover every (image, row) of every output channel, and the first tap's
     // gemm writes its block without reading it. (Not zeroing the output first: 16→16 at
     // 64×64, fastest of 9 in `op_time`, 3.7 → 3.0–3.2 ms; 16→32 at 32×32 1.8 → 1.4–1.5.)
@@ -229,6 +232,7 @@ pub(crate) fn conv3x3_dw<T: Float>(
     // rayon splits the work (a fold's pieces follow work stealing, and a float sum its order).
     let partials: Vec<Vec<T>> = (0..g.n)
         .into_par_iter()
+        .with_max_len(super::grain(g.n))
         .map_init(
             || {
                 let buf = vec![T::default(); k * stride];

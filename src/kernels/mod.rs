@@ -133,6 +133,26 @@ macro_rules! dispatch {
     }};
 }
 
+/// The most work items one rayon task takes of a parallel region of `items`: about eight
+/// pieces per thread, so that when the OS deschedules a worker (a render or a build beside
+/// the training) the other workers steal all but the one piece it is running. Without a cap,
+/// rayon's adaptive splitting leaves each of 2 threads a quarter of the region in one
+/// piece, and the region's join waits for the descheduled one (docs/training.md, "Training
+/// on a busy machine"). Every region writes disjoint outputs or collects per-item results in
+/// item order, so the cap changes no number.
+pub(crate) fn grain(items: usize) -> usize {
+    REGIONS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    items.div_ceil(8 * rayon::current_num_threads()).max(1)
+}
+
+/// Parallel regions the kernels have opened so far in this process (each ends in a join that
+/// waits for its slowest piece): `examples/step_time` prints them per training step.
+pub fn parallel_regions() -> usize {
+    REGIONS.load(std::sync::atomic::Ordering::Relaxed)
+}
+
+static REGIONS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+
 pub mod batchnorm;
 pub mod conv3x3;
 pub mod gemm;

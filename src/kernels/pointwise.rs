@@ -93,6 +93,7 @@ pub(crate) fn pointwise_fwd<T: Float>(
     let fill = |out: &mut [MaybeUninit<T>]| {
         out.par_chunks_mut(d.co * ohw)
             .zip(x.par_chunks(d.c * d.hw))
+            .with_max_len(super::grain(d.n))
             .for_each_init(
                 || vec![T::default(); if op.up { d.rows * d.hw } else { 0 }],
                 |tmp, (o, xn)| {
@@ -160,6 +161,7 @@ pub(crate) fn pointwise_bwd<T: Float>(
             .par_chunks_mut(d.c * d.hw)
             .zip(x.par_chunks(d.c * d.hw))
             .zip(dy.par_chunks(d.co * ohw))
+            .with_max_len(super::grain(d.n))
             .map_init(
                 || vec![T::default(); if op.up { d.rows * d.hw } else { 0 }],
                 |g, ((dxn, xn), dyn_)| {

@@ -69,6 +69,7 @@ pub(crate) fn pool_fwd<T: Float + PartialOrd>(x: &[T], h: usize, w: usize) -> Ve
     let fill = |out: &mut [MaybeUninit<T>]| {
         out.par_chunks_mut(h * w / 4)
             .zip(x.par_chunks(h * w))
+            .with_max_len(super::grain(x.len() / (h * w)))
             .for_each(|(o, xp)| {
                 pool_windows(xp, (h, w), |oi, _, v| {
                     o[oi].write(v);
@@ -95,6 +96,7 @@ pub(crate) fn pool_bwd<T: Float + PartialOrd>(x: &[T], dy: &[T], h: usize, w: us
     dx.par_chunks_mut(h * w)
         .zip(x.par_chunks(h * w))
         .zip(dy.par_chunks(h * w / 4))
+        .with_max_len(super::grain(x.len() / (h * w)))
         .for_each(|((d, xp), g)| pool_windows(xp, (h, w), |oi, xi, _| d[xi] = g[oi]));
     dx
 }

@@ -250,6 +250,7 @@ pub fn forward(logits: &[f32], lin: &[f32], g: &Geom) -> Fwd {
     weights
         .par_chunks_mut(kk * hw)
         .zip(sums.par_chunks_mut(3 * hw))
+        .with_max_len(crate::kernels::grain(g.n))
         .enumerate()
         .for_each(|(i, (wts, s))| {
             softmax_planes(&logits[i * kk * hw..(i + 1) * kk * hw], wts, kk, hw);
@@ -293,6 +294,7 @@ pub fn backward(dout: &[f32], lin: &[f32], fwd: &Fwd, g: &Geom) -> Vec<f32> {
     let mut dlogits = vec![0.0f32; g.n * kk * hw];
     dlogits
         .par_chunks_mut(kk * hw)
+        .with_max_len(crate::kernels::grain(g.n))
         .enumerate()
         .for_each(|(i, dl)| {
             let r3 = i * 3 * hw..(i + 1) * 3 * hw;
