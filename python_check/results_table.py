@@ -3,17 +3,27 @@
 
     python3 python_check/results_table.py            # print the table (markdown)
 
-Quality: docs/results/random-test60_*.json, written by `lightspeed eval samples/random-test60
---split test --runtimes tract --precisions fp32 [--model M] [--with-oidn OIDN.json] --json F`
-(OIDN's rows from python_check/oidn_baseline.py). Speed: docs/bench/bench_avx2_*.json, two
-`lightspeed bench --with-oidn` runs per model on the AMD EPYC (AVX2). Standard library only;
-tests/docs.rs checks that the README holds exactly this output.
+Quality on the held-out scenes of both scene families:
+- docs/results/random-test60_*.json, written by `lightspeed eval samples/random-test60 --split
+  test --runtimes tract --precisions fp32 [--model M] [--with-oidn OIDN.json] --json F`;
+- docs/results/structured-seed0-test_*.json, the same on `data/structured-seed0 --split test`
+  (dataset/manifests/structured-seed0.csv renders it);
+OIDN's rows from python_check/oidn_baseline.py on the same views. Speed: the fastest row of
+`lightspeed bench --with-oidn` per model, OIDN timed by oidnBenchmark in the same run — two
+runs per model on the AMD EPYC (AVX2; docs/bench/bench_avx2_*.json) and one on the Intel
+Xeon Ice Lake (AVX-512 + VNNI; docs/bench/pareto2_*.json, studies/pareto2.bench.sh). Standard
+library only; tests/docs.rs checks that the README holds exactly this output.
 """
 import json
 import os
 
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
-MODELS = [("mixed-k9s2-w32", "the default"), ("plaza-w16", "trained on the plaza alone")]
+# name, what it is, its structured-family JSON, whether it has EPYC bench runs
+MODELS = [
+    ("mixed-k9s2-w32", "the default, `--quality high`", "structured-seed0-test_default", True),
+    ("rs-d3w16-k5s4", "`--quality fast`: multi-scale, both families", "structured-seed0-test_rs-d3w16-k5s4", False),
+    ("plaza-w16", "trained on the plaza alone", "structured-seed0-test_plaza-w16", True),
+]
 
 
 def load(rel):
@@ -31,41 +41,55 @@ def span(values, fmt="{:,.0f}"):
     return a if a == b else f"{a}–{b}"
 
 
-def bench_runs(model):
-    runs = [load(f"docs/bench/bench_avx2_{model}.json"), load(f"docs/bench/bench_avx2_{model}_run2.json")]
-    best = [max(r["rows"], key=lambda x: x["frames_per_s"]) for r in runs]
-    oidn = {q: [max(o["frames_per_s"] for o in r["oidn_benchmark"] if o["quality"] == q) for r in runs]
-            for q in ("fast", "high")}
-    return runs, best, oidn
+def fastest(run):
+    return max(run["rows"], key=lambda x: x["frames_per_s"])
+
+
+def oidn_fps(run, q):
+    return max(o["frames_per_s"] for o in run["oidn_benchmark"] if o["quality"] == q)
+
+
+def speed(runs):
+    """`fps (runtime precision, batch): ratio× OIDN fast` over one or more runs of one CPU."""
+    best = [fastest(r) for r in runs]
+    ratio = [b["frames_per_s"] / oidn_fps(r, "fast") for b, r in zip(best, runs)]
+    how = f"{best[0]['runtime']} {best[0]['precision']}, batch {best[0]['batch']}"
+    return f"{span([b['frames_per_s'] for b in best])} ({how}): {span(ratio, '{:.2f}')}×"
+
+
+def ours(doc):
+    return next(r for r in doc["rows"] if r["method"].startswith("lightspeed"))
 
 
 def main():
+    rt60 = {r["method"]: r for r in load(f"docs/results/random-test60_{MODELS[0][0]}.json")["rows"]}
+    st = {r["method"]: r for r in load(f"docs/results/{MODELS[0][2]}.json")["rows"]}
+    oidn_r = {r["method"]: r for r in load("docs/results/random-test60_oidn.json")["rows"]}
+    oidn_s = {r["method"]: r for r in load("docs/results/structured-seed0-test_oidn.json")["rows"]}
+    epyc = {m: [load(f"docs/bench/bench_avx2_{m}.json"), load(f"docs/bench/bench_avx2_{m}_run2.json")]
+            for m, _, _, has in MODELS if has}
+    icelake = {m: [load(f"docs/bench/pareto2_{m}.json")] for m in ("mixed-k9s2-w32", "rs-d3w16-k5s4")}
     rows = []
-    default = load(f"docs/results/random-test60_{MODELS[0][0]}.json")
-    by_method = {r["method"]: r for r in default["rows"]}
-    oidn_q = {r["method"]: r for r in load("docs/results/random-test60_oidn.json")["rows"]}
-    runs, best, oidn = bench_runs(MODELS[0][0])
-    noisy = by_method["noisy (1 spp)"]
-    blur = next(r for m, r in by_method.items() if m.startswith("Gaussian blur"))
-    rows.append(("noisy 1-spp input", quality(noisy), "—"))
-    rows.append((blur["method"], quality(blur), "—"))
+    blur = lambda d: next(r for m, r in d.items() if m.startswith("Gaussian blur"))  # noqa: E731
+    rows.append(("noisy 1-spp input", quality(rt60["noisy (1 spp)"]), quality(st["noisy (1 spp)"]), "—", "—"))
+    rows.append((blur(rt60)["method"], quality(blur(rt60)), quality(blur(st)), "—", "—"))
     for q in ("fast", "high"):
-        rows.append((f"OIDN 2.5 {q} (colour + albedo + normal)", quality(oidn_q[f"oidn {q}"]),
-                     f"{span(oidn[q])} (oidnBenchmark, best of per-frame and tiled)"))
-    for model, what in MODELS:
-        ev = load(f"docs/results/random-test60_{model}.json")
-        ours = next(r for r in ev["rows"] if r["method"].startswith("lightspeed"))
-        runs, best, oidn = bench_runs(model)
-        fps = [b["frames_per_s"] for b in best]
-        ratio = [b["frames_per_s"] / f for b, f in zip(best, oidn["fast"])]
-        how = f"{best[0]['runtime']} {best[0]['precision']}, batch {best[0]['batch']}"
-        rows.append((f"**lightspeed `{model}`** ({what})", quality(ours),
-                     f"{span(fps)} ({how}): {span(ratio, '{:.2f}')}× OIDN fast"))
-    cpu = runs[0]["cpu"]["model"]
-    out = ["| method | 5 held-out scenes (`samples/random-test60`, 60 views): PSNR dB / SSIM / ꟻLIP "
-           f"| 64×64 frames/s on the {cpu} (AVX2, 2 cores; two runs) |",
-           "|---|---:|---:|"]
-    out += [f"| {a} | {b} | {c} |" for a, b, c in rows]
+        e = span([oidn_fps(r, q) for r in epyc[MODELS[0][0]]])
+        i = span([oidn_fps(r, q) for r in icelake[MODELS[0][0]]])
+        rows.append((f"OIDN 2.5 {q} (colour + albedo + normal)", quality(oidn_r[f"oidn {q}"]),
+                     quality(oidn_s[f"oidn {q}"]), f"{e} (oidnBenchmark)", f"{i} (oidnBenchmark)"))
+    for model, what, st_json, _ in MODELS:
+        r = ours(load(f"docs/results/random-test60_{model}.json"))
+        s = ours(load(f"docs/results/{st_json}.json"))
+        rows.append((f"**lightspeed `{model}`** ({what})", quality(r), quality(s),
+                     speed(epyc[model]) if model in epyc else "—",
+                     speed(icelake[model]) if model in icelake else "—"))
+    out = ["| method | random family: 5 held-out scenes (`samples/random-test60`, 60 views) "
+           "| structured family: 10 held-out scenes (120 views) "
+           "| frames/s, × OIDN fast: AMD EPYC (AVX2; two runs) "
+           "| frames/s, × OIDN fast: Intel Xeon Ice Lake (AVX-512, VNNI) |",
+           "|---|---:|---:|---:|---:|"]
+    out += [f"| {a} | {b} | {c} | {d} | {e} |" for a, b, c, d, e in rows]
     print("\n".join(out))
 
 

@@ -584,8 +584,9 @@ fn in_memory_buffers_denoise_as_the_files_do() {
     );
 }
 
-/// `--quality`: `high` is the default model (the same output), `fast` is refused until a
-/// model meets its targets, and an unknown tier or a tier with --model is one line, exit 2 —
+/// `--quality`: `high` is the default model (the same output), `fast` is the fast tier's model
+/// (the same output as `--model` with its file, another than the default's), `fast` with
+/// clean aux has no model, and an unknown tier or a tier with --model is one line, exit 2 —
 /// for denoise, eval and bench alike.
 #[test]
 fn quality_tiers_resolve_or_refuse_in_one_line() {
@@ -603,12 +604,24 @@ fn quality_tiers_resolve_or_refuse_in_one_line() {
     assert_eq!(rc, 0, "{err}");
     let (rc, err, high) = run(&["--quality", "high"], "high");
     assert_eq!(rc, 0, "{err}");
-    assert_eq!(std::fs::read(plain).unwrap(), std::fs::read(high).unwrap());
+    assert_eq!(std::fs::read(&plain).unwrap(), std::fs::read(high).unwrap());
+    let (rc, err, fast) = run(&["--quality", "fast"], "fast");
+    assert_eq!(rc, 0, "{err}");
+    let fast_model = repo_file(lightspeed::runtime::FAST_MODEL);
+    let (rc, err, by_file) = run(&["--model", fast_model.as_str()], "fast-file");
+    assert_eq!(rc, 0, "{err}");
+    let fast = std::fs::read(fast).unwrap();
+    assert_eq!(fast, std::fs::read(by_file).unwrap());
+    assert_ne!(
+        fast,
+        std::fs::read(&plain).unwrap(),
+        "fast runs another model"
+    );
     let plaza = repo_file("models/plaza-w16.onnx");
     for (extra, want) in [
         (
-            &["--quality", "fast"][..],
-            "--quality fast: no model on the measured front",
+            &["--quality", "fast", "--aux", "clean"][..],
+            "--quality fast: no fast model is trained on clean aux",
         ),
         (&["--quality", "ultra"][..], "invalid value 'ultra'"),
         (
@@ -625,10 +638,30 @@ fn quality_tiers_resolve_or_refuse_in_one_line() {
     }
     let data = sample_dir().display().to_string();
     for cmd in [&["eval", data.as_str()][..], &["bench"][..]] {
-        let (rc, _, err) = run_cli(&[cmd, &["--quality", "fast"]].concat());
+        let (rc, _, err) = run_cli(&[cmd, &["--quality", "ultra"]].concat());
         assert_eq!(rc, 2, "{cmd:?}: {err}");
-        assert!(err.contains("--quality fast"), "{cmd:?}: {err}");
+        assert!(err.contains("invalid value 'ultra'"), "{cmd:?}: {err}");
     }
+    // eval runs the fast tier's file
+    let (rc, out, err) = run_cli(&[
+        "eval",
+        data.as_str(),
+        "--split",
+        "all",
+        "--limit",
+        "2",
+        "--runtimes",
+        "tract",
+        "--precisions",
+        "fp32",
+        "--quality",
+        "fast",
+    ]);
+    assert_eq!(rc, 0, "{err}");
+    assert!(
+        format!("{out}{err}").contains("rs-d3w16-k5s4"),
+        "{out}{err}"
+    );
 }
 
 fn repo_file(rel: &str) -> String {

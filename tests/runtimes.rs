@@ -256,6 +256,8 @@ fn exported_files_pass_the_onnx_checker() {
             "mixed-k9s2-w32-demod-clean",
             "mixed-k9s2-w32-demod-clean.fp16.onnx",
         ),
+        ("fp32", "rs-d3w16-k5s4", "rs-d3w16-k5s4.onnx"),
+        ("fp16", "rs-d3w16-k5s4", "rs-d3w16-k5s4.fp16.onnx"),
     ] {
         let f = d.path().join(name);
         let (rc, out, err) = run_cli(&[
@@ -392,6 +394,39 @@ fn every_runtime_matches_python_onnxruntime() {
             2,
             32,
             24,
+        ));
+    }
+    // the fast tier (depth 3, widths 16..128, 5×5 kernel at four scales): fp32, fp16 and an
+    // int8 file calibrated as above; last, so that the cases above keep their inputs' seeds
+    {
+        let fast = repo().join(runtime::FAST_MODEL);
+        for p in [Precision::Fp32, Precision::Fp16] {
+            let m = runtime::load_model(&fast, Some(p)).unwrap();
+            cases.push((format!("fast tier {}", p.name()), m, 2, 64, 64));
+        }
+        let f = runtime::load_model(&fast, None).unwrap();
+        let cfg = &f.meta.config;
+        let mut x = raw_input(cfg, 8, 32, 32, 78);
+        runtime::transform_input(cfg, &mut x, 8, 32 * 32);
+        let x = Tensor::from_vec(x, (8, cfg.in_channels(), 32, 32), &Device::Cpu).unwrap();
+        let calib = onnx::quant::calibrate(
+            &f.folded,
+            &x,
+            "random features",
+            onnx::quant::DEFAULT_WEIGHT_BITS,
+        )
+        .unwrap();
+        let meta = Metadata {
+            precision: Precision::Int8,
+            calibration: Some(calib),
+            ..f.meta.clone()
+        };
+        cases.push((
+            "fast tier int8".into(),
+            onnx::export(&f.folded, &meta).unwrap(),
+            2,
+            32,
+            32,
         ));
     }
     for (i, (name, m, n, h, w)) in cases.iter().enumerate() {

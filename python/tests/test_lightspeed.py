@@ -148,8 +148,14 @@ def test_quality_tiers(den):
     b = buffers(VIEWS[0])
     high = lightspeed.Denoiser(quality="high", runtime="tract")
     assert np.array_equal(high.denoise(**b), den.denoise(**b))
-    with pytest.raises(ValueError, match="--quality fast: no model on the measured front"):
-        lightspeed.Denoiser(quality="fast")
+    fast = lightspeed.Denoiser(quality="fast", runtime="tract")
+    by_file = lightspeed.Denoiser(model=ROOT / "models" / "rs-d3w16-k5s4.onnx", runtime="tract")
+    y = fast.denoise(**b)
+    assert np.array_equal(y, by_file.denoise(**b))
+    assert not np.array_equal(y, den.denoise(**b))
+    assert fast.features == den.features and fast.aux == "noisy"
+    with pytest.raises(ValueError, match="--quality fast: no fast model is trained on clean aux"):
+        lightspeed.Denoiser(quality="fast", aux="clean")
     with pytest.raises(ValueError, match="quality 'ultra': expected fast or high"):
         lightspeed.Denoiser(quality="ultra")
     with pytest.raises(ValueError, match="model or quality, not both"):

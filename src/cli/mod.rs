@@ -74,8 +74,9 @@ pub struct ModelArgs {
     #[arg(long)]
     pub model: Option<PathBuf>,
     /// Quality tier instead of --model, as OIDN has them: `high` is the best shipped model (the
-    /// default); `fast` is refused until a model meets its targets (8× OIDN fast's speed at OIDN
-    /// high's quality; docs/experiments.md). `bench` and `eval` take it too.
+    /// default); `fast` is the fastest shipped model at OIDN high's PSNR on the random family's
+    /// held-out scenes, models/rs-d3w16-k5s4.onnx (1-spp aux only; models/README.md).
+    /// `bench` and `eval` take it too.
     #[arg(long, value_enum, conflicts_with = "model")]
     pub quality: Option<lightspeed::runtime::Quality>,
     /// Inference runtime: tract (pure Rust), ort (ONNX Runtime, loaded from the PyPI
@@ -151,8 +152,8 @@ pub struct CompareArgs {
     /// is exported from it in memory.
     #[arg(long)]
     pub model: Option<PathBuf>,
-    /// Quality tier instead of --model: `high` (the default model) or `fast` (refused until a
-    /// model meets its targets; docs/experiments.md).
+    /// Quality tier instead of --model: `high` (the default model) or `fast`
+    /// (models/rs-d3w16-k5s4.onnx; models/README.md).
     #[arg(long, value_enum, conflicts_with = "model")]
     pub quality: Option<lightspeed::runtime::Quality>,
     /// Runtimes, comma-separated: tract, ort, candle, openvino.

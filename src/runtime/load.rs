@@ -84,18 +84,25 @@ pub fn shipped_for(aux: crate::data::AuxSource, fp16: bool) -> &'static str {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Quality {
-    /// The cheapest model on the measured quality-against-speed front that holds OIDN high's
-    /// quality on held-out scenes at 8× OIDN fast's frames/s; none does yet (refused, with the
-    /// reason).
+    /// The fastest shipped model that holds OIDN high's PSNR on the random family's held-out
+    /// scenes: [`FAST_MODEL`], a multi-scale UNet (docs/experiments.md, "Both families'
+    /// front, and the fast tier"). It misses the tier's 8×-OIDN-fast target; the card says by
+    /// how much.
     Fast,
     /// The best-quality shipped model: the default, mixed-k9s2-w32.
     High,
 }
 
-/// Why `--quality fast` has no model yet (docs/experiments.md, "The multi-scale front").
-const NO_FAST_TIER: &str = "no model on the measured front holds OIDN high's quality at 8x OIDN \
-     fast's speed yet (docs/experiments.md, \"The multi-scale front\"); use --quality high or \
-     --model";
+/// The fast tier's model: depth 3, widths 16, 32, 64, 128, a 5×5 kernel head at four scales,
+/// trained on the random and the structured family (models/README.md has its card). Trained on
+/// 1-spp aux only.
+pub const FAST_MODEL: &str = "models/rs-d3w16-k5s4.onnx";
+/// The same model exported in fp16.
+pub const FAST_MODEL_FP16: &str = "models/rs-d3w16-k5s4.fp16.onnx";
+
+/// Why `--quality fast --aux clean` has no model.
+const NO_CLEAN_FAST_TIER: &str = "no fast model is trained on clean aux buffers; use --quality \
+     high (or no --quality) with --aux clean, or --model";
 
 impl Quality {
     /// The tier's shipped ONNX file (relative to the checkout) for 1-spp aux, or why there is
@@ -108,9 +115,10 @@ impl Quality {
         self,
         aux: crate::data::AuxSource,
     ) -> std::result::Result<&'static str, &'static str> {
-        match self {
-            Quality::Fast => Err(NO_FAST_TIER),
-            Quality::High => Ok(shipped_for(aux, false)),
+        match (self, aux) {
+            (Quality::Fast, crate::data::AuxSource::Noisy) => Ok(FAST_MODEL),
+            (Quality::Fast, crate::data::AuxSource::Clean) => Err(NO_CLEAN_FAST_TIER),
+            (Quality::High, _) => Ok(shipped_for(aux, false)),
         }
     }
     pub fn name(self) -> &'static str {
@@ -146,10 +154,11 @@ pub fn tier_path_for(quality: Quality, aux: crate::data::AuxSource) -> Result<Pa
         })
 }
 
-/// The shipped default models (1-spp aux and clean aux), built into the binary (an installed `lightspeed` has no
-/// `models/` folder beside it): its name, as `BUILTIN/models/...`, and bytes.
+/// The shipped default models (1-spp aux and clean aux) and the fast tier, built into the
+/// binary (an installed `lightspeed` has no `models/` folder beside it): its name, as
+/// `BUILTIN/models/...`, and bytes.
 pub const BUILTIN: &str = "<built-in>";
-const BUILTIN_MODELS: [(&str, &[u8]); 4] = [
+const BUILTIN_MODELS: [(&str, &[u8]); 6] = [
     (
         DEFAULT_MODEL,
         include_bytes!(concat!("../../models/", default_model!(), ".onnx")),
@@ -165,6 +174,14 @@ const BUILTIN_MODELS: [(&str, &[u8]); 4] = [
     (
         CLEAN_AUX_MODEL_FP16,
         include_bytes!("../../models/mixed-k9s2-w32-demod-clean.fp16.onnx"),
+    ),
+    (
+        FAST_MODEL,
+        include_bytes!("../../models/rs-d3w16-k5s4.onnx"),
+    ),
+    (
+        FAST_MODEL_FP16,
+        include_bytes!("../../models/rs-d3w16-k5s4.fp16.onnx"),
     ),
 ];
 
