@@ -307,6 +307,29 @@ fn exported_files_pass_the_onnx_checker() {
 }
 
 /// Every runtime × precision against Python onnxruntime on the same file and input.
+/// The int8 QDQ export of the ONNX file `path`, calibrated on 8 random 32×32 feature frames
+/// (seed `seed`).
+fn int8_on_random_features(path: &Path, seed: u64) -> onnx::OnnxModel {
+    let f = runtime::load_model(path, None).unwrap();
+    let cfg = &f.meta.config;
+    let mut x = raw_input(cfg, 8, 32, 32, seed);
+    runtime::transform_input(cfg, &mut x, 8, 32 * 32);
+    let x = Tensor::from_vec(x, (8, cfg.in_channels(), 32, 32), &Device::Cpu).unwrap();
+    let calib = onnx::quant::calibrate(
+        &f.folded,
+        &x,
+        "random features",
+        onnx::quant::DEFAULT_WEIGHT_BITS,
+    )
+    .unwrap();
+    let meta = Metadata {
+        precision: Precision::Int8,
+        calibration: Some(calib),
+        ..f.meta.clone()
+    };
+    onnx::export(&f.folded, &meta).unwrap()
+}
+
 #[test]
 fn every_runtime_matches_python_onnxruntime() {
     let d = tempfile::tempdir().unwrap();
@@ -352,27 +375,14 @@ fn every_runtime_matches_python_onnxruntime() {
         cases.push((format!("default {} batch 9", p.name()), m, 9, 32, 32));
     }
     // int8 QDQ of the default model, calibrated on random features
-    {
-        let f = runtime::load_model(&repo().join("models/mixed-k9s2-w32.onnx"), None).unwrap();
-        let cfg = &f.meta.config;
-        let mut x = raw_input(cfg, 8, 32, 32, 77);
-        runtime::transform_input(cfg, &mut x, 8, 32 * 32);
-        let x = Tensor::from_vec(x, (8, cfg.in_channels(), 32, 32), &Device::Cpu).unwrap();
-        let calib = onnx::quant::calibrate(
-            &f.folded,
-            &x,
-            "random features",
-            onnx::quant::DEFAULT_WEIGHT_BITS,
-        )
-        .unwrap();
-        let meta = Metadata {
-            precision: Precision::Int8,
-            calibration: Some(calib),
-            ..f.meta.clone()
-        };
-        let m = onnx::export(&f.folded, &meta).unwrap();
-        cases.push(("default int8".into(), m, 2, 32, 32));
-    }
+    let default = repo().join("models/mixed-k9s2-w32.onnx");
+    cases.push((
+        "default int8".into(),
+        int8_on_random_features(&default, 77),
+        2,
+        32,
+        32,
+    ));
     // a width table (not the doubling) and the four-level à-trous pyramid (its tents as
     // depthwise Convs with dilations 1, 2, 4; the last scale's taps 8 px apart); last, so that
     // the cases above keep their inputs' seeds
@@ -404,26 +414,9 @@ fn every_runtime_matches_python_onnxruntime() {
             let m = runtime::load_model(&fast, Some(p)).unwrap();
             cases.push((format!("fast tier {}", p.name()), m, 2, 64, 64));
         }
-        let f = runtime::load_model(&fast, None).unwrap();
-        let cfg = &f.meta.config;
-        let mut x = raw_input(cfg, 8, 32, 32, 78);
-        runtime::transform_input(cfg, &mut x, 8, 32 * 32);
-        let x = Tensor::from_vec(x, (8, cfg.in_channels(), 32, 32), &Device::Cpu).unwrap();
-        let calib = onnx::quant::calibrate(
-            &f.folded,
-            &x,
-            "random features",
-            onnx::quant::DEFAULT_WEIGHT_BITS,
-        )
-        .unwrap();
-        let meta = Metadata {
-            precision: Precision::Int8,
-            calibration: Some(calib),
-            ..f.meta.clone()
-        };
         cases.push((
             "fast tier int8".into(),
-            onnx::export(&f.folded, &meta).unwrap(),
+            int8_on_random_features(&fast, 78),
             2,
             32,
             32,

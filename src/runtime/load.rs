@@ -93,12 +93,19 @@ pub enum Quality {
     High,
 }
 
+/// The fast tier's model name: the one place it is written (its file, built-in copy and the
+/// tier follow it).
+macro_rules! fast_model {
+    () => {
+        "rs-d3w16-k5s4"
+    };
+}
+
 /// The fast tier's model: depth 3, widths 16, 32, 64, 128, a 5×5 kernel head at four scales,
 /// trained on the random and the structured family (models/README.md has its card). Trained on
-/// 1-spp aux only.
-pub const FAST_MODEL: &str = "models/rs-d3w16-k5s4.onnx";
-/// The same model exported in fp16.
-pub const FAST_MODEL_FP16: &str = "models/rs-d3w16-k5s4.fp16.onnx";
+/// 1-spp aux only. A tier is resolved to its fp32 file (other precisions are exported from it
+/// in memory), so only that file is built in.
+pub const FAST_MODEL: &str = concat!("models/", fast_model!(), ".onnx");
 
 /// Why `--quality fast --aux clean` has no model.
 const NO_CLEAN_FAST_TIER: &str = "no fast model is trained on clean aux buffers; use --quality \
@@ -158,7 +165,7 @@ pub fn tier_path_for(quality: Quality, aux: crate::data::AuxSource) -> Result<Pa
 /// binary (an installed `lightspeed` has no `models/` folder beside it): its name, as
 /// `BUILTIN/models/...`, and bytes.
 pub const BUILTIN: &str = "<built-in>";
-const BUILTIN_MODELS: [(&str, &[u8]); 6] = [
+const BUILTIN_MODELS: [(&str, &[u8]); 5] = [
     (
         DEFAULT_MODEL,
         include_bytes!(concat!("../../models/", default_model!(), ".onnx")),
@@ -177,11 +184,7 @@ const BUILTIN_MODELS: [(&str, &[u8]); 6] = [
     ),
     (
         FAST_MODEL,
-        include_bytes!("../../models/rs-d3w16-k5s4.onnx"),
-    ),
-    (
-        FAST_MODEL_FP16,
-        include_bytes!("../../models/rs-d3w16-k5s4.fp16.onnx"),
+        include_bytes!(concat!("../../models/", fast_model!(), ".onnx")),
     ),
 ];
 
