@@ -1107,6 +1107,21 @@ fn defaults_have_one_source_and_plans_round_trip() {
         if f.extension().is_none_or(|x| x != "json") {
             continue;
         }
+        let name = f.file_name().unwrap().to_string_lossy().into_owned();
+        if let Some(stem) = name.strip_suffix(".result.json") {
+            // a study's own output ({plan, rows}, as `study` writes it), kept beside its plan:
+            // the plan it records is the committed one
+            let doc: serde_json::Value =
+                serde_json::from_str(&std::fs::read_to_string(&f).unwrap()).unwrap();
+            std::fs::write(&p, serde_json::to_string_pretty(&doc["plan"]).unwrap()).unwrap();
+            let recorded = Plan::read(&p).unwrap_or_else(|e| panic!("{}: plan: {e}", f.display()));
+            let committed = Plan::read(&studies.join(format!("{stem}.json"))).unwrap();
+            assert_eq!(recorded.runs, committed.runs, "{}", f.display());
+            assert!(doc["rows"]
+                .as_array()
+                .is_some_and(|r| r.len() == committed.runs.len()));
+            continue;
+        }
         let plan = Plan::read(&f).unwrap_or_else(|e| panic!("{}: {e}", f.display()));
         let once = serde_json::to_string_pretty(&plan).unwrap();
         std::fs::write(&p, &once).unwrap();
