@@ -75,6 +75,14 @@ CLEAN_AUX_LAYER = "CleanAux"
 SCENE_FAMILIES = ("random", "structured")
 # view ids of a family start here, so folders of both families merge without offsets
 FAMILY_VIEW_BASE = {"random": 0, "structured": 10_000_000}
+# --sequence: camera paths; their view ids start here per family (above every frame-corpus id,
+# so a sequence folder merges with a frames folder), and their key point ids (one per path)
+# from SEQUENCE_POINT_BASE
+SEQUENCE_VIEW_BASE = {"random": 20_000_000, "structured": 30_000_000}
+SEQUENCE_POINT_BASE = 1_000_000
+# the manifest columns a sequence adds: its path id, the frame's index along it, and the
+# horizontal field of view (reprojection needs the intrinsics beside the camera matrix)
+SEQUENCE_COLUMNS = ["path", "frame", "fov_deg"]
 # highest camera by default: the random family up to 3.1 m, the structured one robot (0.3 m) to
 # eye height (1.7 m), as a robot or a person looks along a room or a street
 FAMILY_HEIGHT_MAX = {"random": 3.1, "structured": 1.7}
@@ -129,6 +137,15 @@ def parse_args(argv):
                         f"passes) at N samples per pixel into the noisy file, as view layer "
                         f"'{CLEAN_AUX_LAYER}' beside the 1-spp ones (0 = off); anti-aliased, "
                         "noise-free aux as a rasterising engine's G-buffer gives them")
+    p.add_argument("--sequence", type=int, default=0, metavar="F",
+                   help="scene families (random, structured): render camera paths of F frames each "
+                        "instead of the sweep (0 = off): a smooth walk, side-step or pan from each key point "
+                        "at 1 spp with a new sampler seed per frame, every camera checked to be in free "
+                        "space; manifest rows carry path, frame and fov_deg, and the Depth pass and camera "
+                        "matrix let a frame be reprojected into the next")
+    p.add_argument("--paths", type=int, default=1,
+                   help="with --sequence: camera paths per scene (at most 2, so each scene is the one the "
+                        "frames corpus builds for the same seed and id)")
     p.add_argument("--scene", help="render this .blend instead of the built-in procedural plaza")
     p.add_argument("--points-file", help="CSV of key points x,y,z (ground position, metres); header optional")
     p.add_argument("--points", type=int, default=35, help="number of key points (ignored with --points-file); per scene, 2 unless given, with "
@@ -172,6 +189,17 @@ def parse_args(argv):
     if args.split_by == "point" and per_scene:
         die(f"--family {args.family} is split by scene only: a held-out view of a training scene is not "
             "a held-out scene")
+    if args.sequence < 0 or args.sequence == 1:
+        die(f"--sequence must be 0 (off) or at least 2 frames per path, got {args.sequence}")
+    if args.sequence and not per_scene:
+        die("--sequence needs --family random or structured")
+    if not 1 <= args.paths <= 2:
+        die(f"--paths must be 1 or 2 (more would change the scene the family builds), got {args.paths}")
+    if args.sequence:
+        # one key point per path; its heights are the ones the path may keep
+        args.points = args.paths
+        if "--angles" not in argv:
+            args.angles = 1
     if args.pitch_jitter is None:
         args.pitch_jitter = 10.0 if per_scene else 0.0
     if args.scene_start < 0:
@@ -812,14 +840,16 @@ def write_manifest(out_dir, meta_dir):
                 rows.append(json.load(f))
     rows.sort(key=lambda r: r["view"])
     tmp = os.path.join(out_dir, f"manifest.csv.{os.getpid()}.tmp")
+    # a folder of sequences adds their columns; a frames folder's manifest keeps its layout
+    columns = MANIFEST_COLUMNS + (SEQUENCE_COLUMNS if any("path" in r for r in rows) else [])
     with open(tmp, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=MANIFEST_COLUMNS)
+        w = csv.DictWriter(f, fieldnames=columns)
         w.writeheader()
         for r in rows:
             r.setdefault("scene", 0)
             r.setdefault("family", "plaza")
             r.setdefault("spp_aux", 0)
-            w.writerow({k: r[k] for k in MANIFEST_COLUMNS})
+            w.writerow({k: r.get(k, "") for k in columns})
     os.replace(tmp, os.path.join(out_dir, "manifest.csv"))
     return len(rows)
 
@@ -859,6 +889,54 @@ def random_views(args, scene_id, points):
                                   height_m=h, yaw_deg=(yaw0 + ai * 360.0 / args.angles) % 360.0,
                                   pitch_deg=round(args.pitch + rng.uniform(-args.pitch_jitter, args.pitch_jitter), 4),
                                   split=split, pos=(px, py, pz + h)))
+    return views
+
+
+def sequence_views(args, scene_id, points, builder, deps):
+    """The frames of each camera path of one scene (one path per key point): a walk forward
+    (0.04-0.10 m a frame, turning up to 1.5 deg a frame), a side-step (0.03-0.06 m a frame
+    sideways, looking ahead) or a pan on the spot (1-3 deg a frame), at one of the point's
+    checked heights, pitch fixed per path. Every frame's camera is ray-checked to be in free
+    space (builder.clear); a walk or side-step that would leave it is redrawn with another
+    heading (8 tries), then the path becomes a pan, which stays on the checked point. Ids:
+    SEQUENCE_VIEW_BASE + (scene_id * paths + path) * F + frame."""
+    rng = random.Random(f"path-{args.family}:{args.seed}:{scene_id}")
+    base = SEQUENCE_VIEW_BASE[args.family]
+    n = args.sequence
+    split = scene_split(scene_id, args.split_parts, args.seed)
+    views = []
+    for k, (px, py, pz, hs) in enumerate(points):
+        h = hs[rng.randrange(len(hs))]
+        pitch = round(args.pitch + rng.uniform(-args.pitch_jitter, args.pitch_jitter), 4)
+        frames = None
+        kind = rng.choices(["walk", "side", "pan"], [50, 25, 25])[0]
+        for _ in range(8 if kind != "pan" else 0):
+            yaw0 = rng.uniform(0, 360)
+            if kind == "walk":
+                speed, turn, side = rng.uniform(0.04, 0.10), rng.uniform(-1.5, 1.5), 0.0
+            else:
+                speed, turn, side = 0.0, 0.0, rng.choice([-1, 1]) * rng.uniform(0.03, 0.06)
+            cand, x, y = [], px, py
+            for f in range(n):
+                yaw = yaw0 + turn * f
+                cand.append((x, y, yaw))
+                a = math.radians(yaw)
+                fwd, right = (-math.sin(a), math.cos(a)), (math.cos(a), math.sin(a))
+                x += speed * fwd[0] + side * right[0]
+                y += speed * fwd[1] + side * right[1]
+            if all(builder.clear(deps, Vector((cx, cy, pz + h))) for (cx, cy, _) in cand):
+                frames = cand
+                break
+        if frames is None:
+            kind = "pan"
+            yaw0, turn = rng.uniform(0, 360), rng.choice([-1, 1]) * rng.uniform(1.0, 3.0)
+            frames = [(px, py, yaw0 + turn * f) for f in range(n)]
+        path = SEQUENCE_POINT_BASE + scene_id * args.paths + k
+        for f, (cx, cy, yaw) in enumerate(frames):
+            views.append(dict(view=base + (scene_id * args.paths + k) * n + f, scene=scene_id,
+                              family=args.family, point=path, height_index=0, angle_index=f,
+                              height_m=h, yaw_deg=yaw % 360.0, pitch_deg=pitch, split=split,
+                              pos=(cx, cy, pz + h), path=path, frame=f, motion=kind))
     return views
 
 
@@ -915,6 +993,8 @@ class Renderer:
         s_ref = render_to(self.scene, ref_p, spp_ref, (args.seed * 100003 + v["view"] * 2 + 1) % 2**31)
         row = {k: v[k] for k in ("view", "scene", "family", "point", "height_index", "angle_index", "split")}
         row.update(height_m=round(v["height_m"], 6), yaw_deg=round(v["yaw_deg"], 6), pitch_deg=v["pitch_deg"])
+        if "path" in v:
+            row.update(path=v["path"], frame=v["frame"], fov_deg=args.fov)
         for r_ in range(4):
             for c_ in range(4):
                 row[f"m{r_}{c_}"] = round(mw[r_][c_], 6)
@@ -995,17 +1075,19 @@ def main_random(args):
     scene = bpy.context.scene
     random_scenes.clear_scene(scene)
     rend = Renderer(args, scene)
-    per_scene = args.points * args.heights * args.angles
+    per_scene = args.paths * args.sequence if args.sequence else args.points * args.heights * args.angles
     wanted = args.scene_id_list or range(args.scene_start, args.scene_start + args.scenes)
     ids = [s for s in wanted if s % args.shard_n == args.shard_k - 1
            and scene_split(s, args.split_parts, args.seed) in args.split_list]
-    base = FAMILY_VIEW_BASE[args.family]
+    base = (SEQUENCE_VIEW_BASE if args.sequence else FAMILY_VIEW_BASE)[args.family]
     todo = [s for s in ids if not all(rend.finished(base + s * per_scene + i) for i in range(per_scene))]
     todo_views = len(todo) * per_scene
     if args.max_views:
         todo_views = min(todo_views, args.max_views)
+    shape = (f"{args.paths} paths x {args.sequence} frames" if args.sequence else
+             f"{args.points} points x {args.heights} heights x {args.angles} angles")
     print(f"render_cycles: {args.family} family, {len(wanted)} scenes x {per_scene} views "
-          f"({args.points} points x {args.heights} heights x {args.angles} angles), {len(ids)} scenes in "
+          f"({shape}), {len(ids)} scenes in "
           f"shard {args.shard}, {len(ids) - len(todo)} done, {len(todo)} to render -> {args.out}", flush=True)
     skipped = []
     for sid in todo:
@@ -1015,8 +1097,8 @@ def main_random(args):
         try:
             random_scenes.clear_scene(scene)
             rend.cam = camera(scene, args)
-            points, info = builder(args.seed, sid).build(scene, args.points, args.heights,
-                                                         args.height_min, args.height_max)
+            built = builder(args.seed, sid)
+            points, info = built.build(scene, args.points, args.heights, args.height_min, args.height_max)
         except Exception as e:  # a scene that cannot be built is skipped, the run goes on
             print(f"render_cycles: scene {sid}: build failed ({type(e).__name__}: {e}); skipped", flush=True)
             skipped.append(sid)
@@ -1027,7 +1109,11 @@ def main_random(args):
                   f"points are free of geometry at every height; skipped", flush=True)
             skipped.append(sid)
             continue
-        views = random_views(args, sid, points)
+        if args.sequence:
+            views = sequence_views(args, sid, points, built, bpy.context.evaluated_depsgraph_get())
+            info["motions"] = [v["motion"] for v in views if v["frame"] == 0]
+        else:
+            views = random_views(args, sid, points)
         split = views[0]["split"]
         # brightness: a 75th-percentile luminance of 0.25 * 2^U(-1.5, 1.5), so scenes differ in
         # exposure but none is black or blown out

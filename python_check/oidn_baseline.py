@@ -2,7 +2,7 @@
 yardstick for `lightspeed eval` and `lightspeed bench` (`--with-oidn PATH`).
 
 Usage: python oidn_baseline.py DATASET_DIR --split test --out oidn.json [--qualities fast,high]
-       [--limit N] [--aux noisy|clean]
+       [--limit N] [--aux noisy|clean] [--save-frames DIR]
 
 For each view of the split (manifest.csv) it reads the 1-spp render's Combined, Denoising
 Albedo and Denoising Normal passes (Cycles' denoising data, what Blender itself feeds OIDN) and
@@ -65,6 +65,19 @@ def sanitize_radiance(x):
     return np.clip(np.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0), 0.0, 256.0)
 
 
+def write_frame(path, rgb):
+    """One denoised frame (H, W, 3 float) as an EXR with the pass lightspeed reads as colour
+    ('ViewLayer.Combined.R/G/B'), written to a temporary name and renamed."""
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    rgb = np.ascontiguousarray(rgb, dtype=np.float32)
+    channels = {f"ViewLayer.Combined.{c}": np.ascontiguousarray(rgb[..., k]) for k, c in enumerate("RGB")}
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    tmp = path + ".tmp.exr"
+    with OpenEXR.File(header, channels) as f:
+        f.write(tmp)
+    os.replace(tmp, path)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("dataset")
@@ -75,6 +88,10 @@ def main():
     ap.add_argument("--aux", choices=("noisy", "clean"), default="noisy",
                     help="albedo and normal from the 1-spp render (noisy, default) or from the "
                          f"file's clean-aux view layer '{CLEAN_AUX_LAYER}' (clean)")
+    ap.add_argument("--save-frames", metavar="DIR",
+                    help="also write each quality's denoised frames, DIR/oidn_<quality>/<noisy file name> "
+                         "(EXR, pass Combined, float), and record DIR in the JSON: `lightspeed eval` "
+                         "reads them for the temporal metrics of camera paths")
     ap.add_argument("--no-clean-aux-flag", action="store_true",
                     help="with --aux clean, still run OIDN with cleanAux off (as for noisy aux)")
     a = ap.parse_args()
@@ -127,6 +144,8 @@ def main():
             t0 = time.perf_counter()
             y = pyoidn.denoise(c, al, nm, hdr=True, clean_aux=clean, quality=q)
             ms.append((time.perf_counter() - t0) * 1000.0)
+            if a.save_frames:
+                write_frame(os.path.join(a.save_frames, f"oidn_{q}", name), y)
             y, t = planar(y), planar(t)
             psnr.append(metrics.psnr_srgb(y, t))
             ssim.append(metrics.ssim_srgb(y, t))
@@ -161,6 +180,9 @@ def main():
         "threads": os.cpu_count(),
         "rows": out_rows,
     }
+    if a.save_frames:
+        doc["frames_dir"] = os.path.relpath(os.path.abspath(a.save_frames),
+                                            os.path.dirname(os.path.abspath(a.out)))
     tmp = a.out + ".tmp"
     with open(tmp, "w") as f:
         json.dump(doc, f, indent=1)

@@ -138,7 +138,7 @@ pub fn output_paths(files: &[PathBuf], out: &Outputs) -> Result<Vec<Vec<PathBuf>
 /// Camera matrices from a `manifest.csv` beside an input, keyed by file name.
 fn cameras_for(
     dir: &Path,
-    cache: &mut HashMap<PathBuf, HashMap<String, features::Mat4>>,
+    cache: &mut HashMap<PathBuf, HashMap<String, manifest::Record>>,
 ) -> Result<()> {
     if cache.contains_key(dir) {
         return Ok(());
@@ -147,7 +147,7 @@ fn cameras_for(
     let path = dir.join("manifest.csv");
     if path.is_file() {
         for (rec, _) in manifest::read(&path)? {
-            m.insert(rec.noisy_file.clone(), rec.camera());
+            m.insert(rec.noisy_file.clone(), rec);
         }
     }
     cache.insert(dir.to_path_buf(), m);
@@ -174,6 +174,10 @@ pub struct Outputs {
     /// Where to read the aux features from; None: where the model was trained to (its
     /// feature list's `aux=`).
     pub aux: Option<crate::data::AuxSource>,
+    /// The inputs are frames of camera paths (`render_cycles.py --sequence`, its manifest
+    /// beside them): each path's outputs are accumulated over time
+    /// ([`crate::temporal::accumulate`]), a cut starting afresh.
+    pub sequence: bool,
 }
 
 /// Mirror index `i` into `0..n` (reflect without repeating the edge, as numpy's 'reflect').
@@ -252,6 +256,7 @@ pub fn denoise(model: &dyn Denoiser, files: &[PathBuf], out: &Outputs) -> Result
     let mut cams = HashMap::new();
     let mut inputs: Vec<Input> = Vec::new();
     let outputs = output_paths(files, out)?;
+    let (mut geometry, mut path_ids) = (Vec::new(), Vec::new());
     // 1. read and check every input before writing anything
     let pb = crate::progress_bar(files.len() as u64, "reading");
     for f in files {
@@ -263,9 +268,41 @@ pub fn denoise(model: &dyn Denoiser, files: &[PathBuf], out: &Outputs) -> Result
             .and_then(|n| n.to_str())
             .unwrap_or_default()
             .to_string();
-        let cam = cams[&dir].get(&name);
+        let rec = cams[&dir].get(&name);
+        let cam = rec.map(|r| r.camera());
+        if out.sequence {
+            let on_path = rec.and_then(|r| Some((r.path?, r.frame?, r.fov_deg?)));
+            let Some((path, frame, fov)) = on_path else {
+                let why = if rec.is_some() {
+                    "its row there has no path, frame and fov_deg"
+                } else {
+                    "not listed"
+                };
+                return Err(UsageError(format!(
+                    "{}: {why} in {} (--sequence needs the manifest render_cycles.py --sequence \
+                     writes beside the frames)",
+                    f.display(),
+                    dir.join("manifest.csv").display()
+                ))
+                .into());
+            };
+            // paths are numbered per folder
+            let key = (dir.clone(), path);
+            let id = match path_ids.iter().position(|k| *k == key) {
+                Some(i) => i,
+                None => {
+                    path_ids.push(key);
+                    path_ids.len() - 1
+                }
+            };
+            geometry.push((
+                id as u32,
+                frame,
+                crate::temporal::geometry(&img, cam.expect("a row"), fov)?,
+            ));
+        }
         features::check_aux_nan(&img, &list)?;
-        let (x, _) = features::assemble(&img, &list, cam)?;
+        let (x, _) = features::assemble(&img, &list, cam.as_ref())?;
         let noisy = features::assemble(&img, &"rgb".parse()?, None)
             .ok()
             .map(|(v, _)| v);
@@ -295,6 +332,20 @@ pub fn denoise(model: &dyn Denoiser, files: &[PathBuf], out: &Outputs) -> Result
         pb.inc(1);
     }
     pb.finish_and_clear();
+    // a path's frames in order, no gaps (checked before anything is written)
+    let pairs = if out.sequence {
+        let list: Vec<(u32, u32, &crate::temporal::Geometry)> =
+            geometry.iter().map(|(p, f, g)| (*p, *f, g)).collect();
+        let pairs = crate::temporal::Pairs::new(&list, |i| files[i].display().to_string())?;
+        if pairs.pairs.is_empty() {
+            eprintln!(
+                "denoise: --sequence: no two consecutive frames of a path among the inputs; each is denoised as a still"
+            );
+        }
+        Some(pairs)
+    } else {
+        None
+    };
     std::fs::create_dir_all(&out.dir).map_err(|e| {
         UsageError(format!(
             "{}: cannot create the output folder: {e}",
@@ -303,6 +354,7 @@ pub fn denoise(model: &dyn Denoiser, files: &[PathBuf], out: &Outputs) -> Result
     })?;
     // 2. run in batches of one size and write
     let (mut pn, mut pd, mut nref) = (0.0, 0.0, 0usize);
+    let mut held: Vec<Vec<f32>> = Vec::new();
     let pb = crate::progress_bar(files.len() as u64, "denoising");
     let mut start = 0;
     while start < inputs.len() {
@@ -322,29 +374,51 @@ pub fn denoise(model: &dyn Denoiser, files: &[PathBuf], out: &Outputs) -> Result
         let y = model.run(&flat, end - start, ph, pw)?;
         for (k, i) in (start..end).enumerate() {
             let img = crop(&y[k * 3 * ph * pw..(k + 1) * 3 * ph * pw], 3, ph, pw, h, w);
-            for p in &outputs[i] {
-                if p.extension().is_some_and(|e| e == "png") {
-                    write_png(p, &img, w, h)?;
-                } else {
-                    write_exr(p, &img, w, h)?;
+            if pairs.is_some() {
+                // written once the whole sequence is filtered
+                held.push(img);
+            } else {
+                write_output(&outputs[i], &img, w, h)?;
+                if let (Some(noisy), Some(r)) = (&inputs[i].noisy, &inputs[i].reference) {
+                    pn += view_psnr(noisy, r);
+                    pd += view_psnr(&img, r);
+                    nref += 1;
                 }
-            }
-            if let (Some(noisy), Some(r)) = (&inputs[i].noisy, &inputs[i].reference) {
-                pn += view_psnr(noisy, r);
-                pd += view_psnr(&img, r);
-                nref += 1;
             }
             pb.inc(1);
         }
         start = end;
     }
     pb.finish_and_clear();
+    if let Some(pairs) = &pairs {
+        let filtered = crate::temporal::accumulate(pairs, &held, crate::temporal::ACCUMULATE_ALPHA);
+        for (i, img) in filtered.iter().enumerate() {
+            write_output(&outputs[i], img, inputs[i].w, inputs[i].h)?;
+            if let (Some(noisy), Some(r)) = (&inputs[i].noisy, &inputs[i].reference) {
+                pn += view_psnr(noisy, r);
+                pd += view_psnr(img, r);
+                nref += 1;
+            }
+        }
+    }
     Ok(Summary {
         frames: files.len(),
         psnr_noisy: (nref > 0).then(|| pn / nref as f64),
         psnr_denoised: (nref > 0).then(|| pd / nref as f64),
         with_reference: nref,
     })
+}
+
+/// Write one output image to each of its paths (EXR or PNG by extension).
+fn write_output(paths: &[PathBuf], img: &[f32], w: usize, h: usize) -> Result<()> {
+    for p in paths {
+        if p.extension().is_some_and(|e| e == "png") {
+            write_png(p, img, w, h)?;
+        } else {
+            write_exr(p, img, w, h)?;
+        }
+    }
+    Ok(())
 }
 
 /// Frames held in memory: `n` frames of `h`×`w` pixels, each buffer interleaved N×H×W×C

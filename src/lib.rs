@@ -12,8 +12,9 @@
 //! - [`checkpoint`] (a training folder) and [`onnx`] (export, import, int8 calibration);
 //! - [`runtime`]: tract, ONNX Runtime, candle and OpenVINO behind one trait;
 //! - [`train`] (the schedule and recipe defaults, the training loop), [`denoise`] (files in,
-//!   files out), [`fuzz`], [`bench`] (speed, quality, OIDN rows, the timing helper) and
-//!   [`study`] (several trainings in one table).
+//!   files out), [`fuzz`], [`temporal`] (reprojection along camera paths, temporal error),
+//!   [`bench`] (speed, quality, OIDN rows, the timing helper) and [`study`] (several
+//!   trainings in one table).
 //!
 //! The command-line interface (`src/cli/`) belongs to the binary, not to this library.
 
@@ -31,6 +32,7 @@ pub mod model;
 pub mod onnx;
 pub mod runtime;
 pub mod study;
+pub mod temporal;
 pub mod train;
 
 /// An error caused by the user's input (a bad file, flag or folder): the CLI exits with code 2.

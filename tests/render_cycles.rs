@@ -647,6 +647,15 @@ fn random_family_bad_flags_are_one_line_and_exit_2() {
             &["--family", "random", "--view-ids", "1"][..],
             "the random family takes --scene-ids",
         ),
+        (
+            &["--family", "random", "--sequence", "1"][..],
+            "--sequence must be 0 (off) or at least 2 frames",
+        ),
+        (&["--sequence", "8"][..], "--sequence needs --family random"),
+        (
+            &["--family", "random", "--sequence", "8", "--paths", "3"][..],
+            "--paths must be 1 or 2",
+        ),
     ] {
         let o = Command::new(python())
             .arg(&script)
@@ -782,4 +791,195 @@ fn clean_aux_layer_renders_beside_the_1spp_passes_and_denoise_reads_either() {
         "{err}"
     );
     assert!(!dir.path().join("merged2").exists());
+}
+
+#[test]
+fn sequences_render_camera_paths_that_reproject_and_eval_scores_their_stability() {
+    // two scenes x one path x 6 frames at 4 spp, 32 px
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("seq");
+    let log = render_random(&out, 0, 2, &["--sequence", "6", "--resolution", "32"]);
+    assert!(
+        log.contains("2 scenes x 6 views (1 paths x 6 frames)"),
+        "{log}"
+    );
+    let rows = manifest_without_timings(&out);
+    let header: Vec<&str> = rows[0].split(',').collect();
+    let col = |name: &str| header.iter().position(|h| *h == name).unwrap();
+    let (view, path, frame, fov) = (col("view"), col("path"), col("frame"), col("fov_deg"));
+    assert_eq!(rows.len() - 1, 12, "{rows:?}");
+    for (k, r) in rows[1..].iter().enumerate() {
+        let f: Vec<&str> = r.split(',').collect();
+        // ids above every frame-corpus id, frames in order along each path
+        assert_eq!(f[view], (20_000_000 + k).to_string(), "{r}");
+        assert_eq!(f[frame], (k % 6).to_string(), "{r}");
+        assert_eq!(f[path], (1_000_000 + k / 6).to_string(), "{r}");
+        assert_eq!(f[fov], "70.0", "{r}");
+    }
+    // the warp is right on Blender's frames: each frame's albedo (exact at 4 spp but for
+    // edges) is the previous frame's, reprojected, wherever the warp says it is valid
+    let ds = lightspeed::data::Dataset::open(&out).unwrap();
+    let names: Vec<String> = ds
+        .views
+        .iter()
+        .map(|v| v.noisy.file_name().unwrap().to_string_lossy().into_owned())
+        .collect();
+    let geo = lightspeed::temporal::load(&ds, &names).unwrap().unwrap();
+    let list: Vec<_> = geo.iter().map(|(p, f, g)| (*p, *f, g)).collect();
+    let pairs = lightspeed::temporal::Pairs::new(&list, |i| names[i].clone()).unwrap();
+    assert_eq!((pairs.paths, pairs.pairs.len(), pairs.cuts), (2, 10, 0));
+    assert!(pairs.valid_fraction() > 0.6, "{}", pairs.valid_fraction());
+    let albedo: Vec<Vec<f32>> = ds
+        .views
+        .iter()
+        .map(|v| {
+            let img = lightspeed::data::read_passes(&v.noisy).unwrap();
+            img.color3("Denoising Albedo").unwrap().concat()
+        })
+        .collect();
+    let n = 32 * 32;
+    let (mut err, mut moved, mut count) = (0.0f64, 0.0f64, 0usize);
+    for (a, b, w) in &pairs.pairs {
+        let warped = w.apply(&albedo[*a]);
+        for c in 0..3 {
+            for i in (0..n).filter(|&i| w.valid[i]) {
+                err += f64::from((warped[c * n + i] - albedo[*b][c * n + i]).abs());
+                moved += f64::from((albedo[*a][c * n + i] - albedo[*b][c * n + i]).abs());
+                count += 1;
+            }
+        }
+    }
+    let (err, moved) = (err / count as f64, moved / count as f64);
+    assert!(
+        err < 0.5 * moved && err < 0.03,
+        "warped albedo error {err} (unwarped {moved})"
+    );
+
+    // eval reports the temporal metrics, OIDN's too from its saved frames
+    let oidn = dir.path().join("oidn.json");
+    let (rc, _, err) = common::run_check_python(
+        "python_check/oidn_baseline.py",
+        &[
+            out.to_str().unwrap(),
+            "--split",
+            "all",
+            "--out",
+            oidn.to_str().unwrap(),
+            "--save-frames",
+            dir.path().join("oidn-frames").to_str().unwrap(),
+        ],
+    );
+    assert_eq!(rc, 0, "{err}");
+    let json = dir.path().join("eval.json");
+    let (rc, table, err) = run_cli(&[
+        "eval",
+        out.to_str().unwrap(),
+        "--split",
+        "all",
+        "--runtimes",
+        "tract",
+        "--precisions",
+        "fp32",
+        "--with-oidn",
+        oidn.to_str().unwrap(),
+        "--json",
+        json.to_str().unwrap(),
+    ]);
+    assert_eq!(rc, 0, "{err}");
+    assert!(
+        table.contains("Temporal stability on 2 camera paths (10 frame pairs"),
+        "{table}"
+    );
+    let doc: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let t = &doc["temporal"];
+    let methods: Vec<&str> = t["rows"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r["method"].as_str().unwrap())
+        .collect();
+    assert_eq!(methods.len(), 6, "{methods:?}");
+    assert!(methods[0].starts_with("noisy") && methods[2].starts_with("lightspeed"));
+    assert!(methods[3].ends_with("+ accumulation α=0.2"), "{methods:?}");
+    assert_eq!(&methods[4..], ["oidn fast", "oidn high"]);
+    // the accumulated row is scored per frame too
+    assert!(doc["rows"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .any(|r| r["method"] == methods[3] && r["frames"] == 12));
+    for r in t["rows"].as_array().unwrap() {
+        assert_eq!(r["pairs"], 10, "{r}");
+        let e = r["temporal_error"].as_f64().unwrap();
+        assert!(e > 0.0 && e < 0.5, "{r}");
+    }
+    // denoise --sequence carries each path's state: its outputs differ from the stills'
+    // after the first frame, and not on a path's first frame
+    let den = |args: &[&str], to: &str| {
+        let o = dir.path().join(to);
+        let (rc, _, err) = run_cli(
+            &[
+                &[
+                    "denoise",
+                    out.to_str().unwrap(),
+                    "--out",
+                    o.to_str().unwrap(),
+                ][..],
+                &["--format", "exr"],
+                args,
+            ]
+            .concat(),
+        );
+        (rc, err, o)
+    };
+    let (rc, err, still) = den(&[], "den-still");
+    assert_eq!(rc, 0, "{err}");
+    let (rc, err, seq) = den(&["--sequence"], "den-seq");
+    assert_eq!(rc, 0, "{err}");
+    let read = |d: &Path, id: u32| std::fs::read(d.join(format!("view_{id}.noisy.exr"))).unwrap();
+    assert_eq!(read(&still, 20_000_000), read(&seq, 20_000_000));
+    assert_ne!(read(&still, 20_000_003), read(&seq, 20_000_003));
+    // a plain sweep is not a sequence: one line, exit 2, nothing written
+    let sweep = dir.path().join("sweep");
+    render_random(&sweep, 0, 1, &["--angles", "1"]);
+    let o = dir.path().join("sweep-out");
+    let (rc, _, err) = run_cli(&[
+        "denoise",
+        sweep.to_str().unwrap(),
+        "--out",
+        o.to_str().unwrap(),
+        "--sequence",
+    ]);
+    assert_eq!(rc, 2, "{err}");
+    assert!(
+        err.contains("no path, frame and fov_deg") && err.trim().lines().count() == 1,
+        "{err}"
+    );
+    assert!(!o.exists());
+
+    // a gap in a path: one line naming the file, exit 2
+    let text = std::fs::read_to_string(out.join("manifest.csv")).unwrap();
+    let kept: Vec<&str> = text
+        .lines()
+        .filter(|l| !l.starts_with("20000002,"))
+        .collect();
+    std::fs::write(out.join("manifest.csv"), kept.join("\n") + "\n").unwrap();
+    let (rc, _, err) = run_cli(&[
+        "eval",
+        out.to_str().unwrap(),
+        "--split",
+        "all",
+        "--runtimes",
+        "tract",
+        "--precisions",
+        "fp32",
+    ]);
+    assert_eq!(rc, 2, "{err}");
+    assert!(
+        err.contains("view_20000003.noisy.exr")
+            && err.contains("jumps from frame 1 to frame 3 (frame 2 is missing)")
+            && err.lines().filter(|l| l.contains("error")).count() == 1,
+        "{err}"
+    );
 }

@@ -71,6 +71,141 @@ pub struct OidnDoc {
     #[serde(default)]
     pub threads: usize,
     pub rows: Vec<EvalRow>,
+    /// Where `oidn_baseline.py --save-frames DIR` wrote the denoised frames (one folder per
+    /// row, [`oidn_frames_folder`], holding an EXR per noisy file name), relative to the
+    /// JSON file's folder; what the temporal metrics of a sequence need.
+    #[serde(default)]
+    pub frames_dir: Option<String>,
+}
+
+/// The folder of an OIDN row's saved frames inside `frames_dir`: the method with its spaces
+/// as underscores (`oidn high` → `oidn_high`).
+pub fn oidn_frames_folder(method: &str) -> String {
+    method.replace(' ', "_")
+}
+
+/// One method's temporal metrics on the sequences of an eval.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct TemporalRow {
+    pub method: String,
+    #[serde(flatten)]
+    pub score: crate::temporal::TemporalScore,
+}
+
+/// The temporal part of an eval on camera paths.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct TemporalReport {
+    pub paths: usize,
+    /// Consecutive frame pairs compared, and steps left out as cuts.
+    pub pairs: usize,
+    pub cuts: usize,
+    /// Mean fraction of a frame's pixels that reproject validly into the previous frame.
+    pub valid_fraction: f64,
+    pub rows: Vec<TemporalRow>,
+}
+
+/// The temporal metrics of an eval whose frames lie on camera paths (None when they do not):
+/// one row per method with outputs (`rows[i]` made `outputs[i]`), one per OIDN row whose
+/// frames `oidn_baseline.py --save-frames` kept (`oidn`: the doc and its JSON file's path),
+/// and, appended to `rows` and `outputs` too, each lightspeed row's outputs after
+/// [`crate::temporal::accumulate`] (the per-frame model plus the non-learned temporal
+/// filter of real-time renderers; no time of its own is measured).
+pub fn temporal(
+    dir: &std::path::Path,
+    frames: &Frames,
+    rows: &mut Vec<EvalRow>,
+    outputs: &mut Vec<Denoised>,
+    oidn: Option<(&OidnDoc, &std::path::Path)>,
+) -> Result<Option<TemporalReport>> {
+    use crate::error::UsageError;
+    let ds = crate::data::Dataset::open(dir)?;
+    let Some(geo) = crate::temporal::load(&ds, &frames.names)? else {
+        return Ok(None);
+    };
+    let list: Vec<(u32, u32, &crate::temporal::Geometry)> =
+        geo.iter().map(|(p, f, g)| (*p, *f, g)).collect();
+    let pairs =
+        crate::temporal::Pairs::new(&list, |i| dir.join(&frames.names[i]).display().to_string())?;
+    let alpha = crate::temporal::ACCUMULATE_ALPHA;
+    for i in 2..rows.len().min(outputs.len()) {
+        if !rows[i].method.starts_with("lightspeed") || outputs[i].len() < 2 {
+            continue;
+        }
+        let acc = crate::temporal::accumulate(&pairs, &outputs[i], alpha);
+        let method = format!("{} + accumulation α={alpha}", rows[i].method);
+        let (rt, p) = (rows[i].runtime.clone(), rows[i].precision.clone());
+        rows.push(score(&method, &rt, &p, frames, &acc, 0.0));
+        outputs.push(acc);
+    }
+    let mut out = Vec::new();
+    for (row, y) in rows.iter().zip(outputs.iter()) {
+        out.push(TemporalRow {
+            method: row.method.clone(),
+            score: crate::temporal::score(&pairs, y, &frames.refs),
+        });
+    }
+    if let Some((doc, json)) = oidn {
+        if let Some(fd) = &doc.frames_dir {
+            let base = json.parent().unwrap_or(std::path::Path::new(".")).join(fd);
+            for row in &doc.rows {
+                let folder = base.join(oidn_frames_folder(&row.method));
+                let mut y = Vec::with_capacity(frames.len());
+                for name in &frames.names {
+                    let f = folder.join(name);
+                    let img = crate::data::exr::read_passes(&f)?;
+                    if (img.width, img.height) != (frames.w, frames.h) {
+                        return Err(UsageError(format!(
+                            "{}: {}×{} pixels, the dataset's frames are {}×{}",
+                            f.display(),
+                            img.width,
+                            img.height,
+                            frames.w,
+                            frames.h
+                        ))
+                        .into());
+                    }
+                    y.push(crate::data::features::reference_rgb(&img)?.0);
+                }
+                out.push(TemporalRow {
+                    method: row.method.clone(),
+                    score: crate::temporal::score(&pairs, &y, &frames.refs),
+                });
+            }
+        }
+    }
+    Ok(Some(TemporalReport {
+        paths: pairs.paths,
+        pairs: pairs.pairs.len(),
+        cuts: pairs.cuts,
+        valid_fraction: pairs.valid_fraction(),
+        rows: out,
+    }))
+}
+
+/// The markdown table of temporal rows (errors ×10⁻³ on clamped sRGB).
+pub fn temporal_table(t: &TemporalReport) -> String {
+    let mut s = format!(
+        "Temporal stability on {} camera paths ({} frame pairs, {} cuts left out; {:.1} % of pixels \
+         reproject validly):\n\n| method | pairs | temporal error ×10⁻³ | flicker on static pixels ×10⁻³ |\n\
+         |---|---:|---:|---:|\n",
+        t.paths,
+        t.pairs,
+        t.cuts,
+        100.0 * t.valid_fraction
+    );
+    for r in &t.rows {
+        let flicker = r
+            .score
+            .flicker
+            .map_or("-".to_string(), |f| format!("{:.2}", 1e3 * f));
+        s += &format!(
+            "| {} | {} | {:.2} | {flicker} |\n",
+            r.method,
+            r.score.pairs,
+            1e3 * r.score.temporal_error
+        );
+    }
+    s
 }
 
 /// The eval report (`--json`).
@@ -89,6 +224,9 @@ pub struct EvalReport {
     #[serde(default)]
     pub blur_val_frames: usize,
     pub rows: Vec<EvalRow>,
+    /// On a folder of camera paths (`render_cycles.py --sequence`): the temporal metrics.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub temporal: Option<TemporalReport>,
 }
 
 /// Quality metrics of denoised frames `y` (N×3×H×W) against the references.

@@ -39,6 +39,13 @@ pub struct DenoiseArgs {
     /// (models/mixed-k9s2-w32-demod-clean.onnx) instead of the default.
     #[arg(long, value_enum)]
     pub aux: Option<lightspeed::data::AuxSource>,
+    /// The inputs are frames of camera paths (`render_cycles.py --sequence`; its manifest.csv
+    /// beside them gives each frame's path, index, camera and field of view): each output is
+    /// blended with the previous output reprojected into it (temporal accumulation, 20 %
+    /// new frame, the history clamped to the frame's 3×3 neighbourhood), which steadies
+    /// flicker; a cut (a camera jump) starts afresh. A gap in a path's frames is refused.
+    #[arg(long)]
+    pub sequence: bool,
 }
 
 /// An output format of `denoise`.
@@ -85,6 +92,7 @@ pub fn denoise(a: &DenoiseArgs) -> Result<()> {
             reference: a.reference.clone(),
             batch: a.batch,
             aux: a.aux,
+            sequence: a.sequence,
         },
     )?;
     let secs = t0.elapsed().as_secs_f64();

@@ -128,7 +128,7 @@ pub fn eval(a: &EvalArgs) -> Result<()> {
             blur.sigma
         );
     }
-    let (mut rows, outputs) = lightspeed::bench::eval::eval(
+    let (mut rows, mut outputs) = lightspeed::bench::eval::eval(
         &model,
         &runtimes,
         &precisions,
@@ -137,6 +137,28 @@ pub fn eval(a: &EvalArgs) -> Result<()> {
         &blur,
         std::time::Duration::from_secs_f64(a.budget),
     )?;
+    // on camera paths, the temporal metrics (every frame of each path is needed: a --limit
+    // subset would leave gaps)
+    let temporal = if a.limit > 0 {
+        None
+    } else {
+        lightspeed::bench::eval::temporal(
+            &a.dir,
+            &frames,
+            &mut rows,
+            &mut outputs,
+            oidn.as_ref().zip(a.with_oidn.as_deref()),
+        )?
+    };
+    if a.limit > 0
+        && lightspeed::temporal::load(
+            &lightspeed::data::Dataset::open(&a.dir)?,
+            &frames.names[..frames.len().min(1)],
+        )?
+        .is_some()
+    {
+        eprintln!("eval: --limit {}: the frames of each camera path are not all there, so no temporal metrics", a.limit);
+    }
     if let Some(o) = &oidn {
         rows.extend(o.rows.iter().cloned());
     }
@@ -148,6 +170,10 @@ pub fn eval(a: &EvalArgs) -> Result<()> {
         a.dir.display()
     );
     print!("{}", lightspeed::bench::eval::eval_table(&rows));
+    if let Some(t) = &temporal {
+        println!();
+        print!("{}", lightspeed::bench::eval::temporal_table(t));
+    }
     if let Some(dir) = &a.out {
         std::fs::create_dir_all(dir)
             .map_err(|e| UsageError(format!("{}: cannot create the folder: {e}", dir.display())))?;
@@ -168,6 +194,7 @@ pub fn eval(a: &EvalArgs) -> Result<()> {
         blur_sigma: blur.sigma,
         blur_val_frames: blur.val_frames,
         rows,
+        temporal,
     };
     if let Some(dir) = &a.report {
         // the figures are drawn into a scratch folder and inlined

@@ -91,6 +91,16 @@ pub struct Record {
     pub seconds_ref: f64,
     pub noisy_file: String,
     pub ref_file: String,
+    /// A camera path's id (`render_cycles.py --sequence`; absent for the views of a sweep).
+    #[serde(default)]
+    pub path: Option<u32>,
+    /// The frame's index along its path.
+    #[serde(default)]
+    pub frame: Option<u32>,
+    /// The camera's horizontal field of view, degrees (written with sequences, whose
+    /// reprojection needs it).
+    #[serde(default)]
+    pub fov_deg: Option<f32>,
 }
 
 /// Whether a family of the manifest's `family` column is split by scene (a family of many
