@@ -376,34 +376,72 @@ pub fn accumulate(pairs: &Pairs, outputs: &[Vec<f32>], alpha: f32) -> Vec<Vec<f3
         if *a >= outputs.len() || *b >= outputs.len() {
             continue;
         }
-        let (w, h) = (warp.w, warp.h);
-        let n = w * h;
-        let prev = warp.apply(&hist[*a]);
-        let cur = &outputs[*b];
-        let mut out = cur.clone();
-        for y in 0..h {
-            for x in 0..w {
-                let i = y * w + x;
-                if !warp.valid[i] {
-                    continue;
-                }
-                for c in 0..3 {
-                    let plane = &cur[c * n..(c + 1) * n];
-                    let (mut lo, mut hi) = (f32::INFINITY, f32::NEG_INFINITY);
-                    for yy in y.saturating_sub(1)..(y + 2).min(h) {
-                        for xx in x.saturating_sub(1)..(x + 2).min(w) {
-                            lo = lo.min(plane[yy * w + xx]);
-                            hi = hi.max(plane[yy * w + xx]);
-                        }
-                    }
-                    let k = c * n + i;
-                    out[k] = alpha * cur[k] + (1.0 - alpha) * prev[k].clamp(lo, hi);
-                }
-            }
-        }
-        hist[*b] = out;
+        hist[*b] = blend(warp, &hist[*a], &outputs[*b], alpha);
     }
     hist
+}
+
+/// One step of [`accumulate`]: the current output `cur` (3×H×W) blended with the history
+/// `hist` of the previous frame, warped by `warp` and clamped to `cur`'s 3×3 neighbourhood.
+pub fn blend(warp: &Warp, hist: &[f32], cur: &[f32], alpha: f32) -> Vec<f32> {
+    let (w, h) = (warp.w, warp.h);
+    let n = w * h;
+    let prev = warp.apply(hist);
+    let mut out = cur.to_vec();
+    for y in 0..h {
+        for x in 0..w {
+            let i = y * w + x;
+            if !warp.valid[i] {
+                continue;
+            }
+            for c in 0..3 {
+                let plane = &cur[c * n..(c + 1) * n];
+                let (mut lo, mut hi) = (f32::INFINITY, f32::NEG_INFINITY);
+                for yy in y.saturating_sub(1)..(y + 2).min(h) {
+                    for xx in x.saturating_sub(1)..(x + 2).min(w) {
+                        lo = lo.min(plane[yy * w + xx]);
+                        hi = hi.max(plane[yy * w + xx]);
+                    }
+                }
+                let k = c * n + i;
+                out[k] = alpha * cur[k] + (1.0 - alpha) * prev[k].clamp(lo, hi);
+            }
+        }
+    }
+    out
+}
+
+/// The state a caller carries along one camera path, frame by frame (the in-process form of
+/// `denoise --sequence`): the previous frame's geometry and filtered output.
+#[derive(Debug, Clone, Default)]
+pub struct SequenceState {
+    prev: Option<(Geometry, Vec<f32>)>,
+}
+
+impl SequenceState {
+    /// Filter this frame's per-frame output (3×H×W linear RGB) with the history: the first
+    /// frame, a frame after a cut or after a change of size starts afresh. Returns the
+    /// filtered output and whether history was used.
+    pub fn step(&mut self, geo: Geometry, output: Vec<f32>, alpha: f32) -> (Vec<f32>, bool) {
+        let out = match &self.prev {
+            Some((g, hist))
+                if (g.camera.w, g.camera.h) == (geo.camera.w, geo.camera.h)
+                    && !g.camera.is_cut_to(&geo.camera) =>
+            {
+                Some(blend(&reproject(&geo, g), hist, &output, alpha))
+            }
+            _ => None,
+        };
+        let used = out.is_some();
+        let out = out.unwrap_or(output);
+        self.prev = Some((geo, out.clone()));
+        (out, used)
+    }
+
+    /// Forget the history (the next frame starts afresh).
+    pub fn reset(&mut self) {
+        self.prev = None;
+    }
 }
 
 /// The temporal metrics of one method's outputs.
@@ -803,6 +841,16 @@ mod tests {
         );
         // the first frame of a path is its own output
         assert_eq!(acc[0], noisy[0]);
+        // frame by frame, the state gives the same frames
+        let mut st = SequenceState::default();
+        for (k, (g, _)) in rendered.iter().enumerate() {
+            let (y, used) = st.step(g.clone(), noisy[k].clone(), ACCUMULATE_ALPHA);
+            assert_eq!(used, k > 0);
+            assert_eq!(y, acc[k], "frame {k}");
+        }
+        // a jump is a cut: no history
+        let far = render(&cam([5.0, 0.0, 1.0], 0.0, w), 4.0, 4.0, 0.0);
+        assert!(!st.step(far.0, far.1.clone(), ACCUMULATE_ALPHA).1);
     }
 
     #[test]

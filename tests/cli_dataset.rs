@@ -114,6 +114,49 @@ fn structured_sample_reads_and_denoises() {
 }
 
 #[test]
+fn sequence_sample_scores_temporal_stability() {
+    // two held-out random-family camera paths (a walk, a pan) of 16 frames: the default
+    // flickers less than the blur and the noisy input, and accumulating it along the path
+    // less again, at no loss of PSNR
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("samples/random-seq-test32");
+    let e = tempfile::tempdir().unwrap();
+    let report = e.path().join("eval.json");
+    let (rc, out, err) = run_cli(&[
+        "eval",
+        dir.to_str().unwrap(),
+        "--runtimes",
+        "tract",
+        "--precisions",
+        "fp32",
+        "--json",
+        report.to_str().unwrap(),
+    ]);
+    assert_eq!(rc, 0, "{err}");
+    assert!(
+        out.contains("Temporal stability on 2 camera paths (30 frame pairs"),
+        "{out}"
+    );
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+    let find = |rows: &serde_json::Value, prefix: &str, key: &str| {
+        rows.as_array()
+            .unwrap()
+            .iter()
+            .find(|row| row["method"].as_str().unwrap().starts_with(prefix))
+            .unwrap_or_else(|| panic!("no row {prefix}"))[key]
+            .as_f64()
+            .unwrap()
+    };
+    let te = |prefix: &str| find(&r["temporal"]["rows"], prefix, "temporal_error");
+    let acc = "lightspeed tract fp32 + accumulation";
+    assert!(te("noisy") > te("Gaussian blur"), "{r}");
+    assert!(te("Gaussian blur") > te("lightspeed tract fp32"), "{r}");
+    assert!(te(acc) < 0.8 * te("lightspeed tract fp32"), "{r}");
+    let psnr = |prefix: &str| find(&r["rows"], prefix, "psnr_db");
+    assert!(psnr(acc) >= psnr("lightspeed tract fp32"), "{r}");
+}
+
+#[test]
 fn preview_writes_a_contact_sheet() {
     let out = tempfile::tempdir().unwrap();
     let png = out.path().join("sheet.png");

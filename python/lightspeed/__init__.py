@@ -8,10 +8,16 @@
                   roughness=passes["Glossy Direct"] + passes["Glossy Indirect"],
                   normal=passes["Normal"])
 
+Along a camera path, a Sequence carries the state from frame to frame:
+
+    seq = lightspeed.Sequence()
+    for frame in path:
+        y = seq.filter(d.denoise(...), depth=frame_depth, camera=matrix_world, fov_deg=70.0)
+
 Arrays are float32 numpy arrays H×W×C or N×H×W×C, linear radiance in and out. The network
 runs with the GIL released; one Denoiser may be shared by several threads.
 """
 
-from ._lightspeed import DEFAULT_MODEL, Denoiser, read_exr
+from ._lightspeed import DEFAULT_MODEL, Denoiser, Sequence, read_exr
 
-__all__ = ["DEFAULT_MODEL", "Denoiser", "read_exr"]
+__all__ = ["DEFAULT_MODEL", "Denoiser", "Sequence", "read_exr"]

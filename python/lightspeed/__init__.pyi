@@ -32,4 +32,19 @@ class Denoiser:
         out: Optional[npt.NDArray[np.float32]] = None,
     ) -> npt.NDArray[np.float32]: ...
 
+class Sequence:
+    """The state of one camera path: filter() blends each denoised frame with the previous
+    filtered one, reprojected from depth and the two cameras (temporal accumulation)."""
+
+    def __init__(self) -> None: ...
+    def filter(
+        self,
+        output: npt.NDArray[np.float32],
+        depth: npt.NDArray[np.float32],
+        camera: npt.NDArray[np.float32],
+        fov_deg: float = 70.0,
+        normal: Optional[npt.NDArray[np.float32]] = None,
+    ) -> npt.NDArray[np.float32]: ...
+    def reset(self) -> None: ...
+
 def read_exr(path: Union[str, PathLike]) -> Dict[str, npt.NDArray[np.float32]]: ...

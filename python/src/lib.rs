@@ -359,6 +359,123 @@ impl Denoiser {
     }
 }
 
+/// Sequence()
+///
+/// The state of one camera path, for frames denoised one by one (what `lightspeed denoise
+/// --sequence` does with a folder): `filter` blends each frame's denoised output with the
+/// previous filtered frame, reprojected into it from depth and the two cameras (temporal
+/// accumulation: 20 % new frame, the history clamped to the frame's 3×3 neighbourhood), which
+/// steadies flicker. The first frame, a cut (the camera jumped more than 1 m or 30°) or a
+/// change of size starts afresh; `reset()` does so by hand.
+#[pyclass(module = "lightspeed")]
+#[derive(Default)]
+struct Sequence {
+    state: lightspeed::temporal::SequenceState,
+}
+
+#[pymethods]
+impl Sequence {
+    #[new]
+    fn new() -> Self {
+        Sequence::default()
+    }
+
+    /// filter(output, depth, camera, fov_deg=70.0, normal=None) -> ndarray
+    ///
+    /// output: H×W×3 float32, this frame's denoised radiance (Denoiser.denoise's result);
+    /// depth: H×W or H×W×1 planar depth (Cycles' Depth pass: distance along the view axis;
+    /// 10¹⁰ or inf for the sky); camera: 4×4 camera-to-world matrix (Blender's
+    /// `camera.matrix_world`: looks along local −Z, +Y up); fov_deg: horizontal field of view;
+    /// normal: H×W×3 world-space normals (optional; sharpens the validity test). Returns a new
+    /// H×W×3 float32 array.
+    #[pyo3(signature = (output, depth, camera, fov_deg=70.0, normal=None))]
+    fn filter<'py>(
+        &mut self,
+        py: Python<'py>,
+        output: &Bound<'py, PyAny>,
+        depth: &Bound<'py, PyAny>,
+        camera: &Bound<'py, PyAny>,
+        fov_deg: f32,
+        normal: Option<&Bound<'py, PyAny>>,
+    ) -> PyResult<Bound<'py, PyArrayDyn<f32>>> {
+        let output = f32_array("output", output)?.readonly();
+        let s = shape_of("output", &output, &[3])?;
+        if s.batched {
+            return Err(value_err(
+                "output: one frame H×W×3 at a time (a sequence is frame by frame)",
+            ));
+        }
+        let depth = f32_array("depth", depth)?.readonly();
+        let d = shape_of("depth", &depth, &[1])?;
+        if (d.h, d.w, d.batched) != (s.h, s.w, false) {
+            return Err(value_err(format!(
+                "depth: shape {:?} does not match output's {:?}",
+                depth.shape(),
+                output.shape()
+            )));
+        }
+        let cam = f32_array("camera", camera)?.readonly();
+        if cam.shape() != [4, 4] {
+            return Err(value_err(format!(
+                "camera: shape {:?}, expected (4, 4)",
+                cam.shape()
+            )));
+        }
+        if !(fov_deg > 0.0 && fov_deg < 180.0) {
+            return Err(value_err(format!(
+                "fov_deg: {fov_deg}, expected 0 < fov_deg < 180"
+            )));
+        }
+        let m = values(&cam);
+        let to_world = [0, 1, 2, 3].map(|r| [0, 1, 2, 3].map(|c| m[r * 4 + c]));
+        let planar = |v: &[f32], c: usize| -> Vec<f32> {
+            (0..c)
+                .flat_map(|k| v.iter().skip(k).step_by(c).copied())
+                .collect()
+        };
+        let normal = match normal {
+            Some(n) => {
+                let n = f32_array("normal", n)?.readonly();
+                let t = shape_of("normal", &n, &[3])?;
+                if (t.h, t.w, t.batched) != (s.h, s.w, false) {
+                    return Err(value_err(format!(
+                        "normal: shape {:?} does not match output's {:?}",
+                        n.shape(),
+                        output.shape()
+                    )));
+                }
+                Some(planar(&values(&n), 3))
+            }
+            None => None,
+        };
+        let geo = lightspeed::temporal::Geometry {
+            camera: lightspeed::temporal::Camera {
+                to_world,
+                fov_deg,
+                w: s.w,
+                h: s.h,
+            },
+            depth: values(&depth).into_owned(),
+            normal,
+        };
+        let y = planar(&values(&output), 3);
+        let state = &mut self.state;
+        let (f, _) = py.detach(|| state.step(geo, y, lightspeed::temporal::ACCUMULATE_ALPHA));
+        let n = s.h * s.w;
+        let hwc: Vec<f32> = (0..n)
+            .flat_map(|i| [f[i], f[n + i], f[2 * n + i]])
+            .collect();
+        let a = ArrayD::from_shape_vec(IxDyn(output.shape()), hwc)
+            .map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
+        Ok(a.into_pyarray(py))
+    }
+
+    /// reset(): forget the history; the next frame starts afresh.
+    fn reset(&mut self) {
+        self.state.reset();
+    }
+}
+
 /// read_exr(path) -> dict
 ///
 /// The passes of a Blender multilayer EXR file (Blender 4 or 5 names; lightspeed's own reader),
@@ -407,6 +524,7 @@ fn pass_array<'py>(
 #[pymodule]
 fn _lightspeed(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<Denoiser>()?;
+    m.add_class::<Sequence>()?;
     m.add_function(wrap_pyfunction!(read_exr, m)?)?;
     m.add("DEFAULT_MODEL", runtime::DEFAULT_MODEL)?;
     Ok(())

@@ -160,3 +160,42 @@ def test_quality_tiers(den):
         lightspeed.Denoiser(quality="ultra")
     with pytest.raises(ValueError, match="model or quality, not both"):
         lightspeed.Denoiser(model=ROOT / "models" / "plaza-w16.onnx", quality="high")
+
+
+def _wall_frame(cx, w=32, noise=None):
+    """A camera at x = cx looking along +Y (90° fov) at a wall 4 m away: the planar depth, the
+    camera-to-world matrix (Blender's: looks along local -Z) and a pattern painted on the wall
+    by its world x."""
+    px = (np.arange(w) + 0.5) * 2.0 / w - 1.0
+    x = cx + 4.0 * px
+    img = np.repeat((0.5 + 0.4 * np.sin(1.3 * x))[None, :, None], w, axis=0).repeat(3, axis=2)
+    if noise is not None:
+        img = img + noise
+    cam = np.array([[1, 0, 0, cx], [0, 0, -1, 0], [0, 1, 0, 1], [0, 0, 0, 1]], dtype=np.float32)
+    return img.astype(np.float32), np.full((w, w), 4.0, np.float32), cam
+
+
+def test_sequence_carries_the_path_and_refuses_bad_cameras():
+    seq = lightspeed.Sequence()
+    rng = np.random.default_rng(0)
+    frames = [_wall_frame(0.5 * k, noise=rng.normal(0, 0.1, (32, 32, 3))) for k in range(6)]
+    clean = [_wall_frame(0.5 * k)[0] for k in range(6)]
+    out = [seq.filter(y, depth=d, camera=c, fov_deg=90.0) for y, d, c in frames]
+    # the first frame is its own output; later ones are steadier than the inputs
+    np.testing.assert_array_equal(out[0], frames[0][0])
+    err = lambda a, b: float(np.abs(a[:, :-2] - b[:, :-2]).mean())  # noqa: E731
+    assert err(out[5], clean[5]) < 0.8 * err(frames[5][0], clean[5])
+    # without noise the warped history is the frame itself: filtering changes nothing (the
+    # two right-most columns were outside the previous frame)
+    seq.reset()
+    still = [seq.filter(*_wall_frame(0.5 * k), fov_deg=90.0) for k in range(3)]
+    np.testing.assert_allclose(still[2][:, :-2], clean[2][:, :-2], atol=1e-4)
+    y, d, c = frames[0]
+    with pytest.raises(ValueError, match="camera: shape"):
+        seq.filter(y, depth=d, camera=c[:3, :3])
+    with pytest.raises(ValueError, match="fov_deg"):
+        seq.filter(y, depth=d, camera=c, fov_deg=0.0)
+    with pytest.raises(ValueError, match="one frame"):
+        seq.filter(y[None], depth=d, camera=c)
+    with pytest.raises(ValueError, match="depth: shape"):
+        seq.filter(y, depth=d[:8], camera=c)
