@@ -120,7 +120,7 @@ fn sequence_sample_scores_temporal_stability() {
     // less again, at no loss of PSNR
     let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("samples/random-seq-test32");
     let e = tempfile::tempdir().unwrap();
-    let report = e.path().join("eval.json");
+    let rep = e.path().join("report");
     let (rc, out, err) = run_cli(&[
         "eval",
         dir.to_str().unwrap(),
@@ -128,8 +128,8 @@ fn sequence_sample_scores_temporal_stability() {
         "tract",
         "--precisions",
         "fp32",
-        "--json",
-        report.to_str().unwrap(),
+        "--report",
+        rep.to_str().unwrap(),
     ]);
     assert_eq!(rc, 0, "{err}");
     assert!(
@@ -137,7 +137,14 @@ fn sequence_sample_scores_temporal_stability() {
         "{out}"
     );
     let r: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+        serde_json::from_str(&std::fs::read_to_string(rep.join("report.json")).unwrap()).unwrap();
+    // the report shows the temporal table, every number of it the JSON's: 4 rows x 2 metrics
+    // beside the results table's 4 rows x 4 and the one timed row's ms/frame
+    let cells = check_report(&rep, 2, &r);
+    assert_eq!(cells, 4 * 4 + 1 + 4 * 2, "{cells} numeric cells");
+    assert!(std::fs::read_to_string(rep.join("report.html"))
+        .unwrap()
+        .contains("<table id=\"temporal\">"));
     let find = |rows: &serde_json::Value, prefix: &str, key: &str| {
         rows.as_array()
             .unwrap()

@@ -214,6 +214,37 @@ pub fn write(dir: &Path, report: &EvalReport, scenes: &[u32], figures: &[Figure]
         }
         h += "</tbody>\n</table>\n";
     }
+    if let Some(t) = &report.temporal {
+        let _ = writeln!(
+            h,
+            "<h2>Temporal stability</h2>\n<p>{} camera paths, {} frame pairs ({} cuts left out), \
+             {:.1} % of the pixels reproject validly into the previous frame. Temporal error \
+             (Bálint et al.): the mean of |(o<sub>t</sub> − W o<sub>t−1</sub>) − (r<sub>t</sub> − \
+             W r<sub>t−1</sub>)| over valid pixels; flicker: |o<sub>t</sub> − o<sub>t−1</sub>| where \
+             the reference is unchanged; both on clamped sRGB, lower is better.</p>\n\
+             <table id=\"temporal\">\n<thead><tr><th>method</th><th>pairs</th>\
+             <th>temporal error</th><th>flicker</th></tr></thead>\n<tbody>",
+            t.paths,
+            t.pairs,
+            t.cuts,
+            100.0 * t.valid_fraction
+        );
+        for (i, r) in t.rows.iter().enumerate() {
+            let _ = writeln!(
+                h,
+                "<tr><td>{}</td><td class=\"num\">{}</td>{}{}</tr>",
+                esc(&r.method),
+                r.score.pairs,
+                num(
+                    &format!("/temporal/rows/{i}/temporal_error"),
+                    Some(r.score.temporal_error),
+                    5
+                ),
+                num(&format!("/temporal/rows/{i}/flicker"), r.score.flicker, 5),
+            );
+        }
+        h += "</tbody>\n</table>\n";
+    }
     let json = serde_json::to_string_pretty(report)?;
     finish(dir, h, figures, &json)
 }
