@@ -178,6 +178,8 @@ pub struct Outputs {
     /// beside them): each path's outputs are accumulated over time
     /// ([`crate::temporal::accumulate`]), a cut starting afresh.
     pub sequence: bool,
+    /// With `sequence`: the new frame's weight in the blend, in (0, 1].
+    pub alpha: f32,
 }
 
 /// Mirror index `i` into `0..n` (reflect without repeating the edge, as numpy's 'reflect').
@@ -391,7 +393,7 @@ pub fn denoise(model: &dyn Denoiser, files: &[PathBuf], out: &Outputs) -> Result
     }
     pb.finish_and_clear();
     if let Some(pairs) = &pairs {
-        let filtered = crate::temporal::accumulate(pairs, &held, crate::temporal::ACCUMULATE_ALPHA);
+        let filtered = crate::temporal::accumulate(pairs, &held, out.alpha);
         for (i, img) in filtered.iter().enumerate() {
             write_output(&outputs[i], img, inputs[i].w, inputs[i].h)?;
             if let (Some(noisy), Some(r)) = (&inputs[i].noisy, &inputs[i].reference) {

@@ -130,6 +130,8 @@ fn sequence_sample_scores_temporal_stability() {
         "fp32",
         "--report",
         rep.to_str().unwrap(),
+        "--accumulate",
+        "0.2,0.1",
     ]);
     assert_eq!(rc, 0, "{err}");
     assert!(
@@ -138,10 +140,11 @@ fn sequence_sample_scores_temporal_stability() {
     );
     let r: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(rep.join("report.json")).unwrap()).unwrap();
-    // the report shows the temporal table, every number of it the JSON's: 4 rows x 2 metrics
-    // beside the results table's 4 rows x 4 and the one timed row's ms/frame
+    // the report shows the temporal table, every number of it the JSON's: 5 rows (two
+    // accumulation weights) x 2 metrics beside the results table's 5 rows x 4 and the one
+    // timed row's ms/frame
     let cells = check_report(&rep, 2, &r);
-    assert_eq!(cells, 4 * 4 + 1 + 4 * 2, "{cells} numeric cells");
+    assert_eq!(cells, 5 * 4 + 1 + 5 * 2, "{cells} numeric cells");
     assert!(std::fs::read_to_string(rep.join("report.html"))
         .unwrap()
         .contains("<table id=\"temporal\">"));
@@ -161,6 +164,33 @@ fn sequence_sample_scores_temporal_stability() {
     assert!(te(acc) < 0.8 * te("lightspeed tract fp32"), "{r}");
     let psnr = |prefix: &str| find(&r["rows"], prefix, "psnr_db");
     assert!(psnr(acc) >= psnr("lightspeed tract fp32"), "{r}");
+    // more history, steadier
+    assert!(
+        te("lightspeed tract fp32 + accumulation α=0.1") < te(acc),
+        "{r}"
+    );
+    // weights outside (0, 1]: one line, exit 2
+    let o = e.path().join("den");
+    for args in [
+        &["eval", dir.to_str().unwrap(), "--accumulate", "0"][..],
+        &[
+            "denoise",
+            dir.to_str().unwrap(),
+            "--out",
+            o.to_str().unwrap(),
+            "--sequence",
+            "--sequence-alpha",
+            "1.5",
+        ][..],
+    ] {
+        let (rc, _, err) = run_cli(args);
+        assert_eq!(rc, 2, "{args:?}: {err}");
+        assert!(
+            err.contains("must be in (0, 1]") && err.trim().lines().count() == 1,
+            "{err}"
+        );
+    }
+    assert!(!o.exists());
 }
 
 #[test]

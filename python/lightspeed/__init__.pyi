@@ -36,7 +36,7 @@ class Sequence:
     """The state of one camera path: filter() blends each denoised frame with the previous
     filtered one, reprojected from depth and the two cameras (temporal accumulation)."""
 
-    def __init__(self) -> None: ...
+    def __init__(self, alpha: float = 0.2) -> None: ...
     def filter(
         self,
         output: npt.NDArray[np.float32],

@@ -359,7 +359,7 @@ impl Denoiser {
     }
 }
 
-/// Sequence()
+/// Sequence(alpha=0.2)
 ///
 /// The state of one camera path, for frames denoised one by one (what `lightspeed denoise
 /// --sequence` does with a folder): `filter` blends each frame's denoised output with the
@@ -368,16 +368,26 @@ impl Denoiser {
 /// steadies flicker. The first frame, a cut (the camera jumped more than 1 m or 30°) or a
 /// change of size starts afresh; `reset()` does so by hand.
 #[pyclass(module = "lightspeed")]
-#[derive(Default)]
 struct Sequence {
     state: lightspeed::temporal::SequenceState,
+    alpha: f32,
 }
 
 #[pymethods]
 impl Sequence {
+    /// Sequence(alpha=0.2): alpha is the new frame's weight in the blend, in (0, 1].
     #[new]
-    fn new() -> Self {
-        Sequence::default()
+    #[pyo3(signature = (alpha=lightspeed::temporal::ACCUMULATE_ALPHA))]
+    fn new(alpha: f32) -> PyResult<Self> {
+        if !(alpha > 0.0 && alpha <= 1.0) {
+            return Err(value_err(format!(
+                "alpha: {alpha}, expected 0 < alpha <= 1"
+            )));
+        }
+        Ok(Sequence {
+            state: Default::default(),
+            alpha,
+        })
     }
 
     /// filter(output, depth, camera, fov_deg=70.0, normal=None) -> ndarray
@@ -459,8 +469,8 @@ impl Sequence {
             normal,
         };
         let y = planar(&values(&output), 3);
-        let state = &mut self.state;
-        let (f, _) = py.detach(|| state.step(geo, y, lightspeed::temporal::ACCUMULATE_ALPHA));
+        let (state, alpha) = (&mut self.state, self.alpha);
+        let (f, _) = py.detach(|| state.step(geo, y, alpha));
         let n = s.h * s.w;
         let hwc: Vec<f32> = (0..n)
             .flat_map(|i| [f[i], f[n + i], f[2 * n + i]])

@@ -199,3 +199,9 @@ def test_sequence_carries_the_path_and_refuses_bad_cameras():
         seq.filter(y[None], depth=d, camera=c)
     with pytest.raises(ValueError, match="depth: shape"):
         seq.filter(y, depth=d[:8], camera=c)
+    with pytest.raises(ValueError, match="alpha"):
+        lightspeed.Sequence(alpha=0.0)
+    # alpha 1 keeps no history
+    one = lightspeed.Sequence(alpha=1.0)
+    for y, d, c in frames[:2]:
+        np.testing.assert_array_equal(one.filter(y, depth=d, camera=c, fov_deg=90.0), y)

@@ -108,14 +108,15 @@ pub struct TemporalReport {
 /// one row per method with outputs (`rows[i]` made `outputs[i]`), one per OIDN row whose
 /// frames `oidn_baseline.py --save-frames` kept (`oidn`: the doc and its JSON file's path),
 /// and, appended to `rows` and `outputs` too, each lightspeed row's outputs after
-/// [`crate::temporal::accumulate`] (the per-frame model plus the non-learned temporal
-/// filter of real-time renderers; no time of its own is measured).
+/// [`crate::temporal::accumulate`] at each weight of `alphas` (the per-frame model plus the
+/// non-learned temporal filter of real-time renderers; no time of its own is measured).
 pub fn temporal(
     dir: &std::path::Path,
     frames: &Frames,
     rows: &mut Vec<EvalRow>,
     outputs: &mut Vec<Denoised>,
     oidn: Option<(&OidnDoc, &std::path::Path)>,
+    alphas: &[f32],
 ) -> Result<Option<TemporalReport>> {
     use crate::error::UsageError;
     let ds = crate::data::Dataset::open(dir)?;
@@ -126,16 +127,18 @@ pub fn temporal(
         geo.iter().map(|(p, f, g)| (*p, *f, g)).collect();
     let pairs =
         crate::temporal::Pairs::new(&list, |i| dir.join(&frames.names[i]).display().to_string())?;
-    let alpha = crate::temporal::ACCUMULATE_ALPHA;
-    for i in 2..rows.len().min(outputs.len()) {
+    let models = rows.len().min(outputs.len());
+    for i in 2..models {
         if !rows[i].method.starts_with("lightspeed") || outputs[i].len() < 2 {
             continue;
         }
-        let acc = crate::temporal::accumulate(&pairs, &outputs[i], alpha);
-        let method = format!("{} + accumulation α={alpha}", rows[i].method);
-        let (rt, p) = (rows[i].runtime.clone(), rows[i].precision.clone());
-        rows.push(score(&method, &rt, &p, frames, &acc, 0.0));
-        outputs.push(acc);
+        for &alpha in alphas {
+            let acc = crate::temporal::accumulate(&pairs, &outputs[i], alpha);
+            let method = format!("{} + accumulation α={alpha}", rows[i].method);
+            let (rt, p) = (rows[i].runtime.clone(), rows[i].precision.clone());
+            rows.push(score(&method, &rt, &p, frames, &acc, 0.0));
+            outputs.push(acc);
+        }
     }
     let mut out = Vec::new();
     for (row, y) in rows.iter().zip(outputs.iter()) {

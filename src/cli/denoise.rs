@@ -46,6 +46,9 @@ pub struct DenoiseArgs {
     /// flicker; a cut (a camera jump) starts afresh. A gap in a path's frames is refused.
     #[arg(long)]
     pub sequence: bool,
+    /// With --sequence: the weight of the new frame in the blend, in (0, 1] (1: no history).
+    #[arg(long, default_value_t = lightspeed::temporal::ACCUMULATE_ALPHA)]
+    pub sequence_alpha: f32,
 }
 
 /// An output format of `denoise`.
@@ -60,6 +63,13 @@ pub enum Format {
 pub fn denoise(a: &DenoiseArgs) -> Result<()> {
     let exr = a.format.contains(&Format::Exr);
     let png = a.format.contains(&Format::Png);
+    if !(a.sequence_alpha > 0.0 && a.sequence_alpha <= 1.0) {
+        return Err(UsageError(format!(
+            "--sequence-alpha {}: must be in (0, 1]",
+            a.sequence_alpha
+        ))
+        .into());
+    }
     if a.batch == 0 {
         return Err(UsageError("--batch must be at least 1".into()).into());
     }
@@ -93,6 +103,7 @@ pub fn denoise(a: &DenoiseArgs) -> Result<()> {
             batch: a.batch,
             aux: a.aux,
             sequence: a.sequence,
+            alpha: a.sequence_alpha,
         },
     )?;
     let secs = t0.elapsed().as_secs_f64();

@@ -37,6 +37,11 @@ pub struct EvalArgs {
     /// Add OIDN rows from python_check/oidn_baseline.py's JSON (same dataset and split).
     #[arg(long)]
     pub with_oidn: Option<PathBuf>,
+    /// On camera paths: the weights α of the new frame for the temporal-accumulation rows
+    /// (`denoise --sequence`'s filter), comma-separated, each in (0, 1]; 1 is the per-frame
+    /// output itself.
+    #[arg(long, value_delimiter = ',', default_value = "0.2")]
+    pub accumulate: Vec<f32>,
     /// Write the results as JSON.
     #[arg(long)]
     pub json: Option<PathBuf>,
@@ -55,6 +60,11 @@ pub fn eval(a: &EvalArgs) -> Result<()> {
     let (runtimes, precisions) = a.cmp.runtimes_and_precisions();
     let split = a.split.split();
     check_budget(a.budget)?;
+    if let Some(bad) = a.accumulate.iter().find(|&&x| !(x > 0.0 && x <= 1.0)) {
+        return Err(
+            UsageError(format!("--accumulate {bad}: each weight must be in (0, 1]")).into(),
+        );
+    }
     if let Some(p) = &a.json {
         check_output_parent(p)?;
     }
@@ -148,6 +158,7 @@ pub fn eval(a: &EvalArgs) -> Result<()> {
             &mut rows,
             &mut outputs,
             oidn.as_ref().zip(a.with_oidn.as_deref()),
+            &a.accumulate,
         )?
     };
     if a.limit > 0
