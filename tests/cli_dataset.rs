@@ -132,6 +132,8 @@ fn sequence_sample_scores_temporal_stability() {
         rep.to_str().unwrap(),
         "--accumulate",
         "0.2,0.1",
+        "--out",
+        e.path().join("plots").to_str().unwrap(),
     ]);
     assert_eq!(rc, 0, "{err}");
     assert!(
@@ -164,6 +166,17 @@ fn sequence_sample_scores_temporal_stability() {
     assert!(te(acc) < 0.8 * te("lightspeed tract fp32"), "{r}");
     let psnr = |prefix: &str| find(&r["rows"], prefix, "psnr_db");
     assert!(psnr(acc) >= psnr("lightspeed tract fp32"), "{r}");
+    // the paths as an animated PNG: 16 frames (acTL, then one fcTL per frame), a header
+    // and two rows of five 128-px columns (noisy | default | accumulation | reference: four
+    // without OIDN's frames), each frame decoding to the same size
+    let apng = std::fs::read(e.path().join("plots/paths.png")).unwrap();
+    let count = |tag: &[u8]| apng.windows(4).filter(|w| *w == tag).count();
+    assert_eq!((count(b"acTL"), count(b"fcTL")), (1, 16));
+    let first = image::load_from_memory(&apng).unwrap();
+    assert_eq!(
+        (first.width(), first.height()),
+        (4 * 132 + 4, 22 + 2 * 132 + 4)
+    );
     // more history, steadier
     assert!(
         te("lightspeed tract fp32 + accumulation α=0.1") < te(acc),

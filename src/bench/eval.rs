@@ -117,7 +117,7 @@ pub fn temporal(
     outputs: &mut Vec<Denoised>,
     oidn: Option<(&OidnDoc, &std::path::Path)>,
     alphas: &[f32],
-) -> Result<Option<TemporalReport>> {
+) -> Result<Option<Temporal>> {
     use crate::error::UsageError;
     let ds = crate::data::Dataset::open(dir)?;
     let Some(geo) = crate::temporal::load(&ds, &frames.names)? else {
@@ -127,6 +127,18 @@ pub fn temporal(
         geo.iter().map(|(p, f, g)| (*p, *f, g)).collect();
     let pairs =
         crate::temporal::Pairs::new(&list, |i| dir.join(&frames.names[i]).display().to_string())?;
+    let mut by_path: std::collections::BTreeMap<u32, Vec<(u32, usize)>> = Default::default();
+    for (i, (p, f, _)) in geo.iter().enumerate() {
+        by_path.entry(*p).or_default().push((*f, i));
+    }
+    let paths: Vec<Vec<usize>> = by_path
+        .into_values()
+        .map(|mut v| {
+            v.sort_unstable();
+            v.into_iter().map(|(_, i)| i).collect()
+        })
+        .collect();
+    let mut oidn_outputs = Vec::new();
     let models = rows.len().min(outputs.len());
     for i in 2..models {
         if !rows[i].method.starts_with("lightspeed") || outputs[i].len() < 2 {
@@ -173,16 +185,29 @@ pub fn temporal(
                     method: row.method.clone(),
                     score: crate::temporal::score(&pairs, &y, &frames.refs),
                 });
+                oidn_outputs.push((row.method.clone(), y));
             }
         }
     }
-    Ok(Some(TemporalReport {
-        paths: pairs.paths,
-        pairs: pairs.pairs.len(),
-        cuts: pairs.cuts,
-        valid_fraction: pairs.valid_fraction(),
-        rows: out,
+    Ok(Some(Temporal {
+        report: TemporalReport {
+            paths: pairs.paths,
+            pairs: pairs.pairs.len(),
+            cuts: pairs.cuts,
+            valid_fraction: pairs.valid_fraction(),
+            rows: out,
+        },
+        paths,
+        oidn: oidn_outputs,
     }))
+}
+
+/// What [`temporal`] found: the report, each path's view indices in frame order, and the
+/// OIDN rows' frames it read.
+pub struct Temporal {
+    pub report: TemporalReport,
+    pub paths: Vec<Vec<usize>>,
+    pub oidn: Vec<(String, Denoised)>,
 }
 
 /// The markdown table of temporal rows (errors ×10⁻³ on clamped sRGB).

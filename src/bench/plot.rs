@@ -205,3 +205,75 @@ pub fn contact_sheet(
         Ok(())
     })
 }
+
+/// An animated PNG of camera paths: one row per path, one column per method (`columns`: a
+/// name and one 3×H×W linear frame per view), frame t of the animation showing frame t of
+/// every path (`paths`: each path's view indices in order; a shorter path holds its last
+/// frame), scaled by `scale`, under a header naming the columns; `fps` frames a second,
+/// looping.
+pub fn path_animation(
+    path: &Path,
+    w: usize,
+    h: usize,
+    scale: usize,
+    columns: &[(String, &[Vec<f32>])],
+    paths: &[Vec<usize>],
+    fps: u16,
+) -> Result<()> {
+    crate::train::plot::ensure_font()?;
+    let (tw, th) = (w * scale, h * scale);
+    let (gap, label_h) = (4, 22);
+    let col_w = tw.max(120);
+    let (sw, sh) = (
+        columns.len() * (col_w + gap) + gap,
+        label_h + paths.len() * (th + gap) + gap,
+    );
+    let frames = paths.iter().map(Vec::len).max().unwrap_or(0).max(1);
+    crate::io::write_atomic(path, |tmp| -> Result<()> {
+        let file = std::io::BufWriter::new(std::fs::File::create(tmp)?);
+        let mut enc = png::Encoder::new(file, sw as u32, sh as u32);
+        enc.set_color(png::ColorType::Rgb);
+        enc.set_depth(png::BitDepth::Eight);
+        enc.set_animated(frames as u32, 0)?;
+        enc.set_frame_delay(1, fps.max(1))?;
+        let mut writer = enc.write_header()?;
+        for t in 0..frames {
+            let mut buf = vec![255u8; sw * sh * 3];
+            {
+                let root = BitMapBackend::with_buffer(&mut buf, (sw as u32, sh as u32))
+                    .into_drawing_area();
+                for (k, (name, _)) in columns.iter().enumerate() {
+                    root.draw(&Text::new(
+                        name.clone(),
+                        ((gap + k * (col_w + gap)) as i32, 3),
+                        ("sans-serif", 14).into_font(),
+                    ))?;
+                }
+                root.present()?;
+            }
+            for (r, views) in paths.iter().enumerate() {
+                let Some(&i) = views.get(t.min(views.len().saturating_sub(1))) else {
+                    continue;
+                };
+                let y0 = label_h + r * (th + gap);
+                for (k, (_, imgs)) in columns.iter().enumerate() {
+                    let img = &imgs[i];
+                    let x0 = gap + k * (col_w + gap);
+                    for y in 0..th {
+                        for x in 0..tw {
+                            let p = (y / scale) * w + x / scale;
+                            let o = ((y0 + y) * sw + x0 + x) * 3;
+                            for c in 0..3 {
+                                buf[o + c] =
+                                    (linear_to_srgb(img[c * w * h + p]) * 255.0 + 0.5) as u8;
+                            }
+                        }
+                    }
+                }
+            }
+            writer.write_image_data(&buf)?;
+        }
+        writer.finish()?;
+        Ok(())
+    })
+}

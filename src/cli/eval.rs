@@ -183,7 +183,7 @@ pub fn eval(a: &EvalArgs) -> Result<()> {
     print!("{}", lightspeed::bench::eval::eval_table(&rows));
     if let Some(t) = &temporal {
         println!();
-        print!("{}", lightspeed::bench::eval::temporal_table(t));
+        print!("{}", lightspeed::bench::eval::temporal_table(&t.report));
     }
     if let Some(dir) = &a.out {
         std::fs::create_dir_all(dir)
@@ -194,6 +194,13 @@ pub fn eval(a: &EvalArgs) -> Result<()> {
             dir.display(),
             dir.display(),
         );
+        if let Some(t) = &temporal {
+            let cols = write_paths(&dir.join("paths.png"), &frames, &rows, &outputs, t)?;
+            println!(
+                "wrote {}/paths.png (animated PNG of the first two camera paths: {cols})",
+                dir.display()
+            );
+        }
     }
     let report = lightspeed::bench::eval::EvalReport {
         schema: "lightspeed-eval-1".into(),
@@ -205,7 +212,7 @@ pub fn eval(a: &EvalArgs) -> Result<()> {
         blur_sigma: blur.sigma,
         blur_val_frames: blur.val_frames,
         rows,
-        temporal,
+        temporal: temporal.map(|t| t.report),
     };
     if let Some(dir) = &a.report {
         // the figures are drawn into a scratch folder and inlined
@@ -254,6 +261,43 @@ pub fn eval(a: &EvalArgs) -> Result<()> {
         write_json(p, &report)?;
     }
     Ok(())
+}
+
+/// An animated PNG of the first two camera paths: noisy | OIDN high (when its frames were
+/// saved) | the best lightspeed row | its first accumulation row | reference; the columns'
+/// names, joined.
+fn write_paths(
+    path: &std::path::Path,
+    frames: &lightspeed::bench::Frames,
+    rows: &[lightspeed::bench::eval::EvalRow],
+    outputs: &[lightspeed::bench::eval::Denoised],
+    t: &lightspeed::bench::eval::Temporal,
+) -> Result<String> {
+    let per_frame: Vec<usize> = (2..outputs.len())
+        .filter(|&i| !rows[i].method.contains("+ accumulation"))
+        .collect();
+    let best = per_frame
+        .iter()
+        .copied()
+        .max_by(|&a, &b| rows[a].psnr_db.total_cmp(&rows[b].psnr_db))
+        .unwrap_or(0);
+    let mut cols: Vec<(String, &[Vec<f32>])> = vec![("noisy 1 spp".into(), &outputs[0])];
+    if let Some((m, y)) = t.oidn.iter().find(|(m, _)| m == "oidn high") {
+        cols.push((m.clone(), y));
+    }
+    cols.push((rows[best].method.replace("lightspeed ", ""), &outputs[best]));
+    let acc = format!("{} + accumulation", rows[best].method);
+    if let Some(i) = (0..outputs.len()).find(|&i| rows[i].method.starts_with(&acc)) {
+        cols.push(("+ accumulation".into(), &outputs[i]));
+    }
+    cols.push(("reference".into(), &frames.refs));
+    let shown: Vec<Vec<usize>> = t.paths.iter().take(2).cloned().collect();
+    lightspeed::bench::plot::path_animation(path, frames.w, frames.h, 2, &cols, &shown, 8)?;
+    Ok(cols
+        .iter()
+        .map(|c| c.0.as_str())
+        .collect::<Vec<_>>()
+        .join(" | "))
 }
 
 /// scatter.png and contact_sheet.png of the best of lightspeed's rows into `dir`; that row's
