@@ -278,6 +278,8 @@ pub fn reproject(cur: &Geometry, prev: &Geometry) -> Warp {
 pub struct Pairs {
     /// Paths with at least one frame.
     pub paths: usize,
+    /// Each path's view indices in frame order (paths by id).
+    pub ordered: Vec<Vec<usize>>,
     /// (index of the previous frame, index of the current frame, warp), indices into the set.
     pub pairs: Vec<(usize, usize, Warp)>,
     /// Steps left out as cuts.
@@ -303,6 +305,7 @@ impl Pairs {
         };
         for (path, mut idx) in by_path {
             idx.sort_by_key(|&i| frames[i].1);
+            out.ordered.push(idx.clone());
             for win in idx.windows(2) {
                 let (a, b) = (&frames[win[0]], &frames[win[1]]);
                 if b.1 == a.1 {

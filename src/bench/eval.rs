@@ -127,17 +127,6 @@ pub fn temporal(
         geo.iter().map(|(p, f, g)| (*p, *f, g)).collect();
     let pairs =
         crate::temporal::Pairs::new(&list, |i| dir.join(&frames.names[i]).display().to_string())?;
-    let mut by_path: std::collections::BTreeMap<u32, Vec<(u32, usize)>> = Default::default();
-    for (i, (p, f, _)) in geo.iter().enumerate() {
-        by_path.entry(*p).or_default().push((*f, i));
-    }
-    let paths: Vec<Vec<usize>> = by_path
-        .into_values()
-        .map(|mut v| {
-            v.sort_unstable();
-            v.into_iter().map(|(_, i)| i).collect()
-        })
-        .collect();
     let mut oidn_outputs = Vec::new();
     let models = rows.len().min(outputs.len());
     for i in 2..models {
@@ -197,7 +186,7 @@ pub fn temporal(
             valid_fraction: pairs.valid_fraction(),
             rows: out,
         },
-        paths,
+        paths: pairs.ordered.clone(),
         oidn: oidn_outputs,
     }))
 }
