@@ -37,7 +37,7 @@ use crate::checkpoint;
 use crate::data::{Dataset, Split};
 use crate::error::UsageError;
 use crate::metrics::score_views;
-use crate::model::{Head, ModelConfig};
+use crate::model::{Head, ModelConfig, Pyramid};
 use crate::train::{self, LrDecay, Recipe, Schedule, TrainConfig};
 
 /// One configuration of a plan: a name, the architecture ([`ModelConfig`]) and the loss and
@@ -510,6 +510,9 @@ pub fn table(plan: &Plan, rows: &[Row]) -> String {
                 }
                 if r.run.model.kernel_scales != 1 {
                     h += &format!(" ×{} scales", r.run.model.kernel_scales);
+                }
+                if r.run.model.kernel_pyramid == Pyramid::Pooled {
+                    h += " pooled";
                 }
                 h
             }

@@ -607,30 +607,130 @@ fn kernel_head_reference_gradcheck() {
     }
 }
 
+/// [`kernel_cfg`] with the pooled pyramid (depth `scales − 1` so that the frame halves enough).
+fn pooled_cfg(transform: Transform, k: usize, dilation: usize, scales: usize) -> ModelConfig {
+    ModelConfig {
+        depth: (scales - 1).max(1),
+        kernel_pyramid: lightspeed::model::Pyramid::Pooled,
+        ..kernel_cfg(transform, k, dilation, scales)
+    }
+}
+
+/// The pooled pyramid's reference head by finite differences (f64): 2, 3 and 4 scales, a
+/// frame whose coarsest level is 1×1 or 2×1, kernels that reach past every level's edge.
+#[test]
+fn kernel_head_pooled_reference_gradcheck() {
+    for (transform, k, dil, sc, h, w) in [
+        (Transform::Log1p, 3, 1, 2, 4, 6),
+        (Transform::Demod, 3, 2, 3, 8, 4),
+        (Transform::None, 3, 1, 4, 8, 16),
+    ] {
+        let cfg = pooled_cfg(transform, k, dil, sc);
+        cfg.validate().unwrap();
+        let x = rand_tensor(&[2, 12, h, w], 90, 0.0, 1.5);
+        let nl = sc * k * k + sc;
+        let l = Var::from_tensor(&rand_tensor(&[2, nl, h, w], 91, -2.0, 2.0)).unwrap();
+        let err = check(&l, &|l| wsum(&kernel_head::reference(&cfg, l, &x)?, 92));
+        assert!(
+            err < TOL,
+            "{transform:?} k {k} dilation {dil} scales {sc}: {err}"
+        );
+    }
+}
+
+/// The pooled pyramid written out by hand: one-hot logits on scale 1's centre tap and its
+/// blend logit return the frame's 2×2 means doubled back bilinearly (¾ / ¼ per axis, edge
+/// pixels repeated) at every pixel, on both implementations; a constant frame comes back
+/// unchanged whatever the logits.
+#[test]
+fn kernel_head_pooled_scale_is_the_pooled_frame_doubled_back() {
+    let cfg = pooled_cfg(Transform::None, 3, 1, 2);
+    let (n, h, w) = (1, 6, 8);
+    let x = rand_f32(&[n, 12, h, w], 93);
+    let nl = 2 * 9 + 2;
+    let mut onehot = vec![-30.0f32; nl * h * w];
+    onehot[13 * h * w..14 * h * w].fill(30.0); // scale 1's centre tap (9 + 4)
+    onehot[19 * h * w..20 * h * w].fill(30.0); // blend: all on scale 1
+    let l = Tensor::from_vec(onehot, (n, nl, h, w), &Device::Cpu).unwrap();
+    let f = x.narrow(1, 0, 1).unwrap().flatten_all().unwrap();
+    let f = f.to_vec1::<f32>().unwrap();
+    let (ph, pw) = (h / 2, w / 2);
+    let pooled = |r: isize, c: isize| {
+        let (r, c) = (
+            r.clamp(0, ph as isize - 1) as usize,
+            c.clamp(0, pw as isize - 1) as usize,
+        );
+        0.25 * (f[2 * r * w + 2 * c]
+            + f[2 * r * w + 2 * c + 1]
+            + f[(2 * r + 1) * w + 2 * c]
+            + f[(2 * r + 1) * w + 2 * c + 1])
+    };
+    // output pixel o reads pooled pixel o / 2 (¾) and its neighbour on o's side (¼)
+    let side = |o: usize| -> (isize, isize) {
+        let i = (o / 2) as isize;
+        (i, if o % 2 == 0 { i - 1 } else { i + 1 })
+    };
+    for y in [
+        kernel_head::apply(&cfg, &l, &x).unwrap(),
+        kernel_head::reference(&cfg, &l, &x).unwrap(),
+    ] {
+        let got = y.narrow(1, 0, 1).unwrap().flatten_all().unwrap();
+        let got = got.to_vec1::<f32>().unwrap();
+        for r in 0..h {
+            for c in 0..w {
+                let ((r0, r1), (c0, c1)) = (side(r), side(c));
+                let want = 0.5625 * pooled(r0, c0)
+                    + 0.1875 * (pooled(r0, c1) + pooled(r1, c0))
+                    + 0.0625 * pooled(r1, c1);
+                let g = got[r * w + c];
+                assert!((g - want).abs() < 1e-5, "pixel ({r}, {c}): {g} vs {want}");
+            }
+        }
+    }
+    let rest = x.narrow(1, 3, 9).unwrap();
+    let rgb = Tensor::full(0.3f32, (n, 3, h, w), &Device::Cpu).unwrap();
+    let x = Tensor::cat(&[&rgb, &rest], 1).unwrap();
+    let l = rand_f32(&[n, nl, h, w], 94).affine(10.0, -5.0).unwrap();
+    let y = kernel_head::apply(&cfg, &l, &x).unwrap();
+    assert!(max_rel(&y, &rgb) < 1e-5, "constant: {}", max_rel(&y, &rgb));
+}
+
 /// The fast head (plain f32 loops) against the reference: forward, and the logits' gradient
 /// against the reference's autograd, at a training size.
 #[test]
 fn kernel_head_fast_matches_reference() {
-    for (transform, k, dil, sc) in [
+    for cfg in [
         (Transform::Demod, 5, 1, 1),
         (Transform::Log1p, 3, 3, 1),
         (Transform::Log1p, 5, 1, 2),
         (Transform::Demod, 3, 2, 2),
         (Transform::Log1p, 5, 1, 3),
         (Transform::Demod, 3, 1, 4),
-    ] {
-        let cfg = kernel_cfg(transform, k, dil, sc);
-        let (n, h, w) = (3, 16, 12);
+    ]
+    .into_iter()
+    .map(|(t, k, d, s)| kernel_cfg(t, k, d, s))
+    .chain([
+        pooled_cfg(Transform::Log1p, 5, 1, 2),
+        pooled_cfg(Transform::Demod, 3, 2, 3),
+        pooled_cfg(Transform::Log1p, 5, 1, 4),
+    ]) {
+        let (sc, nl) = (cfg.kernel_scales, cfg.head_channels());
+        let (n, h, w) = (3, 16, 24);
         let x = rand_f32(&[n, 12, h, w], 73).affine(2.0, 0.0).unwrap();
         let l = Var::from_tensor(
-            &rand_tensor(&[n, sc * k * k, h, w], 74, -3.0, 3.0)
+            &rand_tensor(&[n, nl, h, w], 74, -3.0, 3.0)
                 .to_dtype(DType::F32)
                 .unwrap(),
         )
         .unwrap();
         let want = kernel_head::reference(&cfg, l.as_tensor(), &x).unwrap();
         let got = kernel_head::apply(&cfg, l.as_tensor(), &x).unwrap();
-        assert!(max_rel(&got, &want) < 1e-5, "{}", max_rel(&got, &want));
+        let py = cfg.kernel_pyramid;
+        assert!(
+            max_rel(&got, &want) < 1e-5,
+            "scales {sc} {py:?}: {}",
+            max_rel(&got, &want)
+        );
         let r = rand_f32(&[n, 3, h, w], 75);
         let g = (want * &r).unwrap().sum_all().unwrap().backward().unwrap();
         let want_dl = g.get(&l).unwrap();
@@ -646,10 +746,10 @@ fn kernel_head_fast_matches_reference() {
         let f = kernel_head::forward(&lv, &lin, &g);
         let rv = r.flatten_all().unwrap().to_vec1::<f32>().unwrap();
         let dl = kernel_head::backward(&rv, &lin, &f, &g);
-        let dl = Tensor::from_vec(dl, (n, sc * k * k, h, w), &Device::Cpu).unwrap();
+        let dl = Tensor::from_vec(dl, (n, nl, h, w), &Device::Cpu).unwrap();
         assert!(
             max_rel(&dl, want_dl) < 1e-5,
-            "scales {sc}: {}",
+            "scales {sc} {py:?}: {}",
             max_rel(&dl, want_dl)
         );
     }
@@ -703,6 +803,16 @@ fn tape_backward_matches_autograd_with_a_kernel_head() {
         width: 3,
         widths: vec![3, 7, 5],
         ..kernel_cfg(Transform::Log1p, 3, 1, 4)
+    };
+    cfg.validate().unwrap();
+    check_tape_against_autograd(&cfg, 8, objective, (1e-5, 1e-4));
+    // the pooled pyramid: three scales on a depth-2 trunk with a width table
+    let cfg = ModelConfig {
+        depth: 2,
+        width: 3,
+        widths: vec![3, 7, 5],
+        kernel_pyramid: lightspeed::model::Pyramid::Pooled,
+        ..kernel_cfg(Transform::Log1p, 3, 1, 3)
     };
     cfg.validate().unwrap();
     check_tape_against_autograd(&cfg, 8, objective, (1e-5, 1e-4));
@@ -864,7 +974,13 @@ fn every_form_of_the_unet_agrees_at_depths_1_to_4() {
             kernel_size: 3,
             ..unet_config(depth)
         });
-        for cfg in plain.into_iter().chain([table]) {
+        // the pooled pyramid: as many scales as the frame halves (depth + 1, at most 4)
+        let pooled = ModelConfig {
+            kernel_scales: (depth + 1).min(4),
+            kernel_pyramid: lightspeed::model::Pyramid::Pooled,
+            ..table.clone()
+        };
+        for cfg in plain.into_iter().chain([table, pooled]) {
             let head = cfg.head;
             cfg.validate().unwrap();
             let x = rand_f32(&[2, 12, h, w], 50 + depth as u64);
@@ -914,7 +1030,7 @@ fn every_form_of_the_unet_agrees_at_depths_1_to_4() {
             let table = model::flops_per_pixel(&cfg);
             // the graph has no Conv for the head's weighted sum (3 channels × its taps)
             let extra = if head == Head::Kernel {
-                2.0 * 3.0 * cfg.head_channels() as f64
+                2.0 * kernel_head::macs_per_pixel(&cfg)
             } else {
                 0.0
             };

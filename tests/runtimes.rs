@@ -422,6 +422,42 @@ fn every_runtime_matches_python_onnxruntime() {
             32,
         ));
     }
+    // the pooled pyramid (each scale filtered at its own resolution: AveragePool, Resize
+    // linear doublings, a blend softmax) with a width table, three scales on a depth-2 trunk,
+    // fp32, fp16 and int8; last, so that the cases above keep their inputs' seeds
+    {
+        let pooled = ModelConfig {
+            widths: vec![8, 12, 6],
+            kernel_pyramid: lightspeed::model::Pyramid::Pooled,
+            ..kernel_cfg(Transform::Log1p, 3, 1, 3)
+        };
+        pooled.validate().unwrap();
+        let km = random_bn_model_of(&pooled, 11).fold().unwrap();
+        for p in [Precision::Fp32, Precision::Fp16] {
+            let m = onnx::export(&km, &meta(&km.config, p)).unwrap();
+            assert_eq!(
+                m.meta.config.kernel_pyramid,
+                lightspeed::model::Pyramid::Pooled
+            );
+            cases.push((format!("pooled scales 3 {}", p.name()), m, 2, 32, 24));
+        }
+        let d2 = tempfile::tempdir().unwrap();
+        let f = d2.path().join("pooled.onnx");
+        std::fs::write(
+            &f,
+            onnx::export(&km, &meta(&km.config, Precision::Fp32))
+                .unwrap()
+                .bytes,
+        )
+        .unwrap();
+        cases.push((
+            "pooled int8".into(),
+            int8_on_random_features(&f, 79),
+            2,
+            32,
+            32,
+        ));
+    }
     for (i, (name, m, n, h, w)) in cases.iter().enumerate() {
         let cfg = &m.meta.config;
         let x = raw_input(cfg, *n, *h, *w, i as u64);

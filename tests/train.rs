@@ -456,6 +456,17 @@ fn cli_train_with_demodulation_and_augmentation_resumes_exactly() {
         &["--widths", "4,x"][..],
         &["--width", "8", "--widths", "8,16"][..],
         &["--head", "kernel", "--kernel-scales", "5"][..],
+        // a pooled pyramid of one scale, or of more scales than the frame halves to
+        &["--head", "kernel", "--kernel-pyramid", "pooled"][..],
+        &[
+            "--head",
+            "kernel",
+            "--kernel-scales",
+            "3",
+            "--kernel-pyramid",
+            "pooled",
+        ][..],
+        &["--head", "kernel", "--kernel-pyramid", "wavelet"][..],
     ] {
         let (rc, _, err) = train_cli(&d.path().join("bad"), bad);
         assert_eq!(rc, 2, "{bad:?}: {err}");
@@ -1168,9 +1179,9 @@ fn defaults_have_one_source_and_plans_round_trip() {
 }
 
 /// The multi-scale model as a user trains it: `--depth 2 --widths 4,6,8` with a three-scale
-/// kernel pyramid trains, resumes to the same weights, writes the table into its config,
-/// exports, and denoises a frame on tract and from its folder on candle to the same image;
-/// a resume with another table is refused.
+/// pooled kernel pyramid trains, resumes to the same weights, writes the table and the pyramid
+/// into its config, exports, and denoises a frame on tract and from its folder on candle to the
+/// same image; a resume with another table is refused.
 #[test]
 fn cli_train_multi_scale_end_to_end() {
     let d = tempfile::tempdir().unwrap();
@@ -1185,6 +1196,8 @@ fn cli_train_multi_scale_end_to_end() {
         "3",
         "--kernel-scales",
         "3",
+        "--kernel-pyramid",
+        "pooled",
     ];
     let (straight, split, _) = train_and_resume(d.path(), &flags);
     let cfg: serde_json::Value =
@@ -1192,6 +1205,7 @@ fn cli_train_multi_scale_end_to_end() {
             .unwrap();
     assert_eq!(cfg["widths"], serde_json::json!([4, 6, 8]), "{cfg}");
     assert_eq!(cfg["width"], 4, "{cfg}");
+    assert_eq!(cfg["kernel_pyramid"], "pooled", "{cfg}");
     let (rc, _, err) = train_cli(
         &split,
         &[
@@ -1214,6 +1228,7 @@ fn cli_train_multi_scale_end_to_end() {
     ]);
     assert_eq!(rc, 0, "{err}");
     assert!(out.contains("widths 4,6,8"), "{out}");
+    assert!(out.contains("3 scales pooled"), "{out}");
     let a = denoise_sample_png(&onnx, "tract", &d.path().join("t"));
     let b = denoise_sample_png(&straight, "candle", &d.path().join("c"));
     let diff = a.iter().zip(&b).map(|(x, y)| x.abs_diff(*y)).max().unwrap();

@@ -96,14 +96,15 @@ pub fn export_onnx(a: &ExportArgs) -> Result<()> {
     // the place was checked before the work; a failure now (a full disk) is not bad input
     lightspeed::io::write_atomic(&a.out, |tmp| std::fs::write(tmp, &m.bytes))?;
     println!(
-        "wrote {} ({} bytes, {}, opset {}; features {}, depth {}, widths {})",
+        "wrote {} ({} bytes, {}, opset {}; features {}, depth {}, widths {}, head {})",
         a.out.display(),
         m.bytes.len(),
         a.precision.name(),
         lightspeed::onnx::OPSET,
         m.meta.config.features,
         m.meta.config.depth,
-        m.meta.config.widths_label()
+        m.meta.config.widths_label(),
+        m.meta.config.head_label()
     );
     Ok(())
 }

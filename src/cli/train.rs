@@ -59,6 +59,13 @@ pub struct TrainArgs {
     /// weighs every set (S·K² logits). A 5×5 kernel at 4 scales reaches 33×33 px.
     #[arg(long, default_value_t = ModelConfig::default().kernel_scales, value_name = "S")]
     pub kernel_scales: usize,
+    /// Kernel head with 2+ scales: `atrous` filters every scale at full resolution (above);
+    /// `pooled` filters scale s at 1/2^s resolution (the frame and its logits average-pooled,
+    /// K×K taps D px apart there, a softmax per scale), doubles it back bilinearly and blends
+    /// the scales by a per-pixel softmax (S more logits): the coarse scales cost 1/4, 1/16, …
+    /// of the first. Needs S ≤ depth + 1.
+    #[arg(long, value_enum, default_value_t = ModelConfig::default().kernel_pyramid, value_name = "P")]
+    pub kernel_pyramid: lightspeed::model::Pyramid,
     /// Augment: one of the 8 rotations / mirror images of each training frame per step (the
     /// camera-space `relnormal` turned to match).
     #[arg(long)]
@@ -149,6 +156,7 @@ pub fn train(a: &TrainArgs) -> Result<()> {
         kernel_size: a.kernel_size,
         kernel_dilation: a.kernel_dilation,
         kernel_scales: a.kernel_scales,
+        kernel_pyramid: a.kernel_pyramid,
     };
     let cfg = lightspeed::train::TrainConfig::new(
         a.data.clone(),
@@ -163,7 +171,7 @@ pub fn train(a: &TrainArgs) -> Result<()> {
     cfg.model.check_transform().map_err(UsageError)?;
     cfg.model.check_head().map_err(|e| {
         UsageError(format!(
-            "--head/--kernel-size/--kernel-dilation/--kernel-scales: {e}"
+            "--head/--kernel-size/--kernel-dilation/--kernel-scales/--kernel-pyramid: {e}"
         ))
     })?;
     let stop = stop_on_ctrl_c("train: stopping after this batch (Ctrl-C again to quit now)");
@@ -214,7 +222,7 @@ pub struct StudyArgs {
     /// The plan: {"data": DIR, "held_out": [DIR...], "schedule": {"epochs1", "epochs2",
     /// "batch", "lr", "seed", "max_train_views", "lr_decay"}, "runs": [{"name", "depth",
     /// "width", "widths" (a list, levels 0..=depth), "features", "transform", "alpha", "ssim_weight", "aug_flips", "aug_permute",
-    /// "aug_exposure", "head", "kernel_size", "kernel_dilation", "kernel_scales", "phase2"}...]};
+    /// "aug_exposure", "head", "kernel_size", "kernel_dilation", "kernel_scales", "kernel_pyramid", "phase2"}...]};
     /// omitted run fields take train's defaults (see src/study.rs); "phase2": false spends
     /// the phase-2 epochs in phase 1. An optional "oidn": FILE (python_check/oidn_baseline.py's
     /// JSON for the data's test split) adds OIDN fast and high, timed in the same run, and

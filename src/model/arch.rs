@@ -175,12 +175,13 @@ pub fn walk<T: Clone, E>(
 }
 
 /// Multiply-accumulates per pixel ×2 = FLOPs per output pixel of a forward pass: the
-/// convolutions of [`layers`], plus the kernel head's weighted sum of `scales · k²` shifted
-/// copies of 3 channels (its softmax, exp, log and the coarse scale's tent not counted).
+/// convolutions of [`layers`], plus the kernel head's weighted sums
+/// ([`super::kernel_head::macs_per_pixel`]: its softmax, exp, log, tents, pools and
+/// upsampling not counted).
 pub fn flops_per_pixel(config: &ModelConfig) -> f64 {
     let mut total: f64 = layers(config).iter().map(Layer::macs_per_pixel).sum();
     if config.head == Head::Kernel {
-        total += 3.0 * config.head_channels() as f64;
+        total += super::kernel_head::macs_per_pixel(config);
     }
     2.0 * total
 }

@@ -38,7 +38,7 @@
 use candle_core::{DType, Result, Tensor};
 use rayon::prelude::*;
 
-use super::{fast_exp, fast_ln_1p, ModelConfig, Transform};
+use super::{fast_exp, fast_ln_1p, ModelConfig, Pyramid, Transform};
 
 /// Largest kernel size (taps per side): 15² = 225 logits per pixel, 14× the direct head's
 /// share of a width-16 network's work.
@@ -70,9 +70,37 @@ pub fn all_taps(k: usize, dilation: usize, scales: usize) -> Vec<(usize, isize, 
         .collect()
 }
 
-/// Padding on each side that scale `scale` of the kernel needs: `(k / 2) · dilation · 2^scale`.
+/// Logits per pixel the last convolution emits: `scales · k²`, plus one blend logit per scale
+/// for the pooled pyramid.
+pub fn logits_per_pixel(cfg: &ModelConfig) -> usize {
+    let kk = cfg.kernel_scales * cfg.kernel_size * cfg.kernel_size;
+    match cfg.kernel_pyramid {
+        Pyramid::Atrous => kk,
+        Pyramid::Pooled => kk + cfg.kernel_scales,
+    }
+}
+
+/// Multiply-accumulates of the head's weighted sums per output pixel: 3 channels × the taps of
+/// every scale, a scale filtered at 1/2^s resolution counting 1/4^s (and, pooled, 3 × S for
+/// the blend). Softmax, exp, log, the pyramid's tents / pools and the upsampling are not
+/// counted.
+pub fn macs_per_pixel(cfg: &ModelConfig) -> f64 {
+    let kk = (cfg.kernel_size * cfg.kernel_size) as f64;
+    match cfg.kernel_pyramid {
+        Pyramid::Atrous => 3.0 * kk * cfg.kernel_scales as f64,
+        Pyramid::Pooled => (0..cfg.kernel_scales)
+            .map(|s| 3.0 * kk / 4f64.powi(s as i32) + 3.0)
+            .sum(),
+    }
+}
+
+/// Padding on each side that scale `scale` of the kernel needs: `(k / 2) · dilation · 2^scale`
+/// (à-trous; pooled, every scale's taps are `dilation` apart at its own resolution).
 pub fn reach_of(cfg: &ModelConfig, scale: usize) -> usize {
-    cfg.kernel_size / 2 * (cfg.kernel_dilation << scale)
+    match cfg.kernel_pyramid {
+        Pyramid::Atrous => cfg.kernel_size / 2 * (cfg.kernel_dilation << scale),
+        Pyramid::Pooled => cfg.kernel_size / 2 * cfg.kernel_dilation,
+    }
 }
 
 /// Padding on each side that the whole kernel needs (its coarsest scale's).
@@ -123,6 +151,8 @@ pub struct Geom {
     /// Sets of taps (see [`all_taps`]); the sources hold one rgb image per scale.
     pub scales: usize,
     pub log: bool,
+    /// Scale `s` filtered at `h / 2^s × w / 2^s` ([`Pyramid::Pooled`]).
+    pub pooled: bool,
 }
 
 impl Geom {
@@ -135,15 +165,39 @@ impl Geom {
             dilation: cfg.kernel_dilation,
             scales: cfg.kernel_scales,
             log: log_space(cfg.transform),
+            pooled: cfg.kernel_pyramid == Pyramid::Pooled,
         }
     }
-    /// Logits per pixel: `scales · k²`.
+    /// Logits per pixel: `scales · k²` (pooled: `+ scales` blend logits).
     fn kk(&self) -> usize {
-        self.scales * self.k * self.k
+        self.scales * self.k * self.k + if self.pooled { self.scales } else { 0 }
     }
-    /// Values of one image's sources: `scales · 3 · h · w`.
+    /// Pixels of scale `s`'s image: `h · w`, pooled `(h >> s) · (w >> s)`.
+    fn level_hw(&self, s: usize) -> usize {
+        if self.pooled {
+            (self.h >> s) * (self.w >> s)
+        } else {
+            self.hw()
+        }
+    }
+    /// Where scale `s`'s 3 planes start in one image's sources (times 3: its weights' k²
+    /// planes start at `k² / 3` of it).
+    fn level_start(&self, s: usize) -> usize {
+        (0..s).map(|t| self.level_hw(t)).sum()
+    }
+    /// Values of one image's sources: `3 · Σ_s level_hw(s)`.
     fn src_len(&self) -> usize {
-        self.scales * 3 * self.hw()
+        3 * self.level_start(self.scales)
+    }
+    /// Softmax weights of one image: `k² · Σ_s level_hw(s)` (pooled: `+ scales · h · w` for
+    /// the blend).
+    fn weights_len(&self) -> usize {
+        self.k * self.k * self.level_start(self.scales)
+            + if self.pooled {
+                self.scales * self.hw()
+            } else {
+                0
+            }
     }
     fn hw(&self) -> usize {
         self.h * self.w
@@ -168,13 +222,98 @@ pub fn linear_rgb(x: &[f32], c: usize, rgb0: usize, g: &Geom) -> Vec<f32> {
         }
         for s in 1..g.scales {
             for ch in 0..3 {
-                let prev = start + ((s - 1) * 3 + ch) * hw;
-                let blurred = tent(&lin[prev..prev + hw], g.h, g.w, tent_step(s));
-                lin.extend(blurred);
+                if g.pooled {
+                    let (ph, pw) = (g.h >> (s - 1), g.w >> (s - 1));
+                    let prev = start + 3 * g.level_start(s - 1) + ch * ph * pw;
+                    let pooled = pool2(&lin[prev..prev + ph * pw], ph, pw);
+                    lin.extend(pooled);
+                } else {
+                    let prev = start + ((s - 1) * 3 + ch) * hw;
+                    let blurred = tent(&lin[prev..prev + hw], g.h, g.w, tent_step(s));
+                    lin.extend(blurred);
+                }
             }
         }
     }
     lin
+}
+
+/// The 2×2 average of one `h × w` plane (`h`, `w` even): `h/2 × w/2`.
+pub fn pool2(src: &[f32], h: usize, w: usize) -> Vec<f32> {
+    let (oh, ow) = (h / 2, w / 2);
+    let mut out = Vec::with_capacity(oh * ow);
+    for y in 0..oh {
+        let (a, b) = (
+            &src[2 * y * w..(2 * y + 1) * w],
+            &src[(2 * y + 1) * w..(2 * y + 2) * w],
+        );
+        out.extend((0..ow).map(|x| 0.25 * (a[2 * x] + a[2 * x + 1] + b[2 * x] + b[2 * x + 1])));
+    }
+    out
+}
+
+/// The adjoint of [`pool2`]: each `h/2 × w/2` gradient spread over its 2×2 block, a quarter each.
+fn pool2_adjoint(d: &[f32], h: usize, w: usize) -> Vec<f32> {
+    let ow = w / 2;
+    let mut out = vec![0.0f32; h * w];
+    for y in 0..h {
+        for x in 0..w {
+            out[y * w + x] = 0.25 * d[(y / 2) * ow + x / 2];
+        }
+    }
+    out
+}
+
+/// One bilinear doubling of an `h × w` plane to `2h × 2w`, pixel centres aligned (ONNX
+/// `Resize`, mode `linear`, `half_pixel`): output `2i` is `¾ x[i] + ¼ x[i − 1]`, `2i + 1` is
+/// `¾ x[i] + ¼ x[i + 1]` on each axis, edge pixels repeated.
+pub fn up2(src: &[f32], h: usize, w: usize) -> Vec<f32> {
+    let w2 = 2 * w;
+    let mut rows = vec![0.0f32; h * w2];
+    for y in 0..h {
+        let r = &src[y * w..(y + 1) * w];
+        for x in 0..w {
+            let (l, rr) = (r[x.saturating_sub(1)], r[(x + 1).min(w - 1)]);
+            rows[y * w2 + 2 * x] = 0.75 * r[x] + 0.25 * l;
+            rows[y * w2 + 2 * x + 1] = 0.75 * r[x] + 0.25 * rr;
+        }
+    }
+    let mut out = vec![0.0f32; 4 * h * w];
+    for y in 0..h {
+        let (u, d) = (y.saturating_sub(1), (y + 1).min(h - 1));
+        for x in 0..w2 {
+            let c = rows[y * w2 + x];
+            out[2 * y * w2 + x] = 0.75 * c + 0.25 * rows[u * w2 + x];
+            out[(2 * y + 1) * w2 + x] = 0.75 * c + 0.25 * rows[d * w2 + x];
+        }
+    }
+    out
+}
+
+/// The adjoint of [`up2`]: a `2h × 2w` gradient back to `h × w`.
+fn up2_adjoint(d: &[f32], h: usize, w: usize) -> Vec<f32> {
+    let w2 = 2 * w;
+    let mut rows = vec![0.0f32; h * w2];
+    for y in 0..h {
+        let (u, dn) = (y.saturating_sub(1), (y + 1).min(h - 1));
+        for x in 0..w2 {
+            let (a, b) = (d[2 * y * w2 + x], d[(2 * y + 1) * w2 + x]);
+            rows[y * w2 + x] += 0.75 * (a + b);
+            rows[u * w2 + x] += 0.25 * a;
+            rows[dn * w2 + x] += 0.25 * b;
+        }
+    }
+    let mut out = vec![0.0f32; h * w];
+    for y in 0..h {
+        let r = &rows[y * w2..(y + 1) * w2];
+        for x in 0..w {
+            let (a, b) = (r[2 * x], r[2 * x + 1]);
+            out[y * w + x] += 0.75 * (a + b);
+            out[y * w + x.saturating_sub(1)] += 0.25 * a;
+            out[y * w + (x + 1).min(w - 1)] += 0.25 * b;
+        }
+    }
+    out
 }
 
 /// What [`backward`] needs of a forward pass.
@@ -185,6 +324,9 @@ pub struct Fwd {
     pub weights: Vec<f32>,
     /// The weighted sums in linear radiance, `[n, 3, h, w]`.
     pub sums: Vec<f32>,
+    /// Pooled pyramid: each scale's filtered image upsampled to full resolution, `[n, scales,
+    /// 3, h, w]` (empty for the à-trous one).
+    pub ups: Vec<f32>,
 }
 
 /// `acc[x] += wt[x] · src[clamp(x + dx)]` over one row of width `w`: the interior as a
@@ -241,6 +383,9 @@ fn softmax_planes(logits: &[f32], wts: &mut [f32], kk: usize, hw: usize) {
 
 /// The head on plain buffers: `logits` `[n, k², h, w]`, `lin` from [`linear_rgb`].
 pub fn forward(logits: &[f32], lin: &[f32], g: &Geom) -> Fwd {
+    if g.pooled {
+        return forward_pooled(logits, lin, g);
+    }
     let (kk, hw, w) = (g.kk(), g.hw(), g.w);
     assert_eq!(logits.len(), g.n * kk * hw, "kernel head: logits length");
     assert_eq!(lin.len(), g.n * g.src_len(), "kernel head: rgb length");
@@ -272,12 +417,234 @@ pub fn forward(logits: &[f32], lin: &[f32], g: &Geom) -> Fwd {
     } else {
         sums.clone()
     };
-    Fwd { out, weights, sums }
+    Fwd {
+        out,
+        weights,
+        sums,
+        ups: vec![],
+    }
+}
+
+/// The output `[3, h, w]` from the linear sums (`ln(1 + s)` when `log`).
+fn out_of(sums: &[f32], log: bool) -> Vec<f32> {
+    if log {
+        sums.iter().map(|&v| fast_ln_1p(v)).collect()
+    } else {
+        sums.to_vec()
+    }
+}
+
+/// `logits` `[planes, h, w]` average-pooled by 2^`times`: `[planes, h >> times, w >> times]`.
+fn pool_planes(logits: &[f32], planes: usize, h: usize, w: usize, times: usize) -> Vec<f32> {
+    let mut l = logits.to_vec();
+    for t in 0..times {
+        let (ph, pw) = (h >> t, w >> t);
+        l = (0..planes)
+            .flat_map(|j| pool2(&l[j * ph * pw..(j + 1) * ph * pw], ph, pw))
+            .collect();
+    }
+    l
+}
+
+/// [`forward`] of the pooled pyramid: per scale the logits pooled to its resolution, their
+/// softmax, the weighted sum of its level's taps, upsampled back; then the blend.
+fn forward_pooled(logits: &[f32], lin: &[f32], g: &Geom) -> Fwd {
+    let (kk, hw, k2, ns) = (g.kk(), g.hw(), g.k * g.k, g.scales);
+    assert_eq!(logits.len(), g.n * kk * hw, "kernel head: logits length");
+    assert_eq!(lin.len(), g.n * g.src_len(), "kernel head: rgb length");
+    let taps = taps(g.k, g.dilation);
+    let mut weights = vec![0.0f32; g.n * g.weights_len()];
+    let mut sums = vec![0.0f32; g.n * 3 * hw];
+    let mut ups = vec![0.0f32; g.n * ns * 3 * hw];
+    weights
+        .par_chunks_mut(g.weights_len())
+        .zip(sums.par_chunks_mut(3 * hw))
+        .zip(ups.par_chunks_mut(ns * 3 * hw))
+        .with_max_len(crate::kernels::grain(g.n))
+        .enumerate()
+        .for_each(|(i, ((wts, sum), up))| {
+            let lg = &logits[i * kk * hw..(i + 1) * kk * hw];
+            let img = &lin[i * g.src_len()..(i + 1) * g.src_len()];
+            for sc in 0..ns {
+                let (h, w) = (g.h >> sc, g.w >> sc);
+                let lhw = h * w;
+                let l = pool_planes(&lg[sc * k2 * hw..(sc + 1) * k2 * hw], k2, g.h, g.w, sc);
+                let wt = &mut wts[k2 * g.level_start(sc)..k2 * (g.level_start(sc) + lhw)];
+                softmax_planes(&l, wt, k2, lhw);
+                let src = &img[3 * g.level_start(sc)..3 * (g.level_start(sc) + lhw)];
+                let mut f = vec![0.0f32; 3 * lhw];
+                for (j, &(dy, dx)) in taps.iter().enumerate() {
+                    for y in 0..h {
+                        let sy = (y as isize + dy).clamp(0, h as isize - 1) as usize;
+                        let wrow = &wt[j * lhw + y * w..j * lhw + (y + 1) * w];
+                        for c in 0..3 {
+                            let srow = &src[c * lhw + sy * w..c * lhw + (sy + 1) * w];
+                            let acc = &mut f[c * lhw + y * w..c * lhw + (y + 1) * w];
+                            shifted_fma(acc, wrow, srow, dx);
+                        }
+                    }
+                }
+                for c in 0..3 {
+                    let mut p = f[c * lhw..(c + 1) * lhw].to_vec();
+                    for t in (1..=sc).rev() {
+                        p = up2(&p, g.h >> t, g.w >> t);
+                    }
+                    up[(sc * 3 + c) * hw..(sc * 3 + c + 1) * hw].copy_from_slice(&p);
+                }
+            }
+            let bo = k2 * g.level_start(ns);
+            let beta = &mut wts[bo..bo + ns * hw];
+            softmax_planes(&lg[ns * k2 * hw..(ns * k2 + ns) * hw], beta, ns, hw);
+            for sc in 0..ns {
+                let b = &beta[sc * hw..(sc + 1) * hw];
+                for c in 0..3 {
+                    let u = &up[(sc * 3 + c) * hw..(sc * 3 + c + 1) * hw];
+                    for ((o, &bv), &uv) in sum[c * hw..(c + 1) * hw].iter_mut().zip(b).zip(u) {
+                        *o += bv * uv;
+                    }
+                }
+            }
+        });
+    Fwd {
+        out: out_of(&sums, g.log),
+        weights,
+        sums,
+        ups,
+    }
+}
+
+/// The softmax's backward in place over `planes` planes of `hw`: `d_j ← w_j · (d_j − Σ_i w_i d_i)`.
+fn softmax_backward(d: &mut [f32], wts: &[f32], planes: usize, hw: usize) {
+    let mut dot = vec![0.0f32; hw];
+    for j in 0..planes {
+        for ((a, &wv), &dv) in dot
+            .iter_mut()
+            .zip(&wts[j * hw..(j + 1) * hw])
+            .zip(&d[j * hw..(j + 1) * hw])
+        {
+            *a += wv * dv;
+        }
+    }
+    for j in 0..planes {
+        for ((dv, &wv), &t) in d[j * hw..(j + 1) * hw]
+            .iter_mut()
+            .zip(&wts[j * hw..(j + 1) * hw])
+            .zip(&dot)
+        {
+            *dv = wv * (*dv - t);
+        }
+    }
+}
+
+/// d loss / d s from the output's gradient: through `ln(1 + s)` when `log`.
+fn dsums(dout: &[f32], sums: &[f32], log: bool) -> Vec<f32> {
+    if log {
+        dout.iter()
+            .zip(sums)
+            .map(|(&d, &s)| d / (1.0 + s))
+            .collect()
+    } else {
+        dout.to_vec()
+    }
+}
+
+/// [`backward`] of the pooled pyramid.
+fn backward_pooled(dout: &[f32], lin: &[f32], fwd: &Fwd, g: &Geom) -> Vec<f32> {
+    let (kk, hw, k2, ns) = (g.kk(), g.hw(), g.k * g.k, g.scales);
+    assert_eq!(
+        dout.len(),
+        g.n * 3 * hw,
+        "kernel head: output gradient length"
+    );
+    assert_eq!(lin.len(), g.n * g.src_len(), "kernel head: rgb length");
+    assert_eq!(
+        fwd.weights.len(),
+        g.n * g.weights_len(),
+        "kernel head: weights length"
+    );
+    assert_eq!(
+        fwd.ups.len(),
+        g.n * ns * 3 * hw,
+        "kernel head: upsampled length"
+    );
+    let taps = taps(g.k, g.dilation);
+    let mut dlogits = vec![0.0f32; g.n * kk * hw];
+    dlogits
+        .par_chunks_mut(kk * hw)
+        .with_max_len(crate::kernels::grain(g.n))
+        .enumerate()
+        .for_each(|(i, dl)| {
+            let r3 = i * 3 * hw..(i + 1) * 3 * hw;
+            let ds = dsums(&dout[r3.clone()], &fwd.sums[r3], g.log);
+            let img = &lin[i * g.src_len()..(i + 1) * g.src_len()];
+            let wts = &fwd.weights[i * g.weights_len()..(i + 1) * g.weights_len()];
+            let up = &fwd.ups[i * ns * 3 * hw..(i + 1) * ns * 3 * hw];
+            let bo = k2 * g.level_start(ns);
+            let beta = &wts[bo..bo + ns * hw];
+            // the blend: d β_s = Σ_c ds_c · up_s,c
+            let db = &mut dl[ns * k2 * hw..(ns * k2 + ns) * hw];
+            for sc in 0..ns {
+                for c in 0..3 {
+                    let u = &up[(sc * 3 + c) * hw..(sc * 3 + c + 1) * hw];
+                    for ((d, &a), &b) in db[sc * hw..(sc + 1) * hw]
+                        .iter_mut()
+                        .zip(&ds[c * hw..(c + 1) * hw])
+                        .zip(u)
+                    {
+                        *d += a * b;
+                    }
+                }
+            }
+            softmax_backward(db, beta, ns, hw);
+            for sc in 0..ns {
+                let (h, w) = (g.h >> sc, g.w >> sc);
+                let lhw = h * w;
+                // d filtered_s: β_s · ds, back through the doublings
+                let mut df = Vec::with_capacity(3 * lhw);
+                for c in 0..3 {
+                    let mut p: Vec<f32> = ds[c * hw..(c + 1) * hw]
+                        .iter()
+                        .zip(&beta[sc * hw..(sc + 1) * hw])
+                        .map(|(&a, &b)| a * b)
+                        .collect();
+                    for t in 1..=sc {
+                        p = up2_adjoint(&p, g.h >> t, g.w >> t);
+                    }
+                    df.extend(p);
+                }
+                let src = &img[3 * g.level_start(sc)..3 * (g.level_start(sc) + lhw)];
+                let wt = &wts[k2 * g.level_start(sc)..k2 * (g.level_start(sc) + lhw)];
+                let mut dw = vec![0.0f32; k2 * lhw];
+                for (j, &(dy, dx)) in taps.iter().enumerate() {
+                    for y in 0..h {
+                        let sy = (y as isize + dy).clamp(0, h as isize - 1) as usize;
+                        let row = &mut dw[j * lhw + y * w..j * lhw + (y + 1) * w];
+                        for c in 0..3 {
+                            let srow = &src[c * lhw + sy * w..c * lhw + (sy + 1) * w];
+                            shifted_fma(row, &df[c * lhw + y * w..c * lhw + (y + 1) * w], srow, dx);
+                        }
+                    }
+                }
+                softmax_backward(&mut dw, wt, k2, lhw);
+                for t in (0..sc).rev() {
+                    let (ph, pw) = (g.h >> t, g.w >> t);
+                    let qhw = (ph / 2) * (pw / 2);
+                    dw = (0..k2)
+                        .flat_map(|j| pool2_adjoint(&dw[j * qhw..(j + 1) * qhw], ph, pw))
+                        .collect();
+                }
+                dl[sc * k2 * hw..(sc + 1) * k2 * hw].copy_from_slice(&dw);
+            }
+        });
+    dlogits
 }
 
 /// The gradient of the logits from `dout`, the gradient of [`Fwd::out`] (the rgb input is
 /// data: no gradient flows to it).
 pub fn backward(dout: &[f32], lin: &[f32], fwd: &Fwd, g: &Geom) -> Vec<f32> {
+    if g.pooled {
+        return backward_pooled(dout, lin, fwd, g);
+    }
     let (kk, hw, w) = (g.kk(), g.hw(), g.w);
     assert_eq!(
         dout.len(),
@@ -396,6 +763,14 @@ pub fn reference(cfg: &ModelConfig, logits: &Tensor, x: &Tensor) -> Result<Tenso
     let r = x.narrow(1, rgb0(cfg)?, 3)?;
     let log = log_space(cfg.transform);
     let lin = if log { r.exp()?.affine(1.0, -1.0)? } else { r };
+    if cfg.kernel_pyramid == Pyramid::Pooled {
+        let s = reference_pooled(cfg, logits, lin)?;
+        return if log {
+            s.affine(1.0, 1.0)?.log()
+        } else {
+            Ok(s)
+        };
+    }
     let p = reach(cfg);
     let mut sources = vec![lin];
     for s in 1..cfg.kernel_scales {
@@ -427,4 +802,71 @@ pub fn reference(cfg: &ModelConfig, logits: &Tensor, x: &Tensor) -> Result<Tenso
     } else {
         Ok(s)
     }
+}
+
+/// [`up2`] with candle's ops on `[n, c, h, w]`: a matmul by the doubling's matrix on each axis.
+fn up2_reference(t: &Tensor) -> Result<Tensor> {
+    let (_, _, h, w) = t.dims4()?;
+    // m[o][i]: weight of input i in output o of a length-n doubling
+    let matrix = |n: usize| -> Vec<f32> {
+        let mut m = vec![0.0f32; 2 * n * n];
+        for i in 0..n {
+            m[2 * i * n + i] += 0.75;
+            m[2 * i * n + i.saturating_sub(1)] += 0.25;
+            m[(2 * i + 1) * n + i] += 0.75;
+            m[(2 * i + 1) * n + (i + 1).min(n - 1)] += 0.25;
+        }
+        m
+    };
+    let mw = Tensor::from_vec(matrix(w), (2 * w, w), t.device())?
+        .to_dtype(t.dtype())?
+        .t()?;
+    let mh = Tensor::from_vec(matrix(h), (2 * h, h), t.device())?.to_dtype(t.dtype())?;
+    mh.broadcast_matmul(&t.broadcast_matmul(&mw)?)
+}
+
+/// [`reference`] of the pooled pyramid, from the linear frame `lin`: the sum in linear radiance.
+fn reference_pooled(cfg: &ModelConfig, logits: &Tensor, lin: Tensor) -> Result<Tensor> {
+    let (_, _, h, w) = lin.dims4()?;
+    let (k2, ns) = (cfg.kernel_size * cfg.kernel_size, cfg.kernel_scales);
+    let p = reach_of(cfg, 0);
+    let blend = candle_nn::ops::softmax(&logits.narrow(1, ns * k2, ns)?, 1)?;
+    let mut src = lin;
+    let mut out: Option<Tensor> = None;
+    for sc in 0..ns {
+        let mut l = logits.narrow(1, sc * k2, k2)?;
+        if sc > 0 {
+            src = src.avg_pool2d(2)?;
+            l = l.avg_pool2d(1 << sc)?;
+        }
+        let wts = candle_nn::ops::softmax(&l, 1)?;
+        let padded = src.pad_with_same(2, p, p)?.pad_with_same(3, p, p)?;
+        let (hs, ws) = (h >> sc, w >> sc);
+        let mut f: Option<Tensor> = None;
+        for (j, (dy, dx)) in taps(cfg.kernel_size, cfg.kernel_dilation)
+            .into_iter()
+            .enumerate()
+        {
+            let shifted = padded.narrow(2, (p as isize + dy) as usize, hs)?.narrow(
+                3,
+                (p as isize + dx) as usize,
+                ws,
+            )?;
+            let term = shifted.broadcast_mul(&wts.narrow(1, j, 1)?)?;
+            f = Some(match f {
+                None => term,
+                Some(a) => (a + term)?,
+            });
+        }
+        let mut f = f.expect("at least one tap");
+        for _ in 0..sc {
+            f = up2_reference(&f)?;
+        }
+        let term = f.broadcast_mul(&blend.narrow(1, sc, 1)?)?;
+        out = Some(match out {
+            None => term,
+            Some(a) => (a + term)?,
+        });
+    }
+    Ok(out.expect("at least one scale"))
 }

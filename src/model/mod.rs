@@ -93,6 +93,37 @@ impl Head {
     }
 }
 
+/// How the kernel head's coarse scales are filtered (see [`kernel_head`]).
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    Default,
+    PartialEq,
+    Eq,
+    serde::Serialize,
+    serde::Deserialize,
+    clap::ValueEnum,
+)]
+#[serde(rename_all = "lowercase")]
+pub enum Pyramid {
+    /// Every scale at full resolution: scale s is K×K taps 2^s·D px apart on level s of an
+    /// à-trous pyramid of the frame, one softmax over all S·K² taps.
+    #[default]
+    Atrous,
+    /// Scale s at 1/2^s resolution: the frame average-pooled by 2^s, filtered by its own K×K
+    /// taps (their logits average-pooled alike, a softmax per scale), upsampled back by
+    /// bilinear doublings and blended by a per-pixel softmax over the S scales (Vogels et al.
+    /// 2018). The coarse scales cost a quarter, a sixteenth, … of the full-resolution one.
+    Pooled,
+}
+
+impl Pyramid {
+    fn is_atrous(&self) -> bool {
+        *self == Pyramid::Atrous
+    }
+}
+
 /// `skip_serializing_if` of the head fields: a field at its [`ModelConfig::default`] value is
 /// not written, so a direct-head config serialises exactly as before the head fields existed.
 fn is_default_kernel_size(k: &usize) -> bool {
@@ -150,6 +181,10 @@ pub struct ModelConfig {
     /// tent-blurred copy of the frame, one softmax over both (see [`kernel_head`]).
     #[serde(skip_serializing_if = "is_default_kernel_scales")]
     pub kernel_scales: usize,
+    /// Kernel head with 2 or more scales: filtered at full resolution on an à-trous pyramid, or
+    /// each at its own reduced resolution and blended (see [`Pyramid`]).
+    #[serde(skip_serializing_if = "Pyramid::is_atrous")]
+    pub kernel_pyramid: Pyramid,
 }
 
 impl Default for ModelConfig {
@@ -165,6 +200,7 @@ impl Default for ModelConfig {
             kernel_size: 5,
             kernel_dilation: 1,
             kernel_scales: 1,
+            kernel_pyramid: Pyramid::Atrous,
         }
     }
 }
@@ -184,9 +220,17 @@ impl ModelConfig {
         } else {
             format!("--widths {}", self.widths_label())
         };
+        let pyramid = if self.kernel_pyramid.is_atrous() {
+            String::new()
+        } else {
+            format!(
+                " --kernel-pyramid {}",
+                name(self.kernel_pyramid.to_possible_value())
+            )
+        };
         format!(
             "--depth {} {width} --features {} --transform {} --head {} --kernel-size {} \
-             --kernel-dilation {} --kernel-scales {}",
+             --kernel-dilation {} --kernel-scales {}{pyramid}",
             self.depth,
             self.features,
             name(self.transform.to_possible_value()),
@@ -197,12 +241,29 @@ impl ModelConfig {
         )
     }
 
-    /// Channels of the last 1×1 convolution: 3 (direct) or `kernel_scales · kernel_size²`
-    /// (kernel).
+    /// Channels of the last 1×1 convolution: 3 (direct), `kernel_scales · kernel_size²`
+    /// (kernel), plus `kernel_scales` blend logits for the pooled pyramid.
     pub fn head_channels(&self) -> usize {
         match self.head {
             Head::Direct => 3,
-            Head::Kernel => self.kernel_scales * self.kernel_size * self.kernel_size,
+            Head::Kernel => kernel_head::logits_per_pixel(self),
+        }
+    }
+    /// The head in words, as the ONNX metadata and `export-onnx` say it: `direct`, or e.g.
+    /// `kernel 5x5 dilation 1, 4 scales pooled`.
+    pub fn head_label(&self) -> String {
+        match self.head {
+            Head::Direct => "direct".into(),
+            Head::Kernel => format!(
+                "kernel {k}x{k} dilation {}{}",
+                self.kernel_dilation,
+                match (self.kernel_scales, self.kernel_pyramid) {
+                    (1, _) => String::new(),
+                    (s, Pyramid::Atrous) => format!(", {s} scales"),
+                    (s, Pyramid::Pooled) => format!(", {s} scales pooled"),
+                },
+                k = self.kernel_size
+            ),
         }
     }
     /// Channels of level `i` (0 = full resolution, `depth` = the bottleneck).
@@ -318,6 +379,25 @@ impl ModelConfig {
                 kernel_head::MAX_KERNEL_SCALES,
                 self.kernel_scales
             ));
+        }
+        if self.kernel_pyramid == Pyramid::Pooled {
+            if self.kernel_scales < 2 {
+                return Err(format!(
+                    "kernel pyramid 'pooled' blends scales: it needs kernel scales 2..={}, got {}",
+                    kernel_head::MAX_KERNEL_SCALES,
+                    self.kernel_scales
+                ));
+            }
+            if self.kernel_scales > self.depth + 1 {
+                return Err(format!(
+                    "kernel pyramid 'pooled' filters scale s at 1/2^s resolution, so its {} \
+                     scales need a frame that halves {} times: depth must be at least {} (got {})",
+                    self.kernel_scales,
+                    self.kernel_scales - 1,
+                    self.kernel_scales - 1,
+                    self.depth
+                ));
+            }
         }
         if self.head == Head::Kernel && self.radiance_channels().len() != 3 {
             return Err(format!(

@@ -13,7 +13,7 @@ use super::{
     KEY_PRECISION, KEY_PSNR, KEY_TRAINING, OPSET,
 };
 use crate::model::folded::{FoldedUNet, LayerKind};
-use crate::model::{kernel_head, Head, ModelConfig};
+use crate::model::{kernel_head, Head, ModelConfig, Pyramid};
 
 fn attr_ints(name: &str, v: &[i64]) -> pb::AttributeProto {
     pb::AttributeProto {
@@ -268,6 +268,9 @@ fn kernel_head_nodes(cfg: &ModelConfig, logits: &str, nodes: &mut Vec<pb::NodePr
     } else {
         "kernel.rgb"
     };
+    if cfg.kernel_pyramid == Pyramid::Pooled {
+        return kernel_pooled_nodes(cfg, logits, lin, log, nodes);
+    }
     // `input` edge-padded by `r` on both spatial axes, as `name` (its pads constant `pads`)
     let edge_pad = |name: &str, pads: &str, input: &str, r: i64, nodes: &mut Vec<pb::NodeProto>| {
         nodes.push(const_i64(pads, &[0, 0, r, r, 0, 0, r, r]));
@@ -384,6 +387,162 @@ fn kernel_head_nodes(cfg: &ModelConfig, logits: &str, nodes: &mut Vec<pb::NodePr
     }
     let sum_out = if log { "kernel.sum" } else { "output" };
     let refs: Vec<&str> = prods.iter().map(|s| s.as_str()).collect();
+    nodes.push(node("Sum", "kernel.sum", &refs, sum_out));
+    if log {
+        nodes.push(node(
+            "Add",
+            "kernel.sum_plus1",
+            &["kernel.sum", "kernel.one"],
+            "kernel.sum_plus1",
+        ));
+        nodes.push(node("Log", "kernel.log", &["kernel.sum_plus1"], "output"));
+    }
+}
+
+fn attr_str(name: &str, v: &str) -> pb::AttributeProto {
+    pb::AttributeProto {
+        name: name.into(),
+        r#type: pb::attribute_proto::AttributeType::String as i32,
+        s: v.as_bytes().to_vec(),
+        ..Default::default()
+    }
+}
+
+/// `input` edge-padded by `r` on both spatial axes, as `name`.
+fn edge_pad_node(name: &str, input: &str, r: i64, nodes: &mut Vec<pb::NodeProto>) {
+    let pads = format!("{name}.pads");
+    nodes.push(const_i64(&pads, &[0, 0, r, r, 0, 0, r, r]));
+    let mut n = node("Pad", name, &[input, &pads], name);
+    n.attribute.push(attr_str("mode", "edge"));
+    nodes.push(n);
+}
+
+/// Channels `start..end` of `input` (axis 1) as `name`.
+fn slice_channels(name: &str, input: &str, start: i64, end: i64, nodes: &mut Vec<pb::NodeProto>) {
+    let (st, en) = (format!("{name}.start"), format!("{name}.end"));
+    nodes.push(const_i64(&st, &[start]));
+    nodes.push(const_i64(&en, &[end]));
+    nodes.push(node(
+        "Slice",
+        name,
+        &[input, &st, &en, "kernel.axis1"],
+        name,
+    ));
+}
+
+/// The softmax of `input` over axis 1, written out (`ReduceMax`, `Sub`, `Exp`, `ReduceSum`,
+/// `Div`), as `name`.
+fn softmax_nodes(name: &str, input: &str, nodes: &mut Vec<pb::NodeProto>) {
+    let (mx, c, e, es) = (
+        format!("{name}.max"),
+        format!("{name}.centred"),
+        format!("{name}.e"),
+        format!("{name}.esum"),
+    );
+    let mut n = node("ReduceMax", &mx, &[input], &mx);
+    n.attribute.push(attr_ints("axes", &[1]));
+    n.attribute.push(attr_int("keepdims", 1));
+    nodes.push(n);
+    nodes.push(node("Sub", &c, &[input, &mx], &c));
+    nodes.push(node("Exp", &e, &[&c], &e));
+    let mut n = node("ReduceSum", &es, &[&e, "kernel.axis1"], &es);
+    n.attribute.push(attr_int("keepdims", 1));
+    nodes.push(n);
+    nodes.push(node("Div", name, &[&e, &es], name));
+}
+
+/// `input` average-pooled by `f × f` (stride `f`) as `name`.
+fn average_pool(name: &str, input: &str, f: i64, nodes: &mut Vec<pb::NodeProto>) {
+    let mut n = node("AveragePool", name, &[input], name);
+    n.attribute.push(attr_ints("kernel_shape", &[f, f]));
+    n.attribute.push(attr_ints("strides", &[f, f]));
+    nodes.push(n);
+}
+
+/// The pooled pyramid's head (`model::kernel_head`, [`Pyramid::Pooled`]) after the linear rgb
+/// `lin`: per scale s the frame `AveragePool`ed by 2^s and edge-padded, its k² logits sliced
+/// out and pooled alike, their softmax written out, one `Slice` + `Mul` per tap summed by a
+/// `Sum`, then s bilinear doublings (`Resize`, `linear`, `half_pixel`: edge pixels repeated, as
+/// `kernel_head::up2`); the scales blended by the softmax of the last S logits; `Log(1 + s)`.
+fn kernel_pooled_nodes(
+    cfg: &ModelConfig,
+    logits: &str,
+    lin: &str,
+    log: bool,
+    nodes: &mut Vec<pb::NodeProto>,
+) {
+    let (k2, ns) = (
+        (cfg.kernel_size * cfg.kernel_size) as i64,
+        cfg.kernel_scales as i64,
+    );
+    let r = kernel_head::reach_of(cfg, 0) as i64;
+    nodes.push(const_i64("kernel.axes23", &[2, 3]));
+    nodes.push(const_f32("kernel.up_scales", &[1.0, 1.0, 2.0, 2.0], &[4]));
+    slice_channels("kernel.blend_logits", logits, ns * k2, ns * k2 + ns, nodes);
+    softmax_nodes("kernel.blend", "kernel.blend_logits", nodes);
+    let mut blended = vec![];
+    for sc in 0..ns {
+        let p = format!("kernel.s{sc}");
+        let src = if sc == 0 {
+            lin.to_string()
+        } else {
+            average_pool(&format!("{p}.frame"), lin, 1 << sc, nodes);
+            format!("{p}.frame")
+        };
+        let padded = format!("{p}.padded");
+        edge_pad_node(&padded, &src, r, nodes);
+        let mut l = format!("{p}.logits");
+        slice_channels(&l, logits, sc * k2, (sc + 1) * k2, nodes);
+        if sc > 0 {
+            average_pool(&format!("{l}_pooled"), &l, 1 << sc, nodes);
+            l = format!("{l}_pooled");
+        }
+        let wts = format!("{p}.weights");
+        softmax_nodes(&wts, &l, nodes);
+        let mut prods = vec![];
+        for (j, (dy, dx)) in kernel_head::taps(cfg.kernel_size, cfg.kernel_dilation)
+            .into_iter()
+            .enumerate()
+        {
+            let t = format!("{p}.t{j}");
+            let (oy, ox) = (dy as i64 + r, dx as i64 + r);
+            let end = |o: i64| if o == 2 * r { i64::MAX } else { o - 2 * r };
+            let (st, en) = (format!("{t}.start"), format!("{t}.end"));
+            nodes.push(const_i64(&st, &[oy, ox]));
+            nodes.push(const_i64(&en, &[end(oy), end(ox)]));
+            let shift = format!("{t}.shift");
+            nodes.push(node(
+                "Slice",
+                &shift,
+                &[&padded, &st, &en, "kernel.axes23"],
+                &shift,
+            ));
+            let wt = format!("{t}.weight");
+            slice_channels(&wt, &wts, j as i64, j as i64 + 1, nodes);
+            let prod = format!("{t}.prod");
+            nodes.push(node("Mul", &prod, &[&shift, &wt], &prod));
+            prods.push(prod);
+        }
+        let mut f = format!("{p}.filtered");
+        let refs: Vec<&str> = prods.iter().map(|s| s.as_str()).collect();
+        nodes.push(node("Sum", &f, &refs, &f));
+        for u in 0..sc {
+            let up = format!("{p}.up{u}");
+            let mut n = node("Resize", &up, &[&f, "", "kernel.up_scales"], &up);
+            n.attribute.push(attr_str("mode", "linear"));
+            n.attribute
+                .push(attr_str("coordinate_transformation_mode", "half_pixel"));
+            nodes.push(n);
+            f = up;
+        }
+        let b = format!("{p}.beta");
+        slice_channels(&b, "kernel.blend", sc, sc + 1, nodes);
+        let out = format!("{p}.blended");
+        nodes.push(node("Mul", &out, &[&f, &b], &out));
+        blended.push(out);
+    }
+    let sum_out = if log { "kernel.sum" } else { "output" };
+    let refs: Vec<&str> = blended.iter().map(|s| s.as_str()).collect();
     nodes.push(node("Sum", "kernel.sum", &refs, sum_out));
     if log {
         nodes.push(node(
@@ -665,20 +824,7 @@ pub fn build_with(model: &FoldedUNet, meta: &Metadata, layout: Layout) -> Result
         props.push(kv("lightspeed.widths", cfg.widths_label()));
     }
     if cfg.head == Head::Kernel {
-        props.push(kv(
-            "lightspeed.head",
-            format!(
-                "kernel {}x{} dilation {}{}",
-                cfg.kernel_size,
-                cfg.kernel_size,
-                cfg.kernel_dilation,
-                if cfg.kernel_scales > 1 {
-                    format!(", {} scales", cfg.kernel_scales)
-                } else {
-                    String::new()
-                }
-            ),
-        ));
+        props.push(kv("lightspeed.head", cfg.head_label()));
     }
     if let Some(psnr) = meta.test_psnr_db {
         props.push(kv(KEY_PSNR, format!("{psnr:.3}")));
