@@ -399,3 +399,49 @@ fn repeat_views_writes_a_readable_dataset_with_the_asked_sizes() {
     one_line_error(&err, "nowhere/manifest.csv");
     assert!(!tmp.path().join("unused").exists());
 }
+
+/// A sequence folder merges with a frames folder: the merged manifest has the path columns,
+/// empty on the frames' rows, and reads back as one dataset (views of both, each view once);
+/// the merged rows keep every other cell as written.
+#[test]
+fn sequence_folder_merges_with_a_frames_folder() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let (seq, frames) = (
+        root.join("samples/random-seq-test32"),
+        root.join("samples/random-test60"),
+    );
+    let e = tempfile::tempdir().unwrap();
+    let out = e.path().join("merged");
+    let (rc, stdout, err) = run_cli(&[
+        "dataset",
+        "merge",
+        frames.to_str().unwrap(),
+        seq.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert_eq!(rc, 0, "{err}");
+    assert!(stdout.contains("merged 92 views"), "{stdout}");
+    let text = std::fs::read_to_string(out.join("manifest.csv")).unwrap();
+    let mut rdr = csv::Reader::from_reader(text.as_bytes());
+    let head = rdr.headers().unwrap().clone();
+    let col = |n: &str| head.iter().position(|h| h == n).unwrap();
+    let (path, view) = (col("path"), col("view"));
+    let rows: Vec<csv::StringRecord> = rdr.records().map(|r| r.unwrap()).collect();
+    let on_path = rows.iter().filter(|r| !r[path].is_empty()).count();
+    assert_eq!((rows.len(), on_path), (92, 32));
+    // every row's cells are its own folder's, column by column
+    for src in [&frames, &seq] {
+        let mut r = csv::Reader::from_path(src.join("manifest.csv")).unwrap();
+        let h = r.headers().unwrap().clone();
+        for row in r.records().map(|r| r.unwrap()) {
+            let merged = rows.iter().find(|m| m[view] == row[0]).unwrap();
+            for (i, name) in h.iter().enumerate() {
+                assert_eq!(&merged[col(name)], &row[i], "view {} {name}", &row[0]);
+            }
+        }
+    }
+    let (rc, info, err) = run_cli(&["dataset", "info", out.to_str().unwrap()]);
+    assert_eq!(rc, 0, "{err}");
+    assert!(info.contains("views        92"), "{info}");
+}

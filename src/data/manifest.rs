@@ -103,6 +103,11 @@ pub struct Record {
     pub fov_deg: Option<f32>,
 }
 
+/// Columns a folder may lack (read as absent): a camera path's, which only sequence folders
+/// have, so that `dataset merge` takes a sequence folder beside a frames folder (their rows
+/// get these cells empty).
+pub const OPTIONAL_COLUMNS: [&str; 3] = ["path", "frame", "fov_deg"];
+
 /// Whether a family of the manifest's `family` column is split by scene (a family of many
 /// scenes: `random`, `structured`) rather than by key point (`plaza`, a user's `blend`).
 pub fn split_by_scene(family: &str) -> bool {

@@ -8,10 +8,10 @@
 //! the merged folder resumes it instead of forgetting views, and `manifest.csv` last, through a
 //! temporary file.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 
-use super::manifest::{self, Record};
+use super::manifest::{self, Record, OPTIONAL_COLUMNS};
 use super::DataError;
 
 /// What a merge wrote.
@@ -60,7 +60,10 @@ pub fn merge(inputs: &[PathBuf], out: &Path, offsets: &[u32]) -> Result<MergeRep
     // id and file names of a view moved by an offset)
     let mut views: BTreeMap<u32, (Record, csv::StringRecord, PathBuf, [String; 2])> =
         BTreeMap::new();
+    // the first input's columns, then any optional column another input adds
     let mut header: Option<csv::StringRecord> = None;
+    // each input's own columns, for writing its rows under the merged header
+    let mut heads: HashMap<PathBuf, csv::StringRecord> = HashMap::new();
     for (k, dir) in inputs.iter().enumerate() {
         let offset = offsets.get(k).copied().unwrap_or(0);
         if same_dir(dir, out) {
@@ -78,20 +81,36 @@ pub fn merge(inputs: &[PathBuf], out: &Path, offsets: &[u32]) -> Result<MergeRep
             .headers()
             .map_err(|e| bad(&mpath, e.to_string()))?
             .clone();
-        match &header {
-            Some(h) if *h != head => {
+        let required = |h: &csv::StringRecord| -> Vec<String> {
+            h.iter()
+                .filter(|c| !OPTIONAL_COLUMNS.contains(c))
+                .map(String::from)
+                .collect()
+        };
+        match &mut header {
+            Some(h) if required(h) != required(&head) => {
                 return Err(bad(
                     &mpath,
                     "its columns differ from the first input's".into(),
                 ));
             }
-            _ => header = Some(head),
+            Some(h) => {
+                let new: Vec<String> = head
+                    .iter()
+                    .filter(|c| !h.iter().any(|x| x == *c))
+                    .map(String::from)
+                    .collect();
+                for c in &new {
+                    h.push_field(c);
+                }
+            }
+            None => header = Some(head.clone()),
         }
+        heads.insert(dir.clone(), head.clone());
         let raw: Vec<csv::StringRecord> = rdr
             .records()
             .collect::<Result<_, _>>()
             .map_err(|e| bad(&mpath, e.to_string()))?;
-        let head = header.clone().expect("set above");
         let col = |name: &str| head.iter().position(|h| h == name);
         for ((mut rec, _), mut row) in manifest::read(&mpath)?.into_iter().zip(raw) {
             for f in [&rec.noisy_file, &rec.ref_file] {
@@ -150,8 +169,18 @@ pub fn merge(inputs: &[PathBuf], out: &Path, offsets: &[u32]) -> Result<MergeRep
     if let Some(h) = &header {
         w.write_record(h).map_err(|e| bad(out, e.to_string()))?;
     }
-    for (_, row, _, _) in views.values() {
-        w.write_record(row).map_err(|e| bad(out, e.to_string()))?;
+    for (_, row, dir, _) in views.values() {
+        // a row under the merged header: its own value of each column, empty where its
+        // folder has no such (optional) column
+        let own = &heads[dir];
+        let fields = header.iter().flatten().map(|c| {
+            own.iter()
+                .position(|x| x == c)
+                .and_then(|i| row.get(i))
+                .unwrap_or("")
+        });
+        w.write_record(fields)
+            .map_err(|e| bad(out, e.to_string()))?;
     }
     let text = w.into_inner().map_err(|e| bad(out, e.to_string()))?;
 
