@@ -668,7 +668,7 @@ fn kernel_head_pooled_scale_is_the_pooled_frame_doubled_back() {
     // output pixel o reads pooled pixel o / 2 (¾) and its neighbour on o's side (¼)
     let side = |o: usize| -> (isize, isize) {
         let i = (o / 2) as isize;
-        (i, if o % 2 == 0 { i - 1 } else { i + 1 })
+        (i, if o.is_multiple_of(2) { i - 1 } else { i + 1 })
     };
     for y in [
         kernel_head::apply(&cfg, &l, &x).unwrap(),

@@ -34,6 +34,14 @@
 //! Loss Functions"), which combines scales with a learned per-pixel blend after separate
 //! filtering at reduced resolution; the single softmax over an à-trous pyramid is our
 //! simplification of it (the pyramid of Dammertz et al. 2010's à-trous wavelet filter).
+//!
+//! **The pooled pyramid** ([`Pyramid::Pooled`]) is Vogels et al.'s form: source `s` is the
+//! frame 2×2-average-pooled `s` times, scale `s`'s k² logits are pooled the same way and
+//! soft-maxed on their own, its k×k taps (`dilation` apart) filter source `s` at its
+//! `h/2^s × w/2^s` pixels, the result is doubled back `s` times ([`up2`], bilinear), and S
+//! more logits blend the scales by a per-pixel softmax. Still a convex combination of the
+//! frame's samples; the coarse scales cost 1/4^s of the first, where the à-trous scales cost
+//! as much as it. Measured in docs/experiments.md ("Filtering at reduced resolution").
 
 use candle_core::{DType, Result, Tensor};
 use rayon::prelude::*;
