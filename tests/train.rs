@@ -810,6 +810,10 @@ fn study_tables_two_runs_and_resumes() {
             r#"{"data": ".", "schedule": {}, "runs": [{"name": "b", "width": 8, "widths": [4, 16]}]}"#,
             "run 'b': widths [4, 16] starts at 4 but width is 8",
         ),
+        (
+            r#"{"data": ".", "schedule": {}, "runs": [{"name": "c", "head": "kernel", "kernel_scales": 3, "kernel_pyramid": "pooled"}]}"#,
+            "run 'c': kernel pyramid 'pooled' filters scale s at 1/2^s resolution",
+        ),
     ] {
         std::fs::write(&plan, text).unwrap();
         let (rc, _, err) = run_cli(&args);

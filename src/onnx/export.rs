@@ -242,7 +242,15 @@ fn const_f32(name: &str, v: &[f32], dims: &[i64]) -> pb::NodeProto {
 /// in docs/runtimes.md, "Export"). Always float32 (fp16 files cast the logits back first):
 /// the exp of demodulated radiance reaches 2.6e4, near float16's limit. The constants are
 /// `Constant` nodes, so the graph check compares their values too.
-fn kernel_head_nodes(cfg: &ModelConfig, logits: &str, nodes: &mut Vec<pb::NodeProto>) {
+/// The kernel head's logits as the graph has them: the 1×1 head's one output, or (the
+/// in-memory OpenVINO graph of a pooled pyramid, see [`Layout::SplitSkipConcat`]) each scale's
+/// logits already at its resolution and the blend logits, made by separate 1×1 Convs.
+enum HeadLogits<'a> {
+    One(&'a str),
+    Blocks { scales: Vec<String>, blend: String },
+}
+
+fn kernel_head_nodes(cfg: &ModelConfig, logits: HeadLogits, nodes: &mut Vec<pb::NodeProto>) {
     let rgb0 = cfg.radiance_channels()[0] as i64;
     let log = kernel_head::log_space(cfg.transform);
     nodes.push(const_i64("kernel.rgb_start", &[rgb0]));
@@ -268,9 +276,10 @@ fn kernel_head_nodes(cfg: &ModelConfig, logits: &str, nodes: &mut Vec<pb::NodePr
     } else {
         "kernel.rgb"
     };
-    if cfg.kernel_pyramid == Pyramid::Pooled {
-        return kernel_pooled_nodes(cfg, logits, lin, log, nodes);
-    }
+    let logits = match logits {
+        HeadLogits::One(l) if cfg.kernel_pyramid == Pyramid::Atrous => l,
+        _ => return kernel_pooled_nodes(cfg, logits, lin, log, nodes),
+    };
     // `input` edge-padded by `r` on both spatial axes, as `name` (its pads constant `pads`)
     let edge_pad = |name: &str, pads: &str, input: &str, r: i64, nodes: &mut Vec<pb::NodeProto>| {
         nodes.push(const_i64(pads, &[0, 0, r, r, 0, 0, r, r]));
@@ -466,7 +475,7 @@ fn average_pool(name: &str, input: &str, f: i64, nodes: &mut Vec<pb::NodeProto>)
 /// `kernel_head::up2`); the scales blended by the softmax of the last S logits; `Log(1 + s)`.
 fn kernel_pooled_nodes(
     cfg: &ModelConfig,
-    logits: &str,
+    logits: HeadLogits,
     lin: &str,
     log: bool,
     nodes: &mut Vec<pb::NodeProto>,
@@ -478,8 +487,14 @@ fn kernel_pooled_nodes(
     let r = kernel_head::reach_of(cfg, 0) as i64;
     nodes.push(const_i64("kernel.axes23", &[2, 3]));
     nodes.push(const_f32("kernel.up_scales", &[1.0, 1.0, 2.0, 2.0], &[4]));
-    slice_channels("kernel.blend_logits", logits, ns * k2, ns * k2 + ns, nodes);
-    softmax_nodes("kernel.blend", "kernel.blend_logits", nodes);
+    let blend = match &logits {
+        HeadLogits::One(l) => {
+            slice_channels("kernel.blend_logits", l, ns * k2, ns * k2 + ns, nodes);
+            "kernel.blend_logits".to_string()
+        }
+        HeadLogits::Blocks { blend, .. } => blend.clone(),
+    };
+    softmax_nodes("kernel.blend", &blend, nodes);
     let mut blended = vec![];
     for sc in 0..ns {
         let p = format!("kernel.s{sc}");
@@ -491,12 +506,18 @@ fn kernel_pooled_nodes(
         };
         let padded = format!("{p}.padded");
         edge_pad_node(&padded, &src, r, nodes);
-        let mut l = format!("{p}.logits");
-        slice_channels(&l, logits, sc * k2, (sc + 1) * k2, nodes);
-        if sc > 0 {
-            average_pool(&format!("{l}_pooled"), &l, 1 << sc, nodes);
-            l = format!("{l}_pooled");
-        }
+        let l = match &logits {
+            HeadLogits::One(all) => {
+                let mut l = format!("{p}.logits");
+                slice_channels(&l, all, sc * k2, (sc + 1) * k2, nodes);
+                if sc > 0 {
+                    average_pool(&format!("{l}_pooled"), &l, 1 << sc, nodes);
+                    l = format!("{l}_pooled");
+                }
+                l
+            }
+            HeadLogits::Blocks { scales, .. } => scales[sc as usize].clone(),
+        };
         let wts = format!("{p}.weights");
         softmax_nodes(&wts, &l, nodes);
         let mut prods = vec![];
@@ -739,9 +760,71 @@ impl Graph<'_> {
             self.nodes.push(n);
         }
         if cfg.head == Head::Kernel {
-            kernel_head_nodes(cfg, f32_out, &mut self.nodes);
+            kernel_head_nodes(cfg, HeadLogits::One(f32_out), &mut self.nodes);
         }
         Ok(f32_out.to_string())
+    }
+
+    /// The pooled pyramid's 1×1 head as separate Convs (graphs built for OpenVINO only, see
+    /// [`Layout::SplitSkipConcat`]; int8 ones too, its input quantized as the file's is): scale 0's and the blend's logits at full resolution,
+    /// scale s's on the head's input average-pooled by 2^s — the same numbers, since a 1×1
+    /// convolution commutes with average pooling — so no channel of the logits is split
+    /// (OpenVINO's CPU plugin splits channels of a convolution's output in its slow reference
+    /// kernel: 2.0 of 5.1 ms per frame of a depth-3 width-16 model, docs/runtimes.md).
+    fn head_pooled_split(
+        &mut self,
+        name: &str,
+        w: &Tensor,
+        b: &Tensor,
+        cur: String,
+    ) -> Result<String> {
+        let (cfg, p) = (self.cfg, self.precision);
+        let (k2, ns) = (cfg.kernel_size * cfg.kernel_size, cfg.kernel_scales);
+        let cur = self.quantize(name, cur)?;
+        let conv =
+            |g: &mut Self, part: &str, input: &str, from: usize, n: usize| -> Result<String> {
+                let (wn, bn) = (
+                    format!("{name}.weight_{part}"),
+                    format!("{name}.bias_{part}"),
+                );
+                let wp = w.narrow(0, from, n)?.contiguous()?;
+                // int8: quantized per output channel, so each part's weights are the file's
+                let wn = match g.calib {
+                    Some(c) => {
+                        let q = format!("{name}_{part}");
+                        int8_weight(&q, &wp, c.weight_bits, &mut g.inits, &mut g.nodes)?;
+                        format!("{q}.weight_dq")
+                    }
+                    None => {
+                        g.inits.push(initializer(&wn, &wp, p)?);
+                        wn
+                    }
+                };
+                g.inits
+                    .push(initializer(&bn, &b.narrow(0, from, n)?.contiguous()?, p)?);
+                let out = format!("{name}.{part}");
+                let mut c = node("Conv", &out, &[input, &wn, &bn], &out);
+                c.attribute.push(attr_ints("kernel_shape", &[1, 1]));
+                g.nodes.push(c);
+                if p != Precision::Fp16 {
+                    return Ok(out);
+                }
+                let f = format!("{out}_f32");
+                let mut n = node("Cast", &f, &[&out], &f);
+                n.attribute
+                    .push(attr_int("to", pb::tensor_proto::DataType::Float as i64));
+                g.nodes.push(n);
+                Ok(f)
+            };
+        let mut scales = vec![conv(self, "s0", &cur, 0, k2)?];
+        for sc in 1..ns {
+            let pooled = format!("{name}.in_pooled{sc}");
+            average_pool(&pooled, &cur, 1 << sc, &mut self.nodes);
+            scales.push(conv(self, &format!("s{sc}"), &pooled, sc * k2, k2)?);
+        }
+        let blend = conv(self, "blend", &cur, ns * k2, ns)?;
+        kernel_head_nodes(cfg, HeadLogits::Blocks { scales, blend }, &mut self.nodes);
+        Ok("output".into())
     }
 }
 
@@ -786,6 +869,14 @@ pub fn build_with(model: &FoldedUNet, meta: &Metadata, layout: Layout) -> Result
             && layer.kind == LayerKind::Conv3x3Relu
             && layer.cat_skip.is_some()
             && calib.is_none();
+        // and the pooled pyramid's head its weights in one part per scale and the blend
+        let head_split = layout == Layout::SplitSkipConcat
+            && layer.kind == LayerKind::Head
+            && cfg.head == Head::Kernel
+            && cfg.kernel_pyramid == Pyramid::Pooled;
+        if head_split {
+            return g.head_pooled_split(&layer.name, w, b, cur);
+        }
         let wn = if split {
             String::new()
         } else {

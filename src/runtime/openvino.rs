@@ -212,11 +212,15 @@ impl OpenvinoDenoiser {
 
 /// The ONNX bytes OpenVINO reads: for [`Layout::SplitSkipConcat`] (the default) the file's
 /// graph rebuilt from its weights with the decoder Concat split away (the same sums, which
-/// OpenVINO runs faster); the file's own bytes for `Canonical` and for an int8 file (its QDQ
-/// graph is kept as written).
+/// OpenVINO runs faster) and a pooled kernel pyramid's head in one Conv per scale; the file's
+/// own bytes for `Canonical` and for an int8 file (its QDQ graph is kept as written) — but an
+/// int8 file with a pooled pyramid, rebuilt with its head split alone (its weights re-quantized
+/// per output channel from their dequantized values: the same integers).
 fn openvino_graph(model: &OnnxModel, layout: Layout) -> Result<Vec<u8>> {
     use prost::Message;
-    if layout == Layout::Canonical || model.meta.calibration.is_some() {
+    let cfg = &model.meta.config;
+    let pooled = cfg.head == Head::Kernel && cfg.kernel_pyramid == crate::model::Pyramid::Pooled;
+    if layout == Layout::Canonical || (model.meta.calibration.is_some() && !pooled) {
         return Ok(model.bytes.clone());
     }
     let g = crate::onnx::build_with(&model.folded, &model.meta, layout)?;
