@@ -420,13 +420,8 @@ pub fn forward(logits: &[f32], lin: &[f32], g: &Geom) -> Fwd {
                 }
             }
         });
-    let out = if g.log {
-        sums.iter().map(|&v| fast_ln_1p(v)).collect()
-    } else {
-        sums.clone()
-    };
     Fwd {
-        out,
+        out: out_of(&sums, g.log),
         weights,
         sums,
         ups: vec![],
@@ -674,15 +669,7 @@ pub fn backward(dout: &[f32], lin: &[f32], fwd: &Fwd, g: &Geom) -> Vec<f32> {
         .for_each(|(i, dl)| {
             let r3 = i * 3 * hw..(i + 1) * 3 * hw;
             // d loss / d s: through ln(1 + s) when the output is log-transformed
-            let ds: Vec<f32> = if g.log {
-                dout[r3.clone()]
-                    .iter()
-                    .zip(&fwd.sums[r3.clone()])
-                    .map(|(&d, &s)| d / (1.0 + s))
-                    .collect()
-            } else {
-                dout[r3.clone()].to_vec()
-            };
+            let ds = dsums(&dout[r3.clone()], &fwd.sums[r3], g.log);
             let img = &lin[i * g.src_len()..(i + 1) * g.src_len()];
             // d loss / d w_j = Σ_c ds_c · src_c(shifted by tap j), into dl
             for (j, &(sc, dy, dx)) in taps.iter().enumerate() {
@@ -696,27 +683,7 @@ pub fn backward(dout: &[f32], lin: &[f32], fwd: &Fwd, g: &Geom) -> Vec<f32> {
                     }
                 }
             }
-            // softmax: dl_j = w_j · (dw_j − Σ_i w_i dw_i)
-            let wts = &fwd.weights[i * kk * hw..(i + 1) * kk * hw];
-            let mut dot = vec![0.0f32; hw];
-            for j in 0..kk {
-                for ((a, &wv), &d) in dot
-                    .iter_mut()
-                    .zip(&wts[j * hw..(j + 1) * hw])
-                    .zip(&dl[j * hw..(j + 1) * hw])
-                {
-                    *a += wv * d;
-                }
-            }
-            for j in 0..kk {
-                for ((d, &wv), &t) in dl[j * hw..(j + 1) * hw]
-                    .iter_mut()
-                    .zip(&wts[j * hw..(j + 1) * hw])
-                    .zip(&dot)
-                {
-                    *d = wv * (*d - t);
-                }
-            }
+            softmax_backward(dl, &fwd.weights[i * kk * hw..(i + 1) * kk * hw], kk, hw);
         });
     dlogits
 }

@@ -280,18 +280,6 @@ fn kernel_head_nodes(cfg: &ModelConfig, logits: HeadLogits, nodes: &mut Vec<pb::
         HeadLogits::One(l) if cfg.kernel_pyramid == Pyramid::Atrous => l,
         _ => return kernel_pooled_nodes(cfg, logits, lin, log, nodes),
     };
-    // `input` edge-padded by `r` on both spatial axes, as `name` (its pads constant `pads`)
-    let edge_pad = |name: &str, pads: &str, input: &str, r: i64, nodes: &mut Vec<pb::NodeProto>| {
-        nodes.push(const_i64(pads, &[0, 0, r, r, 0, 0, r, r]));
-        let mut n = node("Pad", name, &[input, pads], name);
-        n.attribute.push(pb::AttributeProto {
-            name: "mode".into(),
-            r#type: pb::attribute_proto::AttributeType::String as i32,
-            s: b"edge".to_vec(),
-            ..Default::default()
-        });
-        nodes.push(n);
-    };
     // one edge-padded source per scale: the frame, then the levels of its tent pyramid (a
     // depthwise 3×3 Conv whose taps are `step` px apart, on the source edge-padded by `step`)
     let mut padded = vec![];
@@ -301,7 +289,7 @@ fn kernel_head_nodes(cfg: &ModelConfig, logits: HeadLogits, nodes: &mut Vec<pb::
             let name = format!("kernel.tent{sc}");
             let inp = format!("{name}.in");
             let step = kernel_head::tent_step(sc) as i64;
-            edge_pad(&inp, &format!("{inp}.pads"), &src, step, nodes);
+            edge_pad_node(&inp, &format!("{inp}.pads"), &src, step, nodes);
             let t = [0.25f32, 0.5, 0.25];
             let w: Vec<f32> = (0..3)
                 .flat_map(|_| (0..9).map(move |i| t[i / 3] * t[i % 3]))
@@ -332,35 +320,11 @@ fn kernel_head_nodes(cfg: &ModelConfig, logits: HeadLogits, nodes: &mut Vec<pb::
                 format!("kernel.padded{sc}.pads"),
             )
         };
-        edge_pad(&name, &pads, &src, rs, nodes);
+        edge_pad_node(&name, &pads, &src, rs, nodes);
         padded.push((name, rs));
     }
     // softmax over the taps (axis 1)
-    let mut n = node("ReduceMax", "kernel.max", &[logits], "kernel.max");
-    n.attribute.push(attr_ints("axes", &[1]));
-    n.attribute.push(attr_int("keepdims", 1));
-    nodes.push(n);
-    nodes.push(node(
-        "Sub",
-        "kernel.centred",
-        &[logits, "kernel.max"],
-        "kernel.centred",
-    ));
-    nodes.push(node("Exp", "kernel.e", &["kernel.centred"], "kernel.e"));
-    let mut n = node(
-        "ReduceSum",
-        "kernel.esum",
-        &["kernel.e", "kernel.axis1"],
-        "kernel.esum",
-    );
-    n.attribute.push(attr_int("keepdims", 1));
-    nodes.push(n);
-    nodes.push(node(
-        "Div",
-        "kernel.weights",
-        &["kernel.e", "kernel.esum"],
-        "kernel.weights",
-    ));
+    softmax_nodes("kernel", "kernel.weights", logits, nodes);
     nodes.push(const_i64("kernel.axes23", &[2, 3]));
     let mut prods = vec![];
     let taps = kernel_head::all_taps(cfg.kernel_size, cfg.kernel_dilation, cfg.kernel_scales);
@@ -417,11 +381,10 @@ fn attr_str(name: &str, v: &str) -> pb::AttributeProto {
     }
 }
 
-/// `input` edge-padded by `r` on both spatial axes, as `name`.
-fn edge_pad_node(name: &str, input: &str, r: i64, nodes: &mut Vec<pb::NodeProto>) {
-    let pads = format!("{name}.pads");
-    nodes.push(const_i64(&pads, &[0, 0, r, r, 0, 0, r, r]));
-    let mut n = node("Pad", name, &[input, &pads], name);
+/// `input` edge-padded by `r` on both spatial axes, as `name` (its pads constant `pads`).
+fn edge_pad_node(name: &str, pads: &str, input: &str, r: i64, nodes: &mut Vec<pb::NodeProto>) {
+    nodes.push(const_i64(pads, &[0, 0, r, r, 0, 0, r, r]));
+    let mut n = node("Pad", name, &[input, pads], name);
     n.attribute.push(attr_str("mode", "edge"));
     nodes.push(n);
 }
@@ -440,13 +403,13 @@ fn slice_channels(name: &str, input: &str, start: i64, end: i64, nodes: &mut Vec
 }
 
 /// The softmax of `input` over axis 1, written out (`ReduceMax`, `Sub`, `Exp`, `ReduceSum`,
-/// `Div`), as `name`.
-fn softmax_nodes(name: &str, input: &str, nodes: &mut Vec<pb::NodeProto>) {
+/// `Div`), as `name`; the steps named `{prefix}.max`, `.centred`, `.e`, `.esum`.
+fn softmax_nodes(prefix: &str, name: &str, input: &str, nodes: &mut Vec<pb::NodeProto>) {
     let (mx, c, e, es) = (
-        format!("{name}.max"),
-        format!("{name}.centred"),
-        format!("{name}.e"),
-        format!("{name}.esum"),
+        format!("{prefix}.max"),
+        format!("{prefix}.centred"),
+        format!("{prefix}.e"),
+        format!("{prefix}.esum"),
     );
     let mut n = node("ReduceMax", &mx, &[input], &mx);
     n.attribute.push(attr_ints("axes", &[1]));
@@ -494,7 +457,7 @@ fn kernel_pooled_nodes(
         }
         HeadLogits::Blocks { blend, .. } => blend.clone(),
     };
-    softmax_nodes("kernel.blend", &blend, nodes);
+    softmax_nodes("kernel.blend", "kernel.blend", &blend, nodes);
     let mut blended = vec![];
     for sc in 0..ns {
         let p = format!("kernel.s{sc}");
@@ -505,7 +468,7 @@ fn kernel_pooled_nodes(
             format!("{p}.frame")
         };
         let padded = format!("{p}.padded");
-        edge_pad_node(&padded, &src, r, nodes);
+        edge_pad_node(&padded, &format!("{padded}.pads"), &src, r, nodes);
         let l = match &logits {
             HeadLogits::One(all) => {
                 let mut l = format!("{p}.logits");
@@ -519,7 +482,7 @@ fn kernel_pooled_nodes(
             HeadLogits::Blocks { scales, .. } => scales[sc as usize].clone(),
         };
         let wts = format!("{p}.weights");
-        softmax_nodes(&wts, &l, nodes);
+        softmax_nodes(&wts, &wts, &l, nodes);
         let mut prods = vec![];
         for (j, (dy, dx)) in kernel_head::taps(cfg.kernel_size, cfg.kernel_dilation)
             .into_iter()
