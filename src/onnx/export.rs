@@ -329,37 +329,64 @@ fn kernel_head_nodes(cfg: &ModelConfig, logits: HeadLogits, nodes: &mut Vec<pb::
     let mut prods = vec![];
     let taps = kernel_head::all_taps(cfg.kernel_size, cfg.kernel_dilation, cfg.kernel_scales);
     for (j, (sc, dy, dx)) in taps.into_iter().enumerate() {
-        // rows (dy + r) .. (dy + r) + H of the padded frame; the end counts from its far edge
         let (src, r) = (&padded[sc].0, padded[sc].1);
-        let (oy, ox) = (dy as i64 + r, dx as i64 + r);
-        let end = |o: i64| if o == 2 * r { i64::MAX } else { o - 2 * r };
         let t = format!("kernel.t{j}");
-        let (st, en) = (format!("{t}.start"), format!("{t}.end"));
-        nodes.push(const_i64(&st, &[oy, ox]));
-        nodes.push(const_i64(&en, &[end(oy), end(ox)]));
-        let shift = format!("{t}.shift");
-        nodes.push(node(
-            "Slice",
-            &shift,
-            &[src, &st, &en, "kernel.axes23"],
-            &shift,
+        prods.push(tap_product(
+            &t,
+            src,
+            r,
+            (dy, dx),
+            "kernel.weights",
+            j,
+            nodes,
         ));
-        let (ws, we) = (format!("{t}.w_start"), format!("{t}.w_end"));
-        nodes.push(const_i64(&ws, &[j as i64]));
-        nodes.push(const_i64(&we, &[j as i64 + 1]));
-        let wt = format!("{t}.weight");
-        nodes.push(node(
-            "Slice",
-            &wt,
-            &["kernel.weights", &ws, &we, "kernel.axis1"],
-            &wt,
-        ));
-        let prod = format!("{t}.prod");
-        nodes.push(node("Mul", &prod, &[&shift, &wt], &prod));
-        prods.push(prod);
     }
+    sum_to_output(&prods, log, nodes);
+}
+
+/// One tap of a kernel: the shifted copy (rows `dy + r ..`, columns `dx + r ..` of `src`, padded
+/// by `r`; each end counts from the far edge) times plane `j` of `weights`, named `{t}.prod`.
+fn tap_product(
+    t: &str,
+    src: &str,
+    r: i64,
+    (dy, dx): (isize, isize),
+    weights: &str,
+    j: usize,
+    nodes: &mut Vec<pb::NodeProto>,
+) -> String {
+    let (oy, ox) = (dy as i64 + r, dx as i64 + r);
+    let end = |o: i64| if o == 2 * r { i64::MAX } else { o - 2 * r };
+    let (st, en) = (format!("{t}.start"), format!("{t}.end"));
+    nodes.push(const_i64(&st, &[oy, ox]));
+    nodes.push(const_i64(&en, &[end(oy), end(ox)]));
+    let shift = format!("{t}.shift");
+    nodes.push(node(
+        "Slice",
+        &shift,
+        &[src, &st, &en, "kernel.axes23"],
+        &shift,
+    ));
+    let (ws, we) = (format!("{t}.w_start"), format!("{t}.w_end"));
+    nodes.push(const_i64(&ws, &[j as i64]));
+    nodes.push(const_i64(&we, &[j as i64 + 1]));
+    let wt = format!("{t}.weight");
+    nodes.push(node(
+        "Slice",
+        &wt,
+        &[weights, &ws, &we, "kernel.axis1"],
+        &wt,
+    ));
+    let prod = format!("{t}.prod");
+    nodes.push(node("Mul", &prod, &[&shift, &wt], &prod));
+    prod
+}
+
+/// The head's terms added by one `Sum` into `output` (`kernel.sum`, then `Log(1 + s)` when
+/// the output is log-transformed).
+fn sum_to_output(terms: &[String], log: bool, nodes: &mut Vec<pb::NodeProto>) {
     let sum_out = if log { "kernel.sum" } else { "output" };
-    let refs: Vec<&str> = prods.iter().map(|s| s.as_str()).collect();
+    let refs: Vec<&str> = terms.iter().map(|s| s.as_str()).collect();
     nodes.push(node("Sum", "kernel.sum", &refs, sum_out));
     if log {
         nodes.push(node(
@@ -489,23 +516,7 @@ fn kernel_pooled_nodes(
             .enumerate()
         {
             let t = format!("{p}.t{j}");
-            let (oy, ox) = (dy as i64 + r, dx as i64 + r);
-            let end = |o: i64| if o == 2 * r { i64::MAX } else { o - 2 * r };
-            let (st, en) = (format!("{t}.start"), format!("{t}.end"));
-            nodes.push(const_i64(&st, &[oy, ox]));
-            nodes.push(const_i64(&en, &[end(oy), end(ox)]));
-            let shift = format!("{t}.shift");
-            nodes.push(node(
-                "Slice",
-                &shift,
-                &[&padded, &st, &en, "kernel.axes23"],
-                &shift,
-            ));
-            let wt = format!("{t}.weight");
-            slice_channels(&wt, &wts, j as i64, j as i64 + 1, nodes);
-            let prod = format!("{t}.prod");
-            nodes.push(node("Mul", &prod, &[&shift, &wt], &prod));
-            prods.push(prod);
+            prods.push(tap_product(&t, &padded, r, (dy, dx), &wts, j, nodes));
         }
         let mut f = format!("{p}.filtered");
         let refs: Vec<&str> = prods.iter().map(|s| s.as_str()).collect();
@@ -525,18 +536,7 @@ fn kernel_pooled_nodes(
         nodes.push(node("Mul", &out, &[&f, &b], &out));
         blended.push(out);
     }
-    let sum_out = if log { "kernel.sum" } else { "output" };
-    let refs: Vec<&str> = blended.iter().map(|s| s.as_str()).collect();
-    nodes.push(node("Sum", "kernel.sum", &refs, sum_out));
-    if log {
-        nodes.push(node(
-            "Add",
-            "kernel.sum_plus1",
-            &["kernel.sum", "kernel.one"],
-            "kernel.sum_plus1",
-        ));
-        nodes.push(node("Log", "kernel.log", &["kernel.sum_plus1"], "output"));
-    }
+    sum_to_output(&blended, log, nodes);
 }
 
 /// The ONNX model of `model` in `meta.precision`.
