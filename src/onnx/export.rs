@@ -733,7 +733,7 @@ impl Graph<'_> {
     /// scale s's on the head's input average-pooled by 2^s — the same numbers, since a 1×1
     /// convolution commutes with average pooling — so no channel of the logits is split
     /// (OpenVINO's CPU plugin splits channels of a convolution's output in its slow reference
-    /// kernel: 2.0 of 5.1 ms per frame of a depth-3 width-16 model, docs/runtimes.md).
+    /// kernel: 1.2–2.0 of 5.1–5.3 ms per frame of a depth-3 width-16 model, docs/runtimes.md).
     fn head_pooled_split(
         &mut self,
         name: &str,

@@ -215,7 +215,8 @@ impl OpenvinoDenoiser {
 /// OpenVINO runs faster) and a pooled kernel pyramid's head in one Conv per scale; the file's
 /// own bytes for `Canonical` and for an int8 file (its QDQ graph is kept as written) — but an
 /// int8 file with a pooled pyramid, rebuilt with its head split alone (its weights re-quantized
-/// per output channel from their dequantized values: the same integers).
+/// per output channel from their dequantized values, which gives back the file's integers but
+/// for the scale's float rounding; checked against Python onnxruntime in tests/runtimes.rs).
 fn openvino_graph(model: &OnnxModel, layout: Layout) -> Result<Vec<u8>> {
     use prost::Message;
     let cfg = &model.meta.config;
