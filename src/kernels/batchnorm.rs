@@ -6,7 +6,7 @@ use candle_core::{CpuStorage, Layout, Result, Shape, Tensor};
 use std::sync::{Arc, Mutex};
 
 use super::gemm::written;
-use super::{contiguous, float_slices, Float};
+use super::{contiguous, float_slices, team, Float};
 
 /// Batch statistics of the last training-mode [`bn_relu_train`] call: per-channel mean and
 /// biased variance, for the running-statistics update.
@@ -49,13 +49,12 @@ fn lane_sums<T: Float>(x: &[T], y: &[T], f: impl Fn(T, T) -> (T, T)) -> (f64, f6
 }
 
 fn channel_stats<T: Float>(x: &[T], n: usize, c: usize, hw: usize) -> (Vec<f64>, Vec<f64>) {
-    use rayon::prelude::*;
     let m = (n * hw) as f64;
     let plane = |i: usize, ch: usize| &x[(i * c + ch) * hw..(i * c + ch + 1) * hw];
-    (0..c)
-        .into_par_iter()
-        .with_max_len(super::grain(c))
-        .map(|ch| {
+    team::map_init(
+        c,
+        || (),
+        |_, ch| {
             let k = plane(0, ch)[0];
             let (mut s, mut s2) = (0.0f64, 0.0f64);
             for i in 0..n {
@@ -69,8 +68,10 @@ fn channel_stats<T: Float>(x: &[T], n: usize, c: usize, hw: usize) -> (Vec<f64>,
             }
             let (ms, ms2) = (s / m, s2 / m);
             (k.into() + ms, (ms2 - ms * ms).max(0.0))
-        })
-        .unzip()
+        },
+    )
+    .into_iter()
+    .unzip()
 }
 
 /// Batch norm of one channel as `x·scale + shift`, in `T`: the forward's ReLU input, which the
@@ -97,7 +98,6 @@ pub(crate) fn bn_relu_fwd<T: Float>(
     hw: usize,
     eps: f64,
 ) -> (Vec<T>, Vec<f64>, Vec<f64>) {
-    use rayon::prelude::*;
     assert_eq!(x.len(), n * c * hw, "bn_relu: input");
     assert!(
         g.len() == c && b.len() == c,
@@ -105,18 +105,16 @@ pub(crate) fn bn_relu_fwd<T: Float>(
     );
     let (mean, var) = channel_stats(x, n, c, hw);
     let fill = |y: &mut [MaybeUninit<T>]| {
-        y.par_chunks_mut(hw)
-            .with_max_len(super::grain(n * c))
-            .enumerate()
-            .for_each(|(nc, dst)| {
-                let ch = nc % c;
-                let (scale, shift) = bn_affine(g[ch].into(), b[ch].into(), mean[ch], var[ch], eps);
-                let zero = T::default();
-                for (d, &v) in dst.iter_mut().zip(&x[nc * hw..(nc + 1) * hw]) {
-                    let t = v * scale + shift;
-                    d.write(if t > zero { t } else { zero });
-                }
-            })
+        let mut planes: Vec<_> = y.chunks_mut(hw).collect();
+        team::for_each_mut(&mut planes, |nc, dst| {
+            let ch = nc % c;
+            let (scale, shift) = bn_affine(g[ch].into(), b[ch].into(), mean[ch], var[ch], eps);
+            let zero = T::default();
+            for (d, &v) in dst.iter_mut().zip(&x[nc * hw..(nc + 1) * hw]) {
+                let t = v * scale + shift;
+                d.write(if t > zero { t } else { zero });
+            }
+        })
     };
     // SAFETY: the planes of hw values cover y, and every value of a plane is written.
     let y = unsafe { written(x.len(), fill) };
@@ -233,7 +231,6 @@ pub(crate) fn bn_relu_bwd<T: Float>(
     op: &BnReluBwd,
     (n, c, hw): (usize, usize, usize),
 ) -> Vec<T> {
-    use rayon::prelude::*;
     assert!(
         x.len() == n * c * hw && dy.len() == x.len(),
         "bn_relu backward: x {} and dy {} values for [{n}, {c}, {hw}]",
@@ -251,10 +248,10 @@ pub(crate) fn bn_relu_bwd<T: Float>(
     // per channel: dbeta = Σ g, dgamma = Σ g·x̂, with g = dy·[ReLU passed]; sums in T within
     // a plane (vectorised), in f64 across planes
     let zero = T::default();
-    let (dbeta, dgamma): (Vec<f64>, Vec<f64>) = (0..c)
-        .into_par_iter()
-        .with_max_len(super::grain(c))
-        .map(|ch| {
+    let (dbeta, dgamma): (Vec<f64>, Vec<f64>) = team::map_init(
+        c,
+        || (),
+        |_, ch| {
             let mt = T::from_f64(mean[ch]);
             let (scale, shift) = affine(ch);
             let (mut sb, mut sg) = (0.0f64, 0.0f64);
@@ -268,27 +265,27 @@ pub(crate) fn bn_relu_bwd<T: Float>(
                 sg += pg;
             }
             (sb, sg * inv[ch])
-        })
-        .unzip();
+        },
+    )
+    .into_iter()
+    .unzip();
     let fill = |out: &mut [MaybeUninit<T>]| {
         let (dx, rest) = out.split_at_mut(x.len());
-        dx.par_chunks_mut(hw)
-            .with_max_len(super::grain(n * c))
-            .enumerate()
-            .for_each(|(nc, dst)| {
-                let ch = nc % c;
-                let (scale, shift) = affine(ch);
-                // dx = k·(m·g − dbeta − x̂·dgamma) = a·g + b·x + c0, with x̂ = (x − mean)·inv
-                let k = gamma[ch] * inv[ch] / m;
-                let a = T::from_f64(k * m);
-                let b = T::from_f64(-k * inv[ch] * dgamma[ch]);
-                let c0 = T::from_f64(k * (inv[ch] * dgamma[ch] * mean[ch] - dbeta[ch]));
-                let r = nc * hw..(nc + 1) * hw;
-                for ((o, &xv), &d) in dst.iter_mut().zip(&x[r.clone()]).zip(&dy[r]) {
-                    let g = if xv * scale + shift > zero { d } else { zero };
-                    o.write(a * g + b * xv + c0);
-                }
-            });
+        let mut planes: Vec<_> = dx.chunks_mut(hw).collect();
+        team::for_each_mut(&mut planes, |nc, dst| {
+            let ch = nc % c;
+            let (scale, shift) = affine(ch);
+            // dx = k·(m·g − dbeta − x̂·dgamma) = a·g + b·x + c0, with x̂ = (x − mean)·inv
+            let k = gamma[ch] * inv[ch] / m;
+            let a = T::from_f64(k * m);
+            let b = T::from_f64(-k * inv[ch] * dgamma[ch]);
+            let c0 = T::from_f64(k * (inv[ch] * dgamma[ch] * mean[ch] - dbeta[ch]));
+            let r = nc * hw..(nc + 1) * hw;
+            for ((o, &xv), &d) in dst.iter_mut().zip(&x[r.clone()]).zip(&dy[r]) {
+                let g = if xv * scale + shift > zero { d } else { zero };
+                o.write(a * g + b * xv + c0);
+            }
+        });
         for ch in 0..c {
             rest[ch].write(T::from_f64(dgamma[ch]));
             rest[c + ch].write(T::from_f64(dbeta[ch]));

@@ -133,7 +133,6 @@ pub(crate) fn conv3x3_fwd<T: Float>(
     g: Geom,
     co: usize,
 ) -> Vec<T> {
-    use rayon::prelude::*;
     check_parts(parts, g);
     assert_eq!(
         wm.len(),
@@ -147,34 +146,32 @@ pub(crate) fn conv3x3_fwd<T: Float>(
     let wk = weights_by_ky(wm, co, g.c);
     let mut out = Vec::with_capacity(g.n * co * hw);
     let dst = SendPtr(out.spare_capacity_mut().as_mut_ptr() as *mut T);
-    (0..g.n * tiles)
-        .into_par_iter()
-        .with_max_len(super::grain(g.n * tiles))
-        .for_each_init(
-            || vec![T::default(); k * stride],
-            |buf, job| {
-                let (n, t) = (job / tiles, job % tiles);
-                let r0 = t * tr;
-                let rows = tr.min(g.h - r0);
-                let px = rows * g.w;
-                shifted_rows(parts, n, g, r0, rows, stride, buf);
-                let d = dst;
-                for ky in 0..3 {
-                    // SAFETY: job (n, t) writes rows r0..r0+rows of image n, in every output
-                    // channel: disjoint from every other job. Tap ky reads buffer columns
-                    // ky·w .. ky·w + px < (rows + 2)·w ≤ stride of every buffer row.
-                    unsafe {
-                        gemm_into(
-                            (co, px, k),
-                            (d.0.add(n * co * hw + r0 * g.w), hw, 1),
-                            ky > 0,
-                            (wk[ky * co * k..].as_ptr(), k, 1),
-                            (buf[ky * g.w..].as_ptr(), stride, 1),
-                        );
-                    }
+    super::team::map_init(
+        g.n * tiles,
+        || vec![T::default(); k * stride],
+        |buf, job| {
+            let (n, t) = (job / tiles, job % tiles);
+            let r0 = t * tr;
+            let rows = tr.min(g.h - r0);
+            let px = rows * g.w;
+            shifted_rows(parts, n, g, r0, rows, stride, buf);
+            let d = dst;
+            for ky in 0..3 {
+                // SAFETY: job (n, t) writes rows r0..r0+rows of image n, in every output
+                // channel: disjoint from every other job. Tap ky reads buffer columns
+                // ky·w .. ky·w + px < (rows + 2)·w ≤ stride of every buffer row.
+                unsafe {
+                    gemm_into(
+                        (co, px, k),
+                        (d.0.add(n * co * hw + r0 * g.w), hw, 1),
+                        ky > 0,
+                        (wk[ky * co * k..].as_ptr(), k, 1),
+                        (buf[ky * g.w..].as_ptr(), stride, 1),
+                    );
                 }
-            },
-        );
+            }
+        },
+    );
     // SAFETY: the jobs cover every (image, row) of every output channel, and the first tap's
     // gemm writes its block without reading it. (Not zeroing the output first: 16→16 at
     // 64×64, fastest of 9 in `op_time`, 3.7 → 3.0–3.2 ms; 16→32 at 32×32 1.8 → 1.4–1.5.)
@@ -200,7 +197,7 @@ pub(crate) fn flip_weights<T: Float>(w: &[T], co: usize, c: usize) -> Vec<T> {
 
 /// Weight gradient of the 3×3 convolution: per vertical tap `ky`, `dW_ky [co, c·3] +=
 /// dy_tile [co, px] × (tap ky's view of the tile buffer)ᵀ`, tile by tile as in
-/// [`conv3x3_fwd`], each rayon task accumulating its own sums; the partial sums are added at
+/// [`conv3x3_fwd`], each image accumulating its own sums; the partial sums are added at
 /// the end and put back in `[co, c, 3, 3]` order.
 ///
 /// gemm wants the operand along `m` contiguous along `m`: given `dy`'s tile as it lies in
@@ -218,7 +215,6 @@ pub(crate) fn conv3x3_dw<T: Float>(
     g: Geom,
     co: usize,
 ) -> Vec<T> {
-    use rayon::prelude::*;
     check_parts(parts, g);
     assert_eq!(
         dy.len(),
@@ -229,51 +225,48 @@ pub(crate) fn conv3x3_dw<T: Float>(
     let k = g.c * 3;
     let (tr, tiles, stride) = tiling(g);
     // One partial sum per image, added in image order: the result must not depend on how
-    // rayon splits the work (a fold's pieces follow work stealing, and a float sum its order).
-    let partials: Vec<Vec<T>> = (0..g.n)
-        .into_par_iter()
-        .with_max_len(super::grain(g.n))
-        .map_init(
-            || {
-                let buf = vec![T::default(); k * stride];
-                (buf, vec![T::default(); tr * g.w * co])
-            },
-            |(buf, dyt), n| {
-                let mut dw = vec![T::default(); 3 * k * co];
-                for t in 0..tiles {
-                    let r0 = t * tr;
-                    let rows = tr.min(g.h - r0);
-                    let px = rows * g.w;
-                    shifted_rows(parts, n, g, r0, rows, stride, buf);
-                    let tile = &dy[n * co * hw + r0 * g.w..];
-                    for p0 in (0..px).step_by(16) {
-                        let p1 = (p0 + 16).min(px);
-                        for o in 0..co {
-                            let src = &tile[o * hw + p0..o * hw + p1];
-                            for (i, &v) in src.iter().enumerate() {
-                                dyt[(p0 + i) * co + o] = v;
-                            }
-                        }
-                    }
-                    for ky in 0..3 {
-                        // SAFETY: dw is this image's own [3, k, co] (dW_ky column-major); dyt
-                        // is [px, co]; the buffer view is [k, px] (row stride `stride`), read
-                        // transposed.
-                        unsafe {
-                            gemm_into(
-                                (co, k, px),
-                                (dw[ky * k * co..].as_mut_ptr(), 1, co),
-                                true,
-                                (dyt.as_ptr(), 1, co),
-                                (buf[ky * g.w..].as_ptr(), 1, stride),
-                            );
+    // the region is split (which thread runs which piece varies, and a float sum's order counts).
+    let partials: Vec<Vec<T>> = super::team::map_init(
+        g.n,
+        || {
+            let buf = vec![T::default(); k * stride];
+            (buf, vec![T::default(); tr * g.w * co])
+        },
+        |(buf, dyt), n| {
+            let mut dw = vec![T::default(); 3 * k * co];
+            for t in 0..tiles {
+                let r0 = t * tr;
+                let rows = tr.min(g.h - r0);
+                let px = rows * g.w;
+                shifted_rows(parts, n, g, r0, rows, stride, buf);
+                let tile = &dy[n * co * hw + r0 * g.w..];
+                for p0 in (0..px).step_by(16) {
+                    let p1 = (p0 + 16).min(px);
+                    for o in 0..co {
+                        let src = &tile[o * hw + p0..o * hw + p1];
+                        for (i, &v) in src.iter().enumerate() {
+                            dyt[(p0 + i) * co + o] = v;
                         }
                     }
                 }
-                dw
-            },
-        )
-        .collect();
+                for ky in 0..3 {
+                    // SAFETY: dw is this image's own [3, k, co] (dW_ky column-major); dyt
+                    // is [px, co]; the buffer view is [k, px] (row stride `stride`), read
+                    // transposed.
+                    unsafe {
+                        gemm_into(
+                            (co, k, px),
+                            (dw[ky * k * co..].as_mut_ptr(), 1, co),
+                            true,
+                            (dyt.as_ptr(), 1, co),
+                            (buf[ky * g.w..].as_ptr(), 1, stride),
+                        );
+                    }
+                }
+            }
+            dw
+        },
+    );
     let mut dwk = vec![T::default(); 3 * k * co];
     for p in &partials {
         dwk.iter_mut().zip(p).for_each(|(x, y)| *x += *y);

@@ -1,13 +1,13 @@
-//! The matrix multiply every kernel runs (the `gemm` crate, candle's own, one tile per rayon
-//! task) and the unsafe primitives the kernels share: a pointer that crosses to rayon's
-//! workers, and a vector filled without zeroing it first. Every `unsafe` of the kernels is in
+//! The matrix multiply every kernel runs (the `gemm` crate, candle's own, one tile per parallel
+//! task) and the unsafe primitives the kernels share: a pointer that crosses to the other
+//! threads, and a vector filled without zeroing it first. Every `unsafe` of the kernels is in
 //! this file or states its `# Safety` beside it.
 
 use std::mem::MaybeUninit;
 
 use super::Float;
 
-/// A raw pointer that may cross to rayon's workers: every task writes a disjoint region.
+/// A raw pointer that may cross threads: every piece of a region writes a disjoint part.
 #[derive(Clone, Copy)]
 pub(crate) struct SendPtr<T: Float>(pub(crate) *mut T);
 // SAFETY: only kernel element types (f32, f64: plain values) cross threads this way, and each
@@ -17,7 +17,7 @@ unsafe impl<T: Float> Sync for SendPtr<T> {}
 
 /// `dst[m×n] (+)= lhs[m×k] × rhs[k×n]`, every matrix given by (pointer, row stride, column
 /// stride), on the calling thread: the callers run one
-/// tile per rayon task, so gemm's own threading would only contend with them.
+/// tile per piece of a parallel region, so gemm's own threading would only contend with them.
 ///
 /// # Safety
 /// The pointers must cover the strided extents and `dst` must not alias the operands.

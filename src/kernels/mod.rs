@@ -2,8 +2,8 @@
 //!
 //! candle 0.11's CPU `conv2d` runs at 1–3 % of this CPU's peak, and its input gradient goes
 //! through a naive `conv_transpose2d` loop. Every op here is a few calls of the `gemm` crate
-//! (candle's own matrix multiply) on cache-sized tiles, one tile per rayon task, plus a cheap
-//! linear rearrangement, with an explicit backward:
+//! (candle's own matrix multiply) on cache-sized tiles, one tile per piece of a parallel
+//! region ([`team`]), plus a cheap linear rearrangement, with an explicit backward:
 //!
 //! - 3×3 conv, padding 1 ([`conv3x3`]): per (image, band of rows), im2col of the band (a block
 //!   that stays in L2) × weights, written straight into the NCHW output; the input gradient is
@@ -133,13 +133,13 @@ macro_rules! dispatch {
     }};
 }
 
-/// The most work items one rayon task takes of a parallel region of `items`: about eight
-/// pieces per thread, so that when the OS deschedules a worker (a render or a build beside
-/// the training) the other workers steal all but the one piece it is running. Without a cap,
-/// rayon's adaptive splitting leaves each of 2 threads a quarter of the region in one
-/// piece, and the region's join waits for the descheduled one (docs/training.md, "Training
-/// on a busy machine"). Every region writes disjoint outputs or collects per-item results in
-/// item order, so the cap changes no number.
+/// The most work items one piece of a parallel region of `items` holds ([`team`]): about
+/// eight pieces per thread, so that when the OS deschedules a thread (a render or a build
+/// beside the training) the others take all but the one piece it is running. (rayon's
+/// adaptive splitting left each of 2 threads a quarter of the region in one piece, and the
+/// region's join waited for the descheduled one: docs/training.md, "Training on a busy
+/// machine".) Every region writes disjoint outputs or collects per-item results in item
+/// order, so the piece size changes no number.
 pub(crate) fn grain(items: usize) -> usize {
     REGIONS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
     items.div_ceil(8 * rayon::current_num_threads()).max(1)
@@ -158,6 +158,7 @@ pub mod conv3x3;
 pub mod gemm;
 pub mod pointwise;
 pub mod pool;
+pub(crate) mod team;
 
 pub(crate) use batchnorm::{bn_relu_bwd, bn_relu_fwd, BnReluBwd};
 pub use batchnorm::{bn_relu_train, BatchStats};

@@ -86,56 +86,55 @@ pub(crate) fn pointwise_fwd<T: Float>(
     bias: &[T],
     d: &PwDims,
 ) -> Vec<T> {
-    use rayon::prelude::*;
     d.check(x, a);
     assert_eq!(bias.len(), d.co, "pointwise: bias for {} channels", d.co);
     let ohw = op.out_hw(d);
     let fill = |out: &mut [MaybeUninit<T>]| {
-        out.par_chunks_mut(d.co * ohw)
-            .zip(x.par_chunks(d.c * d.hw))
-            .with_max_len(super::grain(d.n))
-            .for_each_init(
-                || vec![T::default(); if op.up { d.rows * d.hw } else { 0 }],
-                |tmp, (o, xn)| {
-                    let dst = if op.up {
-                        tmp.as_mut_ptr()
-                    } else {
-                        o.as_mut_ptr() as *mut T
-                    };
-                    // SAFETY: dst is [rows, hw] (tmp, or this image's output when rows = co); A is
-                    // [rows, c] with the given strides; x_n is [c, hw].
-                    unsafe {
-                        gemm_into(
-                            (d.rows, d.hw, d.c),
-                            (dst, d.hw, 1),
-                            false,
-                            (a.as_ptr(), d.a_rs, d.a_cs),
-                            (xn.as_ptr(), d.hw, 1),
-                        )
-                    };
-                    if !op.up {
-                        for (plane, &b) in o.chunks_exact_mut(d.hw).zip(bias) {
-                            // SAFETY: the gemm above wrote this image's [co, hw] output
-                            plane
-                                .iter_mut()
-                                .for_each(|v| unsafe { *v.assume_init_mut() += b });
-                        }
-                        return;
+        let mut images: Vec<_> = out.chunks_mut(d.co * ohw).collect();
+        super::team::map_mut_init(
+            &mut images,
+            || vec![T::default(); if op.up { d.rows * d.hw } else { 0 }],
+            |tmp, i, o| {
+                let (o, xn) = (&mut **o, &x[i * d.c * d.hw..(i + 1) * d.c * d.hw]);
+                let dst = if op.up {
+                    tmp.as_mut_ptr()
+                } else {
+                    o.as_mut_ptr() as *mut T
+                };
+                // SAFETY: dst is [rows, hw] (tmp, or this image's output when rows = co); A is
+                // [rows, c] with the given strides; x_n is [c, hw].
+                unsafe {
+                    gemm_into(
+                        (d.rows, d.hw, d.c),
+                        (dst, d.hw, 1),
+                        false,
+                        (a.as_ptr(), d.a_rs, d.a_cs),
+                        (xn.as_ptr(), d.hw, 1),
+                    )
+                };
+                if !op.up {
+                    for (plane, &b) in o.chunks_exact_mut(d.hw).zip(bias) {
+                        // SAFETY: the gemm above wrote this image's [co, hw] output
+                        plane
+                            .iter_mut()
+                            .for_each(|v| unsafe { *v.assume_init_mut() += b });
                     }
-                    // depth-to-space: row o·4 + ky·2 + kx, pixel (y, x) → (2y + ky, 2x + kx)
-                    let (w, ow) = (d.w, 2 * d.w);
-                    for (r, src) in tmp.chunks_exact(d.hw).enumerate() {
-                        let (oc, ky, kx) = (r / 4, (r / 2) % 2, r % 2);
-                        let plane = &mut o[oc * ohw..(oc + 1) * ohw];
-                        for (y, srow) in src.chunks_exact(w).enumerate() {
-                            let drow = &mut plane[(2 * y + ky) * ow..(2 * y + ky + 1) * ow];
-                            for (xx, &v) in srow.iter().enumerate() {
-                                drow[2 * xx + kx].write(v + bias[oc]);
-                            }
+                    return;
+                }
+                // depth-to-space: row o·4 + ky·2 + kx, pixel (y, x) → (2y + ky, 2x + kx)
+                let (w, ow) = (d.w, 2 * d.w);
+                for (r, src) in tmp.chunks_exact(d.hw).enumerate() {
+                    let (oc, ky, kx) = (r / 4, (r / 2) % 2, r % 2);
+                    let plane = &mut o[oc * ohw..(oc + 1) * ohw];
+                    for (y, srow) in src.chunks_exact(w).enumerate() {
+                        let drow = &mut plane[(2 * y + ky) * ow..(2 * y + ky + 1) * ow];
+                        for (xx, &v) in srow.iter().enumerate() {
+                            drow[2 * xx + kx].write(v + bias[oc]);
                         }
                     }
-                },
-            );
+                }
+            },
+        );
     };
     // SAFETY: per image, the gemm writes all [co, hw] outputs (1×1), or the depth-to-space
     // writes each output pixel from one of the co·4 rows (transposed conv).
@@ -149,64 +148,61 @@ pub(crate) fn pointwise_bwd<T: Float>(
     dy: &[T],
     d: &PwDims,
 ) -> Vec<T> {
-    use rayon::prelude::*;
     d.check(x, a);
     assert_eq!(dy.len(), d.n * d.co * op.out_hw(d), "pointwise: dy");
     let ohw = op.out_hw(d);
     let xlen = d.n * d.c * d.hw;
     let fill = |out: &mut [MaybeUninit<T>]| {
         let (dx, rest) = out.split_at_mut(xlen);
-        // one (dA, db) per image, added in image order: independent of rayon's splits
-        let per_image: Vec<(Vec<T>, Vec<T>)> = dx
-            .par_chunks_mut(d.c * d.hw)
-            .zip(x.par_chunks(d.c * d.hw))
-            .zip(dy.par_chunks(d.co * ohw))
-            .with_max_len(super::grain(d.n))
-            .map_init(
-                || vec![T::default(); if op.up { d.rows * d.hw } else { 0 }],
-                |g, ((dxn, xn), dyn_)| {
-                    let (mut da, mut db) = (vec![T::default(); a.len()], vec![T::default(); d.co]);
-                    if op.up {
-                        // space-to-depth of dy: the inverse of the forward's scatter
-                        let (w, ow) = (d.w, 2 * d.w);
-                        for (r, dst) in g.chunks_exact_mut(d.hw).enumerate() {
-                            let (oc, ky, kx) = (r / 4, (r / 2) % 2, r % 2);
-                            let plane = &dyn_[oc * ohw..(oc + 1) * ohw];
-                            for (y, drow) in dst.chunks_exact_mut(w).enumerate() {
-                                let srow = &plane[(2 * y + ky) * ow..(2 * y + ky + 1) * ow];
-                                for (xx, v) in drow.iter_mut().enumerate() {
-                                    *v = srow[2 * xx + kx];
-                                }
+        // one (dA, db) per image, added in image order: independent of how the region is split
+        let mut images: Vec<_> = dx.chunks_mut(d.c * d.hw).collect();
+        let per_image: Vec<(Vec<T>, Vec<T>)> = super::team::map_mut_init(
+            &mut images,
+            || vec![T::default(); if op.up { d.rows * d.hw } else { 0 }],
+            |g, i, dxn| {
+                let xn = &x[i * d.c * d.hw..(i + 1) * d.c * d.hw];
+                let dyn_ = &dy[i * d.co * ohw..(i + 1) * d.co * ohw];
+                let (mut da, mut db) = (vec![T::default(); a.len()], vec![T::default(); d.co]);
+                if op.up {
+                    // space-to-depth of dy: the inverse of the forward's scatter
+                    let (w, ow) = (d.w, 2 * d.w);
+                    for (r, dst) in g.chunks_exact_mut(d.hw).enumerate() {
+                        let (oc, ky, kx) = (r / 4, (r / 2) % 2, r % 2);
+                        let plane = &dyn_[oc * ohw..(oc + 1) * ohw];
+                        for (y, drow) in dst.chunks_exact_mut(w).enumerate() {
+                            let srow = &plane[(2 * y + ky) * ow..(2 * y + ky + 1) * ow];
+                            for (xx, v) in drow.iter_mut().enumerate() {
+                                *v = srow[2 * xx + kx];
                             }
                         }
                     }
-                    let gn: &[T] = if op.up { g } else { dyn_ };
-                    for (r, row) in gn.chunks_exact(d.hw).enumerate() {
-                        let oc = if op.up { r / 4 } else { r };
-                        db[oc] += row.iter().fold(T::default(), |s, &v| s + v);
-                    }
-                    // SAFETY: dx_n is [c, hw]; Aᵀ is A read with swapped strides; g_n is
-                    // [rows, hw]; dA has A's layout and belongs to this image.
-                    unsafe {
-                        gemm_into(
-                            (d.c, d.hw, d.rows),
-                            (dxn.as_mut_ptr() as *mut T, d.hw, 1),
-                            false,
-                            (a.as_ptr(), d.a_cs, d.a_rs),
-                            (gn.as_ptr(), d.hw, 1),
-                        );
-                        gemm_into(
-                            (d.rows, d.c, d.hw),
-                            (da.as_mut_ptr(), d.a_rs, d.a_cs),
-                            false,
-                            (gn.as_ptr(), d.hw, 1),
-                            (xn.as_ptr(), 1, d.hw),
-                        );
-                    }
-                    (da, db)
-                },
-            )
-            .collect();
+                }
+                let gn: &[T] = if op.up { g } else { dyn_ };
+                for (r, row) in gn.chunks_exact(d.hw).enumerate() {
+                    let oc = if op.up { r / 4 } else { r };
+                    db[oc] += row.iter().fold(T::default(), |s, &v| s + v);
+                }
+                // SAFETY: dx_n is [c, hw]; Aᵀ is A read with swapped strides; g_n is
+                // [rows, hw]; dA has A's layout and belongs to this image.
+                unsafe {
+                    gemm_into(
+                        (d.c, d.hw, d.rows),
+                        (dxn.as_mut_ptr() as *mut T, d.hw, 1),
+                        false,
+                        (a.as_ptr(), d.a_cs, d.a_rs),
+                        (gn.as_ptr(), d.hw, 1),
+                    );
+                    gemm_into(
+                        (d.rows, d.c, d.hw),
+                        (da.as_mut_ptr(), d.a_rs, d.a_cs),
+                        false,
+                        (gn.as_ptr(), d.hw, 1),
+                        (xn.as_ptr(), 1, d.hw),
+                    );
+                }
+                (da, db)
+            },
+        );
         let (mut da, mut db) = (vec![T::default(); a.len()], vec![T::default(); d.co]);
         for (pa, pb) in &per_image {
             da.iter_mut().zip(pa).for_each(|(p, q)| *p += *q);

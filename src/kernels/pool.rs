@@ -56,7 +56,6 @@ fn pool_windows<T: Float + PartialOrd>(
 }
 
 pub(crate) fn pool_fwd<T: Float + PartialOrd>(x: &[T], h: usize, w: usize) -> Vec<T> {
-    use rayon::prelude::*;
     assert!(
         h.is_multiple_of(2) && w.is_multiple_of(2),
         "max_pool2x2: {h}×{w} is not even"
@@ -67,21 +66,18 @@ pub(crate) fn pool_fwd<T: Float + PartialOrd>(x: &[T], h: usize, w: usize) -> Ve
         x.len()
     );
     let fill = |out: &mut [MaybeUninit<T>]| {
-        out.par_chunks_mut(h * w / 4)
-            .zip(x.par_chunks(h * w))
-            .with_max_len(super::grain(x.len() / (h * w)))
-            .for_each(|(o, xp)| {
-                pool_windows(xp, (h, w), |oi, _, v| {
-                    o[oi].write(v);
-                })
+        let mut planes: Vec<_> = out.chunks_mut(h * w / 4).collect();
+        super::team::for_each_mut(&mut planes, |i, o| {
+            pool_windows(&x[i * h * w..(i + 1) * h * w], (h, w), |oi, _, v| {
+                o[oi].write(v);
             })
+        })
     };
     // SAFETY: every output pixel of every plane is one pooling window's maximum.
     unsafe { written(x.len() / 4, fill) }
 }
 
 pub(crate) fn pool_bwd<T: Float + PartialOrd>(x: &[T], dy: &[T], h: usize, w: usize) -> Vec<T> {
-    use rayon::prelude::*;
     assert!(
         h.is_multiple_of(2) && w.is_multiple_of(2) && h * w > 0,
         "max_pool2x2: {h}×{w}"
@@ -93,11 +89,14 @@ pub(crate) fn pool_bwd<T: Float + PartialOrd>(x: &[T], dy: &[T], h: usize, w: us
         dy.len()
     );
     let mut dx = vec![T::default(); x.len()];
-    dx.par_chunks_mut(h * w)
-        .zip(x.par_chunks(h * w))
-        .zip(dy.par_chunks(h * w / 4))
-        .with_max_len(super::grain(x.len() / (h * w)))
-        .for_each(|((d, xp), g)| pool_windows(xp, (h, w), |oi, xi, _| d[xi] = g[oi]));
+    let q = h * w / 4;
+    let mut planes: Vec<_> = dx.chunks_mut(h * w).collect();
+    super::team::for_each_mut(&mut planes, |i, d| {
+        let g = &dy[i * q..(i + 1) * q];
+        pool_windows(&x[i * h * w..(i + 1) * h * w], (h, w), |oi, xi, _| {
+            d[xi] = g[oi]
+        })
+    });
     dx
 }
 

@@ -43,8 +43,8 @@
 //! frame's samples; the coarse scales cost 1/4^s of the first, where the à-trous scales cost
 //! as much as it. Measured in docs/experiments.md ("Filtering at reduced resolution").
 
+use crate::kernels::team;
 use candle_core::{DType, Result, Tensor};
-use rayon::prelude::*;
 
 use super::{fast_exp, fast_ln_1p, ModelConfig, Pyramid, Transform};
 
@@ -400,26 +400,25 @@ pub fn forward(logits: &[f32], lin: &[f32], g: &Geom) -> Fwd {
     let taps = all_taps(g.k, g.dilation, g.scales);
     let mut weights = vec![0.0f32; g.n * kk * hw];
     let mut sums = vec![0.0f32; g.n * 3 * hw];
-    weights
-        .par_chunks_mut(kk * hw)
-        .zip(sums.par_chunks_mut(3 * hw))
-        .with_max_len(crate::kernels::grain(g.n))
-        .enumerate()
-        .for_each(|(i, (wts, s))| {
-            softmax_planes(&logits[i * kk * hw..(i + 1) * kk * hw], wts, kk, hw);
-            let img = &lin[i * g.src_len()..(i + 1) * g.src_len()];
-            for (j, &(sc, dy, dx)) in taps.iter().enumerate() {
-                for y in 0..g.h {
-                    let sy = (y as isize + dy).clamp(0, g.h as isize - 1) as usize;
-                    let wrow = &wts[j * hw + y * w..j * hw + (y + 1) * w];
-                    for c in 0..3 {
-                        let p = (sc * 3 + c) * hw;
-                        let src = &img[p + sy * w..p + (sy + 1) * w];
-                        shifted_fma(&mut s[c * hw + y * w..c * hw + (y + 1) * w], wrow, src, dx);
-                    }
+    let mut images: Vec<_> = weights
+        .chunks_mut(kk * hw)
+        .zip(sums.chunks_mut(3 * hw))
+        .collect();
+    team::for_each_mut(&mut images, |i, (wts, s)| {
+        softmax_planes(&logits[i * kk * hw..(i + 1) * kk * hw], wts, kk, hw);
+        let img = &lin[i * g.src_len()..(i + 1) * g.src_len()];
+        for (j, &(sc, dy, dx)) in taps.iter().enumerate() {
+            for y in 0..g.h {
+                let sy = (y as isize + dy).clamp(0, g.h as isize - 1) as usize;
+                let wrow = &wts[j * hw + y * w..j * hw + (y + 1) * w];
+                for c in 0..3 {
+                    let p = (sc * 3 + c) * hw;
+                    let src = &img[p + sy * w..p + (sy + 1) * w];
+                    shifted_fma(&mut s[c * hw + y * w..c * hw + (y + 1) * w], wrow, src, dx);
                 }
             }
-        });
+        }
+    });
     Fwd {
         out: out_of(&sums, g.log),
         weights,
@@ -459,55 +458,54 @@ fn forward_pooled(logits: &[f32], lin: &[f32], g: &Geom) -> Fwd {
     let mut weights = vec![0.0f32; g.n * g.weights_len()];
     let mut sums = vec![0.0f32; g.n * 3 * hw];
     let mut ups = vec![0.0f32; g.n * ns * 3 * hw];
-    weights
-        .par_chunks_mut(g.weights_len())
-        .zip(sums.par_chunks_mut(3 * hw))
-        .zip(ups.par_chunks_mut(ns * 3 * hw))
-        .with_max_len(crate::kernels::grain(g.n))
-        .enumerate()
-        .for_each(|(i, ((wts, sum), up))| {
-            let lg = &logits[i * kk * hw..(i + 1) * kk * hw];
-            let img = &lin[i * g.src_len()..(i + 1) * g.src_len()];
-            for sc in 0..ns {
-                let (h, w) = (g.h >> sc, g.w >> sc);
-                let lhw = h * w;
-                let l = pool_planes(&lg[sc * k2 * hw..(sc + 1) * k2 * hw], k2, g.h, g.w, sc);
-                let wt = &mut wts[k2 * g.level_start(sc)..k2 * (g.level_start(sc) + lhw)];
-                softmax_planes(&l, wt, k2, lhw);
-                let src = &img[3 * g.level_start(sc)..3 * (g.level_start(sc) + lhw)];
-                let mut f = vec![0.0f32; 3 * lhw];
-                for (j, &(dy, dx)) in taps.iter().enumerate() {
-                    for y in 0..h {
-                        let sy = (y as isize + dy).clamp(0, h as isize - 1) as usize;
-                        let wrow = &wt[j * lhw + y * w..j * lhw + (y + 1) * w];
-                        for c in 0..3 {
-                            let srow = &src[c * lhw + sy * w..c * lhw + (sy + 1) * w];
-                            let acc = &mut f[c * lhw + y * w..c * lhw + (y + 1) * w];
-                            shifted_fma(acc, wrow, srow, dx);
-                        }
-                    }
-                }
-                for c in 0..3 {
-                    let mut p = f[c * lhw..(c + 1) * lhw].to_vec();
-                    for t in (1..=sc).rev() {
-                        p = up2(&p, g.h >> t, g.w >> t);
-                    }
-                    up[(sc * 3 + c) * hw..(sc * 3 + c + 1) * hw].copy_from_slice(&p);
-                }
-            }
-            let bo = k2 * g.level_start(ns);
-            let beta = &mut wts[bo..bo + ns * hw];
-            softmax_planes(&lg[ns * k2 * hw..(ns * k2 + ns) * hw], beta, ns, hw);
-            for sc in 0..ns {
-                let b = &beta[sc * hw..(sc + 1) * hw];
-                for c in 0..3 {
-                    let u = &up[(sc * 3 + c) * hw..(sc * 3 + c + 1) * hw];
-                    for ((o, &bv), &uv) in sum[c * hw..(c + 1) * hw].iter_mut().zip(b).zip(u) {
-                        *o += bv * uv;
+    let mut images: Vec<_> = weights
+        .chunks_mut(g.weights_len())
+        .zip(sums.chunks_mut(3 * hw))
+        .zip(ups.chunks_mut(ns * 3 * hw))
+        .collect();
+    team::for_each_mut(&mut images, |i, ((wts, sum), up)| {
+        let lg = &logits[i * kk * hw..(i + 1) * kk * hw];
+        let img = &lin[i * g.src_len()..(i + 1) * g.src_len()];
+        for sc in 0..ns {
+            let (h, w) = (g.h >> sc, g.w >> sc);
+            let lhw = h * w;
+            let l = pool_planes(&lg[sc * k2 * hw..(sc + 1) * k2 * hw], k2, g.h, g.w, sc);
+            let wt = &mut wts[k2 * g.level_start(sc)..k2 * (g.level_start(sc) + lhw)];
+            softmax_planes(&l, wt, k2, lhw);
+            let src = &img[3 * g.level_start(sc)..3 * (g.level_start(sc) + lhw)];
+            let mut f = vec![0.0f32; 3 * lhw];
+            for (j, &(dy, dx)) in taps.iter().enumerate() {
+                for y in 0..h {
+                    let sy = (y as isize + dy).clamp(0, h as isize - 1) as usize;
+                    let wrow = &wt[j * lhw + y * w..j * lhw + (y + 1) * w];
+                    for c in 0..3 {
+                        let srow = &src[c * lhw + sy * w..c * lhw + (sy + 1) * w];
+                        let acc = &mut f[c * lhw + y * w..c * lhw + (y + 1) * w];
+                        shifted_fma(acc, wrow, srow, dx);
                     }
                 }
             }
-        });
+            for c in 0..3 {
+                let mut p = f[c * lhw..(c + 1) * lhw].to_vec();
+                for t in (1..=sc).rev() {
+                    p = up2(&p, g.h >> t, g.w >> t);
+                }
+                up[(sc * 3 + c) * hw..(sc * 3 + c + 1) * hw].copy_from_slice(&p);
+            }
+        }
+        let bo = k2 * g.level_start(ns);
+        let beta = &mut wts[bo..bo + ns * hw];
+        softmax_planes(&lg[ns * k2 * hw..(ns * k2 + ns) * hw], beta, ns, hw);
+        for sc in 0..ns {
+            let b = &beta[sc * hw..(sc + 1) * hw];
+            for c in 0..3 {
+                let u = &up[(sc * 3 + c) * hw..(sc * 3 + c + 1) * hw];
+                for ((o, &bv), &uv) in sum[c * hw..(c + 1) * hw].iter_mut().zip(b).zip(u) {
+                    *o += bv * uv;
+                }
+            }
+        }
+    });
     Fwd {
         out: out_of(&sums, g.log),
         weights,
@@ -572,73 +570,70 @@ fn backward_pooled(dout: &[f32], lin: &[f32], fwd: &Fwd, g: &Geom) -> Vec<f32> {
     );
     let taps = taps(g.k, g.dilation);
     let mut dlogits = vec![0.0f32; g.n * kk * hw];
-    dlogits
-        .par_chunks_mut(kk * hw)
-        .with_max_len(crate::kernels::grain(g.n))
-        .enumerate()
-        .for_each(|(i, dl)| {
-            let r3 = i * 3 * hw..(i + 1) * 3 * hw;
-            let ds = dsums(&dout[r3.clone()], &fwd.sums[r3], g.log);
-            let img = &lin[i * g.src_len()..(i + 1) * g.src_len()];
-            let wts = &fwd.weights[i * g.weights_len()..(i + 1) * g.weights_len()];
-            let up = &fwd.ups[i * ns * 3 * hw..(i + 1) * ns * 3 * hw];
-            let bo = k2 * g.level_start(ns);
-            let beta = &wts[bo..bo + ns * hw];
-            // the blend: d β_s = Σ_c ds_c · up_s,c
-            let db = &mut dl[ns * k2 * hw..(ns * k2 + ns) * hw];
-            for sc in 0..ns {
-                for c in 0..3 {
-                    let u = &up[(sc * 3 + c) * hw..(sc * 3 + c + 1) * hw];
-                    for ((d, &a), &b) in db[sc * hw..(sc + 1) * hw]
-                        .iter_mut()
-                        .zip(&ds[c * hw..(c + 1) * hw])
-                        .zip(u)
-                    {
-                        *d += a * b;
+    let mut images: Vec<_> = dlogits.chunks_mut(kk * hw).collect();
+    team::for_each_mut(&mut images, |i, dl| {
+        let r3 = i * 3 * hw..(i + 1) * 3 * hw;
+        let ds = dsums(&dout[r3.clone()], &fwd.sums[r3], g.log);
+        let img = &lin[i * g.src_len()..(i + 1) * g.src_len()];
+        let wts = &fwd.weights[i * g.weights_len()..(i + 1) * g.weights_len()];
+        let up = &fwd.ups[i * ns * 3 * hw..(i + 1) * ns * 3 * hw];
+        let bo = k2 * g.level_start(ns);
+        let beta = &wts[bo..bo + ns * hw];
+        // the blend: d β_s = Σ_c ds_c · up_s,c
+        let db = &mut dl[ns * k2 * hw..(ns * k2 + ns) * hw];
+        for sc in 0..ns {
+            for c in 0..3 {
+                let u = &up[(sc * 3 + c) * hw..(sc * 3 + c + 1) * hw];
+                for ((d, &a), &b) in db[sc * hw..(sc + 1) * hw]
+                    .iter_mut()
+                    .zip(&ds[c * hw..(c + 1) * hw])
+                    .zip(u)
+                {
+                    *d += a * b;
+                }
+            }
+        }
+        softmax_backward(db, beta, ns, hw);
+        for sc in 0..ns {
+            let (h, w) = (g.h >> sc, g.w >> sc);
+            let lhw = h * w;
+            // d filtered_s: β_s · ds, back through the doublings
+            let mut df = Vec::with_capacity(3 * lhw);
+            for c in 0..3 {
+                let mut p: Vec<f32> = ds[c * hw..(c + 1) * hw]
+                    .iter()
+                    .zip(&beta[sc * hw..(sc + 1) * hw])
+                    .map(|(&a, &b)| a * b)
+                    .collect();
+                for t in 1..=sc {
+                    p = up2_adjoint(&p, g.h >> t, g.w >> t);
+                }
+                df.extend(p);
+            }
+            let src = &img[3 * g.level_start(sc)..3 * (g.level_start(sc) + lhw)];
+            let wt = &wts[k2 * g.level_start(sc)..k2 * (g.level_start(sc) + lhw)];
+            let mut dw = vec![0.0f32; k2 * lhw];
+            for (j, &(dy, dx)) in taps.iter().enumerate() {
+                for y in 0..h {
+                    let sy = (y as isize + dy).clamp(0, h as isize - 1) as usize;
+                    let row = &mut dw[j * lhw + y * w..j * lhw + (y + 1) * w];
+                    for c in 0..3 {
+                        let srow = &src[c * lhw + sy * w..c * lhw + (sy + 1) * w];
+                        shifted_fma(row, &df[c * lhw + y * w..c * lhw + (y + 1) * w], srow, dx);
                     }
                 }
             }
-            softmax_backward(db, beta, ns, hw);
-            for sc in 0..ns {
-                let (h, w) = (g.h >> sc, g.w >> sc);
-                let lhw = h * w;
-                // d filtered_s: β_s · ds, back through the doublings
-                let mut df = Vec::with_capacity(3 * lhw);
-                for c in 0..3 {
-                    let mut p: Vec<f32> = ds[c * hw..(c + 1) * hw]
-                        .iter()
-                        .zip(&beta[sc * hw..(sc + 1) * hw])
-                        .map(|(&a, &b)| a * b)
-                        .collect();
-                    for t in 1..=sc {
-                        p = up2_adjoint(&p, g.h >> t, g.w >> t);
-                    }
-                    df.extend(p);
-                }
-                let src = &img[3 * g.level_start(sc)..3 * (g.level_start(sc) + lhw)];
-                let wt = &wts[k2 * g.level_start(sc)..k2 * (g.level_start(sc) + lhw)];
-                let mut dw = vec![0.0f32; k2 * lhw];
-                for (j, &(dy, dx)) in taps.iter().enumerate() {
-                    for y in 0..h {
-                        let sy = (y as isize + dy).clamp(0, h as isize - 1) as usize;
-                        let row = &mut dw[j * lhw + y * w..j * lhw + (y + 1) * w];
-                        for c in 0..3 {
-                            let srow = &src[c * lhw + sy * w..c * lhw + (sy + 1) * w];
-                            shifted_fma(row, &df[c * lhw + y * w..c * lhw + (y + 1) * w], srow, dx);
-                        }
-                    }
-                }
-                softmax_backward(&mut dw, wt, k2, lhw);
-                for t in (0..sc).rev() {
-                    let (ph, pw) = (g.h >> t, g.w >> t);
-                    let qhw = (ph / 2) * (pw / 2);
-                    dw = (0..k2)
-                        .flat_map(|j| pool2_adjoint(&dw[j * qhw..(j + 1) * qhw], ph, pw))
-                        .collect();
-                }
-                dl[sc * k2 * hw..(sc + 1) * k2 * hw].copy_from_slice(&dw);
+            softmax_backward(&mut dw, wt, k2, lhw);
+            for t in (0..sc).rev() {
+                let (ph, pw) = (g.h >> t, g.w >> t);
+                let qhw = (ph / 2) * (pw / 2);
+                dw = (0..k2)
+                    .flat_map(|j| pool2_adjoint(&dw[j * qhw..(j + 1) * qhw], ph, pw))
+                    .collect();
             }
-        });
+            dl[sc * k2 * hw..(sc + 1) * k2 * hw].copy_from_slice(&dw);
+        }
+    });
     dlogits
 }
 
@@ -662,29 +657,26 @@ pub fn backward(dout: &[f32], lin: &[f32], fwd: &Fwd, g: &Geom) -> Vec<f32> {
     );
     let taps = all_taps(g.k, g.dilation, g.scales);
     let mut dlogits = vec![0.0f32; g.n * kk * hw];
-    dlogits
-        .par_chunks_mut(kk * hw)
-        .with_max_len(crate::kernels::grain(g.n))
-        .enumerate()
-        .for_each(|(i, dl)| {
-            let r3 = i * 3 * hw..(i + 1) * 3 * hw;
-            // d loss / d s: through ln(1 + s) when the output is log-transformed
-            let ds = dsums(&dout[r3.clone()], &fwd.sums[r3], g.log);
-            let img = &lin[i * g.src_len()..(i + 1) * g.src_len()];
-            // d loss / d w_j = Σ_c ds_c · src_c(shifted by tap j), into dl
-            for (j, &(sc, dy, dx)) in taps.iter().enumerate() {
-                for y in 0..g.h {
-                    let sy = (y as isize + dy).clamp(0, g.h as isize - 1) as usize;
-                    let row = &mut dl[j * hw + y * w..j * hw + (y + 1) * w];
-                    for c in 0..3 {
-                        let p = (sc * 3 + c) * hw;
-                        let src = &img[p + sy * w..p + (sy + 1) * w];
-                        shifted_fma(row, &ds[c * hw + y * w..c * hw + (y + 1) * w], src, dx);
-                    }
+    let mut images: Vec<_> = dlogits.chunks_mut(kk * hw).collect();
+    team::for_each_mut(&mut images, |i, dl| {
+        let r3 = i * 3 * hw..(i + 1) * 3 * hw;
+        // d loss / d s: through ln(1 + s) when the output is log-transformed
+        let ds = dsums(&dout[r3.clone()], &fwd.sums[r3], g.log);
+        let img = &lin[i * g.src_len()..(i + 1) * g.src_len()];
+        // d loss / d w_j = Σ_c ds_c · src_c(shifted by tap j), into dl
+        for (j, &(sc, dy, dx)) in taps.iter().enumerate() {
+            for y in 0..g.h {
+                let sy = (y as isize + dy).clamp(0, g.h as isize - 1) as usize;
+                let row = &mut dl[j * hw + y * w..j * hw + (y + 1) * w];
+                for c in 0..3 {
+                    let p = (sc * 3 + c) * hw;
+                    let src = &img[p + sy * w..p + (sy + 1) * w];
+                    shifted_fma(row, &ds[c * hw + y * w..c * hw + (y + 1) * w], src, dx);
                 }
             }
-            softmax_backward(dl, &fwd.weights[i * kk * hw..(i + 1) * kk * hw], kk, hw);
-        });
+        }
+        softmax_backward(dl, &fwd.weights[i * kk * hw..(i + 1) * kk * hw], kk, hw);
+    });
     dlogits
 }
 
