@@ -428,3 +428,129 @@ fn eval_report_is_self_contained_and_matches_its_json() {
     );
     assert_eq!(std::fs::read(&file).unwrap(), b"x");
 }
+
+/// `eval --with-oidn` compares the model with OIDN high scene by scene, as a user who wants to
+/// know where it is weakest asks: the weakest scenes in a table, in the JSON (every number the
+/// mean of its rows' per-frame PSNR over that scene's views, by the manifest), and a contact
+/// sheet of each one's worst view with OIDN high's own frame beside it.
+#[test]
+fn eval_names_the_weakest_scenes_against_oidn_high() {
+    let d = tempfile::tempdir().unwrap();
+    let s = Path::new(env!("CARGO_MANIFEST_DIR")).join("samples/random-test60");
+    let (oidn, frames) = (d.path().join("oidn.json"), d.path().join("oidn-frames"));
+    let (rc, _, err) = common::run_check_python(
+        "python_check/oidn_baseline.py",
+        &[
+            s.to_str().unwrap(),
+            "--split",
+            "test",
+            "--out",
+            oidn.to_str().unwrap(),
+            "--save-frames",
+            frames.to_str().unwrap(),
+        ],
+    );
+    assert_eq!(rc, 0, "{err}");
+    let (json, out) = (d.path().join("e.json"), d.path().join("plots"));
+    let (rc, stdout, err) = run_cli(&[
+        "eval",
+        s.to_str().unwrap(),
+        "--runtimes",
+        "tract",
+        "--precisions",
+        "fp32",
+        "--model",
+        Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("models/plaza-w16.onnx")
+            .to_str()
+            .unwrap(),
+        "--with-oidn",
+        oidn.to_str().unwrap(),
+        "--json",
+        json.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert_eq!(rc, 0, "{err}");
+    assert!(
+        stdout.contains("The 5 weakest of 5 scenes for lightspeed tract fp32 against oidn high"),
+        "{stdout}"
+    );
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    // each view's scene, from the sample's manifest
+    let manifest = std::fs::read_to_string(s.join("manifest.csv")).unwrap();
+    let mut lines = manifest.lines();
+    let head: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let col = |n: &str| head.iter().position(|h| *h == n).unwrap();
+    let (c_scene, c_file) = (col("scene"), col("noisy_file"));
+    let scene_of: std::collections::HashMap<String, u64> = lines
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            (f[c_file].to_string(), f[c_scene].parse().unwrap())
+        })
+        .collect();
+    let files: Vec<u64> = v["files"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|f| scene_of[f.as_str().unwrap()])
+        .collect();
+    let row = |m: &str| -> Vec<f64> {
+        let r = v["rows"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|r| r["method"] == m)
+            .unwrap_or_else(|| panic!("{m}"));
+        r["per_frame_psnr"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap())
+            .collect()
+    };
+    let (model, high) = (row("lightspeed tract fp32"), row("oidn high"));
+    let w = &v["weakest_scenes"];
+    assert_eq!(w["method"], "lightspeed tract fp32", "{w}");
+    assert_eq!(w["against"], "oidn high");
+    assert_eq!(w["scenes"], 5);
+    let weakest = w["weakest"].as_array().unwrap();
+    assert_eq!(weakest.len(), 5);
+    let mut under = 0;
+    let mut last = f64::NEG_INFINITY;
+    for g in weakest {
+        let scene = g["scene"].as_u64().unwrap();
+        let idx: Vec<usize> = (0..files.len()).filter(|&i| files[i] == scene).collect();
+        assert_eq!(g["views"], idx.len(), "{g}");
+        let mean = |p: &[f64]| idx.iter().map(|&i| p[i]).sum::<f64>() / idx.len() as f64;
+        let (m, h) = (mean(&model), mean(&high));
+        let f = |k: &str| g[k].as_f64().unwrap();
+        assert!((f("model_psnr_db") - m).abs() < 1e-9, "{g}");
+        assert!((f("against_psnr_db") - h).abs() < 1e-9, "{g}");
+        assert!((f("gap_db") - (m - h)).abs() < 1e-9, "{g}");
+        assert!(f("gap_db") >= last, "sorted, the weakest first: {w}");
+        last = f("gap_db");
+        under += usize::from(m < h);
+        // the worst view is that scene's, and no view of it is further under OIDN high
+        let worst = g["worst_view"].as_u64().unwrap() as usize;
+        assert_eq!(files[worst], scene);
+        for &i in &idx {
+            assert!(model[i] - high[i] >= model[worst] - high[worst]);
+        }
+        // every scene's row is in the printed table
+        assert!(
+            stdout.contains(&format!("| {scene} | {} | {m:.2} | {h:.2} |", idx.len())),
+            "{stdout}"
+        );
+    }
+    assert_eq!(w["under"], under, "{w}");
+    // one row per scene, four columns: noisy | model | OIDN high | reference (64 px × 3)
+    let png = image::open(out.join("weakest_scenes.png")).unwrap();
+    assert_eq!(png.height(), 5 * (192 + 22 + 4) + 4);
+    assert!(png.width() >= 4 * 192 + 5 * 4, "{}", png.width());
+    assert!(
+        stdout.contains("noisy | lightspeed tract fp32 | oidn high | reference"),
+        "{stdout}"
+    );
+}

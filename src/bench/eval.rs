@@ -118,7 +118,6 @@ pub fn temporal(
     oidn: Option<(&OidnDoc, &std::path::Path)>,
     alphas: &[f32],
 ) -> Result<Option<Temporal>> {
-    use crate::error::UsageError;
     let ds = crate::data::Dataset::open(dir)?;
     let Some(geo) = crate::temporal::load(&ds, &frames.names)? else {
         return Ok(None);
@@ -149,33 +148,12 @@ pub fn temporal(
         });
     }
     if let Some((doc, json)) = oidn {
-        if let Some(fd) = &doc.frames_dir {
-            let base = json.parent().unwrap_or(std::path::Path::new(".")).join(fd);
-            for row in &doc.rows {
-                let folder = base.join(oidn_frames_folder(&row.method));
-                let mut y = Vec::with_capacity(frames.len());
-                for name in &frames.names {
-                    let f = folder.join(name);
-                    let img = crate::data::exr::read_passes(&f)?;
-                    if (img.width, img.height) != (frames.w, frames.h) {
-                        return Err(UsageError(format!(
-                            "{}: {}×{} pixels, the dataset's frames are {}×{}",
-                            f.display(),
-                            img.width,
-                            img.height,
-                            frames.w,
-                            frames.h
-                        ))
-                        .into());
-                    }
-                    y.push(crate::data::features::reference_rgb(&img)?.0);
-                }
-                out.push(TemporalRow {
-                    method: row.method.clone(),
-                    score: crate::temporal::score(&pairs, &y, &frames.refs),
-                });
-                oidn_outputs.push((row.method.clone(), y));
-            }
+        for (method, y) in oidn_frames(doc, json, frames)? {
+            out.push(TemporalRow {
+                method: method.clone(),
+                score: crate::temporal::score(&pairs, &y, &frames.refs),
+            });
+            oidn_outputs.push((method, y));
         }
     }
     Ok(Some(Temporal {
@@ -189,6 +167,177 @@ pub fn temporal(
         paths: pairs.ordered.clone(),
         oidn: oidn_outputs,
     }))
+}
+
+/// The frames `oidn_baseline.py --save-frames` kept for each of `doc`'s rows (`json`: the
+/// doc's own path, which its `frames_dir` is relative to), in `frames`' order; none when it
+/// kept none.
+pub fn oidn_frames(
+    doc: &OidnDoc,
+    json: &std::path::Path,
+    frames: &Frames,
+) -> Result<Vec<(String, Denoised)>> {
+    use crate::error::UsageError;
+    let mut out = Vec::new();
+    let Some(fd) = &doc.frames_dir else {
+        return Ok(out);
+    };
+    let base = json.parent().unwrap_or(std::path::Path::new(".")).join(fd);
+    for row in &doc.rows {
+        let folder = base.join(oidn_frames_folder(&row.method));
+        let mut y = Vec::with_capacity(frames.len());
+        for name in &frames.names {
+            let f = folder.join(name);
+            let img = crate::data::exr::read_passes(&f)?;
+            if (img.width, img.height) != (frames.w, frames.h) {
+                return Err(UsageError(format!(
+                    "{}: {}×{} pixels, the dataset's frames are {}×{}",
+                    f.display(),
+                    img.width,
+                    img.height,
+                    frames.w,
+                    frames.h
+                ))
+                .into());
+            }
+            y.push(crate::data::features::reference_rgb(&img)?.0);
+        }
+        out.push((row.method.clone(), y));
+    }
+    Ok(out)
+}
+
+/// One scene of [`weakest_scenes`]: its views' mean PSNR for the model and the row it is
+/// measured against, and the view where the model is furthest under that row.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct SceneGap {
+    pub scene: u32,
+    pub views: usize,
+    pub model_psnr_db: f64,
+    pub against_psnr_db: f64,
+    /// model − against, dB (mean over the scene's views).
+    pub gap_db: f64,
+    /// The blur baseline's mean PSNR on the scene.
+    pub blur_psnr_db: f64,
+    /// Index (in the report's frame order) of the scene's view with the lowest model − against.
+    pub worst_view: usize,
+}
+
+/// The per-scene comparison of a model row against another (OIDN high) over every frame.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct WeakestScenes {
+    pub method: String,
+    pub against: String,
+    pub scenes: usize,
+    /// Scenes where the model's mean PSNR is under `against`'s, more than 1 dB under it, and
+    /// under the blur's.
+    pub under: usize,
+    pub under_by_more_than_1db: usize,
+    pub under_blur: usize,
+    /// The weakest scenes, the largest deficit first (at most the count asked for).
+    pub weakest: Vec<SceneGap>,
+}
+
+/// Per scene (`scenes[i]`: frame i's scene id), the mean PSNR of `model`, `against` and
+/// `blur` (per-frame PSNR, one per frame each), sorted by model − against, lowest first: every
+/// scene, for the caller to count and cut.
+pub fn scene_gaps(scenes: &[u32], model: &[f64], against: &[f64], blur: &[f64]) -> Vec<SceneGap> {
+    assert!(
+        model.len() == scenes.len() && against.len() == scenes.len() && blur.len() == scenes.len(),
+        "scene_gaps: one PSNR per frame"
+    );
+    let mut ids: Vec<u32> = scenes.to_vec();
+    ids.sort_unstable();
+    ids.dedup();
+    let mean = |v: &[f64], idx: &[usize]| idx.iter().map(|&i| v[i]).sum::<f64>() / idx.len() as f64;
+    let mut out: Vec<SceneGap> = ids
+        .into_iter()
+        .map(|scene| {
+            let idx: Vec<usize> = (0..scenes.len()).filter(|&i| scenes[i] == scene).collect();
+            let worst_view = *idx
+                .iter()
+                .min_by(|&&i, &&j| (model[i] - against[i]).total_cmp(&(model[j] - against[j])))
+                .expect("a scene has a view");
+            let (m, a) = (mean(model, &idx), mean(against, &idx));
+            SceneGap {
+                scene,
+                views: idx.len(),
+                model_psnr_db: m,
+                against_psnr_db: a,
+                gap_db: m - a,
+                blur_psnr_db: mean(blur, &idx),
+                worst_view,
+            }
+        })
+        .collect();
+    out.sort_by(|a, b| a.gap_db.total_cmp(&b.gap_db).then(a.scene.cmp(&b.scene)));
+    out
+}
+
+/// [`scene_gaps`] of the best lightspeed row against the row named `against` (OIDN high), the
+/// counts over every scene and the `n` weakest; None when either row did not score every
+/// frame or there is no blur row.
+pub fn weakest_scenes(
+    rows: &[EvalRow],
+    models: usize,
+    scenes: &[u32],
+    against: &str,
+    n: usize,
+) -> Option<WeakestScenes> {
+    let frames = scenes.len();
+    let best = best_model_row(&rows[..models.min(rows.len())], frames);
+    let m = rows.get(best)?;
+    let a = rows.iter().find(|r| r.method == against)?;
+    let b = rows.get(1)?;
+    if !m.method.starts_with("lightspeed")
+        || [m, a, b].iter().any(|r| r.per_frame_psnr.len() != frames)
+        || frames == 0
+    {
+        return None;
+    }
+    let all = scene_gaps(
+        scenes,
+        &m.per_frame_psnr,
+        &a.per_frame_psnr,
+        &b.per_frame_psnr,
+    );
+    Some(WeakestScenes {
+        method: m.method.clone(),
+        against: against.into(),
+        scenes: all.len(),
+        under: all.iter().filter(|g| g.gap_db < 0.0).count(),
+        under_by_more_than_1db: all.iter().filter(|g| g.gap_db < -1.0).count(),
+        under_blur: all
+            .iter()
+            .filter(|g| g.model_psnr_db < g.blur_psnr_db)
+            .count(),
+        weakest: all.into_iter().take(n).collect(),
+    })
+}
+
+/// The markdown table of [`WeakestScenes`].
+pub fn weakest_table(w: &WeakestScenes) -> String {
+    let mut s = format!(
+        "The {} weakest of {} scenes for {} against {} (mean PSNR dB of each scene's views; \
+         under it on {}, more than 1 dB under on {}, under the blur on {}):\n\n\
+         | scene | views | {} | {} | difference | blur |\n|---:|---:|---:|---:|---:|---:|\n",
+        w.weakest.len(),
+        w.scenes,
+        w.method,
+        w.against,
+        w.under,
+        w.under_by_more_than_1db,
+        w.under_blur,
+        w.method,
+        w.against
+    );
+    for g in &w.weakest {
+        s += &format!(
+            "| {} | {} | {:.2} | {:.2} | {:+.2} | {:.2} |\n",
+            g.scene, g.views, g.model_psnr_db, g.against_psnr_db, g.gap_db, g.blur_psnr_db
+        );
+    }
+    s
 }
 
 /// What [`temporal`] found: the report, each path's view indices in frame order, and the
@@ -244,6 +393,9 @@ pub struct EvalReport {
     /// On a folder of camera paths (`render_cycles.py --sequence`): the temporal metrics.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub temporal: Option<TemporalReport>,
+    /// With OIDN's rows: the best lightspeed row per scene against OIDN high.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub weakest_scenes: Option<WeakestScenes>,
 }
 
 /// Quality metrics of denoised frames `y` (N×3×H×W) against the references.

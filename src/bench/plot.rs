@@ -170,12 +170,20 @@ pub fn contact_sheet(
     w: usize,
     h: usize,
     scale: usize,
-    rows: &[(String, [&[f32]; 3])],
+    rows: &[(String, Vec<&[f32]>)],
 ) -> Result<()> {
     crate::train::plot::ensure_font()?;
     let (tw, th) = (w * scale, h * scale);
     let label_h = 22;
-    let (sw, sh) = (3 * tw + 4 * 4, rows.len() * (th + label_h + 4) + 4);
+    let cols = rows.iter().map(|r| r.1.len()).max().unwrap_or(0);
+    // wide enough for the longest label too (~8 px per character at this font size)
+    let label_w = rows
+        .iter()
+        .map(|r| r.0.chars().count() * 8 + 12)
+        .max()
+        .unwrap_or(0);
+    let sw = (cols * tw + (cols + 1) * 4).max(label_w);
+    let sh = rows.len() * (th + label_h + 4) + 4;
     crate::io::write_atomic(path, |tmp| -> Result<()> {
         let root = BitMapBackend::new(tmp, (sw as u32, sh as u32)).into_drawing_area();
         root.fill(&WHITE)?;

@@ -34,7 +34,9 @@ pub struct EvalArgs {
     /// (its row says how many).
     #[arg(long, default_value_t = 120.0)]
     pub budget: f64,
-    /// Add OIDN rows from python_check/oidn_baseline.py's JSON (same dataset and split).
+    /// Add OIDN rows from python_check/oidn_baseline.py's JSON (same dataset and split), and
+    /// the five scenes where the model is furthest under OIDN high (mean PSNR of each scene's
+    /// views; a table, `weakest_scenes` in --json).
     #[arg(long)]
     pub with_oidn: Option<PathBuf>,
     /// On camera paths: the weights α of the new frame for the temporal-accumulation rows
@@ -45,8 +47,10 @@ pub struct EvalArgs {
     /// Write the results as JSON.
     #[arg(long)]
     pub json: Option<PathBuf>,
-    /// Folder for scatter.png (denoised against reference pixel values) and
-    /// contact_sheet.png (the worst and best frames).
+    /// Folder for scatter.png (denoised against reference pixel values), contact_sheet.png
+    /// (the worst and best frames) and, with --with-oidn, weakest_scenes.png (the worst view of
+    /// each of the five scenes where the model is furthest under OIDN high: noisy | model | OIDN
+    /// high, when `oidn_baseline.py --save-frames` kept its frames | reference).
     #[arg(long)]
     pub out: Option<PathBuf>,
     /// Folder for a self-contained report.html (the results table, per-scene bars against
@@ -173,6 +177,9 @@ pub fn eval(a: &EvalArgs) -> Result<()> {
     if let Some(o) = &oidn {
         rows.extend(o.rows.iter().cloned());
     }
+    let scenes = scene_ids(&a.dir, &frames.names)?;
+    let weakest =
+        lightspeed::bench::eval::weakest_scenes(&rows, outputs.len(), &scenes, "oidn high", 5);
     println!(
         "lightspeed eval: {} on {} views of the {} split of {} (PSNR and SSIM on clamped sRGB, peak 1)\n",
         model.display(),
@@ -185,6 +192,10 @@ pub fn eval(a: &EvalArgs) -> Result<()> {
         println!();
         print!("{}", lightspeed::bench::eval::temporal_table(&t.report));
     }
+    if let Some(w) = &weakest {
+        println!();
+        print!("{}", lightspeed::bench::eval::weakest_table(w));
+    }
     if let Some(dir) = &a.out {
         std::fs::create_dir_all(dir)
             .map_err(|e| UsageError(format!("{}: cannot create the folder: {e}", dir.display())))?;
@@ -194,6 +205,31 @@ pub fn eval(a: &EvalArgs) -> Result<()> {
             dir.display(),
             dir.display(),
         );
+        if let Some(w) = &weakest {
+            // OIDN's frames: those the temporal metrics read already, or read here
+            let loaded;
+            let oidn_y: &[(String, lightspeed::bench::eval::Denoised)] =
+                match (&temporal, &oidn, &a.with_oidn) {
+                    (Some(t), _, _) if !t.oidn.is_empty() => &t.oidn,
+                    (_, Some(doc), Some(json)) => {
+                        loaded = lightspeed::bench::eval::oidn_frames(doc, json, &frames)?;
+                        &loaded
+                    }
+                    _ => &[],
+                };
+            let cols = write_weakest(
+                &dir.join("weakest_scenes.png"),
+                &frames,
+                &rows,
+                &outputs,
+                w,
+                oidn_y,
+            )?;
+            println!(
+                "wrote {}/weakest_scenes.png (each weakest scene's worst view: {cols})",
+                dir.display()
+            );
+        }
         if let Some(t) = &temporal {
             let cols = write_paths(&dir.join("paths.png"), &frames, &rows, &outputs, t)?;
             println!(
@@ -213,6 +249,7 @@ pub fn eval(a: &EvalArgs) -> Result<()> {
         blur_val_frames: blur.val_frames,
         rows,
         temporal: temporal.map(|t| t.report),
+        weakest_scenes: weakest,
     };
     if let Some(dir) = &a.report {
         // the figures are drawn into a scratch folder and inlined
@@ -240,20 +277,6 @@ pub fn eval(a: &EvalArgs) -> Result<()> {
             },
         ];
         let _ = std::fs::remove_dir_all(&scratch);
-        let scene_of: std::collections::HashMap<String, u32> =
-            lightspeed::data::Dataset::open(&a.dir)?
-                .views
-                .iter()
-                .filter_map(|v| {
-                    let name = v.noisy.file_name()?.to_string_lossy().into_owned();
-                    Some((name, v.record.as_ref().map_or(0, |r| r.scene)))
-                })
-                .collect();
-        let scenes: Vec<u32> = frames
-            .names
-            .iter()
-            .map(|n| scene_of.get(n).copied().unwrap_or(0))
-            .collect();
         lightspeed::bench::report::write(dir, &report, &scenes, &figures)?;
         println!("\nwrote {}/report.html and report.json", dir.display());
     }
@@ -261,6 +284,77 @@ pub fn eval(a: &EvalArgs) -> Result<()> {
         write_json(p, &report)?;
     }
     Ok(())
+}
+
+/// The scene id of each named frame, from the dataset's manifest (0 where it has none).
+fn scene_ids(dir: &std::path::Path, names: &[String]) -> Result<Vec<u32>> {
+    let scene_of: std::collections::HashMap<String, u32> = lightspeed::data::Dataset::open(dir)?
+        .views
+        .iter()
+        .filter_map(|v| {
+            let name = v.noisy.file_name()?.to_string_lossy().into_owned();
+            Some((name, v.record.as_ref().map_or(0, |r| r.scene)))
+        })
+        .collect();
+    Ok(names
+        .iter()
+        .map(|n| scene_of.get(n).copied().unwrap_or(0))
+        .collect())
+}
+
+/// A contact sheet of each weakest scene's worst view (the one furthest under OIDN high):
+/// noisy | the model | OIDN high (when its frames were saved) | reference, each labelled with
+/// its PSNR; the columns' names, joined.
+fn write_weakest(
+    path: &std::path::Path,
+    frames: &lightspeed::bench::Frames,
+    rows: &[lightspeed::bench::eval::EvalRow],
+    outputs: &[lightspeed::bench::eval::Denoised],
+    w: &lightspeed::bench::eval::WeakestScenes,
+    oidn: &[(String, lightspeed::bench::eval::Denoised)],
+) -> Result<String> {
+    let m = (0..outputs.len())
+        .find(|&i| rows[i].method == w.method)
+        .unwrap_or(outputs.len() - 1);
+    let a = rows.iter().find(|r| r.method == w.against);
+    let oidn_y = oidn
+        .iter()
+        .find(|(name, _)| *name == w.against)
+        .map(|(_, y)| y);
+    let sheet: Vec<(String, Vec<&[f32]>)> = w
+        .weakest
+        .iter()
+        .map(|g| {
+            let i = g.worst_view;
+            let mut label = format!(
+                "scene {} ({:+.2} dB against {} over {} views), {}: noisy {:.2} | {} {:.2}",
+                g.scene,
+                g.gap_db,
+                w.against,
+                g.views,
+                frames.names[i].trim_end_matches(".noisy.exr"),
+                rows[0].per_frame_psnr[i],
+                rows[m].method.replace("lightspeed ", ""),
+                rows[m].per_frame_psnr[i]
+            );
+            if let Some(a) = a {
+                label += &format!(" | {} {:.2}", a.method, a.per_frame_psnr[i]);
+            }
+            let mut imgs = vec![frames.noisy[i].as_slice(), outputs[m][i].as_slice()];
+            if let Some(y) = oidn_y {
+                imgs.push(y[i].as_slice());
+            }
+            imgs.push(frames.refs[i].as_slice());
+            (label + " | reference", imgs)
+        })
+        .collect();
+    lightspeed::bench::plot::contact_sheet(path, frames.w, frames.h, 3, &sheet)?;
+    let mut cols = vec!["noisy".to_string(), rows[m].method.clone()];
+    if oidn_y.is_some() {
+        cols.push(w.against.clone());
+    }
+    cols.push("reference".into());
+    Ok(cols.join(" | "))
 }
 
 /// An animated PNG of the first two camera paths: noisy | OIDN high (when its frames were
@@ -317,7 +411,7 @@ fn write_plots(
         (&rows[best], &outputs[best]),
     )?;
     let (pick, k) = lightspeed::bench::eval::worst_and_best(&rows[best].per_frame_psnr, 4);
-    let sheet: Vec<(String, [&[f32]; 3])> = pick
+    let sheet: Vec<(String, Vec<&[f32]>)> = pick
         .iter()
         .enumerate()
         .map(|(r, &i)| {
@@ -330,7 +424,7 @@ fn write_plots(
                     rows[best].method,
                     rows[best].per_frame_psnr[i]
                 ),
-                [
+                vec![
                     frames.noisy[i].as_slice(),
                     outputs[best][i].as_slice(),
                     frames.refs[i].as_slice(),
