@@ -10,7 +10,9 @@ Quality on the held-out scenes of both scene families:
   (dataset/manifests/structured-seed0.csv renders it);
 OIDN's rows from python_check/oidn_baseline.py on the same views. Speed: the fastest row of
 `lightspeed bench --with-oidn` per model, OIDN timed by oidnBenchmark in the same run — two
-runs per model on the AMD EPYC (AVX2; docs/bench/bench_avx2_*.json) and one on the Intel
+runs per model on the AMD EPYC (AVX2; docs/bench/bench_avx2_*.json: the default and
+plaza-w16 2026-12-17, the fast tier 2026-12-24, its int8 file calibrated on 64 training frames
+of data/ms4, docs/experiments.md "Filtering at reduced resolution") and one on the Intel
 Xeon Ice Lake (AVX-512 + VNNI; docs/bench/pareto2_*.json, studies/pareto2.bench.sh). Standard
 library only; tests/docs.rs checks that the README holds exactly this output.
 """
@@ -21,7 +23,7 @@ ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
 # name, what it is, its structured-family JSON, whether it has EPYC bench runs
 MODELS = [
     ("mixed-k9s2-w32", "the default, `--quality high`", "structured-seed0-test_default", True),
-    ("rs-d3w16-k5s4", "`--quality fast`: multi-scale, both families", "structured-seed0-test_rs-d3w16-k5s4", False),
+    ("rs-d3w16-k5s4", "`--quality fast`: multi-scale, both families", "structured-seed0-test_rs-d3w16-k5s4", True),
     ("plaza-w16", "trained on the plaza alone", "structured-seed0-test_plaza-w16", True),
 ]
 
