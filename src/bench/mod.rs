@@ -75,6 +75,13 @@ fn low_precision_ops_per_cycle(cpu: &Capabilities, fma_units: usize) -> (LowUnit
     (bf16, int8)
 }
 
+/// The clock (GHz) the measured FMA loop implies, where it is above the nominal `ghz` that gave
+/// `formula_gflops`: the loop's GFLOP/s over the formula's FLOP per cycle.
+fn loop_clock(ghz: f64, formula_gflops: f64, measured: Option<f64>) -> Option<f64> {
+    let g = measured? / (formula_gflops / ghz);
+    (g > ghz).then_some(g)
+}
+
 /// GFLOP/s of one core running independent 512-bit FMAs for about `secs` seconds.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
@@ -202,18 +209,25 @@ pub fn cpu_peak(ghz: Option<f64>, override_gflops: Option<f64>) -> CpuPeak {
     // a percentage of the lower one would flatter
     let gflops = override_gflops.unwrap_or(formula_gflops.max(measured.unwrap_or(0.0)));
     let (bf16, int8) = low_precision_ops_per_cycle(cpu, fma_units);
+    // The bf16 and int8 units run at the clock the FMA loop ran at, where that is above the
+    // nominal one: on an AMD EPYC Zen 5 the loop read 575 GFLOP/s, 4.49 GHz against /proc's
+    // 2.60, and at 2.60 GHz OpenVINO's bf16 rows read 88 % of the "peak".
+    let (low_ghz, clock) = match loop_clock(ghz, formula_gflops, measured) {
+        Some(g) => (g, " (the FMA loop's clock)"),
+        None => (ghz, ""),
+    };
     let mut low = vec![];
     for (what, unit) in [("bf16 GFLOP/s", bf16), ("int8 GOP/s", int8)] {
         if let Some((per, name)) = unit {
             low.push(format!(
-                "{what}: {cores} cores × {ghz:.2} GHz × {per:.0} per cycle ({name}) = {:.0}",
-                cores as f64 * ghz * per
+                "{what}: {cores} cores × {low_ghz:.2} GHz{clock} × {per:.0} per cycle ({name}) = {:.0}",
+                cores as f64 * low_ghz * per
             ));
         }
     }
     CpuPeak {
-        bf16_gflops: bf16.map(|(per, _)| cores as f64 * ghz * per),
-        int8_gops: int8.map(|(per, _)| cores as f64 * ghz * per),
+        bf16_gflops: bf16.map(|(per, _)| cores as f64 * low_ghz * per),
+        int8_gops: int8.map(|(per, _)| cores as f64 * low_ghz * per),
         low_precision_formula: low.join("; "),
         model,
         cores,
@@ -526,10 +540,20 @@ pub fn bench_table(r: &BenchReport, oidn: Option<&eval::OidnDoc>) -> String {
 
 #[cfg(test)]
 mod peaks {
-    use super::low_precision_ops_per_cycle;
+    use super::{loop_clock, low_precision_ops_per_cycle};
     use crate::cpu::Capabilities;
     fn caps(flags: &str) -> Capabilities {
         Capabilities::from_cpuinfo(&format!("flags\t: {flags}\n"))
+    }
+
+    /// The bf16 / int8 peaks use the clock the FMA loop ran at when it is above the nominal one
+    /// (an AMD EPYC Zen 5: 575 GFLOP/s measured against 332 at /proc's 2.60 GHz), never a lower one.
+    #[test]
+    fn low_precision_peaks_take_the_fma_loops_clock_when_higher() {
+        let g = loop_clock(2.6, 332.8, Some(575.0)).unwrap();
+        assert!((g - 4.492).abs() < 1e-3, "{g}");
+        assert_eq!(loop_clock(2.6, 332.8, Some(300.0)), None);
+        assert_eq!(loop_clock(2.6, 332.8, None), None);
     }
 
     /// The unit picked for each CPU's flags: AMX where present, then AVX-512, then AVX2 (an

@@ -122,8 +122,17 @@ pub fn bench(a: &BenchArgs) -> Result<()> {
         .max_by(|x, y| x.frames_per_s.total_cmp(&y.frames_per_s))
     {
         println!(
-            "\nfastest: {} {} at batch {}: {:.0} frames/s ({:.1} % of peak)",
-            best.runtime, best.precision, best.batch, best.frames_per_s, best.pct_of_peak
+            "\nfastest: {} {} at batch {}: {:.0} frames/s ({:.1} % of the fp32 peak{})",
+            best.runtime,
+            best.precision,
+            best.batch,
+            best.frames_per_s,
+            best.pct_of_peak,
+            best.note
+                .split("; ")
+                .find(|n| n.ends_with(" peak"))
+                .map(|n| format!(", {n}"))
+                .unwrap_or_default()
         );
         if let Some(o) = report
             .oidn_benchmark
