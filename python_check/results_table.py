@@ -12,8 +12,10 @@ OIDN's rows from python_check/oidn_baseline.py on the same views. Speed: the fas
 `lightspeed bench --with-oidn` per model, OIDN timed by oidnBenchmark in the same run — two
 runs per model on the AMD EPYC (AVX2; docs/bench/bench_avx2_*.json: the default and
 plaza-w16 2026-12-17, the fast tier 2026-12-24, its int8 file calibrated on 64 training frames
-of data/ms4, docs/experiments.md "Filtering at reduced resolution") and one on the Intel
-Xeon Ice Lake (AVX-512 + VNNI; docs/bench/pareto2_*.json, studies/pareto2.bench.sh). Standard
+of data/ms4, docs/experiments.md "Filtering at reduced resolution"), one on the Intel
+Xeon Ice Lake (AVX-512 + VNNI; docs/bench/pareto2_*.json, studies/pareto2.bench.sh) and two
+on the AMD EPYC Zen 5 (AVX-512, VNNI, AVX512-BF16; docs/bench/bench_zen5_*.json, 2026-12-24,
+docs/benchmarks.md "On an AMD EPYC Zen 5"). Standard
 library only; tests/docs.rs checks that the README holds exactly this output.
 """
 import json
@@ -55,7 +57,12 @@ def speed(runs):
     """`fps (runtime precision, batch): ratio× OIDN fast` over one or more runs of one CPU."""
     best = [fastest(r) for r in runs]
     ratio = [b["frames_per_s"] / oidn_fps(r, "fast") for b, r in zip(best, runs)]
-    how = f"{best[0]['runtime']} {best[0]['precision']}, batch {best[0]['batch']}"
+    # the runs' fastest rows, in run order, where they differ ("openvino bf16 / int8")
+    kinds = list(dict.fromkeys(f"{b['runtime']} {b['precision']}" for b in best))
+    rt = kinds[0].split()[0]
+    if len(kinds) > 1 and all(k.split()[0] == rt for k in kinds):
+        kinds = [kinds[0]] + [k.split()[1] for k in kinds[1:]]
+    how = f"{' / '.join(kinds)}, batch {'/'.join(dict.fromkeys(str(b['batch']) for b in best))}"
     return f"{span([b['frames_per_s'] for b in best])} ({how}): {span(ratio, '{:.2f}')}×"
 
 
@@ -71,27 +78,32 @@ def main():
     epyc = {m: [load(f"docs/bench/bench_avx2_{m}.json"), load(f"docs/bench/bench_avx2_{m}_run2.json")]
             for m, _, _, has in MODELS if has}
     icelake = {m: [load(f"docs/bench/pareto2_{m}.json")] for m in ("mixed-k9s2-w32", "rs-d3w16-k5s4")}
+    zen5 = {m: [load(f"docs/bench/bench_zen5_{m}.json"), load(f"docs/bench/bench_zen5_{m}_run2.json")]
+            for m, _, _, _ in MODELS}
     rows = []
     blur = lambda d: next(r for m, r in d.items() if m.startswith("Gaussian blur"))  # noqa: E731
-    rows.append(("noisy 1-spp input", quality(rt60["noisy (1 spp)"]), quality(st["noisy (1 spp)"]), "—", "—"))
-    rows.append((blur(rt60)["method"], quality(blur(rt60)), quality(blur(st)), "—", "—"))
+    rows.append(("noisy 1-spp input", quality(rt60["noisy (1 spp)"]), quality(st["noisy (1 spp)"]), "—", "—", "—"))
+    rows.append((blur(rt60)["method"], quality(blur(rt60)), quality(blur(st)), "—", "—", "—"))
     for q in ("fast", "high"):
         e = span([oidn_fps(r, q) for r in epyc[MODELS[0][0]]])
         i = span([oidn_fps(r, q) for r in icelake[MODELS[0][0]]])
+        z = span([oidn_fps(r, q) for r in zen5[MODELS[0][0]]])
         rows.append((f"OIDN 2.5 {q} (colour + albedo + normal)", quality(oidn_r[f"oidn {q}"]),
-                     quality(oidn_s[f"oidn {q}"]), f"{e} (oidnBenchmark)", f"{i} (oidnBenchmark)"))
+                     quality(oidn_s[f"oidn {q}"]), f"{e} (oidnBenchmark)", f"{i} (oidnBenchmark)",
+                     f"{z} (oidnBenchmark)"))
     for model, what, st_json, _ in MODELS:
         r = ours(load(f"docs/results/random-test60_{model}.json"))
         s = ours(load(f"docs/results/{st_json}.json"))
         rows.append((f"**lightspeed `{model}`** ({what})", quality(r), quality(s),
                      speed(epyc[model]) if model in epyc else "—",
-                     speed(icelake[model]) if model in icelake else "—"))
+                     speed(icelake[model]) if model in icelake else "—", speed(zen5[model])))
     out = ["| method | random family: 5 held-out scenes (`samples/random-test60`, 60 views) "
            "| structured family: 10 held-out scenes (120 views) "
            "| frames/s, × OIDN fast: AMD EPYC (AVX2; two runs) "
-           "| frames/s, × OIDN fast: Intel Xeon Ice Lake (AVX-512, VNNI) |",
-           "|---|---:|---:|---:|---:|"]
-    out += [f"| {a} | {b} | {c} | {d} | {e} |" for a, b, c, d, e in rows]
+           "| frames/s, × OIDN fast: Intel Xeon Ice Lake (AVX-512, VNNI) "
+           "| frames/s, × OIDN fast: AMD EPYC Zen 5 (AVX-512, VNNI, bf16; two runs) |",
+           "|---|---:|---:|---:|---:|---:|"]
+    out += ["| " + " | ".join(r) + " |" for r in rows]
     print("\n".join(out))
 
 
