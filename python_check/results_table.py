@@ -22,12 +22,21 @@ import json
 import os
 
 ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
-# name, what it is, its structured-family JSON, whether it has EPYC bench runs
+# name, what it is, its structured-family JSON; a CPU's column is "—" where the model has no
+# bench runs on it
 MODELS = [
-    ("mixed-k9s2-w32", "the default, `--quality high`", "structured-seed0-test_default", True),
-    ("rs-d3w16-k5s4", "`--quality fast`: multi-scale, both families", "structured-seed0-test_rs-d3w16-k5s4", True),
-    ("plaza-w16", "trained on the plaza alone", "structured-seed0-test_plaza-w16", True),
+    ("mixed-k9s2-w32", "the default, `--quality high`", "structured-seed0-test_default"),
+    ("rs-d3w16-k5s4-pooled", "`--quality fast`: multi-scale, pooled kernel pyramid, both families",
+     "structured-seed0-test_rs-d3w16-k5s4-pooled"),
+    ("rs-d3w16-k5s4", "the fast tier until 2026-12-24: à-trous kernel pyramid, same data; retired, in git history",
+     "structured-seed0-test_rs-d3w16-k5s4"),
+    ("plaza-w16", "trained on the plaza alone", "structured-seed0-test_plaza-w16"),
 ]
+
+
+def runs(*names):
+    """The bench JSONs of one model on one CPU that exist (one run per name)."""
+    return [load(n) for n in names if os.path.exists(os.path.join(ROOT, n))]
 
 
 def load(rel):
@@ -75,11 +84,9 @@ def main():
     st = {r["method"]: r for r in load(f"docs/results/{MODELS[0][2]}.json")["rows"]}
     oidn_r = {r["method"]: r for r in load("docs/results/random-test60_oidn.json")["rows"]}
     oidn_s = {r["method"]: r for r in load("docs/results/structured-seed0-test_oidn.json")["rows"]}
-    epyc = {m: [load(f"docs/bench/bench_avx2_{m}.json"), load(f"docs/bench/bench_avx2_{m}_run2.json")]
-            for m, _, _, has in MODELS if has}
-    icelake = {m: [load(f"docs/bench/pareto2_{m}.json")] for m in ("mixed-k9s2-w32", "rs-d3w16-k5s4")}
-    zen5 = {m: [load(f"docs/bench/bench_zen5_{m}.json"), load(f"docs/bench/bench_zen5_{m}_run2.json")]
-            for m, _, _, _ in MODELS}
+    epyc = {m: runs(f"docs/bench/bench_avx2_{m}.json", f"docs/bench/bench_avx2_{m}_run2.json") for m, _, _ in MODELS}
+    icelake = {m: runs(f"docs/bench/pareto2_{m}.json") for m, _, _ in MODELS}
+    zen5 = {m: runs(f"docs/bench/bench_zen5_{m}.json", f"docs/bench/bench_zen5_{m}_run2.json") for m, _, _ in MODELS}
     rows = []
     blur = lambda d: next(r for m, r in d.items() if m.startswith("Gaussian blur"))  # noqa: E731
     rows.append(("noisy 1-spp input", quality(rt60["noisy (1 spp)"]), quality(st["noisy (1 spp)"]), "—", "—", "—"))
@@ -91,12 +98,12 @@ def main():
         rows.append((f"OIDN 2.5 {q} (colour + albedo + normal)", quality(oidn_r[f"oidn {q}"]),
                      quality(oidn_s[f"oidn {q}"]), f"{e} (oidnBenchmark)", f"{i} (oidnBenchmark)",
                      f"{z} (oidnBenchmark)"))
-    for model, what, st_json, _ in MODELS:
+    for model, what, st_json in MODELS:
         r = ours(load(f"docs/results/random-test60_{model}.json"))
         s = ours(load(f"docs/results/{st_json}.json"))
-        rows.append((f"**lightspeed `{model}`** ({what})", quality(r), quality(s),
-                     speed(epyc[model]) if model in epyc else "—",
-                     speed(icelake[model]) if model in icelake else "—", speed(zen5[model])))
+        name = f"lightspeed `{model}`" if "retired" in what else f"**lightspeed `{model}`**"
+        rows.append((f"{name} ({what})", quality(r), quality(s),
+                     *(speed(cpu[model]) if cpu[model] else "—" for cpu in (epyc, icelake, zen5))))
     out = ["| method | random family: 5 held-out scenes (`samples/random-test60`, 60 views) "
            "| structured family: 10 held-out scenes (120 views) "
            "| frames/s, × OIDN fast: AMD EPYC (AVX2; two runs) "

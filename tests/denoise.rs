@@ -659,7 +659,7 @@ fn quality_tiers_resolve_or_refuse_in_one_line() {
     ]);
     assert_eq!(rc, 0, "{err}");
     assert!(
-        format!("{out}{err}").contains("rs-d3w16-k5s4"),
+        format!("{out}{err}").contains("rs-d3w16-k5s4-pooled"),
         "{out}{err}"
     );
 }

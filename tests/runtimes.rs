@@ -256,8 +256,12 @@ fn exported_files_pass_the_onnx_checker() {
             "mixed-k9s2-w32-demod-clean",
             "mixed-k9s2-w32-demod-clean.fp16.onnx",
         ),
-        ("fp32", "rs-d3w16-k5s4", "rs-d3w16-k5s4.onnx"),
-        ("fp16", "rs-d3w16-k5s4", "rs-d3w16-k5s4.fp16.onnx"),
+        ("fp32", "rs-d3w16-k5s4-pooled", "rs-d3w16-k5s4-pooled.onnx"),
+        (
+            "fp16",
+            "rs-d3w16-k5s4-pooled",
+            "rs-d3w16-k5s4-pooled.fp16.onnx",
+        ),
     ] {
         let f = d.path().join(name);
         let (rc, out, err) = run_cli(&[

@@ -75,7 +75,7 @@ pub struct ModelArgs {
     pub model: Option<PathBuf>,
     /// Quality tier instead of --model, as OIDN has them: `high` is the best shipped model (the
     /// default); `fast` is the fastest shipped model at OIDN high's PSNR on the random family's
-    /// held-out scenes, models/rs-d3w16-k5s4.onnx (1-spp aux only; models/README.md).
+    /// held-out scenes, models/rs-d3w16-k5s4-pooled.onnx (1-spp aux only; models/README.md).
     /// `bench` and `eval` take it too.
     #[arg(long, value_enum, conflicts_with = "model")]
     pub quality: Option<lightspeed::runtime::Quality>,
@@ -153,7 +153,7 @@ pub struct CompareArgs {
     #[arg(long)]
     pub model: Option<PathBuf>,
     /// Quality tier instead of --model: `high` (the default model) or `fast`
-    /// (models/rs-d3w16-k5s4.onnx; models/README.md).
+    /// (models/rs-d3w16-k5s4-pooled.onnx; models/README.md).
     #[arg(long, value_enum, conflicts_with = "model")]
     pub quality: Option<lightspeed::runtime::Quality>,
     /// Runtimes, comma-separated: tract, ort, candle, openvino.

@@ -85,9 +85,9 @@ pub fn shipped_for(aux: crate::data::AuxSource, fp16: bool) -> &'static str {
 #[serde(rename_all = "lowercase")]
 pub enum Quality {
     /// The fastest shipped model that holds OIDN high's PSNR on the random family's held-out
-    /// scenes: [`FAST_MODEL`], a multi-scale UNet (docs/experiments.md, "Both families'
-    /// front, and the fast tier"). It misses the tier's 8×-OIDN-fast target; the card says by
-    /// how much.
+    /// scenes: [`FAST_MODEL`], a multi-scale UNet with a pooled kernel pyramid
+    /// (docs/experiments.md, "The pooled pyramid in the fast tier"). It misses the tier's
+    /// 8×-OIDN-fast target; the card says by how much.
     Fast,
     /// The best-quality shipped model: the default, mixed-k9s2-w32.
     High,
@@ -97,12 +97,13 @@ pub enum Quality {
 /// tier follow it).
 macro_rules! fast_model {
     () => {
-        "rs-d3w16-k5s4"
+        "rs-d3w16-k5s4-pooled"
     };
 }
 
-/// The fast tier's model: depth 3, widths 16, 32, 64, 128, a 5×5 kernel head at four scales,
-/// trained on the random and the structured family (models/README.md has its card). Trained on
+/// The fast tier's model: depth 3, widths 16, 32, 64, 128, a 5×5 kernel head at four scales of
+/// a pooled pyramid (scale s filtered at 1/2^s resolution), trained on the random and the
+/// structured family (models/README.md has its card). Trained on
 /// 1-spp aux only. A tier is resolved to its fp32 file (other precisions are exported from it
 /// in memory), so only that file is built in.
 pub const FAST_MODEL: &str = concat!("models/", fast_model!(), ".onnx");
