@@ -28,7 +28,7 @@ MODELS = [
     ("mixed-k9s2-w32", "the default, `--quality high`", "structured-seed0-test_default"),
     ("rs-d3w16-k5s4-pooled", "`--quality fast`: multi-scale, pooled kernel pyramid, both families",
      "structured-seed0-test_rs-d3w16-k5s4-pooled"),
-    ("rs-d3w16-k5s4", "the fast tier until 2026-12-24: à-trous kernel pyramid, same data; retired, in git history",
+    ("rs-d3w16-k5s4", "the fast tier until 2026-12-24: à-trous kernel pyramid, 30 structured scenes; retired, in git history",
      "structured-seed0-test_rs-d3w16-k5s4"),
     ("plaza-w16", "trained on the plaza alone", "structured-seed0-test_plaza-w16"),
 ]
