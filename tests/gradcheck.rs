@@ -434,7 +434,7 @@ fn check_tape_against_autograd(
     (tol_y, tol_g): (f64, f64),
 ) {
     use lightspeed::train::adam::trainable_vars;
-    let x = rand_f32(&[3, 12, 16, 16], 46);
+    let x = rand_f32(&[3, cfg.in_channels(), 16, 16], 46);
     let t = rand_f32(&[3, 3, 16, 16], 47);
     let (net, vm) = model::build(cfg, net_seed, DType::F32, &Device::Cpu).unwrap();
     assert!(net.tape_supported(&x));
@@ -520,7 +520,7 @@ fn tape_train_step_matches_autograd_step() {
         assert_eq!(net.tape_supported(&x), tape);
         let mut opt = Adam::new(trainable_vars(&vm), 1e-2).unwrap();
         for _ in 0..3 {
-            train_step(&net, &mut opt, &x, &t, Objective::L2).unwrap();
+            train_step(&net, &mut opt, &x, &t, Objective::L2, None).unwrap();
         }
         let data = vm.data().lock().unwrap();
         let mut names: Vec<_> = data.keys().cloned().collect();
@@ -980,10 +980,16 @@ fn every_form_of_the_unet_agrees_at_depths_1_to_4() {
             kernel_pyramid: lightspeed::model::Pyramid::Pooled,
             ..table.clone()
         };
-        for cfg in plain.into_iter().chain([table, pooled]) {
+        // and recurrent: four more inputs, one more logit, the blend after the head
+        let recurrent = ModelConfig {
+            recurrent: true,
+            ..pooled.clone()
+        };
+        for cfg in plain.into_iter().chain([table, pooled, recurrent]) {
             let head = cfg.head;
             cfg.validate().unwrap();
-            let x = rand_f32(&[2, 12, h, w], 50 + depth as u64);
+            let c = cfg.in_channels();
+            let x = rand_f32(&[2, c, h, w], 50 + depth as u64);
             let (net, _vm) = model::build(&cfg, 8, DType::F32, &Device::Cpu).unwrap();
             // a training step's batch statistics move the running ones off their (0, 1) start,
             // so that folding has something to fold; the tape's output is the training one
@@ -1013,8 +1019,8 @@ fn every_form_of_the_unet_agrees_at_depths_1_to_4() {
             // sees raw radiance and applies the transform itself
             let hw = h * w;
             for f in 0..2 {
-                for c in 0..3 {
-                    for v in &mut raw[(f * 12 + c) * hw..(f * 12 + c + 1) * hw] {
+                for (ch, _) in cfg.transformed_channels() {
+                    for v in &mut raw[(f * c + ch) * hw..(f * c + ch + 1) * hw] {
                         *v = v.exp_m1();
                     }
                 }
@@ -1040,5 +1046,92 @@ fn every_form_of_the_unet_agrees_at_depths_1_to_4() {
                 "depth {depth} {head:?}: table {table} vs graph {graph}"
             );
         }
+    }
+}
+
+// --- the recurrent model's blend
+
+/// The blend of the head's output with the warped history (candle ops) by finite differences
+/// in f64, with respect to the head's output and the blend logit, for a log-space and the
+/// linear transform; the mask is fractional here so that every term is exercised.
+#[test]
+fn recurrent_blend_reference_gradcheck() {
+    use lightspeed::model::recurrent;
+    for transform in [Transform::Log1p, Transform::None, Transform::Demod] {
+        let cfg = ModelConfig {
+            recurrent: true,
+            ..kernel_cfg(transform, 3, 1, 1)
+        };
+        let x = rand_tensor(&[2, cfg.in_channels(), 4, 5], 80, 0.0, 1.5);
+        let y = Var::from_tensor(&rand_tensor(&[2, 3, 4, 5], 81, 0.0, 2.0)).unwrap();
+        let l = Var::from_tensor(&rand_tensor(&[2, 1, 4, 5], 82, -2.0, 2.0)).unwrap();
+        let lt = l.as_tensor().clone();
+        let err = check(&y, &|y| {
+            wsum(&recurrent::apply_tensor(&cfg, y, &lt, &x)?, 83)
+        });
+        assert!(err < TOL, "{transform:?} d/dy: {err}");
+        let yt = y.as_tensor().clone();
+        let err = check(&l, &|l| {
+            wsum(&recurrent::apply_tensor(&cfg, &yt, l, &x)?, 84)
+        });
+        assert!(err < TOL, "{transform:?} d/dlogit: {err}");
+    }
+}
+
+/// The blend never lets invalid history through: where the mask is 0 the output is the
+/// head's, whatever the history and the logit; where it is 1 and the logit large, the
+/// history's.
+#[test]
+fn recurrent_blend_follows_the_mask() {
+    use lightspeed::model::recurrent;
+    let cfg = ModelConfig {
+        recurrent: true,
+        ..kernel_cfg(Transform::Log1p, 3, 1, 1)
+    };
+    let (h, w) = (2, 3);
+    let hw = h * w;
+    let c = cfg.in_channels();
+    let p0 = recurrent::prev_channel(&cfg);
+    let mut x = vec![0.3f32; c * hw];
+    for k in 0..3 * hw {
+        x[p0 * hw + k] = 1.7; // the history (transformed)
+    }
+    for j in 0..hw {
+        x[(p0 + 3) * hw + j] = if j % 2 == 0 { 0.0 } else { 1.0 };
+    }
+    let y = vec![0.4f32; 3 * hw];
+    let logit = vec![30.0f32; hw];
+    let (out, _) = recurrent::forward(&cfg, &y, &logit, &x, 1, hw);
+    for ch in 0..3 {
+        for j in 0..hw {
+            let want = if j % 2 == 0 { 0.4 } else { 1.7 };
+            assert!(
+                (out[ch * hw + j] - want).abs() < 1e-5,
+                "{j}: {}",
+                out[ch * hw + j]
+            );
+        }
+    }
+}
+
+/// The whole recurrent UNet: the hand-written tape (the blend's forward and backward after
+/// the pooled head) gives candle's autograd gradients, for each transform.
+#[test]
+fn tape_backward_matches_autograd_with_the_recurrent_blend() {
+    let objective = lightspeed::train::loss::Objective::Phase1 {
+        alpha: 0.7,
+        ssim: 0.0,
+    };
+    for transform in [Transform::Log1p, Transform::Demod] {
+        let cfg = ModelConfig {
+            depth: 2,
+            width: 3,
+            widths: vec![3, 7, 5],
+            kernel_pyramid: lightspeed::model::Pyramid::Pooled,
+            recurrent: true,
+            ..kernel_cfg(transform, 3, 1, 3)
+        };
+        cfg.validate().unwrap();
+        check_tape_against_autograd(&cfg, 8, objective, (1e-5, 1e-4));
     }
 }

@@ -108,10 +108,11 @@ impl FoldedUNet {
     /// radiance). f32 runs the trainer's matmul kernels; other dtypes candle's own ops.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let y = self.forward_head(x, &mut |_, _| Ok(()))?;
-        match self.config.head {
-            Head::Direct => Ok(y),
-            Head::Kernel => kernel_head::apply(&self.config, &y, x),
-        }
+        let cfg = &self.config;
+        super::recurrent::head_then_blend(cfg, &y, x, |y| match cfg.head {
+            Head::Direct => Ok(y.clone()),
+            Head::Kernel => kernel_head::apply(cfg, y, x),
+        })
     }
 
     /// Run the network (without the kernel head's filter) and show `obs` the input of every

@@ -25,6 +25,7 @@ use crate::data::FeatureList;
 pub mod arch;
 pub mod folded;
 pub mod kernel_head;
+pub mod recurrent;
 pub mod tape;
 pub mod transform;
 
@@ -185,6 +186,11 @@ pub struct ModelConfig {
     /// each at its own reduced resolution and blended (see [`Pyramid`]).
     #[serde(skip_serializing_if = "Pyramid::is_atrous")]
     pub kernel_pyramid: Pyramid,
+    /// A recurrent model (see [`recurrent`]): four more input channels after the features
+    /// (the previous output warped into this frame and its validity mask) and one more head
+    /// logit, the per-pixel weight of that history in the output. Written only when set.
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub recurrent: bool,
 }
 
 impl Default for ModelConfig {
@@ -201,6 +207,7 @@ impl Default for ModelConfig {
             kernel_dilation: 1,
             kernel_scales: 1,
             kernel_pyramid: Pyramid::Atrous,
+            recurrent: false,
         }
     }
 }
@@ -230,29 +237,32 @@ impl ModelConfig {
         };
         format!(
             "--depth {} {width} --features {} --transform {} --head {} --kernel-size {} \
-             --kernel-dilation {} --kernel-scales {}{pyramid}",
+             --kernel-dilation {} --kernel-scales {}{pyramid}{}",
             self.depth,
             self.features,
             name(self.transform.to_possible_value()),
             name(self.head.to_possible_value()),
             self.kernel_size,
             self.kernel_dilation,
-            self.kernel_scales
+            self.kernel_scales,
+            if self.recurrent { " --recurrent" } else { "" }
         )
     }
 
     /// Channels of the last 1×1 convolution: 3 (direct), `kernel_scales · kernel_size²`
     /// (kernel), plus `kernel_scales` blend logits for the pooled pyramid.
     pub fn head_channels(&self) -> usize {
-        match self.head {
-            Head::Direct => 3,
-            Head::Kernel => kernel_head::logits_per_pixel(self),
-        }
+        let blend = usize::from(self.recurrent);
+        blend
+            + match self.head {
+                Head::Direct => 3,
+                Head::Kernel => kernel_head::logits_per_pixel(self),
+            }
     }
     /// The head in words, as the ONNX metadata and `export-onnx` say it: `direct`, or e.g.
     /// `kernel 5x5 dilation 1, 4 scales pooled`.
     pub fn head_label(&self) -> String {
-        match self.head {
+        let head: String = match self.head {
             Head::Direct => "direct".into(),
             Head::Kernel => format!(
                 "kernel {k}x{k} dilation {}{}",
@@ -264,7 +274,8 @@ impl ModelConfig {
                 },
                 k = self.kernel_size
             ),
-        }
+        };
+        head + if self.recurrent { ", recurrent" } else { "" }
     }
     /// Channels of level `i` (0 = full resolution, `depth` = the bottleneck).
     pub fn level_width(&self, i: usize) -> usize {
@@ -281,8 +292,30 @@ impl ModelConfig {
     pub fn feature_list(&self) -> FeatureList {
         self.features.clone()
     }
+    /// Input channels: the features', and for a recurrent model
+    /// [`recurrent::EXTRA_CHANNELS`] more.
     pub fn in_channels(&self) -> usize {
         self.features.channels()
+            + if self.recurrent {
+                recurrent::EXTRA_CHANNELS
+            } else {
+                0
+            }
+    }
+    /// The channels the input transform applies to, each with its colour (0 = R): the `rgb`
+    /// feature's and a recurrent model's warped previous output.
+    pub fn transformed_channels(&self) -> Vec<(usize, usize)> {
+        let mut v: Vec<(usize, usize)> = self
+            .radiance_channels()
+            .into_iter()
+            .enumerate()
+            .map(|(k, c)| (c, k % 3))
+            .collect();
+        if self.recurrent {
+            let p0 = recurrent::prev_channel(self);
+            v.extend((0..3).map(|k| (p0 + k, k)));
+        }
+        v
     }
     /// Indices of the input channels that carry radiance (the `rgb` feature), which the
     /// transform applies to.
@@ -398,6 +431,13 @@ impl ModelConfig {
                     self.depth
                 ));
             }
+        }
+        if self.recurrent && self.head != Head::Kernel {
+            return Err(
+                "a recurrent model blends its kernel head's output with the history: \
+                        it needs --head kernel"
+                    .into(),
+            );
         }
         if self.head == Head::Kernel && self.radiance_channels().len() != 3 {
             return Err(format!(
@@ -605,13 +645,14 @@ impl UNet {
     /// differentiable) in training mode.
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         let y = self.forward_head(x, train)?;
-        match self.config.head {
-            Head::Direct => Ok(y),
+        let cfg = &self.config;
+        recurrent::head_then_blend(cfg, &y, x, |y| match cfg.head {
+            Head::Direct => Ok(y.clone()),
             Head::Kernel if train || self.kernels == Kernels::Candle => {
-                kernel_head::reference(&self.config, &y, x)
+                kernel_head::reference(cfg, y, x)
             }
-            Head::Kernel => kernel_head::apply(&self.config, &y, x),
-        }
+            Head::Kernel => kernel_head::apply(cfg, y, x),
+        })
     }
 
     /// The network up to its last 1×1 convolution: N×[`ModelConfig::head_channels`]×H×W.

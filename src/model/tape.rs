@@ -72,6 +72,8 @@ pub struct Tape {
     recs: Vec<Rec>,
     /// Kernel head: the linear noisy rgb and the head's forward record.
     kernel: Option<(Vec<f32>, kernel_head::Fwd)>,
+    /// Recurrent model: the blend's forward record.
+    blend: Option<super::recurrent::Fwd>,
 }
 
 /// (parameter, its gradient) pairs.
@@ -274,6 +276,14 @@ impl UNet {
             Some(Rec::Out(v)) => v,
             _ => unreachable!("the table ends with the head"),
         };
+        let hw = h * w;
+        let (out, blend_logit) = if self.config.recurrent {
+            let l = self.config.head_channels() - 1;
+            let (o, b) = super::recurrent::split_logits(&out, n, l, hw);
+            (o, Some(b))
+        } else {
+            (out, None)
+        };
         let (out, kernel) = match self.config.head {
             Head::Direct => (out, None),
             Head::Kernel => {
@@ -284,6 +294,13 @@ impl UNet {
                 (std::mem::take(&mut f.out), Some((lin, f)))
             }
         };
+        let (out, blend) = match blend_logit {
+            Some(b) => {
+                let (o, f) = super::recurrent::forward(&self.config, &out, &b, &xv, n, hw);
+                (o, Some(f))
+            }
+            None => (out, None),
+        };
         let out = Tensor::from_vec(out, (n, 3, h, w), x.device())?;
         let tape = Tape {
             x: xv,
@@ -292,6 +309,7 @@ impl UNet {
             w,
             recs,
             kernel,
+            blend,
         };
         Ok((out, tape))
     }
@@ -308,12 +326,23 @@ impl UNet {
             w,
             mut recs,
             kernel,
+            blend,
         } = tape;
         let table = &self.arch;
         let mut grads = Grads::new();
         let mut dh = values(dout)?;
+        let mut dlogit = None;
+        if let Some(f) = &blend {
+            let (dy, dl) = super::recurrent::backward(&self.config, &dh, f, n, h * w);
+            dh = dy;
+            dlogit = Some(dl);
+        }
         if let Some((lin, f)) = &kernel {
             dh = kernel_head::backward(&dh, lin, f, &kernel_head::Geom::of(&self.config, n, h, w));
+        }
+        if let Some(dl) = dlogit {
+            let l = self.config.head_channels() - 1;
+            dh = super::recurrent::join_logits(&dh, &dl, n, l, h * w);
         }
         let mut dskips: Vec<Option<Vec<f32>>> = vec![None; self.config.depth];
         for k in (0..table.len()).rev() {

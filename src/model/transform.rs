@@ -137,7 +137,7 @@ fn transform_input_frame_any(config: &ModelConfig, frame: &mut [f32], hw: usize)
     let t = config.transform;
     // demodulation reads the albedo channel of the same colour (rgb channel k ↔ albedo k)
     let alb = config.albedo_channel();
-    for (k, &ch) in config.radiance_channels().iter().enumerate() {
+    for (ch, k) in config.transformed_channels() {
         match (t, alb) {
             (Transform::None, _) => {}
             (Transform::Demod, Some(a)) => {

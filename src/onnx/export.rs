@@ -408,6 +408,73 @@ fn attr_str(name: &str, v: &str) -> pb::AttributeProto {
     }
 }
 
+/// A recurrent model's blend (see `model::recurrent`) after the head: the head's `output` is
+/// renamed `head.out`, and `output` becomes `s + σ(logit) · mask · (p − s)` in linear space
+/// (`Exp`, `Sub 1` before, `Relu`, `Add 1`, `Log` after for a log-space transform), `p` and
+/// the mask sliced from the input's last four channels. Always float32.
+fn blend_nodes(cfg: &ModelConfig, logit: &str, nodes: &mut Vec<pb::NodeProto>) {
+    for n in nodes.iter_mut() {
+        for o in n.output.iter_mut().filter(|o| *o == "output") {
+            *o = "head.out".into();
+        }
+    }
+    let log = kernel_head::log_space(cfg.transform);
+    let p0 = crate::model::recurrent::prev_channel(cfg) as i64;
+    for (name, v) in [
+        ("blend.c_axis", 1),
+        ("blend.p0", p0),
+        ("blend.p3", p0 + 3),
+        ("blend.p4", p0 + 4),
+    ] {
+        nodes.push(const_i64(name, &[v]));
+    }
+    nodes.push(const_f32("blend.one", &[1.0], &[]));
+    let ax = "blend.c_axis";
+    nodes.push(node(
+        "Slice",
+        "blend.prev",
+        &["input", "blend.p0", "blend.p3", ax],
+        "blend.prev",
+    ));
+    nodes.push(node(
+        "Slice",
+        "blend.mask",
+        &["input", "blend.p3", "blend.p4", ax],
+        "blend.mask",
+    ));
+    let (s, p) = if log {
+        for (src, name) in [("head.out", "blend.s"), ("blend.prev", "blend.p")] {
+            let e = format!("{name}_exp");
+            nodes.push(node("Exp", &e, &[src], &e));
+            nodes.push(node("Sub", name, &[&e, "blend.one"], name));
+        }
+        ("blend.s", "blend.p")
+    } else {
+        ("head.out", "blend.prev")
+    };
+    nodes.push(node("Sigmoid", "blend.sig", &[logit], "blend.sig"));
+    nodes.push(node(
+        "Mul",
+        "blend.a",
+        &["blend.sig", "blend.mask"],
+        "blend.a",
+    ));
+    nodes.push(node("Sub", "blend.d", &[p, s], "blend.d"));
+    nodes.push(node("Mul", "blend.ad", &["blend.d", "blend.a"], "blend.ad"));
+    let o = if log { "blend.o" } else { "output" };
+    nodes.push(node("Add", o, &[s, "blend.ad"], o));
+    if log {
+        nodes.push(node("Relu", "blend.o_relu", &["blend.o"], "blend.o_relu"));
+        nodes.push(node(
+            "Add",
+            "blend.o_plus1",
+            &["blend.o_relu", "blend.one"],
+            "blend.o_plus1",
+        ));
+        nodes.push(node("Log", "blend.log", &["blend.o_plus1"], "output"));
+    }
+}
+
 /// `input` edge-padded by `r` on both spatial axes, as `name` (its pads constant `pads`).
 fn edge_pad_node(name: &str, pads: &str, input: &str, r: i64, nodes: &mut Vec<pb::NodeProto>) {
     nodes.push(const_i64(pads, &[0, 0, r, r, 0, 0, r, r]));
@@ -569,6 +636,8 @@ struct Graph<'a> {
     inits: Vec<pb::TensorProto>,
     /// Tensors that are already the output of a QuantizeLinear → DequantizeLinear pair.
     quantized: HashSet<String>,
+    /// A recurrent model's blend logit (N×1×H×W, float32), once the head made it.
+    blend_logit: Option<String>,
 }
 
 impl Graph<'_> {
@@ -705,6 +774,7 @@ impl Graph<'_> {
         let (cfg, p) = (self.cfg, self.precision);
         let f32_out = match cfg.head {
             Head::Direct => "output",
+            Head::Kernel if cfg.recurrent => "head.logits_all",
             Head::Kernel => "head.logits",
         };
         let out = match (cfg.head, p) {
@@ -723,7 +793,32 @@ impl Graph<'_> {
             self.nodes.push(n);
         }
         if cfg.head == Head::Kernel {
-            kernel_head_nodes(cfg, HeadLogits::One(f32_out), &mut self.nodes);
+            let logits = if cfg.recurrent {
+                // the last channel is the blend's logit, the others the kernel head's
+                let l = cfg.head_channels() as i64 - 1;
+                self.nodes.push(const_i64("blend.axis1", &[1]));
+                self.nodes.push(const_i64("blend.l0", &[0]));
+                self.nodes.push(const_i64("blend.l", &[l]));
+                self.nodes.push(const_i64("blend.l1", &[l + 1]));
+                let ax = "blend.axis1";
+                self.nodes.push(node(
+                    "Slice",
+                    "head.logits",
+                    &[f32_out, "blend.l0", "blend.l", ax],
+                    "head.logits",
+                ));
+                self.nodes.push(node(
+                    "Slice",
+                    "blend.logit",
+                    &[f32_out, "blend.l", "blend.l1", ax],
+                    "blend.logit",
+                ));
+                self.blend_logit = Some("blend.logit".into());
+                "head.logits"
+            } else {
+                f32_out
+            };
+            kernel_head_nodes(cfg, HeadLogits::One(logits), &mut self.nodes);
         }
         Ok(f32_out.to_string())
     }
@@ -786,6 +881,9 @@ impl Graph<'_> {
             scales.push(conv(self, &format!("s{sc}"), &pooled, sc * k2, k2)?);
         }
         let blend = conv(self, "blend", &cur, ns * k2, ns)?;
+        if cfg.recurrent {
+            self.blend_logit = Some(conv(self, "recurrent", &cur, ns * k2 + ns, 1)?);
+        }
         kernel_head_nodes(cfg, HeadLogits::Blocks { scales, blend }, &mut self.nodes);
         Ok("output".into())
     }
@@ -809,6 +907,7 @@ pub fn build_with(model: &FoldedUNet, meta: &Metadata, layout: Layout) -> Result
         nodes: vec![],
         inits: vec![],
         quantized: HashSet::new(),
+        blend_logit: None,
     };
     let mut cur = "input".to_string();
     if p == Precision::Fp16 {
@@ -854,7 +953,15 @@ pub fn build_with(model: &FoldedUNet, meta: &Metadata, layout: Layout) -> Result
             LayerKind::Head => g.head(&layer.name, &wn, &bn, cur),
         }
     })?;
-    let Graph { nodes, inits, .. } = g;
+    let Graph {
+        mut nodes,
+        inits,
+        blend_logit,
+        ..
+    } = g;
+    if let Some(logit) = blend_logit {
+        blend_nodes(cfg, &logit, &mut nodes);
+    }
     let kv = |k: &str, v: String| pb::StringStringEntryProto {
         key: k.into(),
         value: v,
