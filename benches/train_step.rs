@@ -43,7 +43,7 @@ fn train_step(c: &mut Criterion) {
                             alpha: 1.0,
                             ssim: 0.0,
                         };
-                        lightspeed::train::train_step(&net, &mut opt, &x, &t, l1).unwrap()
+                        lightspeed::train::train_step(&net, &mut opt, &x, &t, l1, None).unwrap()
                     })
                 },
             );

@@ -47,7 +47,7 @@ fn main() -> anyhow::Result<()> {
         let mut regions = 0;
         for _ in 0..steps + 1 {
             let (t0, r0) = (Instant::now(), lightspeed::kernels::parallel_regions());
-            lightspeed::train::train_step(&net, &mut opt, &x, &t, l1)?;
+            lightspeed::train::train_step(&net, &mut opt, &x, &t, l1, None)?;
             times.push(t0.elapsed().as_secs_f64());
             regions = lightspeed::kernels::parallel_regions() - r0;
         }

@@ -1036,6 +1036,7 @@ fn lr_decay_cosine_follows_its_schedule() {
         max_train_views: 0,
         augment: Default::default(),
         lr_decay: LrDecay::Constant,
+        temporal_weight: 0.0,
         init: None,
     };
     assert!((0..8).all(|e| cfg.lr_at(e) == 0.002));

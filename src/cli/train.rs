@@ -66,6 +66,19 @@ pub struct TrainArgs {
     /// of the first. Needs S ≤ depth + 1.
     #[arg(long, value_enum, default_value_t = ModelConfig::default().kernel_pyramid, value_name = "P")]
     pub kernel_pyramid: lightspeed::model::Pyramid,
+    /// A recurrent model for camera paths: four more inputs (the previous frame's output
+    /// warped into this one from depth and the two cameras, and the warp's validity mask)
+    /// and one more head logit, the per-pixel weight of that history in the output. Trains on
+    /// sequence folders (render_cycles.py --sequence F), each epoch's history made by the
+    /// model itself; needs --head kernel. With --init, a per-frame model of the same
+    /// architecture is widened (the new weights start at 0). `denoise --sequence` runs it.
+    #[arg(long)]
+    pub recurrent: bool,
+    /// With --recurrent: weight of the temporal term, W times the L1 distance (where the warp
+    /// is valid) to the output whose change from the warped previous output equals the
+    /// reference's change (the temporal error of Bálint et al. 2023); 0 = off.
+    #[arg(long, default_value_t = Recipe::default().temporal_weight, value_name = "W")]
+    pub temporal_weight: f64,
     /// Augment: one of the 8 rotations / mirror images of each training frame per step (the
     /// camera-space `relnormal` turned to match).
     #[arg(long)]
@@ -133,7 +146,14 @@ pub fn train(a: &TrainArgs) -> Result<()> {
         aug_flips: a.aug_flips,
         aug_permute: a.aug_permute,
         aug_exposure: a.aug_exposure,
+        temporal_weight: a.temporal_weight,
     };
+    if a.temporal_weight > 0.0 && !a.recurrent {
+        return Err(UsageError(
+            "--temporal-weight: the temporal term trains a recurrent model: add --recurrent".into(),
+        )
+        .into());
+    }
     let schedule = Schedule {
         epochs1: a.epochs1,
         epochs2: a.epochs2,
@@ -157,6 +177,7 @@ pub fn train(a: &TrainArgs) -> Result<()> {
         kernel_dilation: a.kernel_dilation,
         kernel_scales: a.kernel_scales,
         kernel_pyramid: a.kernel_pyramid,
+        recurrent: a.recurrent,
     };
     let cfg = lightspeed::train::TrainConfig::new(
         a.data.clone(),

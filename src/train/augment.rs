@@ -184,12 +184,64 @@ pub fn batch(
     (h, w): (usize, usize),
     rng: &mut impl Rng,
 ) -> (Vec<f32>, Vec<f32>) {
-    let (c, hw) = (features.channels(), h * w);
+    let (x, t, _) = batch_temporal(
+        aug,
+        config,
+        features,
+        (inputs, targets, None),
+        idx,
+        (h, w),
+        rng,
+    );
+    (x, t)
+}
+
+/// A recurrent model's temporal target of one batch (see [`batch_temporal`]): N×3×H×W in the
+/// loss's transformed space, and the N×1×H×W mask of the pixels it holds at.
+pub type TemporalTarget = (Vec<f32>, Vec<f32>);
+
+/// [`batch`] with a recurrent model's temporal term: `temporal` (N×4×H×W, linear) holds
+/// each frame's `W(o_{t−1}) − W(r_{t−1})` (the previous output's and reference's difference,
+/// warped into it) and the warp's mask; augmented as the frame is, it becomes the target
+/// `τ(max(0, r_t + W(o_{t−1}) − W(r_{t−1})))`: the output whose change from the warped
+/// previous output is the reference's change (Bálint et al. 2023's temporal error is the
+/// distance to it), with the mask.
+#[allow(clippy::too_many_arguments)]
+pub fn batch_temporal(
+    aug: &Augment,
+    config: &ModelConfig,
+    features: &FeatureList,
+    (inputs, targets, temporal): (&[f32], &[f32], Option<&[f32]>),
+    idx: &[u32],
+    (h, w): (usize, usize),
+    rng: &mut impl Rng,
+) -> (Vec<f32>, Vec<f32>, Option<TemporalTarget>) {
+    let (c, hw) = (config.in_channels(), h * w);
     let mut x = vec![0f32; idx.len() * c * hw];
     let mut t = vec![0f32; idx.len() * 3 * hw];
+    let mut tt = temporal.map(|_| (vec![0f32; idx.len() * 3 * hw], vec![0f32; idx.len() * hw]));
     for (j, &i) in idx.iter().enumerate() {
         let i = i as usize;
         let d = Draw::sample(aug, rng);
+        if let (Some(src), Some((tt, mask))) = (temporal, tt.as_mut()) {
+            let src = &src[i * 4 * hw..(i + 1) * 4 * hw];
+            for k in 0..3 {
+                d.plane(
+                    &src[d.perm[k] * hw..(d.perm[k] + 1) * hw],
+                    &mut tt[(j * 3 + k) * hw..(j * 3 + k + 1) * hw],
+                    h,
+                    w,
+                    d.scale,
+                );
+            }
+            d.plane(
+                &src[3 * hw..4 * hw],
+                &mut mask[j * hw..(j + 1) * hw],
+                h,
+                w,
+                1.0,
+            );
+        }
         apply(
             &d,
             features,
@@ -204,10 +256,39 @@ pub fn batch(
             h,
             w,
         );
+        if config.recurrent {
+            // the warped history is radiance (turned, permuted and scaled as rgb), its mask
+            // a plain plane
+            let p0 = features.channels();
+            let (src, dst) = (
+                &inputs[i * c * hw..(i + 1) * c * hw],
+                &mut x[j * c * hw..(j + 1) * c * hw],
+            );
+            for k in 0..4 {
+                let (from, gain) = if k < 3 {
+                    (d.perm[k], d.scale)
+                } else {
+                    (3, 1.0)
+                };
+                d.plane(
+                    &src[(p0 + from) * hw..(p0 + from + 1) * hw],
+                    &mut dst[(p0 + k) * hw..(p0 + k + 1) * hw],
+                    h,
+                    w,
+                    gain,
+                );
+            }
+        }
+    }
+    if let Some((tt, _)) = tt.as_mut() {
+        for (v, &r) in tt.iter_mut().zip(&t) {
+            *v = (r + *v).max(0.0);
+        }
+        transform_target(config, tt, &x, hw);
     }
     transform_target(config, &mut t, &x, hw);
     crate::model::transform_input(config, &mut x, idx.len(), hw);
-    (x, t)
+    (x, t, tt)
 }
 
 /// The loss target in the model's transformed space: each frame's linear target (3×H×W in

@@ -165,3 +165,45 @@ impl Objective {
         Ok((value, grad))
     }
 }
+
+/// A recurrent model's temporal term (`train --temporal-weight`): `weight` times the mean
+/// over every output value of `mask · |y − target|`, `target` the batch's temporal target
+/// (N×3×H×W, the loss's transformed space) and `mask` its N×1×H×W validity (see
+/// `augment::batch_temporal`).
+#[derive(Debug, Clone)]
+pub struct TemporalTerm {
+    pub weight: f64,
+    pub target: Vec<f32>,
+    pub mask: Vec<f32>,
+}
+
+impl TemporalTerm {
+    /// The term on candle ops (differentiable).
+    pub fn loss(&self, y: &Tensor) -> Result<Tensor> {
+        let (n, c, h, w) = y.dims4()?;
+        let t = Tensor::from_vec(self.target.clone(), (n, c, h, w), y.device())?;
+        let m = Tensor::from_vec(self.mask.clone(), (n, 1, h, w), y.device())?;
+        (y - t)?.abs()?.broadcast_mul(&m)?.mean_all()? * self.weight
+    }
+
+    /// Its value and its gradient with respect to `y`.
+    pub fn value_and_grad(&self, y: &Tensor) -> Result<(f64, Tensor)> {
+        let (_, c, h, w) = y.dims4()?;
+        let hw = h * w;
+        let o = y.flatten_all()?.to_vec1::<f32>()?;
+        let count = o.len() as f64;
+        let g = (self.weight / count) as f32;
+        let mut grad = vec![0f32; o.len()];
+        let mut sum = 0f64;
+        for (k, (gr, &v)) in grad.iter_mut().zip(&o).enumerate() {
+            let m = self.mask[(k / (c * hw)) * hw + k % hw];
+            let d = v - self.target[k];
+            sum += f64::from(m * d.abs());
+            *gr = m * if d >= 0.0 { g } else { -g };
+        }
+        Ok((
+            self.weight * sum / count,
+            Tensor::from_vec(grad, y.shape(), y.device())?,
+        ))
+    }
+}

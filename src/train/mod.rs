@@ -52,6 +52,10 @@ pub struct TrainConfig {
     /// Learning-rate schedule (absent in older configs: constant, the published one).
     #[serde(default, skip_serializing_if = "LrDecay::is_constant")]
     pub lr_decay: LrDecay,
+    /// Weight of a recurrent model's temporal term (absent: 0, none; see
+    /// [`augment::batch_temporal`]).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub temporal_weight: f64,
     /// Weights the run started from (`train --init`: a training folder or a `.safetensors`
     /// file in one) instead of the seeded initialisation; absent when it did not.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -161,6 +165,10 @@ pub struct Recipe {
     pub aug_permute: bool,
     /// a in 2^U(−a, a); 0 = off.
     pub aug_exposure: f64,
+    /// A recurrent model's temporal term: this weight times the L1 distance, where the warp
+    /// is valid, to the output whose change from the warped previous output is the
+    /// reference's change; 0 = off.
+    pub temporal_weight: f64,
 }
 
 impl Default for Recipe {
@@ -171,6 +179,7 @@ impl Default for Recipe {
             aug_flips: false,
             aug_permute: false,
             aug_exposure: 0.0,
+            temporal_weight: 0.0,
         }
     }
 }
@@ -188,6 +197,12 @@ impl Recipe {
             return Err(Invalid::new(
                 "ssim_weight",
                 format!("must be in [0, 10], got {}", self.ssim_weight),
+            ));
+        }
+        if !(0.0..=10.0).contains(&self.temporal_weight) {
+            return Err(Invalid::new(
+                "temporal_weight",
+                format!("must be in [0, 10], got {}", self.temporal_weight),
             ));
         }
         if !(0.0..=16.0).contains(&self.aug_exposure) {
@@ -229,6 +244,7 @@ impl TrainConfig {
             max_train_views: schedule.max_train_views,
             augment: recipe.augment(),
             lr_decay: schedule.lr_decay,
+            temporal_weight: recipe.temporal_weight,
             init,
         }
     }
@@ -331,6 +347,11 @@ pub struct Loaded {
     /// Frame height and width.
     pub size: (usize, usize),
     pub len: usize,
+    /// A recurrent model's camera paths through the split (see [`refresh_history`]).
+    pub paths: Option<crate::temporal::Pairs>,
+    /// A recurrent model's temporal term, N×4×H×W linear: `W(o_{t−1}) − W(r_{t−1})` and the
+    /// warp's mask (see [`augment::batch_temporal`]); made by [`refresh_history`].
+    pub temporal: Vec<f32>,
 }
 
 /// Load views of a split and apply the model's input transform.
@@ -345,7 +366,20 @@ pub fn load_split(
     let (w, h, len) = (f.w, f.h, f.len());
     let n = w * h;
     let c = config.in_channels();
-    let raw_inputs = f.inputs;
+    let paths = if config.recurrent && len > 0 {
+        Some(sequence_pairs(ds, &f.names, split)?)
+    } else {
+        None
+    };
+    let raw_inputs = if config.recurrent {
+        let cf = config.features.channels();
+        f.inputs
+            .chunks(cf * n)
+            .flat_map(|fr| model::recurrent::widen(config, fr.to_vec(), n))
+            .collect()
+    } else {
+        f.inputs
+    };
     let mut raw_targets = Vec::with_capacity(len * 3 * n);
     let mut targets = Vec::with_capacity(len * 3 * n);
     for (i, t) in f.refs.iter().enumerate() {
@@ -367,7 +401,86 @@ pub fn load_split(
         raw_targets,
         size: (h, w),
         len,
+        paths,
+        temporal: vec![],
     })
+}
+
+/// The camera paths of the views `names` of a split, for a recurrent model: every view must
+/// be a frame of one (a view that is not cannot be given a history).
+fn sequence_pairs(ds: &Dataset, names: &[String], split: Split) -> Result<crate::temporal::Pairs> {
+    let geo = crate::temporal::load(ds, names)?.ok_or_else(|| {
+        UsageError(format!(
+            "{}: a recurrent model trains on camera paths (render_cycles.py --sequence F), and \
+             no {} view of it is on one",
+            ds.dir.display(),
+            split.name()
+        ))
+    })?;
+    let frames: Vec<(u32, u32, &crate::temporal::Geometry)> =
+        geo.iter().map(|(p, f, g)| (*p, *f, g)).collect();
+    Ok(crate::temporal::Pairs::new(&frames, |i| names[i].clone())?)
+}
+
+/// A recurrent model's history, made by the model itself: every path of `data` run frame by
+/// frame in evaluation mode (the paths side by side, one batch per frame index), each frame
+/// given the previous frame's output warped into it and the warp's mask (a path's first frame
+/// and a frame after a cut: its own noisy rgb and a zero mask), written into the inputs the
+/// next steps train on. Returns each view's linear output: the model's recurrent
+/// prediction of the split. The history does not carry gradients (truncated to one step, as
+/// the recurrent denoisers' training with a stored previous output).
+pub fn refresh_history(model: &UNet, data: &mut Loaded) -> Result<Vec<Vec<f32>>> {
+    let cfg = &model.config;
+    let Some(paths) = &data.paths else {
+        return predict(model, data, 64);
+    };
+    let (h, w) = data.size;
+    let (hw, c) = (h * w, cfg.in_channels());
+    let mut warp_into: HashMap<usize, (usize, &crate::temporal::Warp)> = HashMap::new();
+    for (p, cur, wp) in &paths.pairs {
+        warp_into.insert(*cur, (*p, wp));
+    }
+    let mut outs: Vec<Vec<f32>> = vec![vec![]; data.len];
+    let mut temporal = vec![0f32; data.len * 4 * hw];
+    let longest = paths.ordered.iter().map(|o| o.len()).max().unwrap_or(0);
+    for f in 0..longest {
+        let idx: Vec<usize> = paths
+            .ordered
+            .iter()
+            .filter_map(|o| o.get(f).copied())
+            .collect();
+        let mut x = Vec::with_capacity(idx.len() * c * hw);
+        for &i in &idx {
+            let frame = &mut data.raw_inputs[i * c * hw..(i + 1) * c * hw];
+            match warp_into.get(&i) {
+                Some((p, wp)) => {
+                    let hist = wp.apply(&outs[*p]);
+                    model::recurrent::fill_frame(cfg, frame, hw, Some((&hist, &wp.valid)));
+                    let r = wp.apply(&data.raw_targets[*p * 3 * hw..(*p + 1) * 3 * hw]);
+                    let t = &mut temporal[i * 4 * hw..(i + 1) * 4 * hw];
+                    for k in 0..3 * hw {
+                        t[k] = hist[k] - r[k];
+                    }
+                    for (m, &v) in t[3 * hw..].iter_mut().zip(&wp.valid) {
+                        *m = if v { 1.0 } else { 0.0 };
+                    }
+                }
+                None => model::recurrent::fill_frame(cfg, frame, hw, None),
+            }
+            x.extend_from_slice(frame);
+        }
+        model::transform_input(cfg, &mut x, idx.len(), hw);
+        let xt = Tensor::from_vec(x, (idx.len(), c, h, w), data.inputs.device())?;
+        let y = transform_out(cfg, &model.forward_t(&xt, false)?, &xt)?;
+        for (k, &i) in idx.iter().enumerate() {
+            outs[i] = y.get(k)?.flatten_all()?.to_vec1::<f32>()?;
+        }
+    }
+    let mut inputs = data.raw_inputs.clone();
+    model::transform_input(cfg, &mut inputs, data.len, hw);
+    data.inputs = Tensor::from_vec(inputs, (data.len, c, h, w), data.inputs.device())?;
+    data.temporal = temporal;
+    Ok(outs)
 }
 
 /// Run the model (eval mode) over a loaded split in batches; linear outputs per view.
@@ -396,15 +509,25 @@ pub fn train_step(
     x: &Tensor,
     target: &Tensor,
     objective: loss::Objective,
+    temporal: Option<&loss::TemporalTerm>,
 ) -> candle_core::Result<f64> {
     keep_freed_memory();
     if !model.tape_supported(x) {
-        let l = objective.loss(&model.forward_t(x, true)?, target)?;
+        let y = model.forward_t(x, true)?;
+        let mut l = objective.loss(&y, target)?;
+        if let Some(t) = temporal {
+            l = (l + t.loss(&y)?)?;
+        }
         opt.backward_step(&l)?;
         return loss::scalar(&l);
     }
     let (y, tape) = model.forward_tape(x)?;
-    let (value, dy) = objective.value_and_grad(&y, target)?;
+    let (mut value, mut dy) = objective.value_and_grad(&y, target)?;
+    if let Some(t) = temporal {
+        let (v, g) = t.value_and_grad(&y)?;
+        value += v;
+        dy = (dy + g)?;
+    }
     let grads = model.backward_tape(tape, &dy)?;
     opt.step_with(&grads)?;
     Ok(value)
@@ -473,6 +596,8 @@ pub fn resolve_init(init: &Path, config: &ModelConfig) -> Result<PathBuf> {
     let same_arch = {
         let mut t = theirs.clone();
         t.features = t.features.with_aux(config.features.1);
+        // a recurrent model may start from the per-frame model it widens
+        t.recurrent |= config.recurrent;
         &t == config
     };
     if !same_arch {
@@ -487,6 +612,39 @@ pub fn resolve_init(init: &Path, config: &ModelConfig) -> Result<PathBuf> {
         return Err(UsageError(format!("--init {}: no such file", file.display())).into());
     }
     Ok(file)
+}
+
+/// `--init`'s weights into `varmap`; a tensor smaller than its variable (a per-frame model's
+/// first convolution and head, when a recurrent model widens it) fills the variable's first
+/// entries along the axis that differs, the rest 0: the widened model starts as the
+/// per-frame one, its history weighed by σ(0) · mask, half wherever the warp is valid.
+fn load_widened(varmap: &mut candle_nn::VarMap, file: &Path, config: &ModelConfig) -> Result<()> {
+    if !config.recurrent {
+        return Ok(varmap.load(file)?);
+    }
+    let tensors = candle_core::safetensors::load(file, &Device::Cpu)?;
+    let data = varmap.data().lock().expect("varmap lock");
+    for (name, var) in data.iter() {
+        let t = tensors
+            .get(name)
+            .ok_or_else(|| anyhow::anyhow!("no tensor '{name}'"))?;
+        let want = var.as_tensor().dims().to_vec();
+        let t = if t.dims() == want.as_slice() {
+            t.clone()
+        } else {
+            let axis = (0..want.len())
+                .find(|&a| t.dims().get(a) != Some(&want[a]))
+                .filter(|&a| t.rank() == want.len() && t.dims()[a] < want[a])
+                .ok_or_else(|| {
+                    anyhow::anyhow!("'{name}' is {:?}, the model needs {want:?}", t.dims())
+                })?;
+            let mut pad = want.clone();
+            pad[axis] -= t.dims()[axis];
+            Tensor::cat(&[t, &Tensor::zeros(pad, t.dtype(), t.device())?], axis)?
+        };
+        var.set(&t.to_dtype(var.dtype())?)?;
+    }
+    Ok(())
 }
 
 /// Train (or resume) into `out`. `stop` is set by Ctrl-C: the run stops after the current
@@ -516,6 +674,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, resume: bool, stop: Arc<AtomicBool>)
             || old.batch != cfg.batch
             || old.seed != cfg.seed
             || old.augment != cfg.augment
+            || old.temporal_weight != cfg.temporal_weight
         {
             return Err(UsageError(format!(
                 "--resume: the flags do not match the checkpoint in {} (checkpoint: {}; flags: {})",
@@ -533,8 +692,8 @@ pub fn train(cfg: &TrainConfig, out: &Path, resume: bool, stop: Arc<AtomicBool>)
         .into());
     }
     let ds = Dataset::open(&cfg.data)?;
-    let train = load_split(&ds, Split::Train, &cfg.model, cfg.max_train_views, &dev)?;
-    let val = load_split(&ds, Split::Val, &cfg.model, 0, &dev)?;
+    let mut train = load_split(&ds, Split::Train, &cfg.model, cfg.max_train_views, &dev)?;
+    let mut val = load_split(&ds, Split::Val, &cfg.model, 0, &dev)?;
     eprintln!(
         "train: {} train / {} val views, features {} ({} ch), depth {}, widths {}",
         train.len,
@@ -547,8 +706,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, resume: bool, stop: Arc<AtomicBool>)
 
     let (model, mut varmap) = model::build(&cfg.model, cfg.seed, DType::F32, &dev)?;
     if let Some(file) = &init {
-        varmap
-            .load(file)
+        load_widened(&mut varmap, file, &cfg.model)
             .map_err(|e| UsageError(format!("--init {}: {e}", file.display())))?;
         check_finite(&varmap, file)?;
     }
@@ -607,6 +765,9 @@ pub fn train(cfg: &TrainConfig, out: &Path, resume: bool, stop: Arc<AtomicBool>)
         let t0 = Instant::now();
         let (mut loss_sum, mut loss_n) = (0.0, 0usize);
         let features = cfg.model.feature_list();
+        if cfg.model.recurrent {
+            refresh_history(&model, &mut train)?;
+        }
         for (bi, chunk) in order.chunks(cfg.batch).enumerate() {
             if chunk.len() < 2 {
                 continue; // batch norm needs at least two samples
@@ -615,19 +776,29 @@ pub fn train(cfg: &TrainConfig, out: &Path, resume: bool, stop: Arc<AtomicBool>)
                 pb.abandon();
                 anyhow::bail!(Interrupted(out.to_path_buf(), state.epochs_done));
             }
-            let (x, t) = if cfg.augment.any() {
+            let temporal = (cfg.temporal_weight > 0.0 && !train.temporal.is_empty())
+                .then_some(train.temporal.as_slice());
+            let mut tterm = None;
+            let (x, t) = if cfg.augment.any() || temporal.is_some() {
                 let (h, w) = train.size;
                 let mut rng = augment::batch_rng(cfg.seed, epoch, bi);
-                let (x, t) = augment::batch(
+                let (x, t, tt) = augment::batch_temporal(
                     &cfg.augment,
                     &cfg.model,
                     &features,
-                    (&train.raw_inputs, &train.raw_targets),
+                    (&train.raw_inputs, &train.raw_targets, temporal),
                     chunk,
                     (h, w),
                     &mut rng,
                 );
-                let c = features.channels();
+                if let Some((tt, mask)) = tt {
+                    tterm = Some(loss::TemporalTerm {
+                        weight: cfg.temporal_weight,
+                        target: tt,
+                        mask,
+                    });
+                }
+                let c = cfg.model.in_channels();
                 (
                     Tensor::from_vec(x, (chunk.len(), c, h, w), &dev)?,
                     Tensor::from_vec(t, (chunk.len(), 3, h, w), &dev)?,
@@ -647,7 +818,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, resume: bool, stop: Arc<AtomicBool>)
             } else {
                 loss::Objective::L2
             };
-            let lv = train_step(&model, &mut opt, &x, &t, objective)?;
+            let lv = train_step(&model, &mut opt, &x, &t, objective, tterm.as_ref())?;
             loss_sum += lv * chunk.len() as f64;
             loss_n += chunk.len();
             pb.inc(chunk.len() as u64);
@@ -660,7 +831,7 @@ pub fn train(cfg: &TrainConfig, out: &Path, resume: bool, stop: Arc<AtomicBool>)
         }
         let secs = t0.elapsed().as_secs_f64();
         pb.finish_and_clear();
-        let val_psnr = mean_psnr(&predict(&model, &val, 64)?, &val.refs);
+        let val_psnr = mean_psnr(&refresh_history(&model, &mut val)?, &val.refs);
         let log = EpochLog {
             epoch: epoch + 1,
             phase,
@@ -703,11 +874,11 @@ pub fn train(cfg: &TrainConfig, out: &Path, resume: bool, stop: Arc<AtomicBool>)
     }
     views.insert("train_used".into(), train.len);
     let (tn, tm) = match load_split(&ds, Split::Test, &cfg.model, 0, &dev) {
-        Ok(test) => {
+        Ok(mut test) => {
             // the noisy frame is the render's own 1 spp, also for a model without the rgb
             // feature (the frame loader reads it from the file then)
             let noisy = Some(mean_psnr(&test.noisy_rgb, &test.refs));
-            let m = mean_psnr(&predict(&model, &test, 64)?, &test.refs);
+            let m = mean_psnr(&refresh_history(&model, &mut test)?, &test.refs);
             (noisy, Some(m))
         }
         Err(e) => {
