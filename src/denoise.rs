@@ -305,6 +305,7 @@ pub fn denoise(model: &dyn Denoiser, files: &[PathBuf], out: &Outputs) -> Result
         }
         features::check_aux_nan(&img, &list)?;
         let (x, _) = features::assemble(&img, &list, cam.as_ref())?;
+        let x = crate::model::recurrent::widen(&cfg, x, img.width * img.height);
         let noisy = features::assemble(&img, &"rgb".parse()?, None)
             .ok()
             .map(|(v, _)| v);
@@ -358,7 +359,26 @@ pub fn denoise(model: &dyn Denoiser, files: &[PathBuf], out: &Outputs) -> Result
     let (mut pn, mut pd, mut nref) = (0.0, 0.0, 0usize);
     let mut held: Vec<Vec<f32>> = Vec::new();
     let pb = crate::progress_bar(files.len() as u64, "denoising");
-    let mut start = 0;
+    if let (true, Some(pairs)) = (cfg.recurrent, &pairs) {
+        // a recurrent model carries its own state: each frame is run given the previous
+        // output warped into it (no accumulation on top)
+        let mut xs: Vec<Vec<f32>> = inputs
+            .iter_mut()
+            .map(|i| std::mem::take(&mut i.x))
+            .collect();
+        held = crate::temporal::run_recurrent(&cfg, pairs, &mut xs, |i, x| -> Result<Vec<f32>> {
+            let (w, h) = (inputs[i].w, inputs[i].h);
+            let (ph, pw) = (h.div_ceil(m) * m, w.div_ceil(m) * m);
+            let y = model.run(&reflect_pad(x, c, h, w, ph, pw), 1, ph, pw)?;
+            pb.inc(1);
+            Ok(crop(&y, 3, ph, pw, h, w))
+        })?;
+    }
+    let mut start = if cfg.recurrent && pairs.is_some() {
+        inputs.len()
+    } else {
+        0
+    };
     while start < inputs.len() {
         let (w, h) = (inputs[start].w, inputs[start].h);
         let mut end = start + 1;
@@ -393,7 +413,11 @@ pub fn denoise(model: &dyn Denoiser, files: &[PathBuf], out: &Outputs) -> Result
     }
     pb.finish_and_clear();
     if let Some(pairs) = &pairs {
-        let filtered = crate::temporal::accumulate(pairs, &held, out.alpha);
+        let filtered = if cfg.recurrent {
+            held
+        } else {
+            crate::temporal::accumulate(pairs, &held, out.alpha)
+        };
         for (i, img) in filtered.iter().enumerate() {
             write_output(&outputs[i], img, inputs[i].w, inputs[i].h)?;
             if let (Some(noisy), Some(r)) = (&inputs[i].noisy, &inputs[i].reference) {
@@ -437,6 +461,11 @@ pub struct FrameBuffers<'a> {
     pub normal: Option<&'a [f32]>,
     pub roughness: Option<&'a [f32]>,
     pub depth: Option<&'a [f32]>,
+    /// A recurrent model's history of each frame (see [`crate::model::recurrent`]): the
+    /// previous output warped into it (N×3×H×W, planar, linear) and where that is valid
+    /// (N×H×W); None: every frame starts afresh, as a still. What
+    /// [`crate::temporal::SequenceState::history`] returns.
+    pub history: Option<(&'a [f32], &'a [bool])>,
 }
 
 /// Denoise frames held in memory: each frame's buffers become the passes of a `PassImage`, so
@@ -534,6 +563,28 @@ pub fn denoise_buffers(model: &dyn Denoiser, b: &FrameBuffers) -> Result<Vec<f32
     if b.n == 0 || frame == 0 {
         return Err(UsageError(format!("no pixels: {}x{}x{} frames", b.n, b.h, b.w)).into());
     }
+    if let Some((prev, valid)) = b.history {
+        if !cfg.recurrent {
+            return Err(UsageError(
+                "history: this model is not recurrent (it denoises each frame on its own)".into(),
+            )
+            .into());
+        }
+        if prev.len() != b.n * 3 * frame || valid.len() != b.n * frame {
+            return Err(UsageError(format!(
+                "history: {} values and {} mask values, expected {}x3x{}x{} and {}x{}x{}",
+                prev.len(),
+                valid.len(),
+                b.n,
+                b.h,
+                b.w,
+                b.n,
+                b.h,
+                b.w
+            ))
+            .into());
+        }
+    }
     // NaN in a G-buffer is refused, as in files (features::check_aux_nan); the colour, and the
     // glossy light that `roughness` is without the AOV, are radiance and sanitised
     for &(name, buf, _, needed, _, _) in &given {
@@ -573,6 +624,18 @@ pub fn denoise_buffers(model: &dyn Denoiser, b: &FrameBuffers) -> Result<Vec<f32
         let img = PassImage::from_interleaved(&format!("frame {i}"), b.w, b.h, &passes)
             .map_err(UsageError)?;
         let (x, _) = features::assemble(&img, feats, None)?;
+        let mut x = crate::model::recurrent::widen(cfg, x, b.w * b.h);
+        if let Some((prev, valid)) = b.history {
+            crate::model::recurrent::fill_frame(
+                cfg,
+                &mut x,
+                frame,
+                Some((
+                    &prev[i * 3 * frame..(i + 1) * 3 * frame],
+                    &valid[i * frame..(i + 1) * frame],
+                )),
+            );
+        }
         flat.extend(reflect_pad(&x, c, b.h, b.w, ph, pw));
     }
     let y = model.run(&flat, b.n, ph, pw)?;

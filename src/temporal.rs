@@ -445,6 +445,67 @@ impl SequenceState {
     pub fn reset(&mut self) {
         self.prev = None;
     }
+
+    /// For a recurrent model (`crate::model::recurrent`): the history of the frame `geo`
+    /// describes, the previous output warped into it (3×H×W linear) and where that is valid;
+    /// None for the first frame, after a cut or a change of size. Run the model with it, then
+    /// [`SequenceState::remember`] the output.
+    pub fn history(&self, geo: &Geometry) -> Option<(Vec<f32>, Vec<bool>)> {
+        match &self.prev {
+            Some((g, out))
+                if (g.camera.w, g.camera.h) == (geo.camera.w, geo.camera.h)
+                    && !g.camera.is_cut_to(&geo.camera) =>
+            {
+                let w = reproject(geo, g);
+                Some((w.apply(out), w.valid))
+            }
+            _ => None,
+        }
+    }
+
+    /// Keep this frame's output (3×H×W linear) and geometry for the next frame's
+    /// [`SequenceState::history`].
+    pub fn remember(&mut self, geo: Geometry, output: Vec<f32>) {
+        self.prev = Some((geo, output));
+    }
+}
+
+/// Run a recurrent model (`crate::model::recurrent`) along camera paths: `inputs` are the
+/// frames' raw (untransformed) C×H×W model inputs, C the model's `in_channels`, in any order;
+/// each path's frames are run in frame order by `run(i, input)` (returning frame `i`'s linear
+/// 3×H×W output), each given the previous frame's output warped into it and the warp's mask
+/// (written into `inputs`); a path's first frame and a frame after a cut get their own noisy
+/// rgb and a zero mask. A frame on no path of `pairs` is run as a still. Returns every frame's
+/// output, in `inputs`' order.
+pub fn run_recurrent<E>(
+    cfg: &crate::model::ModelConfig,
+    pairs: &Pairs,
+    inputs: &mut [Vec<f32>],
+    mut run: impl FnMut(usize, &[f32]) -> Result<Vec<f32>, E>,
+) -> Result<Vec<Vec<f32>>, E> {
+    use crate::model::recurrent::fill_frame;
+    let c = cfg.in_channels();
+    let mut warp_into = std::collections::HashMap::new();
+    for (p, cur, w) in &pairs.pairs {
+        warp_into.insert(*cur, (*p, w));
+    }
+    let mut outs: Vec<Option<Vec<f32>>> = vec![None; inputs.len()];
+    let on_paths = pairs.ordered.iter().flatten().copied();
+    let stills: Vec<usize> = (0..inputs.len())
+        .filter(|i| !pairs.ordered.iter().flatten().any(|j| j == i))
+        .collect();
+    for i in on_paths.chain(stills) {
+        let hw = inputs[i].len() / c;
+        let hist = warp_into
+            .get(&i)
+            .and_then(|(p, w)| Some((w.apply(outs[*p].as_ref()?), &w.valid)));
+        match &hist {
+            Some((h, valid)) => fill_frame(cfg, &mut inputs[i], hw, Some((h, valid))),
+            None => fill_frame(cfg, &mut inputs[i], hw, None),
+        }
+        outs[i] = Some(run(i, &inputs[i])?);
+    }
+    Ok(outs.into_iter().map(Option::unwrap_or_default).collect())
 }
 
 /// The temporal metrics of one method's outputs.

@@ -557,6 +557,7 @@ fn in_memory_buffers_denoise_as_the_files_do() {
         normal: Some(&bufs[2]),
         roughness: Some(&bufs[3]),
         depth: None,
+        history: None,
     };
     let got = denoise_buffers(model.as_ref(), &b).unwrap();
     assert_eq!(got.len(), want.len());
@@ -580,6 +581,17 @@ fn in_memory_buffers_denoise_as_the_files_do() {
     assert!(
         e.to_string()
             .contains("normal: 100 values, expected 2x64x64x3"),
+        "{e}"
+    );
+    // a history is for a recurrent model only
+    let (hist, valid) = (vec![0.5f32; 2 * 3 * 64 * 64], vec![true; 2 * 64 * 64]);
+    let with_history = FrameBuffers {
+        history: Some((&hist, &valid)),
+        ..b
+    };
+    let e = denoise_buffers(model.as_ref(), &with_history).unwrap_err();
+    assert!(
+        lightspeed::is_user_error(&e) && e.to_string().contains("this model is not recurrent"),
         "{e}"
     );
 }

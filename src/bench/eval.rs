@@ -442,11 +442,16 @@ pub fn denoise_frames(
     compute: Option<ComputePrecision>,
     frames: &Frames,
     budget: Duration,
+    paths: Option<&crate::temporal::Pairs>,
 ) -> Result<(Vec<Vec<f32>>, f64)> {
     let (w, h) = (frames.w, frames.h);
-    let c = model.meta.config.in_channels();
+    let cfg = &model.meta.config;
+    let c = cfg.in_channels();
     let per = c * w * h;
     let den = runtime::open_as(model, rt, threads, compute)?;
+    if cfg.recurrent {
+        return denoise_recurrent(cfg, den.as_ref(), frames, paths);
+    }
     // the probe that sizes the budget is timed after a warm-up call: the first one's plan
     // compilation (seconds on a loaded machine) had cut a 564-view split to 501 frames under a
     // 1,000 s budget
@@ -463,6 +468,30 @@ pub fn denoise_frames(
             out.extend(y.chunks(3 * w * h).map(|v| v.to_vec()));
         }
         Ok(out)
+    })
+}
+
+/// [`denoise_frames`] for a recurrent model: along `paths` (each frame given the previous
+/// output warped into it, one frame a call), or every frame as a still when the frames are
+/// on no path; every frame, whatever the budget (a path needs all its frames).
+fn denoise_recurrent(
+    cfg: &crate::model::ModelConfig,
+    den: &dyn runtime::Denoiser,
+    frames: &Frames,
+    paths: Option<&crate::temporal::Pairs>,
+) -> Result<(Vec<Vec<f32>>, f64)> {
+    let (w, h) = (frames.w, frames.h);
+    let per = cfg.features.channels() * w * h;
+    let mut xs: Vec<Vec<f32>> = frames
+        .inputs
+        .chunks(per)
+        .map(|f| crate::model::recurrent::widen(cfg, f.to_vec(), w * h))
+        .collect();
+    let none = crate::temporal::Pairs::default();
+    let pairs = paths.unwrap_or(&none);
+    den.run(&xs[0], 1, h, w)?; // warm-up
+    super::timing::timed(|| {
+        crate::temporal::run_recurrent(cfg, pairs, &mut xs, |_, x| den.run(x, 1, h, w))
     })
 }
 
@@ -591,7 +620,9 @@ pub fn gaussian_blur(frame: &[f32], h: usize, w: usize, sigma: f32) -> Vec<f32> 
     out
 }
 
-/// Evaluate every runtime × precision, plus the noisy input and its Gaussian blur.
+/// Evaluate every runtime × precision, plus the noisy input and its Gaussian blur; a
+/// recurrent model runs along `paths` (the frames' camera paths) when given.
+#[allow(clippy::too_many_arguments)]
 pub fn eval(
     model_path: &std::path::Path,
     runtimes: &[RuntimeKind],
@@ -600,6 +631,7 @@ pub fn eval(
     frames: &Frames,
     blur: &BlurChoice,
     budget: Duration,
+    paths: Option<&crate::temporal::Pairs>,
 ) -> Result<(Vec<EvalRow>, Vec<Denoised>)> {
     let mut rows = vec![score("noisy (1 spp)", "-", "-", frames, &frames.noisy, 0.0)];
     let mut outputs = vec![frames.noisy.clone()];
@@ -619,7 +651,7 @@ pub fn eval(
                 continue;
             }
             eprintln!("eval: {} {} ...", rt.name(), p.name());
-            let (y, secs) = denoise_frames(&model, rt, threads, Some(p), frames, budget)?;
+            let (y, secs) = denoise_frames(&model, rt, threads, Some(p), frames, budget, paths)?;
             rows.push(score(
                 &format!("lightspeed {} {}", rt.name(), p.name()),
                 rt.name(),

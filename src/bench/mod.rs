@@ -368,6 +368,23 @@ pub fn bench(plan: &BenchPlan, frames: &Frames) -> Result<BenchReport> {
         let cfg = model.meta.config.clone();
         let c = cfg.in_channels();
         let flops_frame = crate::model::flops_per_pixel(&cfg) * (w * h) as f64;
+        // a recurrent model is timed on stills (the history its first frame gets: the noisy
+        // rgb, a zero mask); its per-frame cost is the same along a path
+        let widened;
+        let frames = if cfg.recurrent {
+            let per = cfg.features.channels() * w * h;
+            widened = Frames {
+                inputs: frames
+                    .inputs
+                    .chunks(per)
+                    .flat_map(|f| crate::model::recurrent::widen(&cfg, f.to_vec(), w * h))
+                    .collect(),
+                ..frames.clone()
+            };
+            &widened
+        } else {
+            frames
+        };
         for &rt in &plan.runtimes {
             pb.set_message(format!("{} {}", rt.name(), p.name()));
             if let Some(why) = runtime::unsupported(rt, p)? {

@@ -40,13 +40,18 @@ pub struct DenoiseArgs {
     #[arg(long, value_enum)]
     pub aux: Option<lightspeed::data::AuxSource>,
     /// The inputs are frames of camera paths (`render_cycles.py --sequence`; its manifest.csv
-    /// beside them gives each frame's path, index, camera and field of view): each output is
-    /// blended with the previous output reprojected into it (temporal accumulation, 20 %
-    /// new frame, the history clamped to the frame's 3×3 neighbourhood), which steadies
-    /// flicker; a cut (a camera jump) starts afresh. A gap in a path's frames is refused.
+    /// beside them gives each frame's path, index, camera and field of view), run in order.
+    /// Without --model, --quality or --aux clean it runs the shipped recurrent model,
+    /// models/rs-d3w16-k5s4-pooled-rec.onnx (models/README.md).
+    /// A recurrent model (`train --recurrent`) is given each frame's history, the previous
+    /// output reprojected into it and where that is valid; a per-frame model's output is
+    /// blended with the previous output reprojected into it (temporal accumulation, 20 % new
+    /// frame, the history clamped to the frame's 3×3 neighbourhood). Either steadies flicker;
+    /// a cut (a camera jump) starts afresh. A gap in a path's frames is refused.
     #[arg(long)]
     pub sequence: bool,
-    /// With --sequence: the weight of the new frame in the blend, in (0, 1] (1: no history).
+    /// With --sequence and a per-frame model: the weight of the new frame in the blend, in
+    /// (0, 1] (1: no history). A recurrent model weighs its history itself.
     #[arg(long, default_value_t = lightspeed::temporal::ACCUMULATE_ALPHA)]
     pub sequence_alpha: f32,
 }
@@ -90,7 +95,11 @@ pub fn denoise(a: &DenoiseArgs) -> Result<()> {
             .into());
         }
     }
-    let model = a.model.open_for(a.aux)?;
+    let model = if a.sequence {
+        a.model.open_path(&a.model.sequence_path_for(a.aux)?)?
+    } else {
+        a.model.open_for(a.aux)?
+    };
     let t0 = std::time::Instant::now();
     let s = lightspeed::denoise::denoise(
         model.as_ref(),

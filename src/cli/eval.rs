@@ -44,6 +44,11 @@ pub struct EvalArgs {
     /// output itself.
     #[arg(long, value_delimiter = ',', default_value = "0.2")]
     pub accumulate: Vec<f32>,
+    /// A second model scored beside --model on the same frames, runtimes and precisions (its
+    /// rows named `lightspeed RUNTIME PRECISION (FILE)`), e.g. the per-frame tier beside a
+    /// recurrent model; `--out`'s animation of camera paths then shows it beside --model's.
+    #[arg(long, value_name = "MODEL")]
+    pub compare: Option<PathBuf>,
     /// Write the results as JSON.
     #[arg(long)]
     pub json: Option<PathBuf>,
@@ -142,6 +147,23 @@ pub fn eval(a: &EvalArgs) -> Result<()> {
             blur.sigma
         );
     }
+    // a recurrent model runs along the camera paths (all of each path's frames: not under
+    // --limit, where it runs every frame as a still)
+    let paths = if cfg.recurrent && a.limit == 0 {
+        let ds = lightspeed::data::Dataset::open(&a.dir)?;
+        match lightspeed::temporal::load(&ds, &frames.names)? {
+            Some(geo) => {
+                let list: Vec<(u32, u32, &lightspeed::temporal::Geometry)> =
+                    geo.iter().map(|(p, f, g)| (*p, *f, g)).collect();
+                Some(lightspeed::temporal::Pairs::new(&list, |i| {
+                    a.dir.join(&frames.names[i]).display().to_string()
+                })?)
+            }
+            None => None,
+        }
+    } else {
+        None
+    };
     let (mut rows, mut outputs) = lightspeed::bench::eval::eval(
         &model,
         &runtimes,
@@ -150,7 +172,47 @@ pub fn eval(a: &EvalArgs) -> Result<()> {
         &frames,
         &blur,
         std::time::Duration::from_secs_f64(a.budget),
+        paths.as_ref(),
     )?;
+    let mut compared_recurrent = None;
+    if let Some(other) = &a.compare {
+        let m2 = lightspeed::runtime::load_model(other, None)?;
+        compared_recurrent = Some(m2.meta.config.recurrent);
+        if m2.meta.config.features.0 != cfg.features.0 {
+            return Err(UsageError(format!(
+                "--compare {}: its features ({}) are not --model's ({})",
+                other.display(),
+                m2.meta.config.features,
+                cfg.features
+            ))
+            .into());
+        }
+        let p2 = if m2.meta.config.recurrent {
+            paths.as_ref()
+        } else {
+            None
+        };
+        let (r2, o2) = lightspeed::bench::eval::eval(
+            other,
+            &runtimes,
+            &precisions,
+            a.cmp.threads,
+            &frames,
+            &blur,
+            std::time::Duration::from_secs_f64(a.budget),
+            p2,
+        )?;
+        let file = other
+            .file_name()
+            .map(|f| f.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        // its noisy and blur rows are the ones above
+        for (mut r, y) in r2.into_iter().zip(o2).skip(2) {
+            r.method = format!("{} ({file})", r.method);
+            rows.push(r);
+            outputs.push(y);
+        }
+    }
     // on camera paths, the temporal metrics (every frame of each path is needed: a --limit
     // subset would leave gaps)
     let temporal = if a.limit > 0 {
@@ -231,7 +293,10 @@ pub fn eval(a: &EvalArgs) -> Result<()> {
             );
         }
         if let Some(t) = &temporal {
-            let cols = write_paths(&dir.join("paths.png"), &frames, &rows, &outputs, t)?;
+            // short column names where two models are compared: what each one is
+            let kind = |recurrent: bool| if recurrent { "recurrent" } else { "per-frame" };
+            let labels = compared_recurrent.map(|c| (kind(cfg.recurrent), kind(c)));
+            let cols = write_paths(&dir.join("paths.png"), &frames, &rows, &outputs, t, labels)?;
             println!(
                 "wrote {}/paths.png (animated PNG of the first two camera paths: {cols})",
                 dir.display()
@@ -358,14 +423,15 @@ fn write_weakest(
 }
 
 /// An animated PNG of the first two camera paths: noisy | OIDN high (when its frames were
-/// saved) | the best lightspeed row | its first accumulation row | reference; the columns'
-/// names, joined.
+/// saved) | the first `--compare` row (when there is one) | the best lightspeed row | its
+/// first accumulation row (without `--compare`) | reference; the columns' names, joined.
 fn write_paths(
     path: &std::path::Path,
     frames: &lightspeed::bench::Frames,
     rows: &[lightspeed::bench::eval::EvalRow],
     outputs: &[lightspeed::bench::eval::Denoised],
     t: &lightspeed::bench::eval::Temporal,
+    labels: Option<(&str, &str)>,
 ) -> Result<String> {
     let per_frame: Vec<usize> = (2..outputs.len())
         .filter(|&i| !rows[i].method.contains("+ accumulation"))
@@ -373,15 +439,27 @@ fn write_paths(
     let best = per_frame
         .iter()
         .copied()
+        .filter(|&i| !rows[i].method.ends_with(".onnx)"))
         .max_by(|&a, &b| rows[a].psnr_db.total_cmp(&rows[b].psnr_db))
         .unwrap_or(0);
     let mut cols: Vec<(String, &[Vec<f32>])> = vec![("noisy 1 spp".into(), &outputs[0])];
     if let Some((m, y)) = t.oidn.iter().find(|(m, _)| m == "oidn high") {
         cols.push((m.clone(), y));
     }
-    cols.push((rows[best].method.replace("lightspeed ", ""), &outputs[best]));
+    let compared = per_frame
+        .iter()
+        .copied()
+        .find(|&i| rows[i].method.ends_with(".onnx)"));
+    let name = |i: usize, label: Option<&str>| {
+        label.map_or_else(|| rows[i].method.replace("lightspeed ", ""), String::from)
+    };
+    if let Some(c) = compared {
+        cols.push((name(c, labels.map(|l| l.1)), &outputs[c]));
+    }
+    cols.push((name(best, labels.map(|l| l.0)), &outputs[best]));
     let acc = format!("{} + accumulation", rows[best].method);
-    if let Some(i) = (0..outputs.len()).find(|&i| rows[i].method.starts_with(&acc)) {
+    let acc_row = (0..outputs.len()).find(|&i| rows[i].method.starts_with(&acc));
+    if let (Some(i), None) = (acc_row, compared) {
         cols.push(("+ accumulation".into(), &outputs[i]));
     }
     cols.push(("reference".into(), &frames.refs));

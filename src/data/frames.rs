@@ -5,7 +5,7 @@
 use super::{features, read_passes, spread_evenly, DataError, Dataset, FeatureList, Split};
 
 /// Frames of a dataset split, assembled for one feature list.
-#[derive(Default)]
+#[derive(Default, Clone)]
 pub struct Frames {
     pub w: usize,
     pub h: usize,
