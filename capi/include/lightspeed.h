@@ -67,6 +67,29 @@ LsStatus ls_denoise(LsDenoiser *denoiser, size_t frames, size_t height, size_t w
                     const LsImage *color, const LsImage *albedo, const LsImage *normal,
                     const LsImage *roughness, const LsImage *depth, const LsImage *output);
 
+/* The state of one camera path, for its frames denoised one by one in order. */
+typedef struct LsSequence LsSequence;
+
+/* A new camera path (free it with ls_sequence_free). */
+LsSequence *ls_sequence_new(void);
+
+/* Denoise the next frame of the path (one frame of height x width pixels, the passes as for
+   ls_denoise) and carry the state: a recurrent model is given the previous output warped into
+   this frame (from depth and the two cameras) and where that is valid, as it was trained; a
+   per-frame model's output is blended with the previous one, warped (temporal accumulation,
+   20 % new frame). depth (planar, the distance along the view axis) is needed; camera is the
+   4x4 camera-to-world matrix, row-major (Blender's matrix_world: looks along local -Z, +Y up);
+   fov_deg the horizontal field of view. The first frame, a cut (the camera moved more than
+   1 m or turned more than 30 degrees) or a change of size starts afresh. */
+LsStatus ls_sequence_denoise(LsSequence *sequence, LsDenoiser *denoiser, size_t height,
+                             size_t width, const LsImage *color, const LsImage *albedo,
+                             const LsImage *normal, const LsImage *roughness,
+                             const LsImage *depth, const float *camera, float fov_deg,
+                             const LsImage *output);
+
+/* Free a sequence (NULL is ignored). */
+void ls_sequence_free(LsSequence *sequence);
+
 /* The calling thread's last error message ("" if none), valid until its next call. */
 const char *ls_last_error(void);
 

@@ -262,59 +262,220 @@ pub unsafe extern "C" fn ls_denoise(
         let d = denoiser
             .as_ref()
             .ok_or_else(|| invalid("ls_denoise: the denoiser is NULL"))?;
-        if frames == 0 || height == 0 || width == 0 {
-            return Err(invalid(format!(
-                "ls_denoise: an empty batch ({frames} frames of {height}×{width})"
-            )));
-        }
-        let aov = d
-            .inner
-            .config()
-            .features
-            .0
-            .contains(&lightspeed::data::Feature::RoughnessAov);
-        // each pass: gathered into an interleaved N×H×W×C buffer, or None when absent
-        let gather =
-            |name: &str, im: *const LsImage, ch: &[usize]| -> Result<Option<Vec<f32>>, Fail> {
-                let Some(im) = im.as_ref().filter(|im| !im.data.is_null()) else {
-                    return Ok(None);
-                };
-                let l = layout(name, im, ch, height, width)?;
-                let base = im.data as *const f32;
-                Ok(Some(
-                    offsets(&l, frames, height, width)
-                        .map(|o| *base.add(o))
-                        .collect(),
-                ))
-            };
-        let color_v = gather("color", color, &[3])?
-            .ok_or_else(|| invalid("color: the image (or its data) is NULL"))?;
-        let albedo_v = gather("albedo", albedo, &[3])?;
-        let normal_v = gather("normal", normal, &[3])?;
-        let rough_v = gather("roughness", roughness, if aov { &[1] } else { &[3] })?;
-        let depth_v = gather("depth", depth, &[1])?;
-        let out = output
-            .as_ref()
-            .filter(|o| !o.data.is_null())
-            .ok_or_else(|| invalid("output: the image (or its data) is NULL"))?;
-        let out_l = layout("output", out, &[3], height, width)?;
-        let b = FrameBuffers {
-            n: frames,
-            h: height,
-            w: width,
-            color: &color_v,
-            albedo: albedo_v.as_deref(),
-            normal: normal_v.as_deref(),
-            roughness: rough_v.as_deref(),
-            depth: depth_v.as_deref(),
-        };
-        let y = denoise_buffers(d.inner.as_ref(), &b)?;
+        let passes = [color, albedo, normal, roughness, depth];
+        let (out, out_l) = output_of(output, height, width)?;
+        let y = denoise_images(d, "ls_denoise", frames, height, width, passes, None)?;
         for (o, v) in offsets(&out_l, frames, height, width).zip(y) {
             *out.data.add(o) = v;
         }
         Ok(())
     })
     .1
+}
+
+/// The output image and its layout, checked.
+///
+/// # Safety
+/// `output` is NULL or points to an `LsImage`.
+unsafe fn output_of(
+    output: *const LsImage,
+    height: usize,
+    width: usize,
+) -> Result<(&'static LsImage, Layout), Fail> {
+    let out = output
+        .as_ref()
+        .filter(|o| !o.data.is_null())
+        .ok_or_else(|| invalid("output: the image (or its data) is NULL"))?;
+    let l = layout("output", out, &[3], height, width)?;
+    Ok((out, l))
+}
+
+/// Gather the strided passes (color, albedo, normal, roughness, depth) into interleaved
+/// buffers and denoise them: N×H×W×3.
+///
+/// # Safety
+/// As [`ls_denoise`]'s.
+unsafe fn denoise_images(
+    d: &LsDenoiser,
+    call: &str,
+    frames: usize,
+    height: usize,
+    width: usize,
+    [color, albedo, normal, roughness, depth]: [*const LsImage; 5],
+    history: Option<(&[f32], &[bool])>,
+) -> Result<Vec<f32>, Fail> {
+    if frames == 0 || height == 0 || width == 0 {
+        return Err(invalid(format!(
+            "{call}: an empty batch ({frames} frames of {height}×{width})"
+        )));
+    }
+    let aov = d
+        .inner
+        .config()
+        .features
+        .0
+        .contains(&lightspeed::data::Feature::RoughnessAov);
+    // each pass: gathered into an interleaved N×H×W×C buffer, or None when absent
+    let gather = |name: &str, im: *const LsImage, ch: &[usize]| -> Result<Option<Vec<f32>>, Fail> {
+        let Some(im) = im.as_ref().filter(|im| !im.data.is_null()) else {
+            return Ok(None);
+        };
+        let l = layout(name, im, ch, height, width)?;
+        let base = im.data as *const f32;
+        Ok(Some(
+            offsets(&l, frames, height, width)
+                .map(|o| *base.add(o))
+                .collect(),
+        ))
+    };
+    let color_v = gather("color", color, &[3])?
+        .ok_or_else(|| invalid("color: the image (or its data) is NULL"))?;
+    let albedo_v = gather("albedo", albedo, &[3])?;
+    let normal_v = gather("normal", normal, &[3])?;
+    let rough_v = gather("roughness", roughness, if aov { &[1] } else { &[3] })?;
+    let depth_v = gather("depth", depth, &[1])?;
+    let b = FrameBuffers {
+        n: frames,
+        h: height,
+        w: width,
+        color: &color_v,
+        albedo: albedo_v.as_deref(),
+        normal: normal_v.as_deref(),
+        roughness: rough_v.as_deref(),
+        depth: depth_v.as_deref(),
+        history,
+    };
+    Ok(denoise_buffers(d.inner.as_ref(), &b)?)
+}
+
+/// `LsSequence` of the header (opaque to C): the state of one camera path.
+pub struct LsSequence {
+    state: lightspeed::temporal::SequenceState,
+}
+
+/// A new camera path's state.
+#[no_mangle]
+pub extern "C" fn ls_sequence_new() -> *mut LsSequence {
+    Box::into_raw(Box::new(LsSequence {
+        state: Default::default(),
+    }))
+}
+
+/// # Safety
+/// `sequence` and `denoiser` are from [`ls_sequence_new`] and [`ls_denoiser_new`]; the
+/// images as [`ls_denoise`]'s for one frame, `depth` not NULL; `camera` points to 16 floats.
+#[no_mangle]
+#[allow(clippy::too_many_arguments)]
+pub unsafe extern "C" fn ls_sequence_denoise(
+    sequence: *mut LsSequence,
+    denoiser: *mut LsDenoiser,
+    height: usize,
+    width: usize,
+    color: *const LsImage,
+    albedo: *const LsImage,
+    normal: *const LsImage,
+    roughness: *const LsImage,
+    depth: *const LsImage,
+    camera: *const f32,
+    fov_deg: f32,
+    output: *const LsImage,
+) -> LsStatus {
+    guard((), || {
+        let seq = sequence
+            .as_mut()
+            .ok_or_else(|| invalid("ls_sequence_denoise: the sequence is NULL"))?;
+        let d = denoiser
+            .as_ref()
+            .ok_or_else(|| invalid("ls_sequence_denoise: the denoiser is NULL"))?;
+        if camera.is_null() {
+            return Err(invalid(
+                "camera: NULL (16 floats, camera-to-world, row-major)",
+            ));
+        }
+        if !(fov_deg > 0.0 && fov_deg < 180.0) {
+            return Err(invalid(format!(
+                "fov_deg: {fov_deg}, expected 0 < fov_deg < 180"
+            )));
+        }
+        let m = std::slice::from_raw_parts(camera, 16);
+        let to_world = [0, 1, 2, 3].map(|r| [0, 1, 2, 3].map(|c| m[r * 4 + c]));
+        let dim = depth
+            .as_ref()
+            .filter(|im| !im.data.is_null())
+            .ok_or_else(|| {
+                invalid("depth: the image (or its data) is NULL (a sequence needs it)")
+            })?;
+        let dl = layout("depth", dim, &[1], height, width)?;
+        let dv: Vec<f32> = offsets(&dl, 1, height, width)
+            .map(|o| *(dim.data as *const f32).add(o))
+            .collect();
+        let normal_planar = match normal.as_ref().filter(|im| !im.data.is_null()) {
+            Some(im) => {
+                let l = layout("normal", im, &[3], height, width)?;
+                let v: Vec<f32> = offsets(&l, 1, height, width)
+                    .map(|o| *(im.data as *const f32).add(o))
+                    .collect();
+                Some(planar(&v, 3))
+            }
+            None => None,
+        };
+        let geo = lightspeed::temporal::Geometry {
+            camera: lightspeed::temporal::Camera {
+                to_world,
+                fov_deg,
+                w: width,
+                h: height,
+            },
+            depth: dv,
+            normal: normal_planar,
+        };
+        let (out, out_l) = output_of(output, height, width)?;
+        let passes = [color, albedo, normal, roughness, depth];
+        let call = "ls_sequence_denoise";
+        let y = if d.inner.config().recurrent {
+            let history = seq.state.history(&geo);
+            let y = denoise_images(
+                d,
+                call,
+                1,
+                height,
+                width,
+                passes,
+                history.as_ref().map(|(p, v)| (p.as_slice(), v.as_slice())),
+            )?;
+            seq.state.remember(geo, planar(&y, 3));
+            y
+        } else {
+            let y = denoise_images(d, call, 1, height, width, passes, None)?;
+            let alpha = lightspeed::temporal::ACCUMULATE_ALPHA;
+            let (f, _) = seq.state.step(geo, planar(&y, 3), alpha);
+            let n = height * width;
+            (0..n)
+                .flat_map(|i| [f[i], f[n + i], f[2 * n + i]])
+                .collect()
+        };
+        for (o, v) in offsets(&out_l, 1, height, width).zip(y) {
+            *out.data.add(o) = v;
+        }
+        Ok(())
+    })
+    .1
+}
+
+/// An H×W×C interleaved buffer as C planes.
+fn planar(v: &[f32], c: usize) -> Vec<f32> {
+    (0..c)
+        .flat_map(|k| v.iter().skip(k).step_by(c).copied())
+        .collect()
+}
+
+/// # Safety
+/// `sequence` is NULL or from [`ls_sequence_new`], not used afterwards.
+#[no_mangle]
+pub unsafe extern "C" fn ls_sequence_free(sequence: *mut LsSequence) {
+    if !sequence.is_null() {
+        drop(Box::from_raw(sequence));
+    }
 }
 
 /// The calling thread's last error ("" if its last call succeeded).

@@ -22,6 +22,8 @@ class Denoiser:
     def features(self) -> List[str]: ...
     @property
     def aux(self) -> str: ...
+    @property
+    def recurrent(self) -> bool: ...
     def denoise(
         self,
         color: npt.NDArray[np.float32],
@@ -33,10 +35,23 @@ class Denoiser:
     ) -> npt.NDArray[np.float32]: ...
 
 class Sequence:
-    """The state of one camera path: filter() blends each denoised frame with the previous
-    filtered one, reprojected from depth and the two cameras (temporal accumulation)."""
+    """The state of one camera path: denoise() runs a frame and carries the state (a recurrent
+    model gets the previous output warped into the frame; a per-frame model's output is
+    filtered); filter() blends a denoised frame with the previous filtered one, reprojected
+    from depth and the two cameras (temporal accumulation)."""
 
     def __init__(self, alpha: float = 0.2) -> None: ...
+    def denoise(
+        self,
+        denoiser: Denoiser,
+        color: npt.NDArray[np.float32],
+        depth: npt.NDArray[np.float32],
+        camera: npt.NDArray[np.float32],
+        fov_deg: float = 70.0,
+        albedo: Optional[npt.NDArray[np.float32]] = None,
+        normal: Optional[npt.NDArray[np.float32]] = None,
+        roughness: Optional[npt.NDArray[np.float32]] = None,
+    ) -> npt.NDArray[np.float32]: ...
     def filter(
         self,
         output: npt.NDArray[np.float32],

@@ -249,6 +249,29 @@ impl Denoiser {
         depth: Option<&Bound<'py, PyAny>>,
         out: Option<&Bound<'py, PyAny>>,
     ) -> PyResult<Bound<'py, PyArrayDyn<f32>>> {
+        self.denoise_with(py, color, [albedo, normal, roughness, depth], out, None)
+    }
+
+    /// Whether the model is recurrent: it takes the previous output, warped into the frame,
+    /// as an input (use `Sequence.denoise` along a camera path; `denoise` runs each frame as
+    /// a still).
+    #[getter]
+    fn recurrent(&self) -> bool {
+        self.inner.config().recurrent
+    }
+}
+
+impl Denoiser {
+    /// `denoise` with, for a recurrent model, each frame's history (the previous output
+    /// warped into it, planar 3×H×W, and its mask).
+    fn denoise_with<'py>(
+        &self,
+        py: Python<'py>,
+        color: &Bound<'py, PyAny>,
+        [albedo, normal, roughness, depth]: [Option<&Bound<'py, PyAny>>; 4],
+        out: Option<&Bound<'py, PyAny>>,
+        history: Option<(&[f32], &[bool])>,
+    ) -> PyResult<Bound<'py, PyArrayDyn<f32>>> {
         let color = f32_array("color", color)?.readonly();
         let opt = |name,
                    a: Option<&Bound<'py, PyAny>>|
@@ -323,6 +346,7 @@ impl Denoiser {
             normal: vals[1].as_deref(),
             roughness: vals[2].as_deref(),
             depth: vals[3].as_deref(),
+            history,
         };
         let inner = &self.inner;
         // feature assembly and the network both run with the GIL released
@@ -415,59 +439,7 @@ impl Sequence {
                 "output: one frame H×W×3 at a time (a sequence is frame by frame)",
             ));
         }
-        let depth = f32_array("depth", depth)?.readonly();
-        let d = shape_of("depth", &depth, &[1])?;
-        if (d.h, d.w, d.batched) != (s.h, s.w, false) {
-            return Err(value_err(format!(
-                "depth: shape {:?} does not match output's {:?}",
-                depth.shape(),
-                output.shape()
-            )));
-        }
-        let cam = f32_array("camera", camera)?.readonly();
-        if cam.shape() != [4, 4] {
-            return Err(value_err(format!(
-                "camera: shape {:?}, expected (4, 4)",
-                cam.shape()
-            )));
-        }
-        if !(fov_deg > 0.0 && fov_deg < 180.0) {
-            return Err(value_err(format!(
-                "fov_deg: {fov_deg}, expected 0 < fov_deg < 180"
-            )));
-        }
-        let m = values(&cam);
-        let to_world = [0, 1, 2, 3].map(|r| [0, 1, 2, 3].map(|c| m[r * 4 + c]));
-        let planar = |v: &[f32], c: usize| -> Vec<f32> {
-            (0..c)
-                .flat_map(|k| v.iter().skip(k).step_by(c).copied())
-                .collect()
-        };
-        let normal = match normal {
-            Some(n) => {
-                let n = f32_array("normal", n)?.readonly();
-                let t = shape_of("normal", &n, &[3])?;
-                if (t.h, t.w, t.batched) != (s.h, s.w, false) {
-                    return Err(value_err(format!(
-                        "normal: shape {:?} does not match output's {:?}",
-                        n.shape(),
-                        output.shape()
-                    )));
-                }
-                Some(planar(&values(&n), 3))
-            }
-            None => None,
-        };
-        let geo = lightspeed::temporal::Geometry {
-            camera: lightspeed::temporal::Camera {
-                to_world,
-                fov_deg,
-                w: s.w,
-                h: s.h,
-            },
-            depth: values(&depth).into_owned(),
-            normal,
-        };
+        let geo = frame_geometry(depth, camera, fov_deg, normal, (s.h, s.w))?;
         let y = planar(&values(&output), 3);
         let (state, alpha) = (&mut self.state, self.alpha);
         let (f, _) = py.detach(|| state.step(geo, y, alpha));
@@ -478,6 +450,60 @@ impl Sequence {
         let a = ArrayD::from_shape_vec(IxDyn(output.shape()), hwc)
             .map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
         Ok(a.into_pyarray(py))
+    }
+
+    /// denoise(denoiser, color, depth, camera, fov_deg=70.0, albedo=None, normal=None,
+    /// roughness=None) -> ndarray
+    ///
+    /// Denoise this frame of the path (H×W×C arrays as `Denoiser.denoise` takes them, one
+    /// frame) and carry the state: a recurrent model (`denoiser.recurrent`) is given the
+    /// previous output warped into this frame and its validity mask, what it was trained
+    /// with; a per-frame model's output is filtered as `filter` does. depth, camera, fov_deg
+    /// and normal describe the frame as for `filter` (depth is also passed to the model when
+    /// it takes it). Returns a new H×W×3 float32 array.
+    #[pyo3(signature = (denoiser, color, depth, camera, fov_deg=70.0, albedo=None, normal=None, roughness=None))]
+    #[allow(clippy::too_many_arguments)]
+    fn denoise<'py>(
+        &mut self,
+        py: Python<'py>,
+        denoiser: PyRef<'py, Denoiser>,
+        color: &Bound<'py, PyAny>,
+        depth: &Bound<'py, PyAny>,
+        camera: &Bound<'py, PyAny>,
+        fov_deg: f32,
+        albedo: Option<&Bound<'py, PyAny>>,
+        normal: Option<&Bound<'py, PyAny>>,
+        roughness: Option<&Bound<'py, PyAny>>,
+    ) -> PyResult<Bound<'py, PyArrayDyn<f32>>> {
+        let c = f32_array("color", color)?.readonly();
+        let s = shape_of("color", &c, &[3])?;
+        if s.batched {
+            return Err(value_err(
+                "color: one frame H×W×3 at a time (a sequence is frame by frame)",
+            ));
+        }
+        if !denoiser.inner.config().recurrent {
+            let out = denoiser.denoise_with(
+                py,
+                color,
+                [albedo, normal, roughness, Some(depth)],
+                None,
+                None,
+            )?;
+            return self.filter(py, out.as_any(), depth, camera, fov_deg, normal);
+        }
+        let geo = frame_geometry(depth, camera, fov_deg, normal, (s.h, s.w))?;
+        let history = self.state.history(&geo);
+        let out = denoiser.denoise_with(
+            py,
+            color,
+            [albedo, normal, roughness, Some(depth)],
+            None,
+            history.as_ref().map(|(p, v)| (p.as_slice(), v.as_slice())),
+        )?;
+        let y = planar(&values(&out.readonly()), 3);
+        self.state.remember(geo, y);
+        Ok(out)
     }
 
     /// reset(): forget the history; the next frame starts afresh.
@@ -529,6 +555,73 @@ fn pass_array<'py>(
     let a = ArrayD::from_shape_vec(IxDyn(&[img.height, img.width, c]), v)
         .map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
     Ok(a.into_pyarray(py))
+}
+
+/// An H×W×C interleaved buffer as C planes.
+fn planar(v: &[f32], c: usize) -> Vec<f32> {
+    (0..c)
+        .flat_map(|k| v.iter().skip(k).step_by(c).copied())
+        .collect()
+}
+
+/// The geometry of one frame of a path from its depth, camera matrix, field of view and
+/// (optional) normals, each checked against the frame's size `(h, w)`.
+fn frame_geometry(
+    depth: &Bound<'_, PyAny>,
+    camera: &Bound<'_, PyAny>,
+    fov_deg: f32,
+    normal: Option<&Bound<'_, PyAny>>,
+    (h, w): (usize, usize),
+) -> PyResult<lightspeed::temporal::Geometry> {
+    let depth = f32_array("depth", depth)?.readonly();
+    let d = shape_of("depth", &depth, &[1])?;
+    if (d.h, d.w, d.batched) != (h, w, false) {
+        return Err(value_err(format!(
+            "depth: shape {:?} does not match output's {:?}",
+            depth.shape(),
+            [h, w, 3]
+        )));
+    }
+    let cam = f32_array("camera", camera)?.readonly();
+    if cam.shape() != [4, 4] {
+        return Err(value_err(format!(
+            "camera: shape {:?}, expected (4, 4)",
+            cam.shape()
+        )));
+    }
+    if !(fov_deg > 0.0 && fov_deg < 180.0) {
+        return Err(value_err(format!(
+            "fov_deg: {fov_deg}, expected 0 < fov_deg < 180"
+        )));
+    }
+    let m = values(&cam);
+    let to_world = [0, 1, 2, 3].map(|r| [0, 1, 2, 3].map(|c| m[r * 4 + c]));
+    let normal = match normal {
+        Some(n) => {
+            let n = f32_array("normal", n)?.readonly();
+            let t = shape_of("normal", &n, &[3])?;
+            if (t.h, t.w, t.batched) != (h, w, false) {
+                return Err(value_err(format!(
+                    "normal: shape {:?} does not match output's {:?}",
+                    n.shape(),
+                    [h, w, 3]
+                )));
+            }
+            Some(planar(&values(&n), 3))
+        }
+        None => None,
+    };
+    let geo = lightspeed::temporal::Geometry {
+        camera: lightspeed::temporal::Camera {
+            to_world,
+            fov_deg,
+            w,
+            h,
+        },
+        depth: values(&depth).into_owned(),
+        normal,
+    };
+    Ok(geo)
 }
 
 #[pymodule]

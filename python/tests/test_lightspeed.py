@@ -205,3 +205,58 @@ def test_sequence_carries_the_path_and_refuses_bad_cameras():
     one = lightspeed.Sequence(alpha=1.0)
     for y, d, c in frames[:2]:
         np.testing.assert_array_equal(one.filter(y, depth=d, camera=c, fov_deg=90.0), y)
+
+
+REC = ROOT / "models" / "rs-d3w16-k5s4-pooled-rec.onnx"
+SEQ = ROOT / "samples" / "random-seq-test32"
+
+
+def test_sequence_denoise_runs_a_recurrent_model_as_the_cli_does(den):
+    """Sequence.denoise along a camera path gives a recurrent model the previous output warped
+    into each frame, exactly as `lightspeed denoise --sequence` does; with a per-frame model it
+    is denoise, then filter."""
+    import csv
+
+    with open(SEQ / "manifest.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    path = sorted((r for r in rows if r["path"] == rows[0]["path"]), key=lambda r: int(r["frame"]))
+    path = path[:4]
+    rec = lightspeed.Denoiser(model=REC, runtime="tract")
+    assert rec.recurrent and not den.recurrent
+
+    def frame(r):
+        p = lightspeed.read_exr(SEQ / r["noisy_file"])
+        b = dict(
+            color=np.ascontiguousarray(p["Combined"][..., :3]),
+            albedo=p["Diffuse Color"] + p["Glossy Color"],
+            roughness=p["Glossy Direct"] + p["Glossy Indirect"],
+            normal=p["Normal"],
+        )
+        cam = np.array([[float(r[f"m{i}{j}"]) for j in range(4)] for i in range(4)], np.float32)
+        return b, dict(depth=p["Depth"], camera=cam, fov_deg=float(r["fov_deg"]))
+
+    seq, acc, plain = lightspeed.Sequence(), lightspeed.Sequence(), lightspeed.Sequence()
+    outs, filtered = [], []
+    for r in path:
+        b, g = frame(r)
+        outs.append(seq.denoise(rec, b["color"], **g, albedo=b["albedo"],
+                                roughness=b["roughness"], normal=b["normal"]))
+        filtered.append(acc.denoise(den, b["color"], **g, albedo=b["albedo"],
+                                    roughness=b["roughness"], normal=b["normal"]))
+        want = plain.filter(den.denoise(**b), g["depth"], g["camera"], g["fov_deg"], b["normal"])
+        np.testing.assert_array_equal(filtered[-1], want)
+    # the first frame is a still; the later ones carry the history
+    first = rec.denoise(**frame(path[0])[0])
+    np.testing.assert_array_equal(outs[0], first)
+    assert np.max(np.abs(outs[3] - rec.denoise(**frame(path[3])[0]))) > 1e-3
+    cli = os.environ.get("LIGHTSPEED_BIN", str(ROOT / "target" / "debug" / "lightspeed"))
+    with tempfile.TemporaryDirectory() as out:
+        files = [str(SEQ / r["noisy_file"]) for r in path]
+        subprocess.run([cli, "denoise", *files, "--model", str(REC), "--sequence", "--out", out,
+                        "--format", "exr"], check=True, capture_output=True)
+        ref = [read_rgb_exr(Path(out) / r["noisy_file"]) for r in path]
+    for y, r in zip(outs, ref):
+        assert np.max(np.abs(y - r)) <= 1e-5 * max(1.0, float(np.max(np.abs(r))))
+    # a frame of another size starts afresh; a history given to a per-frame model is refused
+    with pytest.raises(ValueError, match="one frame"):
+        seq.denoise(rec, b["color"][None], **g, albedo=b["albedo"])
