@@ -9,6 +9,10 @@ use std::process::Command;
 
 use common::run_cli;
 
+fn repo_file(rel: &str) -> std::path::PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join(rel)
+}
+
 fn python() -> String {
     std::env::var("LIGHTSPEED_PYTHON").unwrap_or_else(|_| "python3".into())
 }
@@ -933,13 +937,23 @@ fn sequences_render_camera_paths_that_reproject_and_eval_scores_their_stability(
         );
         (rc, err, o)
     };
-    let (rc, err, still) = den(&[], "den-still");
+    let (rc, err, still) = den(&["--quality", "high"], "den-still");
     assert_eq!(rc, 0, "{err}");
-    let (rc, err, seq) = den(&["--sequence"], "den-seq");
+    let (rc, err, seq) = den(&["--sequence", "--quality", "high"], "den-seq");
     assert_eq!(rc, 0, "{err}");
     let read = |d: &Path, id: u32| std::fs::read(d.join(format!("view_{id}.noisy.exr"))).unwrap();
     assert_eq!(read(&still, 20_000_000), read(&seq, 20_000_000));
     assert_ne!(read(&still, 20_000_003), read(&seq, 20_000_003));
+    // without --model or --quality, --sequence runs the shipped recurrent model
+    let rec = repo_file(lightspeed::runtime::RECURRENT_MODEL);
+    let (rc, err, by_default) = den(&["--sequence"], "den-default");
+    assert_eq!(rc, 0, "{err}");
+    let (rc, err, by_name) = den(&["--sequence", "--model", rec.to_str().unwrap()], "den-rec");
+    assert_eq!(rc, 0, "{err}");
+    for id in 20_000_000..20_000_012 {
+        assert_eq!(read(&by_default, id), read(&by_name, id), "view {id}");
+    }
+    assert_ne!(read(&by_default, 20_000_003), read(&seq, 20_000_003));
     // a plain sweep is not a sequence: one line, exit 2, nothing written
     let sweep = dir.path().join("sweep");
     render_random(&sweep, 0, 1, &["--angles", "1"]);
@@ -980,6 +994,154 @@ fn sequences_render_camera_paths_that_reproject_and_eval_scores_their_stability(
         err.contains("view_20000003.noisy.exr")
             && err.contains("jumps from frame 1 to frame 3 (frame 2 is missing)")
             && err.lines().filter(|l| l.contains("error")).count() == 1,
+        "{err}"
+    );
+}
+
+/// A recurrent model end to end on Blender's camera paths: trained on a train-split path with
+/// the temporal term (each epoch's history made by the model itself), exported, run by
+/// `denoise --sequence` (a path's first frame as a still, the later ones given the warped
+/// previous output) and by `eval` (its temporal rows); and the refusals.
+#[test]
+fn a_recurrent_model_trains_on_camera_paths_and_denoises_them() {
+    // scenes 3 (train) and 4 (val) x one path of 4 frames at 4 spp, 32 px
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("seq");
+    render_random(&data, 3, 2, &["--sequence", "4", "--resolution", "32"]);
+    let model = dir.path().join("rec");
+    let train = |extra: &[&str], out: &Path| {
+        run_cli(
+            &[
+                &[
+                    "train",
+                    "--data",
+                    data.to_str().unwrap(),
+                    "--out",
+                    out.to_str().unwrap(),
+                    "--width",
+                    "4",
+                    "--batch",
+                    "2",
+                    "--epochs1",
+                    "2",
+                    "--epochs2",
+                    "0",
+                ][..],
+                extra,
+            ]
+            .concat(),
+        )
+    };
+    let kernel = ["--head", "kernel", "--kernel-size", "3"];
+    let (rc, _, err) = train(
+        &[&kernel[..], &["--recurrent", "--temporal-weight", "0.5"]].concat(),
+        &model,
+    );
+    assert_eq!(rc, 0, "{err}");
+    let cfg: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(model.join("config.json")).unwrap()).unwrap();
+    assert_eq!(cfg["recurrent"], true, "{cfg}");
+    let onnx = dir.path().join("rec.onnx");
+    let (rc, _, err) = run_cli(&[
+        "export-onnx",
+        "--checkpoint",
+        model.to_str().unwrap(),
+        "--out",
+        onnx.to_str().unwrap(),
+    ]);
+    assert_eq!(rc, 0, "{err}");
+    // denoise --sequence: the first frame of each path equals the still's, a later one not
+    let den = |args: &[&str], to: &str| {
+        let o = dir.path().join(to);
+        let (rc, _, err) = run_cli(
+            &[
+                &[
+                    "denoise",
+                    data.to_str().unwrap(),
+                    "--model",
+                    onnx.to_str().unwrap(),
+                    "--out",
+                    o.to_str().unwrap(),
+                    "--format",
+                    "exr",
+                ][..],
+                args,
+            ]
+            .concat(),
+        );
+        assert_eq!(rc, 0, "{err}");
+        o
+    };
+    let (still, seq) = (den(&[], "den-still"), den(&["--sequence"], "den-seq"));
+    let rows = manifest_without_timings(&data);
+    let header: Vec<&str> = rows[0].split(',').collect();
+    let col = |name: &str| header.iter().position(|h| *h == name).unwrap();
+    let first: Vec<&str> = rows[1].split(',').collect();
+    assert_eq!(first[col("frame")], "0", "{rows:?}");
+    let id: u32 = first[col("view")].parse().unwrap();
+    let read = |d: &Path, id: u32| std::fs::read(d.join(format!("view_{id}.noisy.exr"))).unwrap();
+    assert_eq!(read(&still, id), read(&seq, id));
+    assert_ne!(read(&still, id + 2), read(&seq, id + 2));
+    // eval runs it along the paths and scores its temporal stability
+    let (rc, table, err) = run_cli(&[
+        "eval",
+        data.to_str().unwrap(),
+        "--model",
+        onnx.to_str().unwrap(),
+        "--split",
+        "all",
+        "--runtimes",
+        "tract,ort",
+        "--precisions",
+        "fp32",
+    ]);
+    assert_eq!(rc, 0, "{err}");
+    assert!(
+        table.contains("Temporal stability on 2 camera paths (6 frame pairs"),
+        "{table}"
+    );
+    assert!(table.contains("| lightspeed ort fp32 | 8 |"), "{table}");
+    // refusals: one line, exit 2, before any training
+    let bad = dir.path().join("bad");
+    for (extra, want) in [
+        (
+            &["--head", "kernel", "--temporal-weight", "0.5"][..],
+            "add --recurrent",
+        ),
+        (
+            &["--recurrent", "--head", "direct"][..],
+            "needs --head kernel",
+        ),
+    ] {
+        let (rc, _, err) = train(extra, &bad);
+        assert_eq!(rc, 2, "{err}");
+        assert!(
+            err.contains(want) && err.trim().lines().count() == 1,
+            "{err}"
+        );
+    }
+    // a folder of single views has no history to train on
+    let sweep = dir.path().join("sweep");
+    render_random(&sweep, 3, 2, &["--angles", "1", "--resolution", "32"]);
+    let (rc, _, err) = run_cli(&[
+        "train",
+        "--data",
+        sweep.to_str().unwrap(),
+        "--out",
+        bad.to_str().unwrap(),
+        "--width",
+        "4",
+        "--head",
+        "kernel",
+        "--kernel-size",
+        "3",
+        "--recurrent",
+        "--epochs1",
+        "1",
+    ]);
+    assert_eq!(rc, 2, "{err}");
+    assert!(
+        err.contains("a recurrent model trains on camera paths") && err.trim().lines().count() == 1,
         "{err}"
     );
 }

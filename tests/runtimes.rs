@@ -95,7 +95,11 @@ fn kernel_cfg(transform: Transform, k: usize, dilation: usize, scales: usize) ->
 /// Raw features (before the transform): radiance in [0, 4], the rest in [−1, 1].
 fn raw_input(cfg: &ModelConfig, n: usize, h: usize, w: usize, seed: u64) -> Vec<f32> {
     let c = cfg.in_channels();
-    let rad = cfg.radiance_channels();
+    // radiance: the rgb feature and a recurrent model's history (its mask in [0, 1))
+    let rad: Vec<usize> = cfg.transformed_channels().iter().map(|c| c.0).collect();
+    let mask = cfg
+        .recurrent
+        .then(|| lightspeed::model::recurrent::prev_channel(cfg) + 3);
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
     let mut x = vec![0.0; n * c * h * w];
     for i in 0..n {
@@ -103,6 +107,8 @@ fn raw_input(cfg: &ModelConfig, n: usize, h: usize, w: usize, seed: u64) -> Vec<
             for v in &mut x[(i * c + ch) * h * w..(i * c + ch + 1) * h * w] {
                 *v = if rad.contains(&ch) {
                     rng.random_range(0.0..4.0)
+                } else if Some(ch) == mask {
+                    rng.random_range(0.0..1.0)
                 } else {
                     rng.random_range(-1.0..1.0)
                 };
@@ -261,6 +267,16 @@ fn exported_files_pass_the_onnx_checker() {
             "fp16",
             "rs-d3w16-k5s4-pooled",
             "rs-d3w16-k5s4-pooled.fp16.onnx",
+        ),
+        (
+            "fp32",
+            "rs-d3w16-k5s4-pooled-rec",
+            "rs-d3w16-k5s4-pooled-rec.onnx",
+        ),
+        (
+            "fp16",
+            "rs-d3w16-k5s4-pooled-rec",
+            "rs-d3w16-k5s4-pooled-rec.fp16.onnx",
         ),
     ] {
         let f = d.path().join(name);
@@ -457,6 +473,46 @@ fn every_runtime_matches_python_onnxruntime() {
         cases.push((
             "pooled int8".into(),
             int8_on_random_features(&f, 79),
+            2,
+            32,
+            32,
+        ));
+    }
+    // the shipped recurrent model, fp32 and fp16 (its history channels random, its mask in
+    // [0, 1)); last, so that the cases above keep their inputs' seeds
+    for p in [Precision::Fp32, Precision::Fp16] {
+        let m = runtime::load_model(&repo().join(runtime::RECURRENT_MODEL), Some(p)).unwrap();
+        cases.push((format!("recurrent model {}", p.name()), m, 2, 64, 64));
+    }
+    // the recurrent model: the pooled pyramid with four more inputs (the warped history and
+    // its mask) and the blend after the head (Slice, Exp, Sigmoid, Mul, Add, Log); fp32, fp16
+    // and int8; last, so that the cases above keep their inputs' seeds
+    {
+        let rec = ModelConfig {
+            widths: vec![8, 12, 6],
+            kernel_pyramid: lightspeed::model::Pyramid::Pooled,
+            recurrent: true,
+            ..kernel_cfg(Transform::Log1p, 3, 1, 3)
+        };
+        rec.validate().unwrap();
+        let km = random_bn_model_of(&rec, 12).fold().unwrap();
+        for p in [Precision::Fp32, Precision::Fp16] {
+            let m = onnx::export(&km, &meta(&km.config, p)).unwrap();
+            assert!(m.meta.config.recurrent, "the flag survives the metadata");
+            cases.push((format!("recurrent pooled {}", p.name()), m, 2, 32, 24));
+        }
+        let d2 = tempfile::tempdir().unwrap();
+        let f = d2.path().join("recurrent.onnx");
+        std::fs::write(
+            &f,
+            onnx::export(&km, &meta(&km.config, Precision::Fp32))
+                .unwrap()
+                .bytes,
+        )
+        .unwrap();
+        cases.push((
+            "recurrent int8".into(),
+            int8_on_random_features(&f, 80),
             2,
             32,
             32,

@@ -129,6 +129,37 @@ impl ModelArgs {
             })
     }
 
+    /// [`Self::model_path_for`] for camera paths (`denoise --sequence`): without `--model`,
+    /// `--quality` or `--aux clean`, the shipped recurrent model.
+    pub fn sequence_path_for(&self, aux: Option<lightspeed::data::AuxSource>) -> Result<PathBuf> {
+        let clean = aux == Some(lightspeed::data::AuxSource::Clean);
+        if self.model.is_some() || self.quality.is_some() || clean {
+            return self.model_path_for(aux);
+        }
+        let name = lightspeed::runtime::RECURRENT_MODEL;
+        lightspeed::runtime::find_shipped(name)
+            .filter(|p| p.is_file())
+            .or_else(|| lightspeed::runtime::builtin_path(name))
+            .ok_or_else(|| {
+                UsageError(format!(
+                    "{name}: the recurrent model is missing; pass --model"
+                ))
+                .into()
+            })
+    }
+
+    /// The runtime opened on `path` with these options.
+    pub fn open_path(&self, path: &Path) -> Result<Box<dyn lightspeed::runtime::Denoiser>> {
+        lightspeed::runtime::open_path(
+            path,
+            &lightspeed::runtime::RunOptions {
+                runtime: self.runtime,
+                precision: self.precision,
+                threads: self.threads,
+            },
+        )
+    }
+
     /// The runtime opened on [`Self::model_path_for`] `aux`.
     pub fn open_for(
         &self,

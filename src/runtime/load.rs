@@ -108,6 +108,12 @@ macro_rules! fast_model {
 /// in memory), so only that file is built in.
 pub const FAST_MODEL: &str = concat!("models/", fast_model!(), ".onnx");
 
+/// The recurrent model for camera paths: the fast tier widened by the warped previous output
+/// and its mask (`model::recurrent`) and fine-tuned on random-family paths with the temporal
+/// term (models/README.md has its card). What `denoise --sequence` runs without `--model`,
+/// `--quality` or `--aux clean`; built into the binary.
+pub const RECURRENT_MODEL: &str = concat!("models/", fast_model!(), "-rec.onnx");
+
 /// Why `--quality fast --aux clean` has no model.
 const NO_CLEAN_FAST_TIER: &str = "no fast model is trained on clean aux buffers; use --quality \
      high (or no --quality) with --aux clean, or --model";
@@ -162,11 +168,12 @@ pub fn tier_path_for(quality: Quality, aux: crate::data::AuxSource) -> Result<Pa
         })
 }
 
-/// The shipped default models (1-spp aux and clean aux) and the fast tier, built into the
+/// The shipped default models (1-spp aux and clean aux), the fast tier and the recurrent
+/// model, built into the
 /// binary (an installed `lightspeed` has no `models/` folder beside it): its name, as
 /// `BUILTIN/models/...`, and bytes.
 pub const BUILTIN: &str = "<built-in>";
-const BUILTIN_MODELS: [(&str, &[u8]); 5] = [
+const BUILTIN_MODELS: [(&str, &[u8]); 6] = [
     (
         DEFAULT_MODEL,
         include_bytes!(concat!("../../models/", default_model!(), ".onnx")),
@@ -186,6 +193,10 @@ const BUILTIN_MODELS: [(&str, &[u8]); 5] = [
     (
         FAST_MODEL,
         include_bytes!(concat!("../../models/", fast_model!(), ".onnx")),
+    ),
+    (
+        RECURRENT_MODEL,
+        include_bytes!(concat!("../../models/", fast_model!(), "-rec.onnx")),
     ),
 ];
 
