@@ -73,9 +73,15 @@ fn mul3_t(m: &Mat4, v: [f32; 3]) -> [f32; 3] {
 }
 
 impl Camera {
-    fn tans(&self) -> (f32, f32) {
-        let tx = (self.fov_deg.to_radians() * 0.5).tan();
-        (tx, tx * self.h as f32 / self.w as f32)
+    /// The world point seen at pixel `(px, py)`'s centre at planar depth `depth`.
+    pub fn unproject(&self, px: usize, py: usize, depth: f32) -> [f32; 3] {
+        Pinhole::of(self).unproject(px, py, depth)
+    }
+
+    /// Continuous pixel position (centre of pixel i at i + 0.5) and planar depth of a world
+    /// point; None behind the camera.
+    pub fn project(&self, p: [f32; 3]) -> Option<(f32, f32, f32)> {
+        Pinhole::of(self).project(p)
     }
 
     fn position(&self) -> [f32; 3] {
@@ -84,58 +90,6 @@ impl Camera {
             self.to_world[1][3],
             self.to_world[2][3],
         ]
-    }
-
-    /// The camera-space ray through continuous pixel position `(x, y)`, with z = −1.
-    fn ray(&self, x: f32, y: f32) -> [f32; 3] {
-        let (tx, ty) = self.tans();
-        let nx = 2.0 * x / self.w as f32 - 1.0;
-        let ny = 1.0 - 2.0 * y / self.h as f32;
-        [nx * tx, ny * ty, -1.0]
-    }
-
-    /// The world point seen at pixel `(px, py)`'s centre at planar depth `depth`.
-    pub fn unproject(&self, px: usize, py: usize, depth: f32) -> [f32; 3] {
-        let r = self.ray(px as f32 + 0.5, py as f32 + 0.5);
-        let d = mul3(&self.to_world, [r[0] * depth, r[1] * depth, r[2] * depth]);
-        let o = self.position();
-        [o[0] + d[0], o[1] + d[1], o[2] + d[2]]
-    }
-
-    /// Continuous pixel position and planar depth of a camera-space point; None behind the
-    /// camera.
-    fn camera_to_pixel(&self, c: [f32; 3]) -> Option<(f32, f32, f32)> {
-        let depth = -c[2];
-        if depth <= 1e-6 {
-            return None;
-        }
-        let (tx, ty) = self.tans();
-        let nx = c[0] / depth / tx;
-        let ny = c[1] / depth / ty;
-        Some((
-            (nx + 1.0) * 0.5 * self.w as f32,
-            (1.0 - ny) * 0.5 * self.h as f32,
-            depth,
-        ))
-    }
-
-    /// Continuous pixel position (centre of pixel i at i + 0.5) and planar depth of a world
-    /// point; None behind the camera.
-    pub fn project(&self, p: [f32; 3]) -> Option<(f32, f32, f32)> {
-        let o = self.position();
-        self.camera_to_pixel(mul3_t(
-            &self.to_world,
-            [p[0] - o[0], p[1] - o[1], p[2] - o[2]],
-        ))
-    }
-
-    /// Where the background seen at pixel `(px, py)` lies in `other` (a direction: only the
-    /// rotation matters).
-    fn project_direction(&self, px: usize, py: usize, other: &Camera) -> Option<(f32, f32)> {
-        let d = mul3(&self.to_world, self.ray(px as f32 + 0.5, py as f32 + 0.5));
-        other
-            .camera_to_pixel(mul3_t(&other.to_world, d))
-            .map(|(x, y, _)| (x, y))
     }
 
     /// Whether the step from `self` to `next` is a cut (a jump, not a camera path).
@@ -147,6 +101,72 @@ impl Camera {
         let fb = mul3(&next.to_world, [0.0, 0.0, -1.0]);
         let cos = (fa[0] * fb[0] + fa[1] * fb[1] + fa[2] * fb[2]).clamp(-1.0, 1.0);
         dist > CUT_METRES || cos.acos().to_degrees() > CUT_DEGREES || self.fov_deg != next.fov_deg
+    }
+}
+
+/// A [`Camera`] with the constants of its projection worked out once (the tangents of its
+/// half fields of view cost two `tan` calls a pixel otherwise: 0.39–0.42 ms of a 64×64
+/// reprojection on the Zen 5, `examples/warp_time.rs`, before this was hoisted out of the
+/// per-pixel loop).
+struct Pinhole {
+    m: Mat4,
+    o: [f32; 3],
+    tx: f32,
+    ty: f32,
+    w: f32,
+    h: f32,
+}
+
+impl Pinhole {
+    fn of(c: &Camera) -> Pinhole {
+        let tx = (c.fov_deg.to_radians() * 0.5).tan();
+        Pinhole {
+            m: c.to_world,
+            o: c.position(),
+            tx,
+            ty: tx * c.h as f32 / c.w as f32,
+            w: c.w as f32,
+            h: c.h as f32,
+        }
+    }
+
+    /// The camera-space ray through continuous pixel position `(x, y)`, with z = −1.
+    fn ray(&self, x: f32, y: f32) -> [f32; 3] {
+        let nx = 2.0 * x / self.w - 1.0;
+        let ny = 1.0 - 2.0 * y / self.h;
+        [nx * self.tx, ny * self.ty, -1.0]
+    }
+
+    fn unproject(&self, px: usize, py: usize, depth: f32) -> [f32; 3] {
+        let r = self.ray(px as f32 + 0.5, py as f32 + 0.5);
+        let d = mul3(&self.m, [r[0] * depth, r[1] * depth, r[2] * depth]);
+        [self.o[0] + d[0], self.o[1] + d[1], self.o[2] + d[2]]
+    }
+
+    /// Continuous pixel position and planar depth of a camera-space point; None behind the
+    /// camera.
+    fn camera_to_pixel(&self, c: [f32; 3]) -> Option<(f32, f32, f32)> {
+        let depth = -c[2];
+        if depth <= 1e-6 {
+            return None;
+        }
+        let nx = c[0] / depth / self.tx;
+        let ny = c[1] / depth / self.ty;
+        Some(((nx + 1.0) * 0.5 * self.w, (1.0 - ny) * 0.5 * self.h, depth))
+    }
+
+    fn project(&self, p: [f32; 3]) -> Option<(f32, f32, f32)> {
+        let o = self.o;
+        self.camera_to_pixel(mul3_t(&self.m, [p[0] - o[0], p[1] - o[1], p[2] - o[2]]))
+    }
+
+    /// Where the background seen at pixel `(px, py)` lies in `other` (a direction: only the
+    /// rotation matters).
+    fn project_direction(&self, px: usize, py: usize, other: &Pinhole) -> Option<(f32, f32)> {
+        let d = mul3(&self.m, self.ray(px as f32 + 0.5, py as f32 + 0.5));
+        other
+            .camera_to_pixel(mul3_t(&other.m, d))
+            .map(|(x, y, _)| (x, y))
     }
 }
 
@@ -215,6 +235,7 @@ fn bilinear_taps(x: f32, y: f32, w: usize, h: usize) -> [(usize, f32); 4] {
 /// The backward warp of `prev` into `cur` (see the module's doc for the validity rules).
 pub fn reproject(cur: &Geometry, prev: &Geometry) -> Warp {
     let (w, h) = (cur.camera.w, cur.camera.h);
+    let (cam, prev_cam) = (Pinhole::of(&cur.camera), Pinhole::of(&prev.camera));
     let n = w * h;
     let mut at = vec![(0.0, 0.0); n];
     let mut valid = vec![false; n];
@@ -227,7 +248,7 @@ pub fn reproject(cur: &Geometry, prev: &Geometry) -> Warp {
                 continue;
             }
             if d >= FAR {
-                if let Some((x, y)) = cur.camera.project_direction(px, py, &prev.camera) {
+                if let Some((x, y)) = cam.project_direction(px, py, &prev_cam) {
                     at[i] = (x, y);
                     valid[i] = inside(x, y)
                         && bilinear_taps(x, y, w, h)
@@ -236,8 +257,8 @@ pub fn reproject(cur: &Geometry, prev: &Geometry) -> Warp {
                 }
                 continue;
             }
-            let p = cur.camera.unproject(px, py, d);
-            let Some((x, y, z)) = prev.camera.project(p) else {
+            let p = cam.unproject(px, py, d);
+            let Some((x, y, z)) = prev_cam.project(p) else {
                 continue;
             };
             at[i] = (x, y);
@@ -680,7 +701,7 @@ mod tests {
         for py in 0..c.h {
             for px in 0..c.w {
                 let o = c.position();
-                let r = c.ray(px as f32 + 0.5, py as f32 + 0.5);
+                let r = Pinhole::of(c).ray(px as f32 + 0.5, py as f32 + 0.5);
                 let d = mul3(&c.to_world, r);
                 let hit = |y: f32| (y - o[1]) / d[1];
                 let mut t = hit(wall);
