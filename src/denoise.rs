@@ -288,8 +288,9 @@ pub fn denoise(model: &dyn Denoiser, files: &[PathBuf], out: &Outputs) -> Result
                 ))
                 .into());
             };
-            // paths are numbered per folder
-            let key = (dir.clone(), path);
+            // paths are numbered per folder and family
+            let family = rec.map(|r| r.family.clone()).unwrap_or_default();
+            let key = (dir.clone(), family, path);
             let id = match path_ids.iter().position(|k| *k == key) {
                 Some(i) => i,
                 None => {

@@ -598,7 +598,8 @@ pub fn score(pairs: &Pairs, outputs: &[Vec<f32>], refs: &[Vec<f32>]) -> Temporal
 /// The sequence geometry of the views named `names` (noisy file names, as
 /// [`crate::data::frames::Frames::names`]) of a dataset: None when no view of the dataset is
 /// on a camera path; an error naming the file when one of them is not (a set mixing sweeps
-/// and paths), lacks its field of view, or its noisy render has no Depth pass.
+/// and paths), lacks its field of view, or its noisy render has no Depth pass. Each view's
+/// path is given as an index into the set's paths, ordered by (manifest path id, family).
 pub fn load(
     ds: &crate::data::Dataset,
     names: &[String],
@@ -637,9 +638,25 @@ pub fn load(
             .into());
         };
         let img = crate::data::exr::read_passes(&v.noisy)?;
-        out.push((path, frame, geometry(&img, r.camera(), fov)?));
+        out.push((
+            (r.family.clone(), path),
+            frame,
+            geometry(&img, r.camera(), fov)?,
+        ));
     }
-    Ok(Some(out))
+    // path ids are numbered per family (each from 1,000,000): a folder merged from both
+    // families holds a random and a structured path 1000004, two paths, not one
+    let mut keys: Vec<(u32, String)> = out.iter().map(|((f, p), _, _)| (*p, f.clone())).collect();
+    keys.sort();
+    keys.dedup();
+    Ok(Some(
+        out.into_iter()
+            .map(|((f, p), frame, g)| {
+                let id = keys.binary_search(&(p, f)).expect("a key of its own") as u32;
+                (id, frame, g)
+            })
+            .collect(),
+    ))
 }
 
 /// The geometry of one frame: its Depth pass and (when there is one) its Normal pass, with the

@@ -1101,6 +1101,43 @@ fn a_recurrent_model_trains_on_camera_paths_and_denoises_them() {
         "{table}"
     );
     assert!(table.contains("| lightspeed ort fp32 | 8 |"), "{table}");
+    // path ids are per family: merged with a structured path whose id is a random one's, the
+    // folder has three paths, not two
+    let st = dir.path().join("st-seq");
+    render_family(
+        "structured",
+        &st,
+        4,
+        1,
+        &["--sequence", "4", "--resolution", "32"],
+    );
+    let merged = dir.path().join("merged");
+    let (rc, _, err) = run_cli(&[
+        "dataset",
+        "merge",
+        data.to_str().unwrap(),
+        st.to_str().unwrap(),
+        "--out",
+        merged.to_str().unwrap(),
+    ]);
+    assert_eq!(rc, 0, "{err}");
+    let (rc, table, err) = run_cli(&[
+        "eval",
+        merged.to_str().unwrap(),
+        "--model",
+        onnx.to_str().unwrap(),
+        "--split",
+        "all",
+        "--runtimes",
+        "tract",
+        "--precisions",
+        "fp32",
+    ]);
+    assert_eq!(rc, 0, "{err}");
+    assert!(
+        table.contains("Temporal stability on 3 camera paths (9 frame pairs"),
+        "{table}"
+    );
     // refusals: one line, exit 2, before any training
     let bad = dir.path().join("bad");
     for (extra, want) in [
