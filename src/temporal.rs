@@ -512,9 +512,9 @@ pub fn run_recurrent<E>(
     }
     let mut outs: Vec<Option<Vec<f32>>> = vec![None; inputs.len()];
     let on_paths = pairs.ordered.iter().flatten().copied();
-    let stills: Vec<usize> = (0..inputs.len())
-        .filter(|i| !pairs.ordered.iter().flatten().any(|j| j == i))
-        .collect();
+    let mut on_a_path = vec![false; inputs.len()];
+    on_paths.clone().for_each(|i| on_a_path[i] = true);
+    let stills: Vec<usize> = (0..inputs.len()).filter(|&i| !on_a_path[i]).collect();
     for i in on_paths.chain(stills) {
         let hw = inputs[i].len() / c;
         let hist = warp_into
@@ -657,6 +657,20 @@ pub fn load(
             })
             .collect(),
     ))
+}
+
+/// The consecutive frame pairs of the views `names` of a dataset ([`load`], then
+/// [`Pairs::new`], `name` naming view i in errors); None when none is on a camera path.
+pub fn load_pairs(
+    ds: &crate::data::Dataset,
+    names: &[String],
+    name: impl Fn(usize) -> String,
+) -> anyhow::Result<Option<Pairs>> {
+    let Some(geo) = load(ds, names)? else {
+        return Ok(None);
+    };
+    let list: Vec<(u32, u32, &Geometry)> = geo.iter().map(|(p, f, g)| (*p, *f, g)).collect();
+    Ok(Some(Pairs::new(&list, name)?))
 }
 
 /// The geometry of one frame: its Depth pass and (when there is one) its Normal pass, with the

@@ -316,18 +316,8 @@ unsafe fn denoise_images(
         .0
         .contains(&lightspeed::data::Feature::RoughnessAov);
     // each pass: gathered into an interleaved N×H×W×C buffer, or None when absent
-    let gather = |name: &str, im: *const LsImage, ch: &[usize]| -> Result<Option<Vec<f32>>, Fail> {
-        let Some(im) = im.as_ref().filter(|im| !im.data.is_null()) else {
-            return Ok(None);
-        };
-        let l = layout(name, im, ch, height, width)?;
-        let base = im.data as *const f32;
-        Ok(Some(
-            offsets(&l, frames, height, width)
-                .map(|o| *base.add(o))
-                .collect(),
-        ))
-    };
+    let gather =
+        |name: &str, im: *const LsImage, ch: &[usize]| gather(name, im, ch, frames, height, width);
     let color_v = gather("color", color, &[3])?
         .ok_or_else(|| invalid("color: the image (or its data) is NULL"))?;
     let albedo_v = gather("albedo", albedo, &[3])?;
@@ -346,6 +336,31 @@ unsafe fn denoise_images(
         history,
     };
     Ok(denoise_buffers(d.inner.as_ref(), &b)?)
+}
+
+/// One pass of `frames` frames gathered into an interleaved N×H×W×C buffer, or None when the
+/// image (or its data) is NULL.
+///
+/// # Safety
+/// `im` is NULL or an `LsImage` whose data holds `frames` frames at its strides.
+unsafe fn gather(
+    name: &str,
+    im: *const LsImage,
+    ch: &[usize],
+    frames: usize,
+    height: usize,
+    width: usize,
+) -> Result<Option<Vec<f32>>, Fail> {
+    let Some(im) = im.as_ref().filter(|im| !im.data.is_null()) else {
+        return Ok(None);
+    };
+    let l = layout(name, im, ch, height, width)?;
+    let base = im.data as *const f32;
+    Ok(Some(
+        offsets(&l, frames, height, width)
+            .map(|o| *base.add(o))
+            .collect(),
+    ))
 }
 
 /// `LsSequence` of the header (opaque to C): the state of one camera path.
@@ -399,26 +414,11 @@ pub unsafe extern "C" fn ls_sequence_denoise(
         }
         let m = std::slice::from_raw_parts(camera, 16);
         let to_world = [0, 1, 2, 3].map(|r| [0, 1, 2, 3].map(|c| m[r * 4 + c]));
-        let dim = depth
-            .as_ref()
-            .filter(|im| !im.data.is_null())
-            .ok_or_else(|| {
-                invalid("depth: the image (or its data) is NULL (a sequence needs it)")
-            })?;
-        let dl = layout("depth", dim, &[1], height, width)?;
-        let dv: Vec<f32> = offsets(&dl, 1, height, width)
-            .map(|o| *(dim.data as *const f32).add(o))
-            .collect();
-        let normal_planar = match normal.as_ref().filter(|im| !im.data.is_null()) {
-            Some(im) => {
-                let l = layout("normal", im, &[3], height, width)?;
-                let v: Vec<f32> = offsets(&l, 1, height, width)
-                    .map(|o| *(im.data as *const f32).add(o))
-                    .collect();
-                Some(planar(&v, 3))
-            }
-            None => None,
-        };
+        let dv = gather("depth", depth, &[1], 1, height, width)?.ok_or_else(|| {
+            invalid("depth: the image (or its data) is NULL (a sequence needs it)")
+        })?;
+        let normal_planar =
+            gather("normal", normal, &[3], 1, height, width)?.map(|v| planar(&v, 3));
         let geo = lightspeed::temporal::Geometry {
             camera: lightspeed::temporal::Camera {
                 to_world,

@@ -104,28 +104,20 @@ pub struct TemporalReport {
     pub rows: Vec<TemporalRow>,
 }
 
-/// The temporal metrics of an eval whose frames lie on camera paths (None when they do not):
-/// one row per method with outputs (`rows[i]` made `outputs[i]`), one per OIDN row whose
+/// The temporal metrics of an eval whose frames lie on the camera paths `pairs`
+/// ([`crate::temporal::load_pairs`]): one row per method with outputs (`rows[i]` made `outputs[i]`), one per OIDN row whose
 /// frames `oidn_baseline.py --save-frames` kept (`oidn`: the doc and its JSON file's path),
 /// and, appended to `rows` and `outputs` too, each lightspeed row's outputs after
 /// [`crate::temporal::accumulate`] at each weight of `alphas` (the per-frame model plus the
 /// non-learned temporal filter of real-time renderers; no time of its own is measured).
 pub fn temporal(
-    dir: &std::path::Path,
+    pairs: &crate::temporal::Pairs,
     frames: &Frames,
     rows: &mut Vec<EvalRow>,
     outputs: &mut Vec<Denoised>,
     oidn: Option<(&OidnDoc, &std::path::Path)>,
     alphas: &[f32],
-) -> Result<Option<Temporal>> {
-    let ds = crate::data::Dataset::open(dir)?;
-    let Some(geo) = crate::temporal::load(&ds, &frames.names)? else {
-        return Ok(None);
-    };
-    let list: Vec<(u32, u32, &crate::temporal::Geometry)> =
-        geo.iter().map(|(p, f, g)| (*p, *f, g)).collect();
-    let pairs =
-        crate::temporal::Pairs::new(&list, |i| dir.join(&frames.names[i]).display().to_string())?;
+) -> Result<Temporal> {
     let mut oidn_outputs = Vec::new();
     let models = rows.len().min(outputs.len());
     for i in 2..models {
@@ -133,7 +125,7 @@ pub fn temporal(
             continue;
         }
         for &alpha in alphas {
-            let acc = crate::temporal::accumulate(&pairs, &outputs[i], alpha);
+            let acc = crate::temporal::accumulate(pairs, &outputs[i], alpha);
             let method = format!("{} + accumulation α={alpha}", rows[i].method);
             let (rt, p) = (rows[i].runtime.clone(), rows[i].precision.clone());
             rows.push(score(&method, &rt, &p, frames, &acc, 0.0));
@@ -144,19 +136,19 @@ pub fn temporal(
     for (row, y) in rows.iter().zip(outputs.iter()) {
         out.push(TemporalRow {
             method: row.method.clone(),
-            score: crate::temporal::score(&pairs, y, &frames.refs),
+            score: crate::temporal::score(pairs, y, &frames.refs),
         });
     }
     if let Some((doc, json)) = oidn {
         for (method, y) in oidn_frames(doc, json, frames)? {
             out.push(TemporalRow {
                 method: method.clone(),
-                score: crate::temporal::score(&pairs, &y, &frames.refs),
+                score: crate::temporal::score(pairs, &y, &frames.refs),
             });
             oidn_outputs.push((method, y));
         }
     }
-    Ok(Some(Temporal {
+    Ok(Temporal {
         report: TemporalReport {
             paths: pairs.paths,
             pairs: pairs.pairs.len(),
@@ -166,7 +158,7 @@ pub fn temporal(
         },
         paths: pairs.ordered.clone(),
         oidn: oidn_outputs,
-    }))
+    })
 }
 
 /// The frames `oidn_baseline.py --save-frames` kept for each of `doc`'s rows (`json`: the

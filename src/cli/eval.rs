@@ -147,23 +147,19 @@ pub fn eval(a: &EvalArgs) -> Result<()> {
             blur.sigma
         );
     }
-    // a recurrent model runs along the camera paths (all of each path's frames: not under
-    // --limit, where it runs every frame as a still)
-    let paths = if cfg.recurrent && a.limit == 0 {
-        let ds = lightspeed::data::Dataset::open(&a.dir)?;
-        match lightspeed::temporal::load(&ds, &frames.names)? {
-            Some(geo) => {
-                let list: Vec<(u32, u32, &lightspeed::temporal::Geometry)> =
-                    geo.iter().map(|(p, f, g)| (*p, *f, g)).collect();
-                Some(lightspeed::temporal::Pairs::new(&list, |i| {
-                    a.dir.join(&frames.names[i]).display().to_string()
-                })?)
-            }
-            None => None,
-        }
+    // the camera paths, read once: a recurrent model runs along them, and they are what the
+    // temporal metrics compare (all of each path's frames: not under --limit, where a
+    // recurrent model runs every frame as a still)
+    let paths = if a.limit == 0 {
+        lightspeed::temporal::load_pairs(
+            &lightspeed::data::Dataset::open(&a.dir)?,
+            &frames.names,
+            |i| a.dir.join(&frames.names[i]).display().to_string(),
+        )?
     } else {
         None
     };
+    let run_along = |recurrent: bool| paths.as_ref().filter(|_| recurrent);
     let (mut rows, mut outputs) = lightspeed::bench::eval::eval(
         &model,
         &runtimes,
@@ -172,7 +168,7 @@ pub fn eval(a: &EvalArgs) -> Result<()> {
         &frames,
         &blur,
         std::time::Duration::from_secs_f64(a.budget),
-        paths.as_ref(),
+        run_along(cfg.recurrent),
     )?;
     let mut compared_recurrent = None;
     if let Some(other) = &a.compare {
@@ -187,11 +183,6 @@ pub fn eval(a: &EvalArgs) -> Result<()> {
             ))
             .into());
         }
-        let p2 = if m2.meta.config.recurrent {
-            paths.as_ref()
-        } else {
-            None
-        };
         let (r2, o2) = lightspeed::bench::eval::eval(
             other,
             &runtimes,
@@ -200,7 +191,7 @@ pub fn eval(a: &EvalArgs) -> Result<()> {
             &frames,
             &blur,
             std::time::Duration::from_secs_f64(a.budget),
-            p2,
+            run_along(m2.meta.config.recurrent),
         )?;
         let file = other
             .file_name()
@@ -215,17 +206,16 @@ pub fn eval(a: &EvalArgs) -> Result<()> {
     }
     // on camera paths, the temporal metrics (every frame of each path is needed: a --limit
     // subset would leave gaps)
-    let temporal = if a.limit > 0 {
-        None
-    } else {
-        lightspeed::bench::eval::temporal(
-            &a.dir,
+    let temporal = match &paths {
+        Some(p) => Some(lightspeed::bench::eval::temporal(
+            p,
             &frames,
             &mut rows,
             &mut outputs,
             oidn.as_ref().zip(a.with_oidn.as_deref()),
             &a.accumulate,
-        )?
+        )?),
+        None => None,
     };
     if a.limit > 0
         && lightspeed::temporal::load(

@@ -409,17 +409,15 @@ pub fn load_split(
 /// The camera paths of the views `names` of a split, for a recurrent model: every view must
 /// be a frame of one (a view that is not cannot be given a history).
 fn sequence_pairs(ds: &Dataset, names: &[String], split: Split) -> Result<crate::temporal::Pairs> {
-    let geo = crate::temporal::load(ds, names)?.ok_or_else(|| {
+    crate::temporal::load_pairs(ds, names, |i| names[i].clone())?.ok_or_else(|| {
         UsageError(format!(
             "{}: a recurrent model trains on camera paths (render_cycles.py --sequence F), and \
              no {} view of it is on one",
             ds.dir.display(),
             split.name()
         ))
-    })?;
-    let frames: Vec<(u32, u32, &crate::temporal::Geometry)> =
-        geo.iter().map(|(p, f, g)| (*p, *f, g)).collect();
-    Ok(crate::temporal::Pairs::new(&frames, |i| names[i].clone())?)
+        .into()
+    })
 }
 
 /// A recurrent model's history, made by the model itself: every path of `data` run frame by
