@@ -514,6 +514,9 @@ pub fn table(plan: &Plan, rows: &[Row]) -> String {
                 if r.run.model.kernel_pyramid == Pyramid::Pooled {
                     h += " pooled";
                 }
+                if r.run.model.albedo_detail {
+                    h += " +albedo detail";
+                }
                 h
             }
         };

@@ -985,7 +985,12 @@ fn every_form_of_the_unet_agrees_at_depths_1_to_4() {
             recurrent: true,
             ..pooled.clone()
         };
-        for cfg in plain.into_iter().chain([table, pooled, recurrent]) {
+        // and the albedo detail: one more logit, the albedo filtered beside the frame
+        let detail = ModelConfig {
+            albedo_detail: true,
+            ..pooled.clone()
+        };
+        for cfg in plain.into_iter().chain([table, pooled, recurrent, detail]) {
             let head = cfg.head;
             cfg.validate().unwrap();
             let c = cfg.in_channels();
@@ -1133,5 +1138,99 @@ fn tape_backward_matches_autograd_with_the_recurrent_blend() {
         };
         cfg.validate().unwrap();
         check_tape_against_autograd(&cfg, 8, objective, (1e-5, 1e-4));
+    }
+}
+
+// --- the albedo detail
+
+/// The albedo detail (candle ops) by finite differences in f64, with respect to the head's
+/// output, the filtered albedo and the logit, for the log1p and the linear transform.
+#[test]
+fn albedo_detail_reference_gradcheck() {
+    use lightspeed::model::detail;
+    for transform in [Transform::Log1p, Transform::None] {
+        let cfg = ModelConfig {
+            albedo_detail: true,
+            ..pooled_cfg(transform, 3, 1, 2)
+        };
+        cfg.validate().unwrap();
+        let x = rand_tensor(&[2, cfg.in_channels(), 4, 5], 90, 0.0, 1.0);
+        let y = Var::from_tensor(&rand_tensor(&[2, 3, 4, 5], 91, 0.0, 2.0)).unwrap();
+        let t = Var::from_tensor(&rand_tensor(&[2, 3, 4, 5], 92, 0.05, 1.0)).unwrap();
+        let l = Var::from_tensor(&rand_tensor(&[2, 1, 4, 5], 93, -2.0, 2.0)).unwrap();
+        let (yt, tt, lt) = (
+            y.as_tensor().clone(),
+            t.as_tensor().clone(),
+            l.as_tensor().clone(),
+        );
+        let err = check(&y, &|y| {
+            wsum(&detail::apply_tensor(&cfg, y, &tt, &lt, &x)?, 94)
+        });
+        assert!(err < TOL, "{transform:?} d/dy: {err}");
+        let err = check(&t, &|t| {
+            wsum(&detail::apply_tensor(&cfg, &yt, t, &lt, &x)?, 95)
+        });
+        assert!(err < TOL, "{transform:?} d/dt: {err}");
+        let err = check(&l, &|l| {
+            wsum(&detail::apply_tensor(&cfg, &yt, &tt, l, &x)?, 96)
+        });
+        assert!(err < TOL, "{transform:?} d/dlogit: {err}");
+    }
+}
+
+/// What the detail does: with the logit low the output is the head's; with it high, where
+/// the filter averaged a two-colour albedo to its mean, the output follows the albedo pixel
+/// by pixel (s · a / t).
+#[test]
+fn albedo_detail_puts_the_albedo_back() {
+    use lightspeed::model::detail;
+    let cfg = ModelConfig {
+        albedo_detail: true,
+        ..pooled_cfg(Transform::None, 3, 1, 2)
+    };
+    let (h, w) = (2, 3);
+    let hw = h * w;
+    let c = cfg.in_channels();
+    let a0 = cfg.albedo_channel().unwrap();
+    let mut x = vec![0.3f32; c * hw];
+    for k in 0..3 * hw {
+        x[a0 * hw + k] = if k % 2 == 0 { 0.2 } else { 0.8 };
+    }
+    let s = vec![0.5f32; 3 * hw];
+    let t = vec![0.5f32; 3 * hw];
+    let eps = detail::DETAIL_EPS;
+    for (logit, follows) in [(-30.0f32, false), (30.0, true)] {
+        let (out, _) = detail::forward(&cfg, &s, &t, &vec![logit; hw], &x, 1, hw);
+        for k in 0..3 * hw {
+            let a = x[a0 * hw + k];
+            let want = if follows {
+                0.5 * (a + eps) / (0.5 + eps)
+            } else {
+                0.5
+            };
+            assert!((out[k] - want).abs() < 1e-5, "{logit} {k}: {}", out[k]);
+        }
+    }
+}
+
+/// The whole albedo-detail UNet: the hand-written tape (the head's filter run on the frame
+/// and on the albedo, the detail's forward and backward) gives candle's autograd gradients.
+#[test]
+fn tape_backward_matches_autograd_with_the_albedo_detail() {
+    let objective = lightspeed::train::loss::Objective::Phase1 {
+        alpha: 0.7,
+        ssim: 0.0,
+    };
+    for transform in [Transform::Log1p, Transform::None] {
+        let cfg = ModelConfig {
+            depth: 2,
+            width: 3,
+            widths: vec![3, 7, 5],
+            kernel_pyramid: lightspeed::model::Pyramid::Pooled,
+            albedo_detail: true,
+            ..kernel_cfg(transform, 3, 1, 3)
+        };
+        cfg.validate().unwrap();
+        check_tape_against_autograd(&cfg, 9, objective, (1e-5, 1e-4));
     }
 }

@@ -518,6 +518,43 @@ fn every_runtime_matches_python_onnxruntime() {
             32,
         ));
     }
+    // the albedo detail: the pooled pyramid filtering rgb and albedo concatenated, then the
+    // ratio (Slice, Add, Div, Sigmoid, Mul, Log); fp32, fp16 and int8; last, so that the
+    // cases above keep their inputs' seeds
+    {
+        let det = ModelConfig {
+            widths: vec![8, 12, 6],
+            kernel_pyramid: lightspeed::model::Pyramid::Pooled,
+            albedo_detail: true,
+            ..kernel_cfg(Transform::Log1p, 3, 1, 3)
+        };
+        det.validate().unwrap();
+        let km = random_bn_model_of(&det, 13).fold().unwrap();
+        for p in [Precision::Fp32, Precision::Fp16] {
+            let m = onnx::export(&km, &meta(&km.config, p)).unwrap();
+            assert!(
+                m.meta.config.albedo_detail,
+                "the flag survives the metadata"
+            );
+            cases.push((format!("albedo detail {}", p.name()), m, 2, 32, 24));
+        }
+        let d2 = tempfile::tempdir().unwrap();
+        let f = d2.path().join("detail.onnx");
+        std::fs::write(
+            &f,
+            onnx::export(&km, &meta(&km.config, Precision::Fp32))
+                .unwrap()
+                .bytes,
+        )
+        .unwrap();
+        cases.push((
+            "albedo detail int8".into(),
+            int8_on_random_features(&f, 81),
+            2,
+            32,
+            32,
+        ));
+    }
     for (i, (name, m, n, h, w)) in cases.iter().enumerate() {
         let cfg = &m.meta.config;
         let x = raw_input(cfg, *n, *h, *w, i as u64);

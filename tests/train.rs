@@ -467,6 +467,29 @@ fn cli_train_with_demodulation_and_augmentation_resumes_exactly() {
             "pooled",
         ][..],
         &["--head", "kernel", "--kernel-pyramid", "wavelet"][..],
+        // the albedo detail without the pooled head, without albedo, or recurrent
+        &["--head", "kernel", "--albedo-detail"][..],
+        &[
+            "--head",
+            "kernel",
+            "--kernel-scales",
+            "2",
+            "--kernel-pyramid",
+            "pooled",
+            "--albedo-detail",
+            "--features",
+            "rgb,normal",
+        ][..],
+        &[
+            "--head",
+            "kernel",
+            "--kernel-scales",
+            "2",
+            "--kernel-pyramid",
+            "pooled",
+            "--albedo-detail",
+            "--recurrent",
+        ][..],
     ] {
         let (rc, _, err) = train_cli(&d.path().join("bad"), bad);
         assert_eq!(rc, 2, "{bad:?}: {err}");
@@ -1184,12 +1207,20 @@ fn defaults_have_one_source_and_plans_round_trip() {
 }
 
 /// The multi-scale model as a user trains it: `--depth 2 --widths 4,6,8` with a three-scale
-/// pooled kernel pyramid trains, resumes to the same weights, writes the table and the pyramid
-/// into its config, exports, and denoises a frame on tract and from its folder on candle to the
-/// same image; a resume with another table is refused.
+/// pooled kernel pyramid (and again with the albedo detail) trains, resumes to the same
+/// weights, writes the table and the pyramid into its config, exports, and denoises a frame
+/// on tract and from its folder on candle to the same image; a resume with another table is
+/// refused.
 #[test]
 fn cli_train_multi_scale_end_to_end() {
+    for detail in [false, true] {
+        multi_scale_end_to_end(detail);
+    }
+}
+
+fn multi_scale_end_to_end(detail: bool) {
     let d = tempfile::tempdir().unwrap();
+    let extra: &[&str] = if detail { &["--albedo-detail"] } else { &[] };
     let flags = [
         "--depth",
         "2",
@@ -1204,6 +1235,7 @@ fn cli_train_multi_scale_end_to_end() {
         "--kernel-pyramid",
         "pooled",
     ];
+    let flags = [&flags[..], extra].concat();
     let (straight, split, _) = train_and_resume(d.path(), &flags);
     let cfg: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(straight.join("config.json")).unwrap())
@@ -1211,6 +1243,7 @@ fn cli_train_multi_scale_end_to_end() {
     assert_eq!(cfg["widths"], serde_json::json!([4, 6, 8]), "{cfg}");
     assert_eq!(cfg["width"], 4, "{cfg}");
     assert_eq!(cfg["kernel_pyramid"], "pooled", "{cfg}");
+    assert_eq!(cfg.get("albedo_detail").is_some(), detail, "{cfg}");
     let (rc, _, err) = train_cli(
         &split,
         &[
@@ -1234,6 +1267,7 @@ fn cli_train_multi_scale_end_to_end() {
     assert_eq!(rc, 0, "{err}");
     assert!(out.contains("widths 4,6,8"), "{out}");
     assert!(out.contains("3 scales pooled"), "{out}");
+    assert_eq!(out.contains("albedo detail"), detail, "{out}");
     let a = denoise_sample_png(&onnx, "tract", &d.path().join("t"));
     let b = denoise_sample_png(&straight, "candle", &d.path().join("c"));
     let diff = a.iter().zip(&b).map(|(x, y)| x.abs_diff(*y)).max().unwrap();

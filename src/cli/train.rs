@@ -74,6 +74,13 @@ pub struct TrainArgs {
     /// architecture is widened (the new weights start at 0). `denoise --sequence` runs it.
     #[arg(long)]
     pub recurrent: bool,
+    /// Put the albedo's detail back after the kernel head: its kernels also filter the
+    /// albedo, and one more logit per pixel weighs the ratio of the albedo to its filtered
+    /// self into the output (`o = s·(1 + σ(l)·((a+ε)/(t+ε) − 1))`), so texture the albedo
+    /// shows (tiles, brick, grain) is not averaged away. Needs --head kernel --kernel-pyramid
+    /// pooled and the albedo feature; per-frame models only.
+    #[arg(long)]
+    pub albedo_detail: bool,
     /// With --recurrent: weight of the temporal term, W times the L1 distance (where the warp
     /// is valid) to the output whose change from the warped previous output equals the
     /// reference's change (the temporal error of Bálint et al. 2023); 0 = off.
@@ -178,6 +185,7 @@ pub fn train(a: &TrainArgs) -> Result<()> {
         kernel_scales: a.kernel_scales,
         kernel_pyramid: a.kernel_pyramid,
         recurrent: a.recurrent,
+        albedo_detail: a.albedo_detail,
     };
     let cfg = lightspeed::train::TrainConfig::new(
         a.data.clone(),
@@ -192,7 +200,7 @@ pub fn train(a: &TrainArgs) -> Result<()> {
     cfg.model.check_transform().map_err(UsageError)?;
     cfg.model.check_head().map_err(|e| {
         UsageError(format!(
-            "--head/--kernel-size/--kernel-dilation/--kernel-scales/--kernel-pyramid: {e}"
+            "--head/--kernel-size/--kernel-dilation/--kernel-scales/--kernel-pyramid/--albedo-detail: {e}"
         ))
     })?;
     let stop = stop_on_ctrl_c("train: stopping after this batch (Ctrl-C again to quit now)");
@@ -243,7 +251,7 @@ pub struct StudyArgs {
     /// The plan: {"data": DIR, "held_out": [DIR...], "schedule": {"epochs1", "epochs2",
     /// "batch", "lr", "seed", "max_train_views", "lr_decay"}, "runs": [{"name", "depth",
     /// "width", "widths" (a list, levels 0..=depth), "features", "transform", "alpha", "ssim_weight", "aug_flips", "aug_permute",
-    /// "aug_exposure", "head", "kernel_size", "kernel_dilation", "kernel_scales", "kernel_pyramid", "phase2"}...]};
+    /// "aug_exposure", "head", "kernel_size", "kernel_dilation", "kernel_scales", "kernel_pyramid", "albedo_detail", "phase2"}...]};
     /// omitted run fields take train's defaults (see src/study.rs); "phase2": false spends
     /// the phase-2 epochs in phase 1. An optional "oidn": FILE (python_check/oidn_baseline.py's
     /// JSON for the data's test split) adds OIDN fast and high, timed in the same run, and

@@ -109,6 +109,11 @@ impl FoldedUNet {
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let y = self.forward_head(x, &mut |_, _| Ok(()))?;
         let cfg = &self.config;
+        if cfg.albedo_detail {
+            return super::detail::head_then_detail(cfg, &y, x, false, |l| {
+                kernel_head::apply(cfg, l, x)
+            });
+        }
         super::recurrent::head_then_blend(cfg, &y, x, |y| match cfg.head {
             Head::Direct => Ok(y.clone()),
             Head::Kernel => kernel_head::apply(cfg, y, x),

@@ -91,13 +91,15 @@ pub fn logits_per_pixel(cfg: &ModelConfig) -> usize {
 /// Multiply-accumulates of the head's weighted sums per output pixel: 3 channels × the taps of
 /// every scale, a scale filtered at 1/2^s resolution counting 1/4^s (and, pooled, 3 × S for
 /// the blend). Softmax, exp, log, the pyramid's tents / pools and the upsampling are not
-/// counted.
+/// counted. The albedo detail (`model::detail`) filters 3 more channels with the same
+/// weights.
 pub fn macs_per_pixel(cfg: &ModelConfig) -> f64 {
     let kk = (cfg.kernel_size * cfg.kernel_size) as f64;
+    let ch = if cfg.albedo_detail { 6.0 } else { 3.0 };
     match cfg.kernel_pyramid {
-        Pyramid::Atrous => 3.0 * kk * cfg.kernel_scales as f64,
+        Pyramid::Atrous => ch * kk * cfg.kernel_scales as f64,
         Pyramid::Pooled => (0..cfg.kernel_scales)
-            .map(|s| 3.0 * kk / 4f64.powi(s as i32) + 3.0)
+            .map(|s| ch * kk / 4f64.powi(s as i32) + ch)
             .sum(),
     }
 }
@@ -709,6 +711,37 @@ pub fn apply(cfg: &ModelConfig, logits: &Tensor, x: &Tensor) -> Result<Tensor> {
     }
     let f = forward(&l, &lin, &g);
     Tensor::from_vec(f.out, (n, 3, h, w), x.device())
+}
+
+/// The head's weighted sums of a linear 3-channel image `lin` (`[n, 3, h, w]`, no transform
+/// in or out) with the softmax of `logits`: what the albedo detail filters the albedo with
+/// (`model::detail`). f32 on the CPU runs [`forward`], anything else [`reference_linear`].
+pub fn apply_linear(cfg: &ModelConfig, logits: &Tensor, lin: &Tensor) -> Result<Tensor> {
+    if logits.dtype() != DType::F32 || !logits.device().is_cpu() {
+        let dt = logits.dtype();
+        return reference_linear(
+            cfg,
+            &logits.to_dtype(DType::F32)?,
+            &lin.to_dtype(DType::F32)?,
+        )?
+        .to_dtype(dt);
+    }
+    let (n, c, h, w) = lin.dims4()?;
+    let g = Geom {
+        log: false,
+        ..Geom::of(cfg, n, h, w)
+    };
+    let src = linear_rgb(&lin.flatten_all()?.to_vec1::<f32>()?, c, 0, &g);
+    let f = forward(&logits.flatten_all()?.to_vec1::<f32>()?, &src, &g);
+    Tensor::from_vec(f.out, (n, 3, h, w), lin.device())
+}
+
+/// [`apply_linear`] with candle's ops (differentiable; the pooled pyramid).
+pub fn reference_linear(cfg: &ModelConfig, logits: &Tensor, lin: &Tensor) -> Result<Tensor> {
+    if cfg.kernel_pyramid != Pyramid::Pooled {
+        candle_core::bail!("kernel head: the linear form is the pooled pyramid's");
+    }
+    reference_pooled(cfg, logits, lin.clone())
 }
 
 /// The tent of [`tent`] with candle's ops, on `[n, c, h, w]`, taps `step` px apart.

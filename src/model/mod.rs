@@ -23,6 +23,7 @@ use rand::{Rng, SeedableRng};
 use crate::data::FeatureList;
 
 pub mod arch;
+pub mod detail;
 pub mod folded;
 pub mod kernel_head;
 pub mod recurrent;
@@ -191,6 +192,11 @@ pub struct ModelConfig {
     /// logit, the per-pixel weight of that history in the output. Written only when set.
     #[serde(skip_serializing_if = "std::ops::Not::not")]
     pub recurrent: bool,
+    /// The albedo's detail put back after the kernel head (see [`detail`]): the head's
+    /// kernels also filter the albedo, and one more logit per pixel weighs the ratio of the
+    /// albedo to its filtered self into the output. Written only when set.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub albedo_detail: bool,
 }
 
 impl Default for ModelConfig {
@@ -208,6 +214,7 @@ impl Default for ModelConfig {
             kernel_scales: 1,
             kernel_pyramid: Pyramid::Atrous,
             recurrent: false,
+            albedo_detail: false,
         }
     }
 }
@@ -237,7 +244,7 @@ impl ModelConfig {
         };
         format!(
             "--depth {} {width} --features {} --transform {} --head {} --kernel-size {} \
-             --kernel-dilation {} --kernel-scales {}{pyramid}{}",
+             --kernel-dilation {} --kernel-scales {}{pyramid}{}{}",
             self.depth,
             self.features,
             name(self.transform.to_possible_value()),
@@ -245,14 +252,19 @@ impl ModelConfig {
             self.kernel_size,
             self.kernel_dilation,
             self.kernel_scales,
-            if self.recurrent { " --recurrent" } else { "" }
+            if self.recurrent { " --recurrent" } else { "" },
+            if self.albedo_detail {
+                " --albedo-detail"
+            } else {
+                ""
+            }
         )
     }
 
     /// Channels of the last 1×1 convolution: 3 (direct), `kernel_scales · kernel_size²`
     /// (kernel), plus `kernel_scales` blend logits for the pooled pyramid.
     pub fn head_channels(&self) -> usize {
-        let blend = usize::from(self.recurrent);
+        let blend = usize::from(self.recurrent) + usize::from(self.albedo_detail);
         blend
             + match self.head {
                 Head::Direct => 3,
@@ -276,6 +288,11 @@ impl ModelConfig {
             ),
         };
         head + if self.recurrent { ", recurrent" } else { "" }
+            + if self.albedo_detail {
+                ", albedo detail"
+            } else {
+                ""
+            }
     }
     /// Channels of level `i` (0 = full resolution, `depth` = the bottleneck).
     pub fn level_width(&self, i: usize) -> usize {
@@ -438,6 +455,30 @@ impl ModelConfig {
                         it needs --head kernel"
                     .into(),
             );
+        }
+        if self.albedo_detail {
+            if self.head != Head::Kernel || self.kernel_pyramid != Pyramid::Pooled {
+                return Err(
+                    "the albedo detail re-weighs the pooled kernel head's output: it \
+                            needs --head kernel --kernel-pyramid pooled"
+                        .into(),
+                );
+            }
+            if self.albedo_channel().is_none() {
+                return Err(format!(
+                    "the albedo detail needs the albedo: the features must include albedo \
+                     (got '{}')",
+                    self.features
+                ));
+            }
+            if self.recurrent || self.transform == Transform::Demod {
+                return Err(
+                    "the albedo detail is for per-frame models with the log1p or none \
+                            transform (demod already filters the albedo's quotient): drop \
+                            --recurrent / --transform demod"
+                        .into(),
+                );
+            }
         }
         if self.head == Head::Kernel && self.radiance_channels().len() != 3 {
             return Err(format!(
@@ -646,6 +687,16 @@ impl UNet {
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
         let y = self.forward_head(x, train)?;
         let cfg = &self.config;
+        if cfg.albedo_detail {
+            let reference = train || self.kernels == Kernels::Candle;
+            return detail::head_then_detail(cfg, &y, x, reference, |l| {
+                if reference {
+                    kernel_head::reference(cfg, l, x)
+                } else {
+                    kernel_head::apply(cfg, l, x)
+                }
+            });
+        }
         recurrent::head_then_blend(cfg, &y, x, |y| match cfg.head {
             Head::Direct => Ok(y.clone()),
             Head::Kernel if train || self.kernels == Kernels::Candle => {

@@ -74,6 +74,16 @@ pub struct Tape {
     kernel: Option<(Vec<f32>, kernel_head::Fwd)>,
     /// Recurrent model: the blend's forward record.
     blend: Option<super::recurrent::Fwd>,
+    /// Albedo-detail model: the linear albedo, the head's filter on it, the detail's record.
+    detail: Option<(Vec<f32>, kernel_head::Fwd, super::detail::Fwd)>,
+}
+
+/// The head's geometry for filtering the albedo (`model::detail`): linear in and out.
+fn albedo_geom(cfg: &super::ModelConfig, n: usize, h: usize, w: usize) -> kernel_head::Geom {
+    kernel_head::Geom {
+        log: false,
+        ..kernel_head::Geom::of(cfg, n, h, w)
+    }
 }
 
 /// (parameter, its gradient) pairs.
@@ -277,24 +287,35 @@ impl UNet {
             _ => unreachable!("the table ends with the head"),
         };
         let hw = h * w;
-        let (out, blend_logit) = if self.config.recurrent {
+        let (out, blend_logit) = if self.config.recurrent || self.config.albedo_detail {
             let l = self.config.head_channels() - 1;
             let (o, b) = super::recurrent::split_logits(&out, n, l, hw);
             (o, Some(b))
         } else {
             (out, None)
         };
-        let (out, kernel) = match self.config.head {
-            Head::Direct => (out, None),
+        // (the kernel head's logits stay for the albedo detail's second filter)
+        let (out, kernel, logits) = match self.config.head {
+            Head::Direct => (out, None, vec![]),
             Head::Kernel => {
                 let g = kernel_head::Geom::of(&self.config, n, h, w);
                 let rgb0 = self.config.radiance_channels()[0];
                 let lin = kernel_head::linear_rgb(&xv, cin, rgb0, &g);
                 let mut f = kernel_head::forward(&out, &lin, &g);
-                (std::mem::take(&mut f.out), Some((lin, f)))
+                (std::mem::take(&mut f.out), Some((lin, f)), out)
             }
         };
+        let mut detail = None;
         let (out, blend) = match blend_logit {
+            Some(b) if self.config.albedo_detail => {
+                let g = albedo_geom(&self.config, n, h, w);
+                let a = super::detail::albedo_of(&self.config, &xv, n, hw);
+                let lin = kernel_head::linear_rgb(&a, 3, 0, &g);
+                let fa = kernel_head::forward(&logits, &lin, &g);
+                let (o, fd) = super::detail::forward(&self.config, &out, &fa.out, &b, &xv, n, hw);
+                detail = Some((lin, fa, fd));
+                (o, None)
+            }
             Some(b) => {
                 let (o, f) = super::recurrent::forward(&self.config, &out, &b, &xv, n, hw);
                 (o, Some(f))
@@ -310,6 +331,7 @@ impl UNet {
             recs,
             kernel,
             blend,
+            detail,
         };
         Ok((out, tape))
     }
@@ -327,6 +349,7 @@ impl UNet {
             mut recs,
             kernel,
             blend,
+            detail,
         } = tape;
         let table = &self.arch;
         let mut grads = Grads::new();
@@ -337,8 +360,22 @@ impl UNet {
             dh = dy;
             dlogit = Some(dl);
         }
+        let mut dalbedo = None;
+        if let Some((_, _, f)) = &detail {
+            let (dy, dt, dl) = super::detail::backward(&self.config, &dh, f, n, h * w);
+            dh = dy;
+            dalbedo = Some(dt);
+            dlogit = Some(dl);
+        }
         if let Some((lin, f)) = &kernel {
             dh = kernel_head::backward(&dh, lin, f, &kernel_head::Geom::of(&self.config, n, h, w));
+        }
+        if let (Some((lin, fa, _)), Some(dt)) = (&detail, dalbedo) {
+            let g = albedo_geom(&self.config, n, h, w);
+            let da = kernel_head::backward(&dt, lin, fa, &g);
+            for (a, b) in dh.iter_mut().zip(da) {
+                *a += b;
+            }
         }
         if let Some(dl) = dlogit {
             let l = self.config.head_channels() - 1;

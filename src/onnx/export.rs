@@ -250,7 +250,12 @@ enum HeadLogits<'a> {
     Blocks { scales: Vec<String>, blend: String },
 }
 
-fn kernel_head_nodes(cfg: &ModelConfig, logits: HeadLogits, nodes: &mut Vec<pb::NodeProto>) {
+fn kernel_head_nodes(
+    cfg: &ModelConfig,
+    logits: HeadLogits,
+    detail_logit: Option<&str>,
+    nodes: &mut Vec<pb::NodeProto>,
+) {
     let rgb0 = cfg.radiance_channels()[0] as i64;
     let log = kernel_head::log_space(cfg.transform);
     nodes.push(const_i64("kernel.rgb_start", &[rgb0]));
@@ -278,7 +283,28 @@ fn kernel_head_nodes(cfg: &ModelConfig, logits: HeadLogits, nodes: &mut Vec<pb::
     };
     let logits = match logits {
         HeadLogits::One(l) if cfg.kernel_pyramid == Pyramid::Atrous => l,
-        _ => return kernel_pooled_nodes(cfg, logits, lin, log, nodes),
+        _ if cfg.albedo_detail => {
+            // the albedo beside the frame: one filter, six channels (`model::detail`)
+            let a0 = crate::model::detail::albedo_channel(cfg) as i64;
+            slice_channels("detail.albedo_in", "input", a0, a0 + 3, nodes);
+            nodes.push(node(
+                "Relu",
+                "detail.albedo",
+                &["detail.albedo_in"],
+                "detail.albedo",
+            ));
+            let mut n = node(
+                "Concat",
+                "kernel.lin6",
+                &[lin, "detail.albedo"],
+                "kernel.lin6",
+            );
+            n.attribute.push(attr_int("axis", 1));
+            nodes.push(n);
+            let logit = detail_logit.expect("an albedo-detail head has its logit");
+            return kernel_pooled_nodes(cfg, logits, "kernel.lin6", log, Some(logit), nodes);
+        }
+        _ => return kernel_pooled_nodes(cfg, logits, lin, log, None, nodes),
     };
     // one edge-padded source per scale: the frame, then the levels of its tent pyramid (a
     // depthwise 3×3 Conv whose taps are `step` px apart, on the source edge-padded by `step`)
@@ -535,6 +561,7 @@ fn kernel_pooled_nodes(
     logits: HeadLogits,
     lin: &str,
     log: bool,
+    detail_logit: Option<&str>,
     nodes: &mut Vec<pb::NodeProto>,
 ) {
     let (k2, ns) = (
@@ -603,7 +630,73 @@ fn kernel_pooled_nodes(
         nodes.push(node("Mul", &out, &[&f, &b], &out));
         blended.push(out);
     }
-    sum_to_output(&blended, log, nodes);
+    match detail_logit {
+        Some(logit) => {
+            let refs: Vec<&str> = blended.iter().map(|s| s.as_str()).collect();
+            nodes.push(node("Sum", "kernel.sum6", &refs, "kernel.sum6"));
+            detail_nodes(log, logit, nodes);
+        }
+        None => sum_to_output(&blended, log, nodes),
+    }
+}
+
+/// The albedo detail (`model::detail`) after the pooled head's six-channel sum
+/// `kernel.sum6` (the frame's three in linear radiance, then the albedo's):
+/// `o = s · (1 + σ(logit) · ((a + ε) / (t + ε) − 1))`, `Log(1 + o)` when `log`, as `output`.
+fn detail_nodes(log: bool, logit: &str, nodes: &mut Vec<pb::NodeProto>) {
+    slice_channels("detail.s", "kernel.sum6", 0, 3, nodes);
+    slice_channels("detail.t", "kernel.sum6", 3, 6, nodes);
+    let eps = crate::model::detail::DETAIL_EPS;
+    nodes.push(const_f32("detail.eps", &[eps], &[]));
+    nodes.push(const_f32("detail.one", &[1.0], &[]));
+    for (src, name) in [
+        ("detail.albedo", "detail.a_eps"),
+        ("detail.t", "detail.t_eps"),
+    ] {
+        nodes.push(node("Add", name, &[src, "detail.eps"], name));
+    }
+    nodes.push(node(
+        "Div",
+        "detail.r",
+        &["detail.a_eps", "detail.t_eps"],
+        "detail.r",
+    ));
+    nodes.push(node(
+        "Sub",
+        "detail.r1",
+        &["detail.r", "detail.one"],
+        "detail.r1",
+    ));
+    nodes.push(node("Sigmoid", "detail.g", &[logit], "detail.g"));
+    nodes.push(node(
+        "Mul",
+        "detail.gr",
+        &["detail.r1", "detail.g"],
+        "detail.gr",
+    ));
+    nodes.push(node(
+        "Add",
+        "detail.m",
+        &["detail.gr", "detail.one"],
+        "detail.m",
+    ));
+    let o = if log { "detail.o" } else { "output" };
+    nodes.push(node("Mul", o, &["detail.s", "detail.m"], o));
+    if log {
+        nodes.push(node(
+            "Relu",
+            "detail.o_relu",
+            &["detail.o"],
+            "detail.o_relu",
+        ));
+        nodes.push(node(
+            "Add",
+            "detail.o_plus1",
+            &["detail.o_relu", "detail.one"],
+            "detail.o_plus1",
+        ));
+        nodes.push(node("Log", "detail.log", &["detail.o_plus1"], "output"));
+    }
 }
 
 /// The ONNX model of `model` in `meta.precision`.
@@ -774,7 +867,7 @@ impl Graph<'_> {
         let (cfg, p) = (self.cfg, self.precision);
         let f32_out = match cfg.head {
             Head::Direct => "output",
-            Head::Kernel if cfg.recurrent => "head.logits_all",
+            Head::Kernel if cfg.recurrent || cfg.albedo_detail => "head.logits_all",
             Head::Kernel => "head.logits",
         };
         let out = match (cfg.head, p) {
@@ -793,8 +886,9 @@ impl Graph<'_> {
             self.nodes.push(n);
         }
         if cfg.head == Head::Kernel {
-            let logits = if cfg.recurrent {
-                // the last channel is the blend's logit, the others the kernel head's
+            let logits = if cfg.recurrent || cfg.albedo_detail {
+                // the last channel is the blend's (or the detail's) logit, the others the
+                // kernel head's
                 let l = cfg.head_channels() as i64 - 1;
                 self.nodes.push(const_i64("blend.axis1", &[1]));
                 self.nodes.push(const_i64("blend.l0", &[0]));
@@ -813,12 +907,15 @@ impl Graph<'_> {
                     &[f32_out, "blend.l", "blend.l1", ax],
                     "blend.logit",
                 ));
-                self.blend_logit = Some("blend.logit".into());
                 "head.logits"
             } else {
                 f32_out
             };
-            kernel_head_nodes(cfg, HeadLogits::One(logits), &mut self.nodes);
+            let detail = cfg.albedo_detail.then_some("blend.logit");
+            if cfg.recurrent {
+                self.blend_logit = Some("blend.logit".into());
+            }
+            kernel_head_nodes(cfg, HeadLogits::One(logits), detail, &mut self.nodes);
         }
         Ok(f32_out.to_string())
     }
@@ -884,7 +981,13 @@ impl Graph<'_> {
         if cfg.recurrent {
             self.blend_logit = Some(conv(self, "recurrent", &cur, ns * k2 + ns, 1)?);
         }
-        kernel_head_nodes(cfg, HeadLogits::Blocks { scales, blend }, &mut self.nodes);
+        let detail = if cfg.albedo_detail {
+            Some(conv(self, "detail", &cur, ns * k2 + ns, 1)?)
+        } else {
+            None
+        };
+        let blocks = HeadLogits::Blocks { scales, blend };
+        kernel_head_nodes(cfg, blocks, detail.as_deref(), &mut self.nodes);
         Ok("output".into())
     }
 }
