@@ -15,7 +15,8 @@ plaza-w16 2026-12-17, the fast tier 2026-12-24, its int8 file calibrated on 64 t
 of data/ms4, docs/experiments.md "Filtering at reduced resolution"), one on the Intel
 Xeon Ice Lake (AVX-512 + VNNI; docs/bench/pareto2_*.json, studies/pareto2.bench.sh) and two
 on the AMD EPYC Zen 5 (AVX-512, VNNI, AVX512-BF16; docs/bench/bench_zen5_*.json, 2026-12-24,
-docs/benchmarks.md "On an AMD EPYC Zen 5"). Standard
+docs/benchmarks.md "On an AMD EPYC Zen 5"; the fast tier's two of five runs that afternoon,
+docs/experiments.md "The albedo's detail after the kernel head"). Standard
 library only; tests/docs.rs checks that the README holds exactly this output.
 """
 import json
@@ -26,8 +27,9 @@ ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
 # bench runs on it
 MODELS = [
     ("mixed-k9s2-w32", "the default, `--quality high`", "structured-seed0-test_default"),
-    ("rs-d3w16-k5s4-pooled", "`--quality fast`: multi-scale, pooled kernel pyramid, both families",
-     "structured-seed0-test_rs-d3w16-k5s4-pooled"),
+    ("rs-d3w16-k5s4-pooled-detail",
+     "`--quality fast`: multi-scale, pooled kernel pyramid, albedo detail, both families",
+     "structured-seed0-test_rs-d3w16-k5s4-pooled-detail"),
     ("rs-d3w16-k5s4", "the fast tier until 2026-12-24: à-trous kernel pyramid, 30 structured scenes; retired, in git history",
      "structured-seed0-test_rs-d3w16-k5s4"),
     ("plaza-w16", "trained on the plaza alone", "structured-seed0-test_plaza-w16"),

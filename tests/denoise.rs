@@ -671,7 +671,7 @@ fn quality_tiers_resolve_or_refuse_in_one_line() {
     ]);
     assert_eq!(rc, 0, "{err}");
     assert!(
-        format!("{out}{err}").contains("rs-d3w16-k5s4-pooled"),
+        format!("{out}{err}").contains("rs-d3w16-k5s4-pooled-detail"),
         "{out}{err}"
     );
 }

@@ -262,11 +262,15 @@ fn exported_files_pass_the_onnx_checker() {
             "mixed-k9s2-w32-demod-clean",
             "mixed-k9s2-w32-demod-clean.fp16.onnx",
         ),
-        ("fp32", "rs-d3w16-k5s4-pooled", "rs-d3w16-k5s4-pooled.onnx"),
+        (
+            "fp32",
+            "rs-d3w16-k5s4-pooled-detail",
+            "rs-d3w16-k5s4-pooled-detail.onnx",
+        ),
         (
             "fp16",
-            "rs-d3w16-k5s4-pooled",
-            "rs-d3w16-k5s4-pooled.fp16.onnx",
+            "rs-d3w16-k5s4-pooled-detail",
+            "rs-d3w16-k5s4-pooled-detail.fp16.onnx",
         ),
         (
             "fp32",

@@ -149,7 +149,7 @@ def test_quality_tiers(den):
     high = lightspeed.Denoiser(quality="high", runtime="tract")
     assert np.array_equal(high.denoise(**b), den.denoise(**b))
     fast = lightspeed.Denoiser(quality="fast", runtime="tract")
-    by_file = lightspeed.Denoiser(model=ROOT / "models" / "rs-d3w16-k5s4-pooled.onnx", runtime="tract")
+    by_file = lightspeed.Denoiser(model=ROOT / "models" / "rs-d3w16-k5s4-pooled-detail.onnx", runtime="tract")
     y = fast.denoise(**b)
     assert np.array_equal(y, by_file.denoise(**b))
     assert not np.array_equal(y, den.denoise(**b))

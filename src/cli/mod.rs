@@ -73,9 +73,10 @@ pub struct ModelArgs {
     /// is 7–9× as fast on an AVX2 EPYC but a model of the plaza scene alone (models/README.md).
     #[arg(long)]
     pub model: Option<PathBuf>,
-    /// Quality tier instead of --model, as OIDN has them: `high` is the best shipped model (the
-    /// default); `fast` is the fastest shipped model at OIDN high's PSNR on the random family's
-    /// held-out scenes, models/rs-d3w16-k5s4-pooled.onnx (1-spp aux only; models/README.md).
+    /// Quality tier instead of --model, as OIDN has them: `high` is the default model (best on
+    /// the plaza it trained on); `fast` is the fastest shipped model at OIDN high's PSNR and
+    /// ꟻLIP on both families' held-out scenes, and ahead of `high` there,
+    /// models/rs-d3w16-k5s4-pooled-detail.onnx (1-spp aux only; models/README.md).
     /// `bench` and `eval` take it too.
     #[arg(long, value_enum, conflicts_with = "model")]
     pub quality: Option<lightspeed::runtime::Quality>,
@@ -184,7 +185,7 @@ pub struct CompareArgs {
     #[arg(long)]
     pub model: Option<PathBuf>,
     /// Quality tier instead of --model: `high` (the default model) or `fast`
-    /// (models/rs-d3w16-k5s4-pooled.onnx; models/README.md).
+    /// (models/rs-d3w16-k5s4-pooled-detail.onnx; models/README.md).
     #[arg(long, value_enum, conflicts_with = "model")]
     pub quality: Option<lightspeed::runtime::Quality>,
     /// Runtimes, comma-separated: tract, ort, candle, openvino.

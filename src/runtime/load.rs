@@ -84,12 +84,13 @@ pub fn shipped_for(aux: crate::data::AuxSource, fp16: bool) -> &'static str {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Quality {
-    /// The fastest shipped model that holds OIDN high's PSNR on the random family's held-out
-    /// scenes: [`FAST_MODEL`], a multi-scale UNet with a pooled kernel pyramid
-    /// (docs/experiments.md, "The pooled pyramid in the fast tier"). It misses the tier's
-    /// 8×-OIDN-fast target; the card says by how much.
+    /// The fastest shipped model at OIDN high's PSNR and ꟻLIP on the held-out scenes of both
+    /// families: [`FAST_MODEL`], a multi-scale UNet with a pooled kernel pyramid and the albedo
+    /// detail (docs/experiments.md, "The albedo's detail after the kernel head"). It misses the
+    /// tier's 8×-OIDN-fast target; the card says by how much.
     Fast,
-    /// The best-quality shipped model: the default, mixed-k9s2-w32.
+    /// The default, mixed-k9s2-w32: ahead on the plaza scene it trained on; on held-out scenes
+    /// of both families the fast tier is now ahead of it.
     High,
 }
 
@@ -97,13 +98,21 @@ pub enum Quality {
 /// tier follow it).
 macro_rules! fast_model {
     () => {
-        "rs-d3w16-k5s4-pooled"
+        "rs-d3w16-k5s4-pooled-detail"
+    };
+}
+
+/// The recurrent model's name (a widened fast tier of an earlier day, so not derived from
+/// `fast_model!`).
+macro_rules! recurrent_model {
+    () => {
+        "rs-d3w16-k5s4-pooled-rec"
     };
 }
 
 /// The fast tier's model: depth 3, widths 16, 32, 64, 128, a 5×5 kernel head at four scales of
-/// a pooled pyramid (scale s filtered at 1/2^s resolution), trained on the random and the
-/// structured family (models/README.md has its card). Trained on
+/// a pooled pyramid (scale s filtered at 1/2^s resolution) and the albedo detail after it,
+/// trained on the random and the structured family (models/README.md has its card). Trained on
 /// 1-spp aux only. A tier is resolved to its fp32 file (other precisions are exported from it
 /// in memory), so only that file is built in.
 pub const FAST_MODEL: &str = concat!("models/", fast_model!(), ".onnx");
@@ -112,7 +121,7 @@ pub const FAST_MODEL: &str = concat!("models/", fast_model!(), ".onnx");
 /// and its mask (`model::recurrent`) and fine-tuned on random-family paths with the temporal
 /// term (models/README.md has its card). What `denoise --sequence` runs without `--model`,
 /// `--quality` or `--aux clean`; built into the binary.
-pub const RECURRENT_MODEL: &str = concat!("models/", fast_model!(), "-rec.onnx");
+pub const RECURRENT_MODEL: &str = concat!("models/", recurrent_model!(), ".onnx");
 
 /// Why `--quality fast --aux clean` has no model.
 const NO_CLEAN_FAST_TIER: &str = "no fast model is trained on clean aux buffers; use --quality \
@@ -196,7 +205,7 @@ const BUILTIN_MODELS: [(&str, &[u8]); 6] = [
     ),
     (
         RECURRENT_MODEL,
-        include_bytes!(concat!("../../models/", fast_model!(), "-rec.onnx")),
+        include_bytes!(concat!("../../models/", recurrent_model!(), ".onnx")),
     ),
 ];
 
