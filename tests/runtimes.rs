@@ -330,6 +330,39 @@ fn exported_files_pass_the_onnx_checker() {
     );
 }
 
+/// A random model of `cfg` (batch norm with random statistics, folded) as fp32, fp16 and int8
+/// files (int8 calibrated on random features), each named `{label} {precision}`; the config
+/// survives each file's metadata.
+fn float_and_int8_cases(
+    label: &str,
+    cfg: &ModelConfig,
+    net_seed: u64,
+    int8_seed: u64,
+) -> Vec<(String, onnx::OnnxModel, usize, usize, usize)> {
+    cfg.validate().unwrap();
+    let km = random_bn_model_of(cfg, net_seed).fold().unwrap();
+    let mut cases = vec![];
+    for p in [Precision::Fp32, Precision::Fp16] {
+        let m = onnx::export(&km, &meta(&km.config, p)).unwrap();
+        assert_eq!(
+            &m.meta.config, cfg,
+            "{label}: the config survives the metadata"
+        );
+        cases.push((format!("{label} {}", p.name()), m, 2, 32, 24));
+    }
+    let d = tempfile::tempdir().unwrap();
+    let f = d.path().join("model.onnx");
+    let fp32 = onnx::export(&km, &meta(&km.config, Precision::Fp32)).unwrap();
+    std::fs::write(&f, fp32.bytes).unwrap();
+    let m = int8_on_random_features(&f, int8_seed);
+    assert_eq!(
+        &m.meta.config, cfg,
+        "{label}: the config survives the metadata"
+    );
+    cases.push((format!("{label} int8"), m, 2, 32, 32));
+    cases
+}
+
 /// Every runtime × precision against Python onnxruntime on the same file and input.
 /// The int8 QDQ export of the ONNX file `path`, calibrated on 8 random 32×32 feature frames
 /// (seed `seed`).
@@ -447,41 +480,14 @@ fn every_runtime_matches_python_onnxruntime() {
         ));
     }
     // the pooled pyramid (each scale filtered at its own resolution: AveragePool, Resize
-    // linear doublings, a blend softmax) with a width table, three scales on a depth-2 trunk,
-    // fp32, fp16 and int8; last, so that the cases above keep their inputs' seeds
-    {
-        let pooled = ModelConfig {
-            widths: vec![8, 12, 6],
-            kernel_pyramid: lightspeed::model::Pyramid::Pooled,
-            ..kernel_cfg(Transform::Log1p, 3, 1, 3)
-        };
-        pooled.validate().unwrap();
-        let km = random_bn_model_of(&pooled, 11).fold().unwrap();
-        for p in [Precision::Fp32, Precision::Fp16] {
-            let m = onnx::export(&km, &meta(&km.config, p)).unwrap();
-            assert_eq!(
-                m.meta.config.kernel_pyramid,
-                lightspeed::model::Pyramid::Pooled
-            );
-            cases.push((format!("pooled scales 3 {}", p.name()), m, 2, 32, 24));
-        }
-        let d2 = tempfile::tempdir().unwrap();
-        let f = d2.path().join("pooled.onnx");
-        std::fs::write(
-            &f,
-            onnx::export(&km, &meta(&km.config, Precision::Fp32))
-                .unwrap()
-                .bytes,
-        )
-        .unwrap();
-        cases.push((
-            "pooled int8".into(),
-            int8_on_random_features(&f, 79),
-            2,
-            32,
-            32,
-        ));
-    }
+    // linear doublings, a blend softmax) with a width table, three scales on a depth-2 trunk;
+    // last, so that the cases above keep their inputs' seeds
+    let pooled = ModelConfig {
+        widths: vec![8, 12, 6],
+        kernel_pyramid: lightspeed::model::Pyramid::Pooled,
+        ..kernel_cfg(Transform::Log1p, 3, 1, 3)
+    };
+    cases.extend(float_and_int8_cases("pooled", &pooled, 11, 79));
     // the shipped recurrent model, fp32 and fp16 (its history channels random, its mask in
     // [0, 1)); last, so that the cases above keep their inputs' seeds
     for p in [Precision::Fp32, Precision::Fp16] {
@@ -489,76 +495,19 @@ fn every_runtime_matches_python_onnxruntime() {
         cases.push((format!("recurrent model {}", p.name()), m, 2, 64, 64));
     }
     // the recurrent model: the pooled pyramid with four more inputs (the warped history and
-    // its mask) and the blend after the head (Slice, Exp, Sigmoid, Mul, Add, Log); fp32, fp16
-    // and int8; last, so that the cases above keep their inputs' seeds
-    {
-        let rec = ModelConfig {
-            widths: vec![8, 12, 6],
-            kernel_pyramid: lightspeed::model::Pyramid::Pooled,
-            recurrent: true,
-            ..kernel_cfg(Transform::Log1p, 3, 1, 3)
-        };
-        rec.validate().unwrap();
-        let km = random_bn_model_of(&rec, 12).fold().unwrap();
-        for p in [Precision::Fp32, Precision::Fp16] {
-            let m = onnx::export(&km, &meta(&km.config, p)).unwrap();
-            assert!(m.meta.config.recurrent, "the flag survives the metadata");
-            cases.push((format!("recurrent pooled {}", p.name()), m, 2, 32, 24));
-        }
-        let d2 = tempfile::tempdir().unwrap();
-        let f = d2.path().join("recurrent.onnx");
-        std::fs::write(
-            &f,
-            onnx::export(&km, &meta(&km.config, Precision::Fp32))
-                .unwrap()
-                .bytes,
-        )
-        .unwrap();
-        cases.push((
-            "recurrent int8".into(),
-            int8_on_random_features(&f, 80),
-            2,
-            32,
-            32,
-        ));
-    }
+    // its mask) and the blend after the head (Slice, Exp, Sigmoid, Mul, Add, Log)
+    let rec = ModelConfig {
+        recurrent: true,
+        ..pooled.clone()
+    };
+    cases.extend(float_and_int8_cases("recurrent pooled", &rec, 12, 80));
     // the albedo detail: the pooled pyramid filtering rgb and albedo concatenated, then the
-    // ratio (Slice, Add, Div, Sigmoid, Mul, Log); fp32, fp16 and int8; last, so that the
-    // cases above keep their inputs' seeds
-    {
-        let det = ModelConfig {
-            widths: vec![8, 12, 6],
-            kernel_pyramid: lightspeed::model::Pyramid::Pooled,
-            albedo_detail: true,
-            ..kernel_cfg(Transform::Log1p, 3, 1, 3)
-        };
-        det.validate().unwrap();
-        let km = random_bn_model_of(&det, 13).fold().unwrap();
-        for p in [Precision::Fp32, Precision::Fp16] {
-            let m = onnx::export(&km, &meta(&km.config, p)).unwrap();
-            assert!(
-                m.meta.config.albedo_detail,
-                "the flag survives the metadata"
-            );
-            cases.push((format!("albedo detail {}", p.name()), m, 2, 32, 24));
-        }
-        let d2 = tempfile::tempdir().unwrap();
-        let f = d2.path().join("detail.onnx");
-        std::fs::write(
-            &f,
-            onnx::export(&km, &meta(&km.config, Precision::Fp32))
-                .unwrap()
-                .bytes,
-        )
-        .unwrap();
-        cases.push((
-            "albedo detail int8".into(),
-            int8_on_random_features(&f, 81),
-            2,
-            32,
-            32,
-        ));
-    }
+    // ratio (Slice, Relu, Add, Div, Sigmoid, Mul, Log)
+    let detail = ModelConfig {
+        albedo_detail: true,
+        ..pooled
+    };
+    cases.extend(float_and_int8_cases("albedo detail", &detail, 13, 81));
     for (i, (name, m, n, h, w)) in cases.iter().enumerate() {
         let cfg = &m.meta.config;
         let x = raw_input(cfg, *n, *h, *w, i as u64);

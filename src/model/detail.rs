@@ -27,6 +27,7 @@
 
 use candle_core::{Result, Tensor};
 
+use super::recurrent::sigmoid;
 use super::{kernel_head, ModelConfig};
 
 /// ε of the ratio `(a + ε) / (t + ε)`: keeps it finite where the albedo is black (sky,
@@ -59,10 +60,6 @@ pub struct Fwd {
     sig: Vec<f32>,
     /// The output in linear space, N×3×HW.
     o: Vec<f32>,
-}
-
-fn sigmoid(x: f32) -> f32 {
-    1.0 / (1.0 + (-x).exp())
 }
 
 /// The detail on f32 buffers: `y` the head's output (N×3×HW, transformed), `t` the head's

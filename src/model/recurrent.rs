@@ -74,7 +74,8 @@ pub fn join_logits(head: &[f32], blend: &[f32], n: usize, l: usize, hw: usize) -
     all
 }
 
-fn sigmoid(x: f32) -> f32 {
+/// The logistic function (the blend's weight; the albedo detail's too).
+pub(super) fn sigmoid(x: f32) -> f32 {
     1.0 / (1.0 + (-x).exp())
 }
 
