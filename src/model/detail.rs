@@ -153,20 +153,11 @@ pub fn apply_tensor(
     let log = kernel_head::log_space(cfg.transform);
     let eps = f64::from(DETAIL_EPS);
     let a = x.narrow(1, albedo_channel(cfg), 3)?.relu()?;
-    let s = if log {
-        y.exp()?.affine(1.0, -1.0)?
-    } else {
-        y.clone()
-    };
+    let s = kernel_head::linear_tensor(y, log)?;
     let r = (a.affine(1.0, eps)? / t.affine(1.0, eps)?)?;
     let g = candle_nn::ops::sigmoid(logit)?;
     let m = r.affine(1.0, -1.0)?.broadcast_mul(&g)?.affine(1.0, 1.0)?;
-    let o = (s * m)?;
-    if log {
-        o.relu()?.affine(1.0, 1.0)?.log()
-    } else {
-        Ok(o)
-    }
+    kernel_head::transformed_tensor((s * m)?, log)
 }
 
 /// The network's output from its last convolution's N×(L+1)×H×W output for an albedo-detail

@@ -150,6 +150,25 @@ pub fn log_space(t: Transform) -> bool {
     matches!(t, Transform::Log1p | Transform::Demod)
 }
 
+/// A transformed tensor in linear radiance: `e^y − 1` when `log`, else `y` (what the steps
+/// after the head, `model::recurrent` and `model::detail`, compute in).
+pub fn linear_tensor(y: &Tensor, log: bool) -> Result<Tensor> {
+    if log {
+        y.exp()?.affine(1.0, -1.0)
+    } else {
+        Ok(y.clone())
+    }
+}
+
+/// The inverse of [`linear_tensor`] for an output: `ln(1 + max(o, 0))` when `log`, else `o`.
+pub fn transformed_tensor(o: Tensor, log: bool) -> Result<Tensor> {
+    if log {
+        o.relu()?.affine(1.0, 1.0)?.log()
+    } else {
+        Ok(o)
+    }
+}
+
 /// Sizes of one application: `n` images of `h × w`, `k × k` taps `dilation` apart.
 #[derive(Debug, Clone, Copy)]
 pub struct Geom {

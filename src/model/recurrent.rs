@@ -159,18 +159,11 @@ pub fn apply_tensor(cfg: &ModelConfig, y: &Tensor, logit: &Tensor, x: &Tensor) -
     let p0 = prev_channel(cfg);
     let prev = x.narrow(1, p0, 3)?;
     let mask = x.narrow(1, p0 + 3, 1)?;
-    let (s, p) = if log {
-        (y.exp()?.affine(1.0, -1.0)?, prev.exp()?.affine(1.0, -1.0)?)
-    } else {
-        (y.clone(), prev)
-    };
+    let s = kernel_head::linear_tensor(y, log)?;
+    let p = kernel_head::linear_tensor(&prev, log)?;
     let a = (candle_nn::ops::sigmoid(logit)? * mask)?;
     let o = (&s + (p - &s)?.broadcast_mul(&a)?)?;
-    if log {
-        o.relu()?.affine(1.0, 1.0)?.log()
-    } else {
-        Ok(o)
-    }
+    kernel_head::transformed_tensor(o, log)
 }
 
 /// The network's full output from its last convolution's N×(L+1)×H×W output: the head
