@@ -397,7 +397,7 @@ fn every_runtime_matches_python_onnxruntime() {
         cases.push((format!("shipped {}", p.name()), shipped, 2, 64, 64));
         let default =
             runtime::load_model(&repo().join("models/mixed-k9s2-w32.onnx"), Some(p)).unwrap();
-        cases.push((format!("default {}", p.name()), default, 2, 64, 64));
+        cases.push((format!("mixed-k9s2-w32 {}", p.name()), default, 2, 64, 64));
         let m = onnx::export(&random, &meta(&random.config, p)).unwrap();
         cases.push((format!("random depth 2 {}", p.name()), m, 3, 32, 40));
         // albedo demodulation: the runtimes divide rgb by albedo going in, multiply coming out
@@ -424,17 +424,17 @@ fn every_runtime_matches_python_onnxruntime() {
             cases.push((name, m, 2, 32, 24));
         }
     }
-    // 9 frames of the kernel-head default: OpenVINO runs two chunks of 4 on parallel streams
+    // 9 frames of the previous default (a kernel head): OpenVINO runs two chunks of 4 on parallel streams
     // and one frame alone (a direct head's chunk is 32: one request); last, so that the cases
     // above keep their inputs' seeds
     for p in [Precision::Fp32, Precision::Fp16] {
         let m = runtime::load_model(&repo().join("models/mixed-k9s2-w32.onnx"), Some(p)).unwrap();
-        cases.push((format!("default {} batch 9", p.name()), m, 9, 32, 32));
+        cases.push((format!("mixed-k9s2-w32 {} batch 9", p.name()), m, 9, 32, 32));
     }
-    // int8 QDQ of the default model, calibrated on random features
+    // int8 QDQ of the previous default, calibrated on random features
     let default = repo().join("models/mixed-k9s2-w32.onnx");
     cases.push((
-        "default int8".into(),
+        "mixed-k9s2-w32 int8".into(),
         int8_on_random_features(&default, 77),
         2,
         32,
@@ -463,7 +463,7 @@ fn every_runtime_matches_python_onnxruntime() {
             24,
         ));
     }
-    // the fast tier (depth 3, widths 16..128, 5×5 kernel at four scales): fp32, fp16 and an
+    // the default and fast tier (depth 3, widths 16..128, 5×5 kernel at four scales): fp32, fp16 and an
     // int8 file calibrated as above; last, so that the cases above keep their inputs' seeds
     {
         let fast = repo().join(runtime::FAST_MODEL);
@@ -550,9 +550,11 @@ fn every_runtime_matches_python_onnxruntime() {
             (Precision::Fp32, _) => 1e-4,
             (Precision::Fp16, Transform::Demod) => 3e-2,
             (Precision::Fp16, _) => 1e-2,
-            // int8: runtimes may round an activation to the neighbouring uint8 level (tract:
-            // 0.27 % of the range measured)
-            (Precision::Int8, _) => 1e-2,
+            // int8: tract and OpenVINO may round an activation to the neighbouring uint8 level
+            // where ORT does not; through a kernel head's softmax one such step in a logit moves
+            // that pixel's weights: measured on the default, 3–5 of 6,144 outputs 1.2–1.4 % of
+            // the range off, the mean 0.09 %, so a max bound of 3 % and a mean bound below
+            (Precision::Int8, _) => 3e-2,
         };
         for rt in [
             RuntimeKind::Tract,
@@ -588,6 +590,20 @@ fn every_runtime_matches_python_onnxruntime() {
                 "{name} on {}: max |Δ| {dmax} > {tol} of the output range {range}",
                 rt.name()
             );
+            if m.meta.precision == Precision::Int8 {
+                // a wrong scale or zero point moves every output, not a few
+                let mean = got
+                    .iter()
+                    .zip(&want)
+                    .map(|(a, b)| (a - b).abs())
+                    .sum::<f32>()
+                    / got.len() as f32;
+                assert!(
+                    mean <= 2e-3 * range,
+                    "{name} on {}: mean |Δ| {mean} > 0.002 of the output range {range}",
+                    rt.name()
+                );
+            }
         }
     }
 }
