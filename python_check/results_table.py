@@ -10,12 +10,12 @@ Quality on the held-out scenes of both scene families:
   (dataset/manifests/structured-seed0.csv renders it);
 OIDN's rows from python_check/oidn_baseline.py on the same views. Speed: the fastest row of
 `lightspeed bench --with-oidn` per model, OIDN timed by oidnBenchmark in the same run — two
-runs per model on the AMD EPYC (AVX2; docs/bench/bench_avx2_*.json: the default and
+runs per model on the AMD EPYC (AVX2; docs/bench/bench_avx2_*.json: mixed-k9s2-w32 and
 plaza-w16 2026-12-17, the fast tier 2026-12-24, its int8 file calibrated on 64 training frames
 of data/ms4, docs/experiments.md "Filtering at reduced resolution"), one on the Intel
 Xeon Ice Lake (AVX-512 + VNNI; docs/bench/pareto2_*.json, studies/pareto2.bench.sh) and two
 on the AMD EPYC Zen 5 (AVX-512, VNNI, AVX512-BF16; docs/bench/bench_zen5_*.json, 2026-12-24,
-docs/benchmarks.md "On an AMD EPYC Zen 5"; the fast tier's two of five runs that afternoon,
+docs/benchmarks.md "On an AMD EPYC Zen 5"; the default's two of five runs that afternoon,
 docs/experiments.md "The albedo's detail after the kernel head"). Standard
 library only; tests/docs.rs checks that the README holds exactly this output.
 """
@@ -26,10 +26,11 @@ ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
 # name, what it is, its structured-family JSON; a CPU's column is "—" where the model has no
 # bench runs on it
 MODELS = [
-    ("mixed-k9s2-w32", "the default, `--quality high`", "structured-seed0-test_default"),
     ("rs-d3w16-k5s4-pooled-detail",
-     "`--quality fast`: multi-scale, pooled kernel pyramid, albedo detail, both families",
+     "the default, `--quality fast` and `high`: multi-scale, pooled kernel pyramid, albedo detail, both families",
      "structured-seed0-test_rs-d3w16-k5s4-pooled-detail"),
+    ("mixed-k9s2-w32", "the default until 2026-12-24: one level at full resolution, 9×9 kernels at two scales",
+     "structured-seed0-test_default"),
     ("rs-d3w16-k5s4", "the fast tier until 2026-12-24: à-trous kernel pyramid, 30 structured scenes; retired, in git history",
      "structured-seed0-test_rs-d3w16-k5s4"),
     ("plaza-w16", "trained on the plaza alone", "structured-seed0-test_plaza-w16"),
@@ -82,8 +83,10 @@ def ours(doc):
 
 
 def main():
-    rt60 = {r["method"]: r for r in load(f"docs/results/random-test60_{MODELS[0][0]}.json")["rows"]}
-    st = {r["method"]: r for r in load(f"docs/results/{MODELS[0][2]}.json")["rows"]}
+    # the noisy, blur and OIDN rows come from the model timed on every CPU
+    base = next(m for m in MODELS if m[0] == "mixed-k9s2-w32")
+    rt60 = {r["method"]: r for r in load(f"docs/results/random-test60_{base[0]}.json")["rows"]}
+    st = {r["method"]: r for r in load(f"docs/results/{base[2]}.json")["rows"]}
     oidn_r = {r["method"]: r for r in load("docs/results/random-test60_oidn.json")["rows"]}
     oidn_s = {r["method"]: r for r in load("docs/results/structured-seed0-test_oidn.json")["rows"]}
     epyc = {m: runs(f"docs/bench/bench_avx2_{m}.json", f"docs/bench/bench_avx2_{m}_run2.json") for m, _, _ in MODELS}
@@ -94,9 +97,9 @@ def main():
     rows.append(("noisy 1-spp input", quality(rt60["noisy (1 spp)"]), quality(st["noisy (1 spp)"]), "—", "—", "—"))
     rows.append((blur(rt60)["method"], quality(blur(rt60)), quality(blur(st)), "—", "—", "—"))
     for q in ("fast", "high"):
-        e = span([oidn_fps(r, q) for r in epyc[MODELS[0][0]]])
-        i = span([oidn_fps(r, q) for r in icelake[MODELS[0][0]]])
-        z = span([oidn_fps(r, q) for r in zen5[MODELS[0][0]]])
+        e = span([oidn_fps(r, q) for r in epyc[base[0]]])
+        i = span([oidn_fps(r, q) for r in icelake[base[0]]])
+        z = span([oidn_fps(r, q) for r in zen5[base[0]]])
         rows.append((f"OIDN 2.5 {q} (colour + albedo + normal)", quality(oidn_r[f"oidn {q}"]),
                      quality(oidn_s[f"oidn {q}"]), f"{e} (oidnBenchmark)", f"{i} (oidnBenchmark)",
                      f"{z} (oidnBenchmark)"))

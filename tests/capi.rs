@@ -183,7 +183,8 @@ fn c_example_denoises_as_the_cli_and_reports_errors() {
     );
 
     // bad input: an unknown runtime, a file that is not a model
-    let o = run(&["<built-in>/models/mixed-k9s2-w32.onnx", "tensorrt"]);
+    let builtin = format!("<built-in>/{}", lightspeed::runtime::DEFAULT_MODEL);
+    let o = run(&[builtin.as_str(), "tensorrt"]);
     let err = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(2), "{err}");
     assert!(err.contains("runtime 'tensorrt': expected tract"), "{err}");

@@ -496,7 +496,10 @@ fn an_installed_binary_uses_its_built_in_default_model() {
         String::from_utf8_lossy(&o.stderr)
     );
     assert!(
-        stdout.contains("<built-in>/models/mixed-k9s2-w32.onnx"),
+        stdout.contains(&format!(
+            "<built-in>/{}",
+            lightspeed::runtime::DEFAULT_MODEL
+        )),
         "{stdout}"
     );
 }
@@ -596,10 +599,10 @@ fn in_memory_buffers_denoise_as_the_files_do() {
     );
 }
 
-/// `--quality`: `high` is the default model (the same output), `fast` is the fast tier's model
-/// (the same output as `--model` with its file, another than the default's), `fast` with
-/// clean aux has no model, and an unknown tier or a tier with --model is one line, exit 2 —
-/// for denoise, eval and bench alike.
+/// `--quality`: both tiers run the default model today (the same output as no flag and as
+/// `--model` with its file, another than the previous default's), `fast` with clean aux has no
+/// model, and an unknown tier or a tier with --model is one line, exit 2 — for denoise, eval
+/// and bench alike.
 #[test]
 fn quality_tiers_resolve_or_refuse_in_one_line() {
     let d = tempfile::tempdir().unwrap();
@@ -624,10 +627,14 @@ fn quality_tiers_resolve_or_refuse_in_one_line() {
     assert_eq!(rc, 0, "{err}");
     let fast = std::fs::read(fast).unwrap();
     assert_eq!(fast, std::fs::read(by_file).unwrap());
+    assert_eq!(fast, std::fs::read(&plain).unwrap(), "fast is the default");
+    let previous = repo_file(lightspeed::runtime::PREVIOUS_DEFAULT_MODEL);
+    let (rc, err, previous) = run(&["--model", previous.as_str()], "previous");
+    assert_eq!(rc, 0, "{err}");
     assert_ne!(
         fast,
-        std::fs::read(&plain).unwrap(),
-        "fast runs another model"
+        std::fs::read(previous).unwrap(),
+        "the previous default is another model"
     );
     let plaza = repo_file("models/plaza-w16.onnx");
     for (extra, want) in [
@@ -717,7 +724,9 @@ fn aux_clean_picks_the_shipped_clean_aux_model() {
             "--aux",
             "clean",
             "--model",
-            repo.join("models/mixed-k9s2-w32.onnx").to_str().unwrap(),
+            repo.join(lightspeed::runtime::DEFAULT_MODEL)
+                .to_str()
+                .unwrap(),
         ],
     );
     assert!(

@@ -152,7 +152,10 @@ def test_quality_tiers(den):
     by_file = lightspeed.Denoiser(model=ROOT / "models" / "rs-d3w16-k5s4-pooled-detail.onnx", runtime="tract")
     y = fast.denoise(**b)
     assert np.array_equal(y, by_file.denoise(**b))
-    assert not np.array_equal(y, den.denoise(**b))
+    assert np.array_equal(y, den.denoise(**b)), "both tiers run the default today"
+    assert lightspeed.DEFAULT_MODEL == "models/rs-d3w16-k5s4-pooled-detail.onnx"
+    previous = lightspeed.Denoiser(model=ROOT / "models" / "mixed-k9s2-w32.onnx", runtime="tract")
+    assert not np.array_equal(y, previous.denoise(**b))
     assert fast.features == den.features and fast.aux == "noisy"
     with pytest.raises(ValueError, match="--quality fast: no fast model is trained on clean aux"):
         lightspeed.Denoiser(quality="fast", aux="clean")

@@ -68,15 +68,17 @@ pub enum Command {
 #[derive(Args, Debug, Clone)]
 pub struct ModelArgs {
     /// Model: an ONNX file from `export-onnx`, or a training folder (config.json +
-    /// model.safetensors). Default: models/mixed-k9s2-w32.onnx (models/mixed-k9s2-w32.fp16.onnx
-    /// with --precision fp16), trained on many random scenes and the plaza; models/plaza-w16.onnx
-    /// is 7–9× as fast on an AVX2 EPYC but a model of the plaza scene alone (models/README.md).
+    /// model.safetensors). Default: models/rs-d3w16-k5s4-pooled-detail.onnx (its .fp16.onnx
+    /// with --precision fp16), a multi-scale model trained on the random and the structured
+    /// family, at or above OIDN high's PSNR and ꟻLIP on both families' held-out scenes;
+    /// models/mixed-k9s2-w32.onnx is the previous default (slower, behind it there);
+    /// models/plaza-w16.onnx is faster but a model of the plaza scene alone (models/README.md).
     #[arg(long)]
     pub model: Option<PathBuf>,
-    /// Quality tier instead of --model, as OIDN has them: `high` is the default model (best on
-    /// the plaza it trained on); `fast` is the fastest shipped model at OIDN high's PSNR and
-    /// ꟻLIP on both families' held-out scenes, and ahead of `high` there,
-    /// models/rs-d3w16-k5s4-pooled-detail.onnx (1-spp aux only; models/README.md).
+    /// Quality tier instead of --model, as OIDN has them: `fast` is the fastest shipped model at
+    /// OIDN high's PSNR and ꟻLIP on both families' held-out scenes (1-spp aux only), `high` the
+    /// best at OIDN fast's speed or above; today both are the default model (with --aux clean,
+    /// `high` is the clean-aux model; models/README.md).
     /// `bench` and `eval` take it too.
     #[arg(long, value_enum, conflicts_with = "model")]
     pub quality: Option<lightspeed::runtime::Quality>,
@@ -180,12 +182,12 @@ impl ModelArgs {
 /// The model and the runtimes × precisions to compare (`bench`, `eval`).
 #[derive(Args, Debug)]
 pub struct CompareArgs {
-    /// Model (ONNX file or training folder); default models/mixed-k9s2-w32.onnx. Each precision
-    /// is exported from it in memory.
+    /// Model (ONNX file or training folder); default models/rs-d3w16-k5s4-pooled-detail.onnx.
+    /// Each precision is exported from it in memory.
     #[arg(long)]
     pub model: Option<PathBuf>,
-    /// Quality tier instead of --model: `high` (the default model) or `fast`
-    /// (models/rs-d3w16-k5s4-pooled-detail.onnx; models/README.md).
+    /// Quality tier instead of --model: `fast` or `high`, today both the default model
+    /// (models/README.md).
     #[arg(long, value_enum, conflicts_with = "model")]
     pub quality: Option<lightspeed::runtime::Quality>,
     /// Runtimes, comma-separated: tract, ort, candle, openvino.

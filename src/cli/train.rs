@@ -129,8 +129,8 @@ pub struct TrainArgs {
     #[arg(long)]
     pub resume: bool,
     /// Start from a trained model instead of the seeded initialisation: a training folder
-    /// (e.g. models/mixed-k9s2-w32, to fine-tune the default model on renders of your own
-    /// scene) or a .safetensors file in one. Its architecture must match the flags (the error
+    /// (e.g. models/rs-d3w16-k5s4-pooled-detail, to fine-tune the default model on renders of
+    /// your own scene) or a .safetensors file in one. Its architecture must match the flags (the error
     /// names the flags to pass); the optimizer and the schedule start afresh.
     #[arg(long, value_name = "DIR|FILE")]
     pub init: Option<PathBuf>,

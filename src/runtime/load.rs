@@ -46,19 +46,28 @@ fn int8_needs_a_file(path: &Path) -> crate::error::UsageError {
     ))
 }
 
-/// The default model's name: the one place it is written (files, built-in copy and the CLI's
-/// default all follow it).
+/// The default model's name: the one place it is written (its files, built-in copy, both
+/// quality tiers and the CLI's default all follow it). It is the fastest shipped model at or
+/// above OIDN high's PSNR and ꟻLIP on the held-out scenes of both families.
 macro_rules! default_model {
     () => {
-        "mixed-k9s2-w32"
+        "rs-d3w16-k5s4-pooled-detail"
     };
 }
 
-/// The default model: the shipped ONNX export of `models/mixed-k9s2-w32` (models/README.md
-/// has its card), also built into the binary.
+/// The default model: depth 3, widths 16, 32, 64, 128, a 5×5 kernel head at four scales of a
+/// pooled pyramid (scale s filtered at 1/2^s resolution) and the albedo detail after it,
+/// trained on the random and the structured family with 1-spp aux (models/README.md has its
+/// card); also built into the binary.
 pub const DEFAULT_MODEL: &str = concat!("models/", default_model!(), ".onnx");
 /// The same model exported in fp16.
 pub const DEFAULT_MODEL_FP16: &str = concat!("models/", default_model!(), ".fp16.onnx");
+
+/// The default until 2026-12-24, `mixed-k9s2-w32` (431 MFLOP per frame, one level at full
+/// resolution): behind the default on the held-out scenes of both families and slower, level
+/// with it on the plaza scene it trained on. Kept for `--model`, as the clean-aux model's
+/// parent and as the start of the fine-tuning measurements (docs/training.md); not built in.
+pub const PREVIOUS_DEFAULT_MODEL: &str = "models/mixed-k9s2-w32.onnx";
 
 /// The model for clean aux buffers (a G-buffer's, or `render_cycles.py --clean-aux N`'s): the
 /// default fine-tuned on clean aux with the albedo in its filter's path (`demod`); what
@@ -81,41 +90,34 @@ pub fn shipped_for(aux: crate::data::AuxSource, fp16: bool) -> &'static str {
 
 /// A quality tier, as OIDN users know them (`--quality fast|high`): each is a shipped model in
 /// `models/`, named by what it is; [`Quality::model`] is the one place a tier's file is named.
+/// Today both tiers run the default model for 1-spp aux: no shipped model is better on the
+/// held-out scenes at OIDN fast's speed or above (the previous default, 431 MFLOP, is behind it
+/// there), so a `high` of its own waits for a wider multi-scale model.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Quality {
     /// The fastest shipped model at OIDN high's PSNR and ꟻLIP on the held-out scenes of both
-    /// families: [`FAST_MODEL`], a multi-scale UNet with a pooled kernel pyramid and the albedo
-    /// detail (docs/experiments.md, "The albedo's detail after the kernel head"). It misses the
-    /// tier's 8×-OIDN-fast target; the card says by how much.
+    /// families: [`FAST_MODEL`], the default, a multi-scale UNet with a pooled kernel pyramid
+    /// and the albedo detail (docs/experiments.md, "The albedo's detail after the kernel
+    /// head"). It misses the tier's 8×-OIDN-fast target; the card says by how much. Trained on
+    /// 1-spp aux only, so `--aux clean` has no fast model.
     Fast,
-    /// The default, mixed-k9s2-w32: ahead on the plaza scene it trained on; on held-out scenes
-    /// of both families the fast tier is now ahead of it.
+    /// The best shipped model at OIDN fast's frames/s or above: today the default as well
+    /// (with `--aux clean`, the clean-aux model).
     High,
 }
 
-/// The fast tier's model name: the one place it is written (its file, built-in copy and the
-/// tier follow it).
-macro_rules! fast_model {
-    () => {
-        "rs-d3w16-k5s4-pooled-detail"
-    };
-}
+/// The fast tier's model: the default (a tier is resolved to its fp32 file; other precisions
+/// are exported from it in memory).
+pub const FAST_MODEL: &str = DEFAULT_MODEL;
 
 /// The recurrent model's name (a widened fast tier of an earlier day, so not derived from
-/// `fast_model!`).
+/// `default_model!`).
 macro_rules! recurrent_model {
     () => {
         "rs-d3w16-k5s4-pooled-rec"
     };
 }
-
-/// The fast tier's model: depth 3, widths 16, 32, 64, 128, a 5×5 kernel head at four scales of
-/// a pooled pyramid (scale s filtered at 1/2^s resolution) and the albedo detail after it,
-/// trained on the random and the structured family (models/README.md has its card). Trained on
-/// 1-spp aux only. A tier is resolved to its fp32 file (other precisions are exported from it
-/// in memory), so only that file is built in.
-pub const FAST_MODEL: &str = concat!("models/", fast_model!(), ".onnx");
 
 /// The recurrent model for camera paths: the fast tier widened by the warped previous output
 /// and its mask (`model::recurrent`) and fine-tuned on random-family paths with the temporal
@@ -177,12 +179,11 @@ pub fn tier_path_for(quality: Quality, aux: crate::data::AuxSource) -> Result<Pa
         })
 }
 
-/// The shipped default models (1-spp aux and clean aux), the fast tier and the recurrent
-/// model, built into the
-/// binary (an installed `lightspeed` has no `models/` folder beside it): its name, as
+/// The shipped default models (1-spp aux, which both tiers run, and clean aux) and the
+/// recurrent model, built into the binary (an installed `lightspeed` has no `models/` folder beside it): its name, as
 /// `BUILTIN/models/...`, and bytes.
 pub const BUILTIN: &str = "<built-in>";
-const BUILTIN_MODELS: [(&str, &[u8]); 6] = [
+const BUILTIN_MODELS: [(&str, &[u8]); 5] = [
     (
         DEFAULT_MODEL,
         include_bytes!(concat!("../../models/", default_model!(), ".onnx")),
@@ -198,10 +199,6 @@ const BUILTIN_MODELS: [(&str, &[u8]); 6] = [
     (
         CLEAN_AUX_MODEL_FP16,
         include_bytes!("../../models/mixed-k9s2-w32-demod-clean.fp16.onnx"),
-    ),
-    (
-        FAST_MODEL,
-        include_bytes!(concat!("../../models/", fast_model!(), ".onnx")),
     ),
     (
         RECURRENT_MODEL,
