@@ -97,10 +97,10 @@ pub fn shipped_for(aux: crate::data::AuxSource, fp16: bool) -> &'static str {
 #[serde(rename_all = "lowercase")]
 pub enum Quality {
     /// The fastest shipped model at OIDN high's PSNR and ꟻLIP on the held-out scenes of both
-    /// families: [`FAST_MODEL`], the default, a multi-scale UNet with a pooled kernel pyramid
-    /// and the albedo detail (docs/experiments.md, "The albedo's detail after the kernel
-    /// head"). It misses the tier's 8×-OIDN-fast target; the card says by how much. Trained on
-    /// 1-spp aux only, so `--aux clean` has no fast model.
+    /// families: the default model (models/rs-d3w16-k5s4-pooled-detail.onnx), a multi-scale
+    /// UNet with a pooled kernel pyramid and the albedo detail (docs/experiments.md, "The
+    /// albedo's detail after the kernel head"). It misses the tier's 8×-OIDN-fast target; the
+    /// card says by how much. Trained on 1-spp aux only, so `--aux clean` has no fast model.
     Fast,
     /// The best shipped model at OIDN fast's frames/s or above: today the default as well
     /// (with `--aux clean`, the clean-aux model).
