@@ -424,8 +424,8 @@ fn every_runtime_matches_python_onnxruntime() {
             cases.push((name, m, 2, 32, 24));
         }
     }
-    // 9 frames of the previous default (a kernel head): OpenVINO runs two chunks of 4 on parallel streams
-    // and one frame alone (a direct head's chunk is 32: one request); last, so that the cases
+    // 9 frames of the previous default (a kernel head): OpenVINO runs two chunks of 4 on
+    // parallel streams and one frame alone (a direct head's chunk is 32: one request); last, so that the cases
     // above keep their inputs' seeds
     for p in [Precision::Fp32, Precision::Fp16] {
         let m = runtime::load_model(&repo().join("models/mixed-k9s2-w32.onnx"), Some(p)).unwrap();
@@ -463,8 +463,8 @@ fn every_runtime_matches_python_onnxruntime() {
             24,
         ));
     }
-    // the default and fast tier (depth 3, widths 16..128, 5×5 kernel at four scales): fp32, fp16 and an
-    // int8 file calibrated as above; last, so that the cases above keep their inputs' seeds
+    // the default, which both tiers run (depth 3, widths 16..128, 5×5 kernel at four scales):
+    // fp32, fp16 and an int8 file calibrated as above; last, so that the cases above keep their inputs' seeds
     {
         let fast = repo().join(runtime::FAST_MODEL);
         for p in [Precision::Fp32, Precision::Fp16] {

@@ -130,8 +130,8 @@ pub struct TrainArgs {
     pub resume: bool,
     /// Start from a trained model instead of the seeded initialisation: a training folder
     /// (e.g. models/rs-d3w16-k5s4-pooled-detail, to fine-tune the default model on renders of
-    /// your own scene) or a .safetensors file in one. Its architecture must match the flags (the error
-    /// names the flags to pass); the optimizer and the schedule start afresh.
+    /// your own scene) or a .safetensors file in one. Its architecture must match the flags
+    /// (the error names the flags to pass); the optimizer and the schedule start afresh.
     #[arg(long, value_name = "DIR|FILE")]
     pub init: Option<PathBuf>,
 }

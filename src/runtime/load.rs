@@ -64,15 +64,16 @@ pub const DEFAULT_MODEL: &str = concat!("models/", default_model!(), ".onnx");
 pub const DEFAULT_MODEL_FP16: &str = concat!("models/", default_model!(), ".fp16.onnx");
 
 /// The default until 2026-12-24, `mixed-k9s2-w32` (431 MFLOP per frame, one level at full
-/// resolution): behind the default on the held-out scenes of both families and slower, level
-/// with it on the plaza scene it trained on. Kept for `--model`, as the clean-aux model's
+/// resolution): behind the default on the held-out scenes of both families and slower, 0.06
+/// dB behind it on the plaza scene it trained on. Kept for `--model`, as the clean-aux model's
 /// parent and as the start of the fine-tuning measurements (docs/training.md); not built in.
 pub const PREVIOUS_DEFAULT_MODEL: &str = "models/mixed-k9s2-w32.onnx";
 
-/// The model for clean aux buffers (a G-buffer's, or `render_cycles.py --clean-aux N`'s): the
-/// default fine-tuned on clean aux with the albedo in its filter's path (`demod`); what
-/// `--aux clean` runs when no `--model` is given (models/README.md has its card). Fed 1-spp
-/// aux it is 2 dB worse than the default, so it is never picked for them.
+/// The model for clean aux buffers (a G-buffer's, or `render_cycles.py --clean-aux N`'s):
+/// [`PREVIOUS_DEFAULT_MODEL`] fine-tuned on clean aux with the albedo in its filter's path
+/// (`demod`); what `--aux clean` runs when no `--model` is given (models/README.md has its
+/// card). Fed 1-spp aux it is about 2 dB worse than either default, so it is never picked for
+/// them.
 pub const CLEAN_AUX_MODEL: &str = "models/mixed-k9s2-w32-demod-clean.onnx";
 /// The same model exported in fp16.
 pub const CLEAN_AUX_MODEL_FP16: &str = "models/mixed-k9s2-w32-demod-clean.fp16.onnx";
@@ -180,8 +181,8 @@ pub fn tier_path_for(quality: Quality, aux: crate::data::AuxSource) -> Result<Pa
 }
 
 /// The shipped default models (1-spp aux, which both tiers run, and clean aux) and the
-/// recurrent model, built into the binary (an installed `lightspeed` has no `models/` folder beside it): its name, as
-/// `BUILTIN/models/...`, and bytes.
+/// recurrent model, built into the binary (an installed `lightspeed` has no `models/` folder
+/// beside it): its name, as `BUILTIN/models/...`, and bytes.
 pub const BUILTIN: &str = "<built-in>";
 const BUILTIN_MODELS: [(&str, &[u8]); 5] = [
     (
