@@ -19,7 +19,9 @@
 //! (resumed from its checkpoint when it was interrupted, skipped when finished), then is scored:
 //! PSNR, SSIM and ꟻLIP on the dataset's val and test splits (which a scene-split dataset holds out
 //! by scene) and on the test split of every `held_out` folder, FLOPs per frame, frames/s of the
-//! fastest of tract, ONNX Runtime and OpenVINO (fp32, batch 32), training wall time. With an
+//! fastest of tract, ONNX Runtime and OpenVINO (fp32, and OpenVINO bf16 where the CPU has bf16
+//! units; batch 32; once all runs are trained, every run is timed again in three rounds, the
+//! runs taking turns, so that they share the machine's drift), training wall time. With an
 //! `"oidn"` file (python_check/oidn_baseline.py's JSON for `data`'s test split) OIDN fast and
 //! high are rows too, timed by oidnBenchmark in the same run, and `OUT/pareto.png` plots test
 //! PSNR against frames/s with them. Rows are cached in
@@ -244,27 +246,71 @@ fn score(model: &crate::model::UNet, ds: &Dataset, split: Split, set: String) ->
     })
 }
 
-/// Frames/s of the fastest of tract, ONNX Runtime and OpenVINO (where their libraries load) at batch 32,
-/// 64×64: the median call of about a second of calls each.
+/// Frames/s of the fastest of tract, ONNX Runtime and OpenVINO (where their libraries load) in
+/// fp32, and OpenVINO in bf16 where the CPU has bf16 units ([`Capabilities::bf16_units`]: on
+/// the AVX512-BF16 and AMX machines it is the fastest row of `bench`, 1.3–1.9× int8 on the Zen
+/// 5), at batch 32, 64×64: the median call of about a second of calls each. int8 needs a
+/// calibrated file, so it is left to `bench` (`studies/pareto2.bench.sh`).
+///
+/// [`Capabilities::bf16_units`]: crate::cpu::Capabilities::bf16_units
 fn speed(dir: &Path, cfg: &ModelConfig) -> Result<(f64, String)> {
-    use crate::runtime::{self, RuntimeKind};
+    use crate::runtime::{self, ComputePrecision, RuntimeKind};
     let m = crate::onnx::export_training_dir(dir, crate::onnx::Precision::Fp32)?;
     let (n, hw) = (32, 64 * 64);
     let x: Vec<f32> = (0..n * cfg.in_channels() * hw)
         .map(|i| (i % 97) as f32 / 97.0)
         .collect();
+    let mut rows = vec![
+        (RuntimeKind::Tract, ComputePrecision::Fp32),
+        (RuntimeKind::Ort, ComputePrecision::Fp32),
+        (RuntimeKind::Openvino, ComputePrecision::Fp32),
+    ];
+    if crate::cpu::Capabilities::detect().bf16_units() {
+        rows.push((RuntimeKind::Openvino, ComputePrecision::Bf16));
+    }
     let mut best = (0.0, String::from("-"));
-    for rt in [RuntimeKind::Tract, RuntimeKind::Ort, RuntimeKind::Openvino] {
-        let Ok(den) = runtime::open(&m, rt, 0) else {
+    for (rt, p) in rows {
+        let Ok(den) = runtime::open_as(&m, rt, 0, Some(p)) else {
             continue;
         };
         let times = crate::bench::timing::repeat(1, 1.0, 2.0, || den.run(&x, n, 64, 64).map(drop))?;
         let fps = n as f64 / crate::bench::timing::percentile(&times, 50.0);
         if fps > best.0 {
-            best = (fps, rt.name().to_string());
+            best = match p {
+                ComputePrecision::Fp32 => (fps, rt.name().to_string()),
+                _ => (fps, format!("{} {}", rt.name(), p.name())),
+            };
         }
     }
     Ok(best)
+}
+
+/// Rounds of the study's last timing ([`retime`]).
+pub const SPEED_ROUNDS: usize = 3;
+
+/// Every run timed again once all are trained (when this invocation scored one; a rerun of
+/// a finished study keeps its rows, and removing the `study_row.json` files re-times them
+/// all): [`SPEED_ROUNDS`] rounds, the runs taking turns
+/// within each, each run scoring its fastest round. The timing right after a run's training
+/// is one sample of a machine whose speed drifts: on the 2-core Zen 5 VM one such timing of
+/// the same file varied by up to 2.7× between study runs, and runs timed minutes apart are
+/// not comparable; interleaving puts every run under the same drift.
+fn retime(rows: &mut [Row], dirs: &[PathBuf]) -> Result<()> {
+    eprintln!("study: timing every run again, {SPEED_ROUNDS} rounds, the runs taking turns ...");
+    let mut best = vec![(0.0f64, String::from("-")); rows.len()];
+    for _ in 0..SPEED_ROUNDS {
+        for (i, (row, dir)) in rows.iter().zip(dirs).enumerate() {
+            let (fps, rt) = speed(dir, &row.run.model)?;
+            if fps > best[i].0 {
+                best[i] = (fps, rt);
+            }
+        }
+    }
+    for (row, (fps, rt)) in rows.iter_mut().zip(best) {
+        row.frames_per_s = fps;
+        row.runtime = rt;
+    }
+    Ok(())
 }
 
 /// Run (or resume) a study; returns its rows in plan order.
@@ -296,8 +342,11 @@ pub fn study(plan: &Plan, out: &Path, stop: Arc<AtomicBool>) -> Result<Vec<Row>>
     std::fs::create_dir_all(out.join("runs"))
         .map_err(|e| UsageError(format!("{}: cannot create: {e}", out.display())))?;
     let mut rows = vec![];
+    let mut dirs = vec![];
+    let mut scored_now = false;
     for (i, r) in plan.runs.iter().enumerate() {
         let dir = out.join("runs").join(&r.name);
+        dirs.push(dir.clone());
         let row_path = dir.join("study_row.json");
         let cfg = r.train_config(plan);
         if let Ok(text) = std::fs::read_to_string(&row_path) {
@@ -337,6 +386,7 @@ pub fn study(plan: &Plan, out: &Path, stop: Arc<AtomicBool>) -> Result<Vec<Row>>
             scores.push(score(&model, d, Split::Test, name.clone())?);
         }
         let (fps, runtime) = speed(&dir, &model.config)?;
+        scored_now = true;
         let row = Row {
             run: r.clone(),
             scores,
@@ -349,6 +399,16 @@ pub fn study(plan: &Plan, out: &Path, stop: Arc<AtomicBool>) -> Result<Vec<Row>>
         crate::io::write_atomic(&row_path, |tmp| std::fs::write(tmp, text.as_bytes()))?;
         rows.push(row);
         write_outputs(plan, out, &rows, &[])?;
+    }
+    // a rerun of a finished study keeps its timing; one that scored a run times them all
+    if scored_now {
+        retime(&mut rows, &dirs)?;
+    }
+    for (row, dir) in rows.iter().zip(&dirs).filter(|_| scored_now) {
+        let text = serde_json::to_string_pretty(row)?;
+        crate::io::write_atomic(&dir.join("study_row.json"), |tmp| {
+            std::fs::write(tmp, text.as_bytes())
+        })?;
     }
     let oidn = match &oidn_doc {
         Some(doc) => oidn_points(doc)?,
