@@ -400,6 +400,58 @@ fn repeat_views_writes_a_readable_dataset_with_the_asked_sizes() {
     assert!(!tmp.path().join("unused").exists());
 }
 
+/// `dataset/subset.py` (a study's snapshot from its committed manifest): the subset reads back
+/// with exactly the manifest's views, their files the source's; a row that is not the source's
+/// view and an existing output folder are one error line and exit 2, with nothing written.
+#[test]
+fn subset_holds_exactly_the_manifests_views() {
+    let tmp = tempfile::tempdir().unwrap();
+    let src = sample_dir();
+    let text = std::fs::read_to_string(src.join("manifest.csv")).unwrap();
+    let lines: Vec<&str> = text.lines().collect();
+    let manifest = tmp.path().join("subset.csv");
+    std::fs::write(&manifest, lines[..6].join("\n") + "\n").unwrap();
+    let out = tmp.path().join("subset");
+    let py = |m: &std::path::Path, o: &std::path::Path| {
+        run_check_python(
+            "dataset/subset.py",
+            &[
+                src.to_str().unwrap(),
+                m.to_str().unwrap(),
+                "--out",
+                o.to_str().unwrap(),
+            ],
+        )
+    };
+    let (rc, _, err) = py(&manifest, &out);
+    assert_eq!(rc, 0, "{err}");
+    let (rc, stdout, err) = run_cli(&["dataset", "info", out.to_str().unwrap()]);
+    assert_eq!(rc, 0, "{err}");
+    assert!(stdout.contains("views        5 (manifest.csv"), "{stdout}");
+    let ref_file = lines[1].split(',').next_back().unwrap();
+    assert_eq!(
+        std::fs::read(out.join(ref_file)).unwrap(),
+        std::fs::read(src.join(ref_file)).unwrap()
+    );
+    // the output exists now
+    let (rc, _, err) = py(&manifest, &out);
+    assert_eq!(rc, 2, "{err}");
+    one_line_error(&err, "exists");
+    // a camera matrix that is not the source's
+    let header: Vec<&str> = lines[0].split(',').collect();
+    let m00 = header.iter().position(|c| *c == "m00").unwrap();
+    let mut cells: Vec<String> = lines[1].split(',').map(String::from).collect();
+    cells[m00] = "9.5".into();
+    let view = cells[0].clone();
+    let bad = tmp.path().join("bad.csv");
+    std::fs::write(&bad, format!("{}\n{}\n", lines[0], cells.join(","))).unwrap();
+    let unused = tmp.path().join("unused");
+    let (rc, _, err) = py(&bad, &unused);
+    assert_eq!(rc, 2, "{err}");
+    one_line_error(&err, &format!("view {view} is not the same view"));
+    assert!(!unused.exists());
+}
+
 /// A sequence folder merges with a frames folder: the merged manifest has the path columns,
 /// empty on the frames' rows, and reads back as one dataset (views of both, each view once);
 /// the merged rows keep every other cell as written.
