@@ -4,6 +4,11 @@ OpenVINO).
 
 Usage: python openvino_layers.py MODEL.onnx [--batch 32] [--precision bf16] [--rounds 20]
 
+MODEL.onnx as written is the canonical graph; lightspeed's OpenVINO runtime compiles another
+(the decoder Concat split away and a pooled head in one Conv per scale, `onnx::Layout`). To
+profile what it runs, write that graph first: `cargo run --release --example ov_graph
+MODEL.onnx OV.onnx`.
+
 1. Per-layer profile: OpenVINO's own counters (PERF_COUNT) over 50 inferences of one
    static [B, C, 64, 64] request on 2 threads (LATENCY hint), the layers sorted by time, with
    the kernel OpenVINO picked for each ("ref_*" is its slow reference implementation), then
@@ -58,7 +63,10 @@ def out_channels(m, tensor):
 def split_concat(m):
     """Conv(Concat(a, b)) -> Conv_a(a) + Conv_b(b): the same sum, no Concat."""
     w = inits(m)
-    cats = {n.output[0]: n for n in m.graph.node if n.op_type == "Concat"}
+    convs_read = {n.input[0] for n in m.graph.node if n.op_type == "Conv"}
+    # only the Concats a Conv reads (the decoder's): the albedo detail's Concat of the frame
+    # and the albedo feeds the kernel head, not a Conv, and stays
+    cats = {n.output[0]: n for n in m.graph.node if n.op_type == "Concat" and n.output[0] in convs_read}
     nodes = []
     for n in m.graph.node:
         if n.op_type == "Concat" and n.output[0] in cats:
