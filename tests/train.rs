@@ -1040,6 +1040,81 @@ fn cli_train_init_starts_from_a_trained_model() {
     }
 }
 
+/// `train --init` from a pooled kernel head with 5×5 taps into one with 3×3: the trunk is the
+/// trained one and the head's rows are the centre taps of each scale, then the blend and
+/// detail logits; the other way round (a larger kernel) is refused in one line, exit 2.
+#[test]
+fn init_narrows_a_pooled_kernel_head_to_its_centre_taps() {
+    let d = tempfile::tempdir().unwrap();
+    let (base, narrow) = (d.path().join("k5"), d.path().join("k3"));
+    let arch = |k: &'static str| -> Vec<&'static str> {
+        vec![
+            "--depth",
+            "2",
+            "--head",
+            "kernel",
+            "--kernel-size",
+            k,
+            "--kernel-scales",
+            "3",
+            "--kernel-pyramid",
+            "pooled",
+            "--albedo-detail",
+            "--epochs2",
+            "0",
+        ]
+    };
+    let mut a = arch("5");
+    a.extend(["--epochs1", "1"]);
+    let (rc, _, err) = train_cli(&base, &a);
+    assert_eq!(rc, 0, "{err}");
+    let b = base.to_str().unwrap();
+    let mut a = arch("3");
+    a.extend(["--epochs1", "1", "--lr", "1e-9", "--init", b]);
+    let (rc, _, err) = train_cli(&narrow, &a);
+    assert_eq!(rc, 0, "{err}");
+    let load = |dir: &std::path::Path| {
+        candle_core::safetensors::load(dir.join("model.safetensors"), &Device::Cpu).unwrap()
+    };
+    let (t5, t3) = (load(&base), load(&narrow));
+    let v = |t: &candle_core::Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let close = |x: &[f32], y: &[f32]| {
+        x.len() == y.len() && x.iter().zip(y).all(|(p, q)| (p - q).abs() < 1e-5)
+    };
+    for (name, t) in &t3 {
+        if name.starts_with("head.") || name.contains("running") {
+            continue;
+        }
+        assert!(close(&v(t), &v(&t5[name])), "{name} is not the trained one");
+    }
+    // 3 scales × 9 taps, 3 blend logits, 1 detail logit; from 3 × 25 + 3 + 1 rows
+    let keep = lightspeed::train::centre_tap_rows(5, 3, 3, 79);
+    assert_eq!(keep.len(), 31);
+    assert_eq!(&keep[..9], &[6, 7, 8, 11, 12, 13, 16, 17, 18]);
+    assert_eq!(&keep[9..12], &[31, 32, 33]);
+    assert_eq!(&keep[27..], &[75, 76, 77, 78]);
+    let w5 = t5["head.weight"].dims()[1];
+    for name in ["head.weight", "head.bias"] {
+        let (big, small) = (v(&t5[name]), v(&t3[name]));
+        let per = if name == "head.weight" { w5 } else { 1 };
+        let want: Vec<f32> = keep
+            .iter()
+            .flat_map(|&r| big[r as usize * per..(r as usize + 1) * per].to_vec())
+            .collect();
+        assert!(close(&small, &want), "{name}: not the centre taps' rows");
+    }
+    // widening the kernels has no taps to start from
+    let mut a = arch("7");
+    a.extend(["--epochs1", "1", "--init", b]);
+    let out = d.path().join("k7");
+    let (rc, _, err) = train_cli(&out, &a);
+    assert_eq!(rc, 2, "{err}");
+    assert!(
+        err.contains("its architecture is not the one") && err.lines().count() == 1,
+        "{err}"
+    );
+}
+
 /// `--lr-decay cosine`: `--lr` through phase 1, then down a half cosine to 1 % over phase 2
 /// (over phase 1 without a phase 2); recorded in the config, and a resume with another
 /// schedule is refused.

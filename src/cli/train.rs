@@ -131,7 +131,9 @@ pub struct TrainArgs {
     /// Start from a trained model instead of the seeded initialisation: a training folder
     /// (e.g. models/rs-d3w16-k5s4-pooled-detail, to fine-tune the default model on renders of
     /// your own scene) or a .safetensors file in one. Its architecture must match the flags
-    /// (the error names the flags to pass); the optimizer and the schedule start afresh.
+    /// (the error names the flags to pass), but for a smaller --kernel-size of a pooled kernel
+    /// head, which starts from the centre taps of the model's kernels; the optimizer and the
+    /// schedule start afresh.
     #[arg(long, value_name = "DIR|FILE")]
     pub init: Option<PathBuf>,
 }
@@ -259,6 +261,10 @@ pub struct StudyArgs {
     #[arg(long)]
     pub plan: PathBuf,
     /// Study folder: runs/NAME (one training folder per run), study.md, study.json, study.png.
+    /// Each row's frames/s is the fastest of tract, ONNX Runtime and OpenVINO in fp32 and
+    /// OpenVINO in bf16 where the CPU has bf16 units (batch 32, 64×64), timed again once all
+    /// runs are trained, in three rounds with the runs taking turns; a rerun of a finished
+    /// study keeps its rows (remove OUT/runs/*/study_row.json to re-time them).
     #[arg(long)]
     pub out: PathBuf,
     /// Also write a self-contained report.html (the table and the quality-against-cost plot,

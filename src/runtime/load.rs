@@ -93,7 +93,9 @@ pub fn shipped_for(aux: crate::data::AuxSource, fp16: bool) -> &'static str {
 /// `models/`, named by what it is; [`Quality::model`] is the one place a tier's file is named.
 /// Today both tiers run the default model for 1-spp aux: no shipped model is better on the
 /// held-out scenes at OIDN fast's speed or above (the previous default, 431 MFLOP, is behind it
-/// there), so a `high` of its own waits for a wider multi-scale model.
+/// there). A wider trunk of the same design is no `high` of its own either: widths 20..160 run
+/// at 0.97× OIDN fast on the Zen 5 (docs/experiments.md, "The albedo-detail front"), under the
+/// tier's 1.5× floor, for +0.2 dB at a short schedule.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Quality {

@@ -596,6 +596,11 @@ pub fn resolve_init(init: &Path, config: &ModelConfig) -> Result<PathBuf> {
         t.features = t.features.with_aux(config.features.1);
         // a recurrent model may start from the per-frame model it widens
         t.recurrent |= config.recurrent;
+        // a pooled kernel head with smaller kernels may start from one with larger ones: its
+        // taps are their centre ones
+        if narrows_kernel(&theirs, config) {
+            t.kernel_size = config.kernel_size;
+        }
         &t == config
     };
     if !same_arch {
@@ -612,14 +617,43 @@ pub fn resolve_init(init: &Path, config: &ModelConfig) -> Result<PathBuf> {
     Ok(file)
 }
 
+/// Whether `train --init` may start `config` from `theirs` by keeping the centre taps of its
+/// kernels: both per-frame pooled kernel heads (each scale's own softmax, so dropping a
+/// scale's outer taps renormalises that scale alone) and `theirs` with the larger kernels.
+/// With 3×3 taps instead of 5×5 the default's design keeps its quality at 1.14–1.28× the
+/// frames/s (docs/experiments.md, "The albedo-detail front").
+pub fn narrows_kernel(theirs: &ModelConfig, config: &ModelConfig) -> bool {
+    let pooled = |c: &ModelConfig| {
+        c.head == crate::model::Head::Kernel
+            && c.kernel_pyramid == crate::model::Pyramid::Pooled
+            && !c.recurrent
+    };
+    pooled(theirs) && pooled(config) && theirs.kernel_size > config.kernel_size
+}
+
+/// The head's rows of a pooled kernel head with `k_from`-tap kernels that a `k_to`-tap one
+/// keeps: per scale the centre `k_to × k_to` taps (row-major, as `kernel_head::taps`), then
+/// the blend logits and the rest (the detail's) unchanged.
+pub fn centre_tap_rows(k_from: usize, k_to: usize, scales: usize, rows: usize) -> Vec<u32> {
+    let off = (k_from - k_to) / 2;
+    let mut keep = vec![];
+    for s in 0..scales {
+        for y in 0..k_to {
+            for x in 0..k_to {
+                keep.push((s * k_from * k_from + (y + off) * k_from + x + off) as u32);
+            }
+        }
+    }
+    keep.extend((scales * k_from * k_from) as u32..rows as u32);
+    keep
+}
+
 /// `--init`'s weights into `varmap`; a tensor smaller than its variable (a per-frame model's
 /// first convolution and head, when a recurrent model widens it) fills the variable's first
 /// entries along the axis that differs, the rest 0: the widened model starts as the
-/// per-frame one, its history weighed by σ(0) · mask, half wherever the warp is valid.
+/// per-frame one, its history weighed by σ(0) · mask, half wherever the warp is valid. A head
+/// with larger kernels ([`narrows_kernel`]) gives its centre taps' rows ([`centre_tap_rows`]).
 fn load_widened(varmap: &mut candle_nn::VarMap, file: &Path, config: &ModelConfig) -> Result<()> {
-    if !config.recurrent {
-        return Ok(varmap.load(file)?);
-    }
     let tensors = candle_core::safetensors::load(file, &Device::Cpu)?;
     let data = varmap.data().lock().expect("varmap lock");
     for (name, var) in data.iter() {
@@ -627,9 +661,30 @@ fn load_widened(varmap: &mut candle_nn::VarMap, file: &Path, config: &ModelConfi
             .get(name)
             .ok_or_else(|| anyhow::anyhow!("no tensor '{name}'"))?;
         let want = var.as_tensor().dims().to_vec();
+        let head_rows = |k: usize| {
+            let extra = config.head_channels() - config.kernel_scales * config.kernel_size.pow(2);
+            config.kernel_scales * k * k + extra
+        };
         let t = if t.dims() == want.as_slice() {
             t.clone()
+        } else if name.starts_with("head.")
+            && config.head == crate::model::Head::Kernel
+            && t.dims()[0] > want[0]
+        {
+            // a head with larger kernels: the k whose rows the tensor has
+            let k = (config.kernel_size + 2..=15)
+                .step_by(2)
+                .find(|&k| t.dims()[0] == head_rows(k))
+                .ok_or_else(|| {
+                    anyhow::anyhow!("'{name}' is {:?}, the model needs {want:?}", t.dims())
+                })?;
+            let keep = centre_tap_rows(k, config.kernel_size, config.kernel_scales, t.dims()[0]);
+            let idx = Tensor::new(keep.as_slice(), t.device())?;
+            t.index_select(&idx, 0)?
         } else {
+            if !config.recurrent {
+                anyhow::bail!("'{name}' is {:?}, the model needs {want:?}", t.dims());
+            }
             let axis = (0..want.len())
                 .find(|&a| t.dims().get(a) != Some(&want[a]))
                 .filter(|&a| t.rank() == want.len() && t.dims()[a] < want[a])
