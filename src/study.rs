@@ -290,8 +290,8 @@ pub const SPEED_ROUNDS: usize = 3;
 
 /// Every run timed again once all are trained (when this invocation scored one; a rerun of
 /// a finished study keeps its rows, and removing the `study_row.json` files re-times them
-/// all): [`SPEED_ROUNDS`] rounds, the runs taking turns
-/// within each, each run scoring its fastest round. The timing right after a run's training
+/// all): [`SPEED_ROUNDS`] rounds, the runs taking turns within each, each run scoring its
+/// fastest round. The timing right after a run's training
 /// is one sample of a machine whose speed drifts: on the 2-core Zen 5 VM one such timing of
 /// the same file varied by up to 2.7× between study runs, and runs timed minutes apart are
 /// not comparable; interleaving puts every run under the same drift.
@@ -311,6 +311,12 @@ fn retime(rows: &mut [Row], dirs: &[PathBuf]) -> Result<()> {
         row.runtime = rt;
     }
     Ok(())
+}
+
+/// A run's cached row, written whole or not at all.
+fn write_row(path: &Path, row: &Row) -> Result<()> {
+    let text = serde_json::to_string_pretty(row)?;
+    crate::io::write_atomic(path, |tmp| std::fs::write(tmp, text.as_bytes()))
 }
 
 /// Run (or resume) a study; returns its rows in plan order.
@@ -395,20 +401,16 @@ pub fn study(plan: &Plan, out: &Path, stop: Arc<AtomicBool>) -> Result<Vec<Row>>
             runtime,
             train_seconds: report.wall_seconds,
         };
-        let text = serde_json::to_string_pretty(&row)?;
-        crate::io::write_atomic(&row_path, |tmp| std::fs::write(tmp, text.as_bytes()))?;
+        write_row(&row_path, &row)?;
         rows.push(row);
         write_outputs(plan, out, &rows, &[])?;
     }
     // a rerun of a finished study keeps its timing; one that scored a run times them all
     if scored_now {
         retime(&mut rows, &dirs)?;
-    }
-    for (row, dir) in rows.iter().zip(&dirs).filter(|_| scored_now) {
-        let text = serde_json::to_string_pretty(row)?;
-        crate::io::write_atomic(&dir.join("study_row.json"), |tmp| {
-            std::fs::write(tmp, text.as_bytes())
-        })?;
+        for (row, dir) in rows.iter().zip(&dirs) {
+            write_row(&dir.join("study_row.json"), row)?;
+        }
     }
     let oidn = match &oidn_doc {
         Some(doc) => oidn_points(doc)?,
