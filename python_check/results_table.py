@@ -15,8 +15,9 @@ plaza-w16 2026-12-17, the fast tier 2026-12-24, its int8 file calibrated on 64 t
 of data/ms4, docs/experiments.md "Filtering at reduced resolution"), one on the Intel
 Xeon Ice Lake (AVX-512 + VNNI; docs/bench/pareto2_*.json, studies/pareto2.bench.sh) and two
 on the AMD EPYC Zen 5 (AVX-512, VNNI, AVX512-BF16; docs/bench/bench_zen5_*.json, 2026-12-24,
-docs/benchmarks.md "On an AMD EPYC Zen 5"; the default's two of five runs that afternoon,
-docs/experiments.md "The albedo's detail after the kernel head"). Standard
+docs/benchmarks.md "On an AMD EPYC Zen 5"; the high tier's two of five runs that afternoon,
+docs/experiments.md "The albedo's detail after the kernel head"; the default's first two of
+five that night, docs/bench/k3_tier_bench/). Standard
 library only; tests/docs.rs checks that the README holds exactly this output.
 """
 import json
@@ -26,8 +27,11 @@ ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
 # name, what it is, its structured-family JSON; a CPU's column is "—" where the model has no
 # bench runs on it
 MODELS = [
+    ("rs-d3w16-k3s4-pooled-detail",
+     "the default, `--quality fast`: multi-scale, pooled pyramid of 3×3 kernels, albedo detail, both families",
+     "structured-seed0-test_rs-d3w16-k3s4-pooled-detail"),
     ("rs-d3w16-k5s4-pooled-detail",
-     "the default, `--quality fast` and `high`: multi-scale, pooled kernel pyramid, albedo detail, both families",
+     "`--quality high`: the same with 5×5 kernels",
      "structured-seed0-test_rs-d3w16-k5s4-pooled-detail"),
     ("mixed-k9s2-w32", "the default until 2026-12-24: one level at full resolution, 9×9 kernels at two scales",
      "structured-seed0-test_default"),

@@ -599,10 +599,10 @@ fn in_memory_buffers_denoise_as_the_files_do() {
     );
 }
 
-/// `--quality`: both tiers run the default model today (the same output as no flag and as
-/// `--model` with its file, another than the previous default's), `fast` with clean aux has no
-/// model, and an unknown tier or a tier with --model is one line, exit 2 — for denoise, eval
-/// and bench alike.
+/// `--quality`: `fast` runs the default model (the same output as no flag and as `--model`
+/// with its file), `high` its own file (another output, the same as `--model` with that file),
+/// `fast` with clean aux has no model, and an unknown tier or a tier with --model is one line,
+/// exit 2 — for denoise, eval and bench alike.
 #[test]
 fn quality_tiers_resolve_or_refuse_in_one_line() {
     let d = tempfile::tempdir().unwrap();
@@ -617,9 +617,7 @@ fn quality_tiers_resolve_or_refuse_in_one_line() {
     };
     let (rc, err, plain) = run(&[], "plain");
     assert_eq!(rc, 0, "{err}");
-    let (rc, err, high) = run(&["--quality", "high"], "high");
-    assert_eq!(rc, 0, "{err}");
-    assert_eq!(std::fs::read(&plain).unwrap(), std::fs::read(high).unwrap());
+    let plain = std::fs::read(&plain).unwrap();
     let (rc, err, fast) = run(&["--quality", "fast"], "fast");
     assert_eq!(rc, 0, "{err}");
     let fast_model = repo_file(lightspeed::runtime::FAST_MODEL);
@@ -627,7 +625,15 @@ fn quality_tiers_resolve_or_refuse_in_one_line() {
     assert_eq!(rc, 0, "{err}");
     let fast = std::fs::read(fast).unwrap();
     assert_eq!(fast, std::fs::read(by_file).unwrap());
-    assert_eq!(fast, std::fs::read(&plain).unwrap(), "fast is the default");
+    assert_eq!(fast, plain, "fast is the default");
+    let (rc, err, high) = run(&["--quality", "high"], "high");
+    assert_eq!(rc, 0, "{err}");
+    let high_model = repo_file(lightspeed::runtime::HIGH_MODEL);
+    let (rc, err, high_by_file) = run(&["--model", high_model.as_str()], "high-file");
+    assert_eq!(rc, 0, "{err}");
+    let high = std::fs::read(high).unwrap();
+    assert_eq!(high, std::fs::read(high_by_file).unwrap());
+    assert_ne!(high, fast, "high is another model than fast");
     let previous = repo_file(lightspeed::runtime::PREVIOUS_DEFAULT_MODEL);
     let (rc, err, previous) = run(&["--model", previous.as_str()], "previous");
     assert_eq!(rc, 0, "{err}");
@@ -678,7 +684,7 @@ fn quality_tiers_resolve_or_refuse_in_one_line() {
     ]);
     assert_eq!(rc, 0, "{err}");
     assert!(
-        format!("{out}{err}").contains("rs-d3w16-k5s4-pooled-detail"),
+        format!("{out}{err}").contains("rs-d3w16-k3s4-pooled-detail"),
         "{out}{err}"
     );
 }

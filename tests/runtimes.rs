@@ -264,6 +264,16 @@ fn exported_files_pass_the_onnx_checker() {
         ),
         (
             "fp32",
+            "rs-d3w16-k3s4-pooled-detail",
+            "rs-d3w16-k3s4-pooled-detail.onnx",
+        ),
+        (
+            "fp16",
+            "rs-d3w16-k3s4-pooled-detail",
+            "rs-d3w16-k3s4-pooled-detail.fp16.onnx",
+        ),
+        (
+            "fp32",
             "rs-d3w16-k5s4-pooled-detail",
             "rs-d3w16-k5s4-pooled-detail.onnx",
         ),
@@ -463,17 +473,17 @@ fn every_runtime_matches_python_onnxruntime() {
             24,
         ));
     }
-    // the default, which both tiers run (depth 3, widths 16..128, 5×5 kernel at four scales):
+    // the tiers (depth 3, widths 16..128, four scales; fast, the default: 3×3 taps, high: 5×5):
     // fp32, fp16 and an int8 file calibrated as above; last, so that the cases above keep their inputs' seeds
-    {
-        let fast = repo().join(runtime::FAST_MODEL);
+    for (tier, file) in [("fast", runtime::FAST_MODEL), ("high", runtime::HIGH_MODEL)] {
+        let path = repo().join(file);
         for p in [Precision::Fp32, Precision::Fp16] {
-            let m = runtime::load_model(&fast, Some(p)).unwrap();
-            cases.push((format!("fast tier {}", p.name()), m, 2, 64, 64));
+            let m = runtime::load_model(&path, Some(p)).unwrap();
+            cases.push((format!("{tier} tier {}", p.name()), m, 2, 64, 64));
         }
         cases.push((
-            "fast tier int8".into(),
-            int8_on_random_features(&fast, 78),
+            format!("{tier} tier int8"),
+            int8_on_random_features(&path, 78),
             2,
             32,
             32,

@@ -146,14 +146,17 @@ def test_aux_picks_the_model_trained_on_that_kind(den):
 
 def test_quality_tiers(den):
     b = buffers(VIEWS[0])
-    high = lightspeed.Denoiser(quality="high", runtime="tract")
-    assert np.array_equal(high.denoise(**b), den.denoise(**b))
     fast = lightspeed.Denoiser(quality="fast", runtime="tract")
-    by_file = lightspeed.Denoiser(model=ROOT / "models" / "rs-d3w16-k5s4-pooled-detail.onnx", runtime="tract")
+    by_file = lightspeed.Denoiser(model=ROOT / "models" / "rs-d3w16-k3s4-pooled-detail.onnx", runtime="tract")
     y = fast.denoise(**b)
     assert np.array_equal(y, by_file.denoise(**b))
-    assert np.array_equal(y, den.denoise(**b)), "both tiers run the default today"
-    assert lightspeed.DEFAULT_MODEL == "models/rs-d3w16-k5s4-pooled-detail.onnx"
+    assert np.array_equal(y, den.denoise(**b)), "fast is the default"
+    assert lightspeed.DEFAULT_MODEL == "models/rs-d3w16-k3s4-pooled-detail.onnx"
+    high = lightspeed.Denoiser(quality="high", runtime="tract")
+    high_by_file = lightspeed.Denoiser(model=ROOT / "models" / "rs-d3w16-k5s4-pooled-detail.onnx", runtime="tract")
+    yh = high.denoise(**b)
+    assert np.array_equal(yh, high_by_file.denoise(**b))
+    assert not np.array_equal(yh, y), "high is another model"
     previous = lightspeed.Denoiser(model=ROOT / "models" / "mixed-k9s2-w32.onnx", runtime="tract")
     assert not np.array_equal(y, previous.denoise(**b))
     assert fast.features == den.features and fast.aux == "noisy"

@@ -392,8 +392,16 @@ fn write_weakest(
                 rows[m].method.replace("lightspeed ", ""),
                 rows[m].per_frame_psnr[i]
             );
-            if let Some(a) = a {
-                label += &format!(" | {} {:.2}", a.method, a.per_frame_psnr[i]);
+            // a pane per name between the bars: OIDN's score without its frame (not saved by
+            // oidn_baseline.py --save-frames) goes in brackets
+            match (a, oidn_y) {
+                (Some(a), Some(_)) => {
+                    label += &format!(" | {} {:.2}", a.method, a.per_frame_psnr[i])
+                }
+                (Some(a), None) => {
+                    label += &format!(" ({} {:.2}, not drawn)", a.method, a.per_frame_psnr[i])
+                }
+                (None, _) => {}
             }
             let mut imgs = vec![frames.noisy[i].as_slice(), outputs[m][i].as_slice()];
             if let Some(y) = oidn_y {

@@ -68,7 +68,7 @@ pub enum Command {
 #[derive(Args, Debug, Clone)]
 pub struct ModelArgs {
     /// Model: an ONNX file from `export-onnx`, or a training folder (config.json +
-    /// model.safetensors). Default: models/rs-d3w16-k5s4-pooled-detail.onnx (its .fp16.onnx
+    /// model.safetensors). Default: models/rs-d3w16-k3s4-pooled-detail.onnx (its .fp16.onnx
     /// with --precision fp16), a multi-scale model trained on the random and the structured
     /// family, at or above OIDN high's PSNR and ꟻLIP on both families' held-out scenes;
     /// models/mixed-k9s2-w32.onnx is the previous default (slower, behind it there);
@@ -77,8 +77,9 @@ pub struct ModelArgs {
     pub model: Option<PathBuf>,
     /// Quality tier instead of --model, as OIDN has them: `fast` is the fastest shipped model at
     /// OIDN high's PSNR and ꟻLIP on both families' held-out scenes (1-spp aux only), `high` the
-    /// best at OIDN fast's speed or above; today both are the default model (with --aux clean,
-    /// `high` is the clean-aux model; models/README.md).
+    /// best at OIDN fast's speed or above: `fast` is the default model, `high` the same design
+    /// with 5×5 kernel taps, models/rs-d3w16-k5s4-pooled-detail.onnx (with --aux clean, `high`
+    /// is the clean-aux model; models/README.md).
     /// `bench` and `eval` take it too.
     #[arg(long, value_enum, conflicts_with = "model")]
     pub quality: Option<lightspeed::runtime::Quality>,
@@ -182,12 +183,12 @@ impl ModelArgs {
 /// The model and the runtimes × precisions to compare (`bench`, `eval`).
 #[derive(Args, Debug)]
 pub struct CompareArgs {
-    /// Model (ONNX file or training folder); default models/rs-d3w16-k5s4-pooled-detail.onnx.
+    /// Model (ONNX file or training folder); default models/rs-d3w16-k3s4-pooled-detail.onnx.
     /// Each precision is exported from it in memory.
     #[arg(long)]
     pub model: Option<PathBuf>,
-    /// Quality tier instead of --model: `fast` or `high`, today both the default model
-    /// (models/README.md).
+    /// Quality tier instead of --model: `fast` (the default model) or `high`
+    /// (models/rs-d3w16-k5s4-pooled-detail.onnx; models/README.md).
     #[arg(long, value_enum, conflicts_with = "model")]
     pub quality: Option<lightspeed::runtime::Quality>,
     /// Runtimes, comma-separated: tract, ort, candle, openvino.

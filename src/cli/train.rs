@@ -129,7 +129,7 @@ pub struct TrainArgs {
     #[arg(long)]
     pub resume: bool,
     /// Start from a trained model instead of the seeded initialisation: a training folder
-    /// (e.g. models/rs-d3w16-k5s4-pooled-detail, to fine-tune the default model on renders of
+    /// (e.g. models/rs-d3w16-k3s4-pooled-detail, to fine-tune the default model on renders of
     /// your own scene) or a .safetensors file in one. Its architecture must match the flags
     /// (the error names the flags to pass), but for a smaller --kernel-size of a pooled kernel
     /// head, which starts from the centre taps of the model's kernels; the optimizer and the

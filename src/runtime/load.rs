@@ -46,16 +46,23 @@ fn int8_needs_a_file(path: &Path) -> crate::error::UsageError {
     ))
 }
 
-/// The default model's name: the one place it is written (its files, built-in copy, both
-/// quality tiers and the CLI's default all follow it). It is the fastest shipped model at or
-/// above OIDN high's PSNR and ꟻLIP on the held-out scenes of both families.
+/// The default model's name: the one place it is written (its files, built-in copy, the fast
+/// tier and the CLI's default all follow it). It is the fastest shipped model at or above OIDN
+/// high's PSNR and ꟻLIP on the held-out scenes of both families.
 macro_rules! default_model {
+    () => {
+        "rs-d3w16-k3s4-pooled-detail"
+    };
+}
+
+/// The high tier's model's name (its files and built-in copy follow it).
+macro_rules! high_model {
     () => {
         "rs-d3w16-k5s4-pooled-detail"
     };
 }
 
-/// The default model: depth 3, widths 16, 32, 64, 128, a 5×5 kernel head at four scales of a
+/// The default model: depth 3, widths 16, 32, 64, 128, a 3×3 kernel head at four scales of a
 /// pooled pyramid (scale s filtered at 1/2^s resolution) and the albedo detail after it,
 /// trained on the random and the structured family with 1-spp aux (models/README.md has its
 /// card); also built into the binary.
@@ -63,9 +70,15 @@ pub const DEFAULT_MODEL: &str = concat!("models/", default_model!(), ".onnx");
 /// The same model exported in fp16.
 pub const DEFAULT_MODEL_FP16: &str = concat!("models/", default_model!(), ".fp16.onnx");
 
+/// The high tier's model: the default's design with 5×5 taps (the default until the night of 2026-12-24),
+/// 0.10–0.15 dB above it on the held-out scenes and slower (models/README.md has its card);
+/// also built into the binary.
+pub const HIGH_MODEL: &str = concat!("models/", high_model!(), ".onnx");
+
 /// The default until 2026-12-24, `mixed-k9s2-w32` (431 MFLOP per frame, one level at full
-/// resolution): behind the default on the held-out scenes of both families and slower, 0.06
-/// dB behind it on the plaza scene it trained on. Kept for `--model`, as the clean-aux model's
+/// resolution): behind the default on the held-out random sample and structured test scenes
+/// (level on 12 more random ones) and slower, 0.03 dB ahead of it on the plaza scene it
+/// trained on. Kept for `--model`, as the clean-aux model's
 /// parent and as the start of the fine-tuning measurements (docs/training.md); not built in.
 pub const PREVIOUS_DEFAULT_MODEL: &str = "models/mixed-k9s2-w32.onnx";
 
@@ -91,22 +104,21 @@ pub fn shipped_for(aux: crate::data::AuxSource, fp16: bool) -> &'static str {
 
 /// A quality tier, as OIDN users know them (`--quality fast|high`): each is a shipped model in
 /// `models/`, named by what it is; [`Quality::model`] is the one place a tier's file is named.
-/// Today both tiers run the default model for 1-spp aux: no shipped model is better on the
-/// held-out scenes at OIDN fast's speed or above (the previous default, 431 MFLOP, is behind it
-/// there). A wider trunk of the same design is no `high` of its own either: widths 20..160 run
-/// at 0.97× OIDN fast on the Zen 5 (docs/experiments.md, "The albedo-detail front"), under the
-/// tier's 1.5× floor, for +0.2 dB at a short schedule.
+/// Both are the same trunk (depth 3, widths 16..128) and differ in the kernel head's taps:
+/// 3×3 (fast, the default) or 5×5 (high). A wider trunk of the same design is no `high` of
+/// its own: widths 20..160 run at 0.97× OIDN fast on the Zen 5 (docs/experiments.md, "The
+/// albedo-detail front"), under the tier's 1.5× floor, for +0.2 dB at a short schedule.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Quality {
     /// The fastest shipped model at OIDN high's PSNR and ꟻLIP on the held-out scenes of both
-    /// families: the default model (models/rs-d3w16-k5s4-pooled-detail.onnx), a multi-scale
-    /// UNet with a pooled kernel pyramid and the albedo detail (docs/experiments.md, "The
+    /// families: the default model (models/rs-d3w16-k3s4-pooled-detail.onnx), a multi-scale
+    /// UNet with a pooled 3×3 kernel pyramid and the albedo detail (docs/experiments.md, "The
     /// albedo's detail after the kernel head"). It misses the tier's 8×-OIDN-fast target; the
     /// card says by how much. Trained on 1-spp aux only, so `--aux clean` has no fast model.
     Fast,
-    /// The best shipped model at OIDN fast's frames/s or above: today the default as well
-    /// (with `--aux clean`, the clean-aux model).
+    /// The best shipped model at OIDN fast's frames/s or above: the same design with 5×5 taps
+    /// (models/rs-d3w16-k5s4-pooled-detail.onnx); with `--aux clean`, the clean-aux model.
     High,
 }
 
@@ -146,7 +158,8 @@ impl Quality {
         match (self, aux) {
             (Quality::Fast, crate::data::AuxSource::Noisy) => Ok(FAST_MODEL),
             (Quality::Fast, crate::data::AuxSource::Clean) => Err(NO_CLEAN_FAST_TIER),
-            (Quality::High, _) => Ok(shipped_for(aux, false)),
+            (Quality::High, crate::data::AuxSource::Noisy) => Ok(HIGH_MODEL),
+            (Quality::High, crate::data::AuxSource::Clean) => Ok(CLEAN_AUX_MODEL),
         }
     }
     pub fn name(self) -> &'static str {
@@ -182,11 +195,11 @@ pub fn tier_path_for(quality: Quality, aux: crate::data::AuxSource) -> Result<Pa
         })
 }
 
-/// The shipped default models (1-spp aux, which both tiers run, and clean aux) and the
-/// recurrent model, built into the binary (an installed `lightspeed` has no `models/` folder
+/// The shipped default models (1-spp aux, which the fast tier runs, and clean aux), the high
+/// tier's and the recurrent model, built into the binary (an installed `lightspeed` has no `models/` folder
 /// beside it): its name, as `BUILTIN/models/...`, and bytes.
 pub const BUILTIN: &str = "<built-in>";
-const BUILTIN_MODELS: [(&str, &[u8]); 5] = [
+const BUILTIN_MODELS: [(&str, &[u8]); 6] = [
     (
         DEFAULT_MODEL,
         include_bytes!(concat!("../../models/", default_model!(), ".onnx")),
@@ -194,6 +207,10 @@ const BUILTIN_MODELS: [(&str, &[u8]); 5] = [
     (
         DEFAULT_MODEL_FP16,
         include_bytes!(concat!("../../models/", default_model!(), ".fp16.onnx")),
+    ),
+    (
+        HIGH_MODEL,
+        include_bytes!(concat!("../../models/", high_model!(), ".onnx")),
     ),
     (
         CLEAN_AUX_MODEL,
