@@ -634,6 +634,40 @@ fn quality_tiers_resolve_or_refuse_in_one_line() {
     let high = std::fs::read(high).unwrap();
     assert_eq!(high, std::fs::read(high_by_file).unwrap());
     assert_ne!(high, fast, "high is another model than fast");
+    // int8 without --model runs the shipped calibrated int8 file of the default or the tier
+    for (k, (extra, file)) in [
+        (&[][..], lightspeed::runtime::DEFAULT_MODEL_INT8),
+        (
+            &["--model", fast_model.as_str()][..],
+            lightspeed::runtime::DEFAULT_MODEL_INT8,
+        ),
+        (
+            &["--quality", "fast"][..],
+            lightspeed::runtime::DEFAULT_MODEL_INT8,
+        ),
+        (
+            &["--quality", "high"][..],
+            lightspeed::runtime::HIGH_MODEL_INT8,
+        ),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let int8 = [extra, &["--precision", "int8"][..]].concat();
+        let (rc, err, shipped) = run(&int8, &format!("int8-{k}"));
+        assert_eq!(rc, 0, "{extra:?}: {err}");
+        let file = repo_file(file);
+        let (rc, err, by_file) = run(&["--model", file.as_str()], &format!("int8-file-{k}"));
+        assert_eq!(rc, 0, "{err}");
+        let shipped = std::fs::read(shipped).unwrap();
+        assert_eq!(shipped, std::fs::read(by_file).unwrap(), "{extra:?}");
+        let float = if extra.ends_with(&["high"]) {
+            &high
+        } else {
+            &fast
+        };
+        assert_ne!(&shipped, float, "{extra:?}: int8 is another file than fp32");
+    }
     let previous = repo_file(lightspeed::runtime::PREVIOUS_DEFAULT_MODEL);
     let (rc, err, previous) = run(&["--model", previous.as_str()], "previous");
     assert_eq!(rc, 0, "{err}");
@@ -686,6 +720,24 @@ fn quality_tiers_resolve_or_refuse_in_one_line() {
     assert!(
         format!("{out}{err}").contains("rs-d3w16-k3s4-pooled-detail"),
         "{out}{err}"
+    );
+    // and eval's int8 row runs the tier's shipped int8 file
+    let (rc, out, err) = run_cli(&[
+        "eval",
+        data.as_str(),
+        "--split",
+        "all",
+        "--limit",
+        "2",
+        "--runtimes",
+        "tract",
+        "--precisions",
+        "fp32,int8",
+    ]);
+    assert_eq!(rc, 0, "{err}");
+    assert!(
+        out.contains("| lightspeed tract fp32 |") && out.contains("| lightspeed tract int8 |"),
+        "{out}"
     );
 }
 

@@ -313,6 +313,36 @@ fn exported_files_pass_the_onnx_checker() {
         );
         files.push(f);
     }
+    // the shipped int8 files are their checkpoints quantized with the activation ranges they
+    // record (calibrated on data/calib-mix, which CI does not have: the ranges are reused)
+    for (file, dir) in [
+        (runtime::DEFAULT_MODEL_INT8, "rs-d3w16-k3s4-pooled-detail"),
+        (runtime::HIGH_MODEL_INT8, "rs-d3w16-k5s4-pooled-detail"),
+    ] {
+        let shipped = onnx::load(&repo().join(file)).unwrap();
+        assert_eq!(shipped.meta.precision, Precision::Int8, "{file}");
+        let calibration = shipped.meta.calibration.clone();
+        assert!(
+            calibration
+                .as_ref()
+                .is_some_and(|c| c.frames == 64 && c.weight_bits == 7),
+            "{file}: calibrated on 64 frames, 7-bit weights"
+        );
+        let f32m =
+            onnx::export_training_dir(&repo().join("models").join(dir), Precision::Fp32).unwrap();
+        let meta = onnx::Metadata {
+            precision: Precision::Int8,
+            calibration,
+            ..f32m.meta.clone()
+        };
+        let fresh = onnx::export(&f32m.folded, &meta).unwrap();
+        assert!(
+            fresh.bytes == shipped.bytes,
+            "{file} is stale: export-onnx --checkpoint models/{dir} --precision int8 --calibrate \
+             data/calib-mix"
+        );
+        files.push(repo().join(file));
+    }
     let args: Vec<&str> = std::iter::once("python_check/check_model.py")
         .chain(files.iter().map(|f| f.to_str().unwrap()))
         .collect();

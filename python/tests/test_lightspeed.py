@@ -157,6 +157,11 @@ def test_quality_tiers(den):
     yh = high.denoise(**b)
     assert np.array_equal(yh, high_by_file.denoise(**b))
     assert not np.array_equal(yh, y), "high is another model"
+    # int8 without a model: the shipped calibrated int8 file of the default or the tier
+    for kw, name in [({}, "rs-d3w16-k3s4-pooled-detail"), ({"quality": "high"}, "rs-d3w16-k5s4-pooled-detail")]:
+        q8 = lightspeed.Denoiser(precision="int8", runtime="tract", **kw).denoise(**b)
+        by_file = lightspeed.Denoiser(model=ROOT / "models" / f"{name}.int8.onnx", runtime="tract")
+        assert np.array_equal(q8, by_file.denoise(**b)), kw
     previous = lightspeed.Denoiser(model=ROOT / "models" / "mixed-k9s2-w32.onnx", runtime="tract")
     assert not np.array_equal(y, previous.denoise(**b))
     assert fast.features == den.features and fast.aux == "noisy"

@@ -90,8 +90,9 @@ pub struct ModelArgs {
     pub runtime: lightspeed::runtime::RuntimeKind,
     /// Precision to run in: fp32, fp16, bf16 (fp32 weights, bfloat16 compute; openvino
     /// only, on CPUs with AMX or AVX512-BF16), or int8 (a file from `export-onnx --precision
-    /// int8`; ort, openvino, tract). Default: the model file's own. fp32/fp16 models are
-    /// converted to each other in memory.
+    /// int8`; ort, openvino, tract; without --model, the default's or the tier's shipped int8
+    /// file, calibrated on training frames of both families). Default: the model file's own.
+    /// fp32/fp16 models are converted to each other in memory.
     #[arg(long, value_enum)]
     pub precision: Option<lightspeed::runtime::ComputePrecision>,
     /// Threads for the runtime (0 = all cores; at most 8 × the cores).
@@ -108,7 +109,7 @@ impl ModelArgs {
     pub fn model_path_for(&self, aux: Option<lightspeed::data::AuxSource>) -> Result<PathBuf> {
         let aux = aux.unwrap_or_default();
         if let Some(q) = self.quality {
-            return lightspeed::runtime::tier_path_for(q, aux);
+            return lightspeed::runtime::tier_path_for(q, aux, self.precision);
         }
         if let Some(m) = &self.model {
             if !m.exists() {
@@ -119,18 +120,16 @@ impl ModelArgs {
             return Ok(m.clone());
         }
         let fp16 = self.precision == Some(lightspeed::runtime::ComputePrecision::Fp16);
-        let name = lightspeed::runtime::shipped_for(aux, fp16);
-        // the checkout's file (the working directory's, or the one this binary was built in),
-        // else the copy built into the binary
-        lightspeed::runtime::find_shipped(name)
-            .filter(|p| p.is_file())
-            .or_else(|| lightspeed::runtime::builtin_path(name))
-            .ok_or_else(|| {
-                UsageError(format!(
-                    "{name}: the default model is missing; pass --model"
-                ))
-                .into()
-            })
+        let name = lightspeed::runtime::shipped_at(
+            lightspeed::runtime::shipped_for(aux, fp16),
+            self.precision,
+        );
+        lightspeed::runtime::shipped_path(name).ok_or_else(|| {
+            UsageError(format!(
+                "{name}: the default model is missing; pass --model"
+            ))
+            .into()
+        })
     }
 
     /// [`Self::model_path_for`] for camera paths (`denoise --sequence`): without `--model`,

@@ -10,7 +10,8 @@ use crate::onnx::{OnnxModel, Precision};
 /// Read a model: an ONNX file from `export-onnx`, or a training folder (config.json +
 /// model.safetensors), exported in memory. With a `precision` other than the file's, the
 /// weights are re-exported in memory at that precision (from fp16 weights, fp32 is exact
-/// widening of the float16 values).
+/// widening of the float16 values); int8 needs a calibrated file, which the shipped tiers
+/// have beside their fp32 files.
 pub fn load_model(path: &Path, precision: Option<Precision>) -> Result<OnnxModel> {
     if path.is_dir() {
         crate::checkpoint::check_training_dir(path)?;
@@ -24,9 +25,11 @@ pub fn load_model(path: &Path, precision: Option<Precision>) -> Result<OnnxModel
         None => crate::onnx::load(path)?,
     };
     match precision {
-        Some(Precision::Int8) if m.meta.precision != Precision::Int8 => {
-            Err(int8_needs_a_file(path).into())
-        }
+        Some(Precision::Int8) if m.meta.precision != Precision::Int8 => match shipped_int8_of(path)
+        {
+            Some(int8) => load_model(&int8, precision),
+            None => Err(int8_needs_a_file(path).into()),
+        },
         Some(p) if p != m.meta.precision => {
             let meta = crate::onnx::Metadata {
                 precision: p,
@@ -35,6 +38,22 @@ pub fn load_model(path: &Path, precision: Option<Precision>) -> Result<OnnxModel
             crate::onnx::export(&m.folded, &meta)
         }
         _ => Ok(m),
+    }
+}
+
+/// The calibrated int8 file shipped beside `path` when `path` is a shipped tier's fp32 file
+/// (the checkout's or the built-in copy; [`shipped_at`]), so that every command's int8 runs
+/// it: the file next to it, else the built-in copy.
+fn shipped_int8_of(path: &Path) -> Option<PathBuf> {
+    let rel = [DEFAULT_MODEL, HIGH_MODEL]
+        .into_iter()
+        .find(|f| path.ends_with(f))?;
+    let int8 = shipped_at(rel, Some(super::ComputePrecision::Int8));
+    let beside = path.with_file_name(Path::new(int8).file_name()?);
+    if beside.is_file() || builtin_bytes(&beside).is_some() {
+        Some(beside)
+    } else {
+        builtin_path(int8)
     }
 }
 
@@ -70,10 +89,29 @@ pub const DEFAULT_MODEL: &str = concat!("models/", default_model!(), ".onnx");
 /// The same model exported in fp16.
 pub const DEFAULT_MODEL_FP16: &str = concat!("models/", default_model!(), ".fp16.onnx");
 
+/// The default's int8 file (`export-onnx --precision int8 --calibrate data/calib-mix`: 64
+/// training frames of both families, 7-bit weights), what `--precision int8` runs without
+/// `--model` (OpenVINO int8 is the default's fastest row on the Zen 5 EPYC; models/README.md);
+/// also built into the binary.
+pub const DEFAULT_MODEL_INT8: &str = concat!("models/", default_model!(), ".int8.onnx");
+
 /// The high tier's model: the default's design with 5×5 taps (the default until the night of 2026-12-24),
 /// 0.10–0.15 dB above it on the held-out scenes and slower (models/README.md has its card);
 /// also built into the binary.
 pub const HIGH_MODEL: &str = concat!("models/", high_model!(), ".onnx");
+/// The high tier's int8 file, calibrated as the default's.
+pub const HIGH_MODEL_INT8: &str = concat!("models/", high_model!(), ".int8.onnx");
+
+/// The shipped file to run for the shipped model `name` at `precision`: for int8 its
+/// calibrated int8 file where one is shipped (the default's and the high tier's), else `name`
+/// (other precisions are exported from it in memory).
+pub fn shipped_at(name: &'static str, precision: Option<super::ComputePrecision>) -> &'static str {
+    match (precision, name) {
+        (Some(super::ComputePrecision::Int8), DEFAULT_MODEL) => DEFAULT_MODEL_INT8,
+        (Some(super::ComputePrecision::Int8), HIGH_MODEL) => HIGH_MODEL_INT8,
+        _ => name,
+    }
+}
 
 /// The default until 2026-12-24, `mixed-k9s2-w32` (431 MFLOP per frame, one level at full
 /// resolution): behind the default on the held-out random sample and structured test scenes
@@ -174,32 +212,45 @@ impl Quality {
 /// binary sits in), else the copy built into the binary; a tier without a model, or whose file
 /// is missing, is a usage error that says so.
 pub fn tier_path(quality: Quality) -> Result<PathBuf> {
-    tier_path_for(quality, crate::data::AuxSource::Noisy)
+    tier_path_for(quality, crate::data::AuxSource::Noisy, None)
 }
 
-/// [`tier_path`] for `aux` buffers: the tier's model trained on that kind.
-pub fn tier_path_for(quality: Quality, aux: crate::data::AuxSource) -> Result<PathBuf> {
+/// [`tier_path`] for `aux` buffers (the tier's model trained on that kind) at `precision`
+/// (int8: the tier's calibrated int8 file, [`shipped_at`]).
+pub fn tier_path_for(
+    quality: Quality,
+    aux: crate::data::AuxSource,
+    precision: Option<super::ComputePrecision>,
+) -> Result<PathBuf> {
     let q = quality.name();
     let name = quality
         .model_for(aux)
         .map_err(|why| crate::error::UsageError(format!("--quality {q}: {why}")))?;
+    let name = shipped_at(name, precision);
+    shipped_path(name).ok_or_else(|| {
+        crate::error::UsageError(format!(
+            "--quality {q}: its model {name} is missing (a checkout without it, or a \
+                 binary built without it); pass --model"
+        ))
+        .into()
+    })
+}
+
+/// Where the shipped model `name` (relative to the checkout) is: the checkout's file (the
+/// working directory's, or the checkout this binary sits in), else the copy built into the
+/// binary, else none.
+pub fn shipped_path(name: &str) -> Option<PathBuf> {
     crate::runtime::find_shipped(name)
         .filter(|p| p.is_file())
         .or_else(|| builtin_path(name))
-        .ok_or_else(|| {
-            crate::error::UsageError(format!(
-                "--quality {q}: its model {name} is missing (a checkout without it, or a \
-                 binary built without it); pass --model"
-            ))
-            .into()
-        })
 }
 
 /// The shipped default models (1-spp aux, which the fast tier runs, and clean aux), the high
-/// tier's and the recurrent model, built into the binary (an installed `lightspeed` has no `models/` folder
-/// beside it): its name, as `BUILTIN/models/...`, and bytes.
+/// tier's, both tiers' int8 files and the recurrent model, built into the binary (an
+/// installed `lightspeed` has no `models/` folder beside it): its name, as
+/// `BUILTIN/models/...`, and bytes.
 pub const BUILTIN: &str = "<built-in>";
-const BUILTIN_MODELS: [(&str, &[u8]); 6] = [
+const BUILTIN_MODELS: [(&str, &[u8]); 8] = [
     (
         DEFAULT_MODEL,
         include_bytes!(concat!("../../models/", default_model!(), ".onnx")),
@@ -209,8 +260,16 @@ const BUILTIN_MODELS: [(&str, &[u8]); 6] = [
         include_bytes!(concat!("../../models/", default_model!(), ".fp16.onnx")),
     ),
     (
+        DEFAULT_MODEL_INT8,
+        include_bytes!(concat!("../../models/", default_model!(), ".int8.onnx")),
+    ),
+    (
         HIGH_MODEL,
         include_bytes!(concat!("../../models/", high_model!(), ".onnx")),
+    ),
+    (
+        HIGH_MODEL_INT8,
+        include_bytes!(concat!("../../models/", high_model!(), ".int8.onnx")),
     ),
     (
         CLEAN_AUX_MODEL,
