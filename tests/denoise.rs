@@ -701,27 +701,7 @@ fn quality_tiers_resolve_or_refuse_in_one_line() {
         assert_eq!(rc, 2, "{cmd:?}: {err}");
         assert!(err.contains("invalid value 'ultra'"), "{cmd:?}: {err}");
     }
-    // eval runs the fast tier's file
-    let (rc, out, err) = run_cli(&[
-        "eval",
-        data.as_str(),
-        "--split",
-        "all",
-        "--limit",
-        "2",
-        "--runtimes",
-        "tract",
-        "--precisions",
-        "fp32",
-        "--quality",
-        "fast",
-    ]);
-    assert_eq!(rc, 0, "{err}");
-    assert!(
-        format!("{out}{err}").contains("rs-d3w16-k3s4-pooled-detail"),
-        "{out}{err}"
-    );
-    // and eval's int8 row runs the tier's shipped int8 file
+    // eval runs the fast tier's file, and its int8 row the tier's shipped int8 file
     let (rc, out, err) = run_cli(&[
         "eval",
         data.as_str(),
@@ -733,8 +713,14 @@ fn quality_tiers_resolve_or_refuse_in_one_line() {
         "tract",
         "--precisions",
         "fp32,int8",
+        "--quality",
+        "fast",
     ]);
     assert_eq!(rc, 0, "{err}");
+    assert!(
+        format!("{out}{err}").contains("rs-d3w16-k3s4-pooled-detail"),
+        "{out}{err}"
+    );
     assert!(
         out.contains("| lightspeed tract fp32 |") && out.contains("| lightspeed tract int8 |"),
         "{out}"
