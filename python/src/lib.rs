@@ -128,7 +128,8 @@ impl Denoiser {
     /// runtime: "tract" (pure Rust), "ort" (ONNX Runtime from the onnxruntime wheel),
     ///     "candle" or "openvino" (from the openvino wheel).
     /// precision: "fp32", "fp16", "bf16" (OpenVINO on CPUs with bf16 units) or "int8" (an
-    ///     int8 file); None: the file's own.
+    ///     int8 file; with model None or a quality, the tier's shipped calibrated int8 file);
+    ///     None: the file's own.
     /// threads: 0 = every core.
     #[new]
     #[pyo3(signature = (model=None, runtime="tract", precision=None, threads=0, quality=None, aux=None))]
