@@ -48,10 +48,10 @@ typedef struct LsImage {
 typedef struct LsDenoiser LsDenoiser;
 
 /* A denoiser for `model` (an ONNX file from `lightspeed export-onnx` or a training folder;
-   NULL: the built-in default model, its calibrated int8 file at "int8") on `runtime` ("tract", "ort", "candle" or "openvino";
-   NULL: "tract") at `precision` ("fp32", "fp16", "bf16", "int8"; NULL: the file's own) with
-   `threads` threads (0: every core). NULL on failure (see ls_last_error). One denoiser may be
-   called from several threads at once. */
+   NULL: the built-in default model, its calibrated int8 file at "int8") on `runtime`
+   ("tract", "ort", "candle" or "openvino"; NULL: "tract") at `precision` ("fp32", "fp16",
+   "bf16", "int8"; NULL: the file's own) with `threads` threads (0: every core). NULL on
+   failure (see ls_last_error). One denoiser may be called from several threads at once. */
 LsDenoiser *ls_denoiser_new(const char *model, const char *runtime, const char *precision,
                             unsigned threads);
 

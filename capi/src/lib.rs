@@ -136,7 +136,7 @@ pub unsafe extern "C" fn ls_denoiser_new(
         }
         let path = match arg("model", model)? {
             Some(p) => PathBuf::from(p),
-            None => runtime::builtin_path(runtime::shipped_at(runtime::DEFAULT_MODEL, precision))
+            None => runtime::builtin_path(runtime::DEFAULT_MODEL)
                 .ok_or_else(|| invalid("the built-in default model is missing"))?,
         };
         let opts = RunOptions {

@@ -176,13 +176,11 @@ impl Denoiser {
             (None, Some(q)) => {
                 let q = runtime::Quality::from_str(q, true)
                     .map_err(|_| value_err(format!("quality '{q}': expected fast or high")))?;
-                runtime::tier_path_for(q, aux_kind, precision).map_err(py_err)?
+                runtime::tier_path_for(q, aux_kind).map_err(py_err)?
             }
-            (None, None) => runtime::builtin_path(runtime::shipped_at(
-                runtime::shipped_for(aux_kind, false),
-                precision,
-            ))
-            .expect("built in"),
+            (None, None) => {
+                runtime::builtin_path(runtime::shipped_for(aux_kind, false)).expect("built in")
+            }
         };
         let opts = RunOptions {
             runtime: rt,

@@ -109,7 +109,7 @@ impl ModelArgs {
     pub fn model_path_for(&self, aux: Option<lightspeed::data::AuxSource>) -> Result<PathBuf> {
         let aux = aux.unwrap_or_default();
         if let Some(q) = self.quality {
-            return lightspeed::runtime::tier_path_for(q, aux, self.precision);
+            return lightspeed::runtime::tier_path_for(q, aux);
         }
         if let Some(m) = &self.model {
             if !m.exists() {
@@ -120,10 +120,7 @@ impl ModelArgs {
             return Ok(m.clone());
         }
         let fp16 = self.precision == Some(lightspeed::runtime::ComputePrecision::Fp16);
-        let name = lightspeed::runtime::shipped_at(
-            lightspeed::runtime::shipped_for(aux, fp16),
-            self.precision,
-        );
+        let name = lightspeed::runtime::shipped_for(aux, fp16);
         lightspeed::runtime::shipped_path(name).ok_or_else(|| {
             UsageError(format!(
                 "{name}: the default model is missing; pass --model"

@@ -42,13 +42,16 @@ pub fn load_model(path: &Path, precision: Option<Precision>) -> Result<OnnxModel
 }
 
 /// The calibrated int8 file shipped beside `path` when `path` is a shipped tier's fp32 file
-/// (the checkout's or the built-in copy; [`shipped_at`]), so that every command's int8 runs
-/// it: the file next to it, else the built-in copy.
+/// (the checkout's or the built-in copy), the one place int8 finds it, so that every command
+/// and API that runs a tier at int8 runs it: the file next to it, else the built-in copy.
 fn shipped_int8_of(path: &Path) -> Option<PathBuf> {
-    let rel = [DEFAULT_MODEL, HIGH_MODEL]
-        .into_iter()
-        .find(|f| path.ends_with(f))?;
-    let int8 = shipped_at(rel, Some(super::ComputePrecision::Int8));
+    let int8 = [
+        (DEFAULT_MODEL, DEFAULT_MODEL_INT8),
+        (HIGH_MODEL, HIGH_MODEL_INT8),
+    ]
+    .into_iter()
+    .find(|(f, _)| path.ends_with(f))?
+    .1;
     let beside = path.with_file_name(Path::new(int8).file_name()?);
     if beside.is_file() || builtin_bytes(&beside).is_some() {
         Some(beside)
@@ -90,28 +93,17 @@ pub const DEFAULT_MODEL: &str = concat!("models/", default_model!(), ".onnx");
 pub const DEFAULT_MODEL_FP16: &str = concat!("models/", default_model!(), ".fp16.onnx");
 
 /// The default's int8 file (`export-onnx --precision int8 --calibrate data/calib-mix`: 64
-/// training frames of both families, 7-bit weights), what `--precision int8` runs without
-/// `--model` (OpenVINO int8 is the default's fastest row on the Zen 5 EPYC; models/README.md);
-/// also built into the binary.
+/// training frames of both families, 7-bit weights), what int8 runs for the default
+/// ([`load_model`]; OpenVINO int8 is the default's fastest row on the Zen 5 EPYC;
+/// models/README.md); also built into the binary.
 pub const DEFAULT_MODEL_INT8: &str = concat!("models/", default_model!(), ".int8.onnx");
 
-/// The high tier's model: the default's design with 5×5 taps (the default until the night of 2026-12-24),
-/// 0.10–0.15 dB above it on the held-out scenes and slower (models/README.md has its card);
-/// also built into the binary.
+/// The high tier's model: the default's design with 5×5 taps (the default until the night of
+/// 2026-12-24), 0.10–0.15 dB above it on the held-out scenes and slower (models/README.md has
+/// its card); also built into the binary.
 pub const HIGH_MODEL: &str = concat!("models/", high_model!(), ".onnx");
 /// The high tier's int8 file, calibrated as the default's.
 pub const HIGH_MODEL_INT8: &str = concat!("models/", high_model!(), ".int8.onnx");
-
-/// The shipped file to run for the shipped model `name` at `precision`: for int8 its
-/// calibrated int8 file where one is shipped (the default's and the high tier's), else `name`
-/// (other precisions are exported from it in memory).
-pub fn shipped_at(name: &'static str, precision: Option<super::ComputePrecision>) -> &'static str {
-    match (precision, name) {
-        (Some(super::ComputePrecision::Int8), DEFAULT_MODEL) => DEFAULT_MODEL_INT8,
-        (Some(super::ComputePrecision::Int8), HIGH_MODEL) => HIGH_MODEL_INT8,
-        _ => name,
-    }
-}
 
 /// The default until 2026-12-24, `mixed-k9s2-w32` (431 MFLOP per frame, one level at full
 /// resolution): behind the default on the held-out random sample and structured test scenes
@@ -212,21 +204,15 @@ impl Quality {
 /// binary sits in), else the copy built into the binary; a tier without a model, or whose file
 /// is missing, is a usage error that says so.
 pub fn tier_path(quality: Quality) -> Result<PathBuf> {
-    tier_path_for(quality, crate::data::AuxSource::Noisy, None)
+    tier_path_for(quality, crate::data::AuxSource::Noisy)
 }
 
-/// [`tier_path`] for `aux` buffers (the tier's model trained on that kind) at `precision`
-/// (int8: the tier's calibrated int8 file, [`shipped_at`]).
-pub fn tier_path_for(
-    quality: Quality,
-    aux: crate::data::AuxSource,
-    precision: Option<super::ComputePrecision>,
-) -> Result<PathBuf> {
+/// [`tier_path`] for `aux` buffers: the tier's model trained on that kind.
+pub fn tier_path_for(quality: Quality, aux: crate::data::AuxSource) -> Result<PathBuf> {
     let q = quality.name();
     let name = quality
         .model_for(aux)
         .map_err(|why| crate::error::UsageError(format!("--quality {q}: {why}")))?;
-    let name = shipped_at(name, precision);
     shipped_path(name).ok_or_else(|| {
         crate::error::UsageError(format!(
             "--quality {q}: its model {name} is missing (a checkout without it, or a \

@@ -16,8 +16,8 @@ use anyhow::Result;
 
 use crate::model::ModelConfig;
 pub use load::{
-    builtin_path, load_model, shipped_at, shipped_for, shipped_path, tier_path, tier_path_for,
-    Quality, BUILTIN, CLEAN_AUX_MODEL, CLEAN_AUX_MODEL_FP16, DEFAULT_MODEL, DEFAULT_MODEL_FP16,
+    builtin_path, load_model, shipped_for, shipped_path, tier_path, tier_path_for, Quality,
+    BUILTIN, CLEAN_AUX_MODEL, CLEAN_AUX_MODEL_FP16, DEFAULT_MODEL, DEFAULT_MODEL_FP16,
     DEFAULT_MODEL_INT8, FAST_MODEL, HIGH_MODEL, HIGH_MODEL_INT8, PREVIOUS_DEFAULT_MODEL,
     RECURRENT_MODEL,
 };
