@@ -3,9 +3,11 @@
 //! transform (`prepare_input`), the engine call (`Network::forward`: copies into and out of
 //! OpenVINO's tensors and the inference) and the output transform, against the whole
 //! `Denoiser::run` (which applies the transforms in OpenVINO's copies: `Network::run_fused`). `cargo run --release --example ov_overhead [MODEL] [BATCH] [PRECISION]
-//! [CHUNK] [layouts]` (defaults: the plaza model, 32, bf16, the runtime's own chunk; a fifth
-//! argument `layouts` also times the file's own graph against the one OpenVINO is given by
-//! default, with the decoder Concat split away, see `onnx::Layout`).
+//! [CHUNK] [layouts|whole]` (defaults: the plaza model, 32, bf16, the runtime's own chunk; a
+//! fifth argument `layouts` also times the file's own graph against the one OpenVINO is given
+//! by default, with the decoder Concat split away, see `onnx::Layout`; `whole` times the
+//! whole graph without the decoder Concat, at the runtime's chunk for it, against the default,
+//! which for a pooled kernel head ends at the logits and runs the head in lightspeed).
 
 use std::path::Path;
 use std::time::Instant;
@@ -137,15 +139,21 @@ fn main() -> anyhow::Result<()> {
     // the graph OpenVINO reads: the file's own against the default (decoder Concat split
     // away, see `onnx::Layout`), whole `run`s of the batch in interleaved rounds so that
     // drift cancels
-    if arg(5).as_deref() == Some("layouts") {
+    let other = match arg(5).as_deref() {
+        Some("layouts") => Some((lightspeed::onnx::Layout::Canonical, "the file's")),
+        Some("whole") => Some((
+            lightspeed::onnx::Layout::SplitSkipConcat,
+            "the whole graph (no decoder Concat)",
+        )),
+        _ => None,
+    };
+    if let Some((layout, label)) = other {
         let canon = Prepared({
-            let mut o = OpenvinoDenoiser::with_layout(
-                &model,
-                threads,
-                prec,
-                lightspeed::onnx::Layout::Canonical,
-            )?;
-            o.chunk = chunk;
+            let mut o = OpenvinoDenoiser::with_layout(&model, threads, prec, layout)?;
+            // the file's graph at the same chunk; the whole graph at the runtime's own
+            if layout == lightspeed::onnx::Layout::Canonical {
+                o.chunk = chunk;
+            }
             o
         });
         canon.run(&x, n, h, w)?;
@@ -167,9 +175,9 @@ fn main() -> anyhow::Result<()> {
         }
         let (a, b) = (median(a), median(b));
         println!(
-            "graph OpenVINO reads, 30 interleaved rounds of 7 runs: the file's {a:.4} ms/frame \
-             ({:.0} frames/s), decoder Concat split (the default) {b:.4} ({:.0} frames/s); \
-             speed-up, median per round {:.3}",
+            "graph OpenVINO reads, 30 interleaved rounds of 7 runs: {label} {a:.4} ms/frame \
+             ({:.0} frames/s), the default {b:.4} ({:.0} frames/s); speed-up, median per \
+             round {:.3}",
             1e3 / a,
             1e3 / b,
             median(ratio)

@@ -1234,3 +1234,86 @@ fn tape_backward_matches_autograd_with_the_albedo_detail() {
         check_tape_against_autograd(&cfg, 9, objective, (1e-5, 1e-4));
     }
 }
+
+// --- the pooled head at inference
+
+/// `pooled_head::pooled_frame` (the OpenVINO runtime's head, from per-scale logits already at
+/// their resolution) against the training forms on full-resolution logits (candle's ops:
+/// the head, and for a detail model the albedo detail after it), frame by frame: 3×3 and
+/// 5×5 kernels, dilation 2, two to four scales, with and without the detail, each transform;
+/// a frame whose rows are wider than the head's 32-pixel blocks and one whose coarsest level
+/// is 2×2.
+#[test]
+fn pooled_frame_equals_the_training_forms() {
+    use lightspeed::model::detail;
+    for (transform, k, dil, sc, with_detail, h, w) in [
+        (Transform::Log1p, 3, 1, 4, true, 16, 72),
+        (Transform::Log1p, 5, 1, 3, false, 8, 40),
+        (Transform::None, 3, 2, 2, true, 4, 6),
+        (Transform::Demod, 3, 1, 4, false, 16, 16),
+    ] {
+        let cfg = ModelConfig {
+            albedo_detail: with_detail,
+            ..pooled_cfg(transform, k, dil, sc)
+        };
+        cfg.validate().unwrap();
+        let n = 2;
+        let (k2, hw, c) = (k * k, h * w, cfg.in_channels());
+        let x = rand_f32(&[n, c, h, w], 97);
+        let nl = sc * k2 + sc + usize::from(with_detail);
+        let all = rand_tensor(&[n, nl, h, w], 98, -3.0, 3.0)
+            .to_dtype(DType::F32)
+            .unwrap();
+        let want = if with_detail {
+            detail::head_then_detail(&cfg, &all, &x, true, |l| {
+                kernel_head::reference(&cfg, l, &x)
+            })
+        } else {
+            kernel_head::reference(&cfg, &all, &x)
+        }
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
+        let xv = x.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let lv = all.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        // a plane `p` of frame `i` average-pooled `times` times
+        let pooled = |i: usize, p: usize, times: usize| -> Vec<f32> {
+            let mut v = lv[(i * nl + p) * hw..(i * nl + p + 1) * hw].to_vec();
+            for t in 0..times {
+                v = kernel_head::pool2(&v, h >> t, w >> t);
+            }
+            v
+        };
+        for i in 0..n {
+            let scales: Vec<Vec<f32>> = (0..sc)
+                .map(|s| (0..k2).flat_map(|j| pooled(i, s * k2 + j, s)).collect())
+                .collect();
+            let blend: Vec<f32> = (0..sc).flat_map(|j| pooled(i, sc * k2 + j, 0)).collect();
+            let logit = with_detail.then(|| pooled(i, sc * k2 + sc, 0));
+            let refs: Vec<&[f32]> = scales.iter().map(|v| v.as_slice()).collect();
+            let mut out = vec![0.0f32; 3 * hw];
+            lightspeed::model::pooled_head::pooled_frame(
+                &cfg,
+                &xv[i * c * hw..(i + 1) * c * hw],
+                &refs,
+                &blend,
+                logit.as_deref(),
+                h,
+                w,
+                &mut out,
+            );
+            let exp = &want[i * 3 * hw..(i + 1) * 3 * hw];
+            let err = out
+                .iter()
+                .zip(exp)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0f32, f32::max);
+            assert!(
+                err < 2e-5,
+                "{transform:?} k {k} dilation {dil} scales {sc} detail {with_detail}: {err}"
+            );
+        }
+    }
+}

@@ -49,6 +49,19 @@ pub fn albedo_channel(cfg: &ModelConfig) -> usize {
         .expect("an albedo-detail model has the albedo feature (validated)")
 }
 
+/// The ratio `r = (a + ε) / (t + ε)` of the albedo `a` (clamped at 0) to its filtered `t`.
+#[inline]
+pub fn ratio(a: f32, t: f32) -> f32 {
+    (a.max(0.0) + DETAIL_EPS) / (t + DETAIL_EPS)
+}
+
+/// The output in linear space, `o = s · (1 + g · (r − 1))`, from the head's `s`, the
+/// [`ratio`] `r` and `g = σ(logit)`.
+#[inline]
+pub fn remodulated(s: f32, r: f32, g: f32) -> f32 {
+    s * (1.0 + g * (r - 1.0))
+}
+
 /// What [`backward`] needs of [`forward`].
 #[derive(Debug, Clone)]
 pub struct Fwd {
@@ -88,8 +101,8 @@ pub fn forward(
         let a = &x[(i * c + a0) * hw..(i * c + a0 + 3) * hw];
         for (k, &av) in a.iter().enumerate() {
             let (q, j) = (i * 3 * hw + k, i * hw + k % hw);
-            r[q] = (av.max(0.0) + DETAIL_EPS) / (t[q] + DETAIL_EPS);
-            o[q] = s[q] * (1.0 + sig[j] * (r[q] - 1.0));
+            r[q] = ratio(av, t[q]);
+            o[q] = remodulated(s[q], r[q], sig[j]);
         }
     }
     let out = o

@@ -268,6 +268,7 @@ pub fn linear_rgb(x: &[f32], c: usize, rgb0: usize, g: &Geom) -> Vec<f32> {
 }
 
 /// The 2×2 average of one `h × w` plane (`h`, `w` even): `h/2 × w/2`.
+#[inline(always)]
 pub fn pool2(src: &[f32], h: usize, w: usize) -> Vec<f32> {
     let (oh, ow) = (h / 2, w / 2);
     let mut out = Vec::with_capacity(oh * ow);
@@ -276,7 +277,8 @@ pub fn pool2(src: &[f32], h: usize, w: usize) -> Vec<f32> {
             &src[2 * y * w..(2 * y + 1) * w],
             &src[(2 * y + 1) * w..(2 * y + 2) * w],
         );
-        out.extend((0..ow).map(|x| 0.25 * (a[2 * x] + a[2 * x + 1] + b[2 * x] + b[2 * x + 1])));
+        let pairs = a.chunks_exact(2).zip(b.chunks_exact(2));
+        out.extend(pairs.map(|(p, q)| 0.25 * (p[0] + p[1] + q[0] + q[1])));
     }
     out
 }
@@ -296,24 +298,50 @@ fn pool2_adjoint(d: &[f32], h: usize, w: usize) -> Vec<f32> {
 /// One bilinear doubling of an `h × w` plane to `2h × 2w`, pixel centres aligned (ONNX
 /// `Resize`, mode `linear`, `half_pixel`): output `2i` is `¾ x[i] + ¼ x[i − 1]`, `2i + 1` is
 /// `¾ x[i] + ¼ x[i + 1]` on each axis, edge pixels repeated.
+#[inline(always)]
 pub fn up2(src: &[f32], h: usize, w: usize) -> Vec<f32> {
     let w2 = 2 * w;
     let mut rows = vec![0.0f32; h * w2];
+    // each row: the neighbours as shifted slices (edge repeated), so the loops vectorise
+    let mut left = vec![0.0f32; w];
+    let mut right = vec![0.0f32; w];
     for y in 0..h {
         let r = &src[y * w..(y + 1) * w];
-        for x in 0..w {
-            let (l, rr) = (r[x.saturating_sub(1)], r[(x + 1).min(w - 1)]);
-            rows[y * w2 + 2 * x] = 0.75 * r[x] + 0.25 * l;
-            rows[y * w2 + 2 * x + 1] = 0.75 * r[x] + 0.25 * rr;
+        left[0] = r[0];
+        left[1..].copy_from_slice(&r[..w - 1]);
+        right[..w - 1].copy_from_slice(&r[1..]);
+        right[w - 1] = r[w - 1];
+        let row = &mut rows[y * w2..(y + 1) * w2];
+        let mut x0 = 0;
+        while x0 + 8 <= w {
+            let (c, l, rr): (&[f32; 8], &[f32; 8], &[f32; 8]) = (
+                r[x0..x0 + 8].try_into().unwrap(),
+                left[x0..x0 + 8].try_into().unwrap(),
+                right[x0..x0 + 8].try_into().unwrap(),
+            );
+            let o: &mut [f32; 16] = (&mut row[2 * x0..2 * x0 + 16]).try_into().unwrap();
+            for i in 0..8 {
+                o[2 * i] = 0.75 * c[i] + 0.25 * l[i];
+                o[2 * i + 1] = 0.75 * c[i] + 0.25 * rr[i];
+            }
+            x0 += 8;
+        }
+        for x in x0..w {
+            row[2 * x] = 0.75 * r[x] + 0.25 * left[x];
+            row[2 * x + 1] = 0.75 * r[x] + 0.25 * right[x];
         }
     }
     let mut out = vec![0.0f32; 4 * h * w];
     for y in 0..h {
         let (u, d) = (y.saturating_sub(1), (y + 1).min(h - 1));
-        for x in 0..w2 {
-            let c = rows[y * w2 + x];
-            out[2 * y * w2 + x] = 0.75 * c + 0.25 * rows[u * w2 + x];
-            out[(2 * y + 1) * w2 + x] = 0.75 * c + 0.25 * rows[d * w2 + x];
+        let c = &rows[y * w2..(y + 1) * w2];
+        let (up, dn) = (&rows[u * w2..(u + 1) * w2], &rows[d * w2..(d + 1) * w2]);
+        let (top, bottom) = out[2 * y * w2..(2 * y + 2) * w2].split_at_mut(w2);
+        for ((t, &cv), &uv) in top.iter_mut().zip(c).zip(up) {
+            *t = 0.75 * cv + 0.25 * uv;
+        }
+        for ((b, &cv), &dv) in bottom.iter_mut().zip(c).zip(dn) {
+            *b = 0.75 * cv + 0.25 * dv;
         }
     }
     out
@@ -360,7 +388,7 @@ pub struct Fwd {
 
 /// `acc[x] += wt[x] · src[clamp(x + dx)]` over one row of width `w`: the interior as a
 /// contiguous (vectorised) zip, the clamped ends separately.
-#[inline]
+#[inline(always)]
 fn shifted_fma(acc: &mut [f32], wt: &[f32], src: &[f32], dx: isize) {
     let w = acc.len() as isize;
     let lo = (-dx).clamp(0, w) as usize;
@@ -381,7 +409,8 @@ fn shifted_fma(acc: &mut [f32], wt: &[f32], src: &[f32], dx: isize) {
 }
 
 /// Softmax over the `kk` planes of one image's logits (`[kk, hw]`), written to `wts`.
-fn softmax_planes(logits: &[f32], wts: &mut [f32], kk: usize, hw: usize) {
+#[inline(always)]
+pub(super) fn softmax_planes(logits: &[f32], wts: &mut [f32], kk: usize, hw: usize) {
     let mut m = logits[..hw].to_vec();
     for j in 1..kk {
         for (a, &b) in m.iter_mut().zip(&logits[j * hw..(j + 1) * hw]) {
@@ -394,10 +423,10 @@ fn softmax_planes(logits: &[f32], wts: &mut [f32], kk: usize, hw: usize) {
             &logits[j * hw..(j + 1) * hw],
             &mut wts[j * hw..(j + 1) * hw],
         );
-        for p in 0..hw {
-            let e = fast_exp(l[p] - m[p]);
-            o[p] = e;
-            sum[p] += e;
+        for ((o, &lv), (&mv, s)) in o.iter_mut().zip(l).zip(m.iter().zip(sum.iter_mut())) {
+            let e = fast_exp(lv - mv);
+            *o = e;
+            *s += e;
         }
     }
     for s in &mut sum {
@@ -469,6 +498,89 @@ fn pool_planes(logits: &[f32], planes: usize, h: usize, w: usize, times: usize) 
     l
 }
 
+/// [`filter_level`]'s sums over the taps for the pixels `x0..` of one row, `L` at a time in
+/// registers, while `L` of them are left; returns the first pixel not done.
+#[inline(always)]
+fn tap_block<'a, const L: usize>(
+    row: &mut [f32],
+    mut x0: usize,
+    offsets: &[usize],
+    wrow: impl Fn(usize) -> &'a [f32],
+    srow: impl Fn(usize) -> &'a [f32],
+) -> usize {
+    while x0 + L <= row.len() {
+        let mut acc = [0.0f32; L];
+        for (j, &off) in offsets.iter().enumerate() {
+            let wr: &[f32; L] = wrow(j)[x0..x0 + L].try_into().expect("L values");
+            let sr: &[f32; L] = srow(off)[x0..x0 + L].try_into().expect("L values");
+            for i in 0..L {
+                acc[i] += wr[i] * sr[i];
+            }
+        }
+        row[x0..x0 + L].copy_from_slice(&acc);
+        x0 += L;
+    }
+    x0
+}
+
+/// One level of the pooled pyramid filtered: `ch` planes of `h × w` (`src`), each pixel the
+/// sum over the taps `(dy, dx)` of its softmax weight (`wt`, one `h × w` plane per tap) times
+/// the source `(dy, dx)` away, edge pixels repeated.
+#[inline(always)]
+pub(super) fn filter_level(
+    wt: &[f32],
+    src: &[f32],
+    ch: usize,
+    h: usize,
+    w: usize,
+    taps: &[(isize, isize)],
+) -> Vec<f32> {
+    let lhw = h * w;
+    // each plane edge-padded by the taps' reach, so that every tap's row is a plain slice
+    let r = taps
+        .iter()
+        .map(|&(dy, dx)| dy.unsigned_abs().max(dx.unsigned_abs()))
+        .max()
+        .unwrap_or(0);
+    let (ph, pw) = (h + 2 * r, w + 2 * r);
+    let mut padded = vec![0.0f32; ch * ph * pw];
+    for c in 0..ch {
+        for py in 0..ph {
+            let sy = py.saturating_sub(r).min(h - 1);
+            let srow = &src[c * lhw + sy * w..c * lhw + (sy + 1) * w];
+            let prow = &mut padded[(c * ph + py) * pw..(c * ph + py + 1) * pw];
+            prow[..r].fill(srow[0]);
+            prow[r..r + w].copy_from_slice(srow);
+            prow[r + w..].fill(srow[w - 1]);
+        }
+    }
+    let offsets: Vec<usize> = taps
+        .iter()
+        .map(|&(dy, dx)| (r as isize + dy) as usize * pw + (r as isize + dx) as usize)
+        .collect();
+    // the sum over the taps in registers, 32 (then 8) pixels of a row at a time (taps in
+    // order, so the numbers are those of one pass per tap)
+    let mut f = vec![0.0f32; ch * lhw];
+    for c in 0..ch {
+        for y in 0..h {
+            let base = (c * ph + y) * pw;
+            let row = &mut f[c * lhw + y * w..c * lhw + (y + 1) * w];
+            let wrow = |j: usize| &wt[j * lhw + y * w..j * lhw + (y + 1) * w];
+            let srow = |off: usize| &padded[base + off..base + off + w];
+            let mut x0 = tap_block::<32>(row, 0, &offsets, wrow, srow);
+            x0 = tap_block::<8>(row, x0, &offsets, wrow, srow);
+            for x in x0..w {
+                let mut acc = 0.0f32;
+                for (j, &off) in offsets.iter().enumerate() {
+                    acc += wt[j * lhw + y * w + x] * padded[base + off + x];
+                }
+                row[x] = acc;
+            }
+        }
+    }
+    f
+}
+
 /// [`forward`] of the pooled pyramid: per scale the logits pooled to its resolution, their
 /// softmax, the weighted sum of its level's taps, upsampled back; then the blend.
 fn forward_pooled(logits: &[f32], lin: &[f32], g: &Geom) -> Fwd {
@@ -494,18 +606,7 @@ fn forward_pooled(logits: &[f32], lin: &[f32], g: &Geom) -> Fwd {
             let wt = &mut wts[k2 * g.level_start(sc)..k2 * (g.level_start(sc) + lhw)];
             softmax_planes(&l, wt, k2, lhw);
             let src = &img[3 * g.level_start(sc)..3 * (g.level_start(sc) + lhw)];
-            let mut f = vec![0.0f32; 3 * lhw];
-            for (j, &(dy, dx)) in taps.iter().enumerate() {
-                for y in 0..h {
-                    let sy = (y as isize + dy).clamp(0, h as isize - 1) as usize;
-                    let wrow = &wt[j * lhw + y * w..j * lhw + (y + 1) * w];
-                    for c in 0..3 {
-                        let srow = &src[c * lhw + sy * w..c * lhw + (sy + 1) * w];
-                        let acc = &mut f[c * lhw + y * w..c * lhw + (y + 1) * w];
-                        shifted_fma(acc, wrow, srow, dx);
-                    }
-                }
-            }
+            let f = filter_level(wt, src, 3, h, w, &taps);
             for c in 0..3 {
                 let mut p = f[c * lhw..(c + 1) * lhw].to_vec();
                 for t in (1..=sc).rev() {

@@ -26,6 +26,7 @@ pub mod arch;
 pub mod detail;
 pub mod folded;
 pub mod kernel_head;
+pub mod pooled_head;
 pub mod recurrent;
 pub mod tape;
 pub mod transform;

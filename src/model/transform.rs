@@ -70,7 +70,11 @@ pub fn fast_exp_m1_relu(y: f32) -> f32 {
 pub fn fast_exp(y: f32) -> f32 {
     let y = y.clamp(-87.0, 88.0);
     let t = y * std::f32::consts::LOG2_E;
-    let n = (t + 12_582_912.0) - 12_582_912.0;
+    let s = t + 12_582_912.0;
+    let n = s - 12_582_912.0;
+    // n as an integer from the bits of s (1.5·2^23 + n): `n as i32` would saturate lane by
+    // lane, which keeps loops over this from vectorising
+    let k = s.to_bits() as i32 - 0x4B40_0000;
     let g = y - n * 0.693_359_4 - n * -2.121_944_4e-4;
     let p = 1.987_569_1e-4;
     let p = p * g + 1.398_2e-3;
@@ -78,7 +82,7 @@ pub fn fast_exp(y: f32) -> f32 {
     let p = p * g + 4.166_579_6e-2;
     let p = p * g + 1.666_666_5e-1;
     let p = p * g + 0.5;
-    (p * g * g + g + 1.0) * f32::from_bits(((n as i32 + 127) << 23) as u32)
+    (p * g * g + g + 1.0) * f32::from_bits(((k + 127) << 23) as u32)
 }
 
 /// Inverse transform: network output (N×3×H×W) → linear radiance; `x` is the network's input

@@ -62,6 +62,22 @@ fn conv3x3(name: &str, inputs: &[&str]) -> pb::NodeProto {
     n
 }
 
+/// [`value_info`] of a tensor at `h / 2^times × w / 2^times` (its own symbolic sizes).
+fn level_value_info(name: &str, channels: usize, times: usize) -> pb::ValueInfoProto {
+    let mut v = value_info(name, channels);
+    if times > 0 {
+        if let Some(pb::type_proto::Value::TensorType(t)) =
+            v.r#type.as_mut().and_then(|t| t.value.as_mut())
+        {
+            if let Some(shape) = t.shape.as_mut() {
+                shape.dim[2] = dim(Err(&format!("H_{times}")));
+                shape.dim[3] = dim(Err(&format!("W_{times}")));
+            }
+        }
+    }
+    v
+}
+
 fn value_info(name: &str, channels: usize) -> pb::ValueInfoProto {
     pb::ValueInfoProto {
         name: name.into(),
@@ -715,6 +731,14 @@ pub enum Layout {
     /// faster through lightspeed's whole OpenVINO path (measured in docs/runtimes.md,
     /// "Export"). Never written to a file: the graph check keeps one canonical graph per config.
     SplitSkipConcat,
+    /// [`Layout::SplitSkipConcat`] without the pooled pyramid's filter: the graph ends at the
+    /// head's logits (each scale's k² at its resolution, `head.s0` …, the blend's `head.blend`
+    /// and a detail model's `head.detail`, float32), which the runtime turns into the output
+    /// with `model::pooled_head::pooled_frame`. Built only in memory, for OpenVINO, whose
+    /// kernels for the filter's Slice, Resize and reorders take 45–50 % of the model's time
+    /// (docs/runtimes.md, "The pooled head outside OpenVINO"). A kernel head with the pooled
+    /// pyramid only, not a recurrent one.
+    SplitHeadLogits,
 }
 
 /// The graph being built, one layer at a time: each [`LayerKind`] is one method, and the
@@ -731,6 +755,11 @@ struct Graph<'a> {
     quantized: HashSet<String>,
     /// A recurrent model's blend logit (N×1×H×W, float32), once the head made it.
     blend_logit: Option<String>,
+    /// [`Layout::SplitHeadLogits`]: the graph ends at the head's logits.
+    logits_out: bool,
+    /// The graph's outputs other than `output`: (name, channels, times halved), set by
+    /// [`Layout::SplitHeadLogits`].
+    logit_outputs: Vec<(String, usize, usize)>,
 }
 
 impl Graph<'_> {
@@ -986,6 +1015,17 @@ impl Graph<'_> {
         } else {
             None
         };
+        if self.logits_out {
+            let mut outs: Vec<(String, usize, usize)> = scales
+                .into_iter()
+                .enumerate()
+                .map(|(sc, l)| (l, k2, sc))
+                .collect();
+            outs.push((blend, ns, 0));
+            outs.extend(detail.map(|d| (d, 1, 0)));
+            self.logit_outputs = outs;
+            return Ok(String::new());
+        }
         let blocks = HeadLogits::Blocks { scales, blend };
         kernel_head_nodes(cfg, blocks, detail.as_deref(), &mut self.nodes);
         Ok("output".into())
@@ -1011,7 +1051,14 @@ pub fn build_with(model: &FoldedUNet, meta: &Metadata, layout: Layout) -> Result
         inits: vec![],
         quantized: HashSet::new(),
         blend_logit: None,
+        logits_out: layout == Layout::SplitHeadLogits,
+        logit_outputs: vec![],
     };
+    if layout == Layout::SplitHeadLogits
+        && (cfg.head != Head::Kernel || cfg.kernel_pyramid != Pyramid::Pooled || cfg.recurrent)
+    {
+        anyhow::bail!("a graph that ends at the logits is a pooled kernel head's, not recurrent");
+    }
     let mut cur = "input".to_string();
     if p == Precision::Fp16 {
         let mut n = node("Cast", "cast_in", &["input"], "input_f16");
@@ -1030,12 +1077,12 @@ pub fn build_with(model: &FoldedUNet, meta: &Metadata, layout: Layout) -> Result
         let (w, b) = &model.params[&layer.name];
         // the split layout's decoder convs get their weights in two parts (float files only:
         // an int8 file keeps the canonical graph)
-        let split = layout == Layout::SplitSkipConcat
+        let split = layout != Layout::Canonical
             && layer.kind == LayerKind::Conv3x3Relu
             && layer.cat_skip.is_some()
             && calib.is_none();
         // and the pooled pyramid's head its weights in one part per scale and the blend
-        let head_split = layout == Layout::SplitSkipConcat
+        let head_split = layout != Layout::Canonical
             && layer.kind == LayerKind::Head
             && cfg.head == Head::Kernel
             && cfg.kernel_pyramid == Pyramid::Pooled;
@@ -1060,8 +1107,17 @@ pub fn build_with(model: &FoldedUNet, meta: &Metadata, layout: Layout) -> Result
         mut nodes,
         inits,
         blend_logit,
+        logit_outputs,
         ..
     } = g;
+    let output = if logit_outputs.is_empty() {
+        vec![value_info("output", 3)]
+    } else {
+        logit_outputs
+            .iter()
+            .map(|(name, c, sc)| level_value_info(name, *c, *sc))
+            .collect()
+    };
     if let Some(logit) = blend_logit {
         blend_nodes(cfg, &logit, &mut nodes);
     }
@@ -1123,7 +1179,7 @@ pub fn build_with(model: &FoldedUNet, meta: &Metadata, layout: Layout) -> Result
             node: nodes,
             initializer: inits,
             input: vec![value_info("input", cfg.in_channels())],
-            output: vec![value_info("output", 3)],
+            output,
             ..Default::default()
         }),
         metadata_props: props,

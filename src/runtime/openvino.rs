@@ -9,6 +9,12 @@
 //! ([`super::unsupported`]), never silently run in f32. A batch runs as chunks on `threads`
 //! streams, one that fits a chunk as one request on every thread; the chunk is 32 frames for a
 //! direct head and 4 for a kernel head — measured in docs/runtimes.md ("OpenVINO").
+//!
+//! A pooled kernel head (the shipped tiers) is not given to OpenVINO: its graph ends at the
+//! head's logits ([`Layout::SplitHeadLogits`]) and `model::pooled_head::pooled_frame` turns
+//! them into the output here, the frames in parallel on `threads` threads, as it reads each
+//! request's outputs; such a model runs in chunks of 32, as a direct head does. Measured in
+//! docs/runtimes.md ("The pooled head outside OpenVINO").
 
 use std::collections::HashMap;
 use std::path::PathBuf;
@@ -126,15 +132,23 @@ pub struct OpenvinoDenoiser {
     /// this many frames is one request on every thread; a larger one is split into chunks
     /// run `threads` at a time, one stream of one thread each.
     pub chunk: usize,
+    /// The graph ends at a pooled kernel head's logits ([`Layout::SplitHeadLogits`]); the
+    /// head runs here, frame by frame, in the copy out of OpenVINO's tensors, on `pool`.
+    logits: bool,
+    /// `threads` threads for the head's frames.
+    pool: rayon::ThreadPool,
 }
 
 impl OpenvinoDenoiser {
     pub fn new(model: &OnnxModel, threads: usize, compute: ComputePrecision) -> Result<Self> {
-        Self::with_layout(model, threads, compute, Layout::SplitSkipConcat)
+        Self::with_layout(model, threads, compute, Layout::SplitHeadLogits)
     }
 
-    /// [`Self::new`] with the graph OpenVINO reads chosen: `Canonical` is the file's own graph
-    /// (what `examples/ov_overhead.rs` compares the default against).
+    /// [`Self::new`] with the graph OpenVINO reads chosen: `Canonical` is the file's own graph,
+    /// `SplitSkipConcat` the whole graph without the decoder Concat (what
+    /// `examples/ov_overhead.rs` compares the default against); `SplitHeadLogits`, the
+    /// default, is `SplitSkipConcat` for every model but a pooled kernel head's, whose graph
+    /// ends at its logits.
     pub fn with_layout(
         model: &OnnxModel,
         threads: usize,
@@ -148,9 +162,22 @@ impl OpenvinoDenoiser {
                 UsageError(format!("runtime openvino: {why}; use --precision fp32")).into(),
             );
         }
+        let cfg = &model.meta.config;
+        let logits = layout == Layout::SplitHeadLogits
+            && cfg.head == Head::Kernel
+            && cfg.kernel_pyramid == crate::model::Pyramid::Pooled
+            && !cfg.recurrent;
+        let layout = match layout {
+            Layout::SplitHeadLogits if !logits => Layout::SplitSkipConcat,
+            l => l,
+        };
         Ok(OpenvinoDenoiser {
             config: model.meta.config.clone(),
             bytes: openvino_graph(model, layout)?,
+            logits,
+            pool: rayon::ThreadPoolBuilder::new()
+                .num_threads(threads.max(1))
+                .build()?,
             compute,
             threads: threads.max(1),
             state: Mutex::new(State {
@@ -158,8 +185,8 @@ impl OpenvinoDenoiser {
                 plans: HashMap::new(),
             }),
             chunk: match model.meta.config.head {
-                Head::Direct => 32,
-                Head::Kernel => 4,
+                Head::Kernel if !logits => 4,
+                _ => 32,
             },
         })
     }
@@ -226,6 +253,63 @@ fn openvino_graph(model: &OnnxModel, layout: Layout) -> Result<Vec<u8>> {
     }
     let g = crate::onnx::build_with(&model.folded, &model.meta, layout)?;
     Ok(g.encode_to_vec())
+}
+
+/// A pooled kernel head's output (`[b, 3, h, w]`, transformed, into `dst`) from the logits a
+/// [`Layout::SplitHeadLogits`] graph leaves in `req`'s outputs (each scale's, the blend's,
+/// a detail model's) and the `b` frames `x` it was given (transformed).
+fn pooled_head(
+    cfg: &ModelConfig,
+    req: &InferRequest,
+    x: &[f32],
+    b: usize,
+    h: usize,
+    w: usize,
+    dst: &mut [f32],
+) -> Result<()> {
+    let (hw, k2, ns) = (h * w, cfg.kernel_size * cfg.kernel_size, cfg.kernel_scales);
+    let mut planes = vec![];
+    for sc in 0..ns {
+        planes.push((k2, (h >> sc) * (w >> sc)));
+    }
+    planes.push((ns, hw));
+    if cfg.albedo_detail {
+        planes.push((1, hw));
+    }
+    let tensors = (0..planes.len())
+        .map(|i| req.get_output_tensor_by_index(i))
+        .collect::<std::result::Result<Vec<_>, _>>()
+        .map_err(ov("reading the logits"))?;
+    let mut data = vec![];
+    for (t, &(c, lhw)) in tensors.iter().zip(&planes) {
+        let d = t.get_data::<f32>().map_err(ov("logits buffer"))?;
+        anyhow::ensure!(
+            d.len() == b * c * lhw,
+            "openvino: logits have {} values, expected {b}x{c}x{lhw}",
+            d.len()
+        );
+        data.push(d);
+    }
+    let fin = cfg.in_channels() * hw;
+    use rayon::prelude::*;
+    let frame = |j: usize, i: usize| {
+        let (c, lhw) = planes[j];
+        &data[j][i * c * lhw..(i + 1) * c * lhw]
+    };
+    // the frames in parallel (on the caller's pool): on the calling thread alone, beside
+    // OpenVINO's threads, the default ran 1.28× instead of 1.45× the whole graph's speed
+    // through lightspeed (`examples/ov_overhead.rs MODEL 32 fp32 32 whole`)
+    let job = |(i, o): (usize, &mut [f32])| {
+        let scales: Vec<&[f32]> = (0..ns).map(|j| frame(j, i)).collect();
+        let detail = cfg.albedo_detail.then(|| frame(ns + 1, i));
+        let xi = &x[i * fin..(i + 1) * fin];
+        crate::model::pooled_head::pooled_frame(cfg, xi, &scales, frame(ns, i), detail, h, w, o);
+    };
+    dst[..b * 3 * hw]
+        .par_chunks_mut(3 * hw)
+        .enumerate()
+        .for_each(job);
+    Ok(())
 }
 
 /// Longest wait for one inference request, ms (a 64×64 frame takes about a millisecond).
@@ -311,18 +395,25 @@ impl OpenvinoDenoiser {
                 let slot = &mut plan.requests[k % slots];
                 slot.0.wait(WAIT_MS).map_err(ov("inference"))?;
                 {
-                    let y = slot
-                        .0
-                        .get_output_tensor()
-                        .map_err(ov("reading the output"))?;
-                    let y = y.get_data::<f32>().map_err(ov("output buffer"))?;
-                    anyhow::ensure!(
-                        y.len() == b * fout,
-                        "openvino: output has {} values, expected {b}x3x{h}x{w}",
-                        y.len()
-                    );
                     let dst = &mut out[start * fout..(start + b) * fout];
-                    dst.copy_from_slice(y);
+                    if self.logits {
+                        // the head on the logits and the frames OpenVINO was given
+                        let xin = slot.1.get_data::<f32>().map_err(ov("input buffer"))?;
+                        let head = || pooled_head(cfg, &slot.0, xin, b, h, w, dst);
+                        self.pool.install(head)?;
+                    } else {
+                        let y = slot
+                            .0
+                            .get_output_tensor()
+                            .map_err(ov("reading the output"))?;
+                        let y = y.get_data::<f32>().map_err(ov("output buffer"))?;
+                        anyhow::ensure!(
+                            y.len() == b * fout,
+                            "openvino: output has {} values, expected {b}x3x{h}x{w}",
+                            y.len()
+                        );
+                        dst.copy_from_slice(y);
+                    }
                     if fused {
                         let inp = &x[start * fin..(start + b) * fin];
                         for (o, i) in dst.chunks_mut(fout).zip(inp.chunks(fin)) {

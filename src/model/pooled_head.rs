@@ -1,0 +1,174 @@
+//! The pooled pyramid's kernel head at inference, from the logits as a runtime's network
+//! makes them (each scale's already at its resolution): what the OpenVINO runtime runs after
+//! OpenVINO, whose kernels for the head's Slice, Resize and reorder nodes take 45–50 % of the
+//! model's time there (docs/runtimes.md, "The pooled head outside OpenVINO"). The same steps
+//! as `kernel_head::forward` and `detail::forward`, on one frame, checked against the
+//! training forms in `tests/gradcheck.rs`.
+
+use super::kernel_head::{filter_level, log_space, pool2, softmax_planes, taps, up2};
+use super::{detail, fast_exp, fast_ln_1p, ModelConfig};
+
+/// The pooled pyramid's head for one frame at inference, from its logits as the runtime's
+/// network makes them: `scales[s]` scale `s`'s k² logits already at its `h/2^s × w/2^s`
+/// pixels (a 1×1 convolution commutes with the average pooling `kernel_head::forward` applies to
+/// full-resolution logits, so these are the same numbers), `blend` the S blend logits and
+/// `detail` the albedo detail's logit (`model::detail`, one plane) for a detail model; `x` is
+/// the frame's network input (`[c, h, w]`, transformed). Writes the output (`[3, h, w]`,
+/// transformed) to `out`. The same steps as `kernel_head::forward` and `detail::forward` in one pass
+/// over one frame, which keeps its planes in cache: where OpenVINO runs this part of the
+/// graph itself, its Slice, Resize and reorder kernels take 45–50 % of the model's time
+/// (docs/runtimes.md, "The pooled head outside OpenVINO").
+///
+/// Compiled three times and picked at run time (AVX-512, AVX2 + FMA, the x86-64 baseline):
+/// one 64×64 frame on one thread of the Zen 5 (`cargo run --release --example
+/// head_frame_time MODEL`, the variant forced by a throwaway switch, 2026-12-25) takes 0.14 /
+/// 0.26 / 0.39 ms for `rs-d3w16-k3s4-pooled-detail` and 0.24 / 0.41 / 0.66 ms for the 5×5
+/// high tier. The taps are summed in registers, 32 pixels at a time, over an edge-padded
+/// copy of each plane; a first version (one pass per tap over rows with clamped edges, the
+/// exp's integer part by a saturating cast, which does not vectorise) took 0.45 ms for the
+/// default in the baseline build.
+#[allow(clippy::too_many_arguments)]
+pub fn pooled_frame(
+    cfg: &ModelConfig,
+    x: &[f32],
+    scales: &[&[f32]],
+    blend: &[f32],
+    detail: Option<&[f32]>,
+    h: usize,
+    w: usize,
+    out: &mut [f32],
+) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU has AVX-512F, checked on the line above
+            return unsafe { pooled_frame_avx512(cfg, x, scales, blend, detail, h, w, out) };
+        }
+        if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+            // SAFETY: the CPU has AVX2 and FMA, checked on the line above
+            return unsafe { pooled_frame_avx2(cfg, x, scales, blend, detail, h, w, out) };
+        }
+    }
+    pooled_frame_any(cfg, x, scales, blend, detail, h, w, out)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn pooled_frame_avx512(
+    cfg: &ModelConfig,
+    x: &[f32],
+    scales: &[&[f32]],
+    blend: &[f32],
+    detail: Option<&[f32]>,
+    h: usize,
+    w: usize,
+    out: &mut [f32],
+) {
+    pooled_frame_any(cfg, x, scales, blend, detail, h, w, out)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn pooled_frame_avx2(
+    cfg: &ModelConfig,
+    x: &[f32],
+    scales: &[&[f32]],
+    blend: &[f32],
+    detail: Option<&[f32]>,
+    h: usize,
+    w: usize,
+    out: &mut [f32],
+) {
+    pooled_frame_any(cfg, x, scales, blend, detail, h, w, out)
+}
+
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn pooled_frame_any(
+    cfg: &ModelConfig,
+    x: &[f32],
+    scales: &[&[f32]],
+    blend: &[f32],
+    detail: Option<&[f32]>,
+    h: usize,
+    w: usize,
+    out: &mut [f32],
+) {
+    let (hw, k2, ns) = (h * w, cfg.kernel_size * cfg.kernel_size, cfg.kernel_scales);
+    let log = log_space(cfg.transform);
+    let rgb0 = cfg.radiance_channels()[0];
+    // the sources: linear rgb, then for a detail model the albedo clamped at 0
+    let ch = if detail.is_some() { 6 } else { 3 };
+    let mut src = Vec::with_capacity(ch * hw);
+    let rgb = &x[rgb0 * hw..(rgb0 + 3) * hw];
+    if log {
+        src.extend(rgb.iter().map(|&r| fast_exp(r) - 1.0));
+    } else {
+        src.extend_from_slice(rgb);
+    }
+    if detail.is_some() {
+        let a0 = detail::albedo_channel(cfg);
+        src.extend(x[a0 * hw..(a0 + 3) * hw].iter().map(|v| v.max(0.0)));
+    }
+    let taps = taps(cfg.kernel_size, cfg.kernel_dilation);
+    let mut beta = vec![0.0f32; ns * hw];
+    softmax_planes(blend, &mut beta, ns, hw);
+    let mut sum = vec![0.0f32; ch * hw];
+    let mut level = src;
+    for (sc, logits) in scales.iter().enumerate().take(ns) {
+        let (lh, lw) = (h >> sc, w >> sc);
+        let lhw = lh * lw;
+        if sc > 0 {
+            let (ph, pw) = (lh * 2, lw * 2);
+            let mut next = Vec::with_capacity(ch * lhw);
+            for c in 0..ch {
+                next.extend_from_slice(&pool2(&level[c * ph * pw..(c + 1) * ph * pw], ph, pw));
+            }
+            level = next;
+        }
+        let mut wt = vec![0.0f32; k2 * lhw];
+        softmax_planes(logits, &mut wt, k2, lhw);
+        let f = filter_level(&wt, &level, ch, lh, lw, &taps);
+        let b = &beta[sc * hw..(sc + 1) * hw];
+        for c in 0..ch {
+            let mut p = f[c * lhw..(c + 1) * lhw].to_vec();
+            for t in (1..=sc).rev() {
+                p = up2(&p, h >> t, w >> t);
+            }
+            for ((o, &bv), &uv) in sum[c * hw..(c + 1) * hw].iter_mut().zip(b).zip(&p) {
+                *o += bv * uv;
+            }
+        }
+    }
+    let out = &mut out[..3 * hw];
+    match detail {
+        Some(logit) => {
+            let a0 = detail::albedo_channel(cfg);
+            let a = &x[a0 * hw..(a0 + 3) * hw];
+            let g: Vec<f32> = logit[..hw]
+                .iter()
+                .map(|&v| 1.0 / (1.0 + fast_exp(-v)))
+                .collect();
+            let (s, t) = sum.split_at(3 * hw);
+            for c in 0..3 {
+                let planes = out[c * hw..(c + 1) * hw]
+                    .iter_mut()
+                    .zip(&a[c * hw..(c + 1) * hw])
+                    .zip(&s[c * hw..(c + 1) * hw])
+                    .zip(&t[c * hw..(c + 1) * hw])
+                    .zip(&g);
+                for ((((o, &av), &sv), &tv), &gv) in planes {
+                    let v = detail::remodulated(sv, detail::ratio(av, tv), gv);
+                    *o = if log { fast_ln_1p(v.max(0.0)) } else { v };
+                }
+            }
+        }
+        None => {
+            for (o, &v) in out.iter_mut().zip(&sum) {
+                *o = if log { fast_ln_1p(v) } else { v };
+            }
+        }
+    }
+}
