@@ -27,22 +27,17 @@ fn main() -> anyhow::Result<()> {
     let scales: Vec<Vec<f32>> = (0..ns).map(|s| rnd(k2 * (hw >> (2 * s)))).collect();
     let blend = rnd(ns * hw);
     let detail = rnd(hw);
-    let refs: Vec<&[f32]> = scales.iter().map(|v| v.as_slice()).collect();
+    let logits = lightspeed::model::pooled_head::FrameLogits {
+        scales: scales.iter().map(|v| v.as_slice()).collect(),
+        blend: &blend,
+        detail: cfg.albedo_detail.then_some(detail.as_slice()),
+    };
     let mut out = vec![0f32; 3 * hw];
     let reps = 2000;
     for _ in 0..3 {
         let t = Instant::now();
         for _ in 0..reps {
-            lightspeed::model::pooled_head::pooled_frame(
-                cfg,
-                &x,
-                &refs,
-                &blend,
-                cfg.albedo_detail.then_some(detail.as_slice()),
-                h,
-                w,
-                &mut out,
-            );
+            lightspeed::model::pooled_head::pooled_frame(cfg, &x, &logits, h, w, &mut out);
         }
         std::hint::black_box(&out);
         println!(

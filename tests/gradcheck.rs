@@ -1292,18 +1292,14 @@ fn pooled_frame_equals_the_training_forms() {
                 .collect();
             let blend: Vec<f32> = (0..sc).flat_map(|j| pooled(i, sc * k2 + j, 0)).collect();
             let logit = with_detail.then(|| pooled(i, sc * k2 + sc, 0));
-            let refs: Vec<&[f32]> = scales.iter().map(|v| v.as_slice()).collect();
+            let logits = lightspeed::model::pooled_head::FrameLogits {
+                scales: scales.iter().map(|v| v.as_slice()).collect(),
+                blend: &blend,
+                detail: logit.as_deref(),
+            };
             let mut out = vec![0.0f32; 3 * hw];
-            lightspeed::model::pooled_head::pooled_frame(
-                &cfg,
-                &xv[i * c * hw..(i + 1) * c * hw],
-                &refs,
-                &blend,
-                logit.as_deref(),
-                h,
-                w,
-                &mut out,
-            );
+            let xi = &xv[i * c * hw..(i + 1) * c * hw];
+            lightspeed::model::pooled_head::pooled_frame(&cfg, xi, &logits, h, w, &mut out);
             let exp = &want[i * 3 * hw..(i + 1) * 3 * hw];
             let err = out
                 .iter()

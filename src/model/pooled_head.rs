@@ -8,12 +8,20 @@
 use super::kernel_head::{filter_level, log_space, pool2, softmax_planes, taps, up2};
 use super::{detail, fast_exp, fast_ln_1p, ModelConfig};
 
-/// The pooled pyramid's head for one frame at inference, from its logits as the runtime's
-/// network makes them: `scales[s]` scale `s`'s k² logits already at its `h/2^s × w/2^s`
-/// pixels (a 1×1 convolution commutes with the average pooling `kernel_head::forward` applies to
-/// full-resolution logits, so these are the same numbers), `blend` the S blend logits and
-/// `detail` the albedo detail's logit (`model::detail`, one plane) for a detail model; `x` is
-/// the frame's network input (`[c, h, w]`, transformed). Writes the output (`[3, h, w]`,
+/// One frame's logits as the runtime's network makes them.
+pub struct FrameLogits<'a> {
+    /// Scale `s`'s k² logits, already at its `h/2^s × w/2^s` pixels (a 1×1 convolution
+    /// commutes with the average pooling `kernel_head::forward` applies to full-resolution
+    /// logits, so these are the same numbers).
+    pub scales: Vec<&'a [f32]>,
+    /// The S blend logits.
+    pub blend: &'a [f32],
+    /// The albedo detail's logit (`model::detail`, one plane) for a detail model.
+    pub detail: Option<&'a [f32]>,
+}
+
+/// The pooled pyramid's head for one frame at inference, from its `logits`; `x` is the
+/// frame's network input (`[c, h, w]`, transformed). Writes the output (`[3, h, w]`,
 /// transformed) to `out`. The same steps as `kernel_head::forward` and `detail::forward` in one pass
 /// over one frame, which keeps its planes in cache: where OpenVINO runs this part of the
 /// graph itself, its Slice, Resize and reorder kernels take 45–50 % of the model's time
@@ -27,13 +35,10 @@ use super::{detail, fast_exp, fast_ln_1p, ModelConfig};
 /// copy of each plane; a first version (one pass per tap over rows with clamped edges, the
 /// exp's integer part by a saturating cast, which does not vectorise) took 0.45 ms for the
 /// default in the baseline build.
-#[allow(clippy::too_many_arguments)]
 pub fn pooled_frame(
     cfg: &ModelConfig,
     x: &[f32],
-    scales: &[&[f32]],
-    blend: &[f32],
-    detail: Option<&[f32]>,
+    logits: &FrameLogits,
     h: usize,
     w: usize,
     out: &mut [f32],
@@ -42,61 +47,53 @@ pub fn pooled_frame(
     {
         if std::is_x86_feature_detected!("avx512f") {
             // SAFETY: the CPU has AVX-512F, checked on the line above
-            return unsafe { pooled_frame_avx512(cfg, x, scales, blend, detail, h, w, out) };
+            return unsafe { pooled_frame_avx512(cfg, x, logits, h, w, out) };
         }
         if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
             // SAFETY: the CPU has AVX2 and FMA, checked on the line above
-            return unsafe { pooled_frame_avx2(cfg, x, scales, blend, detail, h, w, out) };
+            return unsafe { pooled_frame_avx2(cfg, x, logits, h, w, out) };
         }
     }
-    pooled_frame_any(cfg, x, scales, blend, detail, h, w, out)
+    pooled_frame_any(cfg, x, logits, h, w, out)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-#[allow(clippy::too_many_arguments)]
 unsafe fn pooled_frame_avx512(
     cfg: &ModelConfig,
     x: &[f32],
-    scales: &[&[f32]],
-    blend: &[f32],
-    detail: Option<&[f32]>,
+    logits: &FrameLogits,
     h: usize,
     w: usize,
     out: &mut [f32],
 ) {
-    pooled_frame_any(cfg, x, scales, blend, detail, h, w, out)
+    pooled_frame_any(cfg, x, logits, h, w, out)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-#[allow(clippy::too_many_arguments)]
 unsafe fn pooled_frame_avx2(
     cfg: &ModelConfig,
     x: &[f32],
-    scales: &[&[f32]],
-    blend: &[f32],
-    detail: Option<&[f32]>,
+    logits: &FrameLogits,
     h: usize,
     w: usize,
     out: &mut [f32],
 ) {
-    pooled_frame_any(cfg, x, scales, blend, detail, h, w, out)
+    pooled_frame_any(cfg, x, logits, h, w, out)
 }
 
 #[inline(always)]
-#[allow(clippy::too_many_arguments)]
 fn pooled_frame_any(
     cfg: &ModelConfig,
     x: &[f32],
-    scales: &[&[f32]],
-    blend: &[f32],
-    detail: Option<&[f32]>,
+    logits: &FrameLogits,
     h: usize,
     w: usize,
     out: &mut [f32],
 ) {
     let (hw, k2, ns) = (h * w, cfg.kernel_size * cfg.kernel_size, cfg.kernel_scales);
+    let (scales, blend, detail) = (&logits.scales, logits.blend, logits.detail);
     let log = log_space(cfg.transform);
     let rgb0 = cfg.radiance_channels()[0];
     // the sources: linear rgb, then for a detail model the albedo clamped at 0

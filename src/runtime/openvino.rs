@@ -300,10 +300,13 @@ fn pooled_head(
     // OpenVINO's threads, the default ran 1.28× instead of 1.45× the whole graph's speed
     // through lightspeed (`examples/ov_overhead.rs MODEL 32 fp32 32 whole`)
     let job = |(i, o): (usize, &mut [f32])| {
-        let scales: Vec<&[f32]> = (0..ns).map(|j| frame(j, i)).collect();
-        let detail = cfg.albedo_detail.then(|| frame(ns + 1, i));
+        let logits = crate::model::pooled_head::FrameLogits {
+            scales: (0..ns).map(|j| frame(j, i)).collect(),
+            blend: frame(ns, i),
+            detail: cfg.albedo_detail.then(|| frame(ns + 1, i)),
+        };
         let xi = &x[i * fin..(i + 1) * fin];
-        crate::model::pooled_head::pooled_frame(cfg, xi, &scales, frame(ns, i), detail, h, w, o);
+        crate::model::pooled_head::pooled_frame(cfg, xi, &logits, h, w, o);
     };
     dst[..b * 3 * hw]
         .par_chunks_mut(3 * hw)
