@@ -57,6 +57,85 @@ pub fn pooled_frame(
     pooled_frame_any(cfg, x, logits, h, w, out)
 }
 
+/// Whether a runtime may run `cfg`'s head here, from the logits of a graph that ends there
+/// (`onnx::Layout::SplitHeadLogits`): a pooled kernel pyramid's, per frame.
+pub fn runs_here(cfg: &ModelConfig) -> bool {
+    cfg.head == super::Head::Kernel
+        && cfg.kernel_pyramid == super::Pyramid::Pooled
+        && !cfg.recurrent
+}
+
+/// The (channels, pixels) of each logits output of a pooled head's graph that ends at its
+/// logits (`onnx::Layout::SplitHeadLogits`), in output order: each scale's k² at its own
+/// resolution, the S blend logits, and a detail model's one.
+pub fn logit_planes(cfg: &ModelConfig, h: usize, w: usize) -> Vec<(usize, usize)> {
+    let (k2, ns) = (cfg.kernel_size * cfg.kernel_size, cfg.kernel_scales);
+    let mut planes: Vec<(usize, usize)> = (0..ns).map(|s| (k2, (h >> s) * (w >> s))).collect();
+    planes.push((ns, h * w));
+    if cfg.albedo_detail {
+        planes.push((1, h * w));
+    }
+    planes
+}
+
+/// [`pooled_frame`] for `b` frames: `outputs` are the graph's logits outputs for the batch
+/// (in [`logit_planes`]' order), `x` its `b` input frames (transformed), `dst` the `[b, 3, h,
+/// w]` output. The frames run in parallel on the caller's rayon pool (on the calling thread
+/// alone, beside OpenVINO's threads, the default ran 1.28× instead of 1.45× the whole graph's
+/// speed through lightspeed: `examples/ov_overhead.rs MODEL 32 fp32 32 whole`). `runtime`
+/// names the runtime in the error a wrongly sized output gives.
+#[allow(clippy::too_many_arguments)]
+pub fn pooled_batch(
+    cfg: &ModelConfig,
+    runtime: &str,
+    outputs: &[&[f32]],
+    x: &[f32],
+    b: usize,
+    h: usize,
+    w: usize,
+    dst: &mut [f32],
+) -> anyhow::Result<()> {
+    let planes = logit_planes(cfg, h, w);
+    anyhow::ensure!(
+        outputs.len() == planes.len(),
+        "{runtime}: the graph has {} outputs, a pooled head's logits are {}",
+        outputs.len(),
+        planes.len()
+    );
+    for (d, &(c, lhw)) in outputs.iter().zip(&planes) {
+        anyhow::ensure!(
+            d.len() == b * c * lhw,
+            "{runtime}: logits have {} values, expected {b}x{c}x{lhw}",
+            d.len()
+        );
+    }
+    let (hw, ns) = (h * w, cfg.kernel_scales);
+    let fin = cfg.in_channels() * hw;
+    let frame = |j: usize, i: usize| {
+        let (c, lhw) = planes[j];
+        &outputs[j][i * c * lhw..(i + 1) * c * lhw]
+    };
+    let job = |(i, o): (usize, &mut [f32])| {
+        let logits = FrameLogits {
+            scales: (0..ns).map(|j| frame(j, i)).collect(),
+            blend: frame(ns, i),
+            detail: cfg.albedo_detail.then(|| frame(ns + 1, i)),
+        };
+        pooled_frame(cfg, &x[i * fin..(i + 1) * fin], &logits, h, w, o);
+    };
+    if b == 1 {
+        // one frame (tract's chunk): on this thread, without a hand-off to a pool
+        job((0, &mut dst[..3 * hw]));
+        return Ok(());
+    }
+    use rayon::prelude::*;
+    dst[..b * 3 * hw]
+        .par_chunks_mut(3 * hw)
+        .enumerate()
+        .for_each(job);
+    Ok(())
+}
+
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 unsafe fn pooled_frame_avx512(

@@ -735,9 +735,10 @@ pub enum Layout {
     /// head's logits (each scale's k² at its resolution, `head.s0` …, the blend's `head.blend`
     /// and a detail model's `head.detail`, float32), which the runtime turns into the output
     /// with `model::pooled_head::pooled_frame`. Built only in memory, for OpenVINO, whose
-    /// kernels for the filter's Slice, Resize and reorders take 45–50 % of the model's time
-    /// (docs/runtimes.md, "The pooled head outside OpenVINO"). A kernel head with the pooled
-    /// pyramid only, not a recurrent one.
+    /// kernels for the filter's Slice, Resize and reorders take 45–50 % of the model's time,
+    /// and for tract and ONNX Runtime, which ran the default 1.57–1.73× and 1.09–1.26× faster
+    /// so (docs/runtimes.md, "The pooled head outside OpenVINO"). A kernel head with the
+    /// pooled pyramid only, not a recurrent one.
     SplitHeadLogits,
 }
 
@@ -949,8 +950,9 @@ impl Graph<'_> {
         Ok(f32_out.to_string())
     }
 
-    /// The pooled pyramid's 1×1 head as separate Convs (graphs built for OpenVINO only, see
-    /// [`Layout::SplitSkipConcat`]; int8 ones too, its input quantized as the file's is): scale 0's and the blend's logits at full resolution,
+    /// The pooled pyramid's 1×1 head as separate Convs (graphs built in memory for the
+    /// runtimes only, see [`Layout::SplitSkipConcat`]; int8 ones too, its input quantized as
+    /// the file's is): scale 0's and the blend's logits at full resolution,
     /// scale s's on the head's input average-pooled by 2^s — the same numbers, since a 1×1
     /// convolution commutes with average pooling — so no channel of the logits is split
     /// (OpenVINO's CPU plugin splits channels of a convolution's output in its slow reference

@@ -163,10 +163,7 @@ impl OpenvinoDenoiser {
             );
         }
         let cfg = &model.meta.config;
-        let logits = layout == Layout::SplitHeadLogits
-            && cfg.head == Head::Kernel
-            && cfg.kernel_pyramid == crate::model::Pyramid::Pooled
-            && !cfg.recurrent;
+        let logits = layout == Layout::SplitHeadLogits && crate::model::pooled_head::runs_here(cfg);
         let layout = match layout {
             Layout::SplitHeadLogits if !logits => Layout::SplitSkipConcat,
             l => l,
@@ -256,8 +253,8 @@ fn openvino_graph(model: &OnnxModel, layout: Layout) -> Result<Vec<u8>> {
 }
 
 /// A pooled kernel head's output (`[b, 3, h, w]`, transformed, into `dst`) from the logits a
-/// [`Layout::SplitHeadLogits`] graph leaves in `req`'s outputs (each scale's, the blend's,
-/// a detail model's) and the `b` frames `x` it was given (transformed).
+/// [`Layout::SplitHeadLogits`] graph leaves in `req`'s outputs and the `b` frames `x` it was
+/// given (transformed): `model::pooled_head::pooled_batch`.
 fn pooled_head(
     cfg: &ModelConfig,
     req: &InferRequest,
@@ -267,52 +264,17 @@ fn pooled_head(
     w: usize,
     dst: &mut [f32],
 ) -> Result<()> {
-    let (hw, k2, ns) = (h * w, cfg.kernel_size * cfg.kernel_size, cfg.kernel_scales);
-    let mut planes = vec![];
-    for sc in 0..ns {
-        planes.push((k2, (h >> sc) * (w >> sc)));
-    }
-    planes.push((ns, hw));
-    if cfg.albedo_detail {
-        planes.push((1, hw));
-    }
-    let tensors = (0..planes.len())
+    let n_out = crate::model::pooled_head::logit_planes(cfg, h, w).len();
+    let tensors = (0..n_out)
         .map(|i| req.get_output_tensor_by_index(i))
         .collect::<std::result::Result<Vec<_>, _>>()
         .map_err(ov("reading the logits"))?;
-    let mut data = vec![];
-    for (t, &(c, lhw)) in tensors.iter().zip(&planes) {
-        let d = t.get_data::<f32>().map_err(ov("logits buffer"))?;
-        anyhow::ensure!(
-            d.len() == b * c * lhw,
-            "openvino: logits have {} values, expected {b}x{c}x{lhw}",
-            d.len()
-        );
-        data.push(d);
-    }
-    let fin = cfg.in_channels() * hw;
-    use rayon::prelude::*;
-    let frame = |j: usize, i: usize| {
-        let (c, lhw) = planes[j];
-        &data[j][i * c * lhw..(i + 1) * c * lhw]
-    };
-    // the frames in parallel (on the caller's pool): on the calling thread alone, beside
-    // OpenVINO's threads, the default ran 1.28× instead of 1.45× the whole graph's speed
-    // through lightspeed (`examples/ov_overhead.rs MODEL 32 fp32 32 whole`)
-    let job = |(i, o): (usize, &mut [f32])| {
-        let logits = crate::model::pooled_head::FrameLogits {
-            scales: (0..ns).map(|j| frame(j, i)).collect(),
-            blend: frame(ns, i),
-            detail: cfg.albedo_detail.then(|| frame(ns + 1, i)),
-        };
-        let xi = &x[i * fin..(i + 1) * fin];
-        crate::model::pooled_head::pooled_frame(cfg, xi, &logits, h, w, o);
-    };
-    dst[..b * 3 * hw]
-        .par_chunks_mut(3 * hw)
-        .enumerate()
-        .for_each(job);
-    Ok(())
+    let data = tensors
+        .iter()
+        .map(|t| t.get_data::<f32>())
+        .collect::<std::result::Result<Vec<_>, _>>()
+        .map_err(ov("logits buffer"))?;
+    crate::model::pooled_head::pooled_batch(cfg, "openvino", &data, x, b, h, w, dst)
 }
 
 /// Longest wait for one inference request, ms (a 64×64 frame takes about a millisecond).

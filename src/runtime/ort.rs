@@ -3,7 +3,9 @@
 //! `onnxruntime/capi/` is loaded at run time, from `ORT_DYLIB_PATH` or found through Python.
 //!
 //! Fed in chunks of [`OrtDenoiser::chunk`] = 8 frames (measured in docs/runtimes.md, "ONNX
-//! Runtime").
+//! Runtime"). A pooled kernel head's graph ends at its logits (`onnx::Layout::SplitHeadLogits`)
+//! and the head runs here (`model::pooled_head`), as in the OpenVINO runtime
+//! (docs/runtimes.md, "The pooled head outside OpenVINO").
 
 use std::path::PathBuf;
 use std::sync::{Mutex, OnceLock};
@@ -14,7 +16,7 @@ use ort::value::TensorRef;
 
 use crate::error::UsageError;
 use crate::model::ModelConfig;
-use crate::onnx::OnnxModel;
+use crate::onnx::{Layout, OnnxModel};
 
 /// The one pip command that installs the library this runtime loads.
 pub const INSTALL_HINT: &str = "python3 -m pip install onnxruntime==1.31.1";
@@ -57,10 +59,31 @@ pub struct OrtDenoiser {
     session: Mutex<Session>,
     /// Frames per `run` call.
     pub chunk: usize,
+    /// The graph ends at a pooled kernel head's logits; the head runs on `pool`.
+    logits: bool,
+    /// `threads` threads for the head's frames.
+    pool: rayon::ThreadPool,
 }
 
 impl OrtDenoiser {
+    /// A session on the graph ORT runs best (see the module's comment).
     pub fn new(model: &OnnxModel, threads: usize) -> Result<Self> {
+        Self::with_layout(model, threads, Layout::SplitHeadLogits)
+    }
+
+    /// [`Self::new`] with the graph chosen: `Canonical` is the file's own; `SplitHeadLogits`
+    /// ends a pooled kernel head's graph at its logits (any other model's stays the file's).
+    pub fn with_layout(model: &OnnxModel, threads: usize, layout: Layout) -> Result<Self> {
+        use prost::Message;
+        let logits = layout == Layout::SplitHeadLogits
+            && crate::model::pooled_head::runs_here(&model.meta.config);
+        let split;
+        let bytes = if logits {
+            split = crate::onnx::build_with(&model.folded, &model.meta, layout)?.encode_to_vec();
+            &split
+        } else {
+            &model.bytes
+        };
         let (env, _) = init()?;
         let session = Session::builder(env)
             .map_err(|e| anyhow::anyhow!("ort: {e}"))?
@@ -68,12 +91,16 @@ impl OrtDenoiser {
             .map_err(|e| anyhow::anyhow!("ort: {e}"))?
             .with_inter_threads(1)
             .map_err(|e| anyhow::anyhow!("ort: {e}"))?
-            .commit_from_memory(&model.bytes)
+            .commit_from_memory(bytes)
             .map_err(|e| anyhow::anyhow!("ort: loading the model: {e}"))?;
         Ok(OrtDenoiser {
             config: model.meta.config.clone(),
             session: Mutex::new(session),
             chunk: 8,
+            logits,
+            pool: rayon::ThreadPoolBuilder::new()
+                .num_threads(threads.max(1))
+                .build()?,
         })
     }
 }
@@ -91,6 +118,34 @@ impl super::Network for OrtDenoiser {
             let xs = &x[start * c * h * w..(start + b) * c * h * w];
             let t = TensorRef::from_array_view(([b, c, h, w], xs))?;
             let outputs = session.run(ort::inputs!["input" => t])?;
+            if self.logits {
+                let cfg = &self.config;
+                let n_out = crate::model::pooled_head::logit_planes(cfg, h, w).len();
+                anyhow::ensure!(
+                    outputs.len() == n_out,
+                    "ort: the graph has {} outputs",
+                    outputs.len()
+                );
+                let data = (0..n_out)
+                    .map(|i| Ok(outputs[i].try_extract_tensor::<f32>()?.1))
+                    .collect::<Result<Vec<_>>>()?;
+                let at = out.len();
+                out.resize(at + b * 3 * h * w, 0.0);
+                let head = || {
+                    crate::model::pooled_head::pooled_batch(
+                        cfg,
+                        "ort",
+                        &data,
+                        xs,
+                        b,
+                        h,
+                        w,
+                        &mut out[at..],
+                    )
+                };
+                self.pool.install(head)?;
+                continue;
+            }
             let (_, y) = outputs["output"].try_extract_tensor::<f32>()?;
             anyhow::ensure!(
                 y.len() == b * 3 * h * w,

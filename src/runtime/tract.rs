@@ -3,7 +3,9 @@
 //! A plan per (batch, height, width), cached; one frame per call, a batch's frames split over
 //! `threads` single-threaded workers (tract's own multithreaded matrix products are kept for
 //! `frame_parallel = false`). fp16 runs, slowly, on a scalar kernel on x86
-//! ([`super::caveat`]). Chosen by measurement: docs/runtimes.md ("tract").
+//! ([`super::caveat`]). Chosen by measurement: docs/runtimes.md ("tract"). A pooled kernel
+//! head's graph ends at its logits (`onnx::Layout::SplitHeadLogits`) and the head runs here
+//! (`model::pooled_head`), as in the OpenVINO runtime.
 
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
@@ -13,7 +15,7 @@ use tract_linalg::multithread::{multithread_tract_scope, Executor};
 use tract_onnx::prelude::*;
 
 use crate::model::ModelConfig;
-use crate::onnx::OnnxModel;
+use crate::onnx::{Layout, OnnxModel};
 
 type Plan = Arc<TypedRunnableModel>;
 
@@ -28,13 +30,30 @@ pub struct TractDenoiser {
     /// Split a batch's frames over `threads` single-threaded workers (true), or run one
     /// chunk at a time with tract's own multithreaded matrix products (false).
     pub frame_parallel: bool,
+    /// The graph ends at a pooled kernel head's logits; the head runs after it, per frame.
+    logits: bool,
 }
 
 impl TractDenoiser {
+    /// A plan cache for the graph tract runs best (see the module's comment).
     pub fn new(model: &OnnxModel, threads: usize) -> Result<Self> {
+        Self::with_layout(model, threads, Layout::SplitHeadLogits)
+    }
+
+    /// [`Self::new`] with the graph chosen: `Canonical` is the file's own; `SplitHeadLogits`
+    /// ends a pooled kernel head's graph at its logits (any other model's stays the file's).
+    pub fn with_layout(model: &OnnxModel, threads: usize, layout: Layout) -> Result<Self> {
+        use prost::Message;
+        let logits = layout == Layout::SplitHeadLogits
+            && crate::model::pooled_head::runs_here(&model.meta.config);
         Ok(TractDenoiser {
             config: model.meta.config.clone(),
-            bytes: model.bytes.clone(),
+            bytes: if logits {
+                crate::onnx::build_with(&model.folded, &model.meta, layout)?.encode_to_vec()
+            } else {
+                model.bytes.clone()
+            },
+            logits,
             plans: Mutex::new(HashMap::new()),
             executor: if threads > 1 {
                 Executor::multithread(threads)
@@ -83,9 +102,28 @@ impl super::Network for TractDenoiser {
                     Tensor::from_shape(&[b, c, h, w], &x[start * per_in..(start + b) * per_in])?;
                 let y = multithread_tract_scope(exec.clone(), || plan.run(tvec!(t.into())))
                     .context("tract: running the model")?;
-                let view = y[0].to_plain_array_view::<f32>()?;
                 let o = (start - s) * per_out;
-                for (d, v) in dst[o..o + b * per_out].iter_mut().zip(view.iter()) {
+                let dst = &mut dst[o..o + b * per_out];
+                if self.logits {
+                    let data = y
+                        .iter()
+                        .map(|t| t.try_as_plain_ram()?.as_slice::<f32>())
+                        .collect::<TractResult<Vec<_>>>()?;
+                    let xs = &x[start * per_in..(start + b) * per_in];
+                    crate::model::pooled_head::pooled_batch(
+                        &self.config,
+                        "tract",
+                        &data,
+                        xs,
+                        b,
+                        h,
+                        w,
+                        dst,
+                    )?;
+                    continue;
+                }
+                let view = y[0].to_plain_array_view::<f32>()?;
+                for (d, v) in dst.iter_mut().zip(view.iter()) {
                     *d = *v;
                 }
             }
