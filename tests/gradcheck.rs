@@ -1311,5 +1311,33 @@ fn pooled_frame_equals_the_training_forms() {
                 "{transform:?} k {k} dilation {dil} scales {sc} detail {with_detail}: {err}"
             );
         }
+        // the batch form, as a runtime calls it: each output holds the n frames' planes
+        let mut outputs: Vec<Vec<f32>> = vec![vec![]; sc + 1 + usize::from(with_detail)];
+        for i in 0..n {
+            for s in 0..sc {
+                outputs[s].extend((0..k2).flat_map(|j| pooled(i, s * k2 + j, s)));
+            }
+            outputs[sc].extend((0..sc).flat_map(|j| pooled(i, sc * k2 + j, 0)));
+            if with_detail {
+                outputs[sc + 1].extend(pooled(i, sc * k2 + sc, 0));
+            }
+        }
+        let views: Vec<&[f32]> = outputs.iter().map(|v| v.as_slice()).collect();
+        let mut out = vec![0.0f32; n * 3 * hw];
+        use lightspeed::model::pooled_head::pooled_batch;
+        pooled_batch(&cfg, "test", &views, &xv, n, h, w, &mut out).unwrap();
+        let err = out
+            .iter()
+            .zip(&want)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0f32, f32::max);
+        assert!(err < 2e-5, "batch of {n}, {transform:?} k {k}: {err}");
+        // an output of the wrong size, or one missing, is an error, not a panic
+        let mut short = views.clone();
+        short[0] = &short[0][1..];
+        let e = pooled_batch(&cfg, "test", &short, &xv, n, h, w, &mut out).unwrap_err();
+        assert!(e.to_string().contains("logits have"), "{e}");
+        let e = pooled_batch(&cfg, "test", &views[1..], &xv, n, h, w, &mut out).unwrap_err();
+        assert!(e.to_string().contains("outputs"), "{e}");
     }
 }
