@@ -1314,8 +1314,8 @@ fn pooled_frame_equals_the_training_forms() {
         // the batch form, as a runtime calls it: each output holds the n frames' planes
         let mut outputs: Vec<Vec<f32>> = vec![vec![]; sc + 1 + usize::from(with_detail)];
         for i in 0..n {
-            for s in 0..sc {
-                outputs[s].extend((0..k2).flat_map(|j| pooled(i, s * k2 + j, s)));
+            for (s, o) in outputs.iter_mut().enumerate().take(sc) {
+                o.extend((0..k2).flat_map(|j| pooled(i, s * k2 + j, s)));
             }
             outputs[sc].extend((0..sc).flat_map(|j| pooled(i, sc * k2 + j, 0)));
             if with_detail {
