@@ -11,6 +11,8 @@
 use std::path::Path;
 use std::time::Instant;
 
+use clap::ValueEnum;
+
 use lightspeed::runtime::{self, ComputePrecision, RuntimeKind};
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -35,27 +37,13 @@ fn main() -> anyhow::Result<()> {
         let parts: Vec<&str> = spec.rsplitn(3, '@').collect();
         anyhow::ensure!(parts.len() == 3, "{spec}: MODEL@RUNTIME@PRECISION");
         let (path, rt, prec) = (parts[2], parts[1], parts[0]);
-        let rt = match rt {
-            "tract" => RuntimeKind::Tract,
-            "ort" => RuntimeKind::Ort,
-            "candle" => RuntimeKind::Candle,
-            "openvino" => RuntimeKind::Openvino,
-            other => anyhow::bail!("{spec}: runtime {other}"),
-        };
-        let prec = match prec {
-            "fp32" => ComputePrecision::Fp32,
-            "fp16" => ComputePrecision::Fp16,
-            "bf16" => ComputePrecision::Bf16,
-            "int8" => ComputePrecision::Int8,
-            other => anyhow::bail!("{spec}: precision {other}"),
-        };
+        let rt = RuntimeKind::from_str(rt, true).map_err(|e| anyhow::anyhow!("{spec}: {e}"))?;
+        let prec =
+            ComputePrecision::from_str(prec, true).map_err(|e| anyhow::anyhow!("{spec}: {e}"))?;
         let model = runtime::load_model(Path::new(path), Some(prec.file_precision()))?;
         let cfg = model.meta.config.clone();
         let f = lightspeed::bench::load_frames(&root.join("samples/plaza48"), None, &cfg, 0)?;
-        let per = cfg.in_channels() * f.w * f.h;
-        let x: Vec<f32> = (0..n)
-            .flat_map(|i| f.inputs[(i % f.len()) * per..(i % f.len() + 1) * per].to_vec())
-            .collect();
+        let x = lightspeed::bench::tiled(&f, cfg.in_channels(), n);
         let den = runtime::open_as(&model, rt, threads, Some(prec))?;
         den.run(&x, n, f.h, f.w)?; // plans
         entries.push((spec.clone(), den, x, f.h, f.w));

@@ -33,9 +33,7 @@ fn main() -> anyhow::Result<()> {
     let cfg = model.meta.config.clone();
     let f = lightspeed::bench::load_frames(&root.join("samples/plaza48"), None, &cfg, 0)?;
     let per = cfg.in_channels() * f.w * f.h;
-    let x: Vec<f32> = (0..n)
-        .flat_map(|i| f.inputs[(i % f.len()) * per..(i % f.len() + 1) * per].to_vec())
-        .collect();
+    let x = lightspeed::bench::tiled(&f, cfg.in_channels(), n);
     let threads = runtime::thread_count(0);
     // one frame's transforms on this thread: the runtime's (AVX-512 where the CPU has it)
     // against the same loops compiled for the x86-64 baseline here

@@ -28,10 +28,7 @@ fn main() -> anyhow::Result<()> {
     let model = runtime::load_model(&model_path, None)?;
     let cfg = model.meta.config.clone();
     let f = lightspeed::bench::load_frames(&root.join("samples/plaza48"), None, &cfg, 0)?;
-    let per = cfg.in_channels() * f.w * f.h;
-    let x: Vec<f32> = (0..n)
-        .flat_map(|i| f.inputs[(i % f.len()) * per..(i % f.len() + 1) * per].to_vec())
-        .collect();
+    let x = lightspeed::bench::tiled(&f, cfg.in_channels(), n);
     let threads = runtime::thread_count(0);
     let make = |layout: Layout| -> anyhow::Result<Box<dyn Denoiser>> {
         Ok(match rt.as_str() {

@@ -330,8 +330,9 @@ pub struct BenchReport {
     pub oidn_benchmark: Vec<oidn::OidnSpeedRow>,
 }
 
-/// Frames from `frames` tiled to `n` (the input of one benchmark call).
-fn tiled(frames: &Frames, c: usize, n: usize) -> Vec<f32> {
+/// Frames from `frames` tiled to `n` (the input of one benchmark call; the examples that
+/// time runtimes feed the same).
+pub fn tiled(frames: &Frames, c: usize, n: usize) -> Vec<f32> {
     let per = c * frames.w * frames.h;
     let mut x = Vec::with_capacity(n * per);
     for i in 0..n {

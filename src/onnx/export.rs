@@ -736,9 +736,9 @@ pub enum Layout {
     /// and a detail model's `head.detail`, float32), which the runtime turns into the output
     /// with `model::pooled_head::pooled_frame`. Built only in memory, for OpenVINO, whose
     /// kernels for the filter's Slice, Resize and reorders take 45–50 % of the model's time,
-    /// and for tract and ONNX Runtime, which ran the default 1.57–1.73× and 1.09–1.26× faster
-    /// so (docs/runtimes.md, "The pooled head outside OpenVINO"). A kernel head with the
-    /// pooled pyramid only, not a recurrent one.
+    /// and for tract and ONNX Runtime, on which the default's files ran 1.39–1.73× and
+    /// 1.09–1.26× faster so (docs/runtimes.md, "The pooled head outside OpenVINO"). A kernel
+    /// head with the pooled pyramid only, not a recurrent one.
     SplitHeadLogits,
 }
 
