@@ -579,6 +579,9 @@ pub fn table(plan: &Plan, rows: &[Row]) -> String {
                 if r.run.model.albedo_detail {
                     h += " +albedo detail";
                 }
+                if r.run.model.stem {
+                    h += " +stem";
+                }
                 h
             }
         };

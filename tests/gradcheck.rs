@@ -267,6 +267,36 @@ fn fast_conv3x3_gradcheck_and_matches_candle() {
     conv3x3_vs_candle([4, 12, 16, 16], 8, 33);
 }
 
+/// The stem's 2×2 stride-2 convolution (space-to-depth and lightspeed's 1×1 op): finite
+/// differences for the input and the weight, and candle's strided `conv2d` in f64.
+#[test]
+fn fast_stem_conv_matches_candle() {
+    let x = Var::from_tensor(&rand_tensor(&[2, 3, 4, 6], 41, -1.0, 1.0)).unwrap();
+    let w = Var::from_tensor(&rand_tensor(&[5, 3, 2, 2], 42, -0.5, 0.5)).unwrap();
+    let b = rand_tensor(&[5], 43, -0.5, 0.5);
+    let (xt, wt) = (x.as_tensor().clone(), w.as_tensor().clone());
+    assert!(
+        check(&x, &|x| wsum(
+            &kernels::conv2x2_stride2(x, &wt, Some(&b))?,
+            44
+        )) < TOL
+    );
+    assert!(
+        check(&w, &|w| wsum(
+            &kernels::conv2x2_stride2(&xt, w, Some(&b))?,
+            44
+        )) < TOL
+    );
+    let ours = kernels::conv2x2_stride2(&xt, &wt, Some(&b)).unwrap();
+    let theirs = xt
+        .conv2d(&wt, 0, 2, 1, 1)
+        .unwrap()
+        .broadcast_add(&b.reshape((1, 5, 1, 1)).unwrap())
+        .unwrap();
+    assert_eq!(ours.dims(), [2, 5, 2, 3]);
+    assert!(max_rel(&ours, &theirs) < 1e-12);
+}
+
 #[test]
 fn fast_conv_transpose_and_1x1_match_candle() {
     let x = Var::from_tensor(&rand_tensor(&[2, 4, 3, 5], 36, -1.0, 1.0)).unwrap();
@@ -933,8 +963,15 @@ fn onnx_flops_per_pixel(bytes: &[u8]) -> f64 {
             // the kernel head's pyramid tents: fixed depthwise blurs, not network layers
             "Conv" if n.name.starts_with("kernel.tent") => {}
             "Conv" | "ConvTranspose" => {
-                if n.op_type == "ConvTranspose" {
-                    level -= 1;
+                let strided = n
+                    .attribute
+                    .iter()
+                    .any(|a| a.name == "strides" && a.ints == [2, 2]);
+                match n.op_type.as_str() {
+                    "ConvTranspose" => level -= 1,
+                    // a stem: its output is at half the resolution
+                    _ if strided => level += 1,
+                    _ => {}
                 }
                 let d = dims(&n.input[1]);
                 let area = 1.0 / 4f64.powi(level);
@@ -953,8 +990,9 @@ fn onnx_flops_per_pixel(bytes: &[u8]) -> f64 {
 
 /// The layer table is the one description of the architecture: for depth 1, 2, 3 and 4 the
 /// trainable UNet, its folded form, the exported ONNX graph run by tract, the training tape
-/// and the FLOP count all agree — with the doubling widths and a direct or kernel head, and
-/// with a width table that is not the doubling one and a kernel head of `depth` scales.
+/// and the FLOP count all agree — with the doubling widths and a direct or kernel head, with
+/// a width table that is not the doubling one and a kernel head of `depth` scales, and with
+/// the 2×2 stride-2 stem and transposed head in place of the full-resolution level.
 #[test]
 fn every_form_of_the_unet_agrees_at_depths_1_to_4() {
     use lightspeed::model::Head;
@@ -990,7 +1028,19 @@ fn every_form_of_the_unet_agrees_at_depths_1_to_4() {
             albedo_detail: true,
             ..pooled.clone()
         };
-        for cfg in plain.into_iter().chain([table, pooled, recurrent, detail]) {
+        // and the stem: nothing at full resolution but the head's filter
+        let stem = ModelConfig {
+            stem: true,
+            ..detail.clone()
+        };
+        let stem_direct = ModelConfig {
+            stem: true,
+            ..plain[0].clone()
+        };
+        for cfg in plain
+            .into_iter()
+            .chain([table, pooled, recurrent, detail, stem, stem_direct])
+        {
             let head = cfg.head;
             cfg.validate().unwrap();
             let c = cfg.in_channels();
@@ -1235,6 +1285,30 @@ fn tape_backward_matches_autograd_with_the_albedo_detail() {
     }
 }
 
+/// A stem model (2×2 stride-2 stem, transposed head, the pooled pyramid and the albedo
+/// detail): the tape's stem and head gradients, and every other one, are autograd's, at
+/// depth 1 (the stem straight into the bottleneck) and 2.
+#[test]
+fn tape_backward_matches_autograd_with_the_stem() {
+    let objective = lightspeed::train::loss::Objective::Phase1 {
+        alpha: 0.7,
+        ssim: 0.0,
+    };
+    for (depth, widths) in [(1, vec![4, 6]), (2, vec![4, 7, 5])] {
+        let cfg = ModelConfig {
+            depth,
+            width: 4,
+            widths,
+            kernel_pyramid: lightspeed::model::Pyramid::Pooled,
+            albedo_detail: true,
+            stem: true,
+            ..kernel_cfg(Transform::Log1p, 3, 1, 2)
+        };
+        cfg.validate().unwrap();
+        check_tape_against_autograd(&cfg, 9, objective, (1e-5, 1e-4));
+    }
+}
+
 // --- the pooled head at inference
 
 /// `pooled_head::pooled_frame` (the OpenVINO runtime's head, from per-scale logits already at
@@ -1339,5 +1413,35 @@ fn pooled_frame_equals_the_training_forms() {
         assert!(e.to_string().contains("logits have"), "{e}");
         let e = pooled_batch(&cfg, "test", &views[1..], &xv, n, h, w, &mut out).unwrap_err();
         assert!(e.to_string().contains("outputs"), "{e}");
+        // a stem model's graph gives its full-resolution logits (scale 0's, the blend's, the
+        // detail's) in sub-pixel order, 4x the channels at half the resolution, NHWC: the
+        // same output once the head puts them back
+        let stem = ModelConfig {
+            stem: true,
+            ..cfg.clone()
+        };
+        let s2d = |v: &[f32], c: usize| -> Vec<f32> {
+            let t = Tensor::from_vec(v.to_vec(), (n, c, h, w), &Device::Cpu).unwrap();
+            kernels::space_to_depth2(&t)
+                .unwrap()
+                .permute((0, 2, 3, 1))
+                .unwrap()
+                .contiguous()
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap()
+        };
+        let mut sub = outputs.clone();
+        sub[0] = s2d(&outputs[0], k2);
+        sub[sc] = s2d(&outputs[sc], sc);
+        if with_detail {
+            sub[sc + 1] = s2d(&outputs[sc + 1], 1);
+        }
+        let views: Vec<&[f32]> = sub.iter().map(|v| v.as_slice()).collect();
+        let mut out_stem = vec![0.0f32; n * 3 * hw];
+        pooled_batch(&stem, "test", &views, &xv, n, h, w, &mut out_stem).unwrap();
+        assert_eq!(out_stem, out, "stem: {transform:?} k {k}");
     }
 }

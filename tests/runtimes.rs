@@ -548,6 +548,13 @@ fn every_runtime_matches_python_onnxruntime() {
         ..pooled
     };
     cases.extend(float_and_int8_cases("albedo detail", &detail, 13, 81));
+    // the stem: a strided 2×2 Conv in, a ConvTranspose head out (its coarse scales' parts
+    // 1×1 Convs at half resolution in the split graphs), nothing else at full resolution
+    let stem = ModelConfig {
+        stem: true,
+        ..detail
+    };
+    cases.extend(float_and_int8_cases("stem", &stem, 14, 82));
     for (i, (name, m, n, h, w)) in cases.iter().enumerate() {
         let cfg = &m.meta.config;
         let x = raw_input(cfg, *n, *h, *w, i as u64);

@@ -81,6 +81,13 @@ pub struct TrainArgs {
     /// pooled and the albedo feature; per-frame models only.
     #[arg(long)]
     pub albedo_detail: bool,
+    /// No convolutions at full resolution: a 2×2 stride-2 stem takes the features to 1/2
+    /// resolution (width the first of --widths) and the head is a 2×2 stride-2 transposed
+    /// convolution back, so only the kernel head's filter runs on full-resolution pixels
+    /// (encoder and decoder level 0 are dropped). With --init, a model without the stem gives
+    /// every layer but the stem and the head.
+    #[arg(long)]
+    pub stem: bool,
     /// With --recurrent: weight of the temporal term, W times the L1 distance (where the warp
     /// is valid) to the output whose change from the warped previous output equals the
     /// reference's change (the temporal error of Bálint et al. 2023); 0 = off.
@@ -188,6 +195,7 @@ pub fn train(a: &TrainArgs) -> Result<()> {
         kernel_pyramid: a.kernel_pyramid,
         recurrent: a.recurrent,
         albedo_detail: a.albedo_detail,
+        stem: a.stem,
     };
     let cfg = lightspeed::train::TrainConfig::new(
         a.data.clone(),
@@ -253,7 +261,7 @@ pub struct StudyArgs {
     /// The plan: {"data": DIR, "held_out": [DIR...], "schedule": {"epochs1", "epochs2",
     /// "batch", "lr", "seed", "max_train_views", "lr_decay"}, "runs": [{"name", "depth",
     /// "width", "widths" (a list, levels 0..=depth), "features", "transform", "alpha", "ssim_weight", "aug_flips", "aug_permute",
-    /// "aug_exposure", "head", "kernel_size", "kernel_dilation", "kernel_scales", "kernel_pyramid", "albedo_detail", "phase2"}...]};
+    /// "aug_exposure", "head", "kernel_size", "kernel_dilation", "kernel_scales", "kernel_pyramid", "albedo_detail", "stem", "phase2"}...]};
     /// omitted run fields take train's defaults (see src/study.rs); "phase2": false spends
     /// the phase-2 epochs in phase 1. An optional "oidn": FILE (python_check/oidn_baseline.py's
     /// JSON for the data's test split) adds OIDN fast and high, timed in the same run, and

@@ -10,7 +10,8 @@
 //!   the same kernel with the weights turned 180°, the weight gradient `dy × im2colᵀ` summed
 //!   per task;
 //! - 1×1 conv and 2×2 stride-2 transposed conv ([`conv1x1`], [`conv_transpose2x2`]): one
-//!   matmul per image (plus depth-to-space for the transposed conv);
+//!   matmul per image (plus depth-to-space for the transposed conv); the 2×2 stride-2 conv of
+//!   a stem ([`conv2x2_stride2`]) is space-to-depth and the 1×1 one;
 //! - 2×2 max-pool ([`max_pool2x2`]) and training-mode batch norm + ReLU ([`bn_relu_train`]):
 //!   single passes with closed-form backwards, loops the compiler vectorises.
 //!
@@ -164,7 +165,8 @@ pub(crate) use batchnorm::{bn_relu_bwd, bn_relu_fwd, BnReluBwd};
 pub use batchnorm::{bn_relu_train, BatchStats};
 pub use conv3x3::{conv3x3, conv3x3_cat, conv3x3_weight_grad};
 pub(crate) use conv3x3::{conv3x3_dw, conv3x3_fwd, flip_weights};
-pub use pointwise::{conv1x1, conv_transpose2x2};
+pub(crate) use pointwise::space_to_depth2_slice;
+pub use pointwise::{conv1x1, conv2x2_stride2, conv_transpose2x2, space_to_depth2};
 pub(crate) use pointwise::{pointwise_bwd, pointwise_fwd, Pointwise, PwDims};
 pub use pool::max_pool2x2;
 pub(crate) use pool::{pool_bwd, pool_fwd};

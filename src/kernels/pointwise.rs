@@ -301,3 +301,48 @@ pub fn conv1x1(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Result<Ten
 pub fn conv_transpose2x2(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
     pointwise(x, weight, bias, true)
 }
+
+/// Space-to-depth by 2 of `[n, c, h, w]`: `[n, 4c, h/2, w/2]`, output channel `c·4 + ky·2 +
+/// kx` holding pixel `(2y + ky, 2x + kx)` (ONNX `SpaceToDepth` orders blocks first; this order
+/// is the one that makes a 2×2 stride-2 convolution's weight `[co, c, 2, 2]` a 1×1 one's
+/// `[co, 4c]` as it is stored).
+pub fn space_to_depth2(x: &Tensor) -> Result<Tensor> {
+    let (n, c, h, w) = x.dims4()?;
+    x.reshape((n, c, h / 2, 2, w / 2, 2))?
+        .permute((0, 1, 3, 5, 2, 4))?
+        .contiguous()?
+        .reshape((n, c * 4, h / 2, w / 2))
+}
+
+/// [`space_to_depth2`] of a plain `[n, c, h, w]` buffer (the training tape's).
+pub(crate) fn space_to_depth2_slice<T: Copy>(
+    x: &[T],
+    (n, c, h, w): (usize, usize, usize, usize),
+) -> Vec<T> {
+    assert_eq!(x.len(), n * c * h * w, "space_to_depth2: input");
+    let (oh, ow) = (h / 2, w / 2);
+    let mut out = Vec::with_capacity(x.len());
+    for plane in x.chunks_exact(h * w) {
+        for ky in 0..2 {
+            for kx in 0..2 {
+                for y in 0..oh {
+                    let row = &plane[(2 * y + ky) * w..(2 * y + ky + 1) * w];
+                    out.extend((0..ow).map(|xx| row[2 * xx + kx]));
+                }
+            }
+        }
+    }
+    out
+}
+
+/// 2×2 convolution, stride 2, with optional bias: `weight [co, c, 2, 2]` (candle / ONNX
+/// layout), run as [`space_to_depth2`] and [`conv1x1`] (the rearrangement is a copy of the
+/// input, which a stem reads once).
+pub fn conv2x2_stride2(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
+    let (co, c, _, _) = weight.dims4()?;
+    conv1x1(
+        &space_to_depth2(x)?,
+        &weight.reshape((co, c * 4, 1, 1))?,
+        bias,
+    )
+}

@@ -14,6 +14,15 @@
 //! `w(d)`, then for `i` from `d − 1` down to 0: `dec{i}.up` (2×2 stride-2 transposed conv to
 //! width `w(i)`) and `dec{i}.conv` (3×3 + batch norm + ReLU of `[up, skip i]`), and the 1×1
 //! `head` ([`super::ModelConfig::head_channels`] outputs).
+//!
+//! With [`ModelConfig::stem`] the full-resolution level has no convolutions: a 2×2 stride-2
+//! `stem` (space-to-depth and a 1×1 convolution, no ReLU: the next 3×3 conv's batch norm
+//! follows it) takes the features straight to level 1 at width `w(0)`, where `enc1.conv1`
+//! reads it as it would read level 0's pooled output, and the `head` is a 2×2 stride-2
+//! transposed convolution from `dec1.conv` to the head's channels at full resolution
+//! (depth 1: from `mid.conv2`). `enc0.*`, `dec0.*` and the 1×1 head are gone; every other layer
+//! keeps its name and shape, so a model without the stem can start one with it
+//! (`train --init`).
 
 use super::{Head, ModelConfig};
 
@@ -27,6 +36,23 @@ pub enum LayerKind {
     Up2x2,
     /// 1×1 convolution with bias. Weight `[co, ci, 1, 1]`.
     Head,
+    /// 2×2 convolution, stride 2, with bias and no activation: space-to-depth (channel
+    /// `c·4 + ky·2 + kx`), then a 1×1 convolution. Weight `[co, ci, 2, 2]`.
+    Stem2x2,
+    /// The head as a 2×2 transposed convolution, stride 2, with bias: level 1 to the head's
+    /// channels at full resolution. Weight `[ci, co, 2, 2]`.
+    HeadUp2x2,
+}
+
+impl LayerKind {
+    /// The last layer: the head's logits (or the direct head's output).
+    pub fn is_head(self) -> bool {
+        matches!(self, LayerKind::Head | LayerKind::HeadUp2x2)
+    }
+    /// A 2×2 stride-2 transposed convolution (weights `[ci, co, 2, 2]`).
+    pub fn is_up(self) -> bool {
+        matches!(self, LayerKind::Up2x2 | LayerKind::HeadUp2x2)
+    }
 }
 
 /// One row of the table.
@@ -75,8 +101,9 @@ impl Layer {
     pub fn weight_shape(&self) -> [usize; 4] {
         match self.kind {
             LayerKind::Conv3x3Relu => [self.cout, self.cin, 3, 3],
-            LayerKind::Up2x2 => [self.cin, self.cout, 2, 2],
+            LayerKind::Up2x2 | LayerKind::HeadUp2x2 => [self.cin, self.cout, 2, 2],
             LayerKind::Head => [self.cout, self.cin, 1, 1],
+            LayerKind::Stem2x2 => [self.cout, self.cin, 2, 2],
         }
     }
 
@@ -86,7 +113,9 @@ impl Layer {
         let per_output = match self.kind {
             LayerKind::Conv3x3Relu => 9.0,
             // each output pixel takes one input pixel's channels
-            LayerKind::Up2x2 | LayerKind::Head => 1.0,
+            LayerKind::Up2x2 | LayerKind::Head | LayerKind::HeadUp2x2 => 1.0,
+            // and a stem's output pixel four
+            LayerKind::Stem2x2 => 4.0,
         };
         area * per_output * (self.cin * self.cout) as f64
     }
@@ -99,7 +128,13 @@ pub fn layers(config: &ModelConfig) -> Vec<Layer> {
     let d = config.depth;
     let mut v = vec![];
     let mut prev = config.in_channels();
-    for i in 0..d {
+    // the stem replaces level 0's encoder convs (and their pooling)
+    let first = usize::from(config.stem);
+    if config.stem {
+        v.push(Layer::new("stem".into(), Stem2x2, prev, w(0), 1));
+        prev = w(0);
+    }
+    for i in first..d {
         v.push(Layer::new(
             format!("enc{i}.conv1"),
             Conv3x3Relu,
@@ -114,16 +149,21 @@ pub fn layers(config: &ModelConfig) -> Vec<Layer> {
     }
     v.push(Layer::new("mid.conv1".into(), Conv3x3Relu, prev, w(d), d));
     v.push(Layer::new("mid.conv2".into(), Conv3x3Relu, w(d), w(d), d));
-    for i in (0..d).rev() {
+    for i in (first..d).rev() {
         v.push(Layer::new(format!("dec{i}.up"), Up2x2, w(i + 1), w(i), i));
         let mut l = Layer::new(format!("dec{i}.conv"), Conv3x3Relu, 2 * w(i), w(i), i);
         l.cat_skip = Some(i);
         v.push(l);
     }
+    let (kind, cin) = if config.stem {
+        (HeadUp2x2, w(1))
+    } else {
+        (Head, w(0))
+    };
     v.push(Layer::new(
         "head".into(),
-        Head,
-        w(0),
+        kind,
+        cin,
         config.head_channels(),
         0,
     ));
@@ -153,7 +193,11 @@ pub fn walk<T: Clone, E>(
     x: T,
     mut f: impl FnMut(Step<'_, T>) -> Result<T, E>,
 ) -> Result<T, E> {
-    let levels = layers.iter().filter_map(|l| l.skip_then_pool).count();
+    let levels = layers
+        .iter()
+        .filter_map(|l| l.skip_then_pool)
+        .max()
+        .map_or(0, |i| i + 1);
     let mut skips: Vec<Option<T>> = vec![None; levels];
     let mut h = x;
     for (k, layer) in layers.iter().enumerate() {
@@ -230,5 +274,51 @@ mod tests {
             let skip = t[k].cat_skip.map_or(0, |i| t[2 * i + 1].cout);
             assert_eq!(t[k].cin, t[k - 1].cout + skip, "{}", t[k].name);
         }
+    }
+
+    #[test]
+    fn the_stem_replaces_the_full_resolution_level() {
+        let plain = ModelConfig {
+            depth: 3,
+            widths: vec![8, 16, 32, 64],
+            width: 8,
+            ..Default::default()
+        };
+        let cfg = ModelConfig {
+            stem: true,
+            ..plain.clone()
+        };
+        let t = layers(&cfg);
+        let names: Vec<&str> = t.iter().map(|l| l.name.as_str()).collect();
+        assert_eq!(
+            names,
+            [
+                "stem",
+                "enc1.conv1",
+                "enc1.conv2",
+                "enc2.conv1",
+                "enc2.conv2",
+                "mid.conv1",
+                "mid.conv2",
+                "dec2.up",
+                "dec2.conv",
+                "dec1.up",
+                "dec1.conv",
+                "head"
+            ]
+        );
+        assert_eq!(t[0].weight_shape(), [8, 12, 2, 2]);
+        assert_eq!((t[0].level, t[1].cin), (1, 8));
+        assert_eq!(t[11].kind, LayerKind::HeadUp2x2);
+        assert_eq!(t[11].weight_shape(), [16, 3, 2, 2]);
+        assert!(t.iter().all(|l| l.level > 0 || l.kind.is_head()));
+        // every layer between keeps its name and shape, so the plain model can start this one
+        let p = layers(&plain);
+        for l in &t[1..11] {
+            assert!(p.contains(l), "{}", l.name);
+        }
+        // the stem and the transposed head cost what a 1×1 conv at full resolution would
+        assert_eq!(t[0].macs_per_pixel(), 12.0 * 8.0);
+        assert_eq!(t[11].macs_per_pixel(), 16.0 * 3.0);
     }
 }

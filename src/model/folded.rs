@@ -121,7 +121,7 @@ impl FoldedUNet {
     }
 
     /// Run the network (without the kernel head's filter) and show `obs` the input of every
-    /// convolution (3×3 and the 1×1 head; not the transposed ones), by layer name, and each
+    /// convolution (3×3, a stem and the 1×1 head; not the transposed ones), by layer name, and each
     /// 3×3 convolution's output after its ReLU as `NAME.out`: what int8 calibration measures
     /// (`onnx::quant`).
     pub fn observe_conv_inputs(&self, x: &Tensor, obs: &mut Observer) -> Result<()> {
@@ -144,7 +144,7 @@ impl FoldedUNet {
             match (layer.kind, skip) {
                 (LayerKind::Conv3x3Relu, Some(skip)) => self.conv3x3_relu(name, &[&h, &skip], obs),
                 (LayerKind::Conv3x3Relu, None) => self.conv3x3_relu(name, &[&h], obs),
-                (LayerKind::Up2x2, _) => {
+                (LayerKind::Up2x2 | LayerKind::HeadUp2x2, _) => {
                     let (w, b) = self.layer(name)?;
                     if fast {
                         crate::kernels::conv_transpose2x2(&h, w, Some(b))
@@ -152,6 +152,16 @@ impl FoldedUNet {
                         let co = w.dim(1)?;
                         h.conv_transpose2d(w, 0, 0, 2, 1)?
                             .broadcast_add(&b.reshape((1, co, 1, 1))?)
+                    }
+                }
+                (LayerKind::Stem2x2, _) => {
+                    obs(name, &[&h])?;
+                    let (w, b) = self.layer(name)?;
+                    if fast {
+                        crate::kernels::conv2x2_stride2(&h, w, Some(b))
+                    } else {
+                        h.conv2d(w, 0, 2, 1, 1)?
+                            .broadcast_add(&b.reshape((1, w.dim(0)?, 1, 1))?)
                     }
                 }
                 (LayerKind::Head, _) => {

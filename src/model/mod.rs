@@ -198,6 +198,11 @@ pub struct ModelConfig {
     /// albedo to its filtered self into the output. Written only when set.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub albedo_detail: bool,
+    /// No convolutions at full resolution (see [`arch`]): a 2×2 stride-2 stem takes the
+    /// features to level 1, and the head is a 2×2 stride-2 transposed convolution back to
+    /// full resolution, where only the kernel head's filter runs. Written only when set.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub stem: bool,
 }
 
 impl Default for ModelConfig {
@@ -216,6 +221,7 @@ impl Default for ModelConfig {
             kernel_pyramid: Pyramid::Atrous,
             recurrent: false,
             albedo_detail: false,
+            stem: false,
         }
     }
 }
@@ -245,7 +251,7 @@ impl ModelConfig {
         };
         format!(
             "--depth {} {width} --features {} --transform {} --head {} --kernel-size {} \
-             --kernel-dilation {} --kernel-scales {}{pyramid}{}{}",
+             --kernel-dilation {} --kernel-scales {}{pyramid}{}{}{}",
             self.depth,
             self.features,
             name(self.transform.to_possible_value()),
@@ -258,7 +264,8 @@ impl ModelConfig {
                 " --albedo-detail"
             } else {
                 ""
-            }
+            },
+            if self.stem { " --stem" } else { "" }
         )
     }
 
@@ -294,6 +301,7 @@ impl ModelConfig {
             } else {
                 ""
             }
+            + if self.stem { ", stem" } else { "" }
     }
     /// Channels of level `i` (0 = full resolution, `depth` = the bottleneck).
     pub fn level_width(&self, i: usize) -> usize {
@@ -584,8 +592,11 @@ pub const BN_MOMENTUM: f64 = 0.1;
 /// One layer's trainable parts, at the same index as its row of [`arch::layers`].
 enum Block {
     Conv(ConvBn),
+    /// A transposed convolution: a decoder level's, or the head of a model with a stem.
     Up(ConvTranspose2d),
     Head(Conv2d),
+    /// The 2×2 stride-2 stem.
+    Stem(Conv2d),
 }
 
 /// The UNet of the published design: the blocks of [`arch::layers`], in its order.
@@ -618,7 +629,7 @@ impl UNet {
                     let bn = l.bn_name().expect("a 3x3 conv has a batch norm");
                     Block::Conv(ConvBn::new(l.cin, l.cout, &vb, &l.name, &bn)?)
                 }
-                arch::LayerKind::Up2x2 => {
+                arch::LayerKind::Up2x2 | arch::LayerKind::HeadUp2x2 => {
                     let cfg = ConvTranspose2dConfig {
                         stride: 2,
                         ..Default::default()
@@ -638,6 +649,13 @@ impl UNet {
                     Default::default(),
                     vb.pp(&l.name),
                 )?),
+                arch::LayerKind::Stem2x2 => {
+                    let cfg = Conv2dConfig {
+                        stride: 2,
+                        ..Default::default()
+                    };
+                    Block::Stem(candle_nn::conv2d(l.cin, l.cout, 2, cfg, vb.pp(&l.name))?)
+                }
             });
         }
         Ok(UNet {
@@ -648,10 +666,11 @@ impl UNet {
         })
     }
 
-    /// The last 1×1 convolution.
-    fn head(&self) -> &Conv2d {
+    /// The weight of the last layer (the 1×1 head, or a stem model's transposed one).
+    fn head_weight(&self) -> &Tensor {
         match self.blocks.last() {
-            Some(Block::Head(h)) => h,
+            Some(Block::Head(h)) => h.weight(),
+            Some(Block::Up(u)) => u.weight(),
             _ => unreachable!("the table ends with the head"),
         }
     }
@@ -675,7 +694,7 @@ impl UNet {
                     (c.weight().clone(), bias)
                 }
                 Block::Up(u) => with_bias(u.weight(), u.bias(), l.cout)?,
-                Block::Head(h) => with_bias(h.weight(), h.bias(), l.cout)?,
+                Block::Head(h) | Block::Stem(h) => with_bias(h.weight(), h.bias(), l.cout)?,
             };
             p.insert(l.name.clone(), wb);
         }
@@ -727,6 +746,12 @@ impl UNet {
                     Kernels::Fast => crate::kernels::conv1x1(&input, hd.weight(), hd.bias()),
                     Kernels::Candle => hd.forward(&input),
                 },
+                (Block::Stem(st), _) => match k {
+                    Kernels::Fast => {
+                        crate::kernels::conv2x2_stride2(&input, st.weight(), st.bias())
+                    }
+                    Kernels::Candle => st.forward(&input),
+                },
             },
         })
     }
@@ -754,12 +779,14 @@ pub fn init_vars(varmap: &candle_nn::VarMap, seed: u64) -> Result<()> {
             } else {
                 let dims = shape.dims();
                 // conv: (out, in, k, k); conv-transpose: (in, out, k, k); fan_in = inputs per output
-                let fan_in = if name.contains(".up.") {
+                let fan_in = if name.starts_with("head") && dims[2] == 2 {
+                    // a stem model's transposed head: each output reads one tap of each input
                     dims[0]
+                } else if name.contains(".up.") {
+                    dims[0] * dims[2] * dims[3]
                 } else {
-                    dims[1]
-                } * dims[2]
-                    * dims[3];
+                    dims[1] * dims[2] * dims[3]
+                };
                 let bound = if name.starts_with("head") {
                     (1.0 / fan_in as f64).sqrt()
                 } else {

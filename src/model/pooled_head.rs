@@ -67,15 +67,47 @@ pub fn runs_here(cfg: &ModelConfig) -> bool {
 
 /// The (channels, pixels) of each logits output of a pooled head's graph that ends at its
 /// logits (`onnx::Layout::SplitHeadLogits`), in output order: each scale's k² at its own
-/// resolution, the S blend logits, and a detail model's one.
+/// resolution, the S blend logits, and a detail model's one. A stem model's full-resolution
+/// ones (scale 0's, the blend's, the detail's) come as 4× the channels at half the resolution,
+/// in NHWC, channel `c·4 + ky·2 + kx` holding pixel `(2y + ky, 2x + kx)` of plane `c`
+/// ([`depth_to_space2`] puts them back).
 pub fn logit_planes(cfg: &ModelConfig, h: usize, w: usize) -> Vec<(usize, usize)> {
     let (k2, ns) = (cfg.kernel_size * cfg.kernel_size, cfg.kernel_scales);
-    let mut planes: Vec<(usize, usize)> = (0..ns).map(|s| (k2, (h >> s) * (w >> s))).collect();
-    planes.push((ns, h * w));
+    let full = |c: usize| {
+        if cfg.stem {
+            (4 * c, h * w / 4)
+        } else {
+            (c, h * w)
+        }
+    };
+    let mut planes: Vec<(usize, usize)> = (0..ns)
+        .map(|s| match s {
+            0 => full(k2),
+            _ => (k2, (h >> s) * (w >> s)),
+        })
+        .collect();
+    planes.push(full(ns));
     if cfg.albedo_detail {
-        planes.push((1, h * w));
+        planes.push(full(1));
     }
     planes
+}
+
+/// `[h/2, w/2, 4c]` (NHWC, channel `c·4 + ky·2 + kx`) to `[c, h, w]`: the rearrangement a
+/// stem model's transposed head ends with, done here on one frame's full-resolution logits
+/// instead of in the runtime's graph.
+pub fn depth_to_space2(src: &[f32], c: usize, h: usize, w: usize) -> Vec<f32> {
+    let ow = w / 2;
+    assert_eq!(src.len(), c * h * w, "depth_to_space2: input");
+    let mut out = vec![0.0f32; c * h * w];
+    for (p, px) in src.chunks_exact(4 * c).enumerate() {
+        let (y, xx) = (p / ow, p % ow);
+        for (k, &v) in px.iter().enumerate() {
+            let (ch, ky, kx) = (k / 4, (k / 2) % 2, k % 2);
+            out[ch * h * w + (2 * y + ky) * w + 2 * xx + kx] = v;
+        }
+    }
+    out
 }
 
 /// [`pooled_frame`] for `b` frames: `outputs` are the graph's logits outputs for the batch
@@ -116,10 +148,25 @@ pub fn pooled_batch(
         &outputs[j][i * c * lhw..(i + 1) * c * lhw]
     };
     let job = |(i, o): (usize, &mut [f32])| {
+        // a stem model's full-resolution logits, back from sub-pixel order
+        let full: Vec<Vec<f32>> = if cfg.stem {
+            let k2 = cfg.kernel_size * cfg.kernel_size;
+            let mut v = vec![depth_to_space2(frame(0, i), k2, h, w)];
+            v.push(depth_to_space2(frame(ns, i), ns, h, w));
+            if cfg.albedo_detail {
+                v.push(depth_to_space2(frame(ns + 1, i), 1, h, w));
+            }
+            v
+        } else {
+            vec![]
+        };
+        let part = |j: usize, f: usize| full.get(f).map_or_else(|| frame(j, i), |v| v.as_slice());
         let logits = FrameLogits {
-            scales: (0..ns).map(|j| frame(j, i)).collect(),
-            blend: frame(ns, i),
-            detail: cfg.albedo_detail.then(|| frame(ns + 1, i)),
+            scales: (0..ns)
+                .map(|j| if j == 0 { part(0, 0) } else { frame(j, i) })
+                .collect(),
+            blend: part(ns, 1),
+            detail: cfg.albedo_detail.then(|| part(ns + 1, 2)),
         };
         pooled_frame(cfg, &x[i * fin..(i + 1) * fin], &logits, h, w, o);
     };

@@ -18,7 +18,7 @@ use super::arch::Layer;
 use super::{kernel_head, Block, ConvBn, Head, UNet, BN_EPS};
 use crate::kernels::{
     bn_relu_bwd, bn_relu_fwd, conv3x3_dw, conv3x3_fwd, flip_weights, pointwise_bwd, pointwise_fwd,
-    pool_bwd, pool_fwd, BnReluBwd, Geom, Pointwise, PwDims,
+    pool_bwd, pool_fwd, space_to_depth2_slice, BnReluBwd, Geom, Pointwise, PwDims,
 };
 
 /// What the backward needs of one conv → batch norm → ReLU block.
@@ -40,6 +40,9 @@ enum Rec {
     },
     /// A transposed or 1×1 convolution's output.
     Out(Vec<f32>),
+    /// The stem's output and its input rearranged by space-to-depth (what the weight's
+    /// gradient reads).
+    Stem { out: Vec<f32>, s2d: Vec<f32> },
 }
 
 impl Rec {
@@ -50,14 +53,14 @@ impl Rec {
                 pooled: Some(p), ..
             } => p,
             Rec::Conv { block, .. } => &block.a,
-            Rec::Out(v) => v,
+            Rec::Out(v) | Rec::Stem { out: v, .. } => v,
         }
     }
     /// A conv's own output (before pooling): an encoder level's skip.
     fn activation(&self) -> &[f32] {
         match self {
             Rec::Conv { block, .. } => &block.a,
-            Rec::Out(v) => v,
+            Rec::Out(v) | Rec::Stem { out: v, .. } => v,
         }
     }
 }
@@ -207,6 +210,13 @@ fn pw_bwd(
     Ok(flat)
 }
 
+/// The stem's 2×2 stride-2 weight `[co, c, 2, 2]` as the 1×1 one of its space-to-depth
+/// input (`[co, 4c, 1, 1]`, the same values).
+fn stem_as_1x1(weight: &Tensor) -> Result<Tensor> {
+    let (co, c, _, _) = weight.dims4()?;
+    weight.reshape((co, c * 4, 1, 1))
+}
+
 /// The input of layer `k`: the previous layer's output (the features for the first), and
 /// for a decoder conv the skip it concatenates, each with its channels.
 fn parts<'a>(table: &[Layer], recs: &'a [Rec], x: &'a [f32], k: usize) -> Vec<(&'a [f32], usize)> {
@@ -238,7 +248,7 @@ impl UNet {
     pub fn tape_supported(&self, x: &Tensor) -> bool {
         self.kernels == super::Kernels::Fast
             && x.dtype() == DType::F32
-            && self.head().weight().dtype() == DType::F32
+            && self.head_weight().dtype() == DType::F32
             && x.device().is_cpu()
     }
 
@@ -278,6 +288,12 @@ impl UNet {
                         hd.weight(),
                         hd.bias(),
                     )?),
+                    Block::Stem(st) => {
+                        let s2d = space_to_depth2_slice(parts[0].0, (n, l.cin, h, w));
+                        let dims = (n, 4 * l.cin, res.0, res.1);
+                        let out = pw_fwd(false, &s2d, dims, &stem_as_1x1(st.weight())?, st.bias())?;
+                        Rec::Stem { out, s2d }
+                    }
                 }
             };
             recs.push(rec);
@@ -382,6 +398,7 @@ impl UNet {
             dh = super::recurrent::join_logits(&dh, &dl, n, l, h * w);
         }
         let mut dskips: Vec<Option<Vec<f32>>> = vec![None; self.config.depth];
+        let head_up = table.last().is_some_and(|l| l.kind.is_up());
         for k in (0..table.len()).rev() {
             let l = &table[k];
             let res = (h >> l.level, w >> l.level);
@@ -403,6 +420,26 @@ impl UNet {
                     &dh,
                     &mut grads,
                 )?,
+                (Block::Up(u), None) if head_up => pw_bwd(
+                    true,
+                    parts[0].0,
+                    (n, l.cin, res.0 / 2, res.1 / 2),
+                    (u.weight(), u.bias()),
+                    &dh,
+                    &mut grads,
+                )?,
+                (Block::Stem(st), Some(Rec::Stem { s2d, .. })) => {
+                    // the first layer: its weight's gradient only (the input's is not needed)
+                    let w1 = stem_as_1x1(st.weight())?;
+                    let mut g = Grads::new();
+                    let dims = (n, 4 * l.cin, res.0, res.1);
+                    pw_bwd(false, &s2d, dims, (&w1, st.bias()), &dh, &mut g)?;
+                    for (p, d) in g {
+                        let param = if p.id() == w1.id() { st.weight() } else { &p };
+                        grads.push((param.clone(), d.reshape(param.shape())?));
+                    }
+                    vec![]
+                }
                 (Block::Up(u), Some(Rec::Out(_))) => pw_bwd(
                     true,
                     parts[0].0,

@@ -63,15 +63,18 @@ fn conv3x3(name: &str, inputs: &[&str]) -> pb::NodeProto {
 }
 
 /// [`value_info`] of a tensor at `h / 2^times × w / 2^times` (its own symbolic sizes).
-fn level_value_info(name: &str, channels: usize, times: usize) -> pb::ValueInfoProto {
+fn level_value_info(name: &str, channels: usize, times: usize, nhwc: bool) -> pb::ValueInfoProto {
     let mut v = value_info(name, channels);
-    if times > 0 {
-        if let Some(pb::type_proto::Value::TensorType(t)) =
-            v.r#type.as_mut().and_then(|t| t.value.as_mut())
-        {
-            if let Some(shape) = t.shape.as_mut() {
+    if let Some(pb::type_proto::Value::TensorType(t)) =
+        v.r#type.as_mut().and_then(|t| t.value.as_mut())
+    {
+        if let Some(shape) = t.shape.as_mut() {
+            if times > 0 {
                 shape.dim[2] = dim(Err(&format!("H_{times}")));
                 shape.dim[3] = dim(Err(&format!("W_{times}")));
+            }
+            if nhwc {
+                shape.dim[1..].rotate_left(1);
             }
         }
     }
@@ -760,7 +763,7 @@ struct Graph<'a> {
     logits_out: bool,
     /// The graph's outputs other than `output`: (name, channels, times halved), set by
     /// [`Layout::SplitHeadLogits`].
-    logit_outputs: Vec<(String, usize, usize)>,
+    logit_outputs: Vec<(String, usize, usize, bool)>,
 }
 
 impl Graph<'_> {
@@ -777,11 +780,11 @@ impl Graph<'_> {
 
     /// A layer's weight as the precision stores it; the name the layer's node reads. int8:
     /// every Conv's weights quantized per output channel (a DequantizeLinear feeds the Conv);
-    /// the transposed convolutions stay float.
+    /// the transposed convolutions (a stem model's head among them) stay float.
     fn weight(&mut self, layer: &crate::model::arch::Layer, w: &Tensor) -> Result<String> {
         let name = &layer.name;
         match self.calib {
-            Some(c) if layer.kind != LayerKind::Up2x2 => {
+            Some(c) if !layer.kind.is_up() => {
                 int8_weight(name, w, c.weight_bits, &mut self.inits, &mut self.nodes)?;
                 Ok(format!("{name}.weight_dq"))
             }
@@ -891,9 +894,28 @@ impl Graph<'_> {
         name.to_string()
     }
 
-    /// The 1×1 head: the output (direct head) or the kernel head's logits and its filter;
-    /// fp16 files cast back to float32 here.
-    fn head(&mut self, name: &str, wn: &str, bn: &str, cur: String) -> Result<String> {
+    /// The stem: Conv 2×2, stride 2, no activation; int8: its input (the features) quantized
+    /// as a 3×3 conv's is.
+    fn stem(&mut self, name: &str, wn: &str, bn: &str, cur: String) -> Result<String> {
+        let input = self.quantize(name, cur)?;
+        let mut n = node("Conv", name, &[&input, wn, bn], name);
+        n.attribute.push(attr_ints("kernel_shape", &[2, 2]));
+        n.attribute.push(attr_ints("strides", &[2, 2]));
+        self.nodes.push(n);
+        Ok(name.to_string())
+    }
+
+    /// The head: the output (direct head) or the kernel head's logits and its filter; a 1×1
+    /// Conv, or for a stem model a ConvTranspose 2×2 stride 2 (float, its input not quantized
+    /// again, as a decoder's); fp16 files cast back to float32 here.
+    fn head(
+        &mut self,
+        layer: &crate::model::arch::Layer,
+        wn: &str,
+        bn: &str,
+        cur: String,
+    ) -> Result<String> {
+        let name = &layer.name;
         let (cfg, p) = (self.cfg, self.precision);
         let f32_out = match cfg.head {
             Head::Direct => "output",
@@ -905,9 +927,17 @@ impl Graph<'_> {
             (Head::Direct, Precision::Fp16) => "output_f16",
             (Head::Kernel, Precision::Fp16) => "head.logits_f16",
         };
-        let input = self.quantize(name, cur)?;
-        let mut n = node("Conv", "head", &[&input, wn, bn], out);
-        n.attribute.push(attr_ints("kernel_shape", &[1, 1]));
+        let n = if layer.kind == LayerKind::HeadUp2x2 {
+            let mut n = node("ConvTranspose", "head", &[&cur, wn, bn], out);
+            n.attribute.push(attr_ints("kernel_shape", &[2, 2]));
+            n.attribute.push(attr_ints("strides", &[2, 2]));
+            n
+        } else {
+            let input = self.quantize(name, cur)?;
+            let mut n = node("Conv", "head", &[&input, wn, bn], out);
+            n.attribute.push(attr_ints("kernel_shape", &[1, 1]));
+            n
+        };
         self.nodes.push(n);
         if p == Precision::Fp16 {
             let mut n = node("Cast", "cast_out", &[out], f32_out);
@@ -959,72 +989,158 @@ impl Graph<'_> {
     /// kernel: 1.2–2.0 of 5.1–5.3 ms per frame of a depth-3 width-16 model, docs/runtimes.md).
     fn head_pooled_split(
         &mut self,
-        name: &str,
+        layer: &crate::model::arch::Layer,
         w: &Tensor,
         b: &Tensor,
         cur: String,
     ) -> Result<String> {
         let (cfg, p) = (self.cfg, self.precision);
+        let name = &layer.name;
         let (k2, ns) = (cfg.kernel_size * cfg.kernel_size, cfg.kernel_scales);
-        let cur = self.quantize(name, cur)?;
-        let conv =
-            |g: &mut Self, part: &str, input: &str, from: usize, n: usize| -> Result<String> {
-                let (wn, bn) = (
-                    format!("{name}.weight_{part}"),
-                    format!("{name}.bias_{part}"),
-                );
-                let wp = w.narrow(0, from, n)?.contiguous()?;
-                // int8: quantized per output channel, so each part's weights are the file's
-                let wn = match g.calib {
-                    Some(c) => {
-                        let q = format!("{name}_{part}");
-                        int8_weight(&q, &wp, c.weight_bits, &mut g.inits, &mut g.nodes)?;
-                        format!("{q}.weight_dq")
-                    }
-                    None => {
-                        g.inits.push(initializer(&wn, &wp, p)?);
-                        wn
-                    }
-                };
-                g.inits
-                    .push(initializer(&bn, &b.narrow(0, from, n)?.contiguous()?, p)?);
-                let out = format!("{name}.{part}");
-                let mut c = node("Conv", &out, &[input, &wn, &bn], &out);
-                c.attribute.push(attr_ints("kernel_shape", &[1, 1]));
-                g.nodes.push(c);
-                if p != Precision::Fp16 {
-                    return Ok(out);
+        // a stem model's head is a 2x2 transposed convolution from level 1: its full-resolution
+        // parts stay transposed convolutions (float, as a decoder's), and scale s >= 1's
+        // logits, averaged over 2^s x 2^s pixels, are a 1x1 convolution with the weights
+        // averaged over the 4 taps, on the input average-pooled by 2^(s-1)
+        let up = layer.kind == LayerKind::HeadUp2x2;
+        // and where the graph ends at the logits, its full-resolution parts end before their
+        // depth-to-space: a 1x1 Conv to 4x the channels at level 1 (channel c*4 + ky*2 + kx),
+        // which lightspeed's head rearranges (`model::pooled_head::pooled_batch`); OpenVINO
+        // runs those ConvTransposes, 9, 4 and 1 channels wide, in f32 with reorders beside
+        // them, and the graph as a whole 1.24x faster without them (bf16, batch 32;
+        // docs/experiments.md, "A stem")
+        let sub_pixel = up && self.logits_out;
+        let cur = if up { cur } else { self.quantize(name, cur)? };
+        let conv = |g: &mut Self,
+                    part: &str,
+                    input: &str,
+                    from: usize,
+                    n: usize,
+                    transposed: bool|
+         -> Result<String> {
+            let (wn, bn) = (
+                format!("{name}.weight_{part}"),
+                format!("{name}.bias_{part}"),
+            );
+            let wp = match (up, transposed) {
+                (false, _) => w.narrow(0, from, n)?.contiguous()?,
+                // [ci, n, 2, 2] -> [n, 2, 2, ci] -> [4n, ci, 1, 1]: row c*4 + ky*2 + kx
+                (true, true) if sub_pixel => {
+                    let ci = w.dim(0)?;
+                    w.narrow(1, from, n)?
+                        .permute((1, 2, 3, 0))?
+                        .reshape((4 * n, ci, 1, 1))?
+                        .contiguous()?
                 }
+                (true, true) => w.narrow(1, from, n)?.contiguous()?,
+                // [ci, n, 2, 2] -> mean over the taps -> [n, ci, 1, 1]
+                (true, false) => {
+                    let ci = w.dim(0)?;
+                    w.narrow(1, from, n)?
+                        .mean_keepdim(3)?
+                        .mean_keepdim(2)?
+                        .reshape((ci, n))?
+                        .t()?
+                        .reshape((n, ci, 1, 1))?
+                        .contiguous()?
+                }
+            };
+            // int8: quantized per output channel, so each part's weights are the file's (and
+            // a stem model's, whose file has them float in its ConvTranspose, are quantized
+            // where they are a Conv's here, which OpenVINO runs in int8)
+            let conv_node = !transposed || sub_pixel;
+            let wn = match g.calib {
+                Some(c) if conv_node => {
+                    let q = format!("{name}_{part}");
+                    int8_weight(&q, &wp, c.weight_bits, &mut g.inits, &mut g.nodes)?;
+                    format!("{q}.weight_dq")
+                }
+                _ => {
+                    g.inits.push(initializer(&wn, &wp, p)?);
+                    wn
+                }
+            };
+            let bias = b.narrow(0, from, n)?.contiguous()?;
+            let bias = if transposed && sub_pixel {
+                // each channel's bias on its four sub-pixel rows
+                bias.unsqueeze(1)?.repeat((1, 4))?.flatten_all()?
+            } else {
+                bias
+            };
+            g.inits.push(initializer(&bn, &bias, p)?);
+            let out = format!("{name}.{part}");
+            let mut c = if transposed && !sub_pixel {
+                let mut c = node("ConvTranspose", &out, &[input, &wn, &bn], &out);
+                c.attribute.push(attr_ints("kernel_shape", &[2, 2]));
+                c.attribute.push(attr_ints("strides", &[2, 2]));
+                c
+            } else {
+                node("Conv", &out, &[input, &wn, &bn], &out)
+            };
+            if !transposed || sub_pixel {
+                c.attribute.push(attr_ints("kernel_shape", &[1, 1]));
+            }
+            g.nodes.push(c);
+            let out = if p == Precision::Fp16 {
                 let f = format!("{out}_f32");
                 let mut n = node("Cast", &f, &[&out], &f);
                 n.attribute
                     .push(attr_int("to", pb::tensor_proto::DataType::Float as i64));
                 g.nodes.push(n);
-                Ok(f)
+                f
+            } else {
+                out
             };
-        let mut scales = vec![conv(self, "s0", &cur, 0, k2)?];
+            if !(transposed && sub_pixel) {
+                return Ok(out);
+            }
+            // sub-pixel parts leave in NHWC, the layout OpenVINO's Conv makes: its reorder of
+            // a 36-channel f32 output back to NCHW is a generic kernel, and the int8 graph
+            // runs 1.82x faster without it (bf16 1.02x)
+            let t = format!("{out}_nhwc");
+            let mut n = node("Transpose", &t, &[&out], &t);
+            n.attribute.push(attr_ints("perm", &[0, 2, 3, 1]));
+            g.nodes.push(n);
+            Ok(t)
+        };
+        let mut scales = vec![conv(self, "s0", &cur, 0, k2, up)?];
         for sc in 1..ns {
-            let pooled = format!("{name}.in_pooled{sc}");
-            average_pool(&pooled, &cur, 1 << sc, &mut self.nodes);
-            scales.push(conv(self, &format!("s{sc}"), &pooled, sc * k2, k2)?);
+            // the input's own halvings to scale sc's resolution
+            let f = 1 << (sc - usize::from(up));
+            let pooled = if f == 1 {
+                cur.clone()
+            } else {
+                let pooled = format!("{name}.in_pooled{sc}");
+                average_pool(&pooled, &cur, f as i64, &mut self.nodes);
+                pooled
+            };
+            scales.push(conv(self, &format!("s{sc}"), &pooled, sc * k2, k2, false)?);
         }
-        let blend = conv(self, "blend", &cur, ns * k2, ns)?;
+        let blend = conv(self, "blend", &cur, ns * k2, ns, up)?;
         if cfg.recurrent {
-            self.blend_logit = Some(conv(self, "recurrent", &cur, ns * k2 + ns, 1)?);
+            self.blend_logit = Some(conv(self, "recurrent", &cur, ns * k2 + ns, 1, up)?);
         }
         let detail = if cfg.albedo_detail {
-            Some(conv(self, "detail", &cur, ns * k2 + ns, 1)?)
+            Some(conv(self, "detail", &cur, ns * k2 + ns, 1, up)?)
         } else {
             None
         };
         if self.logits_out {
-            let mut outs: Vec<(String, usize, usize)> = scales
+            // (a stem model's full-resolution parts: 4x the channels at half the resolution,
+            // NHWC)
+            let full = |l: String, c: usize| match sub_pixel {
+                true => (l, 4 * c, 1, true),
+                false => (l, c, 0, false),
+            };
+            let mut outs: Vec<(String, usize, usize, bool)> = scales
                 .into_iter()
                 .enumerate()
-                .map(|(sc, l)| (l, k2, sc))
+                .map(|(sc, l)| match sc {
+                    0 => full(l, k2),
+                    _ => (l, k2, sc, false),
+                })
                 .collect();
-            outs.push((blend, ns, 0));
-            outs.extend(detail.map(|d| (d, 1, 0)));
+            outs.push(full(blend, ns));
+            outs.extend(detail.map(|d| full(d, 1)));
             self.logit_outputs = outs;
             return Ok(String::new());
         }
@@ -1085,11 +1201,11 @@ pub fn build_with(model: &FoldedUNet, meta: &Metadata, layout: Layout) -> Result
             && calib.is_none();
         // and the pooled pyramid's head its weights in one part per scale and the blend
         let head_split = layout != Layout::Canonical
-            && layer.kind == LayerKind::Head
+            && layer.kind.is_head()
             && cfg.head == Head::Kernel
             && cfg.kernel_pyramid == Pyramid::Pooled;
         if head_split {
-            return g.head_pooled_split(&layer.name, w, b, cur);
+            return g.head_pooled_split(layer, w, b, cur);
         }
         let wn = if split {
             String::new()
@@ -1102,7 +1218,8 @@ pub fn build_with(model: &FoldedUNet, meta: &Metadata, layout: Layout) -> Result
             LayerKind::Conv3x3Relu if split => g.conv3x3_split(layer, w, &bn, &cur, skip),
             LayerKind::Conv3x3Relu => g.conv3x3(layer, &wn, &bn, cur, skip),
             LayerKind::Up2x2 => Ok(g.up2x2(&layer.name, &wn, &bn, &cur)),
-            LayerKind::Head => g.head(&layer.name, &wn, &bn, cur),
+            LayerKind::Head | LayerKind::HeadUp2x2 => g.head(layer, &wn, &bn, cur),
+            LayerKind::Stem2x2 => g.stem(&layer.name, &wn, &bn, cur),
         }
     })?;
     let Graph {
@@ -1117,7 +1234,7 @@ pub fn build_with(model: &FoldedUNet, meta: &Metadata, layout: Layout) -> Result
     } else {
         logit_outputs
             .iter()
-            .map(|(name, c, sc)| level_value_info(name, *c, *sc))
+            .map(|(name, c, sc, nhwc)| level_value_info(name, *c, *sc, *nhwc))
             .collect()
     };
     if let Some(logit) = blend_logit {

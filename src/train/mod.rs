@@ -596,6 +596,8 @@ pub fn resolve_init(init: &Path, config: &ModelConfig) -> Result<PathBuf> {
         t.features = t.features.with_aux(config.features.1);
         // a recurrent model may start from the per-frame model it widens
         t.recurrent |= config.recurrent;
+        // and a stem model from one without: every layer but the stem and the head is the same
+        t.stem |= config.stem;
         // a pooled kernel head with smaller kernels may start from one with larger ones: its
         // taps are their centre ones
         if narrows_kernel(&theirs, config) {
@@ -653,10 +655,16 @@ pub fn centre_tap_rows(k_from: usize, k_to: usize, scales: usize, rows: usize) -
 /// entries along the axis that differs, the rest 0: the widened model starts as the
 /// per-frame one, its history weighed by σ(0) · mask, half wherever the warp is valid. A head
 /// with larger kernels ([`narrows_kernel`]) gives its centre taps' rows ([`centre_tap_rows`]).
+/// A stem model started from one without keeps the seeded stem and head (the rest is the
+/// same layers at the same levels).
 fn load_widened(varmap: &mut candle_nn::VarMap, file: &Path, config: &ModelConfig) -> Result<()> {
     let tensors = candle_core::safetensors::load(file, &Device::Cpu)?;
     let data = varmap.data().lock().expect("varmap lock");
+    let stem_from_plain = config.stem && !tensors.contains_key("stem.weight");
     for (name, var) in data.iter() {
+        if stem_from_plain && (name.starts_with("stem.") || name.starts_with("head.")) {
+            continue;
+        }
         let t = tensors
             .get(name)
             .ok_or_else(|| anyhow::anyhow!("no tensor '{name}'"))?;
@@ -681,6 +689,22 @@ fn load_widened(varmap: &mut candle_nn::VarMap, file: &Path, config: &ModelConfi
             let keep = centre_tap_rows(k, config.kernel_size, config.kernel_scales, t.dims()[0]);
             let idx = Tensor::new(keep.as_slice(), t.device())?;
             t.index_select(&idx, 0)?
+        } else if name == "head.weight"
+            && config.stem
+            && config.head == crate::model::Head::Kernel
+            && t.rank() == 4
+            && t.dims()[1] > want[1]
+        {
+            // a stem model's transposed head keeps its output channels on axis 1
+            let k = (config.kernel_size + 2..=15)
+                .step_by(2)
+                .find(|&k| t.dims()[1] == head_rows(k))
+                .ok_or_else(|| {
+                    anyhow::anyhow!("'{name}' is {:?}, the model needs {want:?}", t.dims())
+                })?;
+            let keep = centre_tap_rows(k, config.kernel_size, config.kernel_scales, t.dims()[1]);
+            let idx = Tensor::new(keep.as_slice(), t.device())?;
+            t.index_select(&idx, 1)?
         } else {
             if !config.recurrent {
                 anyhow::bail!("'{name}' is {:?}, the model needs {want:?}", t.dims());
