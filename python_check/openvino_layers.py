@@ -17,8 +17,9 @@ MODEL.onnx OV.onnx`.
    15 requests per round; the speed-up is the median over rounds of baseline time / variant
    time, so a shared machine's drift cancels): the file as it is; every decoder Concat + Conv
    split into two Convs on the two inputs and an Add (no Concat); every ConvTranspose 2x2 /
-   stride 2 as a 1x1 Conv to 4x the channels + DepthToSpace. All give the same output to
-   bf16 rounding.
+   stride 2 as a 1x1 Conv to 4x the channels + DepthToSpace; every output that leaves through a
+   Transpose (a stem model's NHWC sub-pixel logits) left in NCHW instead. All give the same
+   values to bf16 rounding (the last in another layout).
 3. Tensor formats (PrePostProcessor; the same compiled network otherwise): the input as
    f32 NCHW (what lightspeed hands over), f32 NHWC, bf16 NCHW, bf16 NHWC, and bf16 NHWC in
    with a bf16 output, timed the same way. The data is fed as ready-made tensors: the cost
@@ -112,6 +113,28 @@ def convt_as_depth_to_space(m):
     return m
 
 
+def nchw_outputs(m):
+    """Graph outputs produced by a Transpose (NCHW -> NHWC) leave in NCHW: the Transpose goes."""
+    outs = {o.name: o for o in m.graph.output}
+    nodes = []
+    for n in m.graph.node:
+        if n.op_type == "Transpose" and n.output[0] in outs:
+            for p in m.graph.node:
+                p.output[:] = [n.output[0] if t == n.input[0] else t for t in p.output]
+            dims = outs[n.output[0]].type.tensor_type.shape.dim
+            perm = list(helper.get_attribute_value(next(a for a in n.attribute if a.name == "perm")))
+            old = [onnx.TensorShapeProto.Dimension() for _ in dims]
+            for k, d in enumerate(dims):
+                old[k].CopyFrom(d)
+            for k, src in enumerate(perm):
+                dims[src].CopyFrom(old[k])
+            continue
+        nodes.append(n)
+    del m.graph.node[:]
+    m.graph.node.extend(nodes)
+    return m
+
+
 def channels(m):
     return m.graph.input[0].type.tensor_type.shape.dim[1].dim_value
 
@@ -125,8 +148,9 @@ def compile_(core, model, batch, c, prec, perf=False, tensor=None):
         p = ov.preprocess.PrePostProcessor(model)
         p.input().tensor().set_element_type(in_t).set_layout(ov.Layout(in_l))
         p.input().model().set_layout(ov.Layout("NCHW"))
-        if out_t is not None:
-            p.output().tensor().set_element_type(out_t)
+        if out_t is not None:  # every output: a graph cut at the logits has several
+            for k in range(len(model.outputs)):
+                p.output(k).tensor().set_element_type(out_t)
         model = p.build()
         shape = [batch, 64, 64, c] if in_l == "NHWC" else shape
         etype = in_t
@@ -201,7 +225,8 @@ def main():
     src = onnx.load(a.model)
     c = channels(src)
     variants = [("as exported", lambda m: m), ("decoder Concat split into two Convs", split_concat),
-                ("ConvTranspose as Conv + DepthToSpace", convt_as_depth_to_space)]
+                ("ConvTranspose as Conv + DepthToSpace", convt_as_depth_to_space),
+                ("NHWC outputs left in NCHW", nchw_outputs)]
     built = []
     with tempfile.TemporaryDirectory() as tmp:
         for name, f in variants:
