@@ -398,7 +398,6 @@ impl UNet {
             dh = super::recurrent::join_logits(&dh, &dl, n, l, h * w);
         }
         let mut dskips: Vec<Option<Vec<f32>>> = vec![None; self.config.depth];
-        let head_up = table.last().is_some_and(|l| l.kind.is_up());
         for k in (0..table.len()).rev() {
             let l = &table[k];
             let res = (h >> l.level, w >> l.level);
@@ -420,14 +419,6 @@ impl UNet {
                     &dh,
                     &mut grads,
                 )?,
-                (Block::Up(u), None) if head_up => pw_bwd(
-                    true,
-                    parts[0].0,
-                    (n, l.cin, res.0 / 2, res.1 / 2),
-                    (u.weight(), u.bias()),
-                    &dh,
-                    &mut grads,
-                )?,
                 (Block::Stem(st), Some(Rec::Stem { s2d, .. })) => {
                     // the first layer: its weight's gradient only (the input's is not needed)
                     let w1 = stem_as_1x1(st.weight())?;
@@ -440,7 +431,8 @@ impl UNet {
                     }
                     vec![]
                 }
-                (Block::Up(u), Some(Rec::Out(_))) => pw_bwd(
+                // a decoder's up, or a stem model's transposed head (no record: it made the output)
+                (Block::Up(u), None | Some(Rec::Out(_))) => pw_bwd(
                     true,
                     parts[0].0,
                     (n, l.cin, res.0 / 2, res.1 / 2),

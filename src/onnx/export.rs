@@ -43,6 +43,15 @@ fn node(op: &str, name: &str, inputs: &[&str], output: &str) -> pb::NodeProto {
     }
 }
 
+/// A 2×2 window at stride 2 (MaxPool, the stem's Conv, ConvTranspose): the one op shape that
+/// moves between levels.
+fn node_2x2_s2(op: &str, name: &str, inputs: &[&str], output: &str) -> pb::NodeProto {
+    let mut n = node(op, name, inputs, output);
+    n.attribute.push(attr_ints("kernel_shape", &[2, 2]));
+    n.attribute.push(attr_ints("strides", &[2, 2]));
+    n
+}
+
 fn dim(d: Result<i64, &str>) -> pb::tensor_shape_proto::Dimension {
     use pb::tensor_shape_proto::dimension::Value;
     pb::tensor_shape_proto::Dimension {
@@ -771,10 +780,8 @@ impl Graph<'_> {
     fn pool(&mut self, layer: &crate::model::arch::Layer, input: &str) -> String {
         let i = layer.skip_then_pool.expect("pooled after an encoder level");
         let pool = format!("enc{i}.pool");
-        let mut n = node("MaxPool", &pool, &[input], &pool);
-        n.attribute.push(attr_ints("kernel_shape", &[2, 2]));
-        n.attribute.push(attr_ints("strides", &[2, 2]));
-        self.nodes.push(n);
+        self.nodes
+            .push(node_2x2_s2("MaxPool", &pool, &[input], &pool));
         pool
     }
 
@@ -887,10 +894,8 @@ impl Graph<'_> {
 
     /// ConvTranspose 2×2, stride 2.
     fn up2x2(&mut self, name: &str, wn: &str, bn: &str, cur: &str) -> String {
-        let mut n = node("ConvTranspose", name, &[cur, wn, bn], name);
-        n.attribute.push(attr_ints("kernel_shape", &[2, 2]));
-        n.attribute.push(attr_ints("strides", &[2, 2]));
-        self.nodes.push(n);
+        self.nodes
+            .push(node_2x2_s2("ConvTranspose", name, &[cur, wn, bn], name));
         name.to_string()
     }
 
@@ -898,10 +903,8 @@ impl Graph<'_> {
     /// as a 3×3 conv's is.
     fn stem(&mut self, name: &str, wn: &str, bn: &str, cur: String) -> Result<String> {
         let input = self.quantize(name, cur)?;
-        let mut n = node("Conv", name, &[&input, wn, bn], name);
-        n.attribute.push(attr_ints("kernel_shape", &[2, 2]));
-        n.attribute.push(attr_ints("strides", &[2, 2]));
-        self.nodes.push(n);
+        self.nodes
+            .push(node_2x2_s2("Conv", name, &[&input, wn, bn], name));
         Ok(name.to_string())
     }
 
@@ -928,10 +931,7 @@ impl Graph<'_> {
             (Head::Kernel, Precision::Fp16) => "head.logits_f16",
         };
         let n = if layer.kind == LayerKind::HeadUp2x2 {
-            let mut n = node("ConvTranspose", "head", &[&cur, wn, bn], out);
-            n.attribute.push(attr_ints("kernel_shape", &[2, 2]));
-            n.attribute.push(attr_ints("strides", &[2, 2]));
-            n
+            node_2x2_s2("ConvTranspose", "head", &[&cur, wn, bn], out)
         } else {
             let input = self.quantize(name, cur)?;
             let mut n = node("Conv", "head", &[&input, wn, bn], out);
@@ -1069,10 +1069,7 @@ impl Graph<'_> {
             g.inits.push(initializer(&bn, &bias, p)?);
             let out = format!("{name}.{part}");
             let mut c = if transposed && !sub_pixel {
-                let mut c = node("ConvTranspose", &out, &[input, &wn, &bn], &out);
-                c.attribute.push(attr_ints("kernel_shape", &[2, 2]));
-                c.attribute.push(attr_ints("strides", &[2, 2]));
-                c
+                node_2x2_s2("ConvTranspose", &out, &[input, &wn, &bn], &out)
             } else {
                 node("Conv", &out, &[input, &wn, &bn], &out)
             };

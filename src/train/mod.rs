@@ -650,6 +650,26 @@ pub fn centre_tap_rows(k_from: usize, k_to: usize, scales: usize, rows: usize) -
     keep
 }
 
+/// The axis along which `--init`'s head tensor `name` (shape `have`) has more kernel rows than
+/// the model's (`want`): 0 for a 1×1 head's weight and bias, 1 for a stem model's transposed
+/// head weight (`[ci, co, 2, 2]`); None when it is not such a head tensor.
+fn narrowed_head_axis(
+    name: &str,
+    config: &ModelConfig,
+    have: &[usize],
+    want: &[usize],
+) -> Option<usize> {
+    if config.head != crate::model::Head::Kernel {
+        None
+    } else if name.starts_with("head.") && have[0] > want[0] {
+        Some(0)
+    } else if name == "head.weight" && config.stem && have.len() == 4 && have[1] > want[1] {
+        Some(1)
+    } else {
+        None
+    }
+}
+
 /// `--init`'s weights into `varmap`; a tensor smaller than its variable (a per-frame model's
 /// first convolution and head, when a recurrent model widens it) fills the variable's first
 /// entries along the axis that differs, the rest 0: the widened model starts as the
@@ -675,36 +695,19 @@ fn load_widened(varmap: &mut candle_nn::VarMap, file: &Path, config: &ModelConfi
         };
         let t = if t.dims() == want.as_slice() {
             t.clone()
-        } else if name.starts_with("head.")
-            && config.head == crate::model::Head::Kernel
-            && t.dims()[0] > want[0]
-        {
-            // a head with larger kernels: the k whose rows the tensor has
+        } else if let Some(axis) = narrowed_head_axis(name, config, t.dims(), &want) {
+            // a head with larger kernels: the k whose rows the tensor has (on axis 1 for a
+            // stem model's transposed head, which keeps its output channels there)
+            let rows = t.dims()[axis];
             let k = (config.kernel_size + 2..=15)
                 .step_by(2)
-                .find(|&k| t.dims()[0] == head_rows(k))
+                .find(|&k| rows == head_rows(k))
                 .ok_or_else(|| {
                     anyhow::anyhow!("'{name}' is {:?}, the model needs {want:?}", t.dims())
                 })?;
-            let keep = centre_tap_rows(k, config.kernel_size, config.kernel_scales, t.dims()[0]);
+            let keep = centre_tap_rows(k, config.kernel_size, config.kernel_scales, rows);
             let idx = Tensor::new(keep.as_slice(), t.device())?;
-            t.index_select(&idx, 0)?
-        } else if name == "head.weight"
-            && config.stem
-            && config.head == crate::model::Head::Kernel
-            && t.rank() == 4
-            && t.dims()[1] > want[1]
-        {
-            // a stem model's transposed head keeps its output channels on axis 1
-            let k = (config.kernel_size + 2..=15)
-                .step_by(2)
-                .find(|&k| t.dims()[1] == head_rows(k))
-                .ok_or_else(|| {
-                    anyhow::anyhow!("'{name}' is {:?}, the model needs {want:?}", t.dims())
-                })?;
-            let keep = centre_tap_rows(k, config.kernel_size, config.kernel_scales, t.dims()[1]);
-            let idx = Tensor::new(keep.as_slice(), t.device())?;
-            t.index_select(&idx, 1)?
+            t.index_select(&idx, axis)?
         } else {
             if !config.recurrent {
                 anyhow::bail!("'{name}' is {:?}, the model needs {want:?}", t.dims());
