@@ -18,8 +18,11 @@ MODEL.onnx OV.onnx`.
    time, so a shared machine's drift cancels): the file as it is; every decoder Concat + Conv
    split into two Convs on the two inputs and an Add (no Concat); every ConvTranspose 2x2 /
    stride 2 as a 1x1 Conv to 4x the channels + DepthToSpace; every output that leaves through a
-   Transpose (a stem model's NHWC sub-pixel logits) left in NCHW instead. All give the same
-   values to bf16 rounding (the last in another layout).
+   Transpose (a stem model's NHWC sub-pixel logits) left in NCHW instead; int8 files: every
+   float ConvTranspose weight fed a dequantized input made int8 per output channel, and every
+   int8 one made float (the two forms lightspeed's int8 export has written; each variant
+   leaves a graph without such weights as it is). All give the same values to bf16 rounding
+   (the NCHW one in another layout; the ConvTranspose ones to a 7-bit weight step).
 3. Tensor formats (PrePostProcessor; the same compiled network otherwise): the input as
    f32 NCHW (what lightspeed hands over), f32 NHWC, bf16 NCHW, bf16 NHWC, and bf16 NHWC in
    with a bf16 output, timed the same way. The data is fed as ready-made tensors: the cost
@@ -56,9 +59,10 @@ def out_channels(m, tensor):
         n = by_out[n.input[0]]
         if scale == 4:
             return w[n.input[1]].shape[0] // 4
-    if n.op_type == "ConvTranspose":
-        return w[n.input[1]].shape[1]
-    return w[n.input[1]].shape[0]
+    # the weight itself, or the int8 one a DequantizeLinear reads
+    weight = {d.output[0]: d.input[0] for d in m.graph.node if d.op_type == "DequantizeLinear"}
+    shape = w[weight.get(n.input[1], n.input[1])].shape
+    return shape[1] if n.op_type == "ConvTranspose" else shape[0]
 
 
 def split_concat(m):
@@ -93,16 +97,31 @@ def split_concat(m):
 
 
 def convt_as_depth_to_space(m):
-    """ConvTranspose 2x2/2 -> 1x1 Conv (4x channels, CRD order) + DepthToSpace."""
+    """ConvTranspose 2x2/2 -> 1x1 Conv (4x channels, CRD order) + DepthToSpace; int8 weights
+    stay int8 (each output channel's scale on its four rows)."""
     w = inits(m)
+    dq = {n.output[0]: n for n in m.graph.node if n.op_type == "DequantizeLinear"}
     nodes = []
     for n in m.graph.node:
         if n.op_type != "ConvTranspose":
             nodes.append(n)
             continue
-        weight, bias = w[n.input[1]], w[n.input[2]]
-        ci, co = weight.shape[:2]
-        add_init(m, n.name + ".w1", weight.transpose(1, 2, 3, 0).reshape(co * 4, ci, 1, 1))
+        bias = w[n.input[2]]
+        if n.input[1] in dq:
+            d = dq[n.input[1]]
+            q, scale = w[d.input[0]], w[d.input[1]]
+            ci, co = q.shape[:2]
+            base = n.name + ".w1q"
+            m.graph.initializer.extend([
+                nh.from_array(np.ascontiguousarray(q.transpose(1, 2, 3, 0).reshape(co * 4, ci, 1, 1)), base),
+                nh.from_array(np.repeat(scale, 4).astype(np.float32), base + "_scale"),
+                nh.from_array(np.zeros(co * 4, dtype=np.int8), base + "_zp")])
+            nodes.append(helper.make_node("DequantizeLinear", [base, base + "_scale", base + "_zp"],
+                                          [n.name + ".w1"], name=base + "_dq", axis=0))
+        else:
+            weight = w[n.input[1]]
+            ci, co = weight.shape[:2]
+            add_init(m, n.name + ".w1", weight.transpose(1, 2, 3, 0).reshape(co * 4, ci, 1, 1))
         add_init(m, n.name + ".b1", np.repeat(bias, 4))
         nodes.append(helper.make_node("Conv", [n.input[0], n.name + ".w1", n.name + ".b1"],
                                       [n.name + ".c"], name=n.name + ".c", kernel_shape=[1, 1]))
@@ -132,6 +151,51 @@ def nchw_outputs(m):
         nodes.append(n)
     del m.graph.node[:]
     m.graph.node.extend(nodes)
+    return m
+
+
+def convt_int8_weights(m, bits=7):
+    """A float ConvTranspose weight fed by a dequantized input -> int8 per output channel
+    (axis 1 of [ci, co, kh, kw], symmetric, `bits` as lightspeed's Conv weights) through a
+    DequantizeLinear, the pattern OpenVINO's low-precision pass runs in int8."""
+    w = inits(m)
+    dq_out = {n.output[0] for n in m.graph.node if n.op_type == "DequantizeLinear"}
+    qmax = 2 ** (bits - 1) - 1
+    nodes = []
+    for n in m.graph.node:
+        if n.op_type == "ConvTranspose" and n.input[0] in dq_out and n.input[1] in w:
+            weight = w[n.input[1]].astype(np.float32)
+            amax = np.abs(weight).max(axis=(0, 2, 3))
+            scale = np.where(amax > 0, amax / qmax, 1.0).astype(np.float32)
+            q = np.clip(np.round(weight / scale[None, :, None, None]), -qmax, qmax).astype(np.int8)
+            base = n.name + ".wq"
+            m.graph.initializer.extend([nh.from_array(q, base), nh.from_array(scale, base + "_scale"),
+                                        nh.from_array(np.zeros_like(q[0, :, 0, 0]), base + "_zp")])
+            nodes.append(helper.make_node("DequantizeLinear", [base, base + "_scale", base + "_zp"],
+                                          [base + "_dq"], name=base + "_dq", axis=1))
+            n.input[1] = base + "_dq"
+        nodes.append(n)
+    del m.graph.node[:]
+    m.graph.node.extend(nodes)
+    return m
+
+
+def convt_float_weights(m):
+    """The inverse of convt_int8_weights: a ConvTranspose whose weights come through a
+    DequantizeLinear gets them as float (lightspeed's int8 export before 2026-12-25)."""
+    w = inits(m)
+    dq = {n.output[0]: n for n in m.graph.node if n.op_type == "DequantizeLinear"}
+    drop = set()
+    for n in m.graph.node:
+        if n.op_type == "ConvTranspose" and n.input[1] in dq:
+            d = dq[n.input[1]]
+            q, scale = w[d.input[0]].astype(np.float32), w[d.input[1]]
+            add_init(m, n.name + ".wf", q * scale[None, :, None, None])
+            n.input[1] = n.name + ".wf"
+            drop.add(d.output[0])
+    keep = [n for n in m.graph.node if n.output[0] not in drop]
+    del m.graph.node[:]
+    m.graph.node.extend(keep)
     return m
 
 
@@ -226,7 +290,9 @@ def main():
     c = channels(src)
     variants = [("as exported", lambda m: m), ("decoder Concat split into two Convs", split_concat),
                 ("ConvTranspose as Conv + DepthToSpace", convt_as_depth_to_space),
-                ("NHWC outputs left in NCHW", nchw_outputs)]
+                ("NHWC outputs left in NCHW", nchw_outputs),
+                ("ConvTranspose weights in int8", convt_int8_weights),
+                ("ConvTranspose weights in float", convt_float_weights)]
     built = []
     with tempfile.TemporaryDirectory() as tmp:
         for name, f in variants:

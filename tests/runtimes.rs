@@ -314,32 +314,29 @@ fn exported_files_pass_the_onnx_checker() {
         files.push(f);
     }
     // the shipped int8 files are their checkpoints quantized with the activation ranges they
-    // record (calibrated on data/calib-mix, which CI does not have: the ranges are reused)
+    // record (calibrated on data/calib-mix, which CI does not have: the ranges are reused, as
+    // `export-onnx --calibration-from` reuses them)
     for (file, dir) in [
         (runtime::DEFAULT_MODEL_INT8, "rs-d3w16-k3s4-pooled-detail"),
         (runtime::HIGH_MODEL_INT8, "rs-d3w16-k5s4-pooled-detail"),
     ] {
         let shipped = onnx::load(&repo().join(file)).unwrap();
         assert_eq!(shipped.meta.precision, Precision::Int8, "{file}");
-        let calibration = shipped.meta.calibration.clone();
         assert!(
-            calibration
+            shipped
+                .meta
+                .calibration
                 .as_ref()
                 .is_some_and(|c| c.frames == 64 && c.weight_bits == 7),
             "{file}: calibrated on 64 frames, 7-bit weights"
         );
-        let f32m =
-            onnx::export_training_dir(&repo().join("models").join(dir), Precision::Fp32).unwrap();
-        let meta = onnx::Metadata {
-            precision: Precision::Int8,
-            calibration,
-            ..f32m.meta.clone()
-        };
-        let fresh = onnx::export(&f32m.folded, &meta).unwrap();
+        let fresh =
+            onnx::export_with_calibration_of(&repo().join("models").join(dir), &repo().join(file))
+                .unwrap();
         assert!(
             fresh.bytes == shipped.bytes,
-            "{file} is stale: export-onnx --checkpoint models/{dir} --precision int8 --calibrate \
-             data/calib-mix"
+            "{file} is stale: export-onnx --checkpoint models/{dir} --precision int8 \
+             --calibration-from {file} --out {file}.new, then move it over"
         );
         files.push(repo().join(file));
     }
@@ -980,6 +977,47 @@ fn int8_export_is_calibrated_checked_and_close_to_fp32() {
         err.contains("--calibrate") && err.trim().lines().count() == 1,
         "{err}"
     );
+    // --calibration-from: the same file again from its recorded ranges, no frames read
+    let again = d.path().join("again.int8.onnx");
+    let from = |out: &Path, file: &Path| {
+        run_cli(&[
+            "export-onnx",
+            "--checkpoint",
+            ckpt.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--precision",
+            "int8",
+            "--calibration-from",
+            file.to_str().unwrap(),
+        ])
+    };
+    let (rc, _, err) = from(&again, &f);
+    assert_eq!(rc, 0, "{err}");
+    assert!(err.contains("reused"), "{err}");
+    assert!(std::fs::read(&again).unwrap() == std::fs::read(&f).unwrap());
+    // its file is never the output, and an fp32 file or another model's int8 has no
+    // calibration to give
+    let before = std::fs::read(&f).unwrap();
+    for (out, file) in [
+        (&f, f.clone()),
+        (&again, repo().join("models/plaza-w16.onnx")),
+        (&again, repo().join(runtime::DEFAULT_MODEL_INT8)),
+    ] {
+        std::fs::remove_file(&again).ok();
+        let (rc, _, err) = from(out, &file);
+        assert_eq!(rc, 2, "{file:?}: {err}");
+        assert_eq!(err.trim().lines().count(), 1, "{file:?}: {err}");
+        assert!(
+            err.contains(&*file.file_name().unwrap().to_string_lossy()),
+            "{err}"
+        );
+        assert!(!again.exists(), "{file:?}");
+    }
+    assert!(
+        std::fs::read(&f).unwrap() == before,
+        "the source file changed"
+    );
     // bad flags and an empty calibration folder
     let empty = d.path().join("empty");
     std::fs::create_dir(&empty).unwrap();
@@ -1009,6 +1047,15 @@ fn int8_export_is_calibrated_checked_and_close_to_fp32() {
             s,
             "--weight-bits",
             "9",
+        ],
+        vec!["--calibration-from", f.to_str().unwrap()],
+        vec![
+            "--precision",
+            "int8",
+            "--calibration-from",
+            f.to_str().unwrap(),
+            "--calibrate",
+            s,
         ],
     ] {
         let mut all = vec!["export-onnx", "--checkpoint", c, "--out", b];

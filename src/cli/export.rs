@@ -20,13 +20,19 @@ pub struct ExportArgs {
     pub out: PathBuf,
     /// Weight and compute precision: fp32, fp16 (float32 input and output, cast inside), or
     /// int8 (QDQ: int8 weights per output channel, uint8 activations with calibrated ranges;
-    /// needs --calibrate).
+    /// needs --calibrate or --calibration-from).
     #[arg(long, value_enum, default_value_t = lightspeed::onnx::Precision::Fp32)]
     pub precision: lightspeed::onnx::Precision,
     /// int8: a dataset folder whose frames calibrate the activation ranges (the fp32 model is
     /// run on them): its train split when it has a manifest with one, else all its frames.
     #[arg(long, value_name = "DIR")]
     pub calibrate: Option<PathBuf>,
+    /// int8, instead of --calibrate: reuse the activation ranges and weight bits recorded in
+    /// an int8 file exported from this same model (e.g. by an earlier lightspeed, whose
+    /// graph this one no longer reads), without its calibration frames.
+    #[arg(long, value_name = "FILE",
+          conflicts_with_all = ["calibrate", "calib_frames", "weight_bits"])]
+    pub calibration_from: Option<PathBuf>,
     /// int8: how many frames of --calibrate to run, spread evenly over the folder.
     #[arg(long, default_value_t = 64)]
     pub calib_frames: usize,
@@ -64,24 +70,46 @@ pub fn export_onnx(a: &ExportArgs) -> Result<()> {
         }
     }
     let int8 = a.precision == lightspeed::onnx::Precision::Int8;
-    match (&a.calibrate, int8) {
-        (None, true) => {
+    let calibrated = a.calibrate.is_some() || a.calibration_from.is_some();
+    match (calibrated, int8) {
+        (false, true) => {
             return Err(UsageError(
-                "--precision int8 needs --calibrate DIR (frames to calibrate the activations)"
+                "--precision int8 needs --calibrate DIR (frames to calibrate the activations) \
+                 or --calibration-from FILE (an int8 export of this model)"
                     .into(),
             )
             .into())
         }
-        (Some(_), false) => {
-            return Err(UsageError("--calibrate is for --precision int8".into()).into())
+        (true, false) => {
+            return Err(UsageError(
+                "--calibrate and --calibration-from are for --precision int8".into(),
+            )
+            .into())
         }
         _ => {}
     }
     if a.calib_frames == 0 {
         return Err(UsageError("--calib-frames must be at least 1".into()).into());
     }
-    let m = match &a.calibrate {
-        Some(data) => {
+    if let Some(f) = &a.calibration_from {
+        // the source file is read, never written: an --out naming it is refused
+        if let (Ok(x), Ok(y)) = (f.canonicalize(), a.out.canonicalize()) {
+            if x == y {
+                return Err(UsageError(format!(
+                    "{}: is --calibration-from's file; give another --out",
+                    a.out.display()
+                ))
+                .into());
+            }
+        }
+    }
+    let m = match (&a.calibrate, &a.calibration_from) {
+        (_, Some(file)) => {
+            let m = lightspeed::onnx::export_with_calibration_of(dir, file)?;
+            eprintln!("export-onnx: the calibration of {} reused", file.display());
+            m
+        }
+        (Some(data), None) => {
             let m = lightspeed::onnx::export_calibrated(dir, data, a.calib_frames, a.weight_bits)?;
             if let Some(c) = &m.meta.calibration {
                 eprintln!(
@@ -91,7 +119,7 @@ pub fn export_onnx(a: &ExportArgs) -> Result<()> {
             }
             m
         }
-        None => lightspeed::onnx::export_training_dir(dir, a.precision)?,
+        (None, None) => lightspeed::onnx::export_training_dir(dir, a.precision)?,
     };
     // the place was checked before the work; a failure now (a full disk) is not bad input
     lightspeed::io::write_atomic(&a.out, |tmp| std::fs::write(tmp, &m.bytes))?;

@@ -174,19 +174,21 @@ fn scalar_init(name: &str, data_type: pb::tensor_proto::DataType, raw: Vec<u8>) 
     }
 }
 
-/// `{name}.weight` as per-channel int8 with its scales and zero points, and the
-/// DequantizeLinear node that makes `{name}.weight_dq` (float) from them.
+/// `{name}.weight` as int8 per output channel (on `axis`: 0 for a Conv's weights, 1 for a
+/// ConvTranspose's) with its scales and zero points, and the DequantizeLinear node that makes
+/// `{name}.weight_dq` (float) from them.
 fn int8_weight(
     name: &str,
     w: &Tensor,
     bits: u8,
+    axis: usize,
     inits: &mut Vec<pb::TensorProto>,
     nodes: &mut Vec<pb::NodeProto>,
 ) -> Result<()> {
     use pb::tensor_proto::DataType;
-    let co = w.dim(0)?;
+    let co = w.dim(axis)?;
     let values: Vec<f32> = w.flatten_all()?.to_dtype(DType::F32)?.to_vec1()?;
-    let (q, scales) = quant::quantize_weights(&values, co, bits);
+    let (q, scales) = quant::quantize_weights_on(&values, w.dims(), axis, bits);
     let (wn, sn, zn) = (
         format!("{name}.weight"),
         format!("{name}.weight_scale"),
@@ -215,7 +217,7 @@ fn int8_weight(
     });
     let dq = format!("{name}.weight_dq");
     let mut n = node("DequantizeLinear", &dq, &[&wn, &sn, &zn], &dq);
-    n.attribute.push(attr_int("axis", 0));
+    n.attribute.push(attr_int("axis", axis as i64));
     nodes.push(n);
     Ok(())
 }
@@ -786,16 +788,25 @@ impl Graph<'_> {
     }
 
     /// A layer's weight as the precision stores it; the name the layer's node reads. int8:
-    /// every Conv's weights quantized per output channel (a DequantizeLinear feeds the Conv);
-    /// the transposed convolutions (a stem model's head among them) stay float.
+    /// every convolution's weights quantized per output channel (a DequantizeLinear feeds
+    /// the Conv or ConvTranspose; a transposed one's input is a quantized ReLU output, so the
+    /// pair is the pattern OpenVINO runs in int8).
     fn weight(&mut self, layer: &crate::model::arch::Layer, w: &Tensor) -> Result<String> {
         let name = &layer.name;
         match self.calib {
-            Some(c) if !layer.kind.is_up() => {
-                int8_weight(name, w, c.weight_bits, &mut self.inits, &mut self.nodes)?;
+            Some(c) => {
+                let axis = usize::from(layer.kind.is_up());
+                int8_weight(
+                    name,
+                    w,
+                    c.weight_bits,
+                    axis,
+                    &mut self.inits,
+                    &mut self.nodes,
+                )?;
                 Ok(format!("{name}.weight_dq"))
             }
-            _ => {
+            None => {
                 let wn = format!("{name}.weight");
                 self.inits.push(initializer(&wn, w, self.precision)?);
                 Ok(wn)
@@ -1044,17 +1055,18 @@ impl Graph<'_> {
                         .contiguous()?
                 }
             };
-            // int8: quantized per output channel, so each part's weights are the file's (and
-            // a stem model's, whose file has them float in its ConvTranspose, are quantized
-            // where they are a Conv's here, which OpenVINO runs in int8)
+            // int8: quantized per output channel, so each part's weights are the file's; a
+            // stem model's parts are made from its transposed head's weights (averaged over
+            // the taps, or one row per sub-pixel) and get their own scales, one per row
             let conv_node = !transposed || sub_pixel;
             let wn = match g.calib {
-                Some(c) if conv_node => {
+                Some(c) => {
                     let q = format!("{name}_{part}");
-                    int8_weight(&q, &wp, c.weight_bits, &mut g.inits, &mut g.nodes)?;
+                    let axis = usize::from(!conv_node);
+                    int8_weight(&q, &wp, c.weight_bits, axis, &mut g.inits, &mut g.nodes)?;
                     format!("{q}.weight_dq")
                 }
-                _ => {
+                None => {
                     g.inits.push(initializer(&wn, &wp, p)?);
                     wn
                 }
@@ -1383,6 +1395,49 @@ pub fn export_calibrated(
     let x = candle_core::Tensor::from_vec(x, (n, c, h, w), &candle_core::Device::Cpu)?;
     let calib =
         super::quant::calibrate(&f32m.folded, &x, &data.display().to_string(), weight_bits)?;
+    let meta = super::Metadata {
+        precision: Precision::Int8,
+        calibration: Some(calib),
+        ..f32m.meta.clone()
+    };
+    export(&f32m.folded, &meta)
+}
+
+/// The int8 export of training folder `dir` with the activation ranges and weight bits that
+/// `int8_file` (an int8 export of the same model, perhaps by an earlier exporter) records:
+/// a re-export without its calibration frames. The file's graph is not read, only its
+/// metadata; one of another config is refused.
+pub fn export_with_calibration_of(
+    dir: &std::path::Path,
+    int8_file: &std::path::Path,
+) -> Result<OnnxModel> {
+    let f32m = export_training_dir(dir, Precision::Fp32)?;
+    let old = super::import::read_metadata(int8_file)?;
+    let bad = |what: String| crate::error::UsageError(format!("{}: {what}", int8_file.display()));
+    let calib = match (old.precision, &old.calibration) {
+        (Precision::Int8, Some(c)) => c.reused(),
+        (p, _) => {
+            return Err(bad(format!(
+                "is an {} file; --calibration-from takes an int8 file, whose calibration it reuses",
+                p.name()
+            ))
+            .into())
+        }
+    };
+    if old.config != f32m.meta.config {
+        return Err(bad(format!(
+            "is a model of another config than {}'s (features {}, widths {}, head {} against \
+             {}, {}, {}); calibrate with --calibrate DIR",
+            dir.display(),
+            old.config.features,
+            old.config.widths_label(),
+            old.config.head_label(),
+            f32m.meta.config.features,
+            f32m.meta.config.widths_label(),
+            f32m.meta.config.head_label()
+        ))
+        .into());
+    }
     let meta = super::Metadata {
         precision: Precision::Int8,
         calibration: Some(calib),

@@ -45,11 +45,18 @@ fn tensor_values(t: &pb::TensorProto) -> Option<Vec<f32>> {
     (v.len() == n).then_some(v)
 }
 
-/// Decode ONNX bytes and check they are a lightspeed model: config metadata and every layer.
-pub fn parse(bytes: Vec<u8>, path: &Path) -> Result<OnnxModel> {
-    let bad = |what: String| UsageError(format!("{}: {what}", path.display()));
+/// A lightspeed ONNX file's metadata (config, precision, calibration), its graph not read or
+/// checked: what an int8 file written by an earlier exporter still gives a re-export
+/// (`export-onnx --calibration-from`).
+pub fn read_metadata(path: &Path) -> Result<Metadata> {
+    let bytes = std::fs::read(path).map_err(|e| UsageError(format!("{}: {e}", path.display())))?;
     let proto = pb::ModelProto::decode(bytes.as_slice())
-        .map_err(|e| bad(format!("not an ONNX model ({e})")))?;
+        .map_err(|e| UsageError(format!("{}: not an ONNX model ({e})", path.display())))?;
+    metadata(&proto, path)
+}
+
+fn metadata(proto: &pb::ModelProto, path: &Path) -> Result<Metadata> {
+    let bad = |what: String| UsageError(format!("{}: {what}", path.display()));
     let prop = |k: &str| {
         proto
             .metadata_props
@@ -89,13 +96,22 @@ pub fn parse(bytes: Vec<u8>, path: &Path) -> Result<OnnxModel> {
         }
         None => None,
     };
-    let meta = Metadata {
-        config: config.clone(),
+    Ok(Metadata {
+        config,
         precision,
         training_data: prop(KEY_TRAINING).unwrap_or_default(),
         test_psnr_db: prop(KEY_PSNR).and_then(|s| s.parse().ok()),
         calibration,
-    };
+    })
+}
+
+/// Decode ONNX bytes and check they are a lightspeed model: config metadata and every layer.
+pub fn parse(bytes: Vec<u8>, path: &Path) -> Result<OnnxModel> {
+    let bad = |what: String| UsageError(format!("{}: {what}", path.display()));
+    let proto = pb::ModelProto::decode(bytes.as_slice())
+        .map_err(|e| bad(format!("not an ONNX model ({e})")))?;
+    let meta = metadata(&proto, path)?;
+    let config = meta.config.clone();
     let graph = proto
         .graph
         .as_ref()
@@ -106,7 +122,9 @@ pub fn parse(bytes: Vec<u8>, path: &Path) -> Result<OnnxModel> {
         .map(|t| (t.name.as_str(), t))
         .collect();
     let mut params = BTreeMap::new();
-    for (name, _) in layers(&config) {
+    for (name, kind) in layers(&config) {
+        // a transposed convolution's weights are [ci, co, kh, kw]: their channels on axis 1
+        let axis = usize::from(kind.is_up());
         let get = |suffix: &str| -> Result<Tensor> {
             let key = format!("{name}.{suffix}");
             let t = inits
@@ -121,11 +139,11 @@ pub fn parse(bytes: Vec<u8>, path: &Path) -> Result<OnnxModel> {
                     .and_then(|s| tensor_values(s))
                     .ok_or_else(|| bad(format!("int8 initializer '{key}' without '{skey}'")))?;
                 let n: usize = dims.iter().product();
-                if t.raw_data.len() != n || scales.len() != dims.first().copied().unwrap_or(0) {
+                if dims.len() != 4 || t.raw_data.len() != n || scales.len() != dims[axis] {
                     return Err(bad(format!("int8 initializer '{key}' has the wrong size")).into());
                 }
                 let q: Vec<i8> = t.raw_data.iter().map(|&b| b as i8).collect();
-                quant::dequantize_weights(&q, &scales)
+                quant::dequantize_weights_on(&q, &scales, &dims, axis)
             } else {
                 tensor_values(t).ok_or_else(|| {
                     bad(format!("initializer '{key}' is not float32/float16 data"))

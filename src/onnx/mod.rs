@@ -35,9 +35,10 @@ mod import;
 pub mod quant;
 
 pub use export::{
-    build, build_with, export, export_calibrated, export_training_dir, training_metadata, Layout,
+    build, build_with, export, export_calibrated, export_training_dir, export_with_calibration_of,
+    training_metadata, Layout,
 };
-pub use import::{load, parse};
+pub use import::{load, parse, read_metadata};
 
 pub const OPSET: i64 = 17;
 pub const IR_VERSION: i64 = 8;

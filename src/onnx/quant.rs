@@ -12,9 +12,12 @@
 //!   the default model's int8 file on random features): with 8-bit weights both runtimes were
 //!   19 % of the output range off the fp32 model where tract (which runs QDQ in float) was
 //!   5.6 %; with 7-bit weights all three 5.4–5.5 %. The PSNR cost of the lost bit is in the
-//!   README (Export); CPUs with VNNI or AMX sum in int32 and can take 8 bits. The 2×2 transposed convolutions stay float32: ONNX
-//!   Runtime's CPU provider has no int8 ConvTranspose (QDQ around it runs in float anyway), and
-//!   it is 1 of the model's ~10 layers by FLOPs.
+//!   README (Export); CPUs with VNNI or AMX sum in int32 and can take 8 bits. The 2×2
+//!   transposed convolutions' weights are per output channel too (axis 1 of their
+//!   [ci, co, 2, 2]): their inputs are already quantized ReLU outputs, so OpenVINO runs them
+//!   in int8 (float weights kept them f32, 16.5 % of the default's int8 graph; the default's
+//!   int8 graph 1.22× faster with them int8, `python_check/openvino_layers.py`); ONNX
+//!   Runtime's CPU provider has no int8 ConvTranspose and runs them in float either way.
 //! - Activations: per tensor, asymmetric uint8 over a calibrated range [lo, hi] (lo ≤ 0 ≤ hi),
 //!   measured in Rust by running the fp32 folded model on the calibration frames
 //!   ([`calibrate`]). The range is the 0.01st–99.99th percentile of the tensor's values, not
@@ -94,6 +97,51 @@ pub fn quantize_weights(w: &[f32], channels: usize, bits: u8) -> (Vec<i8>, Vec<f
     (q, scales)
 }
 
+/// `v` as a [d0, d1, rest] array with its first two axes swapped: [d1, d0, rest] (a
+/// ConvTranspose's [ci, co, kh, kw] weights to [co, ci, kh, kw] and back).
+pub fn swap_axes01<T: Copy>(v: &[T], d0: usize, d1: usize) -> Vec<T> {
+    let rest = v.len() / (d0 * d1).max(1);
+    let mut out = Vec::with_capacity(v.len());
+    for j in 0..d1 {
+        for i in 0..d0 {
+            let at = (i * d1 + j) * rest;
+            out.extend_from_slice(&v[at..at + rest]);
+        }
+    }
+    out
+}
+
+/// Symmetric per-channel weights along `axis` (0: a Conv's [co, ci, kh, kw]; 1: a
+/// ConvTranspose's [ci, co, kh, kw]) of a weight of shape `dims`: (values in `dims`' order, one
+/// scale per output channel).
+pub fn quantize_weights_on(
+    w: &[f32],
+    dims: &[usize],
+    axis: usize,
+    bits: u8,
+) -> (Vec<i8>, Vec<f32>) {
+    match axis {
+        0 => quantize_weights(w, dims[0], bits),
+        _ => {
+            let (d0, d1) = (dims[0], dims[1]);
+            let (q, s) = quantize_weights(&swap_axes01(w, d0, d1), d1, bits);
+            (swap_axes01(&q, d1, d0), s)
+        }
+    }
+}
+
+/// The inverse of [`quantize_weights_on`].
+pub fn dequantize_weights_on(q: &[i8], scales: &[f32], dims: &[usize], axis: usize) -> Vec<f32> {
+    match axis {
+        0 => dequantize_weights(q, scales),
+        _ => {
+            let (d0, d1) = (dims[0], dims[1]);
+            let v = dequantize_weights(&swap_axes01(q, d0, d1), scales);
+            swap_axes01(&v, d1, d0)
+        }
+    }
+}
+
 /// Dequantized per-channel int8 weights (the inverse of [`quantize_weights`]).
 pub fn dequantize_weights(q: &[i8], scales: &[f32]) -> Vec<f32> {
     let per = q.len() / scales.len().max(1);
@@ -101,6 +149,29 @@ pub fn dequantize_weights(q: &[i8], scales: &[f32]) -> Vec<f32> {
         .zip(scales)
         .flat_map(|(c, &s)| c.iter().map(move |&v| v as f32 * s))
         .collect()
+}
+
+/// How this exporter quantizes, as a file's calibration records it.
+pub fn method(weight_bits: u8) -> String {
+    format!(
+        "per-tensor uint8 over the {:.2}th-{PERCENTILE}th percentile of each convolution \
+         input; per-channel symmetric {weight_bits}-bit weights (levels ±{}) stored as int8, \
+         ConvTranspose's per output channel too",
+        100.0 - PERCENTILE,
+        weight_levels(weight_bits)
+    )
+}
+
+impl Calibration {
+    /// These ranges for a fresh export: the frames, source, ranges and weight bits kept, the
+    /// method this exporter's (a file written before an exporter change re-exported without
+    /// its calibration frames).
+    pub fn reused(&self) -> Calibration {
+        Calibration {
+            method: method(self.weight_bits),
+            ..self.clone()
+        }
+    }
 }
 
 /// The value at percentile `p` (0–100) of `v` (sorted in place).
@@ -149,13 +220,7 @@ pub fn calibrate(
         })
         .collect();
     Ok(Calibration {
-        method: format!(
-            "per-tensor uint8 over the {:.2}th-{PERCENTILE}th percentile of each convolution \
-             input; per-channel symmetric {weight_bits}-bit weights (levels ±{}) stored as int8; \
-             ConvTranspose in float",
-            100.0 - PERCENTILE,
-            weight_levels(weight_bits)
-        ),
+        method: method(weight_bits),
         frames: n,
         source: source.into(),
         ranges,
@@ -183,6 +248,26 @@ mod tests {
             assert!(q.chunks(9).all(|c| c.iter().any(|v| v.abs() == top)));
             assert!(q.iter().all(|v| v.abs() <= top));
         }
+    }
+
+    #[test]
+    fn transposed_weights_quantize_per_output_channel() {
+        // [ci 3, co 2, 2, 2]: output channel 1 is 10x channel 0, so one scale each
+        let dims = [3, 2, 2, 2];
+        let w: Vec<f32> = (0..24)
+            .map(|i| {
+                let co = (i / 4) % 2;
+                ((i % 7) as f32 - 3.0) * if co == 1 { 0.1 } else { 0.01 }
+            })
+            .collect();
+        let (q, s) = quantize_weights_on(&w, &dims, 1, 7);
+        assert_eq!(s.len(), 2);
+        assert!((s[1] / s[0] - 10.0).abs() < 1e-3, "{s:?}");
+        let back = dequantize_weights_on(&q, &s, &dims, 1);
+        for (k, (a, b)) in w.iter().zip(&back).enumerate() {
+            assert!((a - b).abs() <= 0.5 * s[(k / 4) % 2] + 1e-7, "{k}: {a} {b}");
+        }
+        assert_eq!(swap_axes01(&swap_axes01(&w, 3, 2), 2, 3), w);
     }
 
     #[test]
