@@ -199,6 +199,28 @@ def convt_float_weights(m):
     return m
 
 
+def nhwc_outputs(m, min_channels=2):
+    """The inverse of nchw_outputs: every NCHW graph output of at least `min_channels` channels
+    leaves through a Transpose to NHWC (what a stem model's sub-pixel logits do)."""
+    made_by_transpose = {n.output[0] for n in m.graph.node if n.op_type == "Transpose"}
+    for o in m.graph.output:
+        dims = o.type.tensor_type.shape.dim
+        if o.name in made_by_transpose or len(dims) != 4 or dims[1].dim_value < min_channels:
+            continue
+        inner = o.name + "_nchw"
+        for p in m.graph.node:
+            p.output[:] = [inner if t == o.name else t for t in p.output]
+            p.input[:] = [inner if t == o.name else t for t in p.input]
+        m.graph.node.append(helper.make_node("Transpose", [inner], [o.name], name=o.name + "_nhwc",
+                                             perm=[0, 2, 3, 1]))
+        old = [onnx.TensorShapeProto.Dimension() for _ in dims]
+        for k, d in enumerate(dims):
+            old[k].CopyFrom(d)
+        for k, src in enumerate([0, 2, 3, 1]):
+            dims[k].CopyFrom(old[src])
+    return m
+
+
 def channels(m):
     return m.graph.input[0].type.tensor_type.shape.dim[1].dim_value
 
@@ -291,6 +313,7 @@ def main():
     variants = [("as exported", lambda m: m), ("decoder Concat split into two Convs", split_concat),
                 ("ConvTranspose as Conv + DepthToSpace", convt_as_depth_to_space),
                 ("NHWC outputs left in NCHW", nchw_outputs),
+                ("NCHW outputs in NHWC", nhwc_outputs),
                 ("ConvTranspose weights in int8", convt_int8_weights),
                 ("ConvTranspose weights in float", convt_float_weights)]
     built = []

@@ -1396,7 +1396,32 @@ fn pooled_frame_equals_the_training_forms() {
                 outputs[sc + 1].extend(pooled(i, sc * k2 + sc, 0));
             }
         }
-        let views: Vec<&[f32]> = outputs.iter().map(|v| v.as_slice()).collect();
+        // planes of 16 channels or more (the 5x5 kernels' scales) come in NHWC
+        use lightspeed::model::pooled_head::{logit_planes, PlaneOrder};
+        let nhwc = |v: &[f32], c: usize, lhw: usize| -> Vec<f32> {
+            let t = Tensor::from_vec(v.to_vec(), (n, c, lhw), &Device::Cpu).unwrap();
+            let t = t.permute((0, 2, 1)).unwrap().contiguous().unwrap();
+            t.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+        };
+        let ordered = |cfg: &ModelConfig, planes: &[Vec<f32>]| -> Vec<Vec<f32>> {
+            let orders = logit_planes(cfg, h, w);
+            assert_eq!(orders.len(), planes.len());
+            planes
+                .iter()
+                .zip(orders)
+                .map(|(v, (c, lhw, order))| match order {
+                    PlaneOrder::Nhwc => nhwc(v, c, lhw),
+                    _ => v.clone(),
+                })
+                .collect()
+        };
+        let in_order = ordered(&cfg, &outputs);
+        assert_eq!(
+            in_order != outputs,
+            k2 >= 16,
+            "k {k}: NHWC planes exactly where there are 16 channels or more"
+        );
+        let views: Vec<&[f32]> = in_order.iter().map(|v| v.as_slice()).collect();
         let mut out = vec![0.0f32; n * 3 * hw];
         use lightspeed::model::pooled_head::pooled_batch;
         pooled_batch(&cfg, "test", &views, &xv, n, h, w, &mut out).unwrap();
@@ -1433,7 +1458,7 @@ fn pooled_frame_equals_the_training_forms() {
                 .to_vec1::<f32>()
                 .unwrap()
         };
-        let mut sub = outputs.clone();
+        let mut sub = ordered(&stem, &outputs);
         sub[0] = s2d(&outputs[0], k2);
         sub[sc] = s2d(&outputs[sc], sc);
         if with_detail {

@@ -65,25 +65,53 @@ pub fn runs_here(cfg: &ModelConfig) -> bool {
         && !cfg.recurrent
 }
 
-/// The (channels, pixels) of each logits output of a pooled head's graph that ends at its
-/// logits (`onnx::Layout::SplitHeadLogits`), in output order: each scale's k² at its own
+/// How one logits output of a graph that ends at the logits lays out its values.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PlaneOrder {
+    /// `[c, h, w]`, what the head reads.
+    Nchw,
+    /// `[h, w, c]` ([`nhwc_to_nchw`] puts it back): a plane of at least [`NHWC_MIN_CHANNELS`]
+    /// channels.
+    Nhwc,
+    /// A stem model's full-resolution plane of `c` channels as `4c` at half the resolution,
+    /// NHWC, channel `c·4 + ky·2 + kx` holding pixel `(2y + ky, 2x + kx)` of plane `c`
+    /// ([`depth_to_space2`] puts it back).
+    SubPixel,
+}
+
+/// Logits planes of at least this many channels leave the graph in NHWC, the layout
+/// OpenVINO's convolutions make, and are put back to NCHW here: OpenVINO reorders a 25- or
+/// 36-channel f32 plane to NCHW with its generic `reorder_f32` kernel (0.42 ms a frame for
+/// the 5×5 high tier's scale 0, 39 % of its int8 graph), a 9-channel one with
+/// `reorder_brgemm_f32` (0.013 ms). Measured with `python_check/openvino_layers.py`'s variant
+/// "NCHW outputs in NHWC" on `ov_graph`'s logits graphs (2026-12-25, AMD EPYC Zen 5, batch 32,
+/// 10 interleaved rounds): the high tier's int8 graph 2.07× faster with every plane of ≥ 2
+/// channels in NHWC, 2.03× with those of ≥ 16 (its bf16 graph 1.04×); the default's (9
+/// channels) 1.00× in int8 and 1.02× in bf16, so its planes stay NCHW and skip the copy here.
+pub const NHWC_MIN_CHANNELS: usize = 16;
+
+/// The (channels, pixels, order) of each logits output of a pooled head's graph that ends at
+/// its logits (`onnx::Layout::SplitHeadLogits`), in output order: each scale's k² at its own
 /// resolution, the S blend logits, and a detail model's one. A stem model's full-resolution
-/// ones (scale 0's, the blend's, the detail's) come as 4× the channels at half the resolution,
-/// in NHWC, channel `c·4 + ky·2 + kx` holding pixel `(2y + ky, 2x + kx)` of plane `c`
-/// ([`depth_to_space2`] puts them back).
-pub fn logit_planes(cfg: &ModelConfig, h: usize, w: usize) -> Vec<(usize, usize)> {
+/// ones (scale 0's, the blend's, the detail's) come as 4× the channels at half the resolution
+/// ([`PlaneOrder::SubPixel`]); other planes of at least [`NHWC_MIN_CHANNELS`] channels in NHWC.
+pub fn logit_planes(cfg: &ModelConfig, h: usize, w: usize) -> Vec<(usize, usize, PlaneOrder)> {
     let (k2, ns) = (cfg.kernel_size * cfg.kernel_size, cfg.kernel_scales);
+    let order = |c: usize| match c >= NHWC_MIN_CHANNELS {
+        true => PlaneOrder::Nhwc,
+        false => PlaneOrder::Nchw,
+    };
     let full = |c: usize| {
         if cfg.stem {
-            (4 * c, h * w / 4)
+            (4 * c, h * w / 4, PlaneOrder::SubPixel)
         } else {
-            (c, h * w)
+            (c, h * w, order(c))
         }
     };
-    let mut planes: Vec<(usize, usize)> = (0..ns)
+    let mut planes: Vec<_> = (0..ns)
         .map(|s| match s {
             0 => full(k2),
-            _ => (k2, (h >> s) * (w >> s)),
+            _ => (k2, (h >> s) * (w >> s), order(k2)),
         })
         .collect();
     planes.push(full(ns));
@@ -91,6 +119,23 @@ pub fn logit_planes(cfg: &ModelConfig, h: usize, w: usize) -> Vec<(usize, usize)
         planes.push(full(1));
     }
     planes
+}
+
+/// `[hw, c]` (NHWC) to `[c, hw]`.
+pub fn nhwc_to_nchw(src: &[f32], c: usize, hw: usize) -> Vec<f32> {
+    assert_eq!(src.len(), c * hw, "nhwc_to_nchw: input");
+    let mut out = vec![0.0f32; c * hw];
+    // 64 pixels at a time, so the c output rows being written stay in cache
+    for p0 in (0..hw).step_by(64) {
+        let p1 = (p0 + 64).min(hw);
+        for ch in 0..c {
+            let row = &mut out[ch * hw + p0..ch * hw + p1];
+            for (k, o) in row.iter_mut().enumerate() {
+                *o = src[(p0 + k) * c + ch];
+            }
+        }
+    }
+    out
 }
 
 /// `[h/2, w/2, 4c]` (NHWC, channel `c·4 + ky·2 + kx`) to `[c, h, w]`: the rearrangement a
@@ -134,7 +179,7 @@ pub fn pooled_batch(
         outputs.len(),
         planes.len()
     );
-    for (d, &(c, lhw)) in outputs.iter().zip(&planes) {
+    for (d, &(c, lhw, _)) in outputs.iter().zip(&planes) {
         anyhow::ensure!(
             d.len() == b * c * lhw,
             "{runtime}: logits have {} values, expected {b}x{c}x{lhw}",
@@ -143,30 +188,28 @@ pub fn pooled_batch(
     }
     let (hw, ns) = (h * w, cfg.kernel_scales);
     let fin = cfg.in_channels() * hw;
-    let frame = |j: usize, i: usize| {
-        let (c, lhw) = planes[j];
-        &outputs[j][i * c * lhw..(i + 1) * c * lhw]
-    };
     let job = |(i, o): (usize, &mut [f32])| {
-        // a stem model's full-resolution logits, back from sub-pixel order
-        let full: Vec<Vec<f32>> = if cfg.stem {
-            let k2 = cfg.kernel_size * cfg.kernel_size;
-            let mut v = vec![depth_to_space2(frame(0, i), k2, h, w)];
-            v.push(depth_to_space2(frame(ns, i), ns, h, w));
-            if cfg.albedo_detail {
-                v.push(depth_to_space2(frame(ns + 1, i), 1, h, w));
-            }
-            v
-        } else {
-            vec![]
-        };
-        let part = |j: usize, f: usize| full.get(f).map_or_else(|| frame(j, i), |v| v.as_slice());
+        // frame i's planes, put back to NCHW where they left in another order
+        let frame: Vec<&[f32]> = (0..planes.len())
+            .map(|j| {
+                let (c, lhw, _) = planes[j];
+                &outputs[j][i * c * lhw..(i + 1) * c * lhw]
+            })
+            .collect();
+        let moved: Vec<Option<Vec<f32>>> = planes
+            .iter()
+            .zip(&frame)
+            .map(|(&(c, lhw, order), &f)| match order {
+                PlaneOrder::Nchw => None,
+                PlaneOrder::Nhwc => Some(nhwc_to_nchw(f, c, lhw)),
+                PlaneOrder::SubPixel => Some(depth_to_space2(f, c / 4, h, w)),
+            })
+            .collect();
+        let plane = |j: usize| moved[j].as_deref().unwrap_or(frame[j]);
         let logits = FrameLogits {
-            scales: (0..ns)
-                .map(|j| if j == 0 { part(0, 0) } else { frame(j, i) })
-                .collect(),
-            blend: part(ns, 1),
-            detail: cfg.albedo_detail.then(|| part(ns + 1, 2)),
+            scales: (0..ns).map(plane).collect(),
+            blend: plane(ns),
+            detail: cfg.albedo_detail.then(|| plane(ns + 1)),
         };
         pooled_frame(cfg, &x[i * fin..(i + 1) * fin], &logits, h, w, o);
     };

@@ -772,7 +772,7 @@ struct Graph<'a> {
     blend_logit: Option<String>,
     /// [`Layout::SplitHeadLogits`]: the graph ends at the head's logits.
     logits_out: bool,
-    /// The graph's outputs other than `output`: (name, channels, times halved), set by
+    /// The graph's outputs other than `output`: (name, channels, times halved, NHWC), set by
     /// [`Layout::SplitHeadLogits`].
     logit_outputs: Vec<(String, usize, usize, bool)>,
 }
@@ -1099,12 +1099,14 @@ impl Graph<'_> {
             } else {
                 out
             };
-            if !(transposed && sub_pixel) {
+            // sub-pixel parts, and where the graph ends at the logits those of 16 channels or
+            // more, leave in NHWC, the layout OpenVINO's Conv makes: its reorder of such an f32
+            // output back to NCHW is a generic kernel (`pooled_head::NHWC_MIN_CHANNELS`)
+            let nhwc = (transposed && sub_pixel)
+                || (g.logits_out && n >= crate::model::pooled_head::NHWC_MIN_CHANNELS);
+            if !nhwc {
                 return Ok(out);
             }
-            // sub-pixel parts leave in NHWC, the layout OpenVINO's Conv makes: its reorder of
-            // a 36-channel f32 output back to NCHW is a generic kernel, and the int8 graph
-            // runs 1.82x faster without it (bf16 1.02x)
             let t = format!("{out}_nhwc");
             let mut n = node("Transpose", &t, &[&out], &t);
             n.attribute.push(attr_ints("perm", &[0, 2, 3, 1]));
@@ -1136,16 +1138,17 @@ impl Graph<'_> {
         if self.logits_out {
             // (a stem model's full-resolution parts: 4x the channels at half the resolution,
             // NHWC)
+            let nhwc = |c: usize| c >= crate::model::pooled_head::NHWC_MIN_CHANNELS;
             let full = |l: String, c: usize| match sub_pixel {
                 true => (l, 4 * c, 1, true),
-                false => (l, c, 0, false),
+                false => (l, c, 0, nhwc(c)),
             };
             let mut outs: Vec<(String, usize, usize, bool)> = scales
                 .into_iter()
                 .enumerate()
                 .map(|(sc, l)| match sc {
                     0 => full(l, k2),
-                    _ => (l, k2, sc, false),
+                    _ => (l, k2, sc, nhwc(k2)),
                 })
                 .collect();
             outs.push(full(blend, ns));
