@@ -17,11 +17,12 @@ Xeon Ice Lake (AVX-512 + VNNI; docs/bench/pareto2_*.json, studies/pareto2.bench.
 on the AMD EPYC Zen 5 (AVX-512, VNNI, AVX512-BF16; docs/bench/bench_zen5_*.json, 2026-12-24,
 docs/benchmarks.md "On an AMD EPYC Zen 5"; the high tier's two of five runs that afternoon,
 docs/experiments.md "The albedo's detail after the kernel head"), and for the two tiers the
-four runs of 2026-12-25 after their head moved out of OpenVINO (docs/bench/head_out_bench/,
-`lightspeed bench --quality fast|high --runtimes ort,openvino --precisions fp32,bf16,int8
---batches 1,32 --budget 4 --with-oidn`, the tiers alternating; docs/runtimes.md "The pooled
-head outside OpenVINO"). Standard library only; tests/docs.rs checks that the README holds
-exactly this output.
+runs of 2026-12-25 after their int8 files' transposed convolutions became int8 and the high
+tier's 25-channel logits left OpenVINO in NHWC (docs/bench/int8_layout/, `lightspeed bench
+[--quality high] --runtimes tract,ort,openvino --precisions fp32,bf16,int8 --batches 1,32
+--budget 4 --with-oidn`: the default's eight, the high tier's three, the last three pairs
+alternating; docs/experiments.md "int8 transposed convolutions and NHWC logits"). Standard
+library only; tests/docs.rs checks that the README holds exactly this output.
 """
 import json
 import os
@@ -99,8 +100,11 @@ def main():
     epyc = {m: runs(f"docs/bench/bench_avx2_{m}.json", f"docs/bench/bench_avx2_{m}_run2.json") for m, _, _ in MODELS}
     icelake = {m: runs(f"docs/bench/pareto2_{m}.json") for m, _, _ in MODELS}
     zen5 = {m: runs(f"docs/bench/bench_zen5_{m}.json", f"docs/bench/bench_zen5_{m}_run2.json") for m, _, _ in MODELS}
-    for m, tier in (("rs-d3w16-k3s4-pooled-detail", "fast"), ("rs-d3w16-k5s4-pooled-detail", "high")):
-        zen5[m] = runs(*(f"docs/bench/head_out_bench/{tier}_run{r}.json" for r in (1, 2, 3, 4)))
+    tiers = "docs/bench/int8_layout"
+    zen5["rs-d3w16-k3s4-pooled-detail"] = runs(
+        *(f"{tiers}/bench_fast_early_run{r}.json" for r in range(1, 6)),
+        *(f"{tiers}/bench_fast_run{r}.json" for r in range(1, 4)))
+    zen5["rs-d3w16-k5s4-pooled-detail"] = runs(*(f"{tiers}/bench_high_run{r}.json" for r in range(1, 4)))
     rows = []
     blur = lambda d: next(r for m, r in d.items() if m.startswith("Gaussian blur"))  # noqa: E731
     rows.append(("noisy 1-spp input", quality(rt60["noisy (1 spp)"]), quality(st["noisy (1 spp)"]), "—", "—", "—"))
@@ -122,7 +126,7 @@ def main():
            "| structured family: 10 held-out scenes (120 views) "
            "| frames/s, × OIDN fast: AMD EPYC (AVX2; two runs) "
            "| frames/s, × OIDN fast: Intel Xeon Ice Lake (AVX-512, VNNI) "
-           "| frames/s, × OIDN fast: AMD EPYC Zen 5 (AVX-512, VNNI, bf16; two runs, the tiers four) |",
+           "| frames/s, × OIDN fast: AMD EPYC Zen 5 (AVX-512, VNNI, bf16; two runs, the tiers eight and three) |",
            "|---|---:|---:|---:|---:|---:|"]
     out += ["| " + " | ".join(r) + " |" for r in rows]
     print("\n".join(out))
