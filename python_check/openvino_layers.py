@@ -16,7 +16,8 @@ MODEL.onnx OV.onnx`.
 2. Equivalent graphs, compiled side by side and timed in interleaved rounds (the median of
    15 requests per round; the speed-up is the median over rounds of baseline time / variant
    time, so a shared machine's drift cancels): the file as it is; every decoder Concat + Conv
-   split into two Convs on the two inputs and an Add (no Concat); every ConvTranspose 2x2 /
+   split into two Convs on the two inputs and an Add (no Concat; int8 graphs: each input
+   quantized with the Concat's range, the int8 weights split); every ConvTranspose 2x2 /
    stride 2 as a 1x1 Conv to 4x the channels + DepthToSpace; every output that leaves through a
    Transpose (a stem model's NHWC sub-pixel logits) left in NCHW instead; int8 files: every
    float ConvTranspose weight fed a dequantized input made int8 per output channel, and every
@@ -54,7 +55,7 @@ def out_channels(m, tensor):
     by_out = {n.output[0]: n for n in m.graph.node}
     w = inits(m)
     n = by_out[tensor]
-    while n.op_type in ("Relu", "DepthToSpace"):
+    while n.op_type in ("Relu", "DepthToSpace", "QuantizeLinear", "DequantizeLinear"):
         scale = 4 if n.op_type == "DepthToSpace" else 1
         n = by_out[n.input[0]]
         if scale == 4:
@@ -90,6 +91,56 @@ def split_concat(m):
             assert off == weight.shape[1], "concat channels"
             nodes.append(helper.make_node("Add", parts, [n.output[0]], name=n.name + ".add"))
         else:
+            nodes.append(n)
+    del m.graph.node[:]
+    m.graph.node.extend(nodes)
+    return m
+
+
+def split_concat_int8(m):
+    """int8 graphs: Conv(DQ(Q(Concat(a, b)))) -> Conv_a(DQ(Q(a))) + Conv_b(DQ(Q(b))), each
+    input quantized with the Concat's scale and the int8 weights split along input channels:
+    the same sum, no Concat (split_concat leaves int8 graphs as they are)."""
+    w = inits(m)
+    by_out = {n.output[0]: n for n in m.graph.node}
+    readers = collections.defaultdict(list)
+    for n in m.graph.node:
+        for t in n.input:
+            readers[t].append(n)
+    replace, drop = {}, set()
+    for cat in (n for n in m.graph.node if n.op_type == "Concat"):
+        q = readers[cat.output[0]]
+        if len(q) != 1 or q[0].op_type != "QuantizeLinear":
+            continue
+        q = q[0]
+        dq = readers[q.output[0]][0]
+        conv = readers[dq.output[0]][0]
+        if conv.op_type != "Conv" or conv.input[1] not in by_out:
+            continue
+        wdq = by_out[conv.input[1]]
+        wq = w[wdq.input[0]]
+        attrs = {a.name: helper.get_attribute_value(a) for a in conv.attribute}
+        new, parts, off = [], [], 0
+        for k, src in enumerate(cat.input):
+            c = out_channels(m, src)
+            b = f"{conv.name}.part{k}"
+            m.graph.initializer.append(nh.from_array(np.ascontiguousarray(wq[:, off:off + c]), b + ".wq"))
+            off += c
+            new += [helper.make_node("DequantizeLinear", [b + ".wq", *wdq.input[1:]], [b + ".w"], name=b + ".wdq", axis=0),
+                    helper.make_node("QuantizeLinear", [src, *q.input[1:]], [b + ".xq"], name=b + ".xq"),
+                    helper.make_node("DequantizeLinear", [b + ".xq", *q.input[1:]], [b + ".x"], name=b + ".xdq"),
+                    helper.make_node("Conv", [b + ".x", b + ".w"] + ([conv.input[2]] if k == 0 else []),
+                                     [b], name=b, **attrs)]
+            parts.append(b)
+        assert off == wq.shape[1], "concat channels"
+        new.append(helper.make_node("Add", parts, [conv.output[0]], name=conv.name + ".add"))
+        replace[conv.output[0]] = new
+        drop |= {cat.output[0], q.output[0], dq.output[0]}
+    nodes = []
+    for n in m.graph.node:
+        if n.output[0] in replace:
+            nodes += replace[n.output[0]]
+        elif n.output[0] not in drop:
             nodes.append(n)
     del m.graph.node[:]
     m.graph.node.extend(nodes)
@@ -311,6 +362,7 @@ def main():
     src = onnx.load(a.model)
     c = channels(src)
     variants = [("as exported", lambda m: m), ("decoder Concat split into two Convs", split_concat),
+                ("int8 decoder Concat split into two Convs", split_concat_int8),
                 ("ConvTranspose as Conv + DepthToSpace", convt_as_depth_to_space),
                 ("NHWC outputs left in NCHW", nchw_outputs),
                 ("NCHW outputs in NHWC", nhwc_outputs),
