@@ -1018,6 +1018,65 @@ fn int8_export_is_calibrated_checked_and_close_to_fp32() {
         std::fs::read(&f).unwrap() == before,
         "the source file changed"
     );
+    // an int8 file as the exporter wrote them before its transposed convolutions' weights were
+    // int8 (float weights read straight by the ConvTranspose): refused with the way to
+    // re-export it, which --calibration-from then takes, to the current file
+    let earlier = d.path().join("earlier.int8.onnx");
+    {
+        use prost::Message;
+        use tract_onnx::pb;
+        let mut p = pb::ModelProto::decode(before.as_slice()).unwrap();
+        let g = p.graph.as_mut().unwrap();
+        let key = "dec0.up.weight";
+        let t = g
+            .initializer
+            .iter()
+            .find(|t| t.name == key)
+            .unwrap()
+            .clone();
+        let scales: Vec<f32> = g
+            .initializer
+            .iter()
+            .find(|t| t.name == format!("{key}_scale"))
+            .unwrap()
+            .raw_data
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+            .collect();
+        let dims: Vec<usize> = t.dims.iter().map(|&v| v as usize).collect();
+        let q: Vec<i8> = t.raw_data.iter().map(|&v| v as i8).collect();
+        let w = onnx::quant::dequantize_weights_on(&q, &scales, &dims, 1);
+        g.initializer
+            .retain(|t| !t.name.starts_with(&format!("{key}_")) && t.name != key);
+        g.initializer.push(pb::TensorProto {
+            name: key.into(),
+            dims: t.dims.clone(),
+            data_type: pb::tensor_proto::DataType::Float as i32,
+            raw_data: w.iter().flat_map(|v| v.to_le_bytes()).collect(),
+            ..Default::default()
+        });
+        g.node.retain(|n| n.output[0] != format!("{key}_dq"));
+        for n in &mut g.node {
+            for i in &mut n.input {
+                if *i == format!("{key}_dq") {
+                    *i = key.into();
+                }
+            }
+        }
+        std::fs::write(&earlier, p.encode_to_vec()).unwrap();
+    }
+    let (rc, _, err) = psnr("ort", &earlier, "int8");
+    assert_eq!(rc, 2, "{err}");
+    assert!(
+        err.contains("--calibration-from") && err.trim().lines().count() == 1,
+        "{err}"
+    );
+    let (rc, _, err) = from(&again, &earlier);
+    assert_eq!(rc, 0, "{err}");
+    assert!(
+        std::fs::read(&again).unwrap() == before,
+        "the earlier file's re-export"
+    );
     // bad flags and an empty calibration folder
     let empty = d.path().join("empty");
     std::fs::create_dir(&empty).unwrap();

@@ -190,9 +190,16 @@ fn check_canonical(
             .zip(&w.node)
             .position(|(a, b)| a != b)
             .unwrap_or(g.node.len().min(w.node.len()));
+        // an int8 file of an earlier exporter keeps its calibration: the re-export can reuse it
+        let how = match meta.precision {
+            Precision::Int8 => {
+                " (`--precision int8 --calibration-from` this file reuses its calibration)"
+            }
+            _ => "",
+        };
         return Err(format!(
             "the graph differs from the one lightspeed writes for this config at node {at} \
-             ('{}'); re-export it with `lightspeed export-onnx`",
+             ('{}'); re-export it with `lightspeed export-onnx`{how}",
             g.node.get(at).map(|n| n.name.as_str()).unwrap_or("missing")
         ));
     }
