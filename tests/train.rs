@@ -1115,6 +1115,74 @@ fn init_narrows_a_pooled_kernel_head_to_its_centre_taps() {
     );
 }
 
+/// `train --init` from a model without a stem into one with a stem wider than its level 0:
+/// the layer after the stem keeps the trained weights on its first input channels and starts
+/// at zero on the new ones; every other trained layer is kept as it is. A stem narrower than
+/// level 0 is refused in one line, exit 2.
+#[test]
+fn init_widens_the_layer_after_a_wider_stem() {
+    let d = tempfile::tempdir().unwrap();
+    let (base, wide) = (d.path().join("plain"), d.path().join("stem"));
+    let arch = |widths: &'static str| -> Vec<&'static str> {
+        vec![
+            "--depth",
+            "2",
+            "--widths",
+            widths,
+            "--head",
+            "kernel",
+            "--kernel-size",
+            "3",
+            "--kernel-scales",
+            "2",
+            "--kernel-pyramid",
+            "pooled",
+            "--epochs2",
+            "0",
+            "--epochs1",
+            "1",
+        ]
+    };
+    let (rc, _, err) = train_cli(&base, &arch("4,6,8"));
+    assert_eq!(rc, 0, "{err}");
+    let b = base.to_str().unwrap();
+    let mut a = arch("10,6,8");
+    a.extend(["--stem", "--lr", "1e-9", "--init", b]);
+    let (rc, _, err) = train_cli(&wide, &a);
+    assert_eq!(rc, 0, "{err}");
+    let load = |dir: &std::path::Path| {
+        candle_core::safetensors::load(dir.join("model.safetensors"), &Device::Cpu).unwrap()
+    };
+    let (tp, ts) = (load(&base), load(&wide));
+    let v = |t: &candle_core::Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let close = |x: &[f32], y: &[f32]| {
+        x.len() == y.len() && x.iter().zip(y).all(|(p, q)| (p - q).abs() < 1e-5)
+    };
+    let w = &ts["enc1.conv1.weight"];
+    assert_eq!(w.dims(), &[6, 10, 3, 3]);
+    let trained = w.narrow(1, 0, 4).unwrap().contiguous().unwrap();
+    assert!(close(&v(&trained), &v(&tp["enc1.conv1.weight"])));
+    let new = w.narrow(1, 4, 6).unwrap().contiguous().unwrap();
+    assert!(
+        v(&new).iter().all(|x| x.abs() < 1e-6),
+        "the new input channels start at 0"
+    );
+    for (name, t) in &ts {
+        if name.starts_with("stem.") || name.starts_with("head.") || name.contains("running") {
+            continue;
+        }
+        if name != "enc1.conv1.weight" {
+            assert!(close(&v(t), &v(&tp[name])), "{name} is not the trained one");
+        }
+    }
+    // a stem narrower than the trained level 0
+    let mut a = arch("2,6,8");
+    a.extend(["--stem", "--init", b]);
+    let (rc, _, err) = train_cli(&d.path().join("narrow"), &a);
+    assert_eq!(rc, 2, "{err}");
+    assert_eq!(err.trim().lines().count(), 1, "{err}");
+}
+
 /// `--lr-decay cosine`: `--lr` through phase 1, then down a half cosine to 1 % over phase 2
 /// (over phase 1 without a phase 2); recorded in the config, and a resume with another
 /// schedule is refused.

@@ -596,7 +596,18 @@ pub fn resolve_init(init: &Path, config: &ModelConfig) -> Result<PathBuf> {
         t.features = t.features.with_aux(config.features.1);
         // a recurrent model may start from the per-frame model it widens
         t.recurrent |= config.recurrent;
-        // and a stem model from one without: every layer but the stem and the head is the same
+        // and a stem model from one without: every layer but the stem and the head is the same;
+        // its level-0 width, only the stem's output width there, may be wider (the layer that
+        // reads the stem keeps its trained input channels, the new ones start at zero)
+        let wider_stem = config.stem
+            && !theirs.stem
+            && !t.widths.is_empty()
+            && config.widths.len() == t.widths.len()
+            && config.widths[0] >= t.widths[0];
+        if wider_stem {
+            t.width = config.width;
+            t.widths[0] = config.widths[0];
+        }
         t.stem |= config.stem;
         // a pooled kernel head with smaller kernels may start from one with larger ones: its
         // taps are their centre ones
@@ -676,11 +687,16 @@ fn narrowed_head_axis(
 /// per-frame one, its history weighed by σ(0) · mask, half wherever the warp is valid. A head
 /// with larger kernels ([`narrows_kernel`]) gives its centre taps' rows ([`centre_tap_rows`]).
 /// A stem model started from one without keeps the seeded stem and head (the rest is the
-/// same layers at the same levels).
+/// same layers at the same levels); with a stem wider than that model's level 0, the layer
+/// after the stem gets the trained weights on its first input channels and zeros on the rest,
+/// so the new stem channels start unused and are learnt (the stem itself is seeded, not zero).
 fn load_widened(varmap: &mut candle_nn::VarMap, file: &Path, config: &ModelConfig) -> Result<()> {
     let tensors = candle_core::safetensors::load(file, &Device::Cpu)?;
     let data = varmap.data().lock().expect("varmap lock");
     let stem_from_plain = config.stem && !tensors.contains_key("stem.weight");
+    // the layer after the stem, whose input channels are the stem's width
+    let stem_reader =
+        stem_from_plain.then(|| format!("{}.weight", crate::model::arch::layers(config)[1].name));
     for (name, var) in data.iter() {
         if stem_from_plain && (name.starts_with("stem.") || name.starts_with("head.")) {
             continue;
@@ -709,7 +725,7 @@ fn load_widened(varmap: &mut candle_nn::VarMap, file: &Path, config: &ModelConfi
             let idx = Tensor::new(keep.as_slice(), t.device())?;
             t.index_select(&idx, axis)?
         } else {
-            if !config.recurrent {
+            if !config.recurrent && stem_reader.as_deref() != Some(name.as_str()) {
                 anyhow::bail!("'{name}' is {:?}, the model needs {want:?}", t.dims());
             }
             let axis = (0..want.len())
