@@ -139,8 +139,10 @@ pub struct TrainArgs {
     /// (e.g. models/rs-d3w16-k3s4-pooled-detail, to fine-tune the default model on renders of
     /// your own scene) or a .safetensors file in one. Its architecture must match the flags
     /// (the error names the flags to pass), but for a smaller --kernel-size of a pooled kernel
-    /// head, which starts from the centre taps of the model's kernels; the optimizer and the
-    /// schedule start afresh.
+    /// head, which starts from the centre taps of the model's kernels, and for --stem from a
+    /// model without one (the stem and head start afresh; the stem's width, the first of
+    /// --widths, may be larger than the model's level 0); the optimizer and the schedule start
+    /// afresh.
     #[arg(long, value_name = "DIR|FILE")]
     pub init: Option<PathBuf>,
 }
