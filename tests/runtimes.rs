@@ -874,8 +874,8 @@ fn int8_export_is_calibrated_checked_and_close_to_fp32() {
     let f = d.path().join("plaza-w16.int8.onnx");
     let ckpt = repo().join("models/plaza-w16");
     let sample = sample_dir();
-    // the int8 export of plaza-w16 calibrated on 16 sample frames, with `extra` flags
-    let export_int8 = |out: &Path, extra: &[&str]| {
+    // plaza-w16's int8 export to `out`, with `how` (its calibration) and other flags
+    let export = |out: &Path, how: &[&str]| {
         let mut args = vec![
             "export-onnx",
             "--checkpoint",
@@ -884,13 +884,20 @@ fn int8_export_is_calibrated_checked_and_close_to_fp32() {
             out.to_str().unwrap(),
             "--precision",
             "int8",
+        ];
+        args.extend(how);
+        run_cli(&args)
+    };
+    // calibrated on 16 sample frames, with `extra` flags
+    let export_int8 = |out: &Path, extra: &[&str]| {
+        let mut how = vec![
             "--calibrate",
             sample.to_str().unwrap(),
             "--calib-frames",
             "16",
         ];
-        args.extend(extra);
-        run_cli(&args)
+        how.extend(extra);
+        export(out, &how)
     };
     let (rc, out, err) = export_int8(&f, &[]);
     assert_eq!(rc, 0, "{err}");
@@ -979,19 +986,8 @@ fn int8_export_is_calibrated_checked_and_close_to_fp32() {
     );
     // --calibration-from: the same file again from its recorded ranges, no frames read
     let again = d.path().join("again.int8.onnx");
-    let from = |out: &Path, file: &Path| {
-        run_cli(&[
-            "export-onnx",
-            "--checkpoint",
-            ckpt.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-            "--precision",
-            "int8",
-            "--calibration-from",
-            file.to_str().unwrap(),
-        ])
-    };
+    let from =
+        |out: &Path, file: &Path| export(out, &["--calibration-from", file.to_str().unwrap()]);
     let (rc, _, err) = from(&again, &f);
     assert_eq!(rc, 0, "{err}");
     assert!(err.contains("reused"), "{err}");

@@ -90,6 +90,12 @@ pub enum PlaneOrder {
 /// channels) 1.00× in int8 and 1.02× in bf16, so its planes stay NCHW and skip the copy here.
 pub const NHWC_MIN_CHANNELS: usize = 16;
 
+/// Whether a (not sub-pixel) logits plane of `channels` leaves the graph in NHWC: the one
+/// rule the export and [`logit_planes`] share.
+pub fn leaves_nhwc(channels: usize) -> bool {
+    channels >= NHWC_MIN_CHANNELS
+}
+
 /// The (channels, pixels, order) of each logits output of a pooled head's graph that ends at
 /// its logits (`onnx::Layout::SplitHeadLogits`), in output order: each scale's k² at its own
 /// resolution, the S blend logits, and a detail model's one. A stem model's full-resolution
@@ -97,7 +103,7 @@ pub const NHWC_MIN_CHANNELS: usize = 16;
 /// ([`PlaneOrder::SubPixel`]); other planes of at least [`NHWC_MIN_CHANNELS`] channels in NHWC.
 pub fn logit_planes(cfg: &ModelConfig, h: usize, w: usize) -> Vec<(usize, usize, PlaneOrder)> {
     let (k2, ns) = (cfg.kernel_size * cfg.kernel_size, cfg.kernel_scales);
-    let order = |c: usize| match c >= NHWC_MIN_CHANNELS {
+    let order = |c: usize| match leaves_nhwc(c) {
         true => PlaneOrder::Nhwc,
         false => PlaneOrder::Nchw,
     };

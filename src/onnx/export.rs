@@ -1101,9 +1101,9 @@ impl Graph<'_> {
             };
             // sub-pixel parts, and where the graph ends at the logits those of 16 channels or
             // more, leave in NHWC, the layout OpenVINO's Conv makes: its reorder of such an f32
-            // output back to NCHW is a generic kernel (`pooled_head::NHWC_MIN_CHANNELS`)
+            // output back to NCHW is a generic kernel (`pooled_head::leaves_nhwc`)
             let nhwc = (transposed && sub_pixel)
-                || (g.logits_out && n >= crate::model::pooled_head::NHWC_MIN_CHANNELS);
+                || (g.logits_out && crate::model::pooled_head::leaves_nhwc(n));
             if !nhwc {
                 return Ok(out);
             }
@@ -1138,7 +1138,7 @@ impl Graph<'_> {
         if self.logits_out {
             // (a stem model's full-resolution parts: 4x the channels at half the resolution,
             // NHWC)
-            let nhwc = |c: usize| c >= crate::model::pooled_head::NHWC_MIN_CHANNELS;
+            let nhwc = crate::model::pooled_head::leaves_nhwc;
             let full = |l: String, c: usize| match sub_pixel {
                 true => (l, 4 * c, 1, true),
                 false => (l, c, 0, nhwc(c)),
