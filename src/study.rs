@@ -19,12 +19,14 @@
 //! (resumed from its checkpoint when it was interrupted, skipped when finished), then is scored:
 //! PSNR, SSIM and ꟻLIP on the dataset's val and test splits (which a scene-split dataset holds out
 //! by scene) and on the test split of every `held_out` folder, FLOPs per frame, frames/s of the
-//! fastest of tract, ONNX Runtime and OpenVINO (fp32, and OpenVINO bf16 where the CPU has bf16
-//! units; batch 32; once all runs are trained, every run is timed again in three rounds, the
-//! runs taking turns, so that they share the machine's drift), training wall time. With an
-//! `"oidn"` file (python_check/oidn_baseline.py's JSON for `data`'s test split) OIDN fast and
-//! high are rows too, timed by oidnBenchmark in the same run, and `OUT/pareto.png` plots test
-//! PSNR against frames/s with them. Rows are cached in
+//! fastest of tract, ONNX Runtime and OpenVINO (fp32, OpenVINO bf16 where the CPU has bf16
+//! units, and ONNX Runtime and OpenVINO int8 on the run's int8 export calibrated on training
+//! frames, whose test-split quality is scored too; batch 32; once all runs are trained, every
+//! run is timed again in three rounds, the runs taking turns, so that they share the machine's
+//! drift), training wall time. With an `"oidn"` file (python_check/oidn_baseline.py's JSON for
+//! `data`'s test split) OIDN fast and high are rows too, timed by oidnBenchmark in the same
+//! run, and `OUT/pareto.png` plots test PSNR (of the file that was timed: the int8 export's
+//! where int8 is the fastest) against frames/s with them. Rows are cached in
 //! `OUT/runs/NAME/study_row.json`; `OUT/study.md`, `study.json` and `study.png` (quality
 //! against cost) are rewritten from all rows after each run.
 
@@ -40,6 +42,7 @@ use crate::data::{Dataset, Split};
 use crate::error::UsageError;
 use crate::metrics::score_views;
 use crate::model::{Head, ModelConfig, Pyramid};
+use crate::onnx::OnnxModel;
 use crate::train::{self, LrDecay, Recipe, Schedule, TrainConfig};
 
 /// One configuration of a plan: a name, the architecture ([`ModelConfig`]) and the loss and
@@ -168,6 +171,26 @@ pub struct Row {
     pub frames_per_s: f64,
     pub runtime: String,
     pub train_seconds: f64,
+    /// The run's int8 export ([`int8_export`]) scored on the test split ([`score_int8`]);
+    /// absent in rows cached before int8 was timed, or where no int8 runtime loads.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub int8_test: Option<Score>,
+}
+
+impl Row {
+    /// The test PSNR of the file its frames/s were timed on: the int8 export's where an int8
+    /// row was the fastest, else the trained model's.
+    pub fn timed_test_psnr(&self) -> Option<f64> {
+        if self.runtime.ends_with(" int8") {
+            if let Some(q) = &self.int8_test {
+                return Some(q.psnr_db);
+            }
+        }
+        self.scores
+            .iter()
+            .find(|s| s.set == "test")
+            .map(|s| s.psnr_db)
+    }
 }
 
 impl Plan {
@@ -247,13 +270,14 @@ fn score(model: &crate::model::UNet, ds: &Dataset, split: Split, set: String) ->
 }
 
 /// Frames/s of the fastest of tract, ONNX Runtime and OpenVINO (where their libraries load) in
-/// fp32, and OpenVINO in bf16 where the CPU has bf16 units ([`Capabilities::bf16_units`]: on
-/// the AVX512-BF16 and AMX machines it is the fastest row of `bench`, 1.3–1.9× int8 on the Zen
-/// 5), at batch 32, 64×64: the median call of about a second of calls each. int8 needs a
-/// calibrated file, so it is left to `bench` (`studies/pareto2.bench.sh`).
+/// fp32, OpenVINO in bf16 where the CPU has bf16 units ([`Capabilities::bf16_units`]), and
+/// ONNX Runtime and OpenVINO in int8 on the run's int8 export `m8` ([`int8_export`]), at batch
+/// 32, 64×64: the median call of about a second of calls each. On the Zen 5 (AVX512-BF16 and
+/// VNNI) OpenVINO int8 is the fastest row of `bench` for the shipped tiers, 1.14× their bf16
+/// (2026-12-25), so a front timed without it understates every point.
 ///
 /// [`Capabilities::bf16_units`]: crate::cpu::Capabilities::bf16_units
-fn speed(dir: &Path, cfg: &ModelConfig) -> Result<(f64, String)> {
+fn speed(dir: &Path, cfg: &ModelConfig, m8: Option<&OnnxModel>) -> Result<(f64, String)> {
     use crate::runtime::{self, ComputePrecision, RuntimeKind};
     let m = crate::onnx::export_training_dir(dir, crate::onnx::Precision::Fp32)?;
     let (n, hw) = (32, 64 * 64);
@@ -268,9 +292,17 @@ fn speed(dir: &Path, cfg: &ModelConfig) -> Result<(f64, String)> {
     if crate::cpu::Capabilities::detect().bf16_units() {
         rows.push((RuntimeKind::Openvino, ComputePrecision::Bf16));
     }
+    if m8.is_some() {
+        rows.push((RuntimeKind::Ort, ComputePrecision::Int8));
+        rows.push((RuntimeKind::Openvino, ComputePrecision::Int8));
+    }
     let mut best = (0.0, String::from("-"));
     for (rt, p) in rows {
-        let Ok(den) = runtime::open_as(&m, rt, 0, Some(p)) else {
+        let file = match (p, m8) {
+            (ComputePrecision::Int8, Some(q)) => q,
+            _ => &m,
+        };
+        let Ok(den) = runtime::open_as(file, rt, 0, Some(p)) else {
             continue;
         };
         let times = crate::bench::timing::repeat(1, 1.0, 2.0, || den.run(&x, n, 64, 64).map(drop))?;
@@ -285,6 +317,52 @@ fn speed(dir: &Path, cfg: &ModelConfig) -> Result<(f64, String)> {
     Ok(best)
 }
 
+/// Frames of the plan's data that calibrate a run's int8 export: as many as
+/// `export-onnx --calibrate` takes by default, spread over the training split.
+pub const CALIB_FRAMES: usize = 64;
+
+/// A run's int8 export, calibrated on [`CALIB_FRAMES`] training frames of the plan's `data`
+/// (never a val or test frame) with the default weight bits: the file `export-onnx
+/// --precision int8 --calibrate DATA` writes for the run's checkpoint.
+fn int8_export(dir: &Path, data: &Path) -> Result<OnnxModel> {
+    crate::onnx::export_calibrated(
+        dir,
+        data,
+        CALIB_FRAMES,
+        crate::onnx::quant::DEFAULT_WEIGHT_BITS,
+    )
+}
+
+/// The int8 export's quality on the test split of the plan's data, run by OpenVINO (ONNX
+/// Runtime where OpenVINO's library does not load): the quality of the file the int8 rows
+/// time. None when neither runtime loads. Its set is named after the runtime.
+fn score_int8(m8: &OnnxModel, data: &Path) -> Result<Option<Score>> {
+    use crate::runtime::RuntimeKind;
+    let frames = crate::bench::load_frames(data, Some(Split::Test), &m8.meta.config, 0)?;
+    for rt in [RuntimeKind::Openvino, RuntimeKind::Ort] {
+        let Ok((y, _)) = crate::bench::eval::denoise_frames(
+            m8,
+            rt,
+            0,
+            None,
+            &frames,
+            std::time::Duration::from_secs(86_400),
+            None,
+        ) else {
+            continue;
+        };
+        let q = score_views(&y, &frames.refs, frames.h, frames.w);
+        return Ok(Some(Score {
+            set: format!("test, int8 on {}", rt.name()),
+            views: y.len(),
+            psnr_db: q.psnr_db,
+            ssim: q.ssim,
+            flip: Some(q.flip),
+        }));
+    }
+    Ok(None)
+}
+
 /// Rounds of the study's last timing ([`retime`]).
 pub const SPEED_ROUNDS: usize = 3;
 
@@ -295,12 +373,16 @@ pub const SPEED_ROUNDS: usize = 3;
 /// is one sample of a machine whose speed drifts: on the 2-core Zen 5 VM one such timing of
 /// the same file varied by up to 2.7× between study runs, and runs timed minutes apart are
 /// not comparable; interleaving puts every run under the same drift.
-fn retime(rows: &mut [Row], dirs: &[PathBuf]) -> Result<()> {
+fn retime(rows: &mut [Row], dirs: &[PathBuf], data: &Path) -> Result<()> {
     eprintln!("study: timing every run again, {SPEED_ROUNDS} rounds, the runs taking turns ...");
+    let m8: Vec<OnnxModel> = dirs
+        .iter()
+        .map(|d| int8_export(d, data))
+        .collect::<Result<_>>()?;
     let mut best = vec![(0.0f64, String::from("-")); rows.len()];
     for _ in 0..SPEED_ROUNDS {
         for (i, (row, dir)) in rows.iter().zip(dirs).enumerate() {
-            let (fps, rt) = speed(dir, &row.run.model)?;
+            let (fps, rt) = speed(dir, &row.run.model, Some(&m8[i]))?;
             if fps > best[i].0 {
                 best[i] = (fps, rt);
             }
@@ -391,7 +473,9 @@ pub fn study(plan: &Plan, out: &Path, stop: Arc<AtomicBool>) -> Result<Vec<Row>>
         for (name, d) in &held {
             scores.push(score(&model, d, Split::Test, name.clone())?);
         }
-        let (fps, runtime) = speed(&dir, &model.config)?;
+        let m8 = int8_export(&dir, &plan.data)?;
+        let int8_test = score_int8(&m8, &plan.data)?;
+        let (fps, runtime) = speed(&dir, &model.config, Some(&m8))?;
         scored_now = true;
         let row = Row {
             run: r.clone(),
@@ -400,6 +484,7 @@ pub fn study(plan: &Plan, out: &Path, stop: Arc<AtomicBool>) -> Result<Vec<Row>>
             frames_per_s: fps,
             runtime,
             train_seconds: report.wall_seconds,
+            int8_test,
         };
         write_row(&row_path, &row)?;
         rows.push(row);
@@ -407,7 +492,7 @@ pub fn study(plan: &Plan, out: &Path, stop: Arc<AtomicBool>) -> Result<Vec<Row>>
     }
     // a rerun of a finished study keeps its timing; one that scored a run times them all
     if scored_now {
-        retime(&mut rows, &dirs)?;
+        retime(&mut rows, &dirs, &plan.data)?;
         for (row, dir) in rows.iter().zip(&dirs) {
             write_row(&dir.join("study_row.json"), row)?;
         }
@@ -447,8 +532,8 @@ pub fn pareto_plot(path: &Path, rows: &[Row], oidn: &[OidnPoint]) -> Result<()> 
     let runs: Vec<(f64, f64, String)> = rows
         .iter()
         .filter_map(|r| {
-            let s = r.scores.iter().find(|s| s.set == "test")?;
-            (r.frames_per_s > 0.0).then(|| (r.frames_per_s, s.psnr_db, r.run.name.clone()))
+            let psnr = r.timed_test_psnr()?;
+            (r.frames_per_s > 0.0).then(|| (r.frames_per_s, psnr, r.run.name.clone()))
         })
         .collect();
     let pts: Vec<(f64, f64)> = runs
@@ -546,8 +631,8 @@ pub fn table(plan: &Plan, rows: &[Row]) -> String {
     for set in &sets {
         s += &format!(" {set} PSNR | {set} SSIM | {set} ꟻLIP |");
     }
-    s += " MFLOP/frame | frames/s | train s |\n|---|---|---|---|---|---:|---:|---|";
-    s += &"---:|".repeat(3 * sets.len() + 3);
+    s += " test PSNR, int8 | MFLOP/frame | frames/s | train s |\n|---|---|---|---|---|---:|---:|---|";
+    s += &"---:|".repeat(3 * sets.len() + 4);
     s += "\n";
     for r in rows {
         let aug = [
@@ -622,7 +707,10 @@ pub fn table(plan: &Plan, rows: &[Row]) -> String {
             s += &format!(" {:.2} | {:.4} | {flip} |", sc.psnr_db, sc.ssim);
         }
         s += &format!(
-            " {:.1} | {} ({}) | {:.0} |\n",
+            " {} | {:.1} | {} ({}) | {:.0} |\n",
+            r.int8_test
+                .as_ref()
+                .map_or("-".into(), |q| format!("{:.2}", q.psnr_db)),
             r.mflop_per_frame,
             crate::bench::fmt_fps(r.frames_per_s),
             r.runtime,
@@ -754,7 +842,7 @@ pub fn write_report(plan: &Plan, rows: &[Row], out: &Path, dir: &Path) -> Result
             esc(set)
         );
     }
-    h += "</tr></thead>\n<tbody>\n";
+    h += "<th>test PSNR dB, int8</th></tr></thead>\n<tbody>\n";
     for (i, r) in rows.iter().enumerate() {
         let _ = write!(
             h,
@@ -779,6 +867,11 @@ pub fn write_report(plan: &Plan, rows: &[Row], out: &Path, dir: &Path) -> Result
             h += &num(&format!("{p}/ssim"), Some(sc.ssim), 4);
             h += &num(&format!("{p}/flip"), sc.flip, 4);
         }
+        h += &num(
+            &format!("/rows/{i}/int8_test/psnr_db"),
+            r.int8_test.as_ref().map(|q| q.psnr_db),
+            2,
+        );
         h += "</tr>\n";
     }
     h += "</tbody>\n</table>\n";
@@ -794,4 +887,46 @@ pub fn write_report(plan: &Plan, rows: &[Row], out: &Path, dir: &Path) -> Result
     }
     let json = serde_json::to_string_pretty(&serde_json::json!({ "plan": plan, "rows": rows }))?;
     finish(dir, h, &figures, &json)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn row(runtime: &str, int8: Option<f64>) -> Row {
+        let score = |set: &str, psnr_db| Score {
+            set: set.into(),
+            views: 1,
+            psnr_db,
+            ssim: 0.5,
+            flip: None,
+        };
+        Row {
+            run: serde_json::from_value(serde_json::json!({"name": "r"})).unwrap(),
+            scores: vec![score("val", 20.0), score("test", 21.0)],
+            mflop_per_frame: 1.0,
+            frames_per_s: 100.0,
+            runtime: runtime.into(),
+            train_seconds: 1.0,
+            int8_test: int8.map(|p| score("test, int8 on openvino", p)),
+        }
+    }
+
+    /// The front plots the quality of the file that was timed: the int8 export's where an
+    /// int8 row was the fastest, else the trained model's (and that one where an old cached
+    /// row has no int8 score).
+    #[test]
+    fn the_front_plots_the_timed_files_quality() {
+        assert_eq!(
+            row("openvino int8", Some(20.9)).timed_test_psnr(),
+            Some(20.9)
+        );
+        assert_eq!(row("ort int8", Some(20.8)).timed_test_psnr(), Some(20.8));
+        assert_eq!(
+            row("openvino bf16", Some(20.9)).timed_test_psnr(),
+            Some(21.0)
+        );
+        assert_eq!(row("tract", Some(20.9)).timed_test_psnr(), Some(21.0));
+        assert_eq!(row("openvino int8", None).timed_test_psnr(), Some(21.0));
+    }
 }

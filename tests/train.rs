@@ -713,6 +713,35 @@ fn study_tables_two_runs_and_resumes() {
         serde_json::from_str(&std::fs::read_to_string(out.join("study.json")).unwrap()).unwrap();
     assert_eq!(json["rows"].as_array().unwrap().len(), 2);
     assert!(json["rows"][1]["scores"][1]["psnr_db"].as_f64().unwrap() > 0.0);
+    // each run's int8 export (calibrated on the sample's training frames) is scored on the
+    // test split by an int8 runtime, close to the trained model, and timed beside fp32
+    for r in json["rows"].as_array().unwrap() {
+        let q = &r["int8_test"];
+        let set = q["set"].as_str().unwrap_or_default();
+        assert!(
+            set == "test, int8 on openvino" || set == "test, int8 on ort",
+            "{r}"
+        );
+        let (p8, p32) = (
+            q["psnr_db"].as_f64().unwrap(),
+            r["scores"][1]["psnr_db"].as_f64().unwrap(),
+        );
+        assert!((p8 - p32).abs() < 1.0, "int8 {p8} dB, fp32 {p32} dB");
+        let rt = r["runtime"].as_str().unwrap();
+        assert!(
+            [
+                "tract",
+                "ort",
+                "openvino",
+                "openvino bf16",
+                "ort int8",
+                "openvino int8"
+            ]
+            .contains(&rt),
+            "{rt}"
+        );
+    }
+    assert!(table.contains("test PSNR, int8"), "{table}");
     // the schedule's decay reaches every run; "phase2": false trains both epochs in phase 1
     let tc = |run: &str| -> serde_json::Value {
         let p = out.join(format!("runs/{run}/train_config.json"));
@@ -749,8 +778,9 @@ fn study_tables_two_runs_and_resumes() {
     let study: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("study.json")).unwrap()).unwrap();
     assert_eq!(report, study);
-    // per run: MFLOP, frames/s, train s and PSNR / SSIM / FLIP of val, test and random-test60
-    assert_eq!(check_report(&rep, 1, &report), 2 * (3 + 3 * 3));
+    // per run: MFLOP, frames/s, train s, PSNR / SSIM / FLIP of val, test and random-test60,
+    // and the int8 export's test PSNR
+    assert_eq!(check_report(&rep, 1, &report), 2 * (4 + 3 * 3));
     std::fs::write(rep.join("mine.txt"), "x").unwrap();
     let (rc, _, err) = run_cli(&with_report);
     assert_eq!(rc, 2, "{err}");

@@ -271,8 +271,11 @@ pub struct StudyArgs {
     #[arg(long)]
     pub plan: PathBuf,
     /// Study folder: runs/NAME (one training folder per run), study.md, study.json, study.png.
-    /// Each row's frames/s is the fastest of tract, ONNX Runtime and OpenVINO in fp32 and
-    /// OpenVINO in bf16 where the CPU has bf16 units (batch 32, 64×64), timed again once all
+    /// Each row's frames/s is the fastest of tract, ONNX Runtime and OpenVINO in fp32,
+    /// OpenVINO in bf16 where the CPU has bf16 units, and ONNX Runtime and OpenVINO in int8
+    /// (the run exported as `export-onnx --precision int8 --calibrate DATA` would, on 64
+    /// training frames of the plan's data; its test PSNR is a column of its own, and the one
+    /// pareto.png plots where int8 is the fastest), batch 32, 64×64, timed again once all
     /// runs are trained, in three rounds with the runs taking turns; a rerun of a finished
     /// study keeps its rows (remove OUT/runs/*/study_row.json to re-time them).
     #[arg(long)]
