@@ -123,31 +123,50 @@ fn read_oidn_doc(plan: &Plan, test_views: usize) -> Result<Option<crate::bench::
     Ok(Some(doc))
 }
 
-/// OIDN fast and high as study rows: `doc`'s scores, timed now.
-fn oidn_points(doc: &crate::bench::eval::OidnDoc) -> Result<Vec<OidnPoint>> {
-    eprintln!("study: timing OIDN with oidnBenchmark ...");
-    let speed = crate::bench::oidn::run(64, 64, 16, crate::runtime::thread_count(0))?;
-    let mut out = vec![];
-    for q in ["fast", "high"] {
-        let Some(row) = doc.rows.iter().find(|r| r.method == format!("oidn {q}")) else {
-            continue;
-        };
-        let best = speed
+/// OIDN fast and high as study rows: `doc`'s scores, timed now by oidnBenchmark (the faster
+/// of its image sizes per quality), or with the timing of `cached` (the points an earlier
+/// invocation timed beside the runs) where it has both.
+fn oidn_points(
+    doc: &crate::bench::eval::OidnDoc,
+    cached: Option<&[OidnPoint]>,
+) -> Result<Vec<OidnPoint>> {
+    const QUALITIES: [&str; 2] = ["fast", "high"];
+    let from_cache = |q: &str| cached?.iter().find(|p| p.name == format!("OIDN {q}"));
+    // (quality, frames/s, how it was timed)
+    let timing: Vec<(&str, f64, String)> = if QUALITIES.iter().all(|q| from_cache(q).is_some()) {
+        eprintln!("study: OIDN's timing kept from the invocation that timed the rows (oidn.json)");
+        QUALITIES
             .iter()
-            .filter(|r| r.quality == q)
-            .max_by(|a, b| a.frames_per_s.total_cmp(&b.frames_per_s));
-        if let Some(b) = best {
-            out.push(OidnPoint {
+            .filter_map(|q| from_cache(q).map(|t| (*q, t.frames_per_s, t.timed_as.clone())))
+            .collect()
+    } else {
+        eprintln!("study: timing OIDN with oidnBenchmark ...");
+        let speed = crate::bench::oidn::run(64, 64, 16, crate::runtime::thread_count(0))?;
+        QUALITIES
+            .iter()
+            .filter_map(|q| {
+                speed
+                    .iter()
+                    .filter(|r| r.quality == *q)
+                    .max_by(|a, b| a.frames_per_s.total_cmp(&b.frames_per_s))
+                    .map(|b| (*q, b.frames_per_s, format!("{} per call", b.image)))
+            })
+            .collect()
+    };
+    Ok(timing
+        .into_iter()
+        .filter_map(|(q, frames_per_s, timed_as)| {
+            let row = doc.rows.iter().find(|r| r.method == format!("oidn {q}"))?;
+            Some(OidnPoint {
                 name: format!("OIDN {q}"),
                 psnr_db: row.psnr_db,
                 ssim: row.ssim,
                 flip: row.flip,
-                frames_per_s: b.frames_per_s,
-                timed_as: format!("{} per call", b.image),
-            });
-        }
-    }
-    Ok(out)
+                frames_per_s,
+                timed_as,
+            })
+        })
+        .collect())
 }
 
 /// PSNR, SSIM and ꟻLIP (clamped sRGB, peak 1) over one set of views.
@@ -497,8 +516,19 @@ pub fn study(plan: &Plan, out: &Path, stop: Arc<AtomicBool>) -> Result<Vec<Row>>
             write_row(&dir.join("study_row.json"), row)?;
         }
     }
+    // OIDN is timed beside the runs: a rerun that timed no run keeps the OIDN timing of the
+    // run that did (OUT/oidn.json), with the scores of the plan's file
     let oidn = match &oidn_doc {
-        Some(doc) => oidn_points(doc)?,
+        Some(doc) => {
+            let cached = if scored_now {
+                None
+            } else {
+                std::fs::read_to_string(out.join("oidn.json"))
+                    .ok()
+                    .and_then(|t| serde_json::from_str::<Vec<OidnPoint>>(&t).ok())
+            };
+            oidn_points(doc, cached.as_deref())?
+        }
         None => vec![],
     };
     write_outputs(plan, out, &rows, &oidn)?;
@@ -571,8 +601,26 @@ pub fn pareto_plot(path: &Path, rows: &[Row], oidn: &[OidnPoint]) -> Result<()> 
         )?
         .label("lightspeed (study runs)")
         .legend(|(x, y)| Circle::new((x + 10, y), 5, BLUE.filled()));
-        c.draw_series(runs.iter().map(|(x, y, name)| {
-            Text::new(name.clone(), (*x, *y), ("sans-serif", 14).into_font())
+        let at: Vec<(i32, i32)> = runs.iter().map(|r| c.backend_coord(&(r.0, r.1))).collect();
+        let offsets = label_offsets(&at, &runs.iter().map(|r| r.2.len()).collect::<Vec<_>>());
+        c.draw_series(runs.iter().zip(offsets).map(|((x, y, name), d)| {
+            // a label moved off its line gets a leader from the point to its nearer end
+            let end = (
+                if d.0 > 0 {
+                    d.0
+                } else {
+                    d.0 + 7 * name.len() as i32
+                },
+                d.1 + 7,
+            );
+            let leader = if d.1 == -7 {
+                vec![(0, 0)]
+            } else {
+                vec![(0, 0), end]
+            };
+            EmptyElement::at((*x, *y))
+                + PathElement::new(leader, BLACK.mix(0.5))
+                + Text::new(name.clone(), d, ("sans-serif", 14).into_font())
         }))?;
         c.draw_series(oidn.iter().map(|o| {
             Rectangle::new(
@@ -600,6 +648,37 @@ pub fn pareto_plot(path: &Path, rows: &[Row], oidn: &[OidnPoint]) -> Result<()> 
         root.present()?;
         Ok(())
     })
+}
+
+/// Pixel offsets for the labels of points at pixels `at` (labels `chars` long, 14-px text):
+/// beside each point, right or else left, moved up or down in steps of a line until the label
+/// covers no point and no label placed before it, so that a cluster of points stays readable.
+fn label_offsets(at: &[(i32, i32)], chars: &[usize]) -> Vec<(i32, i32)> {
+    const LINE: i32 = 15;
+    let overlap =
+        |r: &[i32; 4], p: &[i32; 4]| r[0] < p[2] && p[0] < r[2] && r[1] < p[3] && p[1] < r[3];
+    let mut placed: Vec<[i32; 4]> = at
+        .iter()
+        .map(|&(x, y)| [x - 5, y - 5, x + 5, y + 5])
+        .collect();
+    let mut out = vec![];
+    for (&(x, y), &n) in at.iter().zip(chars) {
+        let w = 7 * n as i32;
+        let steps =
+            (0..12).map(|k| -LINE / 2 + if k % 2 == 0 { k / 2 } else { -(k + 1) / 2 } * LINE);
+        let candidates = steps
+            .clone()
+            .map(|dy| (7, dy))
+            .chain(steps.map(|dy| (-7 - w, dy)));
+        let rect = |(dx, dy): (i32, i32)| [x + dx, y + dy, x + dx + w, y + dy + LINE];
+        let d = candidates
+            .into_iter()
+            .find(|&d| !placed.iter().any(|p| overlap(&rect(d), p)))
+            .unwrap_or((7, -LINE / 2));
+        placed.push(rect(d));
+        out.push(d);
+    }
+    out
 }
 
 /// The markdown table of a study.
@@ -910,6 +989,30 @@ mod tests {
             train_seconds: 1.0,
             int8_test: int8.map(|p| score("test, int8 on openvino", p)),
         }
+    }
+
+    /// Labels of close points cover no other label and no point; a lone point's label stays
+    /// beside it, on its line.
+    #[test]
+    fn labels_of_close_points_do_not_overlap() {
+        let at = [(100, 100), (104, 102), (130, 96), (400, 100)];
+        let d = label_offsets(&at, &[10; 4]);
+        let rect = |i: usize| {
+            let (x, y) = (at[i].0 + d[i].0, at[i].1 + d[i].1);
+            [x, y, x + 70, y + 15]
+        };
+        let overlap =
+            |r: [i32; 4], p: [i32; 4]| r[0] < p[2] && p[0] < r[2] && r[1] < p[3] && p[1] < r[3];
+        for i in 0..at.len() {
+            for (j, &(x, y)) in at.iter().enumerate() {
+                assert!(
+                    !overlap(rect(i), [x - 5, y - 5, x + 5, y + 5]),
+                    "{i} covers point {j}: {d:?}"
+                );
+                assert!(i == j || !overlap(rect(i), rect(j)), "{i} and {j}: {d:?}");
+            }
+        }
+        assert_eq!(d[3], (7, -7));
     }
 
     /// The front plots the quality of the file that was timed: the int8 export's where an

@@ -823,6 +823,13 @@ fn study_tables_two_runs_and_resumes() {
         points[0]["frames_per_s"].as_f64().unwrap() > 0.0,
         "{points}"
     );
+    // a rerun that times no run keeps OIDN's timing too: the plot's points stay one timing
+    let (rc, _, err) = run_cli(&args);
+    assert_eq!(rc, 0, "{err}");
+    assert!(err.contains("OIDN's timing kept"), "{err}");
+    let again: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("oidn.json")).unwrap()).unwrap();
+    assert_eq!(again, points);
     // an OIDN file of another split is refused, naming it
     let val = oidn_on("val");
     p["oidn"] = serde_json::json!(val);
