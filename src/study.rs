@@ -296,7 +296,7 @@ fn score(model: &crate::model::UNet, ds: &Dataset, split: Split, set: String) ->
 /// (2026-12-25), so a front timed without it understates every point.
 ///
 /// [`Capabilities::bf16_units`]: crate::cpu::Capabilities::bf16_units
-fn speed(dir: &Path, cfg: &ModelConfig, m8: Option<&OnnxModel>) -> Result<(f64, String)> {
+fn speed(dir: &Path, cfg: &ModelConfig, m8: &OnnxModel) -> Result<(f64, String)> {
     use crate::runtime::{self, ComputePrecision, RuntimeKind};
     let m = crate::onnx::export_training_dir(dir, crate::onnx::Precision::Fp32)?;
     let (n, hw) = (32, 64 * 64);
@@ -311,16 +311,11 @@ fn speed(dir: &Path, cfg: &ModelConfig, m8: Option<&OnnxModel>) -> Result<(f64, 
     if crate::cpu::Capabilities::detect().bf16_units() {
         rows.push((RuntimeKind::Openvino, ComputePrecision::Bf16));
     }
-    if m8.is_some() {
-        rows.push((RuntimeKind::Ort, ComputePrecision::Int8));
-        rows.push((RuntimeKind::Openvino, ComputePrecision::Int8));
-    }
+    rows.push((RuntimeKind::Ort, ComputePrecision::Int8));
+    rows.push((RuntimeKind::Openvino, ComputePrecision::Int8));
     let mut best = (0.0, String::from("-"));
     for (rt, p) in rows {
-        let file = match (p, m8) {
-            (ComputePrecision::Int8, Some(q)) => q,
-            _ => &m,
-        };
+        let file = if p == ComputePrecision::Int8 { m8 } else { &m };
         let Ok(den) = runtime::open_as(file, rt, 0, Some(p)) else {
             continue;
         };
@@ -336,18 +331,16 @@ fn speed(dir: &Path, cfg: &ModelConfig, m8: Option<&OnnxModel>) -> Result<(f64, 
     Ok(best)
 }
 
-/// Frames of the plan's data that calibrate a run's int8 export: as many as
-/// `export-onnx --calibrate` takes by default, spread over the training split.
-pub const CALIB_FRAMES: usize = 64;
-
-/// A run's int8 export, calibrated on [`CALIB_FRAMES`] training frames of the plan's `data`
-/// (never a val or test frame) with the default weight bits: the file `export-onnx
+/// A run's int8 export, calibrated on [`DEFAULT_CALIB_FRAMES`] training frames of the plan's
+/// `data` (never a val or test frame) with the default weight bits: the file `export-onnx
 /// --precision int8 --calibrate DATA` writes for the run's checkpoint.
+///
+/// [`DEFAULT_CALIB_FRAMES`]: crate::onnx::quant::DEFAULT_CALIB_FRAMES
 fn int8_export(dir: &Path, data: &Path) -> Result<OnnxModel> {
     crate::onnx::export_calibrated(
         dir,
         data,
-        CALIB_FRAMES,
+        crate::onnx::quant::DEFAULT_CALIB_FRAMES,
         crate::onnx::quant::DEFAULT_WEIGHT_BITS,
     )
 }
@@ -401,7 +394,7 @@ fn retime(rows: &mut [Row], dirs: &[PathBuf], data: &Path) -> Result<()> {
     let mut best = vec![(0.0f64, String::from("-")); rows.len()];
     for _ in 0..SPEED_ROUNDS {
         for (i, (row, dir)) in rows.iter().zip(dirs).enumerate() {
-            let (fps, rt) = speed(dir, &row.run.model, Some(&m8[i]))?;
+            let (fps, rt) = speed(dir, &row.run.model, &m8[i])?;
             if fps > best[i].0 {
                 best[i] = (fps, rt);
             }
@@ -494,7 +487,7 @@ pub fn study(plan: &Plan, out: &Path, stop: Arc<AtomicBool>) -> Result<Vec<Row>>
         }
         let m8 = int8_export(&dir, &plan.data)?;
         let int8_test = score_int8(&m8, &plan.data)?;
-        let (fps, runtime) = speed(&dir, &model.config, Some(&m8))?;
+        let (fps, runtime) = speed(&dir, &model.config, &m8)?;
         scored_now = true;
         let row = Row {
             run: r.clone(),

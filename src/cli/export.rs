@@ -34,7 +34,7 @@ pub struct ExportArgs {
           conflicts_with_all = ["calibrate", "calib_frames", "weight_bits"])]
     pub calibration_from: Option<PathBuf>,
     /// int8: how many frames of --calibrate to run, spread evenly over the folder.
-    #[arg(long, default_value_t = 64)]
+    #[arg(long, default_value_t = lightspeed::onnx::quant::DEFAULT_CALIB_FRAMES)]
     pub calib_frames: usize,
     /// int8: bits of the symmetric per-channel weights, 7 or 8. 7 (the default) runs right on
     /// every x86 CPU; 8 is half a step finer, but ONNX Runtime's and OpenVINO's int8

@@ -68,6 +68,10 @@ fn eight_bits() -> u8 {
 /// The weight bits an export uses unless told otherwise (see the module comment).
 pub const DEFAULT_WEIGHT_BITS: u8 = 7;
 
+/// Frames an int8 export calibrates on unless told otherwise (`export-onnx --calib-frames`,
+/// a study's int8 rows), spread evenly over the data's training split.
+pub const DEFAULT_CALIB_FRAMES: usize = 64;
+
 /// The largest weight level of `bits`-bit symmetric weights (63 for 7, 127 for 8).
 pub fn weight_levels(bits: u8) -> f32 {
     ((1u32 << (bits.clamp(2, 8) - 1)) - 1) as f32
